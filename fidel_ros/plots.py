@@ -12,51 +12,11 @@ import numpy as np
 from PIL import Image as PILImage, ImageDraw, ImageFont
 
 from fidel_ros.data.images import check_rgb
+from fidel_ros.heatmap import overlay_values as overlay_heatmap  # noqa: F401 (re-exported)
 
 matplotlib.use('Agg')
-from matplotlib import colormaps  # noqa: E402  (after selecting the backend)
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
-
-
-def _grid(heatmap: np.ndarray, grid: tuple[int, int] | None) -> np.ndarray:
-    heatmap = np.asarray(heatmap, dtype=np.float32)
-    if heatmap.ndim == 2:
-        return heatmap
-    if heatmap.ndim == 1 and grid is not None and grid[0] * grid[1] == heatmap.size:
-        return heatmap.reshape(grid)
-    raise ValueError(f'heatmap of shape {heatmap.shape} is not a (h, w) grid; pass a 2-D '
-                     'array or grid=(h, w) with h*w patches')
-
-
-def overlay_heatmap(rgb: np.ndarray, heatmap: np.ndarray, *, vmin: float | None = None,
-                    vmax: float | None = None, alpha: float = 0.45, cmap: str = 'inferno',
-                    mask: np.ndarray | None = None, grid: tuple[int, int] | None = None
-                    ) -> np.ndarray:
-    """The frame with the patch heatmap, upsampled bilinearly, blended over it.
-
-    Values map to colours between ``vmin`` (default the heatmap's minimum) and ``vmax``
-    (default its maximum); pass fixed bounds (e.g. the calibrated patch bounds) to compare
-    frames. ``mask`` (patches, True = watched) greys out ignored patches.
-    """
-    rgb = check_rgb(rgb)
-    values = _grid(heatmap, grid)
-    finite = values[np.isfinite(values)]
-    lo = float(vmin) if vmin is not None else (float(finite.min()) if finite.size else 0.0)
-    hi = float(vmax) if vmax is not None else (float(finite.max()) if finite.size else 1.0)
-    norm = np.clip((np.nan_to_num(values, nan=lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
-    height, width = rgb.shape[:2]
-    up = np.asarray(PILImage.fromarray(norm.astype(np.float32), mode='F')
-                    .resize((width, height), PILImage.BILINEAR))
-    color = colormaps[cmap](np.clip(up, 0.0, 1.0))[:, :, :3] * 255.0
-    out = (1.0 - alpha) * rgb.astype(np.float32) + alpha * color
-    if mask is not None:
-        watched = _grid(np.asarray(mask, dtype=np.float32), values.shape)
-        keep = np.asarray(PILImage.fromarray(watched, mode='F')
-                          .resize((width, height), PILImage.NEAREST)) > 0.5
-        grey = rgb.astype(np.float32).mean(axis=2, keepdims=True) * 0.5
-        out = np.where(keep[:, :, None], out, grey)
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 def annotate(rgb: np.ndarray, text: str, color: tuple[int, int, int] = (255, 255, 255)

@@ -19,7 +19,8 @@ from fidel_ros.data.bags import EpisodeSource, find_episodes
 from fidel_ros.data.labels import read_labels
 from fidel_ros.data.results import ResultWriter, SCORES_FILE
 from fidel_ros.pipeline import FailureLatch, FrameResult, OnlinePipeline, PipelineError
-from fidel_ros.plots import annotate, overlay_heatmap, plot_episode, write_heatmap_video
+from fidel_ros.heatmap import calibrated_overlay
+from fidel_ros.plots import annotate, plot_episode, write_heatmap_video
 from fidel_ros.semantic import (filter_from_args, JudgeRequest, SemanticFilter, Verdict,
                                 VlmOnlyBaseline)
 
@@ -125,7 +126,8 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
                 verdict = None
                 overlay = None
                 if result.anomaly and not latch.failed and gate.ask_now(True, result.stamp_ns):
-                    overlay = overlay_heatmap(frame.rgb, result.heatmap)
+                    overlay = calibrated_overlay(frame.rgb, result.heatmap, pipeline.thresholds,
+                                                 result.t_min, pipeline.memory.grid)
                     verdict = semantic_filter.judge(JudgeRequest(
                         task=task, reference_rgb=pipeline.reference_frame(result.t_min),
                         current_rgb=frame.rgb, heatmap_rgb=overlay, frame_index=frame.index,
@@ -149,7 +151,8 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
                 if summary.first_failure is None and latch.failed:
                     summary.first_failure = frame.index
                 if (video or output_bag is not None) and overlay is None:
-                    overlay = overlay_heatmap(frame.rgb, result.heatmap)
+                    overlay = calibrated_overlay(frame.rgb, result.heatmap, pipeline.thresholds,
+                                                 result.t_min, pipeline.memory.grid)
                 if video:
                     caption = (f'#{frame.index} {result.score:.2f}/{result.threshold:.2f}'
                                f'{" ANOMALY" if result.anomaly else ""}'

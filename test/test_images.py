@@ -77,10 +77,43 @@ def test_32fc1_scaled_clipped_and_nan() -> None:
     np.testing.assert_array_equal(image_msg_to_rgb(msg)[0, :, 0], [0, 128, 255, 0])
 
 
+@pytest.mark.parametrize('encoding, code', [('yuv422', 'UYVY'), ('uyvy', 'UYVY'),
+                                            ('yuv422_yuy2', 'YUYV'), ('yuyv', 'YUYV')])
+def test_yuv422_encodings(encoding: str, code: str) -> None:
+    import cv2
+    flat = np.zeros((4, 6, 3), np.uint8)
+    flat[:, :2] = (200, 30, 30)
+    flat[:, 2:] = (20, 40, 220)
+    packed = cv2.cvtColor(flat, getattr(cv2, f'COLOR_RGB2YUV_{code}'))
+    rgb = image_msg_to_rgb(_msg(height=4, width=6, encoding=encoding, is_bigendian=0, step=12,
+                                data=packed.tobytes()))
+    assert rgb.shape == (4, 6, 3)
+    assert np.abs(rgb.astype(int) - flat).max() <= 12  # chroma is shared by pixel pairs
+    with pytest.raises(ImageDecodeError, match='odd'):
+        image_msg_to_rgb(_msg(height=1, width=3, encoding=encoding, is_bigendian=0, step=6,
+                              data=bytes(6)))
+
+
+@pytest.mark.parametrize('pattern', ['rggb', 'bggr', 'gbrg', 'grbg'])
+@pytest.mark.parametrize('bits', [8, 16])
+def test_bayer_encodings(pattern: str, bits: int) -> None:
+    # a pure red scene: only the mosaic's red sites are lit, wherever the pattern puts them
+    h, w = 6, 8
+    red_site = [(i // 2, i % 2) for i, c in enumerate(pattern) if c == 'r'][0]
+    top = 255 if bits == 8 else 65535
+    mosaic = np.zeros((h, w), np.uint8 if bits == 8 else '>u2')
+    mosaic[red_site[0]::2, red_site[1]::2] = top
+    rgb = image_msg_to_rgb(_msg(height=h, width=w, encoding=f'bayer_{pattern}{bits}',
+                                is_bigendian=int(bits == 16), step=w * bits // 8,
+                                data=mosaic.tobytes()))
+    inner = rgb[2:-2, 2:-2].reshape(-1, 3).astype(int)
+    assert (inner[:, 0] > 200).all() and (inner[:, 1:] < 30).all(), inner[:4]
+
+
 def test_bad_messages_raise_clear_errors() -> None:
     good = rgb_to_image_fields(RGB)
-    with pytest.raises(ImageDecodeError, match="unsupported image encoding 'yuv422'"):
-        image_msg_to_rgb(_msg(**{**good, 'encoding': 'yuv422'}))
+    with pytest.raises(ImageDecodeError, match="unsupported image encoding 'nv21'"):
+        image_msg_to_rgb(_msg(**{**good, 'encoding': 'nv21'}))
     with pytest.raises(ImageDecodeError, match='step\\*height'):
         image_msg_to_rgb(_msg(**{**good, 'data': good['data'][:-3]}))
     with pytest.raises(ImageDecodeError, match='empty image'):

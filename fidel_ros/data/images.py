@@ -38,7 +38,18 @@ _ENCODINGS: dict[str, tuple[int, str]] = {
     'mono16': (1, 'u2'),
     '16UC1': (1, 'u2'),
     '32FC1': (1, 'f4'),
+    # packed 4:2:2 YUV, two bytes a pixel: ROS's yuv422 is UYVY, yuv422_yuy2 is YUYV
+    'yuv422': (2, 'u1'),
+    'uyvy': (2, 'u1'),
+    'yuv422_yuy2': (2, 'u1'),
+    'yuyv': (2, 'u1'),
+    # raw Bayer mosaics, named by the colours of the top-left 2x2 block
+    **{f'bayer_{p}{bits}': (1, 'u1' if bits == 8 else 'u2')
+       for p in ('rggb', 'bggr', 'gbrg', 'grbg') for bits in (8, 16)},
 }
+
+_YUV_CODES = {'yuv422': 'COLOR_YUV2RGB_UYVY', 'uyvy': 'COLOR_YUV2RGB_UYVY',
+              'yuv422_yuy2': 'COLOR_YUV2RGB_YUYV', 'yuyv': 'COLOR_YUV2RGB_YUYV'}
 
 SUPPORTED_ENCODINGS: tuple[str, ...] = tuple(_ENCODINGS)
 
@@ -103,6 +114,8 @@ def image_msg_to_rgb(msg: Any, *, max16: float = 65535.0, max_float: float = 1.0
     rows = data.reshape(height, step)[:, :row_bytes]
     dtype = np.dtype(kind).newbyteorder('>' if bigendian else '<') if itemsize > 1 else kind
     pixels = np.ascontiguousarray(rows).view(dtype).reshape(height, width, channels)
+    if encoding in _YUV_CODES or encoding.startswith('bayer_'):
+        return _cv_convert(pixels, encoding, max16)
     if kind == 'u2':
         return _gray_to_rgb(_scale_to_u8(pixels[:, :, 0], max16))
     if kind == 'f4':
@@ -113,6 +126,21 @@ def image_msg_to_rgb(msg: Any, *, max16: float = 65535.0, max_float: float = 1.0
         # OpenCV convention: 8UC3/8UC4 hold BGR(A)
         return np.ascontiguousarray(pixels[:, :, 2::-1])
     return np.ascontiguousarray(pixels[:, :, :3])
+
+
+def _cv_convert(pixels: np.ndarray, encoding: str, max16: float) -> np.ndarray:
+    """YUV 4:2:2 and Bayer frames to RGB with OpenCV (as cv_bridge does)."""
+    import cv2
+    if encoding in _YUV_CODES:
+        if pixels.shape[1] % 2:
+            raise ImageDecodeError(f'{encoding} image width {pixels.shape[1]} is odd; 4:2:2 '
+                                   'packs two pixels in four bytes, so it must be even')
+        return cv2.cvtColor(pixels, getattr(cv2, _YUV_CODES[encoding]))
+    pattern = encoding[len('bayer_'):len('bayer_') + 4].upper()
+    # native byte order, contiguous: what OpenCV takes
+    mosaic = np.ascontiguousarray(pixels[:, :, 0], dtype=pixels.dtype.newbyteorder('='))
+    rgb = cv2.cvtColor(mosaic, getattr(cv2, f'COLOR_Bayer{pattern}2RGB'))
+    return _scale_to_u8(rgb, max16) if rgb.dtype == np.uint16 else rgb
 
 
 def compressed_to_rgb(data: bytes, fmt: str = '', *, max16: float = 65535.0) -> np.ndarray:
