@@ -13,6 +13,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from fidel_ros.pipeline import FrameResult
+from fidel_ros.ros.conversions import score_fields
 
 NODE_NAMESPACE = '/fidel'
 
@@ -60,17 +61,14 @@ class OutputBag:
         return types['std_msgs/msg/Header'](stamp=stamp, frame_id=frame_id)
 
     def write(self, result: FrameResult, failure: bool, overlay_rgb: np.ndarray | None,
-              frame_id: str = 'camera') -> None:
+              frame_id: str = 'camera', fields: dict | None = None) -> None:
+        """One frame's outputs; ``fields`` are the AnomalyScore fields (score_fields)."""
+        if fields is None:
+            fields = score_fields(result, 'cp_time', result.score, result.threshold, 0.0,
+                                  result.latency_s)
         types, ns = self.store.types, result.stamp_ns
         header = self._header(ns, frame_id)
-        score = types['fidel_msgs/msg/AnomalyScore'](
-            header=header, score=result.score, threshold=result.threshold, mean=result.mean,
-            t_min=result.t_min, progress=result.progress,
-            patch_fraction=result.patch_fraction,
-            patch_fraction_threshold=result.patch_fraction_threshold,
-            joint_score=result.joint_score, anomaly=result.anomaly,
-            anomaly_cp_time=result.anomaly_cp_time, anomaly_cp_space=result.anomaly_cp_space,
-            anomaly_gaussian=result.anomaly_gaussian, latency=result.latency_s)
+        score = types['fidel_msgs/msg/AnomalyScore'](header=header, **fields)
         self.writer.write(self.score_conn, ns, self.store.serialize_cdr(
             score, 'fidel_msgs/msg/AnomalyScore'))
         for conn, flag in ((self.anomaly_conn, result.anomaly), (self.failure_conn, failure)):

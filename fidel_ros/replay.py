@@ -20,6 +20,7 @@ from fidel_ros.data.labels import read_labels
 from fidel_ros.data.results import ResultWriter, SCORES_FILE
 from fidel_ros.pipeline import FailureLatch, FrameResult, OnlinePipeline, PipelineError
 from fidel_ros.heatmap import calibrated_overlay
+from fidel_ros.ros.conversions import rule_statistic, score_fields
 from fidel_ros.plots import annotate, plot_episode, write_heatmap_video
 from fidel_ros.semantic import (filter_from_args, JudgeRequest, SemanticFilter, Verdict,
                                 VlmOnlyBaseline)
@@ -159,7 +160,11 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
                                f'{" FAILURE" if latch.failed else ""}')
                     yield annotate(_video_size(overlay), caption)
                 if output_bag is not None:
-                    output_bag.write(result, latch.failed, overlay, frame.frame_id or 'camera')
+                    statistic, bound = rule_statistic(pipeline.thresholds,
+                                                      pipeline.threshold_rule, result)
+                    output_bag.write(result, latch.failed, overlay, frame.frame_id or 'camera',
+                                     score_fields(result, pipeline.threshold_rule, statistic,
+                                                  bound, 0.0, result.latency_s))
                 if baseline is not None:
                     answer = baseline.push(frame.rgb)
                     if answer is not None:

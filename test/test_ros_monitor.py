@@ -57,12 +57,16 @@ def test_help() -> None:
 
 @pytest.mark.parametrize('params, message', [
     ([], 'parameter memory is required'),
-    (['-p', 'memory:=/nonexistent/memory.fidel'], 'does not exist'),
-    (['--params-file', str(REPO / 'config' / 'monitor.yaml'),
-      '-p', 'memory:=/nonexistent/memory.fidel'], 'does not exist'),
+    (['--params-file', str(REPO / 'config' / 'monitor.yaml')], 'parameter memory is required'),
     (['-p', 'memory:=/nonexistent', '-p', 'threshold_rule:=median'], 'cp_space, cp_time'),
     (['-p', 'memory:=/nonexistent', '-p', 'patch_fraction:=2.0'], 'patch_fraction'),
+    (['-p', 'memory:=/nonexistent', '-p', 'patch_fraction:=1.0'], 'not in [0, 1)'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.on_error:=panic'], 'on_error'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.cooldown:=-1.0'], 'vlm.cooldown'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.min_consecutive:=0'], 'vlm.min_consecutive'),
+    (['-p', 'memory:=/nonexistent', '-p', 'device:=gpu'], 'cpu, cuda, cuda:N or auto'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.backend:=openai',
+      '-p', 'vlm.url:=ftp://gpu-box/v1'], 'not an http(s) URL'),
 ])
 def test_cannot_start_exits_non_zero_with_a_message(params: list[str], message: str) -> None:
     out = run_module(MODULE, ['--ros-args', *params], next_domain_id())
@@ -70,13 +74,23 @@ def test_cannot_start_exits_non_zero_with_a_message(params: list[str], message: 
     assert message in out.stderr and 'Traceback' not in out.stderr + out.stdout
 
 
-def test_invalid_memory_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize('content', [None, b'not a memory at all'])
+def test_a_memory_that_cannot_load_holds_the_stop(content: bytes | None, tmp_path: Path) -> None:
+    # Policy: the node stays up in the cannot-score state, failure=true (heartbeat on),
+    # diagnostics ERROR naming the file; a bad setting instead exits 2 (test above).
     bad = tmp_path / 'memory.fidel'
-    bad.write_bytes(b'not a memory at all')
-    out = run_module(MODULE, ['--ros-args', '-p', f'memory:={bad}', '-p', 'vlm.on_error:=benign'],
-                     next_domain_id())
-    assert out.returncode == 2 and 'cannot start' in out.stderr
-    assert str(bad) in out.stderr and 'Traceback' not in out.stderr
+    if content is not None:
+        bad.write_bytes(content)
+    domain = next_domain_id()
+    args = ['--ros-args', '-p', f'memory:={bad}', '-p', 'heartbeat_period_s:=0.2']
+    with MonitorPeer(domain, bad) as peer, NodeProcess(MODULE, args, domain, tmp_path) as node:
+        assert node.wait_output('cannot score', 60), node.output()
+        assert wait_for(lambda: peer.failure and peer.failure[-1] is True, 20), node.output()
+        count = len(peer.failure)
+        assert wait_for(lambda: len(peer.failure) >= count + 3, 5)  # the heartbeat goes on
+        assert all(peer.failure[count:])
+        assert node.proc.poll() is None
+        assert str(bad) in node.output() and 'Traceback' not in node.output()
 
 
 class MonitorPeer(RosPeer):
@@ -109,9 +123,12 @@ class MonitorPeer(RosPeer):
 
     def _on_diag(self, msg: Any) -> None:
         for status in msg.status:
-            if status.name == 'fidel: monitor' and status.hardware_id == self.memory:
+            if status.name == '/fidel: monitor' and status.hardware_id == self.memory:
+                values = {kv.key: kv.value for kv in status.values}
+                values['_level'] = str(ord(status.level))
+                values['_message'] = status.message
                 with self.lock:
-                    self.diagnostics.append({kv.key: kv.value for kv in status.values})
+                    self.diagnostics.append(values)
 
     def last_diag(self) -> dict[str, str]:
         with self.lock:
@@ -159,20 +176,21 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
             NodeProcess(MODULE, args, domain, tmp_path) as node:
         assert node.wait_output('monitoring', 90), node.output()
         assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
-        assert wait_for(lambda: peer.failure == [False], 10)
+        assert wait_for(lambda: peer.failure and not any(peer.failure), 10)
         peer.publish(1_000_000_000, good)
         assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
         score = peer.scores[0]
         assert (score.header.stamp.sec, score.header.stamp.nanosec) == (1, 0)
         assert score.header.frame_id == 'cam' and np.isfinite(score.score)
-        assert score.latency > 0
+        assert score.latency_s > 0 and score.rule == 'cp_space'
+        assert np.isfinite(score.statistic) and np.isfinite(score.threshold)
         assert wait_for(lambda: len(peer.heatmaps) == 1, 10)
         heatmap = peer.heatmaps[0]
         assert (heatmap.height, heatmap.width, heatmap.encoding) == (h, w, 'rgb8')
         assert heatmap.header.stamp == score.header.stamp and heatmap.header.frame_id == 'cam'
 
         bad = [
-            dict(rgb=good, encoding='yuv422'),                     # unsupported encoding
+            dict(rgb=good, encoding='nv21'),                       # unsupported encoding
             dict(rgb=np.zeros((h // 2, w // 2, 3), np.uint8)),     # not the memory's size
             dict(rgb=None),                                        # empty
             dict(rgb=good, data=good.tobytes()[:-7]),              # truncated data
@@ -223,14 +241,21 @@ def test_conversions_round_trip() -> None:
         anomaly=True, anomaly_cp_time=False, anomaly_cp_space=True, anomaly_gaussian=False,
         anomaly_global_quantile=False, heatmap=np.zeros((2, 2), np.float32), latency_s=0.01,
         encode_s=0.0, score_s=0.0)
-    score = conv.score_msg(result, header, 0.25)
-    assert (score.score, score.t_min, score.anomaly, score.anomaly_cp_space) == (1.5, 7, True,
-                                                                                 True)
-    assert np.isnan(score.joint_score) and score.latency == 0.25
+    score = conv.score_msg(header, conv.score_fields(result, 'cp_time', 1.5, 2.0, 0.1, 0.25))
+    assert (score.score, score.memory_step, score.anomaly, score.anomaly_cp_space) == (
+        1.5, 7, True, True)
+    assert (score.rule, score.threshold, score.statistic) == ('cp_time', 2.0, 1.5)
+    assert np.isnan(score.joint_score) and score.latency_s == 0.25
+    assert not score.anomaly_global_quantile
     event = conv.event_msg(header, 'benign', False, 1.5, 7, 'why', 'fixed', 'timeout', 3.0,
                            current_rgb=rgb)
     assert event.verdict == event.VERDICT_BENIGN and event.error == 'timeout'
-    assert event.current_image.width == 7 and event.reference_image.width == 0
+    assert event.current_image.format == 'jpeg' and len(event.reference_image.data) == 0
+    from fidel_ros.data.images import compressed_to_rgb
+    assert compressed_to_rgb(bytes(event.current_image.data)).shape == rgb.shape
+    assert conv.order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'b'], 2).tolist() == [2, 1]
+    with pytest.raises(ValueError, match="lacks joints \\['c'\\]"):
+        conv.order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'c'], 2)
 
 
 def test_lifecycle_configure_fails_cleanly_without_memory(tmp_path: Path) -> None:
@@ -246,6 +271,7 @@ def test_lifecycle_configure_fails_cleanly_without_memory(tmp_path: Path) -> Non
         assert node.wait_output('does not exist'), node.output()
         state = peer.call(GetState, '/fidel/get_state', GetState.Request())
         assert state.current_state.label == 'unconfigured' and node.proc.poll() is None
+        assert wait_for(lambda: peer.failure and peer.failure[-1] is True, 10)  # stop held
         assert node.stop(timeout=10) == 0
         assert 'Traceback' not in node.output()
 
@@ -287,8 +313,9 @@ def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path
     from fidel_ros.data.images import rgb_to_jpeg
     good = demo_episode(memory_path, demos_dir)[0][0]
     domain = next_domain_id()
+    # image_transport's naming: <image>/compressed
     args = ['--ros-args', '-p', f'memory:={memory_path}', '-p', 'image_transport:=compressed',
-            '-r', 'image:=/camera/image_raw/compressed']
+            '-r', 'image:=/camera/image_raw']
     with MonitorPeer(domain, memory_path) as peer, \
             NodeProcess(MODULE, args, domain, tmp_path) as node:
         pub = peer.node.create_publisher(CompressedImage, '/camera/image_raw/compressed', 10)

@@ -55,8 +55,9 @@ class StopPeer(RosPeer):
 
 
 def _bridge(domain: int, tmp_path: Path, kind: str, *extra: str) -> NodeProcess:
+    # these tests publish fidel/failure once per edge, not as a heartbeat: no heartbeat timeout
     args = ['--ros-args', '-p', f'stop_service_type:={kind}', '-p', 'retry_initial_s:=0.2',
-            '-p', 'retry_max_s:=0.4', *extra]
+            '-p', 'retry_max_s:=0.4', '-p', 'heartbeat_timeout_s:=0.0', *extra]
     return NodeProcess(MODULE, args, domain, tmp_path)
 
 

@@ -7,10 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from fidel_ros.data.images import image_msg_to_rgb, rgb_to_image_fields
+from fidel_ros.data.images import image_msg_to_rgb, rgb_to_image_fields, rgb_to_jpeg
 
 __all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'image_msg_to_rgb',
-           'joint_positions', 'score_msg', 'event_msg', 'VERDICT_CODES']
+           'joint_positions', 'rule_statistic', 'score_fields', 'score_msg',
+           'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
 
 # FailureEvent.VERDICT_* values
 VERDICT_CODES = {'failure': 1, 'benign': 2}
@@ -41,39 +42,92 @@ def rgb_to_image_msg(rgb: np.ndarray, header: Any) -> Any:
     return msg
 
 
-def joint_positions(msg: Any) -> np.ndarray | None:
-    """Positions of a sensor_msgs/JointState as float64, or None when it has none."""
+def joint_positions(msg: Any) -> tuple[np.ndarray, tuple[str, ...]] | None:
+    """(positions as float64, joint names) of a sensor_msgs/JointState; None without positions."""
     position = np.asarray(msg.position, dtype=np.float64).reshape(-1)
-    return position if position.size else None
+    return (position, tuple(str(n) for n in msg.name)) if position.size else None
 
 
-def score_msg(result: Any, header: Any, latency_s: float) -> Any:
-    """fidel_msgs/AnomalyScore from a pipeline FrameResult."""
-    from fidel_msgs.msg import AnomalyScore
-    return AnomalyScore(
-        header=copy_header(header), score=float(result.score),
-        threshold=float(result.threshold), mean=float(result.mean),
-        t_min=int(result.t_min), progress=float(result.progress),
+def order_joints(positions: np.ndarray, names: tuple[str, ...],
+                 expected: list[str] | None, size: int) -> np.ndarray:
+    """Positions in the memory's joint order (by name when both sides name them).
+
+    Raises ValueError saying which joints are missing or why the sizes differ.
+    """
+    if expected and names:
+        if len(names) != positions.size:
+            raise ValueError(f'joint state has {len(names)} names but {positions.size} '
+                             'positions')
+        index = {name: i for i, name in enumerate(names)}
+        missing = [name for name in expected if name not in index]
+        if missing:
+            raise ValueError(f'joint state lacks joints {missing} of the memory')
+        return positions[[index[name] for name in expected]]
+    if positions.size != size:
+        raise ValueError(f'joint state has {positions.size} positions, the memory {size}')
+    return positions
+
+
+def rule_statistic(thresholds: Any, rule: str, result: Any) -> tuple[float, float]:
+    """(statistic, threshold) of ``rule`` for a scored frame: it flags when statistic > threshold.
+
+    Score-based rules compare D_A with their bound at the matched step (score units);
+    cp_space compares the k-th largest calibrated patch deviation with h (rho units).
+    """
+    t = int(result.t_min)
+    if rule == 'cp_space':
+        decision = thresholds.decide(float(result.score), t,
+                                     np.asarray(result.heatmap).reshape(-1))
+        return float(decision.space_statistic), float(thresholds.h_space)
+    bounds = {'cp_time': lambda: thresholds.time_upper[t],
+              'gaussian': lambda: thresholds.gaussian_upper[t],
+              'global_quantile': lambda: thresholds.global_threshold}
+    return float(result.score), float(bounds[rule]())
+
+
+def score_fields(result: Any, rule: str, statistic: float, threshold: float,
+                 elapsed_s: float, latency_s: float) -> dict[str, Any]:
+    """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike."""
+    return dict(
+        score=float(result.score), score_mean=float(result.mean), rule=str(rule),
+        statistic=float(statistic), threshold=float(threshold),
+        memory_step=int(result.t_min), progress=float(result.progress),
         patch_fraction=float(result.patch_fraction),
         patch_fraction_threshold=float(result.patch_fraction_threshold),
-        joint_score=float(result.joint_score), anomaly=bool(result.anomaly),
-        anomaly_cp_time=bool(result.anomaly_cp_time),
+        joint_score=float(result.joint_score), elapsed_s=float(elapsed_s),
+        anomaly=bool(result.anomaly), anomaly_cp_time=bool(result.anomaly_cp_time),
         anomaly_cp_space=bool(result.anomaly_cp_space),
-        anomaly_gaussian=bool(result.anomaly_gaussian), latency=float(latency_s))
+        anomaly_gaussian=bool(result.anomaly_gaussian),
+        anomaly_global_quantile=bool(result.anomaly_global_quantile),
+        latency_s=float(latency_s))
 
 
-def event_msg(header: Any, verdict: str, ok: bool, score: float, t_min: int,
+def score_msg(header: Any, fields: dict[str, Any]) -> Any:
+    """fidel_msgs/AnomalyScore with a copy of the frame's header."""
+    from fidel_msgs.msg import AnomalyScore
+    return AnomalyScore(header=copy_header(header), **fields)
+
+
+def compressed_image_msg(rgb: np.ndarray, header: Any, quality: int = 85) -> Any:
+    """A sensor_msgs/CompressedImage (JPEG) of ``rgb`` with a copy of ``header``."""
+    from sensor_msgs.msg import CompressedImage
+    msg = CompressedImage(header=copy_header(header), format='jpeg')
+    msg.data = array.array('B', rgb_to_jpeg(rgb, quality))
+    return msg
+
+
+def event_msg(header: Any, verdict: str, ok: bool, score: float, memory_step: int,
               explanation: str, backend: str, error: str | None, vlm_latency_s: float,
               current_rgb: np.ndarray | None = None, reference_rgb: np.ndarray | None = None,
               heatmap_rgb: np.ndarray | None = None) -> Any:
-    """fidel_msgs/FailureEvent; images that are None stay empty."""
+    """fidel_msgs/FailureEvent with JPEG images; images that are None stay empty."""
     from fidel_msgs.msg import FailureEvent
     msg = FailureEvent(
         header=copy_header(header), verdict=VERDICT_CODES.get(verdict, 0), ok=bool(ok),
-        score=float(score), t_min=int(t_min), explanation=str(explanation),
-        backend=str(backend), error=str(error or ''), vlm_latency=float(vlm_latency_s))
+        score=float(score), memory_step=int(memory_step), explanation=str(explanation),
+        backend=str(backend), error=str(error or ''), vlm_latency_s=float(vlm_latency_s))
     for name, rgb in (('current_image', current_rgb), ('reference_image', reference_rgb),
                       ('heatmap_image', heatmap_rgb)):
         if rgb is not None:
-            setattr(msg, name, rgb_to_image_msg(rgb, header))
+            setattr(msg, name, compressed_image_msg(rgb, header))
     return msg

@@ -1,16 +1,33 @@
 """Node ``fidel`` (executable ``monitor``): scores camera frames against a memory of demos.
 
+Two node classes share one implementation (``_MonitorMixin``):
+
+- ``Monitor``, a plain node: it checks its settings at construction (a bad setting: the
+  process exits with status 2 and one line), then loads the memory off the constructor,
+  while its heartbeat already runs, and starts scoring;
+- ``LifecycleMonitor``, a managed node modelled on ros2/demos ``lifecycle_py`` talker:
+  on_configure checks the settings, loads the memory and creates the lifecycle publishers,
+  subscriptions and timers; on_activate starts scoring; on_cleanup destroys them.
+
+In both, ``~/failure`` (std_msgs/Bool, reliable, transient local) is a plain publisher that
+exists in every state: it is the e-stop signal and the heartbeat. It is re-published every
+``heartbeat_period_s`` (steady clock) and is true while the robot must be stopped: a
+confirmed failure (latched until ``~/reset``), no frame for ``input_timeout_s`` while active
+(latched too), or a monitor that cannot score (its memory did not load). Nothing else is
+published while the node is not active.
+
 Threads: the camera and joint-state callbacks only store the newest message (a one-slot
 mailbox; an overwritten frame is counted as dropped); a scoring thread runs the
 ``OnlinePipeline``; the VLM runs in the semantic filter's ``VlmWorker`` thread; services,
-parameters and diagnostics run on a MultiThreadedExecutor. So a slow VLM never delays a
-score and a slow score never blocks the camera callback.
+parameters, heartbeat and diagnostics run on a MultiThreadedExecutor.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import inspect
+import math
 import sys
 import threading
 import time
@@ -19,14 +36,35 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from fidel_msgs.msg import AnomalyScore, FailureEvent
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CompressedImage, Image, JointState
+from std_msgs.msg import Bool
+from std_srvs.srv import Trigger
 
+from fidel_ros.data.images import ImageDecodeError, SUPPORTED_ENCODINGS
+from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
+from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
+                                chat_completions_url, check_policy, filter_from_config)
 
 THRESHOLD_RULES = ('cp_space', 'cp_time', 'gaussian', 'global_quantile')
 SEARCHES = ('', 'tracked', 'full')
 TRANSPORTS = ('raw', 'compressed')
 RUNTIME_PARAMETERS = ('task_description', 'patch_fraction', 'debounce', 'heatmap.enabled',
                       'heatmap.every_n')
+# Diagnostics: a WARN when more than this fraction of the frames received in the last
+# period were dropped (the camera outruns the scorer).
+MAX_DROPPED_FRACTION = 0.5
 
 
 class MonitorSetupError(ValueError):
@@ -85,9 +123,43 @@ class Counters:
     anomalies: int = 0
     failures: int = 0
     resets: int = 0
+    without_joints: int = 0
+    lost_by_stamp: int = 0
     last_error: str = ''
     queue_age_s: float = float('nan')
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=500))
+
+
+class StampGaps:
+    """Frames missing between received header stamps, against the camera's measured period."""
+
+    def __init__(self, window: int = 50) -> None:
+        self._gaps: collections.deque = collections.deque(maxlen=window)
+        self._last_ns: int | None = None
+
+    @property
+    def period_ns(self) -> float | None:
+        """Median stamp gap of the recent frames (the camera's period), once known."""
+        return float(np.median(self._gaps)) if len(self._gaps) >= 3 else None
+
+    def add(self, stamp_ns: int) -> int:
+        """Record a received frame's stamp; returns how many frames are missing before it."""
+        last, self._last_ns = self._last_ns, stamp_ns
+        if last is None or stamp_ns <= last:
+            return 0
+        gap = stamp_ns - last
+        period = self.period_ns
+        self._gaps.append(gap)
+        if period is None or period <= 0:
+            return 0
+        return max(0, int(round(gap / period)) - 1)
+
+    def frames_between(self, earlier_ns: int | None, later_ns: int) -> int | None:
+        """Camera frames from ``earlier_ns`` to ``later_ns`` (>= 1), or None if unknown."""
+        period = self.period_ns
+        if earlier_ns is None or later_ns <= earlier_ns or not period:
+            return None
+        return max(1, int(round((later_ns - earlier_ns) / period)))
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -99,7 +171,6 @@ def percentile(values: Sequence[float], q: float) -> float:
 
 def skip_kind(msg: Any) -> str:
     """Why an image message that failed to decode was bad: empty, encoding or corrupt."""
-    from fidel_ros.data.images import SUPPORTED_ENCODINGS
     if len(getattr(msg, 'data', b'')) == 0 or (
             hasattr(msg, 'encoding') and int(msg.height) * int(msg.width) == 0):
         return 'empty'
@@ -108,584 +179,841 @@ def skip_kind(msg: Any) -> str:
     return 'corrupt'
 
 
-def _make_node_classes() -> tuple[type, type]:
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from fidel_msgs.msg import AnomalyScore, FailureEvent
-    from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                    ParameterType, SetParametersResult)
-    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-    from rclpy.event_handler import SubscriptionEventCallbacks
-    from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-    from rclpy.node import Node
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-    from sensor_msgs.msg import CompressedImage, Image, JointState
-    from std_msgs.msg import Bool
-    from std_srvs.srv import Trigger
+def compressed_topic(resolved_image: str) -> str:
+    """image_transport's name for the compressed stream of ``resolved_image``."""
+    return resolved_image.rstrip('/') + '/compressed'
 
-    from fidel_ros.data.images import ImageDecodeError
-    from fidel_ros.ros import conversions as conv
-    from fidel_ros.semantic import VLM_PARAMETERS, JudgeRequest, VlmWorker, filter_from_config
-    from fidel_ros.semantic.backends import check_policy
 
-    @dataclass
-    class MonitorRequest(JudgeRequest):
-        """A VLM request with what the node needs to publish its verdict."""
+_KINDS = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
 
-        header: Any = None
-        t_min: int = 0
-        episode: int = 0
 
-    kinds = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-             float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+def descriptor(text: str, default: Any, runtime: bool = False,
+               float_range: tuple[float, float] | None = None,
+               int_range: tuple[int, int] | None = None,
+               constraints: str = '') -> ParameterDescriptor:
+    desc = ParameterDescriptor(description=text, type=_KINDS[type(default)],
+                               read_only=not runtime, additional_constraints=constraints)
+    if float_range is not None:
+        desc.floating_point_range = [FloatingPointRange(
+            from_value=float_range[0], to_value=float_range[1], step=0.0)]
+    if int_range is not None:
+        desc.integer_range = [IntegerRange(
+            from_value=int_range[0], to_value=int_range[1], step=1)]
+    return desc
 
-    def descriptor(text: str, default: Any, runtime: bool = False,
-                   float_range: tuple[float, float] | None = None,
-                   int_range: tuple[int, int] | None = None) -> ParameterDescriptor:
-        desc = ParameterDescriptor(description=text, type=kinds[type(default)],
-                                   read_only=not runtime)
-        if float_range is not None:
-            desc.floating_point_range = [FloatingPointRange(
-                from_value=float_range[0], to_value=float_range[1], step=0.0)]
-        if int_range is not None:
-            desc.integer_range = [IntegerRange(
-                from_value=int_range[0], to_value=int_range[1], step=1)]
-        return desc
 
-    class Monitor(Node):
-        """The FIDeL monitoring node (a plain node: starts scoring at once)."""
+# Ranges of the numeric VLM parameters: exactly what the semantic filter accepts.
+_VLM_RANGES: dict[str, dict[str, Any]] = {
+    'timeout': {'float_range': (0.001, 3600.0)},
+    'cooldown': {'float_range': (0.0, 86400.0)},
+    'fixed_delay': {'float_range': (0.0, 3600.0)},
+    'min_consecutive': {'int_range': (1, 1000)},
+    'max_new_tokens': {'int_range': (1, 100000)},
+}
 
-        def __init__(self, lifecycle: bool = False) -> None:
-            super().__init__('fidel')
-            self._declare()
-            self._setup_done = False
-            self._running = False
-            if not lifecycle:
-                self.setup()
-                self.start()
 
-        def setup(self) -> None:
-            """Check the parameters, load the memory, create publishers and subscriptions."""
-            p = self._param
-            self.memory_path = str(p('memory'))
-            if not self.memory_path:
+def check_patch_fraction(value: float) -> None:
+    """-1 (the calibrated fraction) or [0, 1), what conformal.Thresholds accepts."""
+    if value != -1.0 and not 0.0 <= value < 1.0:
+        raise MonitorSetupError(f'patch_fraction {value} is not in [0, 1); use -1 for the '
+                                'fraction the memory was calibrated with')
+
+
+def check_device(device: str) -> None:
+    if device in ('cpu', 'cuda', 'auto') or (
+            device.startswith('cuda:') and device[5:].isdigit()):
+        return
+    raise MonitorSetupError(f'parameter device is {device!r}: use cpu, cuda, cuda:N or auto')
+
+
+@dataclass
+class MonitorRequest(JudgeRequest):
+    """A VLM request with what the node needs to publish its verdict."""
+
+    header: Any = None
+    t_min: int = 0
+    episode: int = 0
+
+
+def _pipeline_takes_seconds() -> bool:
+    from fidel_ros.pipeline import OnlinePipeline
+    return 'elapsed_s' in inspect.signature(OnlinePipeline.process).parameters
+
+
+class _MonitorMixin:
+    """The monitor's behaviour; the node classes below only decide how entities are made."""
+
+    lifecycle = False
+
+    # -- construction (both variants) -------------------------------------------------
+
+    def _init_monitor(self) -> None:
+        self._declare()
+        self._lock = threading.Lock()
+        self._latch = _latch()
+        self._stop_reason = ''      # why the latch is set
+        self._cannot_score = ''     # why the monitor cannot score (setup failed), if it cannot
+        self._state = 'unconfigured'
+        self._running = False
+        self._configured = False
+        self.pipeline: Any = None
+        self.memory_path = str(self._param('memory'))
+        self._entities: list[Any] = []
+        self._outputs: dict[str, Any] = {}
+        self._vlm: Any = None
+        self._vlm_filter: Any = None
+        self._thread: threading.Thread | None = None
+        self._reset_state()
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        # Not a lifecycle publisher: the latched failure state is published in every state.
+        self.failure_pub = self.create_publisher(Bool, '~/failure', latched)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._heartbeat_group = MutuallyExclusiveCallbackGroup()
+        self.create_timer(float(self._param('heartbeat_period_s')), self._heartbeat,
+                          callback_group=self._heartbeat_group, clock=self._steady)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _reset_state(self) -> None:
+        self._ops: list[Callable[[], None]] = []
+        self._mailbox = Mailbox()
+        self._joints: collections.deque = collections.deque(maxlen=64)
+        self._joints_lock = threading.Lock()
+        self._counters = Counters()
+        self._stamps = StampGaps()
+        self._lost_in_transport = 0
+        self._episode = 0
+        self._last_frame_node_ns: int | None = None
+        self._active_since_node_ns: int | None = None
+        self._frames_in_episode = 0
+        self._last_scored_stamp: int | None = None
+        self._missed_at_score: int | None = None
+        self._rates: tuple[float, int, int, int] | None = None
+
+    # -- settings -----------------------------------------------------------------------
+
+    def _declare(self) -> None:
+        d = self.declare_parameter
+        d('memory', '', descriptor('Memory file built by `fidel build-memory` (required).', ''))
+        d('threshold_rule', 'cp_space', descriptor(
+            'Decision rule: cp_space (CP time+space), cp_time, gaussian, global_quantile.', '',
+            constraints='one of ' + ', '.join(THRESHOLD_RULES)))
+        d('patch_fraction', -1.0, descriptor(
+            'CP-space: fraction of watched patches above their bound that makes a frame '
+            'anomalous; -1 keeps the fraction the memory was calibrated with.', 0.0,
+            runtime=True, constraints='-1, or 0 <= value < 1'))
+        d('mask', '', descriptor(
+            'Optional mask image (PNG, camera size, white = watched); it must be the one the '
+            'memory was calibrated with (fidel build-memory --mask).', ''))
+        d('search', '', descriptor(
+            'Alignment search: tracked (few steps per frame, real time) or full; empty: the '
+            'one the memory was calibrated with (another one is refused).', ''))
+        d('device', 'cpu', descriptor('Torch device: cpu, cuda, cuda:N or auto.', ''))
+        d('torch_threads', 1, descriptor(
+            'CPU threads for torch (0: torch default). One thread is faster on small machines '
+            'shared with DDS, the camera driver and the policy: see docs/benchmarks.md.', 0,
+            int_range=(0, 256)))
+        d('encoder_weights', '', descriptor(
+            'Optional local weights of the memory\'s encoder (default: the packaged ones).', ''))
+        d('task_description', '', descriptor(
+            'Task told to the VLM; empty uses the task stored in the memory.', '', runtime=True))
+        d('debounce', 1, descriptor(
+            'Anomalous frames in a row before the anomaly flag is raised.', 0, runtime=True,
+            int_range=(1, 1000)))
+        d('heatmap.enabled', True, descriptor(
+            'Publish the heatmap overlay on ~/heatmap and ~/heatmap/compressed.', True,
+            runtime=True))
+        d('heatmap.every_n', 1, descriptor('Publish the heatmap of every n-th scored frame.', 0,
+                                           runtime=True, int_range=(1, 1000)))
+        d('image_transport', 'raw', descriptor(
+            'raw: sensor_msgs/Image on image; compressed: sensor_msgs/CompressedImage on '
+            '<image>/compressed (image_transport\'s naming).', ''))
+        d('qos_depth', 1, descriptor('History depth of the camera subscription.', 0,
+                                     int_range=(1, 100)))
+        d('joint_slop_s', 0.05, descriptor(
+            'A frame is paired with the joint state nearest in stamp within this many '
+            'seconds; without one it is scored without joints (and counted).', 0.0,
+            float_range=(0.0, 10.0)))
+        d('idle_reset_s', 0.0, descriptor(
+            'Start a new episode (alignment only) after this many seconds without frames; it '
+            'never clears a latched failure (0: never).', 0.0, float_range=(0.0, 86400.0)))
+        d('input_timeout_s', 0.0, descriptor(
+            'While active, no frame for this many seconds latches a failure (the robot is '
+            'stopped until ~/reset); 0: off.', 0.0, float_range=(0.0, 3600.0)))
+        d('heartbeat_period_s', 0.5, descriptor(
+            'Period of the heartbeat: ~/failure is re-published this often (steady clock); '
+            'the stop bridge stops the robot when it stays silent.', 0.0,
+            float_range=(0.01, 10.0)))
+        for name, default, text in VLM_PARAMETERS:
+            d(f'vlm.{name}', default, descriptor(f'VLM: {text}.', default,
+                                                 **_VLM_RANGES.get(name, {})))
+
+    def _param(self, name: str) -> Any:
+        return self.get_parameter(name).value
+
+    def check_settings(self) -> None:
+        """Every setting that can be checked without loading anything (MonitorSetupError)."""
+        p = self._param
+        self.memory_path = str(p('memory'))
+        if not self.memory_path:
+            raise MonitorSetupError(
+                'parameter memory is required: give the memory file built by '
+                '`fidel build-memory`, e.g. --ros-args -p memory:=/path/to/memory')
+        for name, allowed in (('threshold_rule', THRESHOLD_RULES), ('search', SEARCHES),
+                              ('image_transport', TRANSPORTS), ('vlm.backend', BACKENDS)):
+            if p(name) not in allowed:
                 raise MonitorSetupError(
-                    'parameter memory is required: give the memory file built by '
-                    '`fidel build-memory`, e.g. --ros-args -p memory:=/path/to/memory')
-            for name, allowed in (('threshold_rule', THRESHOLD_RULES), ('search', SEARCHES),
-                                  ('image_transport', TRANSPORTS)):
-                if p(name) not in allowed:
-                    raise MonitorSetupError(
-                        f'parameter {name} is {p(name)!r}: use one of {", ".join(allowed)}')
-            self._check_patch_fraction(float(p('patch_fraction')))
+                    f'parameter {name} is {p(name)!r}: use one of {", ".join(allowed)}')
+        check_patch_fraction(float(p('patch_fraction')))
+        check_device(str(p('device')))
+        try:
             check_policy(float(p('vlm.timeout')), str(p('vlm.on_error')))
-            if not Path(self.memory_path).exists():
-                raise FileNotFoundError(
-                    f'memory file {self.memory_path} does not exist; build one with '
-                    '`fidel build-memory DEMOS... -o MEMORY` and pass its path')
-            self.pipeline = self._load_pipeline()
-            self.pipeline.warm_up()
-            self._task = str(p('task_description')) or self.pipeline.task
-            self._heatmap_enabled = bool(p('heatmap.enabled'))
-            self._heatmap_every = int(p('heatmap.every_n'))
-            self._idle_reset_s = float(p('idle_reset_s'))
-            self._vlm_backend = str(p('vlm.backend'))
-            self._vlm_filter = filter_from_config(
-                {name: p(f'vlm.{name}') for name, _, _ in VLM_PARAMETERS})
-            self._vlm: Any = None
-            self._min_consecutive = int(p('vlm.min_consecutive'))
-            self._cooldown = float(p('vlm.cooldown'))
+            if p('vlm.backend') == 'openai' and p('vlm.url'):
+                chat_completions_url(str(p('vlm.url')))
+        except ValueError as exc:
+            raise MonitorSetupError(str(exc)) from None
 
-            # short critical sections only: latch, counters, episode, pending pipeline ops;
-            # the pipeline itself is only touched by the scoring thread
-            self._lock = threading.Lock()
-            self._ops: list[Callable[[], None]] = []
-            self._mailbox = Mailbox()
-            # recent joint states (stamp_ns, positions); a frame takes the nearest in time
-            self._joints: collections.deque = collections.deque(maxlen=64)
-            self._joints_lock = threading.Lock()
-            self._counters = Counters()
-            self._failed = False
-            self._episode = 0
-            self._last_frame_at: float | None = None
-            self._frames_in_episode = 0
-            # Frames dropped, lost or skipped when the last frame was scored (None: new episode).
-            self._missed_at_score: int | None = None
-            self._thread: threading.Thread | None = None
+    def _check_files(self) -> None:
+        """Files named by the settings, before the (slow) memory load."""
+        p = self._param
+        for name, hint in (('memory', 'build one with `fidel build-memory DEMOS... -o MEMORY` '
+                                      'and pass its path'),
+                           ('mask', 'give the PNG mask the memory was calibrated with'),
+                           ('encoder_weights', 'give the encoder weights file, or leave it '
+                                               'empty for the packaged ones')):
+            path = str(p(name))
+            if path and not Path(path).exists():
+                raise FileNotFoundError(f'{name} file {path} does not exist; {hint}')
 
-            depth = int(p('qos_depth'))
-            reliable = QoSProfile(depth=max(depth, 10), reliability=ReliabilityPolicy.RELIABLE)
-            latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.score_pub = self.create_publisher(AnomalyScore, '~/score', reliable)
-            self.heatmap_pub = self.create_publisher(Image, '~/heatmap', QoSProfile(depth=2))
-            self.anomaly_pub = self.create_publisher(Bool, '~/anomaly', reliable)
-            self.failure_pub = self.create_publisher(Bool, '~/failure', latched)
-            self.events_pub = self.create_publisher(FailureEvent, '~/events', reliable)
-            self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-            self.failure_pub.publish(Bool(data=False))
+    # -- configure / activate / deactivate / cleanup ---------------------------------------
 
-            sensor_qos = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
-                                    durability=qos_profile_sensor_data.durability,
-                                    history=qos_profile_sensor_data.history)
-            image_type = CompressedImage if p('image_transport') == 'compressed' else Image
-            # Frames the middleware dropped before the callback saw them (its queue of
-            # qos_depth was full) are reported by the message-lost event and counted too.
-            self._lost_in_transport = 0
-            events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
-            self._entities = [
-                self.create_subscription(image_type, 'image', self._on_image, sensor_qos,
-                                         callback_group=MutuallyExclusiveCallbackGroup(),
-                                         event_callbacks=events),
-                self.create_subscription(JointState, 'joint_states', self._on_joints,
-                                         sensor_qos,
-                                         callback_group=MutuallyExclusiveCallbackGroup())]
-            services = MutuallyExclusiveCallbackGroup()
-            self._entities.append(self.create_service(Trigger, '~/reset', self._on_reset,
-                                                      callback_group=services))
-            self._entities.append(self.create_timer(1.0, self._publish_diagnostics,
-                                                    callback_group=services))
-            self._entities += [self.score_pub, self.heatmap_pub, self.anomaly_pub,
-                               self.failure_pub, self.events_pub, self.diag_pub]
-            self.add_on_set_parameters_callback(self._on_set_parameters)
-            self._setup_done = True
-            self.get_logger().info(
-                f'monitoring {self.resolve_topic_name("image")} ({p("image_transport")}) with '
-                f'memory {self.memory_path}, rule {p("threshold_rule")}, search {p("search")}, '
-                f'VLM {self._vlm_backend}')
+    def configure(self) -> None:
+        """Check settings and files, load the memory, create outputs and inputs."""
+        self.check_settings()
+        self._check_files()
+        self.pipeline = self._load_pipeline()
+        self.pipeline.warm_up()
+        self._takes_seconds = _pipeline_takes_seconds()
+        p = self._param
+        self._task = str(p('task_description')) or self.pipeline.task
+        self._heatmap_enabled = bool(p('heatmap.enabled'))
+        self._heatmap_every = int(p('heatmap.every_n'))
+        self._idle_reset_s = float(p('idle_reset_s'))
+        self._input_timeout_s = float(p('input_timeout_s'))
+        self._joint_slop_ns = int(float(p('joint_slop_s')) * 1e9)
+        self._joint_names = self.pipeline.memory.metadata.get('joint_names') or None
+        self._rule = str(p('threshold_rule'))
+        self._vlm_backend = str(p('vlm.backend'))
+        self._vlm_filter = filter_from_config(
+            {name: p(f'vlm.{name}') for name, _, _ in VLM_PARAMETERS})
+        self._min_consecutive = int(p('vlm.min_consecutive'))
+        self._cooldown = float(p('vlm.cooldown'))
+        self._reset_state()
+        self._create_entities()
+        with self._lock:
+            self._cannot_score = ''
+            self._configured = True
+            self._state = 'inactive'
+        self._publish_failure()
+        self.get_logger().info(
+            f'monitoring {self._image_topic} ({p("image_transport")}) with memory '
+            f'{self.memory_path}, rule {self._rule}, search {self.pipeline.search}, '
+            f'VLM {self._vlm_backend}')
 
-        def start(self) -> None:
-            """Start the scoring thread and the VLM worker."""
-            if self._vlm_backend != 'none':
-                self._vlm = VlmWorker(self._vlm_filter, min_consecutive=self._min_consecutive,
-                                      cooldown_s=self._cooldown, on_verdict=self._on_verdict)
-            self._mailbox.clear()
-            self._running = True
-            self._thread = threading.Thread(target=self._score_loop, name='fidel-scoring',
-                                            daemon=True)
-            self._thread.start()
+    def _create_entities(self) -> None:
+        p = self._param
+        depth = int(p('qos_depth'))
+        reliable = QoSProfile(depth=max(depth, 10), reliability=ReliabilityPolicy.RELIABLE)
+        pub = self._output_publisher
+        self._outputs = {
+            'score': pub(AnomalyScore, '~/score', reliable),
+            'heatmap': pub(Image, '~/heatmap', QoSProfile(depth=2)),
+            'heatmap_jpeg': pub(CompressedImage, '~/heatmap/compressed', QoSProfile(depth=2)),
+            'anomaly': pub(Bool, '~/anomaly', reliable),
+            'events': pub(FailureEvent, '~/events', reliable),
+            'diagnostics': pub(DiagnosticArray, '/diagnostics', 10),
+        }
+        sensor_qos = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
+                                durability=qos_profile_sensor_data.durability,
+                                history=qos_profile_sensor_data.history)
+        image = self.resolve_topic_name('image')
+        if p('image_transport') == 'compressed':
+            image_type, self._image_topic = CompressedImage, compressed_topic(image)
+        else:
+            image_type, self._image_topic = Image, image
+        # Frames the middleware dropped before the callback saw them (its queue of qos_depth
+        # was full) are reported by the message-lost event and counted too.
+        events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
+        services = MutuallyExclusiveCallbackGroup()
+        self._entities = [
+            self.create_subscription(image_type, self._image_topic, self._on_image, sensor_qos,
+                                     callback_group=MutuallyExclusiveCallbackGroup(),
+                                     event_callbacks=events),
+            self.create_subscription(JointState, 'joint_states', self._on_joints, sensor_qos,
+                                     callback_group=MutuallyExclusiveCallbackGroup()),
+            self.create_service(Trigger, '~/reset', self._on_reset, callback_group=services),
+            self.create_timer(1.0, self._publish_diagnostics, callback_group=services,
+                              clock=self._steady),
+        ]
 
-        def stop(self, timeout: float = 1.0) -> None:
-            """Stop the scoring and VLM threads without waiting for a VLM call."""
-            self._running = False
-            if not self._setup_done:
-                return
-            self._mailbox.wake()
-            if self._vlm is not None:
-                self._vlm.stop(timeout=0.2)
-                self._vlm = None
-            if self._thread is not None:
-                self._thread.join(timeout)
-                self._thread = None
+    def activate(self) -> None:
+        """Start the scoring thread and the VLM worker."""
+        if self._vlm_backend != 'none':
+            self._vlm = VlmWorker(self._vlm_filter, min_consecutive=self._min_consecutive,
+                                  cooldown_s=self._cooldown, on_verdict=self._on_verdict)
+        self._mailbox.clear()
+        with self._lock:
+            self._active_since_node_ns = self._node_ns()
+            self._last_frame_node_ns = None
+            self._state = 'active'
+        self._running = True
+        self._thread = threading.Thread(target=self._score_loop, name='fidel-scoring',
+                                        daemon=True)
+        self._thread.start()
 
-        def teardown(self) -> None:
-            """Undo setup(): release the memory, the VLM and the ROS entities."""
-            self.stop()
-            if not self._setup_done:
-                return
+    def deactivate(self, timeout: float = 1.0) -> None:
+        """Stop the scoring and VLM threads without waiting for a VLM call."""
+        self._running = False
+        with self._lock:
+            if self._configured:
+                self._state = 'inactive'
+        self._mailbox.wake()
+        if self._vlm is not None:
+            self._vlm.stop(timeout=0.2)
+            self._vlm = None
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def cleanup(self) -> None:
+        """Undo configure(): release the memory, the VLM and the ROS entities."""
+        self.deactivate()
+        if self._vlm_filter is not None:
             self._vlm_filter.close()
-            self.remove_on_set_parameters_callback(self._on_set_parameters)
-            for entity in self._entities:
-                for destroy in (self.destroy_subscription, self.destroy_service,
-                                self.destroy_timer, self.destroy_publisher):
-                    try:
-                        if destroy(entity):
-                            break
-                    except (TypeError, AttributeError):
-                        continue
-            self._entities = []
-            self.pipeline = None
-            self._setup_done = False
-
-        # -- parameters --------------------------------------------------------------
-
-        def _declare(self) -> None:
-            d = self.declare_parameter
-            d('memory', '', descriptor('Memory file built by `fidel build-memory` (required).',
-                                       ''))
-            d('threshold_rule', 'cp_space', descriptor(
-                'Decision rule: cp_space (CP time+space), cp_time, gaussian, global_quantile.',
-                ''))
-            d('patch_fraction', -1.0, descriptor(
-                'CP-space: fraction of watched patches above their bound that makes a frame '
-                'anomalous, in (0, 1]; -1 keeps the fraction the memory was calibrated with.',
-                0.0, runtime=True, float_range=(-1.0, 1.0)))
-            d('mask', '', descriptor(
-                'Optional mask image (PNG, camera size, white = watched); it must be the one '
-                'the memory was calibrated with (fidel build-memory --mask).', ''))
-            d('search', '', descriptor(
-                'Alignment search: tracked (few steps per frame, real time) or full; empty: '
-                'the one the memory was calibrated with (another one is refused).', ''))
-            d('device', 'cpu', descriptor('Torch device: cpu, cuda, cuda:N or auto.', ''))
-            d('torch_threads', 1, descriptor(
-                'CPU threads for torch (0: torch default). One thread is faster on small '
-                'machines shared with DDS, the camera driver and the policy: see '
-                'docs/benchmarks.md.', 0, int_range=(0, 256)))
-            d('encoder_weights', '', descriptor(
-                'Optional local weights of the memory\'s encoder (default: the packaged ones).',
-                ''))
-            d('task_description', '', descriptor(
-                'Task told to the VLM; empty uses the task stored in the memory.', '',
-                runtime=True))
-            d('debounce', 1, descriptor(
-                'Anomalous frames in a row before the anomaly flag is raised.', 0, runtime=True,
-                int_range=(1, 1000)))
-            d('heatmap.enabled', True, descriptor('Publish the heatmap overlay on ~/heatmap.',
-                                                  True, runtime=True))
-            d('heatmap.every_n', 1, descriptor('Publish the heatmap of every n-th scored frame.',
-                                               0, runtime=True, int_range=(1, 1000)))
-            d('image_transport', 'raw', descriptor(
-                'raw (sensor_msgs/Image) or compressed (sensor_msgs/CompressedImage).', ''))
-            d('qos_depth', 1, descriptor('History depth of the camera subscription.', 0,
-                                         int_range=(1, 100)))
-            d('idle_reset_s', 0.0, descriptor(
-                'Start a new episode when no frame came for this many seconds (0: never).', 0.0,
-                float_range=(0.0, 86400.0)))
-            for name, default, text in VLM_PARAMETERS:
-                d(f'vlm.{name}', default, descriptor(f'VLM: {text}.', default))
-
-        def _param(self, name: str) -> Any:
-            return self.get_parameter(name).value
-
-        @staticmethod
-        def _check_patch_fraction(value: float) -> None:
-            if value != -1.0 and not 0.0 < value <= 1.0:
-                raise MonitorSetupError(
-                    f'patch_fraction {value} is not in (0, 1]; use -1 for the calibrated one')
-
-        def _load_pipeline(self) -> Any:
-            import torch
-
-            from fidel_ros.pipeline import OnlinePipeline
-            p = self._param
-            if int(p('torch_threads')) > 0:
-                torch.set_num_threads(int(p('torch_threads')))
-            fraction = float(p('patch_fraction'))
-            kwargs: dict[str, Any] = {}
-            if p('mask'):
-                kwargs['mask'] = str(p('mask'))
-            if p('encoder_weights'):
-                kwargs['encoder_weights'] = str(p('encoder_weights'))
-            pipeline = OnlinePipeline.from_memory_file(
-                self.memory_path, search=str(p('search')) or None, device=str(p('device')),
-                threshold_rule=str(p('threshold_rule')), debounce=int(p('debounce')),
-                **kwargs)
-            self._calibrated_fraction = float(pipeline.patch_fraction)
-            if fraction != -1.0:
-                pipeline.set_patch_fraction(fraction)
-            return pipeline
-
-        def _on_set_parameters(self, params: list[Any]) -> Any:
-            for param in params:
-                if param.name not in RUNTIME_PARAMETERS:
-                    return SetParametersResult(
-                        successful=False,
-                        reason=f'{param.name} cannot change at runtime; restart the node')
-                if param.name == 'patch_fraction':
-                    try:
-                        self._check_patch_fraction(float(param.value))
-                    except MonitorSetupError as exc:
-                        return SetParametersResult(successful=False, reason=str(exc))
-            with self._lock:
-                for param in params:
-                    if param.name == 'patch_fraction':
-                        value = float(param.value)
-                        fraction = self._calibrated_fraction if value == -1.0 else value
-                        self._ops.append(lambda f=fraction: self.pipeline.set_patch_fraction(f))
-                    elif param.name == 'debounce':
-                        n = int(param.value)
-                        self._ops.append(lambda n=n: self.pipeline.set_debounce(n))
-                    elif param.name == 'task_description':
-                        self._task = str(param.value) or self.pipeline.task
-                    elif param.name == 'heatmap.enabled':
-                        self._heatmap_enabled = bool(param.value)
-                    elif param.name == 'heatmap.every_n':
-                        self._heatmap_every = int(param.value)
-                    self.get_logger().info(f'{param.name} set to {param.value!r}')
-            return SetParametersResult(successful=True)
-
-        # -- callbacks: store only ---------------------------------------------------
-
-        def _on_image(self, msg: Any) -> None:
-            if self._running:
-                self._mailbox.put((msg, time.monotonic()))
-
-        def _on_joints(self, msg: Any) -> None:
-            positions = conv.joint_positions(msg)
-            if positions is not None:
-                with self._joints_lock:
-                    self._joints.append((conv.header_stamp_ns(msg.header), positions))
-
-        # -- scoring thread -------------------------------------------------------------
-
-        def _score_loop(self) -> None:
-            while self._running:
-                item = self._mailbox.take(timeout=0.2)
-                if item is None or not self._running:
-                    continue
-                self._counted = False
+            self._vlm_filter = None
+        for entity in self._entities:
+            for destroy in (self.destroy_subscription, self.destroy_service,
+                            self.destroy_timer):
                 try:
-                    self._score(*item)
-                except Exception as exc:  # noqa: BLE001 - keep the node alive, report it
-                    if not self._running or not rclpy.ok(context=self.context):
-                        return
-                    reason = f'scoring failed: {type(exc).__name__}: {exc}'
-                    if not self._counted:  # every frame is counted once: scored or skipped
-                        self._skip('error', reason)
-                    else:
-                        self._counters.last_error = reason
-                        self.get_logger().error(reason, throttle_duration_sec=5.0)
+                    if destroy(entity):
+                        break
+                except (TypeError, AttributeError):
+                    continue
+        for publisher in self._outputs.values():
+            self._destroy_output(publisher)
+        self._entities, self._outputs = [], {}
+        self.pipeline = None
+        with self._lock:
+            self._configured = False
+            self._state = 'unconfigured'
 
-        def _skip(self, kind: str, reason: str) -> None:
-            self._counted = True
-            with self._lock:
-                self._counters.skipped += 1
-                self._counters.skip_reasons[kind] += 1
-                self._counters.last_error = reason
-            self.get_logger().warn(f'skipping frame: {reason}', throttle_duration_sec=5.0)
+    def cannot_score(self, reason: str) -> None:
+        """The monitor cannot score: say why, hold the stop (failure true) until it can."""
+        with self._lock:
+            self._cannot_score = reason
+            self._state = 'cannot score'
+        self.get_logger().error(f'cannot score: {reason}; publishing failure=true so the robot '
+                                'is stopped')
+        self._publish_failure()
 
-        def _elapsed_frames_locked(self) -> int:
-            """Camera frames since the last scored one: 1 plus those missed in between."""
-            missed = self._mailbox.dropped + self._lost_in_transport + self._counters.skipped
-            previous, self._missed_at_score = self._missed_at_score, missed
-            return 1 if previous is None else 1 + max(0, missed - previous)
+    def _load_pipeline(self) -> Any:
+        import torch
 
-        def _joints_at(self, stamp_ns: int) -> np.ndarray | None:
-            """The received joint state nearest in time to ``stamp_ns``, if it fits the memory."""
-            expected = self.pipeline.memory.joint_dim
+        from fidel_ros.pipeline import OnlinePipeline
+        p = self._param
+        if int(p('torch_threads')) > 0:
+            torch.set_num_threads(int(p('torch_threads')))
+        fraction = float(p('patch_fraction'))
+        kwargs: dict[str, Any] = {}
+        if p('mask'):
+            kwargs['mask'] = str(p('mask'))
+        if p('encoder_weights'):
+            kwargs['encoder_weights'] = str(p('encoder_weights'))
+        pipeline = OnlinePipeline.from_memory_file(
+            self.memory_path, search=str(p('search')) or None, device=str(p('device')),
+            threshold_rule=str(p('threshold_rule')), debounce=int(p('debounce')), **kwargs)
+        self._calibrated_fraction = float(pipeline.patch_fraction)
+        if fraction != -1.0:
+            pipeline.set_patch_fraction(fraction)
+        return pipeline
+
+    # -- runtime parameters ---------------------------------------------------------------
+
+    def _on_set_parameters(self, params: list[Any]) -> Any:
+        configured = getattr(self, '_configured', False)
+        for param in params:
+            if not configured:
+                continue  # declaration and overrides: check_settings() judges them
+            if param.name not in RUNTIME_PARAMETERS:
+                return SetParametersResult(
+                    successful=False,
+                    reason=f'{param.name} cannot change at runtime; restart the node')
+            if param.name == 'patch_fraction':
+                value = float(param.value)
+                try:
+                    check_patch_fraction(value)
+                    self.pipeline.thresholds.with_patch_fraction(
+                        self._calibrated_fraction if value == -1.0 else value)
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+        if not configured:
+            return SetParametersResult(successful=True)
+        with self._lock:
+            for param in params:
+                if param.name == 'patch_fraction':
+                    value = float(param.value)
+                    fraction = self._calibrated_fraction if value == -1.0 else value
+                    self._ops.append(lambda f=fraction: self.pipeline.set_patch_fraction(f))
+                elif param.name == 'debounce':
+                    n = int(param.value)
+                    self._ops.append(lambda n=n: self.pipeline.set_debounce(n))
+                elif param.name == 'task_description':
+                    self._task = str(param.value) or self.pipeline.task
+                elif param.name == 'heatmap.enabled':
+                    self._heatmap_enabled = bool(param.value)
+                elif param.name == 'heatmap.every_n':
+                    self._heatmap_every = int(param.value)
+                self.get_logger().info(f'{param.name} set to {param.value!r}')
+        return SetParametersResult(successful=True)
+
+    # -- callbacks: store only --------------------------------------------------------------
+
+    def _node_ns(self) -> int:
+        return int(self.get_clock().now().nanoseconds)
+
+    def _on_image(self, msg: Any) -> None:
+        if not self._running:
+            return
+        missing = self._stamps.add(conv.header_stamp_ns(msg.header))
+        with self._lock:
+            self._counters.lost_by_stamp += missing
+        self._mailbox.put((msg, time.monotonic(), self._node_ns()))
+
+    def _on_joints(self, msg: Any) -> None:
+        joint = conv.joint_positions(msg)
+        if joint is not None:
             with self._joints_lock:
-                if not self._joints or expected is None:
-                    return None
-                joints = min(self._joints, key=lambda j: abs(j[0] - stamp_ns))[1]
-            if joints.size != expected:
-                self.get_logger().warn(
-                    f'joint state has {joints.size} positions, the memory {expected}: '
-                    'ignoring joint states', throttle_duration_sec=10.0)
-                return None
-            return joints
+                self._joints.append((conv.header_stamp_ns(msg.header), *joint))
 
-        def _score(self, msg: Any, received_at: float) -> None:
-            from fidel_ros.pipeline import PipelineError
-            started = time.monotonic()
+    def _on_message_lost(self, status: Any) -> None:
+        with self._lock:
+            self._lost_in_transport += int(status.total_count_change)
+
+    # -- scoring thread ---------------------------------------------------------------------
+
+    def _score_loop(self) -> None:
+        while self._running:
+            item = self._mailbox.take(timeout=0.2)
+            if item is None or not self._running:
+                continue
+            self._counted = False
             try:
-                rgb = conv.image_msg_to_rgb(msg)
-            except ImageDecodeError as exc:
-                self._skip(skip_kind(msg), str(exc))
-                return
-            expected = self.pipeline.expected_image_size
-            if expected is not None and tuple(rgb.shape[:2]) != tuple(expected):
-                self._skip('size', f'frame is {rgb.shape[1]}x{rgb.shape[0]} but the memory '
-                           f'expects {expected[1]}x{expected[0]} (WxH); use the camera '
-                           'resolution of the demonstrations or rebuild the memory')
-                return
-            stamp_ns = conv.header_stamp_ns(msg.header)
-            with self._lock:
-                idle = (self._idle_reset_s > 0 and self._last_frame_at is not None
-                        and received_at - self._last_frame_at > self._idle_reset_s)
-                if idle:
-                    self.get_logger().info(
-                        f'no frame for {received_at - self._last_frame_at:.1f} s: new episode')
-                    self._new_episode_locked()
-                self._last_frame_at = received_at
-                ops, self._ops = self._ops, []
-                elapsed = self._elapsed_frames_locked()
-            for op in ops:
-                op()
-            try:
-                result = self.pipeline.process(rgb, self._joints_at(stamp_ns), stamp_ns,
-                                               elapsed_frames=elapsed)
-            except PipelineError as exc:
-                self._skip('invalid', str(exc))
-                return
-            with self._lock:
-                episode = self._episode
-                failed = self._failed
-                self._frames_in_episode += 1
-                n_frame = self._frames_in_episode
-                self._counters.scored += 1
-                self._counted = True
-                self._counters.anomalies += bool(result.anomaly)
-                self._counters.queue_age_s = started - received_at
-                heatmap_on = self._heatmap_enabled and n_frame % self._heatmap_every == 0
-                task = self._task
-            header = msg.header
-            latency = time.monotonic() - received_at
-            self.score_pub.publish(conv.score_msg(result, header, latency))
-            self.anomaly_pub.publish(Bool(data=bool(result.anomaly)))
-            with self._lock:
-                self._counters.latencies.append(latency)
-            overlay = None
-            if heatmap_on and self.heatmap_pub.get_subscription_count() > 0:
-                overlay = self._overlay(rgb, result.heatmap)
-                self.heatmap_pub.publish(conv.rgb_to_image_msg(overlay, header))
-            if result.anomaly and not failed:
-                self._on_anomaly(result, rgb, overlay, header, episode, task)
-            elif not result.anomaly and self._vlm is not None:
-                self._vlm.notify_nominal()
+                self._score(*item)
+            except Exception as exc:  # noqa: BLE001 - keep the node alive, report it
+                if not self._running or not rclpy.ok(context=self.context):
+                    return
+                reason = f'scoring failed: {type(exc).__name__}: {exc}'
+                if not self._counted:  # every frame is counted once: scored or skipped
+                    self._skip('error', reason)
+                else:
+                    self._counters.last_error = reason
+                    self.get_logger().error(reason, throttle_duration_sec=5.0)
 
-        def _overlay(self, rgb: np.ndarray, heatmap: np.ndarray) -> np.ndarray:
-            from fidel_ros.plots import overlay_heatmap
-            return overlay_heatmap(rgb, heatmap)
+    def _skip(self, kind: str, reason: str) -> None:
+        self._counted = True
+        with self._lock:
+            self._counters.skipped += 1
+            self._counters.skip_reasons[kind] += 1
+            self._counters.last_error = reason
+        self.get_logger().warn(f'skipping frame: {reason}', throttle_duration_sec=5.0)
 
-        # -- anomaly -> failure ------------------------------------------------------
+    def _elapsed_locked(self, stamp_ns: int) -> tuple[int, float]:
+        """Camera frames and seconds since the last scored frame.
 
-        def _on_anomaly(self, result: Any, rgb: np.ndarray, overlay: np.ndarray | None,
-                        header: Any, episode: int, task: str) -> None:
-            reference = self.pipeline.reference_frame(int(result.t_min))
+        Frames: from the header stamps against the camera's measured period when both are
+        known, else 1 plus the frames dropped, lost or skipped in between.
+        """
+        missed = self._mailbox.dropped + self._lost_in_transport + self._counters.skipped
+        previous, self._missed_at_score = self._missed_at_score, missed
+        counted = 1 if previous is None else 1 + max(0, missed - previous)
+        last, self._last_scored_stamp = self._last_scored_stamp, stamp_ns
+        if previous is None:
+            last = None  # a new episode
+        by_stamp = self._stamps.frames_between(last, stamp_ns)
+        seconds = (stamp_ns - last) / 1e9 if last is not None and stamp_ns > last else math.nan
+        return (by_stamp if by_stamp is not None else counted), seconds
+
+    def _run_pipeline(self, rgb: np.ndarray, joints: np.ndarray | None, stamp_ns: int,
+                      frames: int, seconds: float) -> Any:
+        # The one place the elapsed time reaches the scorer: seconds of camera time where
+        # the pipeline takes them, else camera frames.
+        if self._takes_seconds and math.isfinite(seconds):
+            return self.pipeline.process(rgb, joints, stamp_ns, elapsed_s=seconds)
+        return self.pipeline.process(rgb, joints, stamp_ns, elapsed_frames=frames)
+
+    def _joints_at(self, stamp_ns: int) -> np.ndarray | None:
+        """The joint state nearest in stamp within joint_slop_s, in the memory's joint order."""
+        size = self.pipeline.memory.joint_dim
+        if size is None:
+            return None
+        with self._joints_lock:
+            nearest = min(self._joints, key=lambda j: abs(j[0] - stamp_ns), default=None)
+        if nearest is None or abs(nearest[0] - stamp_ns) > self._joint_slop_ns:
+            with self._lock:
+                self._counters.without_joints += 1
+            return None
+        try:
+            return conv.order_joints(nearest[1], nearest[2], self._joint_names, size)
+        except ValueError as exc:
+            self.get_logger().warn(f'ignoring joint states: {exc}', throttle_duration_sec=10.0)
+            with self._lock:
+                self._counters.without_joints += 1
+            return None
+
+    def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
+        from fidel_ros.heatmap import calibrated_overlay
+        from fidel_ros.pipeline import PipelineError
+        started = time.monotonic()
+        try:
+            rgb = conv.image_msg_to_rgb(msg)
+        except ImageDecodeError as exc:
+            self._skip(skip_kind(msg), str(exc))
+            return
+        expected = self.pipeline.expected_image_size
+        if expected is not None and tuple(rgb.shape[:2]) != tuple(expected):
+            self._skip('size', f'frame is {rgb.shape[1]}x{rgb.shape[0]} but the memory '
+                       f'expects {expected[1]}x{expected[0]} (WxH); use the camera '
+                       'resolution of the demonstrations or rebuild the memory')
+            return
+        stamp_ns = conv.header_stamp_ns(msg.header)
+        with self._lock:
+            last = self._last_frame_node_ns
+            if (self._idle_reset_s > 0 and last is not None
+                    and received_node_ns - last > self._idle_reset_s * 1e9):
+                self.get_logger().info(
+                    f'no frame for {(received_node_ns - last) / 1e9:.1f} s: new episode')
+                self._new_episode_locked(clear_latch=False)
+            self._last_frame_node_ns = received_node_ns
+            ops, self._ops = self._ops, []
+            frames, seconds = self._elapsed_locked(stamp_ns)
+        for op in ops:
+            op()
+        try:
+            result = self._run_pipeline(rgb, self._joints_at(stamp_ns), stamp_ns, frames,
+                                        seconds)
+        except PipelineError as exc:
+            self._skip('invalid', str(exc))
+            return
+        with self._lock:
+            episode = self._episode
+            failed = self._latch.failed
+            self._frames_in_episode += 1
+            n_frame = self._frames_in_episode
+            self._counters.scored += 1
+            self._counted = True
+            self._counters.anomalies += bool(result.anomaly)
+            self._counters.queue_age_s = started - received_at
+            heatmap_on = self._heatmap_enabled and n_frame % self._heatmap_every == 0
+            task = self._task
+        header = msg.header
+        statistic, threshold = conv.rule_statistic(self.pipeline.thresholds, self._rule, result)
+        latency = time.monotonic() - received_at
+        fields = conv.score_fields(result, self._rule, statistic, threshold,
+                                   seconds if math.isfinite(seconds) else 0.0, latency)
+        self._outputs['score'].publish(conv.score_msg(header, fields))
+        self._outputs['anomaly'].publish(Bool(data=bool(result.anomaly)))
+        with self._lock:
+            self._counters.latencies.append(latency)
+        overlay = None
+        raw_pub, jpeg_pub = self._outputs['heatmap'], self._outputs['heatmap_jpeg']
+        if heatmap_on and (raw_pub.get_subscription_count() or jpeg_pub.get_subscription_count()):
+            overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
+                                         result.t_min, self.pipeline.memory.grid)
+            if raw_pub.get_subscription_count():
+                raw_pub.publish(conv.rgb_to_image_msg(overlay, header))
+            if jpeg_pub.get_subscription_count():
+                jpeg_pub.publish(conv.compressed_image_msg(overlay, header))
+        if result.anomaly and not failed:
             if overlay is None:
-                overlay = self._overlay(rgb, result.heatmap)
-            if self._vlm is None:
-                self._confirm_failure(header, episode)
-                self.events_pub.publish(conv.event_msg(
-                    header, 'failure', True, result.score, result.t_min,
-                    'no VLM configured: every anomaly is a failure', 'none', None, 0.0,
-                    rgb, reference, overlay))
-                return
-            self._vlm.submit(MonitorRequest(
-                task=task, reference_rgb=reference, current_rgb=rgb, heatmap_rgb=overlay,
-                stamp_ns=conv.header_stamp_ns(header), score=float(result.score),
-                header=header, t_min=int(result.t_min), episode=episode))
+                overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
+                                             result.t_min, self.pipeline.memory.grid)
+            self._on_anomaly(result, rgb, overlay, header, episode, task)
+        elif not result.anomaly and self._vlm is not None:
+            self._vlm.notify_nominal()
 
-        def _confirm_failure(self, header: Any, episode: int) -> bool:
+    # -- anomaly -> failure -----------------------------------------------------------------
+
+    def _on_anomaly(self, result: Any, rgb: np.ndarray, overlay: np.ndarray, header: Any,
+                    episode: int, task: str) -> None:
+        reference = self.pipeline.reference_frame(int(result.t_min))
+        if self._vlm is None:
+            self._confirm_failure(header, episode, 'anomaly (no VLM configured)')
+            self._outputs['events'].publish(conv.event_msg(
+                header, 'failure', True, result.score, result.t_min,
+                'no VLM configured: every anomaly is a failure', 'none', None, 0.0,
+                rgb, reference, overlay))
+            return
+        self._vlm.submit(MonitorRequest(
+            task=task, reference_rgb=reference, current_rgb=rgb, heatmap_rgb=overlay,
+            stamp_ns=conv.header_stamp_ns(header), score=float(result.score),
+            header=header, t_min=int(result.t_min), episode=episode))
+
+    def _confirm_failure(self, header: Any, episode: int | None, reason: str) -> bool:
+        stamp = conv.header_stamp_ns(header) if header is not None else self._node_ns()
+        with self._lock:
+            if episode is not None and episode != self._episode:
+                return False
+            if not self._latch.confirm(stamp):
+                return False
+            self._stop_reason = reason
+            self._counters.failures += 1
+        if self._vlm is not None:
+            self._vlm.reset()  # nothing left to judge in this episode
+        self._publish_failure()
+        self.get_logger().warn(f'FAILURE latched ({reason}) at stamp {stamp} ns')
+        return True
+
+    def _on_verdict(self, request: Any, verdict: Any) -> None:
+        with self._lock:
+            current = request.episode == self._episode and not self._latch.failed
+        if not current or not self._running:
+            return  # a verdict of an earlier episode, or after the failure latched
+        header = request.header
+        if verdict.verdict == 'failure':
+            self._confirm_failure(header, request.episode, f'VLM: {verdict.explanation}')
+        else:
+            self.get_logger().info(f'VLM: benign anomaly ({verdict.explanation})')
+        if not verdict.ok:
             with self._lock:
-                if self._failed or episode != self._episode:
-                    return False
-                self._failed = True
-                self._counters.failures += 1
-            if self._vlm is not None:
-                self._vlm.reset()  # nothing left to judge in this episode
-            self.failure_pub.publish(Bool(data=True))
-            self.get_logger().warn(
-                f'FAILURE confirmed at frame stamp {conv.header_stamp_ns(header)} ns')
-            return True
+                self._counters.last_error = f'VLM: {verdict.error}'
+        self._outputs['events'].publish(conv.event_msg(
+            header, verdict.verdict, verdict.ok, request.score or 0.0, request.t_min,
+            verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
+            request.current_rgb, request.reference_rgb, request.heatmap_rgb))
 
-        def _on_verdict(self, request: Any, verdict: Any) -> None:
-            with self._lock:
-                current = request.episode == self._episode and not self._failed
-            if not current or not self._running:
-                return  # a verdict of an earlier episode, or after the failure latched
-            header = request.header
-            if verdict.verdict == 'failure':
-                self._confirm_failure(header, request.episode)
-            else:
-                self.get_logger().info(f'VLM: benign anomaly ({verdict.explanation})')
-            if not verdict.ok:
-                with self._lock:
-                    self._counters.last_error = f'VLM: {verdict.error}'
-            self.events_pub.publish(conv.event_msg(
-                header, verdict.verdict, verdict.ok, request.score or 0.0, request.t_min,
-                verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
-                request.current_rgb, request.reference_rgb, request.heatmap_rgb))
+    # -- reset, heartbeat, diagnostics ------------------------------------------------------
 
-        # -- reset, diagnostics, shutdown --------------------------------------------
-
-        def _new_episode_locked(self) -> None:
-            # the scoring thread resets the pipeline before it scores the next frame
+    def _new_episode_locked(self, clear_latch: bool) -> None:
+        # the scoring thread resets the pipeline before it scores the next frame
+        if self.pipeline is not None:
             self._ops.append(self.pipeline.reset)
-            if self._vlm is not None:
-                self._vlm.reset()
-            self._episode += 1
-            self._frames_in_episode = 0
-            self._missed_at_score = None
-            self._counters.resets += 1
-            if self._failed:
-                self._failed = False
-            self.failure_pub.publish(Bool(data=False))
+        if self._vlm is not None:
+            self._vlm.reset()
+        self._episode += 1
+        self._frames_in_episode = 0
+        self._missed_at_score = None
+        self._counters.resets += 1
+        if clear_latch:
+            self._latch.reset()
+            self._stop_reason = ''
 
-        def _on_reset(self, request: Any, response: Any) -> Any:
-            with self._lock:
-                self._new_episode_locked()
-                episode = self._episode
-            self.get_logger().info(f'reset: episode {episode} starts, failure latch cleared')
-            response.success = True
-            response.message = f'episode {episode} started'
-            return response
+    def _on_reset(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            self._new_episode_locked(clear_latch=True)
+            episode = self._episode
+            if self._active_since_node_ns is not None:
+                self._active_since_node_ns = self._node_ns()
+                self._last_frame_node_ns = None
+        self._publish_failure()
+        self.get_logger().info(f'reset: episode {episode} starts, failure latch cleared')
+        response.success = True
+        response.message = f'episode {episode} started'
+        return response
 
-        def diagnostics(self) -> dict[str, str]:
-            """The values published on /diagnostics, as strings."""
-            with self._lock:
-                c = self._counters
-                latencies = list(c.latencies)
-                values = {
-                    'received': self._mailbox.received, 'scored': c.scored,
-                    'dropped': self._mailbox.dropped, 'skipped': c.skipped,
-                    'lost_before_node': self._lost_in_transport,
-                    'skip_reasons': ', '.join(f'{k}: {v}' for k, v in
-                                              sorted(c.skip_reasons.items())),
-                    'anomalies': c.anomalies, 'failures': c.failures,
-                    'failure_latched': self._failed, 'episode': self._episode,
-                    'resets': c.resets, 'queue_age_s': f'{c.queue_age_s:.4f}',
-                    'latency_p50_s': f'{percentile(latencies, 50):.4f}',
-                    'latency_p95_s': f'{percentile(latencies, 95):.4f}',
-                    'last_error': c.last_error,
-                }
-            stats = self._vlm.stats() if self._vlm is not None else None
-            values['vlm_backend'] = self._vlm_backend
-            values['vlm_calls'] = stats.calls if stats else 0
-            values['vlm_errors'] = stats.errors if stats else 0
-            values['vlm_in_flight'] = stats.in_flight if stats else False
-            values['vlm_latency_s'] = f'{stats.last_latency_s:.3f}' if stats else 'nan'
-            return {k: str(v) for k, v in values.items()}
+    def stop_required(self) -> bool:
+        with self._lock:
+            return self._latch.failed or bool(self._cannot_score)
 
-        def _on_message_lost(self, status: Any) -> None:
-            with self._lock:
-                self._lost_in_transport += int(status.total_count_change)
+    def _publish_failure(self) -> None:
+        self.failure_pub.publish(Bool(data=self.stop_required()))
 
-        def _publish_diagnostics(self) -> None:
-            values = self.diagnostics()
-            status = DiagnosticStatus(name='fidel: monitor', hardware_id=self.memory_path)
-            if values['failure_latched'] == 'True':
-                status.level, status.message = DiagnosticStatus.ERROR, 'failure latched'
-            elif values['last_error']:
-                status.level, status.message = DiagnosticStatus.WARN, values['last_error']
+    def _heartbeat(self) -> None:
+        self._check_input_timeout()
+        self._publish_failure()
+
+    def _check_input_timeout(self) -> None:
+        with self._lock:
+            if (not self._running or self._input_timeout_s <= 0 or self._latch.failed
+                    or self._active_since_node_ns is None):
+                return
+            since = self._last_frame_node_ns or self._active_since_node_ns
+            silent_s = (self._node_ns() - since) / 1e9
+        if silent_s > self._input_timeout_s:
+            self._confirm_failure(None, None, f'no frame on {self._image_topic} for '
+                                  f'{silent_s:.1f} s (input_timeout_s {self._input_timeout_s})')
+
+    def diagnostics(self) -> dict[str, str]:
+        """The values published on /diagnostics, as strings."""
+        now = time.monotonic()
+        with self._lock:
+            c = self._counters
+            latencies = list(c.latencies)
+            received, scored, dropped = self._mailbox.received, c.scored, self._mailbox.dropped
+            previous, self._rates = self._rates, (now, received, scored, dropped)
+            if previous is not None and now > previous[0]:
+                dt = now - previous[0]
+                input_hz, scored_hz = (received - previous[1]) / dt, (scored - previous[2]) / dt
+                dropped_window = (dropped - previous[3], received - previous[1])
             else:
-                status.level, status.message = DiagnosticStatus.OK, 'monitoring'
-            status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-            array = DiagnosticArray(status=[status])
-            array.header.stamp = self.get_clock().now().to_msg()
-            self.diag_pub.publish(array)
+                input_hz = scored_hz = math.nan
+                dropped_window = (0, 0)
+            since = self._last_frame_node_ns
+            values = {
+                'state': self._state, 'input_topic': getattr(self, '_image_topic', ''),
+                'received': received, 'scored': scored, 'dropped': dropped,
+                'skipped': c.skipped, 'lost_before_node': self._lost_in_transport,
+                'lost_by_stamp': c.lost_by_stamp, 'without_joints': c.without_joints,
+                'input_hz': f'{input_hz:.2f}', 'scored_hz': f'{scored_hz:.2f}',
+                'seconds_since_frame': ('never' if since is None else
+                                        f'{(self._node_ns() - since) / 1e9:.2f}'),
+                'skip_reasons': ', '.join(f'{k}: {v}' for k, v in sorted(c.skip_reasons.items())),
+                'anomalies': c.anomalies, 'failures': c.failures,
+                'failure_latched': self._latch.failed, 'stop_reason': self._stop_reason,
+                'cannot_score': self._cannot_score, 'episode': self._episode,
+                'resets': c.resets, 'queue_age_s': f'{c.queue_age_s:.4f}',
+                'latency_p50_s': f'{percentile(latencies, 50):.4f}',
+                'latency_p95_s': f'{percentile(latencies, 95):.4f}',
+                'last_error': c.last_error,
+            }
+            self._dropped_window = dropped_window
+        stats = self._vlm.stats() if self._vlm is not None else None
+        values['vlm_backend'] = getattr(self, '_vlm_backend', '')
+        values['vlm_calls'] = stats.calls if stats else 0
+        values['vlm_errors'] = stats.errors if stats else 0
+        values['vlm_in_flight'] = stats.in_flight if stats else False
+        values['vlm_latency_s'] = f'{stats.last_latency_s:.3f}' if stats else 'nan'
+        return {k: str(v) for k, v in values.items()}
 
-    class LifecycleMonitor(Monitor, LifecycleNode):
-        """The managed variant: configure loads the memory, activate starts scoring."""
+    def diagnostic_level(self, values: dict[str, str]) -> tuple[int, str]:
+        """(level, message): ERROR when it cannot score; STALE/WARN when frames do not come
+        or are dropped; a latched task failure is a value, not a fault of the node."""
+        if values['cannot_score']:
+            return DiagnosticStatus.ERROR, f'cannot score: {values["cannot_score"]}'
+        if values['seconds_since_frame'] == 'never':
+            return DiagnosticStatus.WARN, (
+                f'no frame received on {values["input_topic"]}: check the topic name, its '
+                'type (image_transport) and QoS')
+        if float(values['seconds_since_frame']) > 2.0:
+            return DiagnosticStatus.STALE, (
+                f'no frame on {values["input_topic"]} for {values["seconds_since_frame"]} s')
+        dropped, received = self._dropped_window
+        if received and dropped / received > MAX_DROPPED_FRACTION:
+            return DiagnosticStatus.WARN, (
+                f'cannot keep up: scoring {values["scored_hz"]} Hz of {values["input_hz"]} Hz '
+                f'input ({dropped} of {received} frames dropped in the last second)')
+        latched = ' (failure latched)' if values['failure_latched'] == 'True' else ''
+        return DiagnosticStatus.OK, f'monitoring at {values["scored_hz"]} Hz{latched}'
 
-        def __init__(self) -> None:
-            super().__init__(lifecycle=True)
+    def _publish_diagnostics(self) -> None:
+        values = self.diagnostics()
+        level, message = self.diagnostic_level(values)
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: monitor',
+                                  hardware_id=self.memory_path, level=level, message=message)
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._outputs['diagnostics'].publish(array)
 
-        def on_configure(self, state: Any) -> Any:
-            try:
-                self.setup()
-            except (ValueError, OSError, ImportError) as exc:
-                self.get_logger().error(f'configure failed: {exc}')
-                self.teardown()
-                return TransitionCallbackReturn.FAILURE
-            return TransitionCallbackReturn.SUCCESS
 
-        def on_activate(self, state: Any) -> Any:
-            self.start()
-            return super().on_activate(state)
+def _latch() -> Any:
+    from fidel_ros.pipeline import FailureLatch
+    return FailureLatch()
 
-        def on_deactivate(self, state: Any) -> Any:
-            self.stop()
-            return super().on_deactivate(state)
 
-        def on_cleanup(self, state: Any) -> Any:
-            self.teardown()
-            return TransitionCallbackReturn.SUCCESS
+class Monitor(_MonitorMixin, Node):
+    """The FIDeL monitoring node, unmanaged: configures and activates itself at start-up.
 
-        def on_shutdown(self, state: Any) -> Any:
-            self.teardown()
-            return TransitionCallbackReturn.SUCCESS
+    Bad settings raise MonitorSetupError from the constructor. The memory loads in a
+    callback after spinning starts, so the heartbeat runs meanwhile; if it cannot load,
+    the node stays up in the cannot-score state, holding failure=true.
+    """
 
-    return Monitor, LifecycleMonitor
+    def __init__(self) -> None:
+        Node.__init__(self, 'fidel')
+        self._init_monitor()
+        self.check_settings()
+        self._setup_timer = self.create_timer(0.0, self._setup_once,
+                                              callback_group=MutuallyExclusiveCallbackGroup(),
+                                              clock=self._steady)
+
+    def _output_publisher(self, kind: Any, name: str, qos: Any) -> Any:
+        return self.create_publisher(kind, name, qos)
+
+    def _destroy_output(self, publisher: Any) -> None:
+        self.destroy_publisher(publisher)
+
+    def _setup_once(self) -> None:
+        self.destroy_timer(self._setup_timer)
+        try:
+            self.configure()
+        except (ValueError, OSError, ImportError, RuntimeError) as exc:
+            self.cannot_score(str(exc))
+            return
+        self.activate()
+
+    def teardown(self) -> None:
+        if self._configured:
+            self.cleanup()
+
+
+class LifecycleMonitor(_MonitorMixin, LifecycleNode):
+    """The managed variant: configure loads the memory, activate starts scoring.
+
+    A failed configure leaves the node unconfigured in the cannot-score state (failure=true)
+    until a configure succeeds.
+    """
+
+    lifecycle = True
+
+    def __init__(self) -> None:
+        LifecycleNode.__init__(self, 'fidel')
+        self._init_monitor()
+
+    def _output_publisher(self, kind: Any, name: str, qos: Any) -> Any:
+        return self.create_lifecycle_publisher(kind, name, qos)
+
+    def _destroy_output(self, publisher: Any) -> None:
+        self.destroy_lifecycle_publisher(publisher)
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.configure()
+        except (ValueError, OSError, ImportError, RuntimeError) as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            self.cleanup()
+            self.cannot_score(str(exc))
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.activate()
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.deactivate()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.cleanup()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.cleanup()
+        return TransitionCallbackReturn.SUCCESS
+
+    def teardown(self) -> None:
+        if self._configured:
+            self.cleanup()
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='monitor',
         description='Node fidel: scores camera frames against a FIDeL memory and publishes '
-                    '~/score, ~/heatmap, ~/anomaly, ~/failure (latched), ~/events and '
-                    '/diagnostics; service ~/reset. Settings are ROS parameters (memory is '
-                    'required), e.g. monitor --ros-args -p memory:=memory.fidel '
+                    '~/score, ~/heatmap, ~/anomaly, ~/failure (latched, the heartbeat), '
+                    '~/events and /diagnostics; service ~/reset. Settings are ROS parameters '
+                    '(memory is required), e.g. monitor --ros-args -p memory:=memory.fidel '
                     '-r image:=/camera/image_raw, or --params-file config/monitor.yaml.')
     parser.add_argument('--lifecycle', action='store_true',
                         help='run as a managed (lifecycle) node: configure loads the memory, '
@@ -698,18 +1026,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     own, ros_args = split_ros_args(program_args(argv))
     args = build_parser().parse_args(own)
 
-    import rclpy
     from rclpy.exceptions import NameValidationException, ParameterException
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     rclpy.init(args=['monitor', *ros_args])
-    node = None
+    node: Any = None
     try:
         try:
-            monitor, lifecycle_monitor = _make_node_classes()
-            node = lifecycle_monitor() if args.lifecycle else monitor()
-        except (ValueError, OSError, ImportError, ParameterException,
-                NameValidationException) as exc:
+            node = LifecycleMonitor() if args.lifecycle else Monitor()
+        except (ValueError, ParameterException, NameValidationException) as exc:
             print(f'monitor: cannot start: {exc}', file=sys.stderr)
             return 2
         executor = MultiThreadedExecutor(num_threads=4)

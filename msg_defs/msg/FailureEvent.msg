@@ -1,4 +1,5 @@
-# Published on ~/events each time the semantic filter judges an anomalous frame.
+# Published on ~/events each time the semantic filter judges an anomalous frame (and, with
+# no VLM configured, each anomaly that latched a failure).
 
 uint8 VERDICT_UNKNOWN=0
 uint8 VERDICT_FAILURE=1
@@ -10,10 +11,10 @@ std_msgs/Header header
 uint8 verdict
 # False when the verdict comes from the error policy (VLM error, timeout or unparseable answer).
 bool ok
-# Anomaly score D_A of the judged frame (unitless, see AnomalyScore.score).
+# Anomaly score D_A of the judged frame (score units, see AnomalyScore.score).
 float32 score
 # Matched memory step of the judged frame.
-uint32 t_min
+uint32 memory_step
 # The model's short explanation of its verdict (or the policy's reason).
 string explanation
 # Which semantic filter produced the verdict: none, openai, transformers, ...
@@ -21,9 +22,9 @@ string backend
 # Why the error policy was applied; empty when ok is true.
 string error
 # Seconds the semantic filter took to answer.
-float32 vlm_latency
-# The images the semantic filter saw: the current frame, the expert reference frame at t_min,
-# and the heatmap overlaid on the current frame (rgb8).
-sensor_msgs/Image current_image
-sensor_msgs/Image reference_image
-sensor_msgs/Image heatmap_image
+float32 vlm_latency_s
+# The images the semantic filter saw, JPEG (format "jpeg"): the current frame, the expert
+# reference frame at memory_step, and the heatmap overlaid on the current frame.
+sensor_msgs/CompressedImage current_image
+sensor_msgs/CompressedImage reference_image
+sensor_msgs/CompressedImage heatmap_image
