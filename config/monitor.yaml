@@ -2,14 +2,15 @@
 #   monitor --ros-args --params-file config/monitor.yaml -p memory:=/path/to/memory \
 #     -r image:=/camera/image_raw -r joint_states:=/joint_states
 # Parameters marked (runtime) can be changed while the node runs (ros2 param set fidel ...).
-fidel:
+# `/**` applies the file to the node under any namespace and name (one monitor per camera).
+/**:
   ros__parameters:
     # Memory file built by `fidel build-memory` (required; no default).
     memory: ''
     # cp_space (CP time+space), cp_time, gaussian or global_quantile
     threshold_rule: cp_space
     # (runtime) CP-space: fraction of watched patches above their bound that makes a frame
-    # anomalous, in (0, 1]; -1 keeps the fraction the memory was calibrated with
+    # anomalous, in [0, 1); -1 keeps the fraction the memory was calibrated with
     patch_fraction: -1.0
     # optional PNG mask (camera size, white = watched); it must be the mask the memory was
     # calibrated with (fidel build-memory --mask), anything else is refused
@@ -31,12 +32,21 @@ fidel:
       # (runtime) publish ~/heatmap, every n-th scored frame
       enabled: true
       every_n: 1
-    # raw (sensor_msgs/Image) or compressed (sensor_msgs/CompressedImage)
+    # raw (sensor_msgs/Image on image) or compressed (sensor_msgs/CompressedImage on
+    # <image>/compressed, image_transport's naming)
     image_transport: raw
     # history depth of the camera subscription (only the newest frame is scored)
     qos_depth: 1
-    # start a new episode after this many seconds without frames (0: never)
+    # pair each frame with the joint state nearest in stamp within this many seconds
+    joint_slop_s: 0.05
+    # start a new episode (temporal alignment) after this many seconds without frames
+    # (0: never); it never clears a latched failure, only ~/reset does
     idle_reset_s: 0.0
+    # while active, no frame for this many seconds latches a failure (the robot is stopped
+    # until ~/reset); 0: off. Set it above the longest pause of the camera.
+    input_timeout_s: 0.0
+    # ~/failure is re-published this often (steady clock): the stop bridge's heartbeat
+    heartbeat_period_s: 0.5
     vlm:
       # none (every anomaly is a failure), openai, transformers, fixed (tests)
       backend: none

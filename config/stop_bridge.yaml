@@ -1,7 +1,9 @@
 # Parameters of the fidel_stop_bridge node (stop_bridge --ros-args --params-file this-file).
-fidel_stop_bridge:
+# `/**` applies the file under any namespace and node name.
+/**:
   ros__parameters:
-    # The robot's stop service, called once on each rising edge of /fidel/failure.
+    # The robot's stop service, called once on each rising edge of fidel/failure (relative:
+    # /<namespace>/fidel/failure) and when the monitor goes silent.
     stop_service: /robot/stop
     # trigger (std_srvs/Trigger), empty (std_srvs/Empty) or setbool (std_srvs/SetBool).
     stop_service_type: trigger
@@ -14,3 +16,8 @@ fidel_stop_bridge:
     call_timeout_s: 5.0
     # 0: keep retrying until the stop is confirmed or the failure is reset
     max_attempts: 0
+    # stop the robot when the monitor is silent on fidel/failure this long (it re-publishes
+    # every heartbeat_period_s, 0.5 s by default); 0: off
+    heartbeat_timeout_s: 2.0
+    # no monitor within this many seconds of start-up: an error on the log and /diagnostics
+    startup_timeout_s: 5.0

@@ -35,6 +35,7 @@ class EncodedEpisode:
     frames_at_steps: dict[int, np.ndarray] = field(default_factory=dict)
     image_size: tuple[int, int] | None = None
     skipped: int = 0
+    joint_names: list[str] | None = None
 
 
 def encode_episode(source: EpisodeSource, encoder: Encoder, keep_steps: int | None,
@@ -69,7 +70,7 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, keep_steps: int | No
     has_joints = all(j is not None for j in joints)
     joint_array = np.stack(joints).astype(np.float64) if has_joints and joints else None
     return EncodedEpisode(source.name, torch.cat(features), joint_array, kept, image_size,
-                          episode.skipped)
+                          episode.skipped, getattr(episode, 'joint_names', None))
 
 
 def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode) -> EpisodeScores:
@@ -129,7 +130,10 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
         metadata={'task': task, 'seed': seed, 'image_size': list(image_size),
                   'split': {'memory': split.memory, 'calib_a': split.calib_a,
                             'calib_b': split.calib_b},
-                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search})
+                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search,
+                  # the live node reorders joint states by these names
+                  'joint_names': reference.joint_names if reference.joints is not None
+                  else None})
 
     # Calibration episodes are scored exactly as the pipeline will score live frames.
     scorer = Scorer(memory, search=search, device=str(encoder.device))

@@ -1,7 +1,12 @@
 """Launch the FIDeL monitor and the stop bridge (on a ROS 2 machine with launch_ros).
 
     ros2 launch fidel_ros fidel.launch.py memory:=/path/to/memory \
-        image:=/camera/image_raw stop_service:=/robot/stop
+        namespace:=robot1 image:=camera/image_raw stop_service:=/robot1/stop
+
+Both nodes start in ``namespace``, so the bridge's relative ``fidel/failure`` meets the
+monitor's ``~/failure`` with no remapping. One monitor per camera: launch this file once
+per camera, each with its own namespace and memory. ``lifecycle:=true`` starts the managed
+monitor (configure and activate it with a lifecycle manager or ``ros2 lifecycle set``).
 """
 
 import os
@@ -9,31 +14,51 @@ import os
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
+from launch.conditions import IfCondition, UnlessCondition
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
 
 
 def generate_launch_description() -> LaunchDescription:
     config = os.path.join(get_package_share_directory('fidel_ros'), 'config')
-    memory = LaunchConfiguration('memory')
-    image = LaunchConfiguration('image')
-    joint_states = LaunchConfiguration('joint_states')
-    stop_service = LaunchConfiguration('stop_service')
-    stop_service_type = LaunchConfiguration('stop_service_type')
+    arg = LaunchConfiguration
+    monitor_parameters = [arg('params_file'), {
+        'memory': arg('memory'), 'use_sim_time': arg('use_sim_time'),
+        'image_transport': arg('image_transport')}]
+    remappings = [('image', arg('image')), ('joint_states', arg('joint_states'))]
+    monitor = dict(package='fidel_ros', executable='monitor', name='fidel',
+                   namespace=arg('namespace'), output='screen', parameters=monitor_parameters,
+                   remappings=remappings)
     return LaunchDescription([
         DeclareLaunchArgument('memory', description='memory file from fidel build-memory'),
+        DeclareLaunchArgument('namespace', default_value='',
+                              description='namespace of both nodes (e.g. robot1)'),
         DeclareLaunchArgument('image', default_value='/camera/image_raw',
-                              description='camera topic'),
+                              description='camera topic (raw; with image_transport '
+                                          'compressed, <image>/compressed is subscribed)'),
         DeclareLaunchArgument('joint_states', default_value='/joint_states'),
+        DeclareLaunchArgument('image_transport', default_value='raw',
+                              description='raw or compressed'),
+        DeclareLaunchArgument('use_sim_time', default_value='false',
+                              description='follow /clock (bag playback, simulation)'),
+        DeclareLaunchArgument('lifecycle', default_value='false',
+                              description='start the managed (lifecycle) monitor'),
+        DeclareLaunchArgument('params_file',
+                              default_value=os.path.join(config, 'monitor.yaml'),
+                              description='monitor parameters (/**: keys)'),
+        DeclareLaunchArgument('bridge_params_file',
+                              default_value=os.path.join(config, 'stop_bridge.yaml'),
+                              description='stop bridge parameters (/**: keys)'),
         DeclareLaunchArgument('stop_service', default_value='/robot/stop'),
         DeclareLaunchArgument('stop_service_type', default_value='trigger',
                               description='trigger, empty or setbool'),
-        Node(package='fidel_ros', executable='monitor', name='fidel', output='screen',
-             parameters=[os.path.join(config, 'monitor.yaml'), {'memory': memory}],
-             remappings=[('image', image), ('joint_states', joint_states)]),
+        Node(condition=UnlessCondition(arg('lifecycle')), **monitor),
+        LifecycleNode(condition=IfCondition(arg('lifecycle')), arguments=['--lifecycle'],
+                      **monitor),
         Node(package='fidel_ros', executable='stop_bridge', name='fidel_stop_bridge',
-             output='screen',
-             parameters=[os.path.join(config, 'stop_bridge.yaml'),
-                         {'stop_service': stop_service,
-                          'stop_service_type': stop_service_type}]),
+             namespace=arg('namespace'), output='screen',
+             parameters=[arg('bridge_params_file'),
+                         {'stop_service': arg('stop_service'),
+                          'stop_service_type': arg('stop_service_type'),
+                          'use_sim_time': arg('use_sim_time')}]),
     ])

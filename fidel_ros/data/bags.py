@@ -127,6 +127,8 @@ class Episode:
         self.skipped = 0
         self.skip_reasons: list[str] = []
         self.skipped_frames: list[int] = []
+        # names of the joint state's positions, once a joint state has been read
+        self.joint_names: list[str] | None = None
 
     @property
     def has_joints(self) -> bool:
@@ -165,6 +167,8 @@ class Episode:
                 try:
                     msg = _TYPESTORE.deserialize_cdr(raw, msgtype)
                     joint = (_stamp_ns(msg, timestamp), np.array(msg.position, dtype=np.float64))
+                    if self.joint_names is None and len(msg.name) == len(msg.position):
+                        self.joint_names = [str(name) for name in msg.name] or None
                 except Exception:  # noqa: BLE001 - a bad joint message is just ignored
                     continue
                 while pending and pending[0][1] <= joint[0]:

@@ -432,8 +432,9 @@ class _MonitorMixin:
             'heatmap_jpeg': pub(CompressedImage, '~/heatmap/compressed', QoSProfile(depth=2)),
             'anomaly': pub(Bool, '~/anomaly', reliable),
             'events': pub(FailureEvent, '~/events', reliable),
-            'diagnostics': pub(DiagnosticArray, '/diagnostics', 10),
         }
+        if self.lifecycle:
+            self._outputs['diagnostics'] = pub(DiagnosticArray, '/diagnostics', 10)
         sensor_qos = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
                                 durability=qos_profile_sensor_data.durability,
                                 history=qos_profile_sensor_data.history)
@@ -453,9 +454,9 @@ class _MonitorMixin:
             self.create_subscription(JointState, 'joint_states', self._on_joints, sensor_qos,
                                      callback_group=MutuallyExclusiveCallbackGroup()),
             self.create_service(Trigger, '~/reset', self._on_reset, callback_group=services),
-            self.create_timer(1.0, self._publish_diagnostics, callback_group=services,
-                              clock=self._steady),
         ]
+        if self.lifecycle:
+            self._entities.append(self._diagnostics_timer(services))
 
     def activate(self) -> None:
         """Start the scoring thread and the VLM worker."""
@@ -905,6 +906,10 @@ class _MonitorMixin:
         latched = ' (failure latched)' if values['failure_latched'] == 'True' else ''
         return DiagnosticStatus.OK, f'monitoring at {values["scored_hz"]} Hz{latched}'
 
+    def _diagnostics_timer(self, group: Any) -> Any:
+        return self.create_timer(1.0, self._publish_diagnostics, callback_group=group,
+                                 clock=self._steady)
+
     def _publish_diagnostics(self) -> None:
         values = self.diagnostics()
         level, message = self.diagnostic_level(values)
@@ -913,7 +918,10 @@ class _MonitorMixin:
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
-        self._outputs['diagnostics'].publish(array)
+        publisher = self._outputs.get('diagnostics') or getattr(
+            self, '_outputs_always', {}).get('diagnostics')
+        if publisher is not None:
+            publisher.publish(array)
 
 
 def _latch() -> Any:
@@ -933,6 +941,10 @@ class Monitor(_MonitorMixin, Node):
         Node.__init__(self, 'fidel')
         self._init_monitor()
         self.check_settings()
+        # The plain node reports on /diagnostics from the start, cannot-score included.
+        self._outputs_always = {'diagnostics': self.create_publisher(DiagnosticArray,
+                                                                     '/diagnostics', 10)}
+        self._diagnostics_timer(MutuallyExclusiveCallbackGroup())
         self._setup_timer = self.create_timer(0.0, self._setup_once,
                                               callback_group=MutuallyExclusiveCallbackGroup(),
                                               clock=self._steady)
