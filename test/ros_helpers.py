@@ -178,8 +178,14 @@ def anomalous_episode(memory_path: Path, demos_dir: Path, onset_fraction: float 
 def write_bag(path: Path, frames: list[np.ndarray], period_ns: int = 100_000_000,
               start_ns: int = 1_000_000_000, joints: list[np.ndarray | None] | None = None,
               **kwargs: Any) -> Path:
-    """A bag of the frames (and joint states, when given) at a fixed period."""
+    """A bag of the frames (and joint states, when given) at a fixed period.
+
+    Joint states are named like the toy scenes' (the memory pairs joints by name).
+    """
     from fidel_ros.data.bags import write_episode_bag
+    from fidel_ros.sim.toy import JOINT_NAMES
+    if joints and any(j is not None for j in joints):
+        kwargs.setdefault('joint_names', list(JOINT_NAMES))
     joints = joints or [None] * len(frames)
     return write_episode_bag(path, [(start_ns + i * period_ns, f, j)
                                     for i, (f, j) in enumerate(zip(frames, joints))],

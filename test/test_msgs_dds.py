@@ -25,15 +25,16 @@ SUBSCRIBER = textwrap.dedent('''
     def on_score(msg):
         got['score'] = dict(stamp=[msg.header.stamp.sec, msg.header.stamp.nanosec],
                             frame_id=msg.header.frame_id, score=msg.score,
-                            threshold=msg.threshold, t_min=msg.t_min, progress=msg.progress,
+                            threshold=msg.threshold, memory_step=msg.memory_step,
+                            progress=msg.progress, rule=msg.rule,
                             patch_fraction=msg.patch_fraction, anomaly=msg.anomaly,
-                            latency=msg.latency)
+                            global_quantile=msg.anomaly_global_quantile,
+                            latency_s=msg.latency_s)
 
     def on_event(msg):
         got['event'] = dict(verdict=msg.verdict, explanation=msg.explanation,
-                            backend=msg.backend, t_min=msg.t_min,
-                            current=[msg.current_image.height, msg.current_image.width,
-                                     msg.current_image.encoding, list(msg.current_image.data)])
+                            backend=msg.backend, memory_step=msg.memory_step,
+                            current=[msg.current_image.format, list(msg.current_image.data)])
 
     node.create_subscription(AnomalyScore, 'score', on_score, qos)
     node.create_subscription(FailureEvent, 'events', on_event, qos)
@@ -60,17 +61,16 @@ PUBLISHER = textwrap.dedent('''
     score.header.stamp.sec = 12
     score.header.stamp.nanosec = 345
     score.header.frame_id = 'camera'
-    score.score, score.threshold, score.t_min = 1.5, 2.25, 42
-    score.progress, score.patch_fraction, score.anomaly, score.latency = 0.5, 0.125, True, 0.0625
+    score.score, score.threshold, score.memory_step, score.rule = 1.5, 2.25, 42, 'cp_time'
+    score.progress, score.patch_fraction, score.anomaly = 0.5, 0.125, True
+    score.anomaly_global_quantile, score.latency_s = True, 0.0625
     event = FailureEvent()
     event.verdict = FailureEvent.VERDICT_FAILURE
     event.explanation = 'the block fell'
     event.backend = 'openai'
-    event.t_min = 42
-    event.current_image.height, event.current_image.width = 1, 2
-    event.current_image.encoding = 'rgb8'
-    event.current_image.step = 6
-    event.current_image.data = bytes([1, 2, 3, 4, 5, 6])
+    event.memory_step = 42
+    event.current_image.format = 'jpeg'
+    event.current_image.data = bytes([255, 216, 1, 2])
     score_pub.publish(score)
     event_pub.publish(event)
     deadline = time.monotonic() + 60
@@ -93,10 +93,11 @@ def test_messages_cross_dds_between_processes(ros_env):
     assert listener.returncode == 0, err
     got = json.loads(out.strip().splitlines()[-1])
     assert got['score'] == dict(stamp=[12, 345], frame_id='camera', score=1.5, threshold=2.25,
-                                t_min=42, progress=0.5, patch_fraction=0.125, anomaly=True,
-                                latency=0.0625)
+                                memory_step=42, progress=0.5, rule='cp_time',
+                                patch_fraction=0.125, anomaly=True, global_quantile=True,
+                                latency_s=0.0625)
     assert got['event'] == dict(verdict=1, explanation='the block fell', backend='openai',
-                                t_min=42, current=[1, 2, 'rgb8', [1, 2, 3, 4, 5, 6]])
+                                memory_step=42, current=['jpeg', [255, 216, 1, 2]])
 
 
 def test_failure_event_constants():

@@ -82,7 +82,7 @@ class Robot(RosPeer):
 
     def _on_diag(self, msg: Any) -> None:
         for status in msg.status:
-            if status.name == 'fidel: monitor' and status.hardware_id == self.memory:
+            if status.name == '/fidel: monitor' and status.hardware_id == self.memory:
                 with self.lock:
                     self.diag = {kv.key: kv.value for kv in status.values}
 
@@ -155,7 +155,9 @@ def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
         assert robot.latest_failure() is True
         assert len(events) == 1 and events[0].verdict == events[0].VERDICT_FAILURE
         assert _stamp(events[0]) >= onset_ns
-        assert events[0].current_image.height == frames[0].shape[0]
+        assert events[0].current_image.format == 'jpeg'
+        from fidel_ros.data.images import compressed_to_rgb
+        assert compressed_to_rgb(bytes(events[0].current_image.data)).shape == frames[0].shape
 
         assert robot.reset_monitor().success
         assert wait_for(lambda: robot.latest_failure() is False, 10)
@@ -206,13 +208,13 @@ def test_slow_vlm_does_not_delay_scores_and_shutdown_is_clean(memory_path: Path,
             assert wait_for(lambda: len(robot.events) >= 1, 60), (
                 robot.diag, len(robot.scores), monitor.output())
             event_at, event = robot.events[0]
-            assert event.backend == 'fixed' and event.vlm_latency >= delay * 0.9
+            assert event.backend == 'fixed' and event.vlm_latency_s >= delay * 0.9
             assert robot.latest_failure() is True
             with robot.lock:
                 scores = list(robot.scores)
             first_anomaly = next(t for t, m in scores if m.anomaly)
-            during = [m.latency for t, m in scores if first_anomaly < t < event_at]
-            before = [m.latency for t, m in scores if t < first_anomaly]
+            during = [m.latency_s for t, m in scores if first_anomaly < t < event_at]
+            before = [m.latency_s for t, m in scores if t < first_anomaly]
             # scores kept coming at the camera's pace while the VLM call was in flight ...
             assert len(during) >= 0.5 * delay * 1e9 / PERIOD_NS
             # ... with their usual latency (a VLM on the scoring path would add seconds)

@@ -217,6 +217,10 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
         refused = _set_params(peer, search='full')[0]
         assert not refused.successful and refused.reason
         assert not _set_params(peer, debounce=0)[0].successful
+        # patch_fraction: what conformal accepts, [0, 1) or -1; a refusal says why
+        refused = _set_params(peer, patch_fraction=1.0)[0]
+        assert not refused.successful and '[0, 1)' in refused.reason
+        assert _set_params(peer, patch_fraction=-1.0)[0].successful
 
         response = peer.call(Trigger, '/fidel/reset', Trigger.Request())
         assert response.success and 'episode 1' in response.message
@@ -295,12 +299,16 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
         assert transition(peer, Transition.TRANSITION_CONFIGURE), node.output()
         assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
         peer.publish(1_000_000_000, good)
-        time.sleep(1.0)
-        assert peer.scores == []  # configured, not active: frames are ignored
+        time.sleep(1.5)
+        # configured, not active: frames are ignored, nothing is published but the latched
+        # failure state (the heartbeat)
+        assert peer.scores == [] and peer.diagnostics == []
+        assert peer.failure and not any(peer.failure)
         assert transition(peer, Transition.TRANSITION_ACTIVATE)
         peer.publish(2_000_000_000, good)
         assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
         assert peer.scores[0].header.stamp.sec == 2
+        assert wait_for(lambda: bool(peer.diagnostics), 5)
         assert transition(peer, Transition.TRANSITION_DEACTIVATE)
         assert transition(peer, Transition.TRANSITION_CLEANUP)
         assert node.stop(timeout=10) == 0
@@ -318,6 +326,9 @@ def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path
             '-r', 'image:=/camera/image_raw']
     with MonitorPeer(domain, memory_path) as peer, \
             NodeProcess(MODULE, args, domain, tmp_path) as node:
+        jpeg_heatmaps: list[Any] = []
+        peer.node.create_subscription(CompressedImage, '/fidel/heatmap/compressed',
+                                      jpeg_heatmaps.append, 10)
         pub = peer.node.create_publisher(CompressedImage, '/camera/image_raw/compressed', 10)
         assert node.wait_output('monitoring', 90), node.output()
         assert wait_for(lambda: pub.get_subscription_count() > 0, 20)
@@ -329,3 +340,8 @@ def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path
         assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
         assert peer.scores[0].header.stamp.sec == 2
         assert wait_for(lambda: 'corrupt: 1' in peer.last_diag().get('skip_reasons', ''), 10)
+        # the heatmap as JPEG, with the camera's header, for Foxglove / RViz
+        assert wait_for(lambda: len(jpeg_heatmaps) == 1, 10)
+        from fidel_ros.data.images import compressed_to_rgb
+        assert jpeg_heatmaps[0].format == 'jpeg' and jpeg_heatmaps[0].header.stamp.sec == 2
+        assert compressed_to_rgb(bytes(jpeg_heatmaps[0].data)).shape == good.shape

@@ -3,7 +3,7 @@
     python -m fidel_ros.ros.live_bench --memory MEMORY --bag BAG [--rate R]
 
 Starts `monitor` as a real process, plays BAG into it with `play` at R times its recorded
-rate, and reports the `latency` field of ~/score (frame arrival to publication, p50/p95),
+rate, and reports the `latency_s` field of ~/score (frame arrival to publication, p50/p95),
 scored frames per second, and the node's own received / scored / dropped counters from
 /diagnostics.
 """
@@ -40,7 +40,7 @@ def run(memory: Path, bag: Path, rate: float, log_dir: Path) -> dict:
     latencies, arrivals, counters = [], [], {}
 
     def on_score(msg: AnomalyScore) -> None:
-        latencies.append(msg.latency)
+        latencies.append(msg.latency_s)
         arrivals.append(time.monotonic())
 
     def on_diagnostics(msg: DiagnosticArray) -> None:
