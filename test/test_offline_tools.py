@@ -67,7 +67,8 @@ def test_output_bag_matches_scores_csv(toy_scenarios, replay_out):
     for msg, row in zip(messages, rows):
         assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == int(row['stamp_ns'])
         assert msg.score == pytest.approx(float(row['score']), rel=1e-6)
-        assert msg.t_min == int(row['t_min'])
+        assert msg.memory_step == int(row['t_min'])
+        assert msg.rule == 'cp_space' and msg.threshold > 0
         assert msg.anomaly == (row['anomaly'] == '1')
 
 
