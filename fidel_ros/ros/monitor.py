@@ -52,6 +52,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
 from fidel_ros.data.images import ImageDecodeError, SUPPORTED_ENCODINGS
+from fidel_ros.heatmap import calibrated_overlay
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
@@ -673,7 +674,6 @@ class _MonitorMixin:
             return None
 
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
-        from fidel_ros.heatmap import calibrated_overlay
         from fidel_ros.pipeline import PipelineError
         started = time.monotonic()
         try:
