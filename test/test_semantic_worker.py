@@ -78,6 +78,25 @@ def test_never_two_calls_at_once_and_coalesces_to_the_newest(gated):
     assert s.last_latency_s > 0
 
 
+def test_cooldown_follows_the_given_clock():
+    # the node passes its clock (ROS time, e.g. /clock from a paused simulator)
+    now = [100.0]
+    calls = []
+    worker = VlmWorker(SemanticFilter(FixedBackend('benign')), cooldown_s=5.0,
+                       on_verdict=lambda r, v: calls.append(r.frame_index),
+                       clock=lambda: now[0])
+    try:
+        worker.submit(req(0))
+        wait_for(lambda: len(calls) == 1)
+        worker.submit(req(1))
+        time.sleep(0.5)  # wall time passes, the clock does not: still cooling down
+        assert calls == [0]
+        now[0] += 5.0
+        wait_for(lambda: calls == [0, 1])
+    finally:
+        worker.stop()
+
+
 def test_cooldown_delays_the_next_call():
     backend = FixedBackend('failure')
     calls = []

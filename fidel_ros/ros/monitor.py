@@ -463,7 +463,8 @@ class _MonitorMixin:
         """Start the scoring thread and the VLM worker."""
         if self._vlm_backend != 'none':
             self._vlm = VlmWorker(self._vlm_filter, min_consecutive=self._min_consecutive,
-                                  cooldown_s=self._cooldown, on_verdict=self._on_verdict)
+                                  cooldown_s=self._cooldown, on_verdict=self._on_verdict,
+                                  clock=lambda: self._node_ns() / 1e9)
         self._mailbox.clear()
         with self._lock:
             self._active_since_node_ns = self._node_ns()

@@ -45,7 +45,8 @@ class VlmWorker:
 
     def __init__(self, semantic_filter: SemanticFilter, min_consecutive: int = 1,
                  cooldown_s: float = 5.0, on_verdict: VerdictCallback | None = None,
-                 name: str = 'vlm-worker') -> None:
+                 name: str = 'vlm-worker', clock: Callable[[], float] | None = None) -> None:
+        # clock (seconds) times the cooldown: the ROS node passes its clock (sim time)
         if min_consecutive < 1:
             raise ValueError(f'min_consecutive must be >= 1, got {min_consecutive}')
         if cooldown_s < 0:
@@ -61,6 +62,9 @@ class VlmWorker:
         self._pending: JudgeRequest | None = None
         self._consecutive = 0
         self._ready_at = 0.0
+        self._clock = clock or time.monotonic
+        # another clock may run faster than the wall: re-check it at least every 0.1 s
+        self._max_wait = None if clock is None else 0.1
         self._generation = 0
         self._stopped = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -141,11 +145,13 @@ class VlmWorker:
     def _take(self) -> tuple[JudgeRequest, int] | None:
         with self._cond:
             while not self._stopped.is_set():
-                wait = self._ready_at - time.monotonic()
+                wait = self._ready_at - self._clock()
                 if self._pending is not None and wait <= 0:
                     request, self._pending = self._pending, None
                     self._stats.in_flight = True
                     return request, self._generation
+                if self._pending is not None and self._max_wait is not None:
+                    wait = min(wait, self._max_wait)
                 self._cond.wait(wait if self._pending is not None else None)
             return None
 
@@ -172,7 +178,7 @@ class VlmWorker:
                 s.stale += stale
                 if not stale:
                     self.last_verdict = verdict
-                    self._ready_at = time.monotonic() + self.cooldown_s
+                    self._ready_at = self._clock() + self.cooldown_s
                 self._cond.notify_all()
             if stale:
                 continue
