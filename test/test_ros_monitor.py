@@ -288,7 +288,7 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
     good = demo_episode(memory_path, demos_dir)[0][0]
     domain = next_domain_id()
     args = ['--lifecycle', '--ros-args', '-p', f'memory:={memory_path}',
-            '-r', 'image:=/camera/image_raw']
+            '-r', 'image:=/camera/image_raw', '-p', 'input_timeout_s:=2.0']
 
     def transition(peer: MonitorPeer, kind: int) -> bool:
         request = ChangeState.Request(transition=Transition(id=kind))
@@ -309,6 +309,11 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
         assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
         assert peer.scores[0].header.stamp.sec == 2
         assert wait_for(lambda: bool(peer.diagnostics), 5)
+        assert not any(peer.failure)
+        # the camera goes silent while active: after input_timeout_s the failure latches
+        assert wait_for(lambda: peer.failure[-1] is True, 8), node.output()
+        assert wait_for(lambda: 'no frame on /camera/image_raw' in
+                        peer.last_diag().get('stop_reason', ''), 5), peer.last_diag()
         assert transition(peer, Transition.TRANSITION_DEACTIVATE)
         assert transition(peer, Transition.TRANSITION_CLEANUP)
         assert node.stop(timeout=10) == 0
