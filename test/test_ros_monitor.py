@@ -312,7 +312,7 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
         assert not any(peer.failure)
         # the camera goes silent while active: after input_timeout_s the failure latches
         assert wait_for(lambda: peer.failure[-1] is True, 8), node.output()
-        assert wait_for(lambda: 'no frame on /camera/image_raw' in
+        assert wait_for(lambda: 'no usable frame on /camera/image_raw' in
                         peer.last_diag().get('stop_reason', ''), 5), peer.last_diag()
         assert transition(peer, Transition.TRANSITION_DEACTIVATE)
         assert transition(peer, Transition.TRANSITION_CLEANUP)

@@ -285,7 +285,8 @@ class _MonitorMixin:
         self._stamps = StampGaps()
         self._lost_in_transport = 0
         self._episode = 0
-        self._last_frame_node_ns: int | None = None
+        self._last_frame_node_ns: int | None = None  # the last usable (decoded) frame
+        self._last_rx_node_ns: int | None = None     # the last frame received
         self._active_since_node_ns: int | None = None
         self._frames_in_episode = 0
         self._last_scored_stamp: int | None = None
@@ -546,8 +547,8 @@ class _MonitorMixin:
     def _on_set_parameters(self, params: list[Any]) -> Any:
         configured = getattr(self, '_configured', False)
         for param in params:
-            if not configured:
-                continue  # declaration and overrides: check_settings() judges them
+            if not configured or param.name == 'use_sim_time':
+                continue  # before configure, check_settings() judges them; rclpy owns time
             if param.name not in RUNTIME_PARAMETERS:
                 return SetParametersResult(
                     successful=False,
@@ -589,9 +590,11 @@ class _MonitorMixin:
         if not self._running:
             return
         missing = self._stamps.add(conv.header_stamp_ns(msg.header))
+        now = self._node_ns()
         with self._lock:
             self._counters.lost_by_stamp += missing
-        self._mailbox.put((msg, time.monotonic(), self._node_ns()))
+            self._last_rx_node_ns = now
+        self._mailbox.put((msg, time.monotonic(), now))
 
     def _on_joints(self, msg: Any) -> None:
         joint = conv.joint_positions(msg)
@@ -842,7 +845,7 @@ class _MonitorMixin:
             since = self._last_frame_node_ns or self._active_since_node_ns
             silent_s = (self._node_ns() - since) / 1e9
         if silent_s > self._input_timeout_s:
-            self._confirm_failure(None, None, f'no frame on {self._image_topic} for '
+            self._confirm_failure(None, None, f'no usable frame on {self._image_topic} for '
                                   f'{silent_s:.1f} s (input_timeout_s {self._input_timeout_s})')
 
     def diagnostics(self) -> dict[str, str]:
@@ -860,7 +863,7 @@ class _MonitorMixin:
             else:
                 input_hz = scored_hz = math.nan
                 dropped_window = (0, 0)
-            since = self._last_frame_node_ns
+            since = self._last_rx_node_ns
             values = {
                 'state': self._state, 'input_topic': getattr(self, '_image_topic', ''),
                 'received': received, 'scored': scored, 'dropped': dropped,
