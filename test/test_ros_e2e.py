@@ -61,6 +61,7 @@ class Robot(RosPeer):
         self.events: list[tuple[float, Any]] = []
         self.stops: list[float] = []
         self.diag: dict[str, str] = {}
+        self.diag_messages: list[tuple[int, str]] = []  # (level, message)
         self.node.create_service(Trigger, '/robot/stop', self._on_stop)
         self.node.create_subscription(AnomalyScore, '/fidel/score', self._keep(self.scores), 1000)
         self.node.create_subscription(FailureEvent, '/fidel/events', self._keep(self.events), 10)
@@ -85,6 +86,7 @@ class Robot(RosPeer):
             if status.name == '/fidel: monitor' and status.hardware_id == self.memory:
                 with self.lock:
                     self.diag = {kv.key: kv.value for kv in status.values}
+                    self.diag_messages.append((ord(status.level), status.message))
 
     def latest_failure(self) -> bool | None:
         with self.lock:
@@ -265,6 +267,11 @@ def test_burst_keeps_up_with_the_newest_frame(memory_path: Path, demos_dir: Path
             last = _stamp(robot.scores[-1][1])
         # the newest frame is always scored in the end
         assert last >= 1_000_000_000 + (n - 5) * period
+        # a 60 Hz camera outruns the scorer here: the node says so, with the rate it achieves
+        with robot.lock:
+            warnings = [m for level, m in robot.diag_messages if level == 1]
+        assert any(m.startswith('cannot keep up: scoring') for m in warnings), \
+            robot.diag_messages
         assert late - early < 150, (early, late)
         print(f'burst: received {received}, scored {scored}, dropped {dropped}, '
               f'p50 {diag["latency_p50_s"]} s, p95 {diag["latency_p95_s"]} s, '
