@@ -162,8 +162,12 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
         # one frame whose joint state lacks a joint the memory knows
         stamp = 10**9 + 10 * 10**8
         peer.frame(stamp, frames[7], joints[7][:-1], names[:-1])
+        time.sleep(0.2)
+        # one frame whose nearest joint state (the previous one, 100 ms earlier) is outside
+        # joint_slop_s (50 ms)
+        peer.frame(stamp + 10**8, frames[8])
         assert wait_for(lambda: len(peer.scores) >= 6, 30), monitor.output()
-        assert wait_for(lambda: peer.last_diag(status).get('without_joints') == '1', 5), \
+        assert wait_for(lambda: peer.last_diag(status).get('without_joints') == '2', 5), \
             peer.last_diag(status)
         diag = peer.last_diag(status)
         assert diag['lost_by_stamp'] == '3', diag
@@ -171,16 +175,15 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
         with peer.lock:
             by_stamp = {(s.header.stamp.sec, s.header.stamp.nanosec): s for s in peer.scores}
             scores = list(peer.scores)
-        lacking = divmod(stamp, 10**9)
-        if lacking in by_stamp:
-            assert np.isnan(by_stamp[lacking].joint_score)
-        assert all(np.isfinite(s.joint_score) for k, s in by_stamp.items() if k != lacking)
+        lacking = {divmod(stamp, 10**9), divmod(stamp + 10**8, 10**9)}
+        assert all(np.isnan(s.joint_score) for k, s in by_stamp.items() if k in lacking)
+        assert all(np.isfinite(s.joint_score) for k, s in by_stamp.items() if k not in lacking)
         assert all(s.elapsed_s > 0 for s in scores[1:])
         assert {s.rule for s in scores} == {'cp_space'} and not any(s.anomaly for s in scores)
         assert peer.n_stops() == 0
 
         # a failure: exactly one stop call, however many anomalous frames follow
-        for i in range(8, 16):
+        for i in range(9, 17):
             peer.frame(10**9 + (3 + i) * 10**8, with_anomaly(frames[i]))
             time.sleep(0.2)
         assert wait_for(lambda: peer.n_stops() == 1, 20), monitor.output() + bridge.output()
