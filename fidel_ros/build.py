@@ -7,7 +7,7 @@ memory, calibrate the conformal thresholds, and save it all in one safetensors f
 """
 
 import argparse
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import time
 
 import numpy as np
@@ -18,9 +18,11 @@ from fidel_ros.conformal import calibrate, check_calibration_size, EpisodeScores
 from fidel_ros.data.bags import EpisodeSource, find_episodes
 from fidel_ros.encoders import build_encoder, Encoder
 from fidel_ros.masks import load_mask
-from fidel_ros.memory import align_to_steps, build_memory, default_steps, Memory, split_episodes
+from fidel_ros.alignment import align_episodes, FilterSettings
+from fidel_ros.choices import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_SEARCH
+from fidel_ros.memory import build_memory, default_steps, Memory, split_episodes, step_to_frame
 from fidel_ros.pipeline import resolve_device
-from fidel_ros.scoring import Scorer
+from fidel_ros.scoring import Scorer, scorer_for
 
 
 class BuildError(ValueError):
@@ -32,19 +34,18 @@ class EncodedEpisode:
     name: str
     features: torch.Tensor                 # (N, P, F)
     joints: np.ndarray | None              # (N, J)
-    frames_at_steps: dict[int, np.ndarray] = field(default_factory=dict)
+    stamps_ns: np.ndarray | None = None    # (N,) header stamps of the encoded frames
+    frame_indices: np.ndarray | None = None  # (N,) image message index of each row
     image_size: tuple[int, int] | None = None
     skipped: int = 0
 
 
-def encode_episode(source: EpisodeSource, encoder: Encoder, keep_steps: int | None,
-                   image_topic: str, joint_topic: str, camera: str | None,
+def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
+                   joint_topic: str, camera: str | None,
                    progress: tqdm | None = None) -> EncodedEpisode:
-    """Encode all frames of one episode in batches; optionally keep one frame per step."""
+    """Encode all frames of one episode in batches, with their stamps and joint states."""
     episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
-    n_frames = len(episode)
-    step_of_frame = align_to_steps(n_frames, keep_steps) if keep_steps else None
-    features, joints, batch, kept = [], [], [], {}
+    features, joints, batch, stamps, indices = [], [], [], [], []
     image_size = None
 
     def flush() -> None:
@@ -56,8 +57,8 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, keep_steps: int | No
         image_size = image_size or tuple(frame.rgb.shape[:2])
         batch.append(frame.rgb)
         joints.append(frame.joints)
-        if step_of_frame is not None and frame.index < n_frames:
-            kept.setdefault(int(step_of_frame[frame.index]), frame.rgb)
+        stamps.append(int(frame.stamp_ns))
+        indices.append(int(frame.index))
         if len(batch) == encoder.batch_size:
             flush()
         if progress is not None:
@@ -68,15 +69,57 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, keep_steps: int | No
                          f'({episode.skipped} skipped: {episode.skip_reasons[:3]})')
     has_joints = all(j is not None for j in joints)
     joint_array = np.stack(joints).astype(np.float64) if has_joints and joints else None
-    return EncodedEpisode(source.name, torch.cat(features), joint_array, kept, image_size,
-                          episode.skipped)
+    return EncodedEpisode(source.name, torch.cat(features), joint_array,
+                          np.array(stamps, dtype=np.int64), np.array(indices, dtype=np.int64),
+                          image_size, episode.skipped)
+
+
+def read_frames(source: EpisodeSource, indices: np.ndarray, image_topic: str,
+                joint_topic: str, camera: str | None) -> list[np.ndarray]:
+    """The RGB frames with the given image message indices, in the order given."""
+    wanted = {int(i) for i in indices}
+    frames: dict[int, np.ndarray] = {}
+    for frame in source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera):
+        if frame.index in wanted:
+            frames[frame.index] = frame.rgb
+    missing = sorted(wanted - set(frames))
+    if missing:
+        raise BuildError(f'{source.name}: frames {missing[:5]} could not be read again for the '
+                         'reference frames; the recording changed while building')
+    return [frames[int(i)] for i in indices]
 
 
 def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode) -> EpisodeScores:
-    frames = scorer.score_episode(episode.features, episode.joints)
+    """Score a calibration episode exactly as live frames are: in order, with the elapsed
+    time between frames from their stamps."""
+    frames = scorer.score_episode(episode.features, episode.joints, episode.stamps_ns)
     return EpisodeScores(scores=np.array([f.score for f in frames], dtype=np.float64),
                          t_min=np.array([f.t_min for f in frames], dtype=np.int64),
-                         heatmaps=np.stack([f.heatmap for f in frames]).astype(np.float32))
+                         heatmaps=np.stack([f.heatmap for f in frames]).astype(np.float32),
+                         name=episode.name,
+                         joint_scores=np.array([f.joint_score for f in frames], np.float64))
+
+
+def alignment_signals(episodes: list[EncodedEpisode]) -> tuple[list[np.ndarray], str]:
+    """What the demonstrations are aligned on: their joint states when every episode has
+    them, else their image features pooled over patches."""
+    if all(e.joints is not None for e in episodes):
+        return [e.joints for e in episodes], 'dtw to the medoid demonstration, on joint states'
+    return ([e.features.mean(dim=1).to(torch.float64).numpy() for e in episodes],
+            'dtw to the medoid demonstration, on pooled image features')
+
+
+def measure_pace(episode: EncodedEpisode, steps: int) -> dict[str, float] | None:
+    """Memory steps per second and frames per second of the reference demonstration, from
+    its stamps; None when the stamps do not give a positive duration."""
+    stamps = episode.stamps_ns
+    if stamps is None or len(stamps) < 2:
+        return None
+    duration = (int(stamps[-1]) - int(stamps[0])) * 1e-9
+    if not duration > 0:
+        return None
+    return {'steps_per_s': max(steps - 1, 1) / duration,
+            'frame_rate_hz': (len(stamps) - 1) / duration}
 
 
 def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
@@ -84,9 +127,17 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               mask_path: str | None, seed: int, task: str,
                               image_topic: str = '/camera/image_raw',
                               joint_topic: str = '/joint_states', camera: str | None = None,
-                              pca_dims: int | None = None, search: str = 'tracked',
+                              pca_dims: int | None = None, search: str = DEFAULT_SEARCH,
+                              alignment: str = DEFAULT_ALIGNMENT,
+                              filter_settings: FilterSettings | None = None,
                               progress: bool = True) -> tuple[Memory, dict]:
-    """Build and calibrate a memory; returns it with a summary of what was done."""
+    """Build and calibrate a memory; returns it with a summary of what was done.
+
+    ``alignment``: 'dtw' (each memory demonstration warped onto the medoid one, whose frames
+    become the reference frames) or 'progress' (uniform time scaling).
+    """
+    if alignment not in ALIGNMENTS:
+        raise BuildError(f'unknown alignment {alignment!r}: use one of {ALIGNMENTS}')
     started = time.monotonic()
     names = [s.name for s in sources]
     if len(set(names)) != len(names):
@@ -95,18 +146,17 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     split = split_episodes(names, seed)
     check_calibration_size(len(split.calib_b), alpha)
     by_name = {s.name: s for s in sources}
+    settings = filter_settings or FilterSettings()
 
     lengths = {name: len(by_name[name].open(image_topic=image_topic, joint_topic=joint_topic,
                                             camera=camera)) for name in names}
     if steps is None:
         steps = default_steps([lengths[n] for n in split.memory])
-    reference_name = split.memory[0]
     total_frames = sum(lengths.values())
     bar = tqdm(total=total_frames, desc='encoding', unit='frame', disable=not progress)
     encoded = {}
     for name in split.memory + split.calib_a + split.calib_b:
-        keep = steps if name == reference_name else None
-        encoded[name] = encode_episode(by_name[name], encoder, keep, image_topic, joint_topic,
+        encoded[name] = encode_episode(by_name[name], encoder, image_topic, joint_topic,
                                        camera, bar)
     bar.close()
 
@@ -118,21 +168,35 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     grid = encoder.grid
     mask = load_mask(mask_path, grid, image_size) if mask_path else None
 
-    reference = encoded[reference_name]
-    reference_frames = [reference.frames_at_steps[t] for t in sorted(reference.frames_at_steps)]
     memory_episodes = [encoded[n] for n in split.memory]
+    if alignment == 'dtw':
+        signals, method = alignment_signals(memory_episodes)
+        aligned = align_episodes(signals, steps)
+        frame_steps, reference = aligned.pairs, memory_episodes[aligned.medoid]
+        reference_rows = aligned.reference_frames
+    else:
+        method, frame_steps = 'normalised progress', None
+        reference = memory_episodes[0]
+        reference_rows = step_to_frame(len(reference.features), steps)
+    assert reference.frame_indices is not None
+    reference_frames = read_frames(by_name[reference.name],
+                                   reference.frame_indices[reference_rows], image_topic,
+                                   joint_topic, camera)
+    pace = measure_pace(reference, steps)
     memory = build_memory(
         features=[e.features for e in memory_episodes],
         joints=[e.joints for e in memory_episodes],
         reference_frames=reference_frames, encoder_config=encoder.config, grid=grid,
-        steps=steps, pca_dims=pca_dims,
+        steps=steps, pca_dims=pca_dims, frame_steps=frame_steps, alignment=method,
         metadata={'task': task, 'seed': seed, 'image_size': list(image_size),
                   'split': {'memory': split.memory, 'calib_a': split.calib_a,
                             'calib_b': split.calib_b},
-                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search})
+                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search,
+                  'reference_episode': reference.name, 'pace': pace,
+                  'filter': settings.to_dict()})
 
     # Calibration episodes are scored exactly as the pipeline will score live frames.
-    scorer = Scorer(memory, search=search, device=str(encoder.device))
+    scorer = scorer_for(memory, device=str(encoder.device))
     calib_a = [score_calibration_episode(scorer, memory.reduce(encoded[n]))
                for n in tqdm(split.calib_a, desc='calibrating E_A', disable=not progress)]
     calib_b = [score_calibration_episode(scorer, memory.reduce(encoded[n]))
@@ -148,6 +212,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                    ('calib_b', split.calib_b))},
         'steps': steps, 'grid': list(grid), 'feature_dim': memory.feature_dim,
         'encoder': encoder.name, 'search': search, 'alpha': alpha,
+        'alignment': method, 'reference_episode': reference.name,
         'patch_fraction': patch_fraction,
         'thresholds': thresholds.summary(), 'seconds': round(time.monotonic() - started, 1),
     }
@@ -165,7 +230,8 @@ def build_memory_command(args: argparse.Namespace) -> int:
         sources, encoder, steps=args.steps, alpha=args.alpha,
         patch_fraction=args.patch_fraction, mask_path=args.mask, seed=args.seed,
         task=args.task, image_topic=args.image_topic, joint_topic=args.joint_topic,
-        camera=args.camera, pca_dims=args.pca, search=args.search, progress=not args.quiet)
+        camera=args.camera, pca_dims=args.pca, search=args.search, alignment=args.alignment,
+        progress=not args.quiet)
     memory.save(args.output)
     split = summary['split']
     print(f"memory written to {args.output}\n"

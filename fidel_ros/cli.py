@@ -15,6 +15,8 @@ import argparse
 import os
 import sys
 
+from fidel_ros.choices import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_SEARCH, SEARCHES
+
 
 def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -48,9 +50,13 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                    help='patch mask image, white = watched (same size as the camera frames)')
     p.add_argument('--seed', type=int, default=0, help='seed of the split (default: 0)')
     p.add_argument('--task', default='', help='task description, for the semantic filter')
-    p.add_argument('--search', choices=['tracked', 'full'], default='tracked',
+    p.add_argument('--search', choices=list(SEARCHES), default=DEFAULT_SEARCH,
                    help='temporal alignment the thresholds are calibrated for (default: '
                         '%(default)s); the monitor and replay then use it')
+    p.add_argument('--alignment', choices=list(ALIGNMENTS), default=DEFAULT_ALIGNMENT,
+                   help='how demonstrations are aligned onto the memory steps: dtw to the '
+                        'medoid demonstration (on joint states when present) or uniform '
+                        'time scaling (progress) (default: %(default)s)')
     p.add_argument('--pca', type=int, default=None, metavar='DIMS',
                    help='reduce patch features to DIMS by PCA fitted on the memory half')
     p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
@@ -79,7 +85,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--joint-topic', default='/joint_states',
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None, help='LeRobot camera key')
-    p.add_argument('--search', choices=['tracked', 'full'], default=None,
+    p.add_argument('--search', choices=list(SEARCHES), default=None,
                    help='temporal alignment (default: the one the memory was calibrated '
                         'with; another one is refused)')
     p.add_argument('--threshold-rule', default='cp_space',

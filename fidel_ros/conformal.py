@@ -10,16 +10,18 @@ most alpha. The Gaussian and global-quantile rules are baselines without that gu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from fractions import Fraction
 from statistics import NormalDist
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-RULES = ('cp_time', 'cp_space', 'gaussian', 'global_quantile')
+RULES = ('cp_time', 'cp_space', 'cp_fused', 'gaussian', 'global_quantile')
 STATE_FORMAT = 'fidel.conformal'
-STATE_VERSION = 1
+STATE_VERSION = 2
+# Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
+READABLE_STATE_VERSIONS = (1, 2)
 
 
 class CalibrationError(ValueError):
@@ -32,12 +34,14 @@ class ScoreError(ValueError):
 
 @dataclass
 class EpisodeScores:
-    """Per-frame scorer outputs of one episode: D_A (N,), t_min (N,) and heatmaps (N, P)."""
+    """Per-frame scorer outputs of one episode: D_A (N,), t_min (N,), heatmaps (N, P) and
+    optionally the joint deviation at t_min (N,; NaN for a frame scored without joints)."""
 
     scores: np.ndarray
     t_min: np.ndarray
     heatmaps: np.ndarray
     name: str = ''
+    joint_scores: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         label = f'episode {self.name!r}' if self.name else 'episode'
@@ -67,6 +71,12 @@ class EpisodeScores:
         if bad.size:
             raise ScoreError(f'{label}: heatmap of frame {int(bad[0])} is not finite; '
                              'heatmaps must be finite (check the encoder output and the memory)')
+        if self.joint_scores is not None:
+            joint_scores = np.asarray(self.joint_scores, dtype=np.float64)
+            if joint_scores.shape != scores.shape or np.isinf(joint_scores).any():
+                raise ScoreError(f'{label}: joint scores must have shape {scores.shape} and '
+                                 'be finite or NaN (no joints for that frame)')
+            self.joint_scores = joint_scores
         self.scores, self.t_min, self.heatmaps = scores, t_min, heatmaps
 
     def __len__(self) -> int:
@@ -231,6 +241,7 @@ class Decision:
 
     cp_time: bool
     cp_space: bool
+    cp_fused: bool
     gaussian: bool
     global_quantile: bool
     threshold: float  # CP-time upper bound at t_min
@@ -238,6 +249,7 @@ class Decision:
     patch_fraction: float  # fraction of watched patches above their bound
     space_statistic: float  # k-th largest normalised patch deviation
     time_statistic: float  # (D_A - mean) / rho at t_min
+    fused_statistic: float  # max of the time statistic and the normalised joint deviation
 
     def flag(self, rule: str) -> bool:
         """The decision of one rule, by name (see RULES)."""
@@ -250,6 +262,7 @@ class EpisodeDecisions:
 
     cp_time: np.ndarray
     cp_space: np.ndarray
+    cp_fused: np.ndarray
     gaussian: np.ndarray
     global_quantile: np.ndarray
     threshold: np.ndarray
@@ -257,6 +270,7 @@ class EpisodeDecisions:
     patch_fraction: np.ndarray
     space_statistic: np.ndarray
     time_statistic: np.ndarray
+    fused_statistic: np.ndarray
 
     def flags(self, rule: str) -> np.ndarray:
         return getattr(self, _check_rule(rule))
@@ -302,6 +316,17 @@ class Thresholds:
     smooth_steps: int
     rho_floor_rel: float
     min_samples: int = 1
+    # cp_fused: per-step mean and spread (T,) of the joint deviation at t_min (empty when
+    # the calibration episodes had no joints), the band width and the E_B statistics.
+    joint_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    joint_rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    h_fused: float = math.nan
+    fused_stats_b: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def has_joints(self) -> bool:
+        """Whether the fused rule uses the joints (else it is the CP-time rule)."""
+        return self.joint_mean.size > 0
 
     @property
     def n_patches(self) -> int:
@@ -336,13 +361,14 @@ class Thresholds:
         h_space = conformal_quantile(self.space_stats_b[:, k - 1], self.alpha)
         return replace(self, patch_fraction=fraction, h_space=h_space)
 
-    def decide(self, score: float, t_min: int, heatmap: np.ndarray) -> Decision:
+    def decide(self, score: float, t_min: int, heatmap: np.ndarray,
+               joint_score: float = math.nan) -> Decision:
         """Decisions of all rules for one frame."""
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
             raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
         frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([t_min]),
-                              heatmap[None, :])
+                              heatmap[None, :], joint_scores=np.array([joint_score]))
         return self.decide_episode(frame)[0]
 
     def decide_episode(self, episode: EpisodeScores) -> EpisodeDecisions:
@@ -357,9 +383,11 @@ class Thresholds:
         else:
             space_stat = np.zeros(0)
         above = np.count_nonzero(z > self.h_space, axis=1)
+        fused_stat = self._fused_statistic(episode, time_stat)
         return EpisodeDecisions(
             cp_time=time_stat > self.h_time,
             cp_space=space_stat > self.h_space,
+            cp_fused=fused_stat > self.h_fused,
             gaussian=episode.scores > self.gaussian_upper[t],
             global_quantile=episode.scores > self.global_threshold,
             threshold=self.time_upper[t],
@@ -367,6 +395,7 @@ class Thresholds:
             patch_fraction=above / self.n_watched,
             space_statistic=space_stat,
             time_statistic=time_stat,
+            fused_statistic=fused_stat,
         )
 
     def _check_episode(self, episode: EpisodeScores) -> None:
@@ -375,6 +404,15 @@ class Thresholds:
     def _time_statistic(self, episode: EpisodeScores) -> np.ndarray:
         t = episode.t_min
         return (episode.scores - self.time_mean[t]) / self.time_rho[t]
+
+    def _fused_statistic(self, episode: EpisodeScores, time_stat: np.ndarray) -> np.ndarray:
+        """max(time statistic, normalised joint deviation at t_min); frames without joints
+        (NaN) and memories without joint calibration use the time statistic alone."""
+        if not self.has_joints or episode.joint_scores is None:
+            return time_stat
+        t = episode.t_min
+        joint_stat = (episode.joint_scores - self.joint_mean[t]) / self.joint_rho[t]
+        return np.fmax(time_stat, joint_stat)
 
     def _space_deviations(self, episode: EpisodeScores) -> np.ndarray:
         """Normalised deviations (N, n_watched) of the watched patches."""
@@ -387,6 +425,7 @@ class Thresholds:
         return {
             'alpha': self.alpha, 'patch_fraction': self.patch_fraction, 'steps': self.steps,
             'n_a': self.n_a, 'n_b': self.n_b, 'h_time': self.h_time, 'h_space': self.h_space,
+            'h_fused': self.h_fused, 'fused_uses_joints': self.has_joints,
             'space_k': self.space_k, 'n_watched': self.n_watched, 'n_patches': self.n_patches,
             'global_threshold': self.global_threshold,
         }
@@ -402,6 +441,9 @@ class Thresholds:
             'space.mask': self.mask.astype(np.uint8),
             'space.stats_b': self.space_stats_b,
             'gaussian.upper': self.gaussian_upper,
+            'joint.mean': self.joint_mean,
+            'joint.rho': self.joint_rho,
+            'fused.stats_b': self.fused_stats_b,
         }
         tensors = {key: np.ascontiguousarray(value) for key, value in tensors.items()}
         meta = {
@@ -421,6 +463,7 @@ class Thresholds:
             'smooth_steps': self.smooth_steps,
             'rho_floor_rel': self.rho_floor_rel,
             'min_samples': self.min_samples,
+            'h_fused': self.h_fused,
         }
         return tensors, meta
 
@@ -428,7 +471,8 @@ class Thresholds:
     def from_state(cls, tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> Thresholds:
         """Rebuild thresholds saved with to_state()."""
         fix = 'rebuild the memory with a current fidel build-memory'
-        if meta.get('format') != STATE_FORMAT or meta.get('version') != STATE_VERSION:
+        if meta.get('format') != STATE_FORMAT \
+                or meta.get('version') not in READABLE_STATE_VERSIONS:
             raise CalibrationError(
                 f'calibration format {meta.get("format")!r} version {meta.get("version")!r} '
                 f'is not {STATE_FORMAT!r} version {STATE_VERSION}; {fix}')
@@ -463,13 +507,29 @@ class Thresholds:
             rho_floor_rel=float(meta['rho_floor_rel']),
             min_samples=int(meta.get('min_samples', 1)),
         )
+        if meta.get('version') == 1:
+            thresholds = replace(thresholds, h_fused=thresholds.h_time,
+                                 fused_stats_b=thresholds.time_stats_b)
+        else:
+            missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
+                       if key not in tensors] + ([] if 'h_fused' in meta else ['h_fused'])
+            if missing:
+                raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
+            thresholds = replace(
+                thresholds, h_fused=float(meta['h_fused']),
+                joint_mean=np.asarray(tensors['joint.mean'], np.float64),
+                joint_rho=np.asarray(tensors['joint.rho'], np.float64),
+                fused_stats_b=np.asarray(tensors['fused.stats_b'], np.float64))
         p = thresholds.n_patches
         shapes_ok = (
             thresholds.time_mean.shape == thresholds.time_rho.shape == (steps,)
             and thresholds.gaussian_upper.shape == (steps,)
             and thresholds.space_mean.shape == thresholds.space_rho.shape == (steps, p)
             and thresholds.time_stats_b.shape == (thresholds.n_b,)
-            and thresholds.space_stats_b.shape == (thresholds.n_b, thresholds.n_watched))
+            and thresholds.space_stats_b.shape == (thresholds.n_b, thresholds.n_watched)
+            and thresholds.joint_mean.shape == thresholds.joint_rho.shape
+            and thresholds.joint_mean.shape in ((0,), (steps,))
+            and thresholds.fused_stats_b.shape == (thresholds.n_b,))
         if not shapes_ok:
             raise CalibrationError(f'calibration arrays have inconsistent shapes; {fix}')
         return thresholds
@@ -575,9 +635,20 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
     space_stats_b = np.stack([(-np.sort(-partial._space_deviations(e), axis=1)).max(axis=0)
                               for e in episodes_b])
     k = patch_count_threshold(patch_fraction, n_watched)
-    return replace(partial, time_stats_b=time_stats_b, space_stats_b=space_stats_b,
-                   h_time=conformal_quantile(time_stats_b, alpha),
-                   h_space=conformal_quantile(space_stats_b[:, k - 1], alpha))
+    partial = replace(partial, time_stats_b=time_stats_b, space_stats_b=space_stats_b,
+                      h_time=conformal_quantile(time_stats_b, alpha),
+                      h_space=conformal_quantile(space_stats_b[:, k - 1], alpha))
+    # cp_fused: the joint deviation at t_min gets a per-step model of its own from E_A (when
+    # every E_A frame has joints), and the band width is calibrated on the E_B sup of the
+    # fused statistic itself, so the guarantee covers the rule as applied.
+    joint_a = [e.joint_scores for e in episodes_a]
+    if all(j is not None and np.isfinite(j).all() for j in joint_a):
+        joint_mean, joint_rho = _step_model(np.concatenate(joint_a)[:, None], t_a, **model)
+        partial = replace(partial, joint_mean=joint_mean[:, 0], joint_rho=joint_rho[:, 0])
+    fused_stats_b = np.array([
+        partial._fused_statistic(e, partial._time_statistic(e)).max() for e in episodes_b])
+    return replace(partial, fused_stats_b=fused_stats_b,
+                   h_fused=conformal_quantile(fused_stats_b, alpha))
 
 
 class Debouncer:

@@ -419,7 +419,8 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
                  pool_steps: int = 1, metadata: dict[str, Any] | None = None,
                  reduction_state: dict[str, torch.Tensor] | None = None,
                  joint_std_floor_rel: float | None = None, pca_dims: int | None = None,
-                 pca_seed: int = 0) -> Memory:
+                 pca_seed: int = 0, frame_steps: Sequence[np.ndarray] | None = None,
+                 alignment: str = 'normalised progress') -> Memory:
     """Per-step mean and floored std of the memory episodes' patch features.
 
     ``features``: one (N_i, P, F) tensor per memory episode (any iterable, e.g. a generator
@@ -431,6 +432,10 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
     an episode (a short episode) takes its nearest one. The std (population, ddof=0) pools
     steps t +- pool_steps and is floored at std_floor_rel times each feature's overall std,
     and at an absolute epsilon.
+
+    ``frame_steps`` (one (K_i, 2) array of (frame, step) pairs per episode, e.g. from
+    ``fidel_ros.alignment.align_episodes``) replaces the alignment by normalised progress;
+    ``alignment`` names the method in the metadata.
 
     ``pca_dims`` fits a PCA on the memory features, stores it in ``memory.reduction`` and
     records it in the encoder config (the features must then all fit in RAM at once);
@@ -448,6 +453,7 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
     joint = _StepMoments(steps)
     lengths: list[int] = []
     joint_iter = iter(joints) if joints is not None else None
+    pairs_iter = iter(frame_steps) if frame_steps is not None else None
     for i, feats in enumerate(features):
         if not isinstance(feats, torch.Tensor) or feats.ndim != 3 or len(feats) == 0:
             raise MemoryBuildError(
@@ -461,7 +467,8 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
             raise MemoryBuildError(
                 f'episode {i} has {feats.shape[2]} features, earlier episodes '
                 f'{visual.sums.shape[2]}')
-        visual.add(feats.detach().to('cpu', torch.float64))
+        pairs = _next_pairs(pairs_iter, i, len(feats), steps)
+        visual.add(feats.detach().to('cpu', torch.float64), pairs)
         lengths.append(len(feats))
         q = _next_joints(joint_iter, i)
         if q is not None:
@@ -473,7 +480,7 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
                     f'every episode)')
             if not np.isfinite(q).all():
                 raise MemoryBuildError(f'joint states of episode {i} hold NaN or inf')
-            joint.add(torch.from_numpy(q))
+            joint.add(torch.from_numpy(q), pairs)
     if not lengths:
         raise MemoryBuildError('no memory episodes: give at least one episode of features')
     if joint_iter is not None and next(joint_iter, _END) is not _END:
@@ -505,7 +512,7 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
         'episode_lengths': lengths,
         'n_memory_episodes': len(lengths),
         'n_joint_episodes': joint.episodes,
-        'alignment': 'normalised progress',
+        'alignment': alignment if frame_steps is not None else 'normalised progress',
         'versions': _versions(),
     })
     return Memory(mean=mean.to(torch.float32), std=std.to(torch.float32),
@@ -530,6 +537,27 @@ def _fit_pca(features: Iterable[torch.Tensor], dims: int, seed: int,
     return [reducer.transform(f) for f in raw], reducer.to_state(), config
 
 
+def _next_pairs(pairs_iter: Iterator[np.ndarray] | None, i: int, n_frames: int,
+                steps: int) -> np.ndarray | None:
+    if pairs_iter is None:
+        return None
+    try:
+        pairs = np.asarray(next(pairs_iter), dtype=np.int64)
+    except StopIteration:
+        raise MemoryBuildError(f'no frame-to-step pairs for episode {i}; give one array per '
+                               'episode') from None
+    if pairs.ndim != 2 or pairs.shape[1] != 2 or len(pairs) == 0 \
+            or pairs[:, 0].min() < 0 or pairs[:, 0].max() >= n_frames \
+            or pairs[:, 1].min() < 0 or pairs[:, 1].max() >= steps:
+        raise MemoryBuildError(
+            f'frame-to-step pairs of episode {i} must be (K, 2) with frames in 0..{n_frames - 1} '
+            f'and steps in 0..{steps - 1}')
+    if len(np.unique(pairs[:, 1])) != steps:
+        raise MemoryBuildError(f'frame-to-step pairs of episode {i} leave memory steps without '
+                               'a frame; every step needs one')
+    return pairs
+
+
 def _next_joints(joint_iter: Iterator[np.ndarray | None] | None, i: int) -> np.ndarray | None:
     if joint_iter is None:
         return None
@@ -552,20 +580,33 @@ class _StepMoments:
         self.counts = torch.zeros(steps, dtype=torch.float64)
         self.episodes = 0
 
-    def add(self, x: torch.Tensor) -> None:
-        """Add one episode (float64, one row per frame)."""
+    def add(self, x: torch.Tensor, pairs: np.ndarray | None = None) -> None:
+        """Add one episode (float64, one row per frame), aligned by the (frame, step)
+        ``pairs`` when given, else by normalised progress."""
         n_frames = len(x)
-        frame_steps = align_to_steps(n_frames, self.steps)
-        missing = np.setdiff1d(np.arange(self.steps), frame_steps)
-        index = np.concatenate([np.arange(n_frames), step_to_frame(n_frames, self.steps)[missing]])
-        where = torch.from_numpy(np.concatenate([frame_steps, missing]))
+        weight = None
+        if pairs is not None:
+            # Each episode weighs the same at every step, however many of its frames the
+            # warping put there (a demo that paused would otherwise dominate that step).
+            index, where = pairs[:, 0], torch.from_numpy(pairs[:, 1])
+            per_step = np.bincount(pairs[:, 1], minlength=self.steps)
+            weight = torch.from_numpy(1.0 / per_step[pairs[:, 1]])
+        else:
+            frame_steps = align_to_steps(n_frames, self.steps)
+            missing = np.setdiff1d(np.arange(self.steps), frame_steps)
+            index = np.concatenate([np.arange(n_frames),
+                                    step_to_frame(n_frames, self.steps)[missing]])
+            where = torch.from_numpy(np.concatenate([frame_steps, missing]))
         samples = x[torch.from_numpy(index)]
+        if weight is None:
+            weight = torch.ones(len(where), dtype=torch.float64)
         if self.sums is None or self.sumsq is None:
             self.sums = torch.zeros(self.steps, *x.shape[1:], dtype=torch.float64)
             self.sumsq = torch.zeros_like(self.sums)
-        self.sums.index_add_(0, where, samples)
-        self.sumsq.index_add_(0, where, samples * samples)
-        self.counts.index_add_(0, where, torch.ones(len(where), dtype=torch.float64))
+        weighted = samples * weight.view((-1,) + (1,) * (samples.ndim - 1))
+        self.sums.index_add_(0, where, weighted)
+        self.sumsq.index_add_(0, where, weighted * samples)
+        self.counts.index_add_(0, where, weight)
         self.episodes += 1
 
     def overall_std(self) -> torch.Tensor:

@@ -20,10 +20,11 @@ import torch
 from fidel_ros.conformal import Debouncer, Thresholds
 from fidel_ros.encoders import check_compatible, Encoder, encoder_from_config
 from fidel_ros.memory import Memory
-from fidel_ros.scoring import Scorer
+from fidel_ros.choices import SEARCHES
+from fidel_ros.scoring import scorer_for
 
-THRESHOLD_RULES = ('cp_space', 'cp_time', 'gaussian', 'global_quantile')
-SEARCH_STRATEGIES = ('tracked', 'full')
+THRESHOLD_RULES = ('cp_space', 'cp_fused', 'cp_time', 'gaussian', 'global_quantile')
+SEARCH_STRATEGIES = SEARCHES
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
 
@@ -48,6 +49,7 @@ class FrameResult:
     anomaly: bool
     anomaly_cp_time: bool
     anomaly_cp_space: bool
+    anomaly_cp_fused: bool
     anomaly_gaussian: bool
     anomaly_global_quantile: bool
     heatmap: np.ndarray
@@ -98,7 +100,8 @@ class OnlinePipeline:
         self.thresholds = Thresholds.from_state(memory.calibration, memory.calibration_meta)
         if patch_fraction is not None:
             self.set_patch_fraction(patch_fraction)
-        self.scorer = Scorer(memory, search=search, device=device)
+        self.scorer = scorer_for(memory, search=search, device=device)
+        self._last_stamp_ns = 0
         self.debouncer = Debouncer(debounce)
 
     @classmethod
@@ -147,6 +150,7 @@ class OnlinePipeline:
         """Start a new episode: forget the temporal alignment and the debounce count."""
         self.scorer.reset()
         self.debouncer.reset()
+        self._last_stamp_ns = 0
 
     def check_frame(self, rgb: np.ndarray) -> None:
         if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -166,16 +170,25 @@ class OnlinePipeline:
         """Encode, score and threshold one frame of the current episode.
 
         ``elapsed_frames`` counts the camera frames since the previously processed one
-        (1 + those dropped or skipped in between), so the temporal alignment can catch up.
+        (1 + those dropped or skipped in between), so the temporal alignment can catch up;
+        the phase filter uses the stamp difference to the previous frame instead when both
+        stamps are set (the node and replay pass header stamps, calibration did the same).
         """
         start = time.perf_counter()
         self.check_frame(rgb)
         features = self.encoder.encode(rgb[None])[0]
         encoded = time.perf_counter()
-        frame = self.scorer.score(features, joints, elapsed=elapsed_frames)
-        decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap)
+        elapsed_s = None
+        if stamp_ns > 0 and self._last_stamp_ns > 0:
+            elapsed_s = (int(stamp_ns) - self._last_stamp_ns) * 1e-9
+        self._last_stamp_ns = int(stamp_ns)
+        frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
+                                  elapsed_s=elapsed_s)
+        decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap,
+                                          frame.joint_score)
         raw = {
             'cp_space': decision.cp_space, 'cp_time': decision.cp_time,
+            'cp_fused': decision.cp_fused,
             'gaussian': decision.gaussian, 'global_quantile': decision.global_quantile,
         }[self.threshold_rule]
         anomaly = self.debouncer.update(raw)
@@ -187,6 +200,7 @@ class OnlinePipeline:
             patch_fraction_threshold=self.thresholds.patch_fraction,
             joint_score=frame.joint_score, anomaly=anomaly,
             anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
+            anomaly_cp_fused=decision.cp_fused,
             anomaly_gaussian=decision.gaussian,
             anomaly_global_quantile=decision.global_quantile,
             heatmap=frame.heatmap.reshape(self.memory.grid),

@@ -7,7 +7,12 @@ H[p*] = min_p C_{t_min}[p, p*]. Two ways to choose t_min:
 - ``full``: the paper's argmin over all T steps. Steps whose lower bound (``lower_bounds``)
   already exceeds the best cost found cannot be the argmin and are skipped (``prune``), so the
   result is that of the exhaustive search while Sinkhorn runs on a few steps only.
-- ``tracked``: a temporally consistent alignment. After a reset the first frame is acquired by
+- ``filter`` (default): a forward filter over (memory step, speed)
+  (``fidel_ros.alignment.PhaseFilter``) driven by the joint states (or, without joints, by
+  a softmin of the cheap visual lower bound over a beam of likely steps); the frame is
+  scored by transport at the filter's most likely step only. Elapsed time comes from the
+  frame stamps, so dropped frames and another camera rate are the same model.
+- ``tracked``: a temporally consistent alignment by a window ratchet (kept for comparison). After a reset the first frame is acquired by
   a full search; each later frame evaluates only the steps from ``back_steps`` behind the
   previous t_min to ``window`` ahead of it (further when the estimated pace is faster, and
   as many times further as frames were dropped since the last scored one), with a penalty
@@ -33,9 +38,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from fidel_ros.alignment import FilterSettings, joint_log_likelihood, PhaseFilter
+from fidel_ros.choices import DEFAULT_SEARCH, SEARCHES
 from fidel_ros.transport import PreparedMemory, relative_epsilon, sinkhorn
 
-SEARCHES = ('tracked', 'full')
+# Longest gap between two scored frames that the filter treats as elapsed time; a longer
+# one (a stalled camera, stamps from another clock) counts as this much.
+MAX_ELAPSED_S = 10.0
 
 
 class ScoringError(ValueError):
@@ -56,6 +65,9 @@ class FrameScore:
     mode: str = 'full'
     epsilon: float = math.nan
     n_iter: int = 0
+    spread: float = math.nan      # filter: posterior std of the step (steps)
+    surprise: float = math.nan    # filter: -log predictive likelihood of the frame
+    speed: float = math.nan       # filter: posterior mean speed (x the demos' pace)
 
 
 @dataclass
@@ -91,12 +103,13 @@ class Scorer:
     ``joint_mean`` and ``joint_std`` (T, J) (``fidel_ros.memory.Memory``).
     """
 
-    def __init__(self, memory: Any, search: str = 'tracked', epsilon: float | None = None,
+    def __init__(self, memory: Any, search: str = DEFAULT_SEARCH, epsilon: float | None = None,
                  epsilon_rel: float = 0.25, max_iter: int = 30, tol: float = 1e-2,
                  window: int = 6, back_steps: int = 1, back_penalty: float = 0.05,
                  lost_ratio: float = 1.5, reacquire_interval: int = 5,
                  joint_prior: float = 0.0, warm_start: bool = True, prune: bool = True,
-                 chunk: int = 8, device: str | torch.device = 'cpu') -> None:
+                 chunk: int = 8, filter_settings: FilterSettings | None = None,
+                 device: str | torch.device = 'cpu') -> None:
         if search not in SEARCHES:
             raise ScoringError(f'search must be one of {SEARCHES}; got {search!r}')
         if epsilon is not None and not epsilon > 0:
@@ -130,6 +143,11 @@ class Scorer:
         self.prune = prune
         self.chunk = int(chunk)
         self._track: _Track | None = None
+        self.filter_settings = filter_settings or FilterSettings()
+        self.steps_per_s, self.frame_rate_hz = _pace(memory, self.steps)
+        self.phase = PhaseFilter(self.steps, self.steps_per_s, self.filter_settings)
+        self._filter_warm: dict[int, torch.Tensor] = {}
+        self._visual_level = math.nan
         # Squared costs of the steps a frame looks at, reused from frame to frame.
         self._buffer = torch.empty(self.steps * self.prepared.patches ** 2, device=self.device)
         # Sinkhorn potentials of the previous frame per step, to warm-start the full search.
@@ -152,19 +170,33 @@ class Scorer:
         """Start a new episode: the next frame is acquired by a full search."""
         self._track = None
         self._full_warm = {}
+        self.phase.reset()
+        self._filter_warm = {}
+        self._visual_level = math.nan
 
     def score_episode(self, features: torch.Tensor | np.ndarray,
-                      joints: np.ndarray | None = None) -> list[FrameScore]:
-        """Score every frame (N, P, F) of one episode in order, after a reset."""
+                      joints: np.ndarray | None = None,
+                      stamps_ns: np.ndarray | None = None) -> list[FrameScore]:
+        """Score every frame (N, P, F) of one episode in order, after a reset; the elapsed
+        time between frames comes from ``stamps_ns`` (N,) when given, as live."""
         features = _as_tensor(features, 'features')
         if features.ndim != 3:
             raise ScoringError(f'episode features must be (N, P, F); got {tuple(features.shape)}')
         if joints is not None and len(joints) != len(features):
             raise ScoringError(
                 f'got {len(joints)} joint states for {len(features)} frames; give one per frame')
+        if stamps_ns is not None and len(stamps_ns) != len(features):
+            raise ScoringError(
+                f'got {len(stamps_ns)} stamps for {len(features)} frames; give one per frame')
         self.reset()
-        return [self.score(features[i], None if joints is None else joints[i])
-                for i in range(len(features))]
+        out = []
+        for i in range(len(features)):
+            elapsed_s = None
+            if stamps_ns is not None and i > 0:
+                elapsed_s = (int(stamps_ns[i]) - int(stamps_ns[i - 1])) * 1e-9
+            out.append(self.score(features[i], None if joints is None else joints[i],
+                                  elapsed_s=elapsed_s))
+        return out
 
     def joint_distances(self, joints: np.ndarray | None, steps: np.ndarray) -> np.ndarray:
         """RMS over joints of (q - joint_mean[t]) / joint_std[t] for the given steps; NaN if
@@ -180,21 +212,20 @@ class Scorer:
         return np.sqrt(np.mean(z * z, axis=1))
 
     def score(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None = None,
-              elapsed: int = 1) -> FrameScore:
+              elapsed: int = 1, elapsed_s: float | None = None) -> FrameScore:
         """Score one frame's patch features (P, F), with its joint positions if known.
 
         ``elapsed`` is the number of camera frames since the previously scored one (more than
         1 when frames were dropped): the tracked window reaches that many times further.
+        ``elapsed_s``, the stamp difference in seconds, is what the filter uses when given
+        and plausible (else ``elapsed`` frames at the demonstrations' frame rate).
         """
         if not isinstance(elapsed, (int, np.integer)) or elapsed < 1:
             raise ScoringError(f'elapsed must be a whole number of frames >= 1; got {elapsed!r}')
-        features = _as_tensor(features, 'features')
-        expected = (self.prepared.patches, self.prepared.feature_dim)
-        if tuple(features.shape) != expected:
-            raise ScoringError(
-                f'features must be {expected} (patches, feature dim) like the memory; got '
-                f'{tuple(features.shape)}: use the encoder that built the memory')
-        query = self.prepared.query_terms(features)
+        if self.search == 'filter':
+            return self._score_filtered(features, joints, self._elapsed_seconds(elapsed,
+                                                                                elapsed_s))
+        query = self.prepared.query_terms(self._check_features(features))
         joint_dist = self.joint_distances(joints, np.arange(self.steps))
         track = self._track
         if self.search == 'full' or track is None:
@@ -215,6 +246,69 @@ class Scorer:
             joint_score=float(joint_dist[t_min]),
             n_steps_evaluated=int(np.isfinite(result.costs).sum()), mode=mode,
             epsilon=result.epsilon, n_iter=result.n_iter)
+
+    def _elapsed_seconds(self, elapsed: int, elapsed_s: float | None) -> float:
+        if elapsed_s is not None and math.isfinite(elapsed_s) and elapsed_s > 0:
+            return min(float(elapsed_s), MAX_ELAPSED_S)
+        return min(elapsed / self.frame_rate_hz, MAX_ELAPSED_S)
+
+    def _score_filtered(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+                        elapsed_s: float) -> FrameScore:
+        """Filter the phase, then score the frame by transport at the most likely step."""
+        features = self._check_features(features)
+        query = self.prepared.query_terms(features)
+        prior = self.phase.predict(elapsed_s)
+        use_joints = joints is not None and self.joint_mean is not None
+        if use_joints:
+            self._check_joints(joints)
+            log_evidence = joint_log_likelihood(joints, self.joint_mean, self.joint_std,
+                                                self.filter_settings.dof)
+        else:
+            log_evidence = self._visual_evidence(query, self.phase.beam(prior))
+        belief = self.phase.update(prior, log_evidence)
+        step = belief.step
+        result = self._evaluate(query, np.array([step]), np.ones(1),
+                                np.full(self.steps, np.nan), self._filter_warm)
+        self._filter_warm = {**self._filter_warm, **result.warm}
+        cost_t = self._costs(query, np.array([step]))[0]
+        heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
+        joint_score = float(self.joint_distances(joints, np.array([step]))[0]) \
+            if use_joints else math.nan
+        return FrameScore(
+            score=float(result.costs[step]), t_min=step,
+            progress=step / max(self.steps - 1, 1), heatmap=heatmap,
+            step_costs=result.costs, joint_score=joint_score, n_steps_evaluated=1,
+            mode='filter', epsilon=result.epsilon, n_iter=result.n_iter,
+            spread=belief.spread, surprise=belief.surprise, speed=belief.speed)
+
+    def _visual_evidence(self, query: torch.Tensor, beam: np.ndarray) -> np.ndarray:
+        """Softmin of the transport lower bound over the beam: a cost ``visual_temperature``
+        times the nominal level above the best is e times less likely."""
+        _, bounds = self.prepared.squared_costs(query, torch.as_tensor(beam), out=self._buffer)
+        bounds = bounds.cpu().numpy().astype(np.float64)
+        best = float(bounds.min())
+        level = best if not math.isfinite(self._visual_level) else self._visual_level
+        self._visual_level = 0.9 * level + 0.1 * best if math.isfinite(self._visual_level) \
+            else best
+        scale = self.filter_settings.visual_temperature * max(self._visual_level, 1e-9)
+        log_evidence = np.full(self.steps, -np.inf)
+        log_evidence[beam] = -(bounds - best) / scale
+        return log_evidence
+
+    def _check_features(self, features: torch.Tensor | np.ndarray) -> torch.Tensor:
+        features = _as_tensor(features, 'features')
+        expected = (self.prepared.patches, self.prepared.feature_dim)
+        if tuple(features.shape) != expected:
+            raise ScoringError(
+                f'features must be {expected} (patches, feature dim) like the memory; got '
+                f'{tuple(features.shape)}: use the encoder that built the memory')
+        return features
+
+    def _check_joints(self, joints: np.ndarray) -> None:
+        size = np.asarray(joints).reshape(-1).shape[0]
+        if self.joint_mean is not None and size != self.joint_mean.shape[1]:
+            raise ScoringError(f'got {size} joint positions; the memory has '
+                               f'{self.joint_mean.shape[1]}')
 
     def _costs(self, query: torch.Tensor, steps: np.ndarray) -> torch.Tensor:
         return self.prepared.costs_from_terms(query, torch.as_tensor(steps))
@@ -320,3 +414,38 @@ class Scorer:
         cached = np.array(sorted(warm))
         nearest = [int(cached[np.argmin(np.abs(cached - step))]) for step in steps]
         return torch.stack([warm[step] for step in nearest]) / epsilon
+
+
+def _pace(memory: Any, steps: int) -> tuple[float, float]:
+    """(memory steps per second, camera frames per second) of the demonstrations.
+
+    From the memory's ``pace`` metadata (build-memory measures it from the stamps); a memory
+    without it is taken to advance (T - 1) / (median length - 1) steps per frame at 1 frame/s.
+    """
+    metadata = getattr(memory, 'metadata', None) or {}
+    pace = metadata.get('pace') or {}
+    steps_per_s = float(pace.get('steps_per_s') or 0.0)
+    frame_rate = float(pace.get('frame_rate_hz') or 0.0)
+    if steps_per_s > 0 and frame_rate > 0:
+        return steps_per_s, frame_rate
+    lengths = metadata.get('episode_lengths') or [steps]
+    frames = max(float(np.median(lengths)), 2.0)
+    return max(steps - 1, 1) / (frames - 1), 1.0
+
+
+def scorer_for(memory: Any, search: str | None = None,
+               device: str | torch.device = 'cpu') -> Scorer:
+    """The scorer a memory was calibrated with: its search and filter settings, as stored.
+
+    Build-memory calibrates with this scorer and the pipeline scores live frames with it,
+    so the thresholds apply to exactly the scores they were calibrated on.
+    """
+    metadata = getattr(memory, 'metadata', None) or {}
+    calibrated = str(metadata.get('search', 'tracked'))
+    search = search or calibrated
+    try:
+        settings = FilterSettings.from_dict(metadata.get('filter'))
+    except ValueError as exc:
+        raise ScoringError(f'the memory stores invalid filter settings: {exc}; rebuild it '
+                           'with fidel build-memory') from exc
+    return Scorer(memory, search=search, filter_settings=settings, device=device)

@@ -194,14 +194,18 @@ def test_study_on_tiny_toy_scenes(tmp_path):
     assert report['memory']['stored_thresholds_match_recalibration']
     assert set(report['frame_metrics']) == set(WARPS)
     kinds = set(report['frame_metrics']['1x'])
-    assert kinds == {'foreign_object', 'light_change', 'displaced_object', 'put_back', 'all'}
+    assert kinds == {'foreign_object', 'light_change', 'displaced_object', 'put_back', 'all',
+                     'failure labels'}
     for groups in report['frame_metrics'].values():
         for by_method in groups.values():
             assert set(by_method) == set(METHODS)
             assert all(0.0 <= m['auroc'] <= 1.0 for m in by_method.values())
     rows = report['false_alarms']
     assert {(r['search'], r['rule']) for r in rows} >= {('tracked', 'cp_space'),
-                                                        ('full', 'cp_time')}
+                                                        ('full', 'cp_time'),
+                                                        ('filter', 'cp_fused')}
+    assert all(r['failed_detected_1x'] is None or 0 <= r['failed_detected_1x'] <= 1
+               for r in rows)
     assert all(0.0 <= r['nominal_1x'] <= 1.0 for r in rows)
     text = format_report('tiny', report)
     assert 'Frame AUROC / F1@opt, warp pause' in text and 'PatchCore-style' in text

@@ -49,25 +49,24 @@ from fidel_ros.data.bags import EpisodeSource, find_episodes
 from fidel_ros.data.labels import read_labels
 from fidel_ros.encoders import build_encoder, Encoder
 from fidel_ros.memory import align_to_steps, Memory
-from fidel_ros.scoring import Scorer
+from fidel_ros.pipeline import calibrated_search
+from fidel_ros.scoring import Scorer, scorer_for
 from fidel_ros.studies.baselines import (padim_scores, patch_bank, patchcore_scores,
                                          phase_steps)
 
 WARPS = ('1x', '2x', '0.5x', 'pause')
-METHODS = ('fidel_tracked', 'fidel_tracked_time', 'fidel_tracked_space', 'fidel_full',
-           'patchcore', 'padim_length', 'padim_pace')
-# The _time and _space methods score a frame by the statistic that the conformal rule of
-# that name thresholds (score, or heatmap, normalised per step by the calibration episodes).
+METHODS = ('fidel_filter', 'fidel_tracked', 'fidel_full', 'patchcore', 'padim_length',
+           'padim_pace')
 METHOD_TITLES = {
-    'fidel_tracked': 'FIDeL tracked', 'fidel_tracked_time': 'FIDeL tracked, CP-time stat.',
-    'fidel_tracked_space': 'FIDeL tracked, CP-space stat.', 'fidel_full': 'FIDeL full',
+    'fidel_filter': 'FIDeL filter', 'fidel_tracked': 'FIDeL tracked', 'fidel_full': 'FIDeL full',
     'patchcore': 'PatchCore-style', 'padim_length': 'PaDiM-style (knows length)',
     'padim_pace': 'PaDiM-style (demo pace)',
 }
-SEARCHES = ('tracked', 'full')
+SEARCHES = ('filter', 'tracked', 'full')
 # Test kinds without anomalous frames: the nominal episodes and their time-warped variants.
 NOMINAL_KINDS = ('nominal', 'slow')
-METAWORLD_KINDS = ('distractor', 'lighting', 'drop', 'miss', 'slow')
+METAWORLD_KINDS = ('distractor', 'lighting', 'drop', 'miss', 'slow', 'knocked', 'wrong_target',
+                   'put_back', 'passerby', 'shake')
 SWEEP_ALPHAS = (0.05, 0.1, 0.2, 0.3)
 IMAGE_TOPIC = '/camera/image_raw'
 JOINT_TOPIC = '/joint_states'
@@ -123,6 +122,17 @@ class TestEpisode:
     kind: str
     features: torch.Tensor      # (N, P, F), reduced like the memory
     anomaly: np.ndarray         # (N,) 0/1
+    failure: np.ndarray         # (N,) 0/1: the task is failing (benign anomalies are 0)
+    joints: np.ndarray | None = None   # (N, J)
+    frame_period_ns: int = 50_000_000  # the camera's frame period (median stamp difference)
+
+    def warped(self, warp: str) -> tuple[torch.Tensor, np.ndarray | None, np.ndarray]:
+        """Features, joints and stamps of the time-warped episode: the robot runs at another
+        speed, the camera at its own rate, so stamps stay one frame period apart."""
+        index = warp_indices(len(self.features), warp)
+        joints = None if self.joints is None else self.joints[index]
+        stamps = np.arange(len(index), dtype=np.int64) * self.frame_period_ns + 1
+        return self.features[torch.as_tensor(index)], joints, stamps
 
 
 @dataclass
@@ -132,18 +142,22 @@ class WarpedScores:
     scores: np.ndarray          # (n,)
     steps: np.ndarray | None    # (n,) aligned memory step (t_min or phase), None if timeless
     heatmaps: np.ndarray | None  # (n, P)
+    joint_scores: np.ndarray | None = None  # (n,) joint deviation at the aligned step
 
 
-def _episode_scores(scorer: Scorer, features: torch.Tensor) -> WarpedScores:
-    frames = scorer.score_episode(features)
+def _episode_scores(scorer: Scorer, features: torch.Tensor, joints: np.ndarray | None = None,
+                    stamps_ns: np.ndarray | None = None) -> WarpedScores:
+    frames = scorer.score_episode(features, joints, stamps_ns)
     return WarpedScores(np.array([f.score for f in frames]),
                         np.array([f.t_min for f in frames], dtype=np.int64),
-                        np.stack([f.heatmap for f in frames]))
+                        np.stack([f.heatmap for f in frames]),
+                        np.array([f.joint_score for f in frames], dtype=np.float64))
 
 
 def _as_episode_scores(result: WarpedScores, name: str = '') -> EpisodeScores:
     assert result.steps is not None and result.heatmaps is not None
-    return EpisodeScores(result.scores, result.steps, result.heatmaps, name)
+    return EpisodeScores(result.scores, result.steps, result.heatmaps, name,
+                         joint_scores=result.joint_scores)
 
 
 def score_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, float | None]:
@@ -219,7 +233,7 @@ class Study:
         self.timing: dict[str, float] = {}
 
     def _encode(self, source: EpisodeSource, memory: Memory) -> EncodedEpisode:
-        episode = encode_episode(source, self.encoder, None, IMAGE_TOPIC, JOINT_TOPIC, None)
+        episode = encode_episode(source, self.encoder, IMAGE_TOPIC, JOINT_TOPIC, None)
         return memory.reduce(episode)
 
     def _tick(self, stage: str, started: float) -> float:
@@ -246,11 +260,10 @@ class Study:
         pace = int(np.median([len(demos[n].features) for n in split['memory']]))
         bank = patch_bank([demos[n].features for n in split['memory']], self.bank_size,
                           self.seed)
-        scorers = {s: Scorer(memory, search=s) for s in SEARCHES}
-        calibration = {s: {part: [_as_episode_scores(_episode_scores(scorers[s],
-                                                                     demos[n].features), n)
-                                  for n in split[part]] for part in ('calib_a', 'calib_b')}
-                       for s in SEARCHES}
+        scorers = {s: scorer_for(memory, search=s) for s in SEARCHES}
+        calibration = {s: {part: [_as_episode_scores(_episode_scores(
+            scorers[s], demos[n].features, demos[n].joints, demos[n].stamps_ns), n)
+            for n in split[part]] for part in ('calib_a', 'calib_b')} for s in SEARCHES}
         thresholds = {s: {} for s in SEARCHES}
         n_b = len(split['calib_b'])
         for s in SEARCHES:
@@ -260,9 +273,10 @@ class Study:
                         calibration[s]['calib_a'], calibration[s]['calib_b'], steps, alpha,
                         patch_fraction=self.patch_fraction)
         stored = Thresholds.from_state(memory.calibration, memory.calibration_meta)
-        consistent = bool(np.isclose(stored.h_time, thresholds['tracked'][self.alpha].h_time)
+        default = calibrated_search(memory)
+        consistent = bool(np.isclose(stored.h_time, thresholds[default][self.alpha].h_time)
                           and np.isclose(stored.h_space,
-                                         thresholds['tracked'][self.alpha].h_space))
+                                         thresholds[default][self.alpha].h_space))
         clock = self._tick('calibration_s', clock)
 
         tests = []
@@ -276,12 +290,15 @@ class Study:
                 raise StudyError(f'{source.name}: labels.csv has '
                                  f'{0 if labels is None else len(labels)} rows for '
                                  f'{len(encoded.features)} frames; regenerate the scene set')
+            failure = labels.failure if labels.failure is not None else labels.anomaly
+            period = int(np.median(np.diff(encoded.stamps_ns))) \
+                if encoded.stamps_ns is not None and len(encoded.stamps_ns) > 1 else 50_000_000
             test = TestEpisode(source.name, self.kinds.get(source.name, 'nominal'),
-                               encoded.features, labels.anomaly.astype(int))
+                               encoded.features, labels.anomaly.astype(int),
+                               failure.astype(int), encoded.joints, max(period, 1))
             tests.append(test)
             results[test.name] = self._score_test(test, scorers, bank, memory, pace)
         bar.close()
-        self._add_statistics(results, thresholds['tracked'][self.alpha])
         clock = self._tick('test_scoring_s', clock)
 
         report = {
@@ -309,19 +326,20 @@ class Study:
 
     def _score_test(self, test: TestEpisode, scorers: dict[str, Scorer], bank: torch.Tensor,
                     memory: Memory, pace: int) -> dict[str, dict[str, WarpedScores]]:
-        full = _episode_scores(scorers['full'], test.features)
+        full = _episode_scores(scorers['full'], test.features, test.joints)
         patchcore, patch_heat = patchcore_scores(test.features, bank)
         n = len(test.features)
         out: dict[str, dict[str, WarpedScores]] = {}
         for warp in self.warps:
             index = warp_indices(n, warp)
-            features = test.features[torch.as_tensor(index)]
+            features, joints, stamps = test.warped(warp)
             by_length = phase_steps(len(index), memory.steps)
             by_pace = phase_steps(len(index), memory.steps, pace=pace)
             out[warp] = {
-                'fidel_tracked': _episode_scores(scorers['tracked'], features),
+                'fidel_filter': _episode_scores(scorers['filter'], features, joints, stamps),
+                'fidel_tracked': _episode_scores(scorers['tracked'], features, joints, stamps),
                 'fidel_full': WarpedScores(full.scores[index], full.steps[index],
-                                           full.heatmaps[index]),
+                                           full.heatmaps[index], full.joint_scores[index]),
                 'patchcore': WarpedScores(patchcore[index], None, patch_heat[index]),
                 'padim_length': WarpedScores(
                     padim_scores(features, memory.mean, memory.std, by_length)[0], by_length,
@@ -331,18 +349,6 @@ class Study:
                     None),
             }
         return out
-
-    @staticmethod
-    def _add_statistics(results: dict[str, dict[str, dict[str, WarpedScores]]],
-                        thresholds: Thresholds) -> None:
-        for name, by_warp in results.items():
-            for methods in by_warp.values():
-                tracked = methods['fidel_tracked']
-                decisions = thresholds.decide_episode(_as_episode_scores(tracked, name))
-                methods['fidel_tracked_time'] = WarpedScores(
-                    decisions.time_statistic, tracked.steps, None)
-                methods['fidel_tracked_space'] = WarpedScores(
-                    decisions.space_statistic, tracked.steps, None)
 
     def _groups(self, tests: list[TestEpisode]) -> dict[str, list[TestEpisode]]:
         """Per anomaly kind: its episodes and the nominal ones; 'all': every test episode."""
@@ -357,8 +363,12 @@ class Study:
         out: dict[str, dict[str, dict[str, dict]]] = {}
         for warp in self.warps:
             out[warp] = {}
-            for group, members in self._groups(tests).items():
-                labels = np.concatenate([t.anomaly[warp_indices(len(t.anomaly), warp)]
+            groups = self._groups(tests)
+            # Failure labels over every test episode: benign anomalies count as negatives.
+            groups['failure labels'] = list(tests)
+            for group, members in groups.items():
+                column = 'failure' if group == 'failure labels' else 'anomaly'
+                labels = np.concatenate([getattr(t, column)[warp_indices(len(t.anomaly), warp)]
                                          for t in members])
                 out[warp][group] = {
                     method: score_metrics(np.concatenate(
@@ -409,12 +419,15 @@ class Study:
                                                       search).alarm(rule) for t in members]
                             row[f'{kind}_{warp}'] = float(np.mean(alarms))
                             row[f'{kind}_n'] = len(members)
-                    detected = []
+                    detected, failed = [], []
                     for t in anomalous:
                         flags = self._decisions(results, calibrated, t.name, '1x',
                                                 search).flags(rule)
                         detected.append(bool(np.any(flags & (t.anomaly == 1))))
+                        if t.failure.any():
+                            failed.append(bool(np.any(flags & (t.failure == 1))))
                     row['detected_1x'] = float(np.mean(detected)) if detected else None
+                    row['failed_detected_1x'] = float(np.mean(failed)) if failed else None
                     rows.append(row)
         return rows
 
@@ -426,7 +439,8 @@ class Study:
             if not members:
                 continue
             for warp in self.warps:
-                for method in ('fidel_tracked', 'fidel_full', 'padim_length', 'padim_pace'):
+                for method in ('fidel_filter', 'fidel_tracked', 'fidel_full', 'padim_length',
+                               'padim_pace'):
                     values = [tmin_agreement(results[t.name][warp][method].steps,
                                              warp_indices(len(t.anomaly), warp),
                                              len(t.anomaly), steps) for t in members]
@@ -484,16 +498,17 @@ def format_report(title: str, report: dict[str, Any]) -> str:
                 rows.append([warp, group, rule] + [
                     f"{_fmt(m['tpr'])} / {_fmt(m['tnr'])} / {_fmt(m['balanced_accuracy'])}"
                     for m in (by_search[s][rule] for s in SEARCHES)])
-    lines += _table(['warp', 'kind', 'rule', 'tracked', 'full'], rows) + ['']
+    lines += _table(['warp', 'kind', 'rule', *SEARCHES], rows) + ['']
     fa = report['false_alarms']
     columns = [k for k in fa[0] if k.split('_')[0] in NOMINAL_KINDS and not k.endswith('_n')]
     counts = {k.split('_')[0]: fa[0][k] for k in fa[0] if k.endswith('_n')}
     lines += ['Episode-level false alarms (share of nominal test episodes with any alarm; '
               + ', '.join(f'{n} {k} episodes' for k, n in counts.items())
-              + ') and anomalous episodes detected at 1x:', '']
-    rows = [[r['search'], r['alpha'], r['rule']] + [r[c] for c in columns] + [r['detected_1x']]
-            for r in fa]
-    lines += _table(['search', 'alpha', 'rule'] + columns + ['detected 1x'], rows) + ['']
+              + ') and anomalous / failed-task episodes alarmed after their onset at 1x:', '']
+    rows = [[r['search'], r['alpha'], r['rule']] + [r[c] for c in columns]
+            + [r['detected_1x'], r['failed_detected_1x']] for r in fa]
+    lines += _table(['search', 'alpha', 'rule'] + columns + ['anomalous 1x', 'failed 1x'],
+                    rows) + ['']
     lines += ['Alignment on nominal frames (Spearman of the aligned step vs recorded frame '
               'index; mean |step - step by normalised progress|):', '']
     rows = [[r['kind'], r['warp'], METHOD_TITLES[r['method']], _fmt(r['spearman'], 3),
