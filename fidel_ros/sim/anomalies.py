@@ -2,7 +2,11 @@
 
 An anomaly plans its onset on the nominal run of the same episode seed (the anomalous run
 is identical to it up to the onset), then may change the scene once at the onset
-(``begin``), what the expert observes (``observe``) and the action applied (``act``).
+(``begin``) and at every frame from it (``update``), what the expert observes (``observe``)
+and the action applied (``act``). Its frames are anomalous from the onset to ``end`` (None:
+to the end of the episode), or where ``is_anomalous`` says so (a passer-by only while in
+view). ``outcome`` says what the task must do under it: 'fail', 'succeed' or None (either);
+the generator draws another episode seed when a run does otherwise.
 Adding a kind: subclass ``Anomaly``, set ``kind``, override what it needs, decorate it with
 ``@register``.
 """
@@ -46,12 +50,16 @@ class Anomaly:
     # False for kinds that change the execution but are nominal (their frames are
     # labelled anomaly=0 and the episode must still succeed).
     is_anomaly: ClassVar[bool] = True
-    # The anomalous run may last this many times the nominal run (plus the patience).
+    # 'fail': the task must fail under this anomaly; 'succeed': it must still succeed.
+    outcome: ClassVar[str | None] = None
+    # The run is capped at max(this, the generator's time cap) times the nominal length.
     length_factor: ClassVar[float] = 1.0
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
         self.onset: int | None = None
+        # First frame after the anomaly (None: it lasts to the end of the episode).
+        self.end: int | None = None
 
     def plan(self, nominal: Trace) -> int:
         """Choose and return the onset frame from the nominal run; sets ``self.onset``."""
@@ -59,6 +67,14 @@ class Anomaly:
 
     def begin(self, scene: MetaWorldScene) -> None:
         """Change the scene once, before the onset frame is rendered."""
+
+    def update(self, scene: MetaWorldScene, step: int) -> None:
+        """Change the scene before frame ``step`` (>= onset) is rendered and stepped."""
+
+    def is_anomalous(self, scene: MetaWorldScene, step: int,
+                     frame: np.ndarray | None) -> bool:
+        """Whether frame ``step`` (>= onset) is anomalous; ``frame``: its image if rendered."""
+        return self.end is None or step < self.end
 
     def observe(self, obs: np.ndarray, step: int) -> np.ndarray:
         """What the expert sees at ``step`` (>= onset)."""
@@ -81,6 +97,7 @@ class Anomaly:
 class Distractor(Anomaly):
     kind = 'distractor'
     description = 'a box of another colour appears on the table, away from the task (benign)'
+    outcome = 'succeed'
     colours = ((0.1, 0.7, 0.2), (0.95, 0.8, 0.1), (0.15, 0.3, 0.9), (0.95, 0.95, 0.95),
                (1.0, 0.5, 0.0), (0.6, 0.2, 0.8))
 
@@ -109,6 +126,7 @@ class Distractor(Anomaly):
 class Lighting(Anomaly):
     kind = 'lighting'
     description = 'the lights dim or brighten and change colour (benign)'
+    outcome = 'succeed'
 
     def plan(self, nominal: Trace) -> int:
         return self._in_middle(nominal)
@@ -134,6 +152,7 @@ def _lift_frame(anomaly: Anomaly, nominal: Trace) -> int:
 class Drop(Anomaly):
     kind = 'drop'
     description = 'the gripper opens after the grasp and stays open: the object falls (failure)'
+    outcome = 'fail'
 
     def plan(self, nominal: Trace) -> int:
         lift = _lift_frame(self, nominal)
@@ -153,6 +172,7 @@ class Slip(Drop):
     kind = 'slip'
     description = ('the gripper opens for 4-8 steps just after the grasp; the expert may pick '
                    'the object up again (a failure only if it does not)')
+    outcome = None
     # Regrasping takes the expert long; about a third of these drops are recovered.
     length_factor = 2.5
 
@@ -169,6 +189,7 @@ class Miss(Anomaly):
     kind = 'miss'
     description = ('the expert sees the object a few cm off while approaching: the grasp '
                    'closes beside it (failure)')
+    outcome = 'fail'
 
     def plan(self, nominal: Trace) -> int:
         close = nominal.close_frame
@@ -179,6 +200,14 @@ class Miss(Anomaly):
         radius = self.rng.uniform(0.035, 0.05)
         self._offset = radius * np.array([np.cos(angle), np.sin(angle), 0.0])
         return self._between(max(1, close - 12), close - 1)
+
+    def update(self, scene: MetaWorldScene, step: int) -> None:
+        """Change the scene before frame ``step`` (>= onset) is rendered and stepped."""
+
+    def is_anomalous(self, scene: MetaWorldScene, step: int,
+                     frame: np.ndarray | None) -> bool:
+        """Whether frame ``step`` (>= onset) is anomalous; ``frame``: its image if rendered."""
+        return self.end is None or step < self.end
 
     def observe(self, obs: np.ndarray, step: int) -> np.ndarray:
         obs[4:7] += self._offset
@@ -191,6 +220,7 @@ class Slow(Anomaly):
     description = ('nominal, but the arm moves at half speed from the start (a time-warped '
                    'execution: labelled anomaly=0)')
     is_anomaly = False
+    outcome = 'succeed'
     length_factor = 2.5
     speed = 0.5
 
@@ -201,3 +231,216 @@ class Slow(Anomaly):
     def act(self, action: np.ndarray, step: int) -> np.ndarray:
         action[:3] *= self.speed
         return action
+
+
+def _close_frame(anomaly: Anomaly, nominal: Trace) -> int:
+    close = nominal.close_frame
+    if close is None or close < 4:
+        raise SimError(f'anomaly {anomaly.kind!r} needs a task whose expert closes the '
+                       'gripper on an object')
+    return close
+
+
+def _success_frame(anomaly: Anomaly, nominal: Trace) -> int:
+    done = nominal.first_success
+    if done is None:
+        raise SimError(f'anomaly {anomaly.kind!r} needs a nominal run that succeeds')
+    return done
+
+
+def _segment_distance(a: np.ndarray, b: np.ndarray, point: np.ndarray) -> float:
+    """Distance of ``point`` from the segment a-b."""
+    ab = b - a
+    t = np.clip(np.dot(point - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(point - (a + t * ab)))
+
+
+@register
+class Knocked(Anomaly):
+    kind = 'knocked'
+    description = ('while the gripper approaches, the object is knocked across the table out '
+                   "of the arm's reach; the expert keeps reaching for it (failure)")
+    outcome = 'fail'
+    # Where a knocked object ends (x, y ranges): in front of the robot's base or at the
+    # table's left side, on the table and in the default camera's view, more than 2 cm
+    # outside the hand's workspace (x >= -0.5, y >= 0.4), so the expert never descends.
+    _REGIONS = (((-0.45, 0.25), (0.25, 0.34)), ((-0.63, -0.56), (0.3, 0.62)))
+
+    def plan(self, nominal: Trace) -> int:
+        close = _close_frame(self, nominal)
+        start = nominal.obj_pos[0, :2]
+        for _ in range(100):
+            (x0, x1), (y0, y1) = self._REGIONS[int(self.rng.integers(len(self._REGIONS)))]
+            dest = self.rng.uniform((x0, y0), (x1, y1))
+            if np.linalg.norm(dest - start) > 0.2:
+                break
+        self._dest = dest
+        # The push lasts this many frames; then the object stops where it was sent.
+        self._push = int(self.rng.integers(6, 11))
+        return self._between(max(2, close - 12), close - 2)
+
+    def update(self, scene: MetaWorldScene, step: int) -> None:
+        assert self.onset is not None
+        k = step - self.onset
+        if k > self._push:
+            return
+        if k == self._push:
+            scene.set_object_velocity(np.zeros(3))
+            return
+        remaining = (self._push - k) * scene.env.dt
+        pos = scene.object_position()
+        scene.set_object_velocity(np.array([*(self._dest - pos[:2]) / remaining, 0.0]))
+
+
+@register
+class WrongTarget(Anomaly):
+    kind = 'wrong_target'
+    description = ('after the grasp the expert carries the object to a wrong place, 15-25 cm '
+                   'from the goal, and holds it there (failure)')
+    outcome = 'fail'
+
+    def plan(self, nominal: Trace) -> int:
+        lift = _lift_frame(self, nominal)
+        done = _success_frame(self, nominal)
+        goal = nominal.goal_pos
+        for _ in range(300):
+            onset = int(self.rng.integers(lift + 1, max(lift + 1, done - 5) + 1))
+            angle = self.rng.uniform(0.0, 2.0 * np.pi)
+            radius = self.rng.uniform(0.15, 0.25)
+            wrong = goal + radius * np.array([np.cos(angle), np.sin(angle), 0.0])
+            wrong[:2] = np.clip(wrong[:2], (-0.4, 0.45), (0.4, 0.9))
+            # Far from the goal, and the way there passes no closer than 10 cm to it (the
+            # success radius is 7 cm).
+            if (np.linalg.norm(wrong[:2] - goal[:2]) >= 0.13
+                    and _segment_distance(nominal.obj_pos[onset], wrong, goal) > 0.1):
+                self._offset = wrong - goal
+                self.onset = onset
+                return onset
+        raise SimError(f'anomaly {self.kind!r}: no wrong target clear of the goal')
+
+    def observe(self, obs: np.ndarray, step: int) -> np.ndarray:
+        obs[-3:] += self._offset
+        return obs
+
+
+@register
+class PutBack(Anomaly):
+    kind = 'put_back'
+    description = ('the object is grasped and carried, then put back down where it started '
+                   'and the arm returns home: late frames look like the start (failure)')
+    outcome = 'fail'
+
+    def plan(self, nominal: Trace) -> int:
+        lift = _lift_frame(self, nominal)
+        close = _close_frame(self, nominal)
+        done = _success_frame(self, nominal)
+        # The hand's pose when it held the object on the table: where it puts it back.
+        grasp = close + int(np.argmin(nominal.hand_pos[close:lift + 1, 2]))
+        place = nominal.hand_pos[grasp].copy()
+        above = place + np.array([0.0, 0.0, 0.06])
+        home = nominal.hand_pos[0].copy()
+        # (target, gripper command, tolerance in m or a number of frames to hold)
+        self._phases: list[tuple[np.ndarray, float, float]] = [
+            (above, 1.0, 0.02), (place, 1.0, 0.01), (place, -1.0, 6),
+            (above, -1.0, 0.02), (home, -1.0, 0.015), (home, -1.0, np.inf)]
+        self._phase = 0
+        self._held = 0
+        self._hand = nominal.hand_pos[0]
+        # Carried for a while, in the first half of the way to the goal.
+        return self._between(lift + 3, max(lift + 3, lift + (done - lift) // 2))
+
+    def observe(self, obs: np.ndarray, step: int) -> np.ndarray:
+        self._hand = np.array(obs[:3], dtype=np.float64)
+        return obs
+
+    def act(self, action: np.ndarray, step: int) -> np.ndarray:
+        target, grab, until = self._phases[self._phase]
+        error = target - self._hand
+        frames_phase = self._phase == 2 or self._phase == len(self._phases) - 1
+        done = (self._held >= until) if frames_phase else (np.linalg.norm(error) < until)
+        # A phase that cannot settle (the arm's dynamics) moves on after 40 frames.
+        if (done or self._held >= 40) and self._phase < len(self._phases) - 1:
+            self._phase += 1
+            self._held = 0
+            target, grab, _ = self._phases[self._phase]
+            error = target - self._hand
+        self._held += 1
+        action[:3] = np.clip(25.0 * error, -1.0, 1.0)
+        action[3] = grab
+        return action
+
+
+@register
+class Passerby(Anomaly):
+    kind = 'passerby'
+    description = ('a person walks past behind the table, through the top of the view; '
+                   'anomalous while in view (benign)')
+    outcome = 'succeed'
+    shirts = ((0.15, 0.3, 0.75), (0.8, 0.15, 0.15), (0.2, 0.55, 0.25), (0.9, 0.9, 0.85),
+              (0.95, 0.6, 0.1), (0.35, 0.35, 0.4))
+    skins = ((0.96, 0.8, 0.69), (0.87, 0.67, 0.5), (0.62, 0.42, 0.3), (0.4, 0.27, 0.2))
+
+    def plan(self, nominal: Trace) -> int:
+        # Walks along the table's far side (x < -0.7), from out of view on one side to out
+        # of view on the other, at about 1 m/s of stamp time, within the nominal run.
+        self._frames = int(self.rng.integers(32, 46))
+        n = len(nominal)
+        self._frames = min(self._frames, max(4, n - 4))
+        onset = self._between(max(1, round(0.1 * n)), max(1, n - self._frames - 2))
+        self._x = float(self.rng.uniform(-1.15, -0.85))
+        ys = (1.0, -1.0) if self.rng.integers(2) else (-1.0, 1.0)
+        self._y = np.array(ys) + self.rng.uniform(-0.1, 0.1, size=2)
+        self.end = onset + self._frames
+        self._colours = {
+            'shirt': np.array(self.shirts[int(self.rng.integers(len(self.shirts)))]),
+            'trousers': self.rng.uniform(0.1, 0.35, size=3),
+            'skin': np.array(self.skins[int(self.rng.integers(len(self.skins)))])}
+        return onset
+
+    def update(self, scene: MetaWorldScene, step: int) -> None:
+        assert self.onset is not None and self.end is not None
+        if step >= self.end:
+            if step == self.end:
+                scene.hide_passerby()
+            return
+        t = (step - self.onset) / (self._frames - 1)
+        y = float(self._y[0] + t * (self._y[1] - self._y[0]))
+        heading = np.pi / 2 if self._y[1] > self._y[0] else -np.pi / 2
+        stride = float(np.sin(2 * np.pi * abs(y - self._y[0]) / 0.9))
+        scene.show_passerby(np.array([self._x, y]), heading, stride, self._colours)
+
+    def is_anomalous(self, scene: MetaWorldScene, step: int,
+                     frame: np.ndarray | None) -> bool:
+        assert self.end is not None
+        if step >= self.end or frame is None:
+            return step < self.end
+        # In view when some pixel changes without the person.
+        scene.hide_passerby()
+        without = scene.render()
+        self.update(scene, step)
+        return bool(np.any(without != frame))
+
+
+@register
+class Shake(Anomaly):
+    kind = 'shake'
+    description = ('the camera shakes: its pose jitters randomly for 10-20 frames, then '
+                   'returns (benign)')
+    outcome = 'succeed'
+
+    def plan(self, nominal: Trace) -> int:
+        onset = self._in_middle(nominal, 0.15, 0.7)
+        frames = int(self.rng.integers(10, 21))
+        self.end = onset + frames
+        degrees = self.rng.uniform(1.0, 2.0)
+        # (lookat x, y, z in m, azimuth, elevation in degrees) per frame of the shake.
+        sigma = np.array([0.008, 0.008, 0.006, degrees, 0.7 * degrees])
+        self._offsets = self.rng.standard_normal((frames, 5)) * sigma
+        return onset
+
+    def update(self, scene: MetaWorldScene, step: int) -> None:
+        assert self.onset is not None and self.end is not None
+        if step < self.end:
+            scene.camera_offset[:] = self._offsets[step - self.onset]
+        else:
+            scene.camera_offset[:] = 0.0

@@ -10,6 +10,15 @@ Layout of the output folder::
 
 Every episode is a function of (seed, split, index) alone, so a rerun skips finished
 episodes and regenerates only missing or unfinished ones, with identical frames.
+
+Labels: ``anomaly`` is 1 on the frames that show the anomaly (from the onset to the end of
+the episode, or only while it lasts for the passing kinds: a passer-by in view, a camera
+shake); ``failure`` is 1 from the onset to the end in episodes whose task failed (the
+expert did not succeed by the end), 0 everywhere else; ``onset`` is the first anomalous
+frame (-1: none). Runs of anomalous kinds last until ``tail`` frames after the task first
+succeeds, or to the time cap (``time_cap`` times the nominal run's length, more where the
+kind needs it): a failed task keeps the expert trying or idle until the cap, as a real
+policy would, so failures have long tails.
 """
 
 from __future__ import annotations
@@ -42,7 +51,8 @@ DEFAULT_RATE_HZ = 20.0
 # Stamps start here (2025-01-01T00:00:00Z) in every episode, so that bags are reproducible.
 START_NS = 1_735_689_600 * 1_000_000_000
 LABEL_HEADER = ('episode', 'frame', 'anomaly', 'failure', 'kind', 'onset')
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+DEFAULT_TIME_CAP = 2.0
 _SPLIT_KEYS = {'demos': 0, 'tests': 1}
 _MAX_ATTEMPTS = 20
 # What the semantic filter is told the robot is doing (scenarios.json 'task_description').
@@ -56,7 +66,7 @@ TASK_DESCRIPTIONS = {
     'button-press-topdown-v3': 'press the button from above',
 }
 _SUMMARY_KEYS = ('name', 'split', 'kind', 'env_seed', 'length', 'nominal_length', 'onset',
-                 'success', 'first_success', 'failure')
+                 'anomaly_frames', 'success', 'first_success', 'failure')
 
 
 def _episode_seeds(seed: int, split: str, index: int, attempt: int) -> tuple[int, int]:
@@ -136,9 +146,16 @@ class _Generator:
         self.render_s = 0.0
         self.frames_rendered = 0
 
-    def _nominal(self, split: str, index: int, kind: str
-                 ) -> tuple[int, Trace, Anomaly | None, int]:
-        """First attempt whose nominal run succeeds (and whose anomaly can be planned)."""
+    def _cap(self, nominal: Trace, anomaly: Anomaly) -> int:
+        s = self.settings
+        factor = max(s['time_cap'], anomaly.length_factor)
+        return min(math.ceil(len(nominal) * factor), s['max_steps'] * 3)
+
+    def _plan(self, split: str, index: int, kind: str
+              ) -> tuple[int, int, Trace, Anomaly | None, int]:
+        """First attempt whose nominal run succeeds and whose anomaly can be planned and
+        ends as its kind says (physics only, cheap): (env seed, anomaly seed, nominal run,
+        planned anomaly, frame limit)."""
         s = self.settings
         reason = 'its expert never succeeded'
         for attempt in range(_MAX_ATTEMPTS):
@@ -148,49 +165,61 @@ class _Generator:
             if not nominal.succeeded:
                 continue
             if kind == 'nominal':
-                return env_seed, nominal, None, len(nominal)
+                return env_seed, anomaly_seed, nominal, None, len(nominal)
             anomaly = make_anomaly(kind, np.random.default_rng(anomaly_seed))
             try:
                 anomaly.plan(nominal)
             except SimError as err:
                 reason = str(err)
                 continue
-            limit = math.ceil(len(nominal) * anomaly.length_factor) + s['patience']
-            return env_seed, nominal, anomaly, min(limit, s['max_steps'] * 3)
+            limit = self._cap(nominal, anomaly)
+            if anomaly.outcome is not None:
+                trial = rollout(self.scene, env_seed, anomaly, render=False, max_frames=limit,
+                                tail=s['tail'])
+                if trial.succeeded != (anomaly.outcome == 'succeed'):
+                    ended = 'failed' if anomaly.outcome == 'succeed' else 'succeeded'
+                    reason = f'the task {ended} under {kind} (cap {limit} frames)'
+                    continue
+                # The trial used the anomaly's random draws: plan a fresh one identically.
+                anomaly = make_anomaly(kind, np.random.default_rng(anomaly_seed))
+                anomaly.plan(nominal)
+            return env_seed, anomaly_seed, nominal, anomaly, limit
         raise SimError(f'{s["task"]}: no usable run for {split} episode {index} ({kind}) in '
                        f'{_MAX_ATTEMPTS} attempts: {reason}; try other --kinds, another '
                        f'--task or a larger --max-steps (now {s["max_steps"]})')
 
     def episode(self, split: str, index: int, kind: str, name: str) -> dict[str, Any]:
         s = self.settings
-        env_seed, nominal, anomaly, limit = self._nominal(split, index, kind)
-        if anomaly is None:
-            trace = rollout(self.scene, env_seed, render=True, max_frames=limit, tail=s['tail'])
-            if len(trace) != len(nominal) or not np.array_equal(trace.joints, nominal.joints):
-                raise RuntimeError(f'{name}: the rendered run differs from its physics-only '
-                                   'run; the simulation is not deterministic here')
-        else:
-            trace = rollout(self.scene, env_seed, anomaly, render=True, max_frames=limit,
-                            tail=s['tail'])
-            if not anomaly.is_anomaly and not trace.succeeded:
-                raise SimError(f'{name}: the {kind} run did not succeed within {limit} steps; '
-                               'raise --max-steps')
+        env_seed, _, nominal, anomaly, limit = self._plan(split, index, kind)
+        trace = rollout(self.scene, env_seed, anomaly, render=True, max_frames=limit,
+                        tail=s['tail'])
+        if anomaly is None and (len(trace) != len(nominal)
+                                or not np.array_equal(trace.joints, nominal.joints)):
+            raise RuntimeError(f'{name}: the rendered run differs from its physics-only '
+                               'run; the simulation is not deterministic here')
+        if anomaly is not None and anomaly.outcome is not None and \
+                trace.succeeded != (anomaly.outcome == 'succeed'):
+            raise RuntimeError(f'{name}: the rendered {kind} run ended otherwise than its '
+                               'physics-only run; the simulation is not deterministic here')
+        is_anomaly = anomaly is not None and anomaly.is_anomaly
+        n = len(trace)
+        labelled = trace.anomalous.copy() if is_anomaly else np.zeros(n, dtype=bool)
+        if is_anomaly and not labelled.any():
+            raise SimError(f'{name}: the {kind} anomaly never showed in the frames')
         self.render_s += trace.render_s
         self.frames_rendered += len(trace)
         self._write_bag(split, name, trace)
-        is_anomaly = anomaly is not None and anomaly.is_anomaly
-        onset = int(anomaly.onset) if is_anomaly and anomaly is not None else -1
-        n = len(trace)
-        frames = np.arange(n)
-        labelled = (frames >= onset) if is_anomaly else np.zeros(n, dtype=bool)
+        onset = int(np.flatnonzero(labelled)[0]) if is_anomaly else -1
         failed = is_anomaly and not trace.succeeded
+        # A failed task is a failure from the anomaly's onset to the end of the episode.
+        failure_frames = (np.arange(n) >= onset) if failed else np.zeros(n, dtype=bool)
         return {
             'name': name, 'split': split, 'index': index, 'kind': kind,
             'env_seed': env_seed, 'length': n, 'nominal_length': len(nominal),
-            'onset': onset, 'success': trace.succeeded,
+            'onset': onset, 'anomaly_frames': int(labelled.sum()), 'success': trace.succeeded,
             'first_success': trace.first_success, 'failure': failed,
             'anomaly': labelled.astype(int).tolist(),
-            'failure_frames': (labelled & failed).astype(int).tolist(),
+            'failure_frames': failure_frames.astype(int).tolist(),
             'joint_names': list(self.scene.joint_names), 'settings': s,
         }
 
@@ -258,15 +287,15 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
                        seed: int = 0, size: int | str | Sequence[int] = DEFAULT_SIZE,
                        kinds: str | Sequence[str] | None = DEFAULT_KINDS,
                        max_steps: int = DEFAULT_MAX_STEPS, progress: bool = True, *,
-                       rate_hz: float = DEFAULT_RATE_HZ, tail: int = 8, patience: int = 30,
-                       camera: Camera | None = None, antialias: bool = False
-                       ) -> dict[str, Any]:
+                       rate_hz: float = DEFAULT_RATE_HZ, tail: int = 8,
+                       time_cap: float = DEFAULT_TIME_CAP, camera: Camera | None = None,
+                       antialias: bool = False) -> dict[str, Any]:
     """Generate (or complete) a scenario set in ``out_dir``; returns its summary.
 
     Episodes end ``tail`` frames after the task first succeeds. Nominal ones must succeed
-    within ``max_steps`` frames; anomalous ones stop at the latest ``patience`` frames after
-    their nominal run would have ended (times the kind's length factor), and never later
-    than 3 * ``max_steps``.
+    within ``max_steps`` frames; anomalous ones stop at the latest at ``time_cap`` times the
+    length of their nominal run (or the kind's ``length_factor`` times, if larger), and
+    never later than 3 * ``max_steps``: episodes whose task fails run to that cap.
     The summary is what scenarios.json holds plus 'timing' and 'generated'/'reused' names.
     """
     from tqdm import tqdm
@@ -277,8 +306,10 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
         raise SimError(f'max_steps {max_steps} is too short for a task; use at least 10')
     if not rate_hz > 0:
         raise SimError(f'rate_hz must be positive, got {rate_hz}')
-    if tail < 0 or patience < 0:
-        raise SimError(f'tail ({tail}) and patience ({patience}) must be >= 0')
+    if tail < 0:
+        raise SimError(f'tail must be >= 0, got {tail}')
+    if not time_cap >= 1.0:
+        raise SimError(f'time_cap must be at least 1 (times the nominal length), got {time_cap}')
     kinds = parse_kinds(kinds)
     width, height = parse_size(size)
     camera = camera or Camera()
@@ -288,7 +319,7 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
     settings = {
         'format': FORMAT_VERSION, 'task': task, 'seed': int(seed), 'size': [width, height],
         'max_steps': int(max_steps), 'rate_hz': float(rate_hz), 'tail': int(tail),
-        'patience': int(patience), 'antialias': bool(antialias),
+        'time_cap': float(time_cap), 'antialias': bool(antialias),
         'camera': {'lookat': list(camera.lookat), 'distance': camera.distance,
                    'azimuth': camera.azimuth, 'elevation': camera.elevation},
         'versions': _versions(),
@@ -373,6 +404,9 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument('--rate', type=float, default=DEFAULT_RATE_HZ,
                         help='stamp rate in Hz, one frame per control step '
                              '(default: %(default)s)')
+    parser.add_argument('--time-cap', type=float, default=DEFAULT_TIME_CAP,
+                        help='anomalous episodes whose task fails run to this many times '
+                             'their nominal length (default: %(default)s)')
     parser.add_argument('--antialias', action='store_true',
                         help='4x multisampling (about 3x slower rendering)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -385,13 +419,14 @@ def run_sim(args: argparse.Namespace) -> int:
     """Run ``fidel sim`` from parsed arguments; returns the exit status."""
     if getattr(args, 'list_kinds', False):
         for kind, cls in ANOMALIES.items():
-            print(f'{kind:12s} {cls.description}')
+            print(f'{kind:13s} {cls.description}')
         return 0
     try:
         summary = generate_scenarios(
             args.out, task=args.task, n_demos=args.demos, n_tests=args.tests, seed=args.seed,
             size=args.size, kinds=args.kinds, max_steps=args.max_steps,
-            progress=not args.no_progress, rate_hz=args.rate, antialias=args.antialias)
+            progress=not args.no_progress, rate_hz=args.rate, time_cap=args.time_cap,
+            antialias=args.antialias)
     except (SimError, SimDependencyError) as err:
         print(f'fidel sim: error: {err}', file=sys.stderr)
         return 2

@@ -23,6 +23,18 @@ INSTALL_HINT = ("pip install 'metaworld==3.1.1' 'mujoco==3.3.0' gymnasium packag
                 "(or pip install .[sim]); rendering needs Debian's libegl1 libegl-mesa0 "
                 "libgl1-mesa-dri (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa)")
 DISTRACTOR_GEOM = 'fidel_distractor'
+# A person (legs, torso, arms, head: vertical capsules and a sphere) that can walk past.
+# (name, type, size, offset from the feet: across the walking direction, along it, up)
+PASSERBY_PARTS = (
+    ('fidel_passerby_leg_l', 'capsule', (0.065, 0.4), (-0.09, 0.0, 0.45)),
+    ('fidel_passerby_leg_r', 'capsule', (0.065, 0.4), (0.09, 0.0, 0.45)),
+    ('fidel_passerby_torso', 'capsule', (0.16, 0.22), (0.0, 0.0, 1.2)),
+    ('fidel_passerby_arm_l', 'capsule', (0.05, 0.26), (-0.23, 0.0, 1.15)),
+    ('fidel_passerby_arm_r', 'capsule', (0.05, 0.26), (0.23, 0.0, 1.15)),
+    ('fidel_passerby_head', 'sphere', (0.11, 0.0), (0.0, 0.0, 1.68)),
+)
+# Meta-World's floor plane (z of the ground the person stands on).
+FLOOR_Z = -0.913
 # Hidden distractor: transparent (MuJoCo skips alpha-0 geoms) and under the floor.
 _HIDDEN_POS = (0.0, 0.0, -2.0)
 _ROBOT_JOINT_PREFIXES = ('right_j',)
@@ -89,6 +101,12 @@ def _env_class_with_distractor(base: type, mujoco: Any) -> type:
             name=DISTRACTOR_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.03, 0.03],
             pos=list(_HIDDEN_POS), rgba=[0.1, 0.7, 0.2, 0.0], contype=0, conaffinity=0,
             group=1)
+        for name, kind, size, _ in PASSERBY_PARTS:
+            geom_type = (mujoco.mjtGeom.mjGEOM_CAPSULE if kind == 'capsule'
+                         else mujoco.mjtGeom.mjGEOM_SPHERE)
+            spec.worldbody.add_geom(
+                name=name, type=geom_type, size=[size[0], size[1], 0.0], pos=list(_HIDDEN_POS),
+                rgba=[0.5, 0.5, 0.5, 0.0], contype=0, conaffinity=0, group=1)
         model = spec.compile()
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
@@ -138,7 +156,12 @@ class MetaWorldScene:
         self.data = env.data
         self.distractor_id = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM,
                                                    DISTRACTOR_GEOM))
+        self.passerby_ids = [int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name))
+                             for name, *_ in PASSERBY_PARTS]
         self.joint_names, self._qpos_index = self._robot_joints()
+        self._object_dof = self._object_joint_dof()
+        # Camera shake: offsets added to (lookat x, y, z, azimuth, elevation) when rendering.
+        self.camera_offset = np.zeros(5)
         self._defaults = self._snapshot()
         self._renderer: Any = None
         self._cam: Any = None
@@ -152,6 +175,14 @@ class MetaWorldScene:
                 names.append(name)
                 index.append(int(self.model.jnt_qposadr[j]))
         return names, np.array(index, dtype=np.int64)
+
+    def _object_joint_dof(self) -> int | None:
+        """First velocity index of the task object's free joint (None: the task has none)."""
+        free = self.mujoco.mjtJoint.mjJNT_FREE
+        for j in range(self.model.njnt):
+            if int(self.model.jnt_type[j]) == int(free):
+                return int(self.model.jnt_dofadr[j])
+        return None
 
     def _snapshot(self) -> dict[str, np.ndarray]:
         m = self.model
@@ -179,6 +210,7 @@ class MetaWorldScene:
     def reset(self, seed: int) -> np.ndarray:
         """Start an episode whose object and goal positions are drawn from ``seed``."""
         self.restore_model()
+        self.camera_offset[:] = 0.0
         self.env.seed(int(seed))
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')
@@ -238,7 +270,11 @@ class MetaWorldScene:
             cam.azimuth = self.camera.azimuth
             cam.elevation = self.camera.elevation
             self._cam = cam
-        self._renderer.update_scene(self.data, self._cam)
+        cam, c, off = self._cam, self.camera, self.camera_offset
+        cam.lookat[:] = np.asarray(c.lookat) + off[:3]
+        cam.azimuth = c.azimuth + off[3]
+        cam.elevation = c.elevation + off[4]
+        self._renderer.update_scene(self.data, cam)
         return np.ascontiguousarray(self._renderer.render(), dtype=np.uint8)
 
     def show_distractor(self, pos: np.ndarray, rgba: np.ndarray, half_size: float) -> None:
@@ -248,6 +284,39 @@ class MetaWorldScene:
         self.model.geom_pos[g] = (float(pos[0]), float(pos[1]), float(pos[2]) + half_size)
         self.model.geom_rgba[g] = rgba
         self.forward()
+
+    def show_passerby(self, feet: np.ndarray, heading: float, stride: float,
+                      colours: dict[str, np.ndarray]) -> None:
+        """Stand the person with its feet at ``feet`` (x, y) facing ``heading`` (radians);
+        ``stride`` in [-1, 1] swings legs and arms; ``colours``: 'shirt', 'trousers', 'skin'."""
+        along = np.array([np.cos(heading), np.sin(heading)])
+        across = np.array([-along[1], along[0]])
+        for g, (name, _, _, (dx, dy, dz)) in zip(self.passerby_ids, PASSERBY_PARTS):
+            swing = 0.0
+            if '_leg_' in name or '_arm_' in name:
+                sign = 1.0 if name.endswith('_l') else -1.0
+                swing = (0.12 if '_leg_' in name else -0.08) * sign * stride
+            xy = np.asarray(feet, dtype=np.float64) + dx * across + (dy + swing) * along
+            self.model.geom_pos[g] = (xy[0], xy[1], FLOOR_Z + dz)
+            part = ('trousers' if '_leg_' in name else 'skin' if '_head' in name else 'shirt')
+            self.model.geom_rgba[g] = np.array([*colours[part][:3], 1.0])
+            # A world geom's world position is its model position; setting it directly
+            # (instead of forward()) leaves every other body exactly as the physics left it.
+            self.data.geom_xpos[g] = self.model.geom_pos[g]
+
+    def hide_passerby(self) -> None:
+        for g in self.passerby_ids:
+            self.model.geom_pos[g] = _HIDDEN_POS
+            self.model.geom_rgba[g, 3] = 0.0
+            self.data.geom_xpos[g] = _HIDDEN_POS
+
+    def set_object_velocity(self, linear: np.ndarray) -> None:
+        """Set the task object's linear velocity (m/s) and stop its rotation."""
+        if self._object_dof is None:
+            raise SimError(f'{self.task} has no free object to move')
+        d = self._object_dof
+        self.data.qvel[d:d + 3] = linear
+        self.data.qvel[d + 3:d + 6] = 0.0
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -28,6 +28,8 @@ class Trace:
     success: np.ndarray             # (N,) bool, Meta-World's success signal at frame k
     joints: np.ndarray              # (N, J)
     frames: list[np.ndarray] = field(default_factory=list)  # empty unless rendered
+    # (N,) bool: frame k shows the anomaly (from the onset, as the anomaly says)
+    anomalous: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     render_s: float = 0.0
 
     def __len__(self) -> int:
@@ -61,15 +63,15 @@ def rollout(scene: MetaWorldScene, seed: int, anomaly: Anomaly | None = None, *,
     """Run the expert from ``scene.reset(seed)``.
 
     The episode ends ``tail`` frames after the first success or at ``max_frames`` frames.
-    From ``anomaly.onset`` on, the anomaly may change the scene (once, at onset), what the
-    expert observes, and the action applied.
+    From ``anomaly.onset`` on, the anomaly may change the scene (once at onset, and before
+    each frame), what the expert observes, and the action applied.
     """
     if max_frames < 2:
         raise ValueError(f'max_frames must be at least 2, got {max_frames}')
     obs = scene.reset(seed)
     goal = np.array(obs[-3:], dtype=np.float64)
     onset = anomaly.onset if anomaly is not None else None
-    objs, hands, grabs, succ, joints, frames = [], [], [], [], [], []
+    objs, hands, grabs, succ, joints, frames, anomalous = [], [], [], [], [], [], []
     success = False
     first: int | None = None
     render_s = 0.0
@@ -77,6 +79,8 @@ def rollout(scene: MetaWorldScene, seed: int, anomaly: Anomaly | None = None, *,
         active = anomaly is not None and onset is not None and k >= onset
         if active and k == onset:
             anomaly.begin(scene)
+        if active:
+            anomaly.update(scene, k)
         objs.append(scene.object_position())
         hands.append(np.array(obs[:3], dtype=np.float64))
         succ.append(success)
@@ -85,6 +89,8 @@ def rollout(scene: MetaWorldScene, seed: int, anomaly: Anomaly | None = None, *,
             t0 = time.perf_counter()
             frames.append(scene.render())
             render_s += time.perf_counter() - t0
+        anomalous.append(active and anomaly.is_anomalous(scene, k, frames[-1] if render
+                                                         else None))
         if (first is not None and k >= first + tail) or k == max_frames - 1:
             grabs.append(np.nan)
             break
@@ -99,4 +105,5 @@ def rollout(scene: MetaWorldScene, seed: int, anomaly: Anomaly | None = None, *,
             first = k + 1
     return Trace(seed=int(seed), obj_pos=np.array(objs), hand_pos=np.array(hands),
                  goal_pos=goal, grab=np.array(grabs), success=np.array(succ, dtype=bool),
-                 joints=np.array(joints), frames=frames, render_s=render_s)
+                 joints=np.array(joints), frames=frames,
+                 anomalous=np.array(anomalous, dtype=bool), render_s=render_s)
