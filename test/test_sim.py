@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -238,6 +239,7 @@ def test_cli(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
     assert 'unknown anomaly kind' in capsys.readouterr().err
     defaults = parser.parse_args([])
     assert (defaults.demos, defaults.tests, defaults.max_steps) == (10, 8, 150)
+    assert defaults.time_cap == 2.0 and defaults.kinds == 'distractor,lighting,drop,miss'
 
 
 def test_new_kind_in_a_few_lines(scene: MetaWorldScene) -> None:
@@ -266,3 +268,104 @@ def test_new_kind_in_a_few_lines(scene: MetaWorldScene) -> None:
         assert 'test-vanish' in parse_kinds('drop,test-vanish')
     finally:
         ANOMALIES.pop('test-vanish', None)
+
+
+NEW_FAILURES = ('knocked', 'wrong_target', 'put_back')
+NEW_BENIGN = ('passerby', 'shake')
+
+
+@pytest.fixture(scope='module')
+def new_kinds(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp('sim_new') / 'out'
+    summary = generate_scenarios(out, n_demos=0, n_tests=6, task='pick-place-v3', seed=5,
+                                 size=32, kinds=NEW_FAILURES + NEW_BENIGN, max_steps=120,
+                                 progress=False)
+    return out, summary
+
+
+def test_new_kinds_labels_and_outcomes(new_kinds: tuple[Path, dict]) -> None:
+    out, summary = new_kinds
+    labels = read_labels(out / 'labels.csv')
+    episodes = {e['kind']: e for e in summary['episodes']}
+    assert set(episodes) == {'nominal', *NEW_FAILURES, *NEW_BENIGN}
+    for kind, e in episodes.items():
+        lab = labels[e['name']]
+        n = e['length']
+        assert len(open_episode(out / 'tests' / e['name'])) == n == len(lab.frames)
+        if kind == 'nominal':
+            continue
+        onset = e['onset']
+        assert 0 < onset < n and lab.anomaly[onset] and not lab.anomaly[:onset].any()
+        assert lab.anomaly.sum() == e['anomaly_frames']
+        if kind in NEW_FAILURES:
+            # Failed tasks run to the cap (2x the nominal run) and are failures from the
+            # onset to the end.
+            assert not e['success'] and e['failure'] and e['first_success'] is None
+            assert n == math.ceil(2.0 * e['nominal_length'])
+            assert lab.anomaly[onset:].all()
+            np.testing.assert_array_equal(lab.failure, np.arange(n) >= onset)
+        else:
+            # Benign, and over before the episode ends (it ends as the nominal run does).
+            assert e['success'] and not e['failure'] and not lab.failure.any()
+            assert n == e['nominal_length']
+            last = int(np.flatnonzero(lab.anomaly)[-1])
+            assert last < n - 1
+            # A shake is one span; a passer-by may be hidden behind the arm for a while.
+            assert lab.anomaly[onset:last + 1].all() or kind == 'passerby'
+    rows = list(csv.reader((out / 'labels.csv').open(newline='')))
+    assert tuple(rows[0]) == LABEL_HEADER
+    assert {r[4] for r in rows[1:]} == {'nominal', *NEW_FAILURES, *NEW_BENIGN}
+
+
+def test_failure_kinds_end_as_described(scene: MetaWorldScene) -> None:
+    nominal = rollout(scene, 21, render=False, max_frames=120)
+    assert nominal.succeeded
+    cap = 2 * len(nominal)
+    start, goal = nominal.obj_pos[0], nominal.goal_pos
+    knocked = make_anomaly('knocked', np.random.default_rng(0))
+    onset = knocked.plan(nominal)
+    assert onset < nominal.close_frame
+    trace = rollout(scene, 21, knocked, render=False, max_frames=cap)
+    assert len(trace) == cap and not trace.success.any()
+    np.testing.assert_array_equal(trace.joints[:onset + 1], nominal.joints[:onset + 1])
+    end = trace.obj_pos[-1]
+    # Out of the hand's reach (x >= -0.5, y >= 0.4), still on the table, never lifted.
+    assert end[0] < -0.52 or end[1] < 0.38
+    assert abs(end[2] - start[2]) < 0.01 and trace.obj_pos[:, 2].max() < start[2] + 0.02
+    wrong = make_anomaly('wrong_target', np.random.default_rng(1))
+    onset = wrong.plan(nominal)
+    assert nominal.lift_frame < onset < nominal.first_success
+    trace = rollout(scene, 21, wrong, render=False, max_frames=cap)
+    assert len(trace) == cap and not trace.success.any()
+    # Held up at the wrong place, far from the goal.
+    assert trace.obj_pos[-1, 2] > start[2] + 0.03
+    assert np.linalg.norm(trace.obj_pos[-1, :2] - goal[:2]) > 0.1
+    assert np.linalg.norm(trace.obj_pos[-1] - (goal + wrong._offset)) < 0.05
+    back = make_anomaly('put_back', np.random.default_rng(2))
+    onset = back.plan(nominal)
+    assert nominal.lift_frame < onset < nominal.first_success
+    trace = rollout(scene, 21, back, render=False, max_frames=cap)
+    assert len(trace) == cap and not trace.success.any()
+    assert trace.obj_pos[onset:, 2].max() > start[2] + 0.02
+    # Back where it started, the hand home: the last frames look like the first ones.
+    assert np.linalg.norm(trace.obj_pos[-1] - start) < 0.02
+    assert np.linalg.norm(trace.hand_pos[-1] - nominal.hand_pos[0]) < 0.03
+    assert np.abs(trace.joints[-1, :7] - nominal.joints[0, :7]).max() < 0.15
+
+
+@pytest.mark.parametrize('kind', NEW_BENIGN)
+def test_benign_kinds_only_change_the_view(scene: MetaWorldScene, kind: str) -> None:
+    nominal = rollout(scene, 22, render=True, max_frames=120)
+    anomaly = make_anomaly(kind, np.random.default_rng(3))
+    onset = anomaly.plan(nominal)
+    assert anomaly.end is not None and onset < anomaly.end < len(nominal)
+    trace = rollout(scene, 22, anomaly, render=True, max_frames=2 * len(nominal))
+    assert trace.succeeded and len(trace) == len(nominal)
+    np.testing.assert_array_equal(trace.joints, nominal.joints)
+    changed = np.array([not np.array_equal(a, b) for a, b in zip(trace.frames, nominal.frames)])
+    # Only the frames labelled anomalous differ; the passer-by is labelled while in view.
+    np.testing.assert_array_equal(changed, trace.anomalous)
+    assert not changed[:onset].any() and not changed[anomaly.end:].any()
+    assert changed.sum() >= 5
+    if kind == 'shake':
+        assert changed[onset:anomaly.end].all()

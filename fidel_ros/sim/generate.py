@@ -133,6 +133,15 @@ def _versions() -> dict[str, str]:
     return found
 
 
+def _ended_otherwise(trace: Trace, anomaly: Anomaly) -> bool:
+    """Whether the run ended otherwise than the anomaly's kind says it must."""
+    if anomaly.outcome == 'succeed':
+        return not trace.succeeded
+    if anomaly.outcome == 'fail':
+        return trace.first_success is not None
+    return False
+
+
 class _Generator:
     """Holds the scene and settings while episodes are generated one by one."""
 
@@ -176,7 +185,9 @@ class _Generator:
             if anomaly.outcome is not None:
                 trial = rollout(self.scene, env_seed, anomaly, render=False, max_frames=limit,
                                 tail=s['tail'])
-                if trial.succeeded != (anomaly.outcome == 'succeed'):
+                # A failed task never succeeds, not even for a moment (the run would stop
+                # early): it runs to the cap.
+                if _ended_otherwise(trial, anomaly):
                     ended = 'failed' if anomaly.outcome == 'succeed' else 'succeeded'
                     reason = f'the task {ended} under {kind} (cap {limit} frames)'
                     continue
@@ -197,8 +208,7 @@ class _Generator:
                                 or not np.array_equal(trace.joints, nominal.joints)):
             raise RuntimeError(f'{name}: the rendered run differs from its physics-only '
                                'run; the simulation is not deterministic here')
-        if anomaly is not None and anomaly.outcome is not None and \
-                trace.succeeded != (anomaly.outcome == 'succeed'):
+        if anomaly is not None and _ended_otherwise(trace, anomaly):
             raise RuntimeError(f'{name}: the rendered {kind} run ended otherwise than its '
                                'physics-only run; the simulation is not deterministic here')
         is_anomaly = anomaly is not None and anomaly.is_anomaly

@@ -6,12 +6,20 @@ target zone, drawn with Pillow in perspective on a wooden table with a lamp, sof
 per-face shading, supersampled and with sensor noise. Nominal episodes vary in block
 position, pace (a smooth monotone time warp), lighting and pixel noise.
 
-Anomalies (``anomaly_labels`` is True from ``onset`` on):
-- ``foreign_object``: a mug appears on the table.
-- ``displaced_object``: the block is knocked to another place; the arm carries on blindly.
+Anomalies (``anomaly_labels`` is True from ``onset`` on, or while it lasts):
+- ``foreign_object``: a mug appears on the table (benign).
+- ``displaced_object``: the block is knocked to another place; the arm carries on blindly
+  (failure).
 - ``put_back``: the arm carries the block back to its start position and returns home, so
-  the frames look like the start of the task.
-- ``light_change``: the lighting dims and turns warm (an anomaly that is not a failure).
+  the frames look like the start of the task (failure).
+- ``wrong_target``: the arm carries the block to a wrong place on the table, puts it down
+  there and returns home (failure).
+- ``light_change``: the lighting dims and turns warm (benign).
+- ``passerby``: a person walks past behind the table; anomalous while in view (benign).
+- ``shake``: the camera shakes (small random shifts and rotations) for a while (benign).
+
+Episodes of the failure kinds can run past the nominal length (``time_cap``): the arm then
+idles at home, as a policy that thinks it is done would, until the cap.
 """
 
 from dataclasses import dataclass
@@ -20,7 +28,14 @@ import math
 import numpy as np
 from PIL import Image, ImageDraw, ImageFilter
 
-ANOMALIES = ('foreign_object', 'displaced_object', 'put_back', 'light_change')
+ANOMALIES = ('foreign_object', 'displaced_object', 'put_back', 'light_change', 'wrong_target',
+             'passerby', 'shake')
+# Kinds that undo the task (failures); the others leave it achievable (benign).
+FAILURE_KINDS = ('put_back', 'displaced_object', 'wrong_target')
+# Default onset (fraction of the nominal episode) and, for passing kinds, duration.
+_ONSETS = {'foreign_object': 0.4, 'displaced_object': 0.2, 'put_back': 0.6,
+           'light_change': 0.4, 'wrong_target': 0.58, 'passerby': 0.25, 'shake': 0.45}
+_DURATIONS = {'passerby': 0.4, 'shake': 0.25}
 TASK = 'pick up the blue block and place it in the green target zone'
 JOINT_NAMES = ('shoulder', 'elbow', 'lift', 'gripper')
 
@@ -125,6 +140,61 @@ def _background(height: int, width: int) -> np.ndarray:
     edge = table & (y > 0.965)
     image[edge] *= 0.6
     return image
+
+
+def _table_mask(height: int, width: int) -> np.ndarray:
+    """Pixels of the table (what hides a person standing behind it), as in _background."""
+    v, u = np.meshgrid((np.arange(height) + 0.5) / height, (np.arange(width) + 0.5) / width,
+                       indexing='ij')
+    w = (_V_FRONT - v) / _Y_SCALE
+    y = w / (1.6 - 0.6 * w)
+    x = (u - 0.5) * (1.0 + 0.6 * y) / _X_SCALE
+    return (y > -0.5) & (y < 1.0) & (np.abs(x) < 1.25) & (w < 1.6 / 0.6 * 0.99)
+
+
+def _draw_person(image: Image.Image, table: np.ndarray, u: float, stride: float,
+                 colours: tuple[tuple[int, int, int], ...]) -> Image.Image:
+    """A person (torso, arms, head) centred at image fraction ``u``, behind the table."""
+    width, height = image.size
+    layer = Image.new('RGBA', image.size, (0, 0, 0, 0))
+    draw = ImageDraw.Draw(layer)
+    shirt, skin, trousers = colours
+    cx, w = u * width, 0.085 * width
+
+    def box(x0, y0, x1, y1, colour, ellipse=False):
+        shape = draw.ellipse if ellipse else draw.rounded_rectangle
+        args = {} if ellipse else {'radius': max(1, int(0.02 * width))}
+        shape([cx + x0 * w, y0 * height, cx + x1 * w, y1 * height], fill=(*colour, 255),
+              **args)
+
+    swing = 0.25 * stride
+    box(-0.85, 0.33, -0.15, 0.6, trousers)
+    box(0.15, 0.33, 0.85, 0.6, trousers)
+    box(-1.45 + swing, 0.13, -0.95 + swing, 0.42, shirt)
+    box(0.95 - swing, 0.13, 1.45 - swing, 0.42, shirt)
+    box(-1.0, 0.1, 1.0, 0.4, shirt)
+    box(-0.55, -0.02, 0.55, 0.11, skin, ellipse=True)
+    alpha = np.asarray(layer, np.float32)[..., 3:] / 255.0 * (~table)[..., None]
+    rgb = np.asarray(layer, np.float32)[..., :3]
+    base = np.asarray(image, np.float32)
+    return Image.fromarray(np.clip(base * (1 - alpha) + rgb * alpha, 0, 255).astype(np.uint8))
+
+
+def _shake(image: np.ndarray, dx: float, dy: float, degrees: float) -> np.ndarray:
+    """The image as seen by a camera shifted by (dx, dy) image fractions and rolled by
+    ``degrees`` (|dx|, |dy| <= 0.024, |degrees| <= 2), zoomed 10 % so no border shows."""
+    height, width = image.shape[:2]
+    small = Image.fromarray(np.clip(image, 0, 255).astype(np.uint8))
+    a = math.radians(degrees)
+    zoom = 1.0 / 1.1
+    cos, sin = zoom * math.cos(a), zoom * math.sin(a)
+    cx, cy = width / 2, height / 2
+    # Output pixel (x, y) samples the input at this affine map of it.
+    coeffs = (cos, -sin, cx - cos * cx + sin * cy + dx * width,
+              sin, cos, cy - sin * cx - cos * cy + dy * height)
+    moved = small.transform(small.size, Image.Transform.AFFINE, coeffs,
+                            resample=Image.Resampling.BILINEAR)
+    return np.asarray(moved, np.float32)
 
 
 class _Canvas:
@@ -289,10 +359,12 @@ def _put_back_plan(state: np.ndarray, block: np.ndarray, held: bool, start: np.n
 
 def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str | None = None,
                  onset: int | None = None, size: tuple[int, int] = (128, 128),
-                 noise: float = 2.0) -> ToyEpisode:
+                 noise: float = 2.0, time_cap: float = 1.0) -> ToyEpisode:
     """Render one episode; ``n_frames`` is its length at ``speed`` 1 (it lasts n_frames/speed).
 
     ``onset`` is the first anomalous frame (default: a kind-dependent point of the task).
+    An episode of a failure kind lasts ``time_cap`` times the nominal length (the arm idles
+    at the end); the others last the nominal length.
     """
     if anomaly is not None and anomaly not in ANOMALIES:
         raise ToySceneError(f'unknown anomaly {anomaly!r}; choose one of {ANOMALIES} or None')
@@ -300,17 +372,21 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
         raise ToySceneError(f'n_frames must be at least 4; got {n_frames}')
     if not speed > 0:
         raise ToySceneError(f'speed must be positive; got {speed}')
+    if not time_cap >= 1.0:
+        raise ToySceneError(f'time_cap must be at least 1; got {time_cap}')
     height, width = int(size[0]), int(size[1])
     if height < 16 or width < 16:
         raise ToySceneError(f'size must be at least 16 x 16 pixels; got {size}')
     rng = np.random.default_rng(seed)
     count = max(4, int(round(n_frames / speed)))
+    total = max(count, int(round(count * time_cap))) if anomaly in FAILURE_KINDS else count
+    end = total
     if anomaly is not None:
-        default = {'foreign_object': 0.4, 'displaced_object': 0.2, 'put_back': 0.6,
-                   'light_change': 0.4}[anomaly]
-        onset = int(round(default * (count - 1))) if onset is None else int(onset)
+        onset = int(round(_ONSETS[anomaly] * (count - 1))) if onset is None else int(onset)
         if not 0 <= onset < count:
             raise ToySceneError(f'onset must be a frame index in [0, {count}); got {onset}')
+        if anomaly in _DURATIONS:
+            end = min(count, onset + max(2, int(round(_DURATIONS[anomaly] * count))))
     else:
         onset = None
 
@@ -326,13 +402,24 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
     brightness = 1.0 + rng.normal(0.0, 0.02)
     mug_at = np.array([rng.uniform(-0.25, 0.2), rng.uniform(0.05, 0.2)])
     knocked = start + np.array([rng.uniform(0.25, 0.4), rng.uniform(-0.28, -0.2)])
+    # A separate stream for the newer kinds, so that the frames of the older ones (and of
+    # nominal episodes) stay as they were.
+    more = np.random.default_rng([seed, 1])
+    wrong = np.array([more.uniform(-0.05, 0.15), more.uniform(0.0, 0.1)])
+    person = (tuple(int(c) for c in more.integers(40, 220, size=3)),
+              ((224, 180, 150), (170, 120, 90), (110, 75, 55))[int(more.integers(3))],
+              (int(more.integers(30, 90)),) * 3)
+    # From just inside one edge of the view to just inside the other: in view throughout.
+    walk = (-0.1, 1.1) if more.integers(2) else (1.1, -0.1)
+    shake = np.clip(more.normal(0.0, 1.0, (total, 3)), -2.0, 2.0) * np.array([0.012, 0.012, 1.0])
 
     ss = _SUPERSAMPLE
     background = _background(height * ss, width * ss)
-    frames = np.empty((count, height, width, 3), np.uint8)
-    joints = np.empty((count, len(JOINT_NAMES)))
-    progress = np.empty(count)
-    labels = np.zeros(count, bool)
+    table = _table_mask(height * ss, width * ss) if anomaly == 'passerby' else None
+    frames = np.empty((total, height, width, 3), np.uint8)
+    joints = np.empty((total, len(JOINT_NAMES)))
+    progress = np.empty(total)
+    labels = np.zeros(total, bool)
     block = start.copy()
     held = False
     back_plan = None
@@ -343,16 +430,18 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
         return tau + a1 * math.sin(math.pi * tau) / math.pi + a2 * math.sin(
             2 * math.pi * tau) / (2 * math.pi)
 
-    for i in range(count):
-        anomalous = onset is not None and i >= onset
+    for i in range(total):
+        anomalous = onset is not None and onset <= i < end
         labels[i] = anomalous
-        progress[i] = np.nan if anomaly == 'put_back' and anomalous else warp(i)
+        replanned = anomaly in ('put_back', 'wrong_target') and onset is not None and i >= onset
+        progress[i] = np.nan if replanned else min(1.0, warp(i))
         # Sub-steps between frames, so that a coarse frame rate never skips a grasp.
         for t in (np.linspace(i - 1, i, 9)[1:] if i > 0 else (0.0,)):
-            if anomaly == 'put_back' and t >= onset:
+            if anomaly in ('put_back', 'wrong_target') and t >= onset:
                 if back_plan is None:
                     back_plan = _put_back_plan(_interpolate(plan, warp(onset)), block, held,
-                                               start, (count - 1 - onset) / (count - 1))
+                                               start if anomaly == 'put_back' else wrong,
+                                               (count - 1 - onset) / (count - 1))
                 state = _interpolate(back_plan, (t - onset) / (count - 1))
             else:
                 state = _interpolate(plan, warp(t))
@@ -370,6 +459,11 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
         joints[i] = (shoulder, elbow, z, grip)
 
         canvas = _Canvas(background * brightness)
+        if anomaly == 'passerby' and anomalous:
+            a = (i - onset) / max(1, end - onset - 1)
+            canvas.image = _draw_person(canvas.image, table, walk[0] + a * (walk[1] - walk[0]),
+                                        math.sin(2 * math.pi * a * 2.5), person)
+            canvas.draw = ImageDraw.Draw(canvas.image)
         _draw_target(canvas, place)
         canvas.shadow_ellipse(block[0], block[1], _BLOCK_SIZE * 0.75, _BLOCK_SIZE * 0.9,
                               block_z, strength=170)
@@ -381,6 +475,8 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
         if anomaly == 'light_change' and anomalous:
             ramp = min(1.0, (i - onset + 1) / 3.0)
             image = image * (1.0 - ramp * np.array([0.3, 0.42, 0.55]))
+        if anomaly == 'shake' and anomalous:
+            image = _shake(image, *shake[i])
         small = Image.fromarray(np.clip(image, 0, 255).astype(np.uint8)).resize(
             (width, height), Image.Resampling.BOX)
         pixels = np.asarray(small, np.float32) + rng.normal(0.0, noise, (height, width, 3))

@@ -9,16 +9,17 @@ use it; `fidel sim` (Meta-World on MuJoCo) is the realistic one.
 """
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm import tqdm
 
 from fidel_ros.data.bags import write_episode_bag
 from fidel_ros.data.labels import write_labels
-from fidel_ros.sim.toy import JOINT_NAMES, make_episode, TASK
+from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, JOINT_NAMES, make_episode, TASK, \
+    ToySceneError
 
-# Toy anomalies that undo the task are failures; the others leave it achievable (benign).
-FAILURE_KINDS = ('put_back', 'displaced_object')
+# The default test cycle: nominal, then these kinds.
 TEST_KINDS = (None, 'foreign_object', 'light_change', 'displaced_object', 'put_back')
 RATE_HZ = 10.0
 START_NS = 1_735_689_600 * 10**9
@@ -37,20 +38,33 @@ def _write(out: Path, split: str, name: str, episode) -> Path:
 
 def generate_toy_scenarios(out_dir: str | Path, n_demos: int = 12, n_tests: int = 5,
                            seed: int = 0, size: tuple[int, int] = (128, 128),
-                           n_frames: int = 40, progress: bool = True) -> dict:
-    """Write a toy scenario set (reusing episodes already written); returns its summary."""
+                           n_frames: int = 40, progress: bool = True,
+                           kinds: Sequence[str] | None = None,
+                           time_cap: float = 1.0) -> dict:
+    """Write a toy scenario set (reusing episodes already written); returns its summary.
+
+    Test episodes cycle nominal and ``kinds`` (default: foreign_object, light_change,
+    displaced_object, put_back); episodes of failure kinds last ``time_cap`` times the
+    nominal length. Labels: anomaly=1 on the frames showing the anomaly, failure=1 from
+    the onset to the end in episodes of a failure kind.
+    """
+    cycle = TEST_KINDS if kinds is None else (None, *kinds)
+    unknown = [k for k in cycle[1:] if k not in ANOMALIES]
+    if unknown:
+        raise ToySceneError(f'unknown toy anomaly kind(s) {", ".join(map(str, unknown))}; '
+                            f'known: {", ".join(ANOMALIES)}')
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, episodes = [], []
     plan = [('demos', f'demo_{i:03d}', None, 1.0) for i in range(n_demos)]
     for i in range(n_tests):
-        kind = TEST_KINDS[i % len(TEST_KINDS)]
+        kind = cycle[i % len(cycle)]
         plan.append(('tests', f'test_{i:03d}_{kind or "nominal"}', kind, 1.0))
     for index, (split, name, kind, speed) in enumerate(tqdm(plan, desc='toy scenes',
                                                             unit='episode',
                                                             disable=not progress)):
         episode = make_episode(seed * 1000 + index, n_frames=n_frames, speed=speed,
-                               anomaly=kind, size=size)
+                               anomaly=kind, size=size, time_cap=time_cap)
         _write(out, split, name, episode)
         failure = kind in FAILURE_KINDS
         episodes.append({'name': name, 'split': split, 'kind': kind or 'nominal',
@@ -58,12 +72,14 @@ def generate_toy_scenarios(out_dir: str | Path, n_demos: int = 12, n_tests: int 
                          'failure': failure})
         if split == 'tests':
             for frame, anomalous in enumerate(episode.anomaly_labels):
+                failed = failure and episode.onset is not None and frame >= episode.onset
                 rows.append({'episode': name, 'frame': frame, 'anomaly': int(anomalous),
-                             'failure': int(bool(anomalous) and failure),
+                             'failure': int(failed),
                              'kind': kind or 'nominal',
                              'onset': '' if episode.onset is None else episode.onset})
     write_labels(out / 'labels.csv', rows)
     summary = {'scenes': 'toy', 'task': TASK, 'seed': seed, 'size': list(size),
-               'rate_hz': RATE_HZ, 'episodes': episodes}
+               'rate_hz': RATE_HZ, 'time_cap': time_cap,
+               'kinds': [k for k in cycle[1:]], 'episodes': episodes}
     (out / 'scenarios.json').write_text(json.dumps(summary, indent=1))
     return summary
