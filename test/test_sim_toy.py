@@ -58,6 +58,8 @@ def test_scenarios_with_chosen_kinds_and_a_time_cap(tmp_path: Path) -> None:
     assert summary['kinds'] == kinds and summary['time_cap'] == 2.0
     assert json.loads((tmp_path / 'scenarios.json').read_text())['kinds'] == kinds
     labels = read_labels(tmp_path / 'labels.csv')
+    header = (tmp_path / 'labels.csv').read_text().splitlines()[0]
+    assert header == 'episode,frame,anomaly,failure,kind,onset'
     tests = {e['kind']: e for e in summary['episodes'] if e['split'] == 'tests'}
     assert set(tests) == {'nominal', *kinds}
     for kind, e in tests.items():

@@ -8,6 +8,7 @@ The toy scene needs no physics engine and renders in milliseconds, so CI and qui
 use it; `fidel sim` (Meta-World on MuJoCo) is the realistic one.
 """
 
+import csv
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,13 +16,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 from fidel_ros.data.bags import write_episode_bag
-from fidel_ros.data.labels import write_labels
 from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, JOINT_NAMES, make_episode, TASK, \
     ToySceneError
 
 # The default test cycle: nominal, then these kinds.
 TEST_KINDS = (None, 'foreign_object', 'light_change', 'displaced_object', 'put_back')
 RATE_HZ = 10.0
+LABEL_COLUMNS = ('episode', 'frame', 'anomaly', 'failure', 'kind', 'onset')
 START_NS = 1_735_689_600 * 10**9
 
 
@@ -76,8 +77,12 @@ def generate_toy_scenarios(out_dir: str | Path, n_demos: int = 12, n_tests: int 
                 rows.append({'episode': name, 'frame': frame, 'anomaly': int(anomalous),
                              'failure': int(failed),
                              'kind': kind or 'nominal',
-                             'onset': '' if episode.onset is None else episode.onset})
-    write_labels(out / 'labels.csv', rows)
+                             'onset': -1 if episode.onset is None else episode.onset})
+    # The columns fidel sim writes (the kind and onset columns too).
+    with (out / 'labels.csv').open('w', newline='') as handle:
+        writer = csv.DictWriter(handle, LABEL_COLUMNS, lineterminator='\n')
+        writer.writeheader()
+        writer.writerows(rows)
     summary = {'scenes': 'toy', 'task': TASK, 'seed': seed, 'size': list(size),
                'rate_hz': RATE_HZ, 'time_cap': time_cap,
                'kinds': [k for k in cycle[1:]], 'episodes': episodes}
