@@ -371,6 +371,23 @@ class Thresholds:
                               heatmap[None, :], joint_scores=np.array([joint_score]))
         return self.decide_episode(frame)[0]
 
+    def rule_score(self, rule: str, decision: Decision, score: float,
+                   t_min: int) -> tuple[float, float]:
+        """(statistic, threshold) that ``rule`` compares for one frame: the frame is flagged
+        when the statistic exceeds the threshold. For the conformal rules the statistic is
+        a normalised deviation and the threshold the calibrated band width; the Gaussian
+        and global-quantile baselines compare D_A itself."""
+        rule = _check_rule(rule)
+        if rule == 'cp_time':
+            return decision.time_statistic, self.h_time
+        if rule == 'cp_space':
+            return decision.space_statistic, self.h_space
+        if rule == 'cp_fused':
+            return decision.fused_statistic, self.h_fused
+        if rule == 'gaussian':
+            return float(score), float(self.gaussian_upper[t_min])
+        return float(score), self.global_threshold
+
     def decide_episode(self, episode: EpisodeScores) -> EpisodeDecisions:
         """Decisions of all rules for every frame of an episode (as in replay)."""
         self._check_episode(episode)

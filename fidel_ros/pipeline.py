@@ -35,11 +35,19 @@ class PipelineError(ValueError):
 
 @dataclass
 class FrameResult:
-    """Everything the monitor knows about one frame."""
+    """Everything the monitor knows about one frame.
+
+    ``score`` is the anomaly statistic of the active threshold rule (``rule``) and
+    ``threshold`` what it is compared with: the frame is anomalous when score > threshold
+    (before debouncing). ``transport_cost`` is the paper's D_A, the transport cost to the
+    memory at the aligned step ``t_min``, and ``mean`` its calibrated nominal level there.
+    """
 
     stamp_ns: int
     score: float
     threshold: float
+    rule: str
+    transport_cost: float
     mean: float
     t_min: int
     progress: float
@@ -186,16 +194,14 @@ class OnlinePipeline:
                                   elapsed_s=elapsed_s)
         decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap,
                                           frame.joint_score)
-        raw = {
-            'cp_space': decision.cp_space, 'cp_time': decision.cp_time,
-            'cp_fused': decision.cp_fused,
-            'gaussian': decision.gaussian, 'global_quantile': decision.global_quantile,
-        }[self.threshold_rule]
+        raw = decision.flag(self.threshold_rule)
+        statistic, threshold = self.thresholds.rule_score(self.threshold_rule, decision,
+                                                          frame.score, frame.t_min)
         anomaly = self.debouncer.update(raw)
         done = time.perf_counter()
         return FrameResult(
-            stamp_ns=int(stamp_ns), score=frame.score, threshold=decision.threshold,
-            mean=decision.mean, t_min=frame.t_min, progress=frame.progress,
+            stamp_ns=int(stamp_ns), score=statistic, threshold=threshold,
+            rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean, t_min=frame.t_min, progress=frame.progress,
             patch_fraction=decision.patch_fraction,
             patch_fraction_threshold=self.thresholds.patch_fraction,
             joint_score=frame.joint_score, anomaly=anomaly,

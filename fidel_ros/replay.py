@@ -75,6 +75,8 @@ def _row(episode: str, index: int, result: FrameResult, failure: bool,
         'anomaly_gaussian': result.anomaly_gaussian, 'anomaly': result.anomaly,
         'failure': failure, 'anomaly_global_quantile': result.anomaly_global_quantile,
         'mean': result.mean, 'joint_score': result.joint_score,
+        'transport_cost': result.transport_cost, 'rule': result.rule,
+        'anomaly_cp_fused': result.anomaly_cp_fused,
         'vlm_verdict': verdict.verdict if verdict else '',
         'vlm_explanation': verdict.explanation if verdict else '',
         'latency_ms': result.latency_s * 1e3,
@@ -95,7 +97,7 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
     gate.reset()
     latch = FailureLatch()
     summary = EpisodeReplay(source.name)
-    series: dict[str, list] = {k: [] for k in ('frame', 'score', 'mean', 'threshold',
+    series: dict[str, list] = {k: [] for k in ('frame', 'score', 'threshold',
                                                'anomaly', 'failure')}
     latencies, baseline_rows = [], []
     # The paper's VLM-only baseline asks about the last five frames every fifth frame.
@@ -140,7 +142,7 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
                 rows.write(row)
                 all_rows.write(row)
                 for key, value in (('frame', frame.index), ('score', result.score),
-                                   ('mean', result.mean), ('threshold', result.threshold),
+                                   ('threshold', result.threshold),
                                    ('anomaly', result.anomaly), ('failure', latch.failed)):
                     series[key].append(value)
                 latencies.append(result.latency_s)
@@ -178,8 +180,7 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
     summary.mean_latency_ms = float(np.mean(latencies) * 1e3) if latencies else math.nan
     episode_labels = labels.get(source.name) if labels else None
     plot_episode(episode_dir / 'plot.png', frames=np.array(series['frame']),
-                 scores=np.array(series['score']), mean=np.array(series['mean']),
-                 threshold=np.array(series['threshold']),
+                 scores=np.array(series['score']), threshold=np.array(series['threshold']),
                  anomaly_flags=np.array(series['anomaly'], dtype=bool),
                  failure_flags=np.array(series['failure'], dtype=bool),
                  labels=episode_labels, title=source.name)

@@ -44,7 +44,7 @@ def _manual(mean: float = 0.0, steps: int = 3, n_patches: int = 10, h_space: flo
 
 
 @pytest.mark.parametrize('alpha', [0.1, 0.2])
-@pytest.mark.parametrize('rule', ['cp_time', 'cp_space'])
+@pytest.mark.parametrize('rule', ['cp_time', 'cp_space', 'cp_fused'])
 def test_false_alarm_rate_within_alpha(study, alpha, rule):
     row = study[alpha, rule]
     # Held-out nominal episodes with any alarm, over fresh calibration draws per trial.
@@ -63,6 +63,27 @@ def test_space_rule_detects_small_local_deviation_more_often(study):
     time = study[0.1, 'cp_time']['detection_rate']
     assert space >= 0.8
     assert space >= time + 0.15
+
+
+def test_fused_rule_catches_a_joint_deviation_the_image_does_not_show(task_and_calib):
+    """A gripper that opens mid-transport: nominal images, joints far from the demos."""
+    task, calib, rng = task_and_calib
+    thresholds = calibrate(calib[:20], calib[20:], task.steps, 0.1)
+    assert thresholds.has_joints
+    caught = by_image = 0
+    for _ in range(20):
+        episode = sample_episode(task, rng)
+        late = np.arange(len(episode)) >= len(episode) // 2
+        episode.joint_scores = np.where(late, episode.joint_scores + 4.0, episode.joint_scores)
+        decisions = thresholds.decide_episode(episode)
+        by_image += bool(decisions.cp_time[late].any())
+        caught += bool(decisions.cp_fused[late].any())
+    assert caught >= 18 and caught >= by_image + 10
+    # Frames scored without joints (NaN) fall back to the visual statistic.
+    episode = sample_episode(task, rng)
+    episode.joint_scores = np.full(len(episode), np.nan)
+    decisions = thresholds.decide_episode(episode)
+    np.testing.assert_array_equal(decisions.fused_statistic, decisions.time_statistic)
 
 
 def test_format_table_lists_every_row(study):
@@ -193,7 +214,8 @@ def test_decide_matches_decide_episode(task_and_calib):
     episode = sample_episode(task, rng, deviation=Deviation((2,), 0.4))
     batch = th.decide_episode(episode)
     for i in range(len(episode)):
-        assert th.decide(episode.scores[i], episode.t_min[i], episode.heatmaps[i]) == batch[i]
+        assert th.decide(episode.scores[i], episode.t_min[i], episode.heatmaps[i],
+                         episode.joint_scores[i]) == batch[i]
 
 
 def test_state_round_trip_through_safetensors(task_and_calib, tmp_path):

@@ -22,16 +22,16 @@ BASE_COLUMNS: tuple[str, ...] = (
 )
 EXTRA_COLUMNS: tuple[str, ...] = (
     'anomaly_global_quantile', 'mean', 'joint_score', 'vlm_verdict', 'vlm_explanation',
-    'latency_ms',
+    'latency_ms', 'anomaly_cp_fused', 'transport_cost', 'rule',
 )
 RESULT_COLUMNS: tuple[str, ...] = BASE_COLUMNS + EXTRA_COLUMNS
 RULE_COLUMNS: tuple[str, ...] = (
-    'anomaly_cp_time', 'anomaly_cp_space', 'anomaly_gaussian', 'anomaly_global_quantile',
-    'anomaly',
+    'anomaly_cp_time', 'anomaly_cp_space', 'anomaly_cp_fused', 'anomaly_gaussian',
+    'anomaly_global_quantile', 'anomaly',
 )
 _INT_COLUMNS = frozenset({'frame', 'stamp_ns', 't_min'})
 _BOOL_COLUMNS = frozenset(RULE_COLUMNS + ('failure',))
-_TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation'})
+_TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation', 'rule'})
 SCORES_FILE = 'scores.csv'
 
 

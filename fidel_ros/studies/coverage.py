@@ -87,7 +87,12 @@ def sample_episode(task: SyntheticTask, rng: np.random.Generator,
         offset = deviation.magnitude * task.patch_noise[patches, None] * signs
         late = progress >= deviation.start
         features[np.ix_(late, patches)] += offset
-    return score_features(task, features, name)
+    scored = score_features(task, features, name)
+    # Joint deviation at the aligned step: RMS of 7 standard normals, wider mid-task (the
+    # fused rule's second channel).
+    spread = 1.0 + 0.5 * np.sin(np.pi * scored.t_min / max(task.steps - 1, 1))
+    scored.joint_scores = np.sqrt(np.mean(rng.normal(size=(n, 7)) ** 2, axis=1)) * spread
+    return scored
 
 
 def coverage_study(alphas: Sequence[float] = (0.05, 0.1, 0.2),
