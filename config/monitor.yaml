@@ -54,5 +54,10 @@ fidel:
       # anomalous frames in a row before the VLM is asked; seconds between calls
       min_consecutive: 1
       cooldown: 5.0
+      # openai: structured output: auto (the answer's JSON schema, dropped if refused),
+      # json_schema, json_object or none
+      response_format: auto
+      # camera frames up to the current one sent as a clip (1: the current frame only)
+      clip_frames: 1
       fixed_verdict: failure
       fixed_delay: 0.0

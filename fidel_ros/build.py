@@ -7,6 +7,7 @@ memory, calibrate the conformal thresholds, and save it all in one safetensors f
 """
 
 import argparse
+import sys
 from dataclasses import dataclass, field
 import time
 
@@ -16,6 +17,8 @@ from tqdm import tqdm
 
 from fidel_ros.conformal import calibrate, check_calibration_size, EpisodeScores
 from fidel_ros.data.bags import EpisodeSource, find_episodes
+from fidel_ros.data.lerobot import dataset_tasks, parse_episode_selection
+from fidel_ros.data.storage import describe, source_metadata
 from fidel_ros.encoders import build_encoder, Encoder
 from fidel_ros.masks import load_mask
 from fidel_ros.memory import align_to_steps, build_memory, default_steps, Memory, split_episodes
@@ -129,7 +132,8 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
         metadata={'task': task, 'seed': seed, 'image_size': list(image_size),
                   'split': {'memory': split.memory, 'calib_a': split.calib_a,
                             'calib_b': split.calib_b},
-                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search})
+                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search,
+                  **source_metadata(sources, image_topic, joint_topic, camera)})
 
     # Calibration episodes are scored exactly as the pipeline will score live frames.
     scorer = Scorer(memory, search=search, device=str(encoder.device))
@@ -155,16 +159,25 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
 
 
 def build_memory_command(args: argparse.Namespace) -> int:
-    sources = find_episodes(args.demos)
+    sources = find_episodes(args.demos, state_key=args.state_key,
+                            episodes=parse_episode_selection(args.episode_selection))
     if not sources:
         raise BuildError(f'no recordings found in {args.demos}: give bag directories, .mcap '
                          'or .db3 files, folders of bags, or LeRobot dataset directories')
+    task = args.task
+    if task is None:
+        tasks = dataset_tasks(sources)
+        task = tasks[0] if tasks else ''
+        if len(tasks) > 1:
+            print(f'note: the demonstrations carry {len(tasks)} tasks; the memory keeps the '
+                  f'most frequent, {task!r}; give --task to choose', file=sys.stderr)
     device = resolve_device(args.device)
-    encoder = build_encoder(args.encoder, device=device, weights=args.encoder_weights)
+    encoder = build_encoder(args.encoder, device=device, weights=args.encoder_weights,
+                            domain=args.domain)
     memory, summary = build_memory_from_sources(
         sources, encoder, steps=args.steps, alpha=args.alpha,
         patch_fraction=args.patch_fraction, mask_path=args.mask, seed=args.seed,
-        task=args.task, image_topic=args.image_topic, joint_topic=args.joint_topic,
+        task=task, image_topic=args.image_topic, joint_topic=args.joint_topic,
         camera=args.camera, pca_dims=args.pca, search=args.search, progress=not args.quiet)
     memory.save(args.output)
     split = summary['split']
@@ -177,6 +190,10 @@ def build_memory_command(args: argparse.Namespace) -> int:
           f"{summary['grid'][1]}, F={summary['feature_dim']} ({summary['encoder']}), "
           f"calibrated for {summary['search']} search\n"
           f"  alpha     {summary['alpha']}, patch fraction {summary['patch_fraction']}\n"
+          f"  source    {describe(memory.metadata.get('source_storage'))}"
+          f"{', camera ' + memory.metadata['camera'] if memory.metadata.get('camera') else ''}"
+          f"{', domain step ' + encoder.config['domain'] if 'domain' in encoder.config else ''}"
+          f"\n  task      {task!r}\n"
           f"  thresholds {summary['thresholds']}\n"
           f"  time      {summary['seconds']} s")
     return 0

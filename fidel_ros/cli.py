@@ -31,7 +31,9 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--joint-topic', default='/joint_states',
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None,
-                   help='LeRobot camera key (default: the first video feature)')
+                   help='LeRobot camera key (default: the first video feature); the memory '
+                        'remembers it')
+    _add_lerobot_selection(p)
     p.add_argument('--encoder', default='efficientnet-lite0',
                    help='patch encoder (default: %(default)s; also resnet18, dinov2-small, '
                         'dinov2-base)')
@@ -47,7 +49,14 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--mask', default=None, metavar='PNG',
                    help='patch mask image, white = watched (same size as the camera frames)')
     p.add_argument('--seed', type=int, default=0, help='seed of the split (default: 0)')
-    p.add_argument('--task', default='', help='task description, for the semantic filter')
+    p.add_argument('--task', default=None,
+                   help='task description, for the semantic filter (default: the LeRobot '
+                        "dataset's task text, else none)")
+    p.add_argument('--domain', default=None, metavar='STEP',
+                   help='preprocessing before the encoder, on the memory and on every query '
+                        'frame, that brings compressed and raw frames into one domain: '
+                        'blur:SIGMA or jpeg:QUALITY (see docs/benchmarks.md, "Compressed '
+                        'video against raw frames"; default: none)')
     p.add_argument('--search', choices=['tracked', 'full'], default='tracked',
                    help='temporal alignment the thresholds are calibrated for (default: '
                         '%(default)s); the monitor and replay then use it')
@@ -56,6 +65,13 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=_run_build_memory)
+
+
+def _add_lerobot_selection(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--episodes', dest='episode_selection', default=None, metavar='LIST',
+                   help='LeRobot episode indices to use, e.g. 0-9,12 (default: all)')
+    p.add_argument('--state-key', default='observation.state', metavar='KEY',
+                   help='LeRobot feature holding the joint states (default: %(default)s)')
 
 
 def _run_build_memory(args: argparse.Namespace) -> int:
@@ -74,11 +90,18 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('episodes', nargs='+', metavar='EPISODES', help='recordings to replay')
     p.add_argument('--memory', required=True, help='memory file from fidel build-memory')
     p.add_argument('-o', '--output', required=True, metavar='OUT', help='output folder')
-    p.add_argument('--image-topic', default='/camera/image_raw',
-                   help='image topic in the bags (default: %(default)s)')
+    p.add_argument('--image-topic', default=None,
+                   help="image topic in the bags (default: the memory's, else "
+                        '/camera/image_raw; another one is refused without --force-camera)')
     p.add_argument('--joint-topic', default='/joint_states',
                    help='joint-state topic in the bags (default: %(default)s)')
-    p.add_argument('--camera', default=None, help='LeRobot camera key')
+    p.add_argument('--camera', default=None,
+                   help="LeRobot camera key (default: the memory's; another one is refused "
+                        'without --force-camera)')
+    p.add_argument('--force-camera', action='store_true',
+                   help='score a camera key or image topic other than the memory was built '
+                        'from (with a warning)')
+    _add_lerobot_selection(p)
     p.add_argument('--search', choices=['tracked', 'full'], default=None,
                    help='temporal alignment (default: the one the memory was calibrated '
                         'with; another one is refused)')

@@ -108,6 +108,17 @@ def required_demonstrations(alpha: float) -> int:
     return n_total
 
 
+def min_alpha(n_b: int) -> str:
+    """The smallest alpha, rounded up to 3 significant digits, that n_b E_B episodes accept.
+
+    Exactly 1 / (n_b + 1); printed rounded up (1/3 -> 0.334), since rounded down it is refused.
+    """
+    exact = Fraction(1, n_b + 1)
+    digits = 3 - math.floor(math.log10(exact)) - 1
+    value = Fraction(math.ceil(exact * 10 ** digits), 10 ** digits)
+    return f'{float(value):.{max(digits, 0)}f}'.rstrip('0').rstrip('.')
+
+
 def check_calibration_size(n_b: int, alpha: float) -> None:
     """Raise CalibrationError when n_b E_B episodes cannot give a finite threshold."""
     alpha = _check_alpha(alpha)
@@ -116,7 +127,7 @@ def check_calibration_size(n_b: int, alpha: float) -> None:
         return
     hint = 'record more demonstrations'
     if n_b > 0:
-        hint += f' or use alpha >= {1 / (n_b + 1):.3g}'
+        hint += f' or use alpha >= {min_alpha(n_b)}'
     raise CalibrationError(
         f'alpha={alpha:g} needs at least {needed} calibration episodes in E_B '
         f'({required_demonstrations(alpha)} demonstrations in total: half build the memory, '

@@ -8,7 +8,9 @@ Preprocessing (resize, normalisation) is part of the encoder and recorded in
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import math
 import warnings
 from importlib import metadata as importlib_metadata
 from typing import Any, Callable, Sequence
@@ -33,6 +35,47 @@ HUB_IDS = {
     'dinov2-small': 'facebook/dinov2-small',
     'dinov2-base': 'facebook/dinov2-base',
 }
+
+DOMAIN_KINDS = ('blur', 'jpeg')
+
+
+def parse_domain(domain: str | None) -> tuple[str, float] | None:
+    """'blur:1.5' (Gaussian sigma in encoder-input pixels) or 'jpeg:75' (re-encode every
+    frame at that JPEG quality); None or 'none' for no domain step."""
+    if domain is None or domain in ('', 'none'):
+        return None
+    kind, _, value = str(domain).partition(':')
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if kind not in DOMAIN_KINDS or not (
+            (kind == 'blur' and 0 < number <= 10)
+            or (kind == 'jpeg' and number == int(number) and 1 <= number <= 100)):
+        raise EncoderError(f'bad domain step {domain!r}: use blur:SIGMA (0 < SIGMA <= 10, in '
+                           'pixels of the encoder input) or jpeg:QUALITY (1-100), or none')
+    return kind, number
+
+
+def _jpeg_round_trip(frame: np.ndarray, quality: int) -> np.ndarray:
+    from PIL import Image
+    buf = io.BytesIO()
+    image = Image.fromarray(np.ascontiguousarray(frame), 'RGB')
+    image.save(buf, format='JPEG', quality=quality)
+    with Image.open(buf) as image:
+        return np.asarray(image.convert('RGB'))
+
+
+def _gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    radius = max(1, math.ceil(3 * sigma))
+    t = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
+    kernel = torch.exp(-0.5 * (t / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+    channels = x.shape[1]
+    x = F.pad(x, (radius, radius, radius, radius), mode='reflect')
+    x = F.conv2d(x, kernel.view(1, 1, 1, -1).repeat(channels, 1, 1, 1), groups=channels)
+    return F.conv2d(x, kernel.view(1, 1, -1, 1).repeat(channels, 1, 1, 1), groups=channels)
+
 
 # Keys of the config that describe where weights came from, not what they are: two
 # encoders with the same weights_sha256 are the same encoder wherever the files live.
@@ -158,6 +201,7 @@ class Encoder:
         # Measured on a 2-core CPU: batches above 4 are slower per frame (cache-bound).
         self.batch_size = batch_size or (4 if self.device.type == 'cpu' else 32)
         self.reducer: PCAReducer | None = None
+        self._domain: tuple[str, float] | None = None
         self._backbone = backbone.eval().requires_grad_(False)
         sha = _weights_sha256(self._backbone)
         self._backbone.to(self.device)
@@ -202,6 +246,15 @@ class Encoder:
         config['reduction'] = self.reducer.config() if self.reducer is not None else None
         return config
 
+    def set_domain(self, domain: str | None) -> None:
+        """A preprocessing step before the encoder that brings frames stored differently
+        (raw, JPEG, video) into one domain; recorded in the config (absent when None)."""
+        self._domain = parse_domain(domain)
+        self._base_config.pop('domain', None)
+        if self._domain is not None:
+            kind, value = self._domain
+            self._base_config['domain'] = f'{kind}:{value:g}'
+
     def set_reducer(self, reducer: PCAReducer | None) -> None:
         """Apply ``reducer`` after encoding (None removes it)."""
         if reducer is not None and reducer.input_dim != self._raw_dim:
@@ -212,6 +265,10 @@ class Encoder:
 
     def preprocess(self, frames: np.ndarray | Sequence[np.ndarray]) -> torch.Tensor:
         """Frames to a normalised (B, 3, H, W) float tensor on the encoder's device."""
+        if self._domain is not None and self._domain[0] == 'jpeg':
+            if isinstance(frames, np.ndarray) and frames.ndim == 4 and len(frames):
+                _check_frame(frames[0], 'frames')
+            frames = [_jpeg_round_trip(f, int(self._domain[1])) for f in frames]
         if isinstance(frames, np.ndarray) and frames.ndim == 4:
             _check_frame(frames[0] if len(frames) else frames, 'frames')
             batch = self._to_device(frames).permute(0, 3, 1, 2)
@@ -266,6 +323,8 @@ class Encoder:
         if resize:
             x = F.interpolate(x, size=self.input_size, mode='bilinear', align_corners=False,
                               antialias=True)
+        if self._domain is not None and self._domain[0] == 'blur':
+            x = _gaussian_blur(x, self._domain[1])
         return ((x - self._mean) / self._std).contiguous()
 
     def __repr__(self) -> str:
@@ -460,12 +519,21 @@ ENCODER_NAMES = (*_EFFICIENTNET_VARIANTS, 'efficientnet-lite0-random', *HUB_IDS,
 
 
 def build_encoder(name: str = DEFAULT_ENCODER, device: str = 'cpu', weights: str | None = None,
-                  input_size: int | tuple[int, int] | None = None, seed: int = 0) -> Encoder:
+                  input_size: int | tuple[int, int] | None = None, seed: int = 0,
+                  domain: str | None = None) -> Encoder:
     """Build a frozen encoder by name.
 
     ``weights`` is a local weights file (EfficientNet) or a directory / hub id (transformers
     models, loaded with ``local_files_only=True``). ``seed`` only affects random variants.
+    ``domain`` is a preprocessing step before the encoder (see parse_domain).
     """
+    encoder = _build_encoder(name, device, weights, input_size, seed)
+    encoder.set_domain(domain)
+    return encoder
+
+
+def _build_encoder(name: str, device: str, weights: str | None,
+                   input_size: int | tuple[int, int] | None, seed: int) -> Encoder:
     if name not in ENCODER_NAMES:
         raise UnknownEncoderError(
             f'unknown encoder {name!r}; choose one of {", ".join(ENCODER_NAMES)}')
@@ -521,7 +589,7 @@ def encoder_from_config(config: dict[str, Any], device: str = 'cpu',
         raise EncoderError('the memory records no encoder config (no encoder name)')
     encoder = build_encoder(str(config['name']), device=device, weights=weights,
                             input_size=tuple(config.get('input_size', (224, 224))),
-                            seed=int(config.get('seed', 0)))
+                            seed=int(config.get('seed', 0)), domain=config.get('domain'))
     if reduction_state:
         encoder.set_reducer(PCAReducer.from_state(reduction_state))
     check_compatible(config, encoder.config)

@@ -6,17 +6,21 @@ anomalous frames in a row, a cooldown in stream time) and the same failure latch
 """
 
 import argparse
+from collections import deque
 import csv
 from dataclasses import dataclass, field
 import math
 from pathlib import Path
 import shutil
+import sys
 
 import numpy as np
 from tqdm import tqdm
 
 from fidel_ros.data.bags import EpisodeSource, find_episodes
 from fidel_ros.data.labels import read_labels
+from fidel_ros.data.lerobot import parse_episode_selection
+from fidel_ros.data.storage import episode_storage, resolve_input, storage_mismatch
 from fidel_ros.data.results import ResultWriter, SCORES_FILE
 from fidel_ros.pipeline import FailureLatch, FrameResult, OnlinePipeline, PipelineError
 from fidel_ros.plots import annotate, overlay_heatmap, plot_episode, write_heatmap_video
@@ -77,6 +81,7 @@ def _row(episode: str, index: int, result: FrameResult, failure: bool,
         'mean': result.mean, 'joint_score': result.joint_score,
         'vlm_verdict': verdict.verdict if verdict else '',
         'vlm_explanation': verdict.explanation if verdict else '',
+        'vlm_difference': verdict.difference if verdict else '',
         'latency_ms': result.latency_s * 1e3,
     }
 
@@ -98,6 +103,7 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
     series: dict[str, list] = {k: [] for k in ('frame', 'score', 'mean', 'threshold',
                                                'anomaly', 'failure')}
     latencies, baseline_rows = [], []
+    recent: deque[np.ndarray] = deque(maxlen=4)  # scored frames before the current one
     # The paper's VLM-only baseline asks about the last five frames every fifth frame.
     baseline = VlmOnlyBaseline(semantic_filter, task, n_frames=5, query_every=5) \
         if vlm_baseline else None
@@ -129,13 +135,15 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
                     verdict = semantic_filter.judge(JudgeRequest(
                         task=task, reference_rgb=pipeline.reference_frame(result.t_min),
                         current_rgb=frame.rgb, heatmap_rgb=overlay, frame_index=frame.index,
-                        stamp_ns=result.stamp_ns, score=result.score))
+                        stamp_ns=result.stamp_ns, score=result.score,
+                        recent_rgb=tuple(recent)))
                     gate.asked(result.stamp_ns)
                     summary.vlm_calls += 1
                     if verdict.verdict == 'failure':
                         latch.confirm(result.stamp_ns)
                 elif not result.anomaly:
                     gate.ask_now(False, result.stamp_ns)
+                recent.append(frame.rgb)
                 row = _row(source.name, frame.index, result, latch.failed, verdict)
                 rows.write(row)
                 all_rows.write(row)
@@ -191,12 +199,32 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
     return summary
 
 
+def _input_notes(pipeline: OnlinePipeline, sources: list[EpisodeSource], image_topic: str,
+                 joint_topic: str, camera: str | None) -> list[str]:
+    """Warnings about episodes stored unlike the memory's demonstrations (once each)."""
+    memory_storage = pipeline.memory.metadata.get('source_storage')
+    domain = pipeline.encoder.config.get('domain')
+    notes: list[str] = []
+    for source in sources:
+        episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
+        note = storage_mismatch(memory_storage, episode_storage(episode), domain)
+        if note is not None and f'warning: {note}' not in notes:
+            notes.append(f'warning: {note}')
+    return notes
+
+
 def replay_command(args: argparse.Namespace) -> int:
-    sources = find_episodes(args.episodes)
+    sources = find_episodes(args.episodes, state_key=args.state_key,
+                            episodes=parse_episode_selection(args.episode_selection))
     pipeline = OnlinePipeline.from_memory_file(
         args.memory, search=args.search, device=args.device,
         threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
         debounce=args.debounce, encoder_weights=args.encoder_weights)
+    image_topic, camera, notes = resolve_input(pipeline.memory.metadata, args.image_topic,
+                                               args.camera, args.force_camera)
+    notes += _input_notes(pipeline, sources, image_topic, args.joint_topic, camera)
+    for note in notes:
+        print(note, file=sys.stderr)
     semantic_filter = filter_from_args(args)
     gate = SemanticGate(args.vlm_min_consecutive, args.vlm_cooldown)
     task = args.task or pipeline.task
@@ -207,8 +235,8 @@ def replay_command(args: argparse.Namespace) -> int:
     with ResultWriter(out_dir / SCORES_FILE) as all_rows:
         for source in tqdm(sources, desc='replay', unit='episode', disable=args.quiet):
             summaries.append(replay_episode(
-                pipeline, source, out_dir, semantic_filter, gate, task, args.image_topic,
-                args.joint_topic, args.camera, all_rows, video=args.video,
+                pipeline, source, out_dir, semantic_filter, gate, task, image_topic,
+                args.joint_topic, camera, all_rows, video=args.video,
                 vlm_baseline=args.vlm_baseline, labels=labels, bag=args.bag,
                 progress=not args.quiet))
     semantic_filter.close()

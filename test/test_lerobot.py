@@ -147,7 +147,7 @@ def test_read_back_both_layouts(tmp_path: Path, writer) -> None:
 def test_find_episodes_lists_lerobot_sources(tmp_path: Path) -> None:
     root = write_v3(tmp_path / 'ds', [3, 2])
     sources = find_episodes([root])
-    assert [s.name for s in sources] == ['episode_000000', 'episode_000001']
+    assert [s.name for s in sources] == ['ds/episode_000000', 'ds/episode_000001']
     episode = open_episode(sources[1], camera=CAMERAS[0])
     _check_episode(episode, 1, 2)
 

@@ -135,7 +135,8 @@ def test_valid_answer(server, monkeypatch):
     assert req['problems'] == []
     assert req['path'] == '/v1/chat/completions'
     assert req['auth'] == 'Bearer sk-test'
-    assert 'response_format' not in req['body']
+    # structured output by default (issue 15); test_semantic_structured.py covers fallbacks
+    assert req['body']['response_format']['type'] == 'json_schema'
 
 
 def test_url_without_v1_and_no_key(server, monkeypatch):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -323,6 +323,7 @@ class EpisodeSource:
     path: Path
     kind: str = 'bag'  # 'bag' or 'lerobot'
     episode_index: int | None = None
+    state_key: str = 'observation.state'  # LeRobot: the feature holding the joint states
 
     def open(self, image_topic: str = DEFAULT_IMAGE_TOPIC,
              joint_topic: str | None = DEFAULT_JOINT_TOPIC,
@@ -331,7 +332,8 @@ class EpisodeSource:
         if self.kind == 'lerobot':
             from fidel_ros.data.lerobot import LeRobotDataset
             assert self.episode_index is not None
-            return LeRobotDataset(self.path).episode(self.episode_index, camera=camera)
+            return LeRobotDataset(self.path).episode(self.episode_index, camera=camera,
+                                                     state_key=self.state_key)
         return Episode(self.path, image_topic=image_topic, joint_topic=joint_topic)
 
     def __fspath__(self) -> str:
@@ -346,14 +348,39 @@ def _is_lerobot(path: Path) -> bool:
 
 
 def find_episodes(paths: Iterable[str | Path],
-                  lerobot_lister: Callable[[Path], list[EpisodeSource]] | None = None
-                  ) -> list[EpisodeSource]:
+                  lerobot_lister: Callable[..., list[EpisodeSource]] | None = None,
+                  episodes: set[int] | None = None,
+                  state_key: str | None = None) -> list[EpisodeSource]:
     """Expand bag directories, bare .mcap/.db3 files, folders of bags and LeRobot datasets.
 
-    Folders are searched one level deep (sorted by name). Raises EpisodeNotFoundError for
-    a path that does not exist or holds no episode, BagError for duplicate episode names
-    (results and labels are keyed by name).
+    Folders are searched one level deep (sorted by name). LeRobot episodes are named
+    ``<dataset directory>/episode_000000``; ``episodes`` selects episode indices of every
+    LeRobot dataset given (see lerobot.parse_episode_selection) and ``state_key`` is their
+    joint-state feature. Raises EpisodeNotFoundError for a path that does not exist or holds
+    no episode, BagError for duplicate episode names (results and labels are keyed by name).
     """
+    found = _find(paths, lerobot_lister, episodes)
+    if episodes is not None and not any(s.kind == 'lerobot' for s in found):
+        raise BagError('--episodes selects episodes of LeRobot datasets, but none was given; '
+                       'name the bags to use instead')
+    if state_key is not None:
+        found = [replace(s, state_key=state_key) if s.kind == 'lerobot' else s
+                 for s in found]
+    names: dict[str, Path] = {}
+    for source in found:
+        if source.name in names:
+            what = ('two LeRobot datasets in directories of the same name both have an '
+                    'episode' if source.kind == 'lerobot' else 'two episodes are both')
+            raise BagError(
+                f'{what} named {source.name!r} ({names[source.name]} and {source.path}); '
+                'rename one directory, results and labels are keyed by episode name')
+        names[source.name] = source.path
+    return found
+
+
+def _find(paths: Iterable[str | Path],
+          lerobot_lister: Callable[..., list[EpisodeSource]] | None,
+          episodes: set[int] | None) -> list[EpisodeSource]:
     found: list[EpisodeSource] = []
     for raw in paths:
         path = Path(raw)
@@ -365,7 +392,8 @@ def find_episodes(paths: Iterable[str | Path],
             if lerobot_lister is None:
                 from fidel_ros.data.lerobot import list_lerobot_episodes
                 lerobot_lister = list_lerobot_episodes
-            found.extend(lerobot_lister(path))
+            found.extend(lerobot_lister(path, episodes) if episodes is not None
+                         else lerobot_lister(path))
         elif path.is_dir():
             inner = [p for p in sorted(path.iterdir()) if is_bag_path(p) or
                      (p.is_dir() and _is_lerobot(p))]
@@ -373,15 +401,8 @@ def find_episodes(paths: Iterable[str | Path],
                 raise EpisodeNotFoundError(
                     f'{path} holds no ROS 2 bag (directory with metadata.yaml, .mcap or .db3 '
                     'file) and is not a LeRobot dataset (meta/info.json)')
-            found.extend(find_episodes(inner, lerobot_lister))
+            found.extend(_find(inner, lerobot_lister, episodes))
         else:
             raise BagError(f'{path} is not a bag: expected a .mcap or .db3 file, a bag '
                            'directory, a folder of bags or a LeRobot dataset')
-    names: dict[str, Path] = {}
-    for source in found:
-        if source.name in names:
-            raise BagError(
-                f'two episodes are both named {source.name!r} ({names[source.name]} and '
-                f'{source.path}); rename one, results and labels are keyed by episode name')
-        names[source.name] = source.path
     return found

@@ -7,15 +7,19 @@ v3.0: ``meta/episodes/chunk-*/file-*.parquet`` rows give, per episode, the data 
 (``data/chunk_index``, ``data/file_index``) and, per camera, the video file and the span
 ``videos/<key>/from_timestamp`` .. ``to_timestamp`` inside it; several episodes share files.
 
-Frames are decoded with PyAV one at a time; ``observation.state`` gives the joint states.
-Each parquet row is one frame; its video frame is the one nearest to ``from_timestamp +
-timestamp``. Rows without a decodable video frame are skipped and counted.
+Frames are decoded with PyAV one at a time; ``observation.state`` (or another state key)
+gives the joint states. Each parquet row is one frame; its video frame is the one nearest to
+``from_timestamp + timestamp``. Rows without a decodable video frame are skipped and counted.
+
+Episodes are named ``<dataset>/episode_000000`` (the dataset directory's name, then
+LeRobot's own file stem), so that several datasets can be replayed and labelled together.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import re
 from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +37,25 @@ STATE_KEY = 'observation.state'
 
 class LeRobotError(ValueError):
     """A LeRobot dataset is malformed or does not hold what was asked for."""
+
+
+def parse_episode_selection(text: str | None) -> set[int] | None:
+    """'0-9,12' -> {0, ..., 9, 12} (inclusive ranges, as LeRobot's tools take them)."""
+    if text is None or not str(text).strip():
+        return None
+    selected: set[int] = set()
+    for item in str(text).split(','):
+        item = item.strip()
+        match = re.fullmatch(r'(\d+)(?:\s*-\s*(\d+))?', item)
+        if match is None:
+            raise LeRobotError(f'bad episode selection {item!r} in {text!r}: use indices and '
+                               'inclusive ranges, e.g. --episodes 0-9,12')
+        first = int(match.group(1))
+        last = int(match.group(2)) if match.group(2) is not None else first
+        if last < first:
+            raise LeRobotError(f'bad episode range {item!r}: {last} < {first}')
+        selected.update(range(first, last + 1))
+    return selected
 
 
 @dataclass(frozen=True)
@@ -87,6 +110,72 @@ class LeRobotDataset:
             self._episodes = self._index_v2()
         else:
             self._episodes = self._index_v3()
+
+    @property
+    def name(self) -> str:
+        """The dataset's name in episode names: its directory's name."""
+        return self.root.resolve().name
+
+    def tasks(self) -> list[str]:
+        """Task texts of the dataset's episodes, most frequent first (ties by first seen)."""
+        counts: dict[str, int] = {}
+        for index in self.episode_indices:
+            for task in self._episodes[index].tasks:
+                counts[task] = counts.get(task, 0) + 1
+        if not counts:
+            counts = {t: 1 for t in self._tasks_table()}
+        return sorted(counts, key=lambda t: -counts[t])
+
+    def _tasks_table(self) -> list[str]:
+        """meta/tasks.jsonl (v2) or meta/tasks.parquet (v3), in task_index order."""
+        meta = self.root / 'meta'
+        rows: list[tuple[int, str]] = []
+        try:
+            if (meta / 'tasks.jsonl').is_file():
+                for line in (meta / 'tasks.jsonl').read_text().splitlines():
+                    if line.strip():
+                        row = json.loads(line)
+                        rows.append((int(row.get('task_index', len(rows))), str(row['task'])))
+            elif (meta / 'tasks.parquet').is_file():
+                # LeRobot v3 writes the task text as the (pandas) index of the table
+                table = pq.read_table(meta / 'tasks.parquet').to_pylist()
+                for n, row in enumerate(table):
+                    text = row.get('task', row.get('__index_level_0__'))
+                    if text is not None:
+                        rows.append((int(row.get('task_index', n)), str(text)))
+        except Exception as err:  # noqa: BLE001 - json and pyarrow raise several types
+            raise LeRobotError(f'{meta}: cannot read the tasks table: {err}') from None
+        return [text for _, text in sorted(rows)]
+
+    def camera_storage(self, camera_key: str | None = None) -> dict[str, Any]:
+        """How a camera's frames are stored: video (codec, pixel format) or images (format)."""
+        key = self._camera(camera_key)
+        feature = self.features[key]
+        if feature['dtype'] == 'image':
+            for index in self.episode_indices[:1]:
+                row = next(iter(self.episode(index, key)._rows()), None)
+                value = row.get(key) if row else None
+                data = value.get('bytes') if isinstance(value, dict) else value
+                if data:
+                    from fidel_ros.data.storage import image_bytes_storage
+                    return image_bytes_storage(bytes(data))
+            return {'kind': 'image'}
+        info = feature.get('info') or {}
+        codec = info.get('video.codec')
+        storage: dict[str, Any] = {'kind': 'video', 'codec': codec,
+                                   'pix_fmt': info.get('video.pix_fmt')}
+        if not codec:
+            for index in self.episode_indices[:1]:
+                file = self._episodes[index].videos.get(key, (None, 0.0))[0]
+                if file is not None and file.is_file():
+                    try:
+                        with av.open(str(file)) as container:
+                            stream = container.streams.video[0]
+                            storage.update(codec=stream.codec_context.name,
+                                           pix_fmt=stream.codec_context.pix_fmt)
+                    except av.FFmpegError:
+                        pass
+        return storage
 
     @property
     def episode_indices(self) -> list[int]:
@@ -170,27 +259,51 @@ class LeRobotDataset:
                 episodes[index] = _EpisodeInfo(index, length, tasks, data_file, videos)
         return episodes
 
-    def sources(self) -> list[EpisodeSource]:
-        """One EpisodeSource per episode, in index order."""
-        return [EpisodeSource(episode_name_for(i), self.root, 'lerobot', i)
-                for i in self.episode_indices]
+    def sources(self, episodes: set[int] | None = None) -> list[EpisodeSource]:
+        """One EpisodeSource per episode (or per selected episode), in index order."""
+        if episodes is not None:
+            missing = sorted(episodes - set(self._episodes))
+            if missing:
+                raise LeRobotError(
+                    f'{self.root}: no episode(s) {_ranges(missing)}; the dataset holds '
+                    f'{_ranges(self.episode_indices)}')
+        return [EpisodeSource(episode_name_for(i, self.name), self.root, 'lerobot', i)
+                for i in self.episode_indices if episodes is None or i in episodes]
 
-    def episode(self, index: int, camera: str | None = None) -> 'LeRobotEpisode':
+    def episode(self, index: int, camera: str | None = None,
+                state_key: str = STATE_KEY) -> 'LeRobotEpisode':
         """Open one episode; ``camera`` (a feature key) defaults to the first video."""
         if index not in self._episodes:
             raise LeRobotError(f'{self.root}: no episode {index}; episodes are '
-                               f'{self.episode_indices[:10]}...')
-        return LeRobotEpisode(self, self._episodes[index], self._camera(camera))
+                               f'{_ranges(self.episode_indices)}')
+        if state_key != STATE_KEY and state_key not in self.features:
+            numeric = [k for k, v in self.features.items() if isinstance(v, dict)
+                       and v.get('dtype') in ('float32', 'float64')]
+            raise LeRobotError(f'{self.root}: no state key {state_key!r}; numeric features '
+                               f'are: {", ".join(numeric) or "none"}')
+        return LeRobotEpisode(self, self._episodes[index], self._camera(camera), state_key)
 
 
-def episode_name_for(index: int) -> str:
-    """Name of a LeRobot episode in results and labels, as in LeRobot's own file names."""
-    return f'episode_{index:06d}'
+def _ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0-2,5'."""
+    runs: list[list[int]] = []
+    for i in sorted(indices):
+        if runs and runs[-1][1] == i - 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ','.join(str(a) if a == b else f'{a}-{b}' for a, b in runs) or 'none'
 
 
-def list_lerobot_episodes(root: Path) -> list[EpisodeSource]:
+def episode_name_for(index: int, dataset: str | None = None) -> str:
+    """Name of a LeRobot episode in results and labels: ``<dataset>/episode_000000``."""
+    stem = f'episode_{index:06d}'
+    return f'{dataset}/{stem}' if dataset else stem
+
+
+def list_lerobot_episodes(root: Path, episodes: set[int] | None = None) -> list[EpisodeSource]:
     """The episodes of a LeRobot dataset as sources (used by ``find_episodes``)."""
-    return LeRobotDataset(root).sources()
+    return LeRobotDataset(root).sources(episodes)
 
 
 def _decode_frame(frame: Any) -> np.ndarray:
@@ -200,17 +313,24 @@ def _decode_frame(frame: Any) -> np.ndarray:
 class LeRobotEpisode:
     """One LeRobot episode, iterated as ``Frame`` objects (same interface as bags.Episode)."""
 
-    def __init__(self, dataset: LeRobotDataset, info: _EpisodeInfo, camera_key: str) -> None:
+    def __init__(self, dataset: LeRobotDataset, info: _EpisodeInfo, camera_key: str,
+                 state_key: str = STATE_KEY) -> None:
         self.dataset = dataset
         self.info = info
         self.camera_key = camera_key
-        self.name = episode_name_for(info.index)
+        self.state_key = state_key
+        self.name = episode_name_for(info.index, dataset.name)
         self.path = dataset.root
         self.task = info.tasks[0] if info.tasks else ''
         self.skipped = 0
         self.skip_reasons: list[str] = []
         self.skipped_frames: list[int] = []
-        self.has_joints = STATE_KEY in dataset.features
+        self.has_joints = state_key in dataset.features
+
+    @property
+    def storage(self) -> dict[str, Any]:
+        """How this episode's camera frames are stored (see LeRobotDataset.camera_storage)."""
+        return self.dataset.camera_storage(self.camera_key)
 
     def __len__(self) -> int:
         return self.info.length
@@ -225,7 +345,7 @@ class LeRobotEpisode:
             raise LeRobotError(f'data file {file} of episode {self.info.index} is missing')
         columns = ['episode_index', 'frame_index', 'timestamp']
         if self.has_joints:
-            columns.append(STATE_KEY)
+            columns.append(self.state_key)
         if self.dataset.features[self.camera_key]['dtype'] == 'image':
             columns.append(self.camera_key)
         try:
@@ -282,8 +402,8 @@ class LeRobotEpisode:
             index = int(row['frame_index'])
             ts = float(row['timestamp'])
             joints = None
-            if self.has_joints and row.get(STATE_KEY) is not None:
-                joints = np.asarray(row[STATE_KEY], dtype=np.float64).reshape(-1)
+            if self.has_joints and row.get(self.state_key) is not None:
+                joints = np.asarray(row[self.state_key], dtype=np.float64).reshape(-1)
             if image_feature:
                 rgb = self._image_from_row(row, index)
                 if rgb is None:
@@ -325,3 +445,19 @@ class LeRobotEpisode:
         self.skipped += 1
         self.skipped_frames.append(index)
         self.skip_reasons.append(f'frame {index}: {reason}')
+
+
+def dataset_tasks(sources: list[EpisodeSource]) -> list[str]:
+    """Task texts of the LeRobot episodes among ``sources``, most frequent first."""
+    counts: dict[str, int] = {}
+    datasets: dict[Path, LeRobotDataset] = {}
+    for source in sources:
+        if source.kind != 'lerobot' or source.episode_index is None:
+            continue
+        if source.path not in datasets:
+            datasets[source.path] = LeRobotDataset(source.path)
+        dataset = datasets[source.path]
+        info = dataset._episodes[source.episode_index]
+        for task in info.tasks or tuple(dataset.tasks()[:1]):
+            counts[task] = counts.get(task, 0) + 1
+    return sorted(counts, key=lambda t: -counts[t])

@@ -22,7 +22,7 @@ BASE_COLUMNS: tuple[str, ...] = (
 )
 EXTRA_COLUMNS: tuple[str, ...] = (
     'anomaly_global_quantile', 'mean', 'joint_score', 'vlm_verdict', 'vlm_explanation',
-    'latency_ms',
+    'latency_ms', 'vlm_difference',
 )
 RESULT_COLUMNS: tuple[str, ...] = BASE_COLUMNS + EXTRA_COLUMNS
 RULE_COLUMNS: tuple[str, ...] = (
@@ -31,7 +31,7 @@ RULE_COLUMNS: tuple[str, ...] = (
 )
 _INT_COLUMNS = frozenset({'frame', 'stamp_ns', 't_min'})
 _BOOL_COLUMNS = frozenset(RULE_COLUMNS + ('failure',))
-_TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation'})
+_TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation', 'vlm_difference'})
 SCORES_FILE = 'scores.csv'
 
 
@@ -119,7 +119,8 @@ def _parse(column: str, text: str, path: Path, line: int) -> Any:
 def results_files(path: str | Path) -> list[Path]:
     """The scores CSV(s) behind a replay output folder or a CSV path.
 
-    A folder gives ``OUT/scores.csv`` if present, else every ``OUT/*/scores.csv``.
+    A folder gives ``OUT/scores.csv`` if present, else every ``OUT/*/scores.csv`` and
+    ``OUT/*/*/scores.csv``.
     """
     path = Path(path)
     if path.is_file():
@@ -129,7 +130,8 @@ def results_files(path: str | Path) -> list[Path]:
                                 'fidel replay or a scores.csv')
     if (path / SCORES_FILE).is_file():
         return [path / SCORES_FILE]
-    files = sorted(path.glob(f'*/{SCORES_FILE}'))
+    # LeRobot episodes sit one level deeper: OUT/<dataset>/episode_000000/scores.csv
+    files = sorted([*path.glob(f'*/{SCORES_FILE}'), *path.glob(f'*/*/{SCORES_FILE}')])
     if not files:
         raise FileNotFoundError(f'no {SCORES_FILE} in {path} or its subfolders; run '
                                 'fidel replay -o that folder first')

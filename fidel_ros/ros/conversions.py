@@ -65,13 +65,14 @@ def score_msg(result: Any, header: Any, latency_s: float) -> Any:
 def event_msg(header: Any, verdict: str, ok: bool, score: float, t_min: int,
               explanation: str, backend: str, error: str | None, vlm_latency_s: float,
               current_rgb: np.ndarray | None = None, reference_rgb: np.ndarray | None = None,
-              heatmap_rgb: np.ndarray | None = None) -> Any:
+              heatmap_rgb: np.ndarray | None = None, difference: str = '') -> Any:
     """fidel_msgs/FailureEvent; images that are None stay empty."""
     from fidel_msgs.msg import FailureEvent
     msg = FailureEvent(
         header=copy_header(header), verdict=VERDICT_CODES.get(verdict, 0), ok=bool(ok),
         score=float(score), t_min=int(t_min), explanation=str(explanation),
-        backend=str(backend), error=str(error or ''), vlm_latency=float(vlm_latency_s))
+        backend=str(backend), error=str(error or ''), vlm_latency=float(vlm_latency_s),
+        difference=str(difference))
     for name, rgb in (('current_image', current_rgb), ('reference_image', reference_rgb),
                       ('heatmap_image', heatmap_rgb)):
         if rgb is not None:

@@ -203,6 +203,8 @@ def _make_node_classes() -> tuple[type, type]:
             self._mailbox = Mailbox()
             # recent joint states (stamp_ns, positions); a frame takes the nearest in time
             self._joints: collections.deque = collections.deque(maxlen=64)
+            # the last scored frames, sent as a clip when vlm.clip_frames > 1
+            self._recent: collections.deque = collections.deque(maxlen=4)
             self._joints_lock = threading.Lock()
             self._counters = Counters()
             self._failed = False
@@ -253,6 +255,12 @@ def _make_node_classes() -> tuple[type, type]:
                 f'monitoring {self.resolve_topic_name("image")} ({p("image_transport")}) with '
                 f'memory {self.memory_path}, rule {p("threshold_rule")}, search {p("search")}, '
                 f'VLM {self._vlm_backend}')
+            from fidel_ros.data.storage import live_input_notes
+            for note in live_input_notes(self.pipeline.memory.metadata,
+                                         self.resolve_topic_name('image'),
+                                         p('image_transport'),
+                                         self.pipeline.encoder.config.get('domain')):
+                self.get_logger().warn(note)
 
         def start(self) -> None:
             """Start the scoring thread and the VLM worker."""
@@ -518,8 +526,11 @@ def _make_node_classes() -> tuple[type, type]:
             if heatmap_on and self.heatmap_pub.get_subscription_count() > 0:
                 overlay = self._overlay(rgb, result.heatmap)
                 self.heatmap_pub.publish(conv.rgb_to_image_msg(overlay, header))
+            with self._lock:
+                recent = tuple(self._recent)
+                self._recent.append(rgb)  # the frames before the next one, for a VLM clip
             if result.anomaly and not failed:
-                self._on_anomaly(result, rgb, overlay, header, episode, task)
+                self._on_anomaly(result, rgb, overlay, header, episode, task, recent)
             elif not result.anomaly and self._vlm is not None:
                 self._vlm.notify_nominal()
 
@@ -530,7 +541,8 @@ def _make_node_classes() -> tuple[type, type]:
         # -- anomaly -> failure ------------------------------------------------------
 
         def _on_anomaly(self, result: Any, rgb: np.ndarray, overlay: np.ndarray | None,
-                        header: Any, episode: int, task: str) -> None:
+                        header: Any, episode: int, task: str,
+                        recent: tuple[np.ndarray, ...] = ()) -> None:
             reference = self.pipeline.reference_frame(int(result.t_min))
             if overlay is None:
                 overlay = self._overlay(rgb, result.heatmap)
@@ -543,6 +555,7 @@ def _make_node_classes() -> tuple[type, type]:
                 return
             self._vlm.submit(MonitorRequest(
                 task=task, reference_rgb=reference, current_rgb=rgb, heatmap_rgb=overlay,
+                recent_rgb=recent,
                 stamp_ns=conv.header_stamp_ns(header), score=float(result.score),
                 header=header, t_min=int(result.t_min), episode=episode))
 
@@ -575,7 +588,8 @@ def _make_node_classes() -> tuple[type, type]:
             self.events_pub.publish(conv.event_msg(
                 header, verdict.verdict, verdict.ok, request.score or 0.0, request.t_min,
                 verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
-                request.current_rgb, request.reference_rgb, request.heatmap_rgb))
+                request.current_rgb, request.reference_rgb, request.heatmap_rgb,
+                difference=verdict.difference))
 
         # -- reset, diagnostics, shutdown --------------------------------------------
 
@@ -585,6 +599,7 @@ def _make_node_classes() -> tuple[type, type]:
             if self._vlm is not None:
                 self._vlm.reset()
             self._episode += 1
+            self._recent.clear()
             self._frames_in_episode = 0
             self._missed_at_score = None
             self._counters.resets += 1

@@ -21,12 +21,14 @@ import numpy as np
 from PIL import Image
 
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
-                     build_judge_prompt, parse_verdict)
+                     build_judge_prompt, parse_answer)
 
 DEFAULT_MODEL = 'Qwen/Qwen2.5-VL-7B-Instruct'
 DEFAULT_URL = 'http://localhost:8000/v1'
 BACKENDS = ('none', 'openai', 'transformers', 'fixed')
 ON_ERROR = ('failure', 'benign')
+# auto: send the answer's JSON schema, and without it from then on if the server refuses it
+RESPONSE_FORMATS = ('auto', 'json_schema', 'json_object', 'none')
 
 
 class VlmConfigError(ValueError):
@@ -45,12 +47,22 @@ class BackendTimeout(BackendError):
     """A backend call ran past its timeout."""
 
 
+class BackendHTTPError(BackendError):
+    """The server answered with an HTTP error status."""
+
+    def __init__(self, status: int, detail: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.detail = detail
+
+
 @dataclass
 class Verdict:
     """The semantic filter's answer about one anomalous frame.
 
     ok is False when the failure policy was applied (error, timeout or unparseable answer);
-    error then says why.
+    error then says why. difference is the model's description of what differs from the
+    reference (object, where, how), asked for before the verdict.
     """
 
     verdict: str
@@ -60,6 +72,7 @@ class Verdict:
     error: str | None = None
     raw_text: str = ''
     latency_s: float = 0.0
+    difference: str = ''
 
     @property
     def is_failure(self) -> bool:
@@ -97,7 +110,7 @@ class NoneBackend:
     name = 'none'
 
     def complete(self, prompt: Prompt, timeout: float) -> str:
-        return json.dumps({'verdict': 'failure',
+        return json.dumps({'difference': '', 'verdict': 'failure',
                            'explanation': 'no VLM configured: every anomaly is a failure'})
 
     def close(self) -> None:
@@ -176,6 +189,13 @@ class OpenAIBackend:
 
     `timeout` bounds a whole judgement: retries (after connection errors, HTTP 429 and 5xx,
     with exponential backoff) happen only while time is left. A read timeout is not retried.
+
+    Structured output (`response_format`): 'auto' sends the prompt's JSON schema
+    (`{"type": "json_schema", ...}`, which vLLM, Ollama, llama.cpp's server and OpenAI
+    enforce) and, when the server answers 400/422 about it, asks again without it and
+    remembers (`schema_supported` False); 'json_schema' never falls back, 'json_object'
+    asks for any JSON object, 'none' sends nothing. A clip of frames (prompt.clip) is
+    likewise dropped for good after a 400/422 that limits the number of images.
     """
 
     name = 'openai'
@@ -183,11 +203,15 @@ class OpenAIBackend:
     def __init__(self, url: str = DEFAULT_URL, model: str = DEFAULT_MODEL,
                  api_key_env: str | None = 'OPENAI_API_KEY', max_tokens: int = 128,
                  retries: int = 1, backoff_s: float = 0.5, jpeg_quality: int = 90,
-                 max_image_side: int | None = 1024, json_mode: bool = False) -> None:
+                 max_image_side: int | None = 1024, json_mode: bool = False,
+                 response_format: str = 'auto') -> None:
         if not model:
             raise VlmConfigError('the openai backend needs a model name: --vlm-model NAME')
         if retries < 0:
             raise VlmConfigError(f'retries must be >= 0, got {retries}')
+        if response_format not in RESPONSE_FORMATS:
+            raise VlmConfigError(f'response_format must be one of {RESPONSE_FORMATS}, got '
+                                 f'{response_format!r}')
         self.endpoint = chat_completions_url(url)
         self.model = model
         self.api_key_env = api_key_env
@@ -196,10 +220,19 @@ class OpenAIBackend:
         self.backoff_s = float(backoff_s)
         self.jpeg_quality = int(jpeg_quality)
         self.max_image_side = max_image_side
-        # Off by default: some OpenAI-compatible servers reject response_format.
-        self.json_mode = json_mode
+        self.response_format = 'json_object' if json_mode else response_format
+        # None until the server has accepted or refused the schema / several images
+        self.schema_supported: bool | None = None
+        self.clip_supported: bool | None = None
+
+    def _effective(self, prompt: Prompt) -> Prompt:
+        """The prompt as sent: without its clip once the server has refused several images."""
+        if prompt.clip and self.clip_supported is False and prompt.without_clip is not None:
+            return prompt.without_clip
+        return prompt
 
     def request_body(self, prompt: Prompt) -> dict[str, Any]:
+        prompt = self._effective(prompt)
         content: list[dict[str, Any]] = []
         for part in prompt.parts:
             if isinstance(part, str):
@@ -216,9 +249,51 @@ class OpenAIBackend:
             'temperature': 0,
             'max_tokens': self.max_tokens,
         }
-        if self.json_mode:
+        mode = self.response_format
+        schema_wanted = mode == 'json_schema' or (mode == 'auto'
+                                                  and self.schema_supported is not False)
+        if prompt.schema is not None and schema_wanted:
+            body['response_format'] = {
+                'type': 'json_schema',
+                'json_schema': {'name': 'fidel_verdict', 'strict': True,
+                                'schema': prompt.schema}}
+        elif mode in ('json_object', 'json_schema'):
             body['response_format'] = {'type': 'json_object'}
         return body
+
+    def _refused(self, exc: BackendHTTPError, body: dict[str, Any], sent: Prompt) -> bool:
+        """True (and remembered) when a 400/422 refuses what a plainer request leaves out."""
+        if exc.status not in (400, 422):
+            return False
+        detail = exc.detail.lower()
+        if (self.response_format == 'auto' and 'response_format' in body
+                and any(w in detail for w in ('response_format', 'json_schema', 'schema',
+                                              'grammar'))):
+            self.schema_supported = False
+            return True
+        if (sent.clip and sent.without_clip is not None and 'image' in detail
+                and any(w in detail for w in ('at most', 'limit', 'too many', 'maximum',
+                                              'only', 'max'))):
+            self.clip_supported = False
+            return True
+        return False
+
+    def complete(self, prompt: Prompt, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            sent = self._effective(prompt)
+            body = self.request_body(prompt)
+            try:
+                text = self._exchange(body, deadline, timeout)
+            except BackendHTTPError as exc:
+                if not self._refused(exc, body, sent):
+                    raise
+                continue
+            if body.get('response_format', {}).get('type') == 'json_schema':
+                self.schema_supported = True
+            if sent.clip:
+                self.clip_supported = True
+            return text
 
     def _headers(self) -> dict[str, str]:
         headers = {'Content-Type': 'application/json', 'Accept': 'application/json'}
@@ -233,9 +308,8 @@ class OpenAIBackend:
         with urllib.request.urlopen(req, timeout=timeout) as resp:
             return resp.read()
 
-    def complete(self, prompt: Prompt, timeout: float) -> str:
-        data = json.dumps(self.request_body(prompt)).encode('utf-8')
-        deadline = time.monotonic() + timeout
+    def _exchange(self, body: dict[str, Any], deadline: float, timeout: float) -> str:
+        data = json.dumps(body).encode('utf-8')
         attempt = 0
         while True:
             left = deadline - time.monotonic()
@@ -249,8 +323,9 @@ class OpenAIBackend:
                     detail = exc.read(300).decode('utf-8', 'replace').strip()
                 except (OSError, http.client.HTTPException):
                     detail = ''
-                error: BackendError = BackendError(
-                    f'HTTP {exc.code} from {self.endpoint}: {detail or exc.reason}')
+                error: BackendError = BackendHTTPError(
+                    exc.code, detail, f'HTTP {exc.code} from {self.endpoint}: '
+                    f'{detail or exc.reason}')
                 retry = exc.code == 429 or exc.code >= 500
             except (TimeoutError, socket.timeout):
                 raise BackendTimeout(
@@ -272,10 +347,10 @@ class OpenAIBackend:
             attempt += 1
             time.sleep(pause)
         try:
-            body = json.loads(raw.decode('utf-8'))
+            answer = json.loads(raw.decode('utf-8'))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise BackendError(f'malformed response: not JSON ({exc})') from None
-        return _message_text(body)
+        return _message_text(answer)
 
     def close(self) -> None:
         pass
@@ -436,15 +511,19 @@ class SemanticFilter:
     """Judges anomalous frames with a backend; never raises for backend problems.
 
     Errors, timeouts and unparseable answers give the `on_error` verdict with ok=False and
-    the reason in Verdict.error; counters record them.
+    the reason in Verdict.error; counters record them. `clip_frames` > 1 sends that many
+    camera frames up to the current one (from JudgeRequest.recent_rgb) as a short clip.
     """
 
     def __init__(self, backend: Backend, timeout: float = 10.0,
-                 on_error: str = 'failure') -> None:
+                 on_error: str = 'failure', clip_frames: int = 1) -> None:
         check_policy(timeout, on_error)
+        if int(clip_frames) < 1:
+            raise VlmConfigError(f'VLM clip_frames must be >= 1, got {clip_frames!r}')
         self.backend = backend
         self.timeout = float(timeout)
         self.on_error = on_error
+        self.clip_frames = int(clip_frames)
         self.calls = 0
         self.errors = 0
         self._count_lock = threading.Lock()
@@ -455,7 +534,7 @@ class SemanticFilter:
 
     def judge(self, req: JudgeRequest) -> Verdict:
         """Ask whether the anomalous frame in `req` is a failure (bad images raise ValueError)."""
-        return self.ask(build_judge_prompt(req))
+        return self.ask(build_judge_prompt(req, clip_frames=self.clip_frames))
 
     def ask(self, prompt: Prompt) -> Verdict:
         """Send any prompt (e.g. the VLM-only baseline's) and parse the answer."""
@@ -464,7 +543,7 @@ class SemanticFilter:
         error: str | None = None
         try:
             raw = self.backend.complete(prompt, self.timeout)
-            verdict, explanation = parse_verdict(raw)
+            answer = parse_answer(raw)
         except UnparseableAnswerError as exc:
             error = f'unparseable answer: {exc}'
         except BackendError as exc:
@@ -478,8 +557,8 @@ class SemanticFilter:
         if error is not None:
             return Verdict(self.on_error, f'{error} (policy: {self.on_error})', self.name,
                            ok=False, error=error, raw_text=raw, latency_s=latency)
-        return Verdict(verdict, explanation, self.name, ok=True, raw_text=raw,
-                       latency_s=latency)
+        return Verdict(answer.verdict, answer.explanation, self.name, ok=True, raw_text=raw,
+                       latency_s=latency, difference=answer.difference)
 
     def close(self) -> None:
         self.backend.close()
@@ -489,13 +568,15 @@ def build_filter(backend: str = 'none', url: str | None = None, model: str | Non
                  timeout: float = 10.0, on_error: str = 'failure',
                  api_key_env: str = 'OPENAI_API_KEY', max_new_tokens: int = 128,
                  device: str = 'cpu', retries: int = 1, *, fixed_verdict: str = 'failure',
-                 fixed_delay_s: float = 0.0) -> SemanticFilter:
+                 fixed_delay_s: float = 0.0, response_format: str = 'auto',
+                 clip_frames: int = 1) -> SemanticFilter:
     """Build a SemanticFilter by backend name ('none', 'openai', 'transformers', 'fixed').
 
     openai: `url` is the server's base URL, with or without /v1 (default
     http://localhost:8000/v1), `model` the served model name. transformers: `model` is a
     local directory or a hub id already in the Hugging Face cache. fixed: answers
     `fixed_verdict` after `fixed_delay_s` seconds (for tests and dry runs).
+    `response_format` (openai) is one of RESPONSE_FORMATS; `clip_frames` see SemanticFilter.
     """
     check_policy(timeout, on_error)
     if backend == 'none':
@@ -504,13 +585,14 @@ def build_filter(backend: str = 'none', url: str | None = None, model: str | Non
         impl = FixedBackend(fixed_verdict, fixed_delay_s)
     elif backend == 'openai':
         impl = OpenAIBackend(url or DEFAULT_URL, model or DEFAULT_MODEL, api_key_env,
-                             max_tokens=max_new_tokens, retries=retries)
+                             max_tokens=max_new_tokens, retries=retries,
+                             response_format=response_format)
     elif backend == 'transformers':
         impl = TransformersBackend.from_pretrained(model or DEFAULT_MODEL, device=device,
                                                    max_new_tokens=max_new_tokens)
     else:
         raise VlmConfigError(f'unknown VLM backend {backend!r}: use one of {BACKENDS}')
-    return SemanticFilter(impl, timeout=timeout, on_error=on_error)
+    return SemanticFilter(impl, timeout=timeout, on_error=on_error, clip_frames=clip_frames)
 
 
 # name, default, description: the node declares vlm.<name>; the CLI has --vlm-<name>.
@@ -527,6 +609,10 @@ VLM_PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ('api_key_env', 'OPENAI_API_KEY', 'openai: environment variable holding the API key'),
     ('min_consecutive', 1, 'anomalous frames in a row before the VLM is asked'),
     ('cooldown', 5.0, 'seconds after a VLM call before the next one'),
+    ('response_format', 'auto', 'openai: structured output; auto (the JSON schema, dropped '
+     'if the server refuses it), json_schema, json_object or none'),
+    ('clip_frames', 1, 'camera frames up to the current one sent as a clip (1: the current '
+     'frame only); dropped if the server refuses several images'),
     ('fixed_verdict', 'failure', 'fixed: the answer given'),
     ('fixed_delay', 0.0, 'fixed: seconds before answering'),
 )
@@ -545,7 +631,9 @@ def filter_from_config(cfg: Mapping[str, Any]) -> SemanticFilter:
         timeout=float(values['timeout']), on_error=str(values['on_error']),
         api_key_env=str(values['api_key_env']), max_new_tokens=int(values['max_new_tokens']),
         device=str(values['device']), fixed_verdict=str(values['fixed_verdict']),
-        fixed_delay_s=float(values['fixed_delay']))
+        fixed_delay_s=float(values['fixed_delay']),
+        response_format=str(values['response_format']),
+        clip_frames=int(values['clip_frames']))
 
 
 def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
@@ -571,6 +659,12 @@ def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
                        help='anomalous frames in a row before the VLM is asked (default 1)')
     group.add_argument('--vlm-cooldown', type=float, default=5.0, metavar='SECONDS',
                        help='pause after a VLM call before the next (default 5)')
+    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS, default='auto',
+                       help='structured output asked of an openai server (default auto: the '
+                            "answer's JSON schema, dropped if the server refuses it)")
+    group.add_argument('--vlm-clip-frames', type=int, default=1, metavar='N',
+                       help='send the last N camera frames (the current one included) as a '
+                            'clip (default 1)')
     group.add_argument('--vlm-fixed-verdict', choices=VERDICTS, default='failure',
                        help=argparse.SUPPRESS)
     group.add_argument('--vlm-fixed-delay', type=float, default=0.0, help=argparse.SUPPRESS)
@@ -584,4 +678,5 @@ def filter_from_args(args: argparse.Namespace) -> SemanticFilter:
         'backend': args.vlm, 'url': args.vlm_url, 'model': args.vlm_model,
         'timeout': args.vlm_timeout, 'on_error': args.vlm_on_error,
         'max_new_tokens': args.vlm_max_tokens, 'device': args.vlm_device,
-        'fixed_verdict': args.vlm_fixed_verdict, 'fixed_delay': args.vlm_fixed_delay})
+        'fixed_verdict': args.vlm_fixed_verdict, 'fixed_delay': args.vlm_fixed_delay,
+        'response_format': args.vlm_response_format, 'clip_frames': args.vlm_clip_frames})

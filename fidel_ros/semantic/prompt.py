@@ -14,12 +14,36 @@ VERDICTS = ('failure', 'benign')
 SYSTEM_PROMPT = (
     'You monitor a robot that executes a manipulation task learned from expert '
     'demonstrations. An anomaly detector has flagged the current camera frame as different '
-    'from the demonstrations. Decide whether the robot is failing at its task (it must be '
-    'stopped) or whether the difference is harmless (benign: lighting, a person in the '
-    'background, a slightly different but still correct motion, ...). '
-    'Answer with one JSON object and nothing else: '
-    '{"verdict": "failure" | "benign", "explanation": "<one short sentence>"}.'
+    'from the demonstrations. First compare the reference image with the current one and '
+    'read the heatmap: say in a few words what differs (which object, where in the image, '
+    'how: moved, missing, added, dropped, lit differently). Then decide whether the robot '
+    'is failing at its task (it must be stopped) or whether the difference is harmless '
+    '(benign: lighting, a person in the background, a slightly different but still correct '
+    'motion, ...). Answer with one JSON object and nothing else, keys in this order: '
+    '{"difference": "<what differs: object, where, how>", '
+    '"verdict": "failure" | "benign", "explanation": "<one short sentence>"}.'
 )
+
+# The answer's JSON schema, sent as response_format where the server enforces it.
+JUDGE_SCHEMA: dict = {
+    'type': 'object',
+    'properties': {
+        'difference': {'type': 'string'},
+        'verdict': {'type': 'string', 'enum': list(VERDICTS)},
+        'explanation': {'type': 'string'},
+    },
+    'required': ['difference', 'verdict', 'explanation'],
+    'additionalProperties': False,
+}
+BASELINE_SCHEMA: dict = {
+    'type': 'object',
+    'properties': {
+        'verdict': {'type': 'string', 'enum': list(VERDICTS)},
+        'explanation': {'type': 'string'},
+    },
+    'required': ['verdict', 'explanation'],
+    'additionalProperties': False,
+}
 
 BASELINE_SYSTEM_PROMPT = (
     'You monitor a robot that executes a manipulation task learned from expert '
@@ -43,10 +67,18 @@ class UnparseableAnswerError(ValueError):
 
 @dataclass
 class Prompt:
-    """A system text plus user parts (strings and uint8 RGB images, in order)."""
+    """A system text plus user parts (strings and uint8 RGB images, in order).
+
+    ``schema`` is the JSON schema of the expected answer (for structured output);
+    ``clip`` is the number of extra frames before the current one that the parts hold, and
+    ``without_clip`` the same prompt without them (for servers that take fewer images).
+    """
 
     system: str
     parts: list[Part] = field(default_factory=list)
+    schema: dict | None = None
+    clip: int = 0
+    without_clip: 'Prompt | None' = None
 
     @property
     def images(self) -> list[np.ndarray]:
@@ -60,7 +92,11 @@ class Prompt:
 
 @dataclass
 class JudgeRequest:
-    """What the semantic filter is asked about one anomalous frame."""
+    """What the semantic filter is asked about one anomalous frame.
+
+    ``recent_rgb``: camera frames just before the current one, oldest first; the filter
+    sends the last of them as a short clip where the server accepts several images.
+    """
 
     task: str
     reference_rgb: np.ndarray | None
@@ -69,6 +105,16 @@ class JudgeRequest:
     frame_index: int | None = None
     stamp_ns: int | None = None
     score: float | None = None
+    recent_rgb: Sequence[np.ndarray] = ()
+
+
+@dataclass
+class Answer:
+    """A parsed VLM answer."""
+
+    verdict: str
+    explanation: str
+    difference: str = ''
 
 
 def check_rgb(image: object, what: str) -> np.ndarray:
@@ -93,15 +139,25 @@ def _check_task(task: object) -> str:
     return task.strip()
 
 
-def build_judge_prompt(req: JudgeRequest, system: str = SYSTEM_PROMPT) -> Prompt:
-    """The prompt for one anomalous frame: task, reference, current frame, heatmap overlay."""
+def build_judge_prompt(req: JudgeRequest, system: str = SYSTEM_PROMPT,
+                       clip_frames: int = 1) -> Prompt:
+    """The prompt for one anomalous frame: task, reference, current frame, heatmap overlay.
+
+    ``clip_frames`` > 1 puts up to that many frames (the last of ``req.recent_rgb`` and the
+    current one) as a short clip before the heatmap.
+    """
     task = _check_task(req.task)
     current = check_rgb(req.current_rgb, 'current_rgb')
+    recent = list(req.recent_rgb)[-(clip_frames - 1):] if clip_frames > 1 else []
     parts: list[Part] = [f'Task of the robot: {task}\n']
     n = 1
     if req.reference_rgb is not None:
         parts += [f'Image {n}, reference: what an expert demonstration looked like at the same '
                   'stage of the task.\n', check_rgb(req.reference_rgb, 'reference_rgb'), '\n']
+        n += 1
+    for i, frame in enumerate(recent):
+        parts += [f'Image {n}, the robot camera {len(recent) - i} frame(s) before the current '
+                  'one.\n', check_rgb(frame, f'recent_rgb[{i}]'), '\n']
         n += 1
     parts += [f'Image {n}, current: the robot camera now.\n', current, '\n']
     n += 1
@@ -110,9 +166,12 @@ def build_judge_prompt(req: JudgeRequest, system: str = SYSTEM_PROMPT) -> Prompt
                   'detector found the largest difference from the demonstrations '
                   'highlighted (warm colours).\n',
                   check_rgb(req.heatmap_rgb, 'heatmap_rgb'), '\n']
-    parts.append('Is the robot failing at the task, or is the difference benign? '
-                 'Answer with the JSON object only.')
-    return Prompt(system=system, parts=parts)
+    parts.append('First describe what differs between the reference and the current frame '
+                 '(object, where, how), then say whether the robot is failing at the task or '
+                 'the difference is benign. Answer with the JSON object only.')
+    fallback = build_judge_prompt(req, system, clip_frames=1) if recent else None
+    return Prompt(system=system, parts=parts, schema=JUDGE_SCHEMA, clip=len(recent),
+                  without_clip=fallback)
 
 
 def build_baseline_prompt(task: str, frames: Sequence[np.ndarray],
@@ -126,18 +185,22 @@ def build_baseline_prompt(task: str, frames: Sequence[np.ndarray],
     for i, frame in enumerate(frames):
         parts += [f'Frame {i + 1}:\n', check_rgb(frame, f'frame {i + 1}'), '\n']
     parts.append('Is the robot failing at the task? Answer with the JSON object only.')
-    return Prompt(system=system, parts=parts)
+    return Prompt(system=system, parts=parts, schema=BASELINE_SCHEMA)
 
 
 _FENCE = re.compile(r'```[ \t]*(?:json|JSON)?[ \t]*\n?(.*?)```', re.DOTALL)
 _KEYWORD = re.compile(
-    r'^[\s*_#>`"\']*(?:(?:final\s+)?(?:verdict|answer)\s*[:=\-]\s*[*_`"\']*)?'
+    r'^[\s*_#>`"\']*(?:(?:final\s+)?(?:verdict|answer)[*_`"\']*\s*[:=\-][\s*_`"\']*)?'
     r'(failure|benign)\b[*_`"\']*\s*(?:[:\-\u2013\u2014.,;!)]|$|\s)\s*(.*)$',
     re.IGNORECASE | re.DOTALL)
+_DIFFERENCE = re.compile(r'^[\s*_#>`"\']*(?:the\s+)?difference[*_`"\']*\s*[:=\-][\s*_`"\']*',
+                         re.IGNORECASE)
+_VERDICT_LABEL = re.compile(r'[\s*_#>`"\']*\b(?:final\s+)?(?:verdict|answer)\b[*_`"\']*\s*[:=\-]',
+                            re.IGNORECASE)
 _WORD = {v: re.compile(rf'\b{v}\b', re.IGNORECASE) for v in VERDICTS}
 
 
-def _from_json(text: str) -> tuple[str, str]:
+def _from_json(text: str) -> Answer:
     try:
         obj = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -151,16 +214,27 @@ def _from_json(text: str) -> tuple[str, str]:
     explanation = obj.get('explanation', '')
     if not isinstance(explanation, str):
         raise UnparseableAnswerError('JSON "explanation" is not a string')
-    return verdict.strip().lower(), explanation.strip()
+    difference = obj.get('difference', '')
+    if not isinstance(difference, str):
+        raise UnparseableAnswerError('JSON "difference" is not a string')
+    return Answer(verdict.strip().lower(), explanation.strip(), difference.strip())
 
 
 def parse_verdict(text: str | None) -> tuple[str, str]:
-    """Parse a VLM answer into (verdict, explanation).
+    """Parse a VLM answer into (verdict, explanation); see parse_answer."""
+    answer = parse_answer(text)
+    return answer.verdict, answer.explanation
 
-    Accepted: a JSON object {"verdict": "failure"|"benign", "explanation": "..."}, a fenced
-    ```json block holding one, or a clear leading keyword ("failure: ...", "Benign - ...",
-    "Verdict: failure. ..."). Anything else, an empty answer, an answer that names both
-    verdicts, or fenced blocks that disagree raises UnparseableAnswerError.
+
+def parse_answer(text: str | None) -> Answer:
+    """Parse a VLM answer into its verdict, explanation and description of the difference.
+
+    Accepted: a JSON object {"difference": "...", "verdict": "failure"|"benign",
+    "explanation": "..."} (difference optional), a fenced ```json block holding one, or a
+    clear leading keyword ("failure: ...", "Benign - ...", "Verdict: failure. ..."),
+    optionally after a "Difference: ..." part that ends at a line break or at "Verdict:".
+    Anything else, an empty answer, an answer whose verdict part names both verdicts, or
+    fenced blocks that disagree raises UnparseableAnswerError.
     """
     if text is None or not text.strip():
         raise UnparseableAnswerError('empty answer')
@@ -170,9 +244,18 @@ def parse_verdict(text: str | None) -> tuple[str, str]:
     blocks = _FENCE.findall(text)
     if blocks:
         answers = [_from_json(b.strip()) for b in blocks]
-        if len({v for v, _ in answers}) > 1:
+        if len({a.verdict for a in answers}) > 1:
             raise UnparseableAnswerError('contradictory answer: fenced blocks disagree')
         return answers[0]
+    difference = ''
+    lead = _DIFFERENCE.match(text)
+    if lead is not None:
+        rest = text[lead.end():]
+        label = _VERDICT_LABEL.search(rest)
+        cut = label.start() if label is not None else rest.find('\n')
+        if cut < 0:
+            raise UnparseableAnswerError('a "Difference:" part but no verdict after it')
+        difference, text = rest[:cut].strip(), rest[cut:].strip()
     match = _KEYWORD.match(text)
     if match is None:
         raise UnparseableAnswerError('no JSON object and no leading "failure"/"benign" keyword')
@@ -181,4 +264,4 @@ def parse_verdict(text: str | None) -> tuple[str, str]:
     if _WORD[other].search(text):
         raise UnparseableAnswerError(
             f'contradictory answer: it says both "{verdict}" and "{other}"')
-    return verdict, match.group(2).strip()
+    return Answer(verdict, match.group(2).strip(), difference)

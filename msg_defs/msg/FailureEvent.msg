@@ -16,6 +16,9 @@ float32 score
 uint32 t_min
 # The model's short explanation of its verdict (or the policy's reason).
 string explanation
+# What the model saw differ from the reference, described before its verdict (object,
+# where, how); empty when the model gave none or the error policy applied.
+string difference
 # Which semantic filter produced the verdict: none, openai, transformers, ...
 string backend
 # Why the error policy was applied; empty when ok is true.
