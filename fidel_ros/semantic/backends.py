@@ -29,6 +29,9 @@ BACKENDS = ('none', 'openai', 'transformers', 'fixed')
 ON_ERROR = ('failure', 'benign')
 # auto: send the answer's JSON schema, and without it from then on if the server refuses it
 RESPONSE_FORMATS = ('auto', 'json_schema', 'json_object', 'none')
+# What 'auto' tries, in order: OpenAI's json_schema (vLLM, Ollama, llama.cpp's server,
+# OpenAI), {"type": "json_object", "schema": ...} (llama-cpp-python's server), nothing.
+STRUCTURED_LADDER = ('json_schema', 'json_object+schema', 'none')
 
 
 class VlmConfigError(ValueError):
@@ -192,9 +195,9 @@ class OpenAIBackend:
 
     Structured output (`response_format`): 'auto' sends the prompt's JSON schema
     (`{"type": "json_schema", ...}`, which vLLM, Ollama, llama.cpp's server and OpenAI
-    enforce) and, when the server answers 400/422 about it, asks again without it and
-    remembers (`schema_supported` False); 'json_schema' never falls back, 'json_object'
-    asks for any JSON object, 'none' sends nothing. A clip of frames (prompt.clip) is
+    enforce) and, when the server answers 400/422 about it, steps down STRUCTURED_LADDER
+    and remembers the step (`structured_output`); 'json_schema' never falls back,
+    'json_object' asks for any JSON object, 'none' sends nothing. A clip of frames (prompt.clip) is
     likewise dropped for good after a 400/422 that limits the number of images.
     """
 
@@ -221,8 +224,10 @@ class OpenAIBackend:
         self.jpeg_quality = int(jpeg_quality)
         self.max_image_side = max_image_side
         self.response_format = 'json_object' if json_mode else response_format
-        # None until the server has accepted or refused the schema / several images
-        self.schema_supported: bool | None = None
+        # auto: the rung of STRUCTURED_LADDER in use, confirmed once a server accepted it
+        self.structured_output = STRUCTURED_LADDER[0]
+        self.structured_confirmed = False
+        # None until the server has accepted or refused several images (a clip)
         self.clip_supported: bool | None = None
 
     def _effective(self, prompt: Prompt) -> Prompt:
@@ -249,27 +254,40 @@ class OpenAIBackend:
             'temperature': 0,
             'max_tokens': self.max_tokens,
         }
-        mode = self.response_format
-        schema_wanted = mode == 'json_schema' or (mode == 'auto'
-                                                  and self.schema_supported is not False)
-        if prompt.schema is not None and schema_wanted:
-            body['response_format'] = {
-                'type': 'json_schema',
-                'json_schema': {'name': 'fidel_verdict', 'strict': True,
-                                'schema': prompt.schema}}
-        elif mode in ('json_object', 'json_schema'):
-            body['response_format'] = {'type': 'json_object'}
+        format_ = self._response_format(prompt)
+        if format_ is not None:
+            body['response_format'] = format_
         return body
 
+    def _response_format(self, prompt: Prompt) -> dict[str, Any] | None:
+        mode = self.response_format
+        if mode == 'none':
+            return None
+        if mode == 'json_object' or prompt.schema is None:
+            return {'type': 'json_object'} if mode != 'auto' else None
+        rung = STRUCTURED_LADDER[0] if mode == 'json_schema' else self.structured_output
+        if rung == 'json_schema':
+            return {'type': 'json_schema',
+                    'json_schema': {'name': 'fidel_verdict', 'strict': True,
+                                    'schema': prompt.schema}}
+        if rung == 'json_object+schema':
+            return {'type': 'json_object', 'schema': prompt.schema}
+        return None
+
     def _refused(self, exc: BackendHTTPError, body: dict[str, Any], sent: Prompt) -> bool:
-        """True (and remembered) when a 400/422 refuses what a plainer request leaves out."""
-        if exc.status not in (400, 422):
-            return False
+        """True (and remembered) when a 400/422 refuses what a plainer request leaves out.
+
+        llama-cpp-python's server answers a response_format it does not know with a 500
+        whose message names it: that counts too (after the usual retry of a 5xx).
+        """
         detail = exc.detail.lower()
+        names_format = 'response_format' in detail or 'json_schema' in detail
+        if exc.status not in (400, 422) and not (exc.status == 500 and names_format):
+            return False
         if (self.response_format == 'auto' and 'response_format' in body
-                and any(w in detail for w in ('response_format', 'json_schema', 'schema',
-                                              'grammar'))):
-            self.schema_supported = False
+                and (names_format or 'schema' in detail or 'grammar' in detail)):
+            rung = STRUCTURED_LADDER.index(self.structured_output)
+            self.structured_output = STRUCTURED_LADDER[rung + 1]
             return True
         if (sent.clip and sent.without_clip is not None and 'image' in detail
                 and any(w in detail for w in ('at most', 'limit', 'too many', 'maximum',
@@ -289,8 +307,8 @@ class OpenAIBackend:
                 if not self._refused(exc, body, sent):
                     raise
                 continue
-            if body.get('response_format', {}).get('type') == 'json_schema':
-                self.schema_supported = True
+            if 'response_format' in body:
+                self.structured_confirmed = True
             if sent.clip:
                 self.clip_supported = True
             return text

@@ -202,7 +202,8 @@ _WORD = {v: re.compile(rf'\b{v}\b', re.IGNORECASE) for v in VERDICTS}
 
 def _from_json(text: str) -> Answer:
     try:
-        obj = json.loads(text)
+        # strict=False: raw control characters inside strings (small models emit them)
+        obj = json.loads(text, strict=False)
     except json.JSONDecodeError as exc:
         raise UnparseableAnswerError(f'invalid JSON ({exc.msg})') from None
     if not isinstance(obj, dict) or 'verdict' not in obj:
