@@ -128,17 +128,41 @@ def _domain(storage: dict[str, Any]) -> tuple[Any, ...]:
     return (kind,)
 
 
+def suggested_domain(memory: dict[str, Any], query: dict[str, Any]) -> str | None:
+    """The domain step measured to close the gap between two storages, if one did.
+
+    docs/benchmarks.md, "Compressed video against raw frames" (toy scenes): JPEG
+    re-encoding at the JPEG side's quality closes raw/JPEG (0 false alarms either way);
+    blur:4 closes a video memory against raw queries; nothing measured closes a raw or JPEG
+    memory against video queries.
+    """
+    kinds = {memory.get('kind'), query.get('kind')}
+    if memory.get('kind') == 'video' and query.get('kind') in LOSSLESS:
+        return 'blur:4'
+    if 'jpeg' in kinds and 'video' not in kinds:
+        jpeg = memory if memory.get('kind') == 'jpeg' else query
+        return f'jpeg:{jpeg.get("quality") or 75}'
+    return None
+
+
 def storage_mismatch(memory: dict[str, Any] | None, query: dict[str, Any] | None,
                      domain: str | None = None) -> str | None:
     """A one-line warning when query frames are stored unlike the memory's, else None."""
     if not memory or not query or _domain(memory) == _domain(query):
         return None
-    remedy = (f'the memory preprocesses both sides with --domain {domain}, measured to '
-              'narrow this gap' if domain else
-              'rebuild the memory from recordings stored like the live input, or with '
-              '--domain blur:1.5 (docs/benchmarks.md, "Compressed video against raw frames")')
+    suggestion = suggested_domain(memory, query)
+    if domain:
+        remedy = f'the memory applies the domain step {domain} on both sides'
+        if suggestion and suggestion != domain:
+            remedy += f' (measured to close this gap: {suggestion})'
+    elif suggestion:
+        remedy = (f'rebuild the memory with --domain {suggestion} (measured to remove '
+                  'these false alarms, docs/benchmarks.md) or from recordings stored like '
+                  'this input')
+    else:
+        remedy = 'rebuild the memory from recordings stored like this input'
     return (f'the memory was built from {describe(memory)} but these frames are '
-            f'{describe(query)}: compression alone can raise scores on every frame; {remedy}')
+            f'{describe(query)}: compression alone can flag every frame; {remedy}')
 
 
 class InputMismatchError(ValueError):
