@@ -2,8 +2,8 @@
 
 The request goes, through the real openai backend, to a local OpenAI-compatible stand-in on
 127.0.0.1 that reads the body, parses it and decodes every image (what a server does before
-its model runs); the model's own time is not part of it. Frames are toy renders at the
-camera size given.
+its model runs); the model's own time is not part of it. `--url` sends to a running server
+instead. Frames are toy renders at the camera size given.
 
     nice -n 10 python -m fidel_ros.studies.vlm_request --size 480 640 --calls 20
 """
@@ -51,20 +51,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--size', type=int, nargs=2, default=[480, 640], metavar=('H', 'W'))
     parser.add_argument('--calls', type=int, default=20)
+    parser.add_argument('--url', default=None,
+                        help='a running OpenAI-compatible server instead of the stand-in')
+    parser.add_argument('--model', default='stand-in')
     args = parser.parse_args(argv)
     frames = make_episode(0, n_frames=8, size=tuple(args.size)).frames
     server = ThreadingHTTPServer(('127.0.0.1', 0), _Handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    url = f'http://127.0.0.1:{server.server_address[1]}/v1'
+    url = args.url or f'http://127.0.0.1:{server.server_address[1]}/v1'
     print('| clip_frames | images | request body (kB) | latency p50 (ms) | p95 (ms) |')
     print('|---|---|---|---|---|')
     for clip in (1, 3, 5):
-        semantic = build_filter('openai', url=url, model='stand-in', timeout=30.0,
+        semantic = build_filter('openai', url=url, model=args.model, timeout=60.0,
                                 clip_frames=clip)
         request = JudgeRequest('pick up the block', frames[0], frames[7], frames[7],
                                recent_rgb=list(frames[2:7]))
         prompt = build_judge_prompt(request, clip_frames=clip)
         size = len(json.dumps(semantic.backend.request_body(prompt)).encode())
+        semantic.judge(request)  # settles the structured-output form the server takes
         latencies = []
         for _ in range(args.calls):
             start = time.perf_counter()
