@@ -221,3 +221,39 @@ def test_domain_step_is_part_of_the_encoder_config():
     for bad in ('blur:0', 'jpeg:101', 'sharpen:1', 'jpeg:7.5'):
         with pytest.raises(EncoderError, match='bad domain step'):
             build_encoder('random-resnet', domain=bad)
+
+
+@pytest.mark.parametrize('fmt, storage', [('PNG', {'kind': 'png'}),
+                                          ('JPEG', {'kind': 'jpeg', 'quality': 80})])
+def test_image_dataset_storage(tmp_path, fmt, storage):
+    """LeRobot image storage (PNG bytes in the parquet, as LeRobot writes it, or JPEG)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    root = tmp_path / 'images'
+    (root / 'meta').mkdir(parents=True)
+    key = 'observation.images.cam'
+    features = {key: {'dtype': 'image', 'shape': [H, W, 3], 'names': None},
+                'timestamp': {'dtype': 'float32', 'shape': [1], 'names': None}}
+    for name in ('frame_index', 'episode_index', 'index', 'task_index'):
+        features[name] = {'dtype': 'int64', 'shape': [1], 'names': None}
+    (root / 'meta' / 'info.json').write_text(json.dumps({
+        'codebase_version': 'v2.1', 'fps': 10, 'chunks_size': 1000,
+        'data_path': 'data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet',
+        'features': features}))
+    (root / 'meta' / 'episodes.jsonl').write_text(
+        json.dumps({'episode_index': 0, 'tasks': ['wipe'], 'length': 3}) + '\n')
+    rng = np.random.default_rng(3)
+    images = []
+    for _ in range(3):
+        buf = io.BytesIO()
+        Image.fromarray(rng.integers(0, 256, (H, W, 3), dtype=np.uint8)).save(
+            buf, format=fmt, **({'quality': 80} if fmt == 'JPEG' else {}))
+        images.append({'bytes': buf.getvalue(), 'path': None})
+    (root / 'data' / 'chunk-000').mkdir(parents=True)
+    pq.write_table(pa.table({key: images, 'timestamp': pa.array([0.0, 0.1, 0.2], pa.float32()),
+                             'frame_index': [0, 1, 2], 'episode_index': [0, 0, 0],
+                             'index': [0, 1, 2], 'task_index': [0, 0, 0]}),
+                   root / 'data' / 'chunk-000' / 'episode_000000.parquet')
+    episode = find_episodes([root])[0].open()
+    assert len(list(episode)) == 3 and episode.storage == storage
+    assert episode.has_joints is False
