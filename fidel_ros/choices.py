@@ -9,3 +9,6 @@ DEFAULT_SEARCH = 'filter'
 # How the demonstrations are aligned onto the memory steps (fidel_ros.build).
 ALIGNMENTS = ('dtw', 'progress')
 DEFAULT_ALIGNMENT = 'dtw'
+# Threshold rules of fidel_ros.conformal; the monitor and replay apply the configured one.
+THRESHOLD_RULES = ('cp_fused', 'cp_space', 'cp_time', 'gaussian', 'global_quantile')
+DEFAULT_RULE = 'cp_fused'

@@ -20,10 +20,9 @@ import torch
 from fidel_ros.conformal import Debouncer, Thresholds
 from fidel_ros.encoders import check_compatible, Encoder, encoder_from_config
 from fidel_ros.memory import Memory
-from fidel_ros.choices import SEARCHES
+from fidel_ros.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.scoring import scorer_for
 
-THRESHOLD_RULES = ('cp_space', 'cp_fused', 'cp_time', 'gaussian', 'global_quantile')
 SEARCH_STRATEGIES = SEARCHES
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
@@ -82,7 +81,7 @@ class OnlinePipeline:
     """Scores frames of one episode at a time against a memory of demonstrations."""
 
     def __init__(self, memory: Memory, encoder: Encoder, search: str | None = None,
-                 threshold_rule: str = 'cp_space', patch_fraction: float | None = None,
+                 threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
                  debounce: int = 1, device: str = 'cpu') -> None:
         calibrated = calibrated_search(memory)
         search = search or calibrated
@@ -114,7 +113,7 @@ class OnlinePipeline:
 
     @classmethod
     def from_memory_file(cls, path: str, search: str | None = None, device: str = 'cpu',
-                         threshold_rule: str = 'cp_space', patch_fraction: float | None = None,
+                         threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
                          debounce: int = 1, encoder_weights: str | None = None,
                          mask: str | None = None) -> 'OnlinePipeline':
         """Load a memory and the encoder that built it.
