@@ -24,6 +24,10 @@ STATE_FORMAT = 'fidel.conformal'
 STATE_VERSION = 2
 # Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
 READABLE_STATE_VERSIONS = (1, 2)
+# Evidence the fused rule combines (see Thresholds._channels) and the smallest scale of
+# each: normalised deviations below 0.5 or fewer than 1 step back are not a scale.
+FUSED_CHANNELS = ('time', 'joint', 'regress')
+FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 1.0}
 
 
 class CalibrationError(ValueError):
@@ -44,6 +48,7 @@ class EpisodeScores:
     heatmaps: np.ndarray
     name: str = ''
     joint_scores: np.ndarray | None = None
+    regress: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         label = f'episode {self.name!r}' if self.name else 'episode'
@@ -79,6 +84,13 @@ class EpisodeScores:
                 raise ScoreError(f'{label}: joint scores must have shape {scores.shape} and '
                                  'be finite or NaN (no joints for that frame)')
             self.joint_scores = joint_scores
+        if self.regress is not None:
+            regress = np.asarray(self.regress, dtype=np.float64)
+            if regress.shape != scores.shape or not np.isfinite(regress).all() \
+                    or (regress < 0).any():
+                raise ScoreError(f'{label}: regress must have shape {scores.shape}, finite '
+                                 'and >= 0 (steps the alignment went back)')
+            self.regress = regress
         self.scores, self.t_min, self.heatmaps = scores, t_min, heatmaps
 
     def __len__(self) -> int:
@@ -330,9 +342,11 @@ class Thresholds:
     rho_floor_rel: float
     min_samples: int = 1
     # cp_fused: per-step mean and spread (T,) of the joint deviation at t_min (empty when
-    # the calibration episodes had no joints), the band width and the E_B statistics.
+    # the calibration episodes had no joints), the scale of each channel (from E_A), the
+    # band width and the E_B statistics.
     joint_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
     joint_rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fused_scales: Mapping[str, float] = field(default_factory=dict)
     h_fused: float = math.nan
     fused_stats_b: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
@@ -375,13 +389,14 @@ class Thresholds:
         return replace(self, patch_fraction=fraction, h_space=h_space)
 
     def decide(self, score: float, t_min: int, heatmap: np.ndarray,
-               joint_score: float = math.nan) -> Decision:
+               joint_score: float = math.nan, regress: float = 0.0) -> Decision:
         """Decisions of all rules for one frame."""
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
             raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
         frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([t_min]),
-                              heatmap[None, :], joint_scores=np.array([joint_score]))
+                              heatmap[None, :], joint_scores=np.array([joint_score]),
+                              regress=np.array([regress]))
         return self.decide_episode(frame)[0]
 
     def rule_score(self, rule: str, decision: Decision, score: float,
@@ -413,7 +428,7 @@ class Thresholds:
         else:
             space_stat = np.zeros(0)
         above = np.count_nonzero(z > self.h_space, axis=1)
-        fused_stat = self._fused_statistic(episode, time_stat)
+        fused_stat = self._fused_statistic(episode, time_stat, space_stat)
         return EpisodeDecisions(
             cp_time=time_stat > self.h_time,
             cp_space=space_stat > self.h_space,
@@ -435,14 +450,30 @@ class Thresholds:
         t = episode.t_min
         return (episode.scores - self.time_mean[t]) / self.time_rho[t]
 
-    def _fused_statistic(self, episode: EpisodeScores, time_stat: np.ndarray) -> np.ndarray:
-        """max(time statistic, normalised joint deviation at t_min); frames without joints
-        (NaN) and memories without joint calibration use the time statistic alone."""
-        if not self.has_joints or episode.joint_scores is None:
+    def _channels(self, episode: EpisodeScores, time_stat: np.ndarray,
+                  space_stat: np.ndarray) -> dict[str, np.ndarray]:
+        """The fused rule's evidence per frame: the CP-time and CP-space statistics, the
+        joint deviation at t_min normalised by its per-step model (NaN without joints), and
+        how many steps the alignment went back from the furthest it had reached."""
+        channels = {'time': time_stat, 'space': space_stat}
+        if self.has_joints and episode.joint_scores is not None:
+            t = episode.t_min
+            channels['joint'] = (episode.joint_scores - self.joint_mean[t]) / self.joint_rho[t]
+        if episode.regress is not None:
+            channels['regress'] = episode.regress
+        return channels
+
+    def _fused_statistic(self, episode: EpisodeScores, time_stat: np.ndarray,
+                         space_stat: np.ndarray) -> np.ndarray:
+        """The largest channel in units of its scale (channels that are missing, or NaN
+        for a frame scored without joints, are left out; with no scales: the time one)."""
+        if not self.fused_scales:
             return time_stat
-        t = episode.t_min
-        joint_stat = (episode.joint_scores - self.joint_mean[t]) / self.joint_rho[t]
-        return np.fmax(time_stat, joint_stat)
+        fused = np.full(time_stat.shape, -np.inf)
+        for name, values in self._channels(episode, time_stat, space_stat).items():
+            if name in self.fused_scales:
+                fused = np.fmax(fused, values / self.fused_scales[name])
+        return fused
 
     def _space_deviations(self, episode: EpisodeScores) -> np.ndarray:
         """Normalised deviations (N, n_watched) of the watched patches."""
@@ -455,7 +486,7 @@ class Thresholds:
         return {
             'alpha': self.alpha, 'patch_fraction': self.patch_fraction, 'steps': self.steps,
             'n_a': self.n_a, 'n_b': self.n_b, 'h_time': self.h_time, 'h_space': self.h_space,
-            'h_fused': self.h_fused, 'fused_uses_joints': self.has_joints,
+            'h_fused': self.h_fused, 'fused_scales': dict(self.fused_scales),
             'space_k': self.space_k, 'n_watched': self.n_watched, 'n_patches': self.n_patches,
             'global_threshold': self.global_threshold,
         }
@@ -494,6 +525,7 @@ class Thresholds:
             'rho_floor_rel': self.rho_floor_rel,
             'min_samples': self.min_samples,
             'h_fused': self.h_fused,
+            'fused_scales': dict(self.fused_scales),
         }
         return tensors, meta
 
@@ -542,11 +574,13 @@ class Thresholds:
                                  fused_stats_b=thresholds.time_stats_b)
         else:
             missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
-                       if key not in tensors] + ([] if 'h_fused' in meta else ['h_fused'])
+                       if key not in tensors] + [key for key in ('h_fused', 'fused_scales')
+                                                 if key not in meta]
             if missing:
                 raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
             thresholds = replace(
                 thresholds, h_fused=float(meta['h_fused']),
+                fused_scales=_read_scales(meta['fused_scales'], fix),
                 joint_mean=np.asarray(tensors['joint.mean'], np.float64),
                 joint_rho=np.asarray(tensors['joint.rho'], np.float64),
                 fused_stats_b=np.asarray(tensors['fused.stats_b'], np.float64))
@@ -563,6 +597,14 @@ class Thresholds:
         if not shapes_ok:
             raise CalibrationError(f'calibration arrays have inconsistent shapes; {fix}')
         return thresholds
+
+
+def _read_scales(scales: Any, fix: str) -> dict[str, float]:
+    if not isinstance(scales, Mapping) or any(
+            name not in FUSED_SCALE_FLOORS or not isinstance(value, (int, float))
+            or not math.isfinite(value) or value <= 0 for name, value in scales.items()):
+        raise CalibrationError(f'calibration fused_scales {scales!r} are malformed; {fix}')
+    return {str(name): float(value) for name, value in scales.items()}
 
 
 def _check_episode(episode: EpisodeScores, steps: int, n_patches: int) -> None:
@@ -590,7 +632,8 @@ def _check_mask(mask: np.ndarray | None, n_patches: int) -> np.ndarray:
 def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeScores],
               steps: int, alpha: float, patch_fraction: float = 0.05,
               mask: np.ndarray | None = None, smooth_steps: int = 2,
-              rho_floor_rel: float = 0.1, min_samples: int = 20) -> Thresholds:
+              rho_floor_rel: float = 0.1, min_samples: int = 20,
+              fused_channels: Sequence[str] = FUSED_CHANNELS) -> Thresholds:
     """Calibrate all rules on scored calibration episodes E_A and E_B.
 
     Per-step mean and std (modulation rho) of D_A, and of each heatmap patch, come from E_A,
@@ -669,14 +712,26 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
                       h_time=conformal_quantile(time_stats_b, alpha),
                       h_space=conformal_quantile(space_stats_b[:, k - 1], alpha))
     # cp_fused: the joint deviation at t_min gets a per-step model of its own from E_A (when
-    # every E_A frame has joints), and the band width is calibrated on the E_B sup of the
-    # fused statistic itself, so the guarantee covers the rule as applied.
+    # every E_A frame has joints); each channel's scale is the (1 - alpha) quantile of its
+    # E_A episode sups (floored), so the fused statistic is fixed by E_A alone, and its band
+    # width is the conformal quantile of its E_B sups: the guarantee covers the rule as
+    # applied.
     joint_a = [e.joint_scores for e in episodes_a]
     if all(j is not None and np.isfinite(j).all() for j in joint_a):
         joint_mean, joint_rho = _step_model(np.concatenate(joint_a)[:, None], t_a, **model)
         partial = replace(partial, joint_mean=joint_mean[:, 0], joint_rho=joint_rho[:, 0])
-    fused_stats_b = np.array([
-        partial._fused_statistic(e, partial._time_statistic(e)).max() for e in episodes_b])
+    sups: dict[str, list[float]] = {}
+    for episode in episodes_a:
+        decided = partial.decide_episode(episode)
+        for name, values in partial._channels(episode, decided.time_statistic,
+                                              decided.space_statistic).items():
+            sups.setdefault(name, []).append(float(np.nanmax(values)))
+    scales = {name: max(float(np.quantile(values, 1 - alpha)), FUSED_SCALE_FLOORS[name])
+              for name, values in sups.items()
+              if name in fused_channels and len(values) == len(episodes_a)}
+    partial = replace(partial, fused_scales=scales)
+    fused_stats_b = np.array([partial.decide_episode(e).fused_statistic.max()
+                              for e in episodes_b])
     return replace(partial, fused_stats_b=fused_stats_b,
                    h_fused=conformal_quantile(fused_stats_b, alpha))
 

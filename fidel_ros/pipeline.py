@@ -192,7 +192,7 @@ class OnlinePipeline:
         frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
                                   elapsed_s=elapsed_s)
         decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap,
-                                          frame.joint_score)
+                                          frame.joint_score, frame.regress)
         raw = decision.flag(self.threshold_rule)
         statistic, threshold = self.thresholds.rule_score(self.threshold_rule, decision,
                                                           frame.score, frame.t_min)

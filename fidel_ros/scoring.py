@@ -68,6 +68,7 @@ class FrameScore:
     spread: float = math.nan      # filter: posterior std of the step (steps)
     surprise: float = math.nan    # filter: -log predictive likelihood of the frame
     speed: float = math.nan       # filter: posterior mean speed (x the demos' pace)
+    regress: float = 0.0          # steps behind the furthest step of the episode so far
 
 
 @dataclass
@@ -148,6 +149,7 @@ class Scorer:
         self.phase = PhaseFilter(self.steps, self.steps_per_s, self.filter_settings)
         self._filter_warm: dict[int, torch.Tensor] = {}
         self._visual_level = math.nan
+        self._furthest = 0
         # Squared costs of the steps a frame looks at, reused from frame to frame.
         self._buffer = torch.empty(self.steps * self.prepared.patches ** 2, device=self.device)
         # Sinkhorn potentials of the previous frame per step, to warm-start the full search.
@@ -173,6 +175,7 @@ class Scorer:
         self.phase.reset()
         self._filter_warm = {}
         self._visual_level = math.nan
+        self._furthest = 0
 
     def score_episode(self, features: torch.Tensor | np.ndarray,
                       joints: np.ndarray | None = None,
@@ -223,8 +226,17 @@ class Scorer:
         if not isinstance(elapsed, (int, np.integer)) or elapsed < 1:
             raise ScoringError(f'elapsed must be a whole number of frames >= 1; got {elapsed!r}')
         if self.search == 'filter':
-            return self._score_filtered(features, joints, self._elapsed_seconds(elapsed,
-                                                                                elapsed_s))
+            frame = self._score_filtered(features, joints,
+                                         self._elapsed_seconds(elapsed, elapsed_s))
+        else:
+            frame = self._score_searched(features, joints, int(elapsed))
+        frame.regress = float(max(self._furthest - frame.t_min, 0))
+        self._furthest = max(self._furthest, frame.t_min)
+        return frame
+
+    def _score_searched(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+                        elapsed: int) -> FrameScore:
+        """The full or tracked search (the min over a set of steps)."""
         query = self.prepared.query_terms(self._check_features(features))
         joint_dist = self.joint_distances(joints, np.arange(self.steps))
         track = self._track
@@ -234,12 +246,12 @@ class Scorer:
             result = self._evaluate(query, steps, np.ones(self.steps), joint_dist, warm)
             mode = 'full'
         else:
-            result, steps, mode = self._tracked(query, track, joint_dist, int(elapsed))
+            result, steps, mode = self._tracked(query, track, joint_dist, elapsed)
         t_min = int(np.nanargmin(result.objective))
         cost_t = self._costs(query, np.array([t_min]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
         score = float(result.costs[t_min])
-        self._update_track(track, t_min, score, mode, result.warm, int(elapsed))
+        self._update_track(track, t_min, score, mode, result.warm, elapsed)
         return FrameScore(
             score=score, t_min=t_min, progress=t_min / max(self.steps - 1, 1),
             heatmap=heatmap, step_costs=result.costs,

@@ -83,7 +83,9 @@ def test_fused_rule_catches_a_joint_deviation_the_image_does_not_show(task_and_c
     episode = sample_episode(task, rng)
     episode.joint_scores = np.full(len(episode), np.nan)
     decisions = thresholds.decide_episode(episode)
-    np.testing.assert_array_equal(decisions.fused_statistic, decisions.time_statistic)
+    np.testing.assert_allclose(decisions.fused_statistic,
+                               np.fmax(decisions.time_statistic / thresholds.fused_scales['time'],
+                                       episode.regress / thresholds.fused_scales['regress']))
 
 
 def test_format_table_lists_every_row(study):

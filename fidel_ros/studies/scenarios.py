@@ -55,10 +55,13 @@ from fidel_ros.studies.baselines import (padim_scores, patch_bank, patchcore_sco
                                          phase_steps)
 
 WARPS = ('1x', '2x', '0.5x', 'pause')
-METHODS = ('fidel_filter', 'fidel_tracked', 'fidel_full', 'patchcore', 'padim_length',
-           'padim_pace')
+METHODS = ('fidel_fused', 'fidel_filter', 'fidel_tracked', 'fidel_full', 'patchcore',
+           'padim_length', 'padim_pace')
+# fidel_fused scores a frame by the cp_fused statistic (the default rule) of the filter; the
+# other FIDeL methods by D_A, the transport cost at their aligned step.
 METHOD_TITLES = {
-    'fidel_filter': 'FIDeL filter', 'fidel_tracked': 'FIDeL tracked', 'fidel_full': 'FIDeL full',
+    'fidel_fused': 'FIDeL fused (default)', 'fidel_filter': 'FIDeL filter D_A',
+    'fidel_tracked': 'FIDeL tracked', 'fidel_full': 'FIDeL full',
     'patchcore': 'PatchCore-style', 'padim_length': 'PaDiM-style (knows length)',
     'padim_pace': 'PaDiM-style (demo pace)',
 }
@@ -143,6 +146,7 @@ class WarpedScores:
     steps: np.ndarray | None    # (n,) aligned memory step (t_min or phase), None if timeless
     heatmaps: np.ndarray | None  # (n, P)
     joint_scores: np.ndarray | None = None  # (n,) joint deviation at the aligned step
+    regress: np.ndarray | None = None       # (n,) steps behind the furthest step so far
 
 
 def _episode_scores(scorer: Scorer, features: torch.Tensor, joints: np.ndarray | None = None,
@@ -151,13 +155,14 @@ def _episode_scores(scorer: Scorer, features: torch.Tensor, joints: np.ndarray |
     return WarpedScores(np.array([f.score for f in frames]),
                         np.array([f.t_min for f in frames], dtype=np.int64),
                         np.stack([f.heatmap for f in frames]),
-                        np.array([f.joint_score for f in frames], dtype=np.float64))
+                        np.array([f.joint_score for f in frames], dtype=np.float64),
+                        np.array([f.regress for f in frames], dtype=np.float64))
 
 
 def _as_episode_scores(result: WarpedScores, name: str = '') -> EpisodeScores:
     assert result.steps is not None and result.heatmaps is not None
     return EpisodeScores(result.scores, result.steps, result.heatmaps, name,
-                         joint_scores=result.joint_scores)
+                         joint_scores=result.joint_scores, regress=result.regress)
 
 
 def score_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, float | None]:
@@ -298,6 +303,12 @@ class Study:
                                failure.astype(int), encoded.joints, max(period, 1))
             tests.append(test)
             results[test.name] = self._score_test(test, scorers, bank, memory, pace)
+            for methods in results[test.name].values():
+                filtered = methods['fidel_filter']
+                decisions = thresholds['filter'][self.alpha].decide_episode(
+                    _as_episode_scores(filtered, test.name))
+                methods['fidel_fused'] = WarpedScores(decisions.fused_statistic,
+                                                      filtered.steps, None)
         bar.close()
         clock = self._tick('test_scoring_s', clock)
 
@@ -339,7 +350,9 @@ class Study:
                 'fidel_filter': _episode_scores(scorers['filter'], features, joints, stamps),
                 'fidel_tracked': _episode_scores(scorers['tracked'], features, joints, stamps),
                 'fidel_full': WarpedScores(full.scores[index], full.steps[index],
-                                           full.heatmaps[index], full.joint_scores[index]),
+                                           full.heatmaps[index], full.joint_scores[index],
+                                           (np.maximum.accumulate(full.steps[index])
+                                            - full.steps[index]).astype(np.float64)),
                 'patchcore': WarpedScores(patchcore[index], None, patch_heat[index]),
                 'padim_length': WarpedScores(
                     padim_scores(features, memory.mean, memory.std, by_length)[0], by_length,
