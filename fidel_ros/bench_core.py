@@ -24,7 +24,10 @@ class _RandomMemory:
         walk = torch.cumsum(0.05 * torch.randn(steps, patches, dim, generator=generator), 0)
         self.mean = (base + walk).to(device)
         self.std = (0.5 + 0.5 * torch.rand(steps, patches, dim, generator=generator)).to(device)
-        self.joint_mean = self.joint_std = None
+        # Seven joints moving smoothly through the task, as the filter's evidence.
+        self.joint_mean = torch.cumsum(0.05 * torch.randn(steps, 7, generator=generator), 0)
+        self.joint_std = torch.full((steps, 7), 0.02)
+        self.metadata = {'episode_lengths': [steps]}
 
 
 def _queries(memory: _RandomMemory, n_frames: int, seed: int = 1) -> list[torch.Tensor]:
@@ -67,15 +70,16 @@ def bench_detector(T: int, P: int, F: int, search: str = 'tracked', n_frames: in
     memory = _RandomMemory(T, P, F, device)
     queries = _queries(memory, n_frames + 1)
     scorer = Scorer(memory, search=search, device=device, **{'tol': 0.0, **scorer_options})
+    joints = [memory.joint_mean[i % T].numpy() for i in range(n_frames + 1)]
     start = time.perf_counter()
-    scorer.score(queries[0])
+    scorer.score(queries[0], joints[0])
     _sync(device)
     acquisition = time.perf_counter() - start
     queries = queries[1:]
     results, times = [], []
-    for q in queries:
+    for q, j in zip(queries, joints[1:]):
         start = time.perf_counter()
-        results.append(scorer.score(q))
+        results.append(scorer.score(q, j))
         _sync(device)
         times.append(time.perf_counter() - start)
     # The median resists other processes on a shared machine better than the mean.
@@ -84,7 +88,7 @@ def bench_detector(T: int, P: int, F: int, search: str = 'tracked', n_frames: in
     iterations = float(np.mean([r.n_iter for r in results]))
 
     prepared = PreparedMemory.from_stats(memory.mean, memory.std, device=device)
-    looked_at = T if search == 'full' else min(T, scorer.window + scorer.back_steps + 1)
+    looked_at = {'full': T, 'filter': 1}.get(search, min(T, scorer.window + scorer.back_steps + 1))
     steps = torch.arange(looked_at, device=device)
     terms = [prepared.query_terms(q) for q in queries]
     buffer = torch.empty(looked_at * P * P, device=device)

@@ -164,8 +164,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--steps', type=int, nargs='+', default=[100, 300], help='memory steps T')
     p.add_argument('--patches', type=int, nargs='+', default=[196], help='patches P')
     p.add_argument('--features', type=int, nargs='+', default=[128], help='feature dims F')
-    p.add_argument('--search', nargs='+', default=['tracked', 'full'],
-                   choices=['tracked', 'full'])
+    p.add_argument('--search', nargs='+', default=list(SEARCHES), choices=list(SEARCHES))
     p.add_argument('--frames', type=int, default=20, help='frames timed per setting')
     p.add_argument('--encoder', nargs='*', default=['efficientnet-lite0'],
                    help='encoders to time (none: skip)')
