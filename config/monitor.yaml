@@ -7,16 +7,17 @@
   ros__parameters:
     # Memory file built by `fidel build-memory` (required; no default).
     memory: ''
-    # cp_space (CP time+space), cp_time, gaussian or global_quantile
-    threshold_rule: cp_space
+    # cp_fused (CP on visual and joint deviation), cp_space (CP time+space), cp_time,
+    # gaussian or global_quantile
+    threshold_rule: cp_fused
     # (runtime) CP-space: fraction of watched patches above their bound that makes a frame
     # anomalous, in [0, 1); -1 keeps the fraction the memory was calibrated with
     patch_fraction: -1.0
     # optional PNG mask (camera size, white = watched); it must be the mask the memory was
     # calibrated with (fidel build-memory --mask), anything else is refused
     mask: ''
-    # tracked (a few memory steps per frame, real time) or full (all steps); '' = the
-    # search the memory was calibrated with (fidel build-memory --search)
+    # filter, tracked or full (fidel build-memory --search); '' = the search the memory
+    # was calibrated with (another one is refused)
     search: ''
     # cpu, cuda, cuda:N or auto
     device: cpu
@@ -64,5 +65,10 @@
       # anomalous frames in a row before the VLM is asked; seconds between calls
       min_consecutive: 1
       cooldown: 5.0
+      # openai: structured output: auto (the answer's JSON schema, dropped if refused),
+      # json_schema, json_object or none
+      response_format: auto
+      # camera frames up to the current one sent as a clip (1: the current frame only)
+      clip_frames: 1
       fixed_verdict: failure
       fixed_delay: 0.0

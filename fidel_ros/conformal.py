@@ -10,16 +10,24 @@ most alpha. The Gaussian and global-quantile rules are baselines without that gu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from fractions import Fraction
 from statistics import NormalDist
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-RULES = ('cp_time', 'cp_space', 'gaussian', 'global_quantile')
+from fidel_ros.choices import THRESHOLD_RULES
+
+RULES = THRESHOLD_RULES
 STATE_FORMAT = 'fidel.conformal'
-STATE_VERSION = 1
+STATE_VERSION = 2
+# Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
+READABLE_STATE_VERSIONS = (1, 2)
+# Evidence the fused rule combines (see Thresholds._channels) and the smallest scale of
+# each: normalised deviations below 0.5 or fewer than 1 step back are not a scale.
+FUSED_CHANNELS = ('time', 'joint', 'regress')
+FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 1.0}
 
 
 class CalibrationError(ValueError):
@@ -32,12 +40,15 @@ class ScoreError(ValueError):
 
 @dataclass
 class EpisodeScores:
-    """Per-frame scorer outputs of one episode: D_A (N,), t_min (N,) and heatmaps (N, P)."""
+    """Per-frame scorer outputs of one episode: D_A (N,), t_min (N,), heatmaps (N, P) and
+    optionally the joint deviation at t_min (N,; NaN for a frame scored without joints)."""
 
     scores: np.ndarray
     t_min: np.ndarray
     heatmaps: np.ndarray
     name: str = ''
+    joint_scores: np.ndarray | None = None
+    regress: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         label = f'episode {self.name!r}' if self.name else 'episode'
@@ -67,6 +78,19 @@ class EpisodeScores:
         if bad.size:
             raise ScoreError(f'{label}: heatmap of frame {int(bad[0])} is not finite; '
                              'heatmaps must be finite (check the encoder output and the memory)')
+        if self.joint_scores is not None:
+            joint_scores = np.asarray(self.joint_scores, dtype=np.float64)
+            if joint_scores.shape != scores.shape or np.isinf(joint_scores).any():
+                raise ScoreError(f'{label}: joint scores must have shape {scores.shape} and '
+                                 'be finite or NaN (no joints for that frame)')
+            self.joint_scores = joint_scores
+        if self.regress is not None:
+            regress = np.asarray(self.regress, dtype=np.float64)
+            if regress.shape != scores.shape or not np.isfinite(regress).all() \
+                    or (regress < 0).any():
+                raise ScoreError(f'{label}: regress must have shape {scores.shape}, finite '
+                                 'and >= 0 (steps the alignment went back)')
+            self.regress = regress
         self.scores, self.t_min, self.heatmaps = scores, t_min, heatmaps
 
     def __len__(self) -> int:
@@ -108,6 +132,17 @@ def required_demonstrations(alpha: float) -> int:
     return n_total
 
 
+def min_alpha(n_b: int) -> str:
+    """The smallest alpha, rounded up to 3 significant digits, that n_b E_B episodes accept.
+
+    Exactly 1 / (n_b + 1); printed rounded up (1/3 -> 0.334), since rounded down it is refused.
+    """
+    exact = Fraction(1, n_b + 1)
+    digits = 3 - math.floor(math.log10(exact)) - 1
+    value = Fraction(math.ceil(exact * 10 ** digits), 10 ** digits)
+    return f'{float(value):.{max(digits, 0)}f}'.rstrip('0').rstrip('.')
+
+
 def check_calibration_size(n_b: int, alpha: float) -> None:
     """Raise CalibrationError when n_b E_B episodes cannot give a finite threshold."""
     alpha = _check_alpha(alpha)
@@ -116,7 +151,7 @@ def check_calibration_size(n_b: int, alpha: float) -> None:
         return
     hint = 'record more demonstrations'
     if n_b > 0:
-        hint += f' or use alpha >= {1 / (n_b + 1):.3g}'
+        hint += f' or use alpha >= {min_alpha(n_b)}'
     raise CalibrationError(
         f'alpha={alpha:g} needs at least {needed} calibration episodes in E_B '
         f'({required_demonstrations(alpha)} demonstrations in total: half build the memory, '
@@ -231,6 +266,7 @@ class Decision:
 
     cp_time: bool
     cp_space: bool
+    cp_fused: bool
     gaussian: bool
     global_quantile: bool
     threshold: float  # CP-time upper bound at t_min
@@ -238,6 +274,7 @@ class Decision:
     patch_fraction: float  # fraction of watched patches above their bound
     space_statistic: float  # k-th largest normalised patch deviation
     time_statistic: float  # (D_A - mean) / rho at t_min
+    fused_statistic: float  # max of the time statistic and the normalised joint deviation
 
     def flag(self, rule: str) -> bool:
         """The decision of one rule, by name (see RULES)."""
@@ -250,6 +287,7 @@ class EpisodeDecisions:
 
     cp_time: np.ndarray
     cp_space: np.ndarray
+    cp_fused: np.ndarray
     gaussian: np.ndarray
     global_quantile: np.ndarray
     threshold: np.ndarray
@@ -257,6 +295,7 @@ class EpisodeDecisions:
     patch_fraction: np.ndarray
     space_statistic: np.ndarray
     time_statistic: np.ndarray
+    fused_statistic: np.ndarray
 
     def flags(self, rule: str) -> np.ndarray:
         return getattr(self, _check_rule(rule))
@@ -302,6 +341,19 @@ class Thresholds:
     smooth_steps: int
     rho_floor_rel: float
     min_samples: int = 1
+    # cp_fused: per-step mean and spread (T,) of the joint deviation at t_min (empty when
+    # the calibration episodes had no joints), the scale of each channel (from E_A), the
+    # band width and the E_B statistics.
+    joint_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    joint_rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fused_scales: Mapping[str, float] = field(default_factory=dict)
+    h_fused: float = math.nan
+    fused_stats_b: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def has_joints(self) -> bool:
+        """Whether the fused rule uses the joints (else it is the CP-time rule)."""
+        return self.joint_mean.size > 0
 
     @property
     def n_patches(self) -> int:
@@ -336,14 +388,33 @@ class Thresholds:
         h_space = conformal_quantile(self.space_stats_b[:, k - 1], self.alpha)
         return replace(self, patch_fraction=fraction, h_space=h_space)
 
-    def decide(self, score: float, t_min: int, heatmap: np.ndarray) -> Decision:
+    def decide(self, score: float, t_min: int, heatmap: np.ndarray,
+               joint_score: float = math.nan, regress: float = 0.0) -> Decision:
         """Decisions of all rules for one frame."""
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
             raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
         frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([t_min]),
-                              heatmap[None, :])
+                              heatmap[None, :], joint_scores=np.array([joint_score]),
+                              regress=np.array([regress]))
         return self.decide_episode(frame)[0]
+
+    def rule_score(self, rule: str, decision: Decision, score: float,
+                   t_min: int) -> tuple[float, float]:
+        """(statistic, threshold) that ``rule`` compares for one frame: the frame is flagged
+        when the statistic exceeds the threshold. For the conformal rules the statistic is
+        a normalised deviation and the threshold the calibrated band width; the Gaussian
+        and global-quantile baselines compare D_A itself."""
+        rule = _check_rule(rule)
+        if rule == 'cp_time':
+            return decision.time_statistic, self.h_time
+        if rule == 'cp_space':
+            return decision.space_statistic, self.h_space
+        if rule == 'cp_fused':
+            return decision.fused_statistic, self.h_fused
+        if rule == 'gaussian':
+            return float(score), float(self.gaussian_upper[t_min])
+        return float(score), self.global_threshold
 
     def decide_episode(self, episode: EpisodeScores) -> EpisodeDecisions:
         """Decisions of all rules for every frame of an episode (as in replay)."""
@@ -357,9 +428,11 @@ class Thresholds:
         else:
             space_stat = np.zeros(0)
         above = np.count_nonzero(z > self.h_space, axis=1)
+        fused_stat = self._fused_statistic(episode, time_stat, space_stat)
         return EpisodeDecisions(
             cp_time=time_stat > self.h_time,
             cp_space=space_stat > self.h_space,
+            cp_fused=fused_stat > self.h_fused,
             gaussian=episode.scores > self.gaussian_upper[t],
             global_quantile=episode.scores > self.global_threshold,
             threshold=self.time_upper[t],
@@ -367,6 +440,7 @@ class Thresholds:
             patch_fraction=above / self.n_watched,
             space_statistic=space_stat,
             time_statistic=time_stat,
+            fused_statistic=fused_stat,
         )
 
     def _check_episode(self, episode: EpisodeScores) -> None:
@@ -375,6 +449,31 @@ class Thresholds:
     def _time_statistic(self, episode: EpisodeScores) -> np.ndarray:
         t = episode.t_min
         return (episode.scores - self.time_mean[t]) / self.time_rho[t]
+
+    def _channels(self, episode: EpisodeScores, time_stat: np.ndarray,
+                  space_stat: np.ndarray) -> dict[str, np.ndarray]:
+        """The fused rule's evidence per frame: the CP-time and CP-space statistics, the
+        joint deviation at t_min normalised by its per-step model (NaN without joints), and
+        how many steps the alignment went back from the furthest it had reached."""
+        channels = {'time': time_stat, 'space': space_stat}
+        if self.has_joints and episode.joint_scores is not None:
+            t = episode.t_min
+            channels['joint'] = (episode.joint_scores - self.joint_mean[t]) / self.joint_rho[t]
+        if episode.regress is not None:
+            channels['regress'] = episode.regress
+        return channels
+
+    def _fused_statistic(self, episode: EpisodeScores, time_stat: np.ndarray,
+                         space_stat: np.ndarray) -> np.ndarray:
+        """The largest channel in units of its scale (channels that are missing, or NaN
+        for a frame scored without joints, are left out; with no scales: the time one)."""
+        if not self.fused_scales:
+            return time_stat
+        fused = np.full(time_stat.shape, -np.inf)
+        for name, values in self._channels(episode, time_stat, space_stat).items():
+            if name in self.fused_scales:
+                fused = np.fmax(fused, values / self.fused_scales[name])
+        return fused
 
     def _space_deviations(self, episode: EpisodeScores) -> np.ndarray:
         """Normalised deviations (N, n_watched) of the watched patches."""
@@ -387,6 +486,7 @@ class Thresholds:
         return {
             'alpha': self.alpha, 'patch_fraction': self.patch_fraction, 'steps': self.steps,
             'n_a': self.n_a, 'n_b': self.n_b, 'h_time': self.h_time, 'h_space': self.h_space,
+            'h_fused': self.h_fused, 'fused_scales': dict(self.fused_scales),
             'space_k': self.space_k, 'n_watched': self.n_watched, 'n_patches': self.n_patches,
             'global_threshold': self.global_threshold,
         }
@@ -402,6 +502,9 @@ class Thresholds:
             'space.mask': self.mask.astype(np.uint8),
             'space.stats_b': self.space_stats_b,
             'gaussian.upper': self.gaussian_upper,
+            'joint.mean': self.joint_mean,
+            'joint.rho': self.joint_rho,
+            'fused.stats_b': self.fused_stats_b,
         }
         tensors = {key: np.ascontiguousarray(value) for key, value in tensors.items()}
         meta = {
@@ -421,6 +524,8 @@ class Thresholds:
             'smooth_steps': self.smooth_steps,
             'rho_floor_rel': self.rho_floor_rel,
             'min_samples': self.min_samples,
+            'h_fused': self.h_fused,
+            'fused_scales': dict(self.fused_scales),
         }
         return tensors, meta
 
@@ -428,7 +533,8 @@ class Thresholds:
     def from_state(cls, tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> Thresholds:
         """Rebuild thresholds saved with to_state()."""
         fix = 'rebuild the memory with a current fidel build-memory'
-        if meta.get('format') != STATE_FORMAT or meta.get('version') != STATE_VERSION:
+        if meta.get('format') != STATE_FORMAT \
+                or meta.get('version') not in READABLE_STATE_VERSIONS:
             raise CalibrationError(
                 f'calibration format {meta.get("format")!r} version {meta.get("version")!r} '
                 f'is not {STATE_FORMAT!r} version {STATE_VERSION}; {fix}')
@@ -463,16 +569,42 @@ class Thresholds:
             rho_floor_rel=float(meta['rho_floor_rel']),
             min_samples=int(meta.get('min_samples', 1)),
         )
+        if meta.get('version') == 1:
+            thresholds = replace(thresholds, h_fused=thresholds.h_time,
+                                 fused_stats_b=thresholds.time_stats_b)
+        else:
+            missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
+                       if key not in tensors] + [key for key in ('h_fused', 'fused_scales')
+                                                 if key not in meta]
+            if missing:
+                raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
+            thresholds = replace(
+                thresholds, h_fused=float(meta['h_fused']),
+                fused_scales=_read_scales(meta['fused_scales'], fix),
+                joint_mean=np.asarray(tensors['joint.mean'], np.float64),
+                joint_rho=np.asarray(tensors['joint.rho'], np.float64),
+                fused_stats_b=np.asarray(tensors['fused.stats_b'], np.float64))
         p = thresholds.n_patches
         shapes_ok = (
             thresholds.time_mean.shape == thresholds.time_rho.shape == (steps,)
             and thresholds.gaussian_upper.shape == (steps,)
             and thresholds.space_mean.shape == thresholds.space_rho.shape == (steps, p)
             and thresholds.time_stats_b.shape == (thresholds.n_b,)
-            and thresholds.space_stats_b.shape == (thresholds.n_b, thresholds.n_watched))
+            and thresholds.space_stats_b.shape == (thresholds.n_b, thresholds.n_watched)
+            and thresholds.joint_mean.shape == thresholds.joint_rho.shape
+            and thresholds.joint_mean.shape in ((0,), (steps,))
+            and thresholds.fused_stats_b.shape == (thresholds.n_b,))
         if not shapes_ok:
             raise CalibrationError(f'calibration arrays have inconsistent shapes; {fix}')
         return thresholds
+
+
+def _read_scales(scales: Any, fix: str) -> dict[str, float]:
+    if not isinstance(scales, Mapping) or any(
+            name not in FUSED_SCALE_FLOORS or not isinstance(value, (int, float))
+            or not math.isfinite(value) or value <= 0 for name, value in scales.items()):
+        raise CalibrationError(f'calibration fused_scales {scales!r} are malformed; {fix}')
+    return {str(name): float(value) for name, value in scales.items()}
 
 
 def _check_episode(episode: EpisodeScores, steps: int, n_patches: int) -> None:
@@ -500,7 +632,8 @@ def _check_mask(mask: np.ndarray | None, n_patches: int) -> np.ndarray:
 def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeScores],
               steps: int, alpha: float, patch_fraction: float = 0.05,
               mask: np.ndarray | None = None, smooth_steps: int = 2,
-              rho_floor_rel: float = 0.1, min_samples: int = 20) -> Thresholds:
+              rho_floor_rel: float = 0.1, min_samples: int = 20,
+              fused_channels: Sequence[str] = FUSED_CHANNELS) -> Thresholds:
     """Calibrate all rules on scored calibration episodes E_A and E_B.
 
     Per-step mean and std (modulation rho) of D_A, and of each heatmap patch, come from E_A,
@@ -575,9 +708,32 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
     space_stats_b = np.stack([(-np.sort(-partial._space_deviations(e), axis=1)).max(axis=0)
                               for e in episodes_b])
     k = patch_count_threshold(patch_fraction, n_watched)
-    return replace(partial, time_stats_b=time_stats_b, space_stats_b=space_stats_b,
-                   h_time=conformal_quantile(time_stats_b, alpha),
-                   h_space=conformal_quantile(space_stats_b[:, k - 1], alpha))
+    partial = replace(partial, time_stats_b=time_stats_b, space_stats_b=space_stats_b,
+                      h_time=conformal_quantile(time_stats_b, alpha),
+                      h_space=conformal_quantile(space_stats_b[:, k - 1], alpha))
+    # cp_fused: the joint deviation at t_min gets a per-step model of its own from E_A (when
+    # every E_A frame has joints); each channel's scale is the (1 - alpha) quantile of its
+    # E_A episode sups (floored), so the fused statistic is fixed by E_A alone, and its band
+    # width is the conformal quantile of its E_B sups: the guarantee covers the rule as
+    # applied.
+    joint_a = [e.joint_scores for e in episodes_a]
+    if all(j is not None and np.isfinite(j).all() for j in joint_a):
+        joint_mean, joint_rho = _step_model(np.concatenate(joint_a)[:, None], t_a, **model)
+        partial = replace(partial, joint_mean=joint_mean[:, 0], joint_rho=joint_rho[:, 0])
+    sups: dict[str, list[float]] = {}
+    for episode in episodes_a:
+        decided = partial.decide_episode(episode)
+        for name, values in partial._channels(episode, decided.time_statistic,
+                                              decided.space_statistic).items():
+            sups.setdefault(name, []).append(float(np.nanmax(values)))
+    scales = {name: max(float(np.quantile(values, 1 - alpha)), FUSED_SCALE_FLOORS[name])
+              for name, values in sups.items()
+              if name in fused_channels and len(values) == len(episodes_a)}
+    partial = replace(partial, fused_scales=scales)
+    fused_stats_b = np.array([partial.decide_episode(e).fused_statistic.max()
+                              for e in episodes_b])
+    return replace(partial, fused_stats_b=fused_stats_b,
+                   h_fused=conformal_quantile(fused_stats_b, alpha))
 
 
 class Debouncer:

@@ -45,6 +45,7 @@ class OutputBag:
         self.writer.open()
         ns = NODE_NAMESPACE
         self.heatmaps = heatmaps
+        self._last_stamp_ns = 0
         self.score_conn = self.writer.add_connection(
             f'{ns}/score', 'fidel_msgs/msg/AnomalyScore', typestore=self.store)
         self.anomaly_conn = self.writer.add_connection(
@@ -61,11 +62,11 @@ class OutputBag:
         return types['std_msgs/msg/Header'](stamp=stamp, frame_id=frame_id)
 
     def write(self, result: FrameResult, failure: bool, overlay_rgb: np.ndarray | None,
-              frame_id: str = 'camera', fields: dict | None = None) -> None:
-        """One frame's outputs; ``fields`` are the AnomalyScore fields (score_fields)."""
-        if fields is None:
-            fields = score_fields(result, 'cp_time', result.score, result.threshold, 0.0,
-                                  result.latency_s)
+              frame_id: str = 'camera') -> None:
+        """One frame's outputs, the fields the live node publishes."""
+        last, self._last_stamp_ns = self._last_stamp_ns, result.stamp_ns
+        elapsed_s = (result.stamp_ns - last) / 1e9 if last and result.stamp_ns > last else 0.0
+        fields = score_fields(result, elapsed_s, result.latency_s)
         types, ns = self.store.types, result.stamp_ns
         header = self._header(ns, frame_id)
         score = types['fidel_msgs/msg/AnomalyScore'](header=header, **fields)

@@ -20,10 +20,10 @@ import torch
 from fidel_ros.conformal import Debouncer, Thresholds
 from fidel_ros.encoders import check_compatible, Encoder, encoder_from_config
 from fidel_ros.memory import Memory
-from fidel_ros.scoring import Scorer
+from fidel_ros.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
+from fidel_ros.scoring import scorer_for
 
-THRESHOLD_RULES = ('cp_space', 'cp_time', 'gaussian', 'global_quantile')
-SEARCH_STRATEGIES = ('tracked', 'full')
+SEARCH_STRATEGIES = SEARCHES
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
 
@@ -34,11 +34,19 @@ class PipelineError(ValueError):
 
 @dataclass
 class FrameResult:
-    """Everything the monitor knows about one frame."""
+    """Everything the monitor knows about one frame.
+
+    ``score`` is the anomaly statistic of the active threshold rule (``rule``) and
+    ``threshold`` what it is compared with: the frame is anomalous when score > threshold
+    (before debouncing). ``transport_cost`` is the paper's D_A, the transport cost to the
+    memory at the aligned step ``t_min``, and ``mean`` its calibrated nominal level there.
+    """
 
     stamp_ns: int
     score: float
     threshold: float
+    rule: str
+    transport_cost: float
     mean: float
     t_min: int
     progress: float
@@ -48,6 +56,7 @@ class FrameResult:
     anomaly: bool
     anomaly_cp_time: bool
     anomaly_cp_space: bool
+    anomaly_cp_fused: bool
     anomaly_gaussian: bool
     anomaly_global_quantile: bool
     heatmap: np.ndarray
@@ -72,7 +81,7 @@ class OnlinePipeline:
     """Scores frames of one episode at a time against a memory of demonstrations."""
 
     def __init__(self, memory: Memory, encoder: Encoder, search: str | None = None,
-                 threshold_rule: str = 'cp_space', patch_fraction: float | None = None,
+                 threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
                  debounce: int = 1, device: str = 'cpu') -> None:
         calibrated = calibrated_search(memory)
         search = search or calibrated
@@ -98,12 +107,13 @@ class OnlinePipeline:
         self.thresholds = Thresholds.from_state(memory.calibration, memory.calibration_meta)
         if patch_fraction is not None:
             self.set_patch_fraction(patch_fraction)
-        self.scorer = Scorer(memory, search=search, device=device)
+        self.scorer = scorer_for(memory, search=search, device=device)
+        self._last_stamp_ns = 0
         self.debouncer = Debouncer(debounce)
 
     @classmethod
     def from_memory_file(cls, path: str, search: str | None = None, device: str = 'cpu',
-                         threshold_rule: str = 'cp_space', patch_fraction: float | None = None,
+                         threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
                          debounce: int = 1, encoder_weights: str | None = None,
                          mask: str | None = None) -> 'OnlinePipeline':
         """Load a memory and the encoder that built it.
@@ -147,6 +157,7 @@ class OnlinePipeline:
         """Start a new episode: forget the temporal alignment and the debounce count."""
         self.scorer.reset()
         self.debouncer.reset()
+        self._last_stamp_ns = 0
 
     def check_frame(self, rgb: np.ndarray) -> None:
         if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -166,27 +177,35 @@ class OnlinePipeline:
         """Encode, score and threshold one frame of the current episode.
 
         ``elapsed_frames`` counts the camera frames since the previously processed one
-        (1 + those dropped or skipped in between), so the temporal alignment can catch up.
+        (1 + those dropped or skipped in between), so the temporal alignment can catch up;
+        the phase filter uses the stamp difference to the previous frame instead when both
+        stamps are set (the node and replay pass header stamps, calibration did the same).
         """
         start = time.perf_counter()
         self.check_frame(rgb)
         features = self.encoder.encode(rgb[None])[0]
         encoded = time.perf_counter()
-        frame = self.scorer.score(features, joints, elapsed=elapsed_frames)
-        decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap)
-        raw = {
-            'cp_space': decision.cp_space, 'cp_time': decision.cp_time,
-            'gaussian': decision.gaussian, 'global_quantile': decision.global_quantile,
-        }[self.threshold_rule]
+        elapsed_s = None
+        if stamp_ns > 0 and self._last_stamp_ns > 0:
+            elapsed_s = (int(stamp_ns) - self._last_stamp_ns) * 1e-9
+        self._last_stamp_ns = int(stamp_ns)
+        frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
+                                  elapsed_s=elapsed_s)
+        decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap,
+                                          frame.joint_score, frame.regress)
+        raw = decision.flag(self.threshold_rule)
+        statistic, threshold = self.thresholds.rule_score(self.threshold_rule, decision,
+                                                          frame.score, frame.t_min)
         anomaly = self.debouncer.update(raw)
         done = time.perf_counter()
         return FrameResult(
-            stamp_ns=int(stamp_ns), score=frame.score, threshold=decision.threshold,
-            mean=decision.mean, t_min=frame.t_min, progress=frame.progress,
+            stamp_ns=int(stamp_ns), score=statistic, threshold=threshold,
+            rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean, t_min=frame.t_min, progress=frame.progress,
             patch_fraction=decision.patch_fraction,
             patch_fraction_threshold=self.thresholds.patch_fraction,
             joint_score=frame.joint_score, anomaly=anomaly,
             anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
+            anomaly_cp_fused=decision.cp_fused,
             anomaly_gaussian=decision.gaussian,
             anomaly_global_quantile=decision.global_quantile,
             heatmap=frame.heatmap.reshape(self.memory.grid),

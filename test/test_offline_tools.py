@@ -66,9 +66,11 @@ def test_output_bag_matches_scores_csv(toy_scenarios, replay_out):
     assert len(messages) == len(rows)
     for msg, row in zip(messages, rows):
         assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == int(row['stamp_ns'])
-        assert msg.score == pytest.approx(float(row['score']), rel=1e-6)
+        assert msg.score == pytest.approx(float(row['transport_cost']), rel=1e-6)
+        assert msg.statistic == pytest.approx(float(row['score']), rel=1e-6)
+        assert msg.rule == row['rule']
         assert msg.memory_step == int(row['t_min'])
-        assert msg.rule == 'cp_space' and msg.threshold > 0
+        assert msg.threshold == pytest.approx(float(row['threshold']), rel=1e-6)
         assert msg.anomaly == (row['anomaly'] == '1')
 
 

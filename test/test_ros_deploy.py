@@ -179,7 +179,7 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
         assert all(np.isnan(s.joint_score) for k, s in by_stamp.items() if k in lacking)
         assert all(np.isfinite(s.joint_score) for k, s in by_stamp.items() if k not in lacking)
         assert all(s.elapsed_s > 0 for s in scores[1:])
-        assert {s.rule for s in scores} == {'cp_space'} and not any(s.anomaly for s in scores)
+        assert {s.rule for s in scores} == {'cp_fused'} and not any(s.anomaly for s in scores)
         assert peer.n_stops() == 0
 
         # a failure: exactly one stop call, however many anomalous frames follow

@@ -179,11 +179,11 @@ def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
         assert fidel(['replay', str(bag), '--memory', str(memory_path), '-o', str(out),
                       '--device', 'cpu', '--quiet']) == 0
         with open(out / bag.name / 'scores.csv', newline='') as table:
-            replayed = {int(row['stamp_ns']): float(row['score'])
+            replayed = {int(row['stamp_ns']): float(row['transport_cost'])
                         for row in csv.DictReader(table)}
     else:
         pipeline = OnlinePipeline.from_memory_file(str(memory_path))
-        replayed = {START_NS + i * PERIOD_NS: pipeline.process(f, None, 0).score
+        replayed = {START_NS + i * PERIOD_NS: pipeline.process(f, None, 0).transport_cost
                     for i, f in enumerate(frames) if i >= first}
     expected, got = [], []
     for i, msg in enumerate(scores):

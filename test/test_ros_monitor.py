@@ -182,7 +182,7 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
         score = peer.scores[0]
         assert (score.header.stamp.sec, score.header.stamp.nanosec) == (1, 0)
         assert score.header.frame_id == 'cam' and np.isfinite(score.score)
-        assert score.latency_s > 0 and score.rule == 'cp_space'
+        assert score.latency_s > 0 and score.rule == 'cp_fused'  # the default rule
         assert np.isfinite(score.statistic) and np.isfinite(score.threshold)
         assert wait_for(lambda: len(peer.heatmaps) == 1, 10)
         heatmap = peer.heatmaps[0]
@@ -240,15 +240,16 @@ def test_conversions_round_trip() -> None:
     assert conv.header_stamp_ns(msg.header) == 12_000_000_345 and msg.header is not header
     np.testing.assert_array_equal(conv.image_msg_to_rgb(msg), rgb)
     result = FrameResult(
-        stamp_ns=0, score=1.5, threshold=2.0, mean=1.0, t_min=7, progress=0.5,
-        patch_fraction=0.1, patch_fraction_threshold=0.2, joint_score=float('nan'),
-        anomaly=True, anomaly_cp_time=False, anomaly_cp_space=True, anomaly_gaussian=False,
-        anomaly_global_quantile=False, heatmap=np.zeros((2, 2), np.float32), latency_s=0.01,
-        encode_s=0.0, score_s=0.0)
-    score = conv.score_msg(header, conv.score_fields(result, 'cp_time', 1.5, 2.0, 0.1, 0.25))
+        stamp_ns=0, score=3.5, threshold=2.0, rule='cp_space', transport_cost=1.5, mean=1.0,
+        t_min=7, progress=0.5, patch_fraction=0.1, patch_fraction_threshold=0.2,
+        joint_score=float('nan'), anomaly=True, anomaly_cp_time=False, anomaly_cp_space=True,
+        anomaly_cp_fused=False, anomaly_gaussian=False, anomaly_global_quantile=False,
+        heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0)
+    score = conv.score_msg(header, conv.score_fields(result, 0.1, 0.25))
     assert (score.score, score.memory_step, score.anomaly, score.anomaly_cp_space) == (
         1.5, 7, True, True)
-    assert (score.rule, score.threshold, score.statistic) == ('cp_time', 2.0, 1.5)
+    assert (score.rule, score.threshold, score.statistic) == ('cp_space', 2.0, 3.5)
+    assert score.elapsed_s == pytest.approx(0.1) and not score.anomaly_cp_fused
     assert np.isnan(score.joint_score) and score.latency_s == 0.25
     assert not score.anomaly_global_quantile
     event = conv.event_msg(header, 'benign', False, 1.5, 7, 'why', 'fixed', 'timeout', 3.0,

@@ -10,7 +10,7 @@ import numpy as np
 from fidel_ros.data.images import image_msg_to_rgb, rgb_to_image_fields, rgb_to_jpeg
 
 __all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'image_msg_to_rgb',
-           'joint_positions', 'rule_statistic', 'score_fields', 'score_msg',
+           'joint_positions', 'order_joints', 'score_fields', 'score_msg',
            'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
 
 # FailureEvent.VERDICT_* values
@@ -68,34 +68,21 @@ def order_joints(positions: np.ndarray, names: tuple[str, ...],
     return positions
 
 
-def rule_statistic(thresholds: Any, rule: str, result: Any) -> tuple[float, float]:
-    """(statistic, threshold) of ``rule`` for a scored frame: it flags when statistic > threshold.
+def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, Any]:
+    """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike.
 
-    Score-based rules compare D_A with their bound at the matched step (score units);
-    cp_space compares the k-th largest calibrated patch deviation with h (rho units).
+    ``result`` is a pipeline FrameResult: its ``score`` and ``threshold`` are what the
+    active rule compares; the message's ``score`` is D_A (``transport_cost``).
     """
-    t = int(result.t_min)
-    if rule == 'cp_space':
-        decision = thresholds.decide(float(result.score), t,
-                                     np.asarray(result.heatmap).reshape(-1))
-        return float(decision.space_statistic), float(thresholds.h_space)
-    bounds = {'cp_time': lambda: thresholds.time_upper[t],
-              'gaussian': lambda: thresholds.gaussian_upper[t],
-              'global_quantile': lambda: thresholds.global_threshold}
-    return float(result.score), float(bounds[rule]())
-
-
-def score_fields(result: Any, rule: str, statistic: float, threshold: float,
-                 elapsed_s: float, latency_s: float) -> dict[str, Any]:
-    """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike."""
     return dict(
-        score=float(result.score), score_mean=float(result.mean), rule=str(rule),
-        statistic=float(statistic), threshold=float(threshold),
-        memory_step=int(result.t_min), progress=float(result.progress),
-        patch_fraction=float(result.patch_fraction),
+        score=float(result.transport_cost), score_mean=float(result.mean),
+        rule=str(result.rule), statistic=float(result.score),
+        threshold=float(result.threshold), memory_step=int(result.t_min),
+        progress=float(result.progress), patch_fraction=float(result.patch_fraction),
         patch_fraction_threshold=float(result.patch_fraction_threshold),
         joint_score=float(result.joint_score), elapsed_s=float(elapsed_s),
-        anomaly=bool(result.anomaly), anomaly_cp_time=bool(result.anomaly_cp_time),
+        anomaly=bool(result.anomaly), anomaly_cp_fused=bool(result.anomaly_cp_fused),
+        anomaly_cp_time=bool(result.anomaly_cp_time),
         anomaly_cp_space=bool(result.anomaly_cp_space),
         anomaly_gaussian=bool(result.anomaly_gaussian),
         anomaly_global_quantile=bool(result.anomaly_global_quantile),
@@ -119,13 +106,14 @@ def compressed_image_msg(rgb: np.ndarray, header: Any, quality: int = 85) -> Any
 def event_msg(header: Any, verdict: str, ok: bool, score: float, memory_step: int,
               explanation: str, backend: str, error: str | None, vlm_latency_s: float,
               current_rgb: np.ndarray | None = None, reference_rgb: np.ndarray | None = None,
-              heatmap_rgb: np.ndarray | None = None) -> Any:
+              heatmap_rgb: np.ndarray | None = None, difference: str = '') -> Any:
     """fidel_msgs/FailureEvent with JPEG images; images that are None stay empty."""
     from fidel_msgs.msg import FailureEvent
     msg = FailureEvent(
         header=copy_header(header), verdict=VERDICT_CODES.get(verdict, 0), ok=bool(ok),
         score=float(score), memory_step=int(memory_step), explanation=str(explanation),
-        backend=str(backend), error=str(error or ''), vlm_latency_s=float(vlm_latency_s))
+        backend=str(backend), error=str(error or ''), vlm_latency_s=float(vlm_latency_s),
+        difference=str(difference))
     for name, rgb in (('current_image', current_rgb), ('reference_image', reference_rgb),
                       ('heatmap_image', heatmap_rgb)):
         if rgb is not None:

@@ -51,6 +51,7 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
+from fidel_ros.choices import DEFAULT_RULE, SEARCHES as CORE_SEARCHES, THRESHOLD_RULES
 from fidel_ros.data.images import ImageDecodeError, SUPPORTED_ENCODINGS
 from fidel_ros.heatmap import calibrated_overlay
 from fidel_ros.ros import conversions as conv
@@ -58,8 +59,7 @@ from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
 
-THRESHOLD_RULES = ('cp_space', 'cp_time', 'gaussian', 'global_quantile')
-SEARCHES = ('', 'tracked', 'full')
+SEARCHES = ('', *CORE_SEARCHES)
 TRANSPORTS = ('raw', 'compressed')
 RUNTIME_PARAMETERS = ('task_description', 'patch_fraction', 'debounce', 'heatmap.enabled',
                       'heatmap.every_n')
@@ -280,6 +280,8 @@ class _MonitorMixin:
         self._ops: list[Callable[[], None]] = []
         self._mailbox = Mailbox()
         self._joints: collections.deque = collections.deque(maxlen=64)
+        # the last scored frames, sent as a clip when vlm.clip_frames > 1
+        self._recent: collections.deque = collections.deque(maxlen=4)
         self._joints_lock = threading.Lock()
         self._counters = Counters()
         self._stamps = StampGaps()
@@ -298,8 +300,9 @@ class _MonitorMixin:
     def _declare(self) -> None:
         d = self.declare_parameter
         d('memory', '', descriptor('Memory file built by `fidel build-memory` (required).', ''))
-        d('threshold_rule', 'cp_space', descriptor(
-            'Decision rule: cp_space (CP time+space), cp_time, gaussian, global_quantile.', '',
+        d('threshold_rule', DEFAULT_RULE, descriptor(
+            'Decision rule: cp_fused (CP on visual and joint deviation), cp_space (CP '
+            'time+space), cp_time, gaussian, global_quantile.', '',
             constraints='one of ' + ', '.join(THRESHOLD_RULES)))
         d('patch_fraction', -1.0, descriptor(
             'CP-space: fraction of watched patches above their bound that makes a frame '
@@ -309,8 +312,8 @@ class _MonitorMixin:
             'Optional mask image (PNG, camera size, white = watched); it must be the one the '
             'memory was calibrated with (fidel build-memory --mask).', ''))
         d('search', '', descriptor(
-            'Alignment search: tracked (few steps per frame, real time) or full; empty: the '
-            'one the memory was calibrated with (another one is refused).', ''))
+            'Alignment search: ' + ', '.join(CORE_SEARCHES) + '; empty: the one the memory '
+            'was calibrated with (another one is refused).', ''))
         d('device', 'cpu', descriptor('Torch device: cpu, cuda, cuda:N or auto.', ''))
         d('torch_threads', 1, descriptor(
             'CPU threads for torch (0: torch default). One thread is faster on small machines '
@@ -422,6 +425,11 @@ class _MonitorMixin:
             f'monitoring {self._image_topic} ({p("image_transport")}) with memory '
             f'{self.memory_path}, rule {self._rule}, search {self.pipeline.search}, '
             f'VLM {self._vlm_backend}')
+        from fidel_ros.data.storage import live_input_notes
+        for note in live_input_notes(self.pipeline.memory.metadata, self._image_topic,
+                                     p('image_transport'),
+                                     self.pipeline.encoder.config.get('domain')):
+            self.get_logger().warn(note)
 
     def _create_entities(self) -> None:
         p = self._param
@@ -722,10 +730,8 @@ class _MonitorMixin:
             heatmap_on = self._heatmap_enabled and n_frame % self._heatmap_every == 0
             task = self._task
         header = msg.header
-        statistic, threshold = conv.rule_statistic(self.pipeline.thresholds, self._rule, result)
         latency = time.monotonic() - received_at
-        fields = conv.score_fields(result, self._rule, statistic, threshold,
-                                   seconds if math.isfinite(seconds) else 0.0, latency)
+        fields = conv.score_fields(result, seconds if math.isfinite(seconds) else 0.0, latency)
         self._outputs['score'].publish(conv.score_msg(header, fields))
         self._outputs['anomaly'].publish(Bool(data=bool(result.anomaly)))
         with self._lock:
@@ -739,29 +745,33 @@ class _MonitorMixin:
                 raw_pub.publish(conv.rgb_to_image_msg(overlay, header))
             if jpeg_pub.get_subscription_count():
                 jpeg_pub.publish(conv.compressed_image_msg(overlay, header))
+        with self._lock:
+            recent = tuple(self._recent)
+            self._recent.append(rgb)  # the frames before the next one, for a VLM clip
         if result.anomaly and not failed:
             if overlay is None:
                 overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
                                              result.t_min, self.pipeline.memory.grid)
-            self._on_anomaly(result, rgb, overlay, header, episode, task)
+            self._on_anomaly(result, rgb, overlay, header, episode, task, recent)
         elif not result.anomaly and self._vlm is not None:
             self._vlm.notify_nominal()
 
     # -- anomaly -> failure -----------------------------------------------------------------
 
     def _on_anomaly(self, result: Any, rgb: np.ndarray, overlay: np.ndarray, header: Any,
-                    episode: int, task: str) -> None:
+                    episode: int, task: str, recent: tuple[np.ndarray, ...] = ()) -> None:
         reference = self.pipeline.reference_frame(int(result.t_min))
         if self._vlm is None:
             self._confirm_failure(header, episode, 'anomaly (no VLM configured)')
             self._outputs['events'].publish(conv.event_msg(
-                header, 'failure', True, result.score, result.t_min,
+                header, 'failure', True, result.transport_cost, result.t_min,
                 'no VLM configured: every anomaly is a failure', 'none', None, 0.0,
                 rgb, reference, overlay))
             return
         self._vlm.submit(MonitorRequest(
             task=task, reference_rgb=reference, current_rgb=rgb, heatmap_rgb=overlay,
-            stamp_ns=conv.header_stamp_ns(header), score=float(result.score),
+            recent_rgb=recent,
+            stamp_ns=conv.header_stamp_ns(header), score=float(result.transport_cost),
             header=header, t_min=int(result.t_min), episode=episode))
 
     def _confirm_failure(self, header: Any, episode: int | None, reason: str) -> bool:
@@ -795,7 +805,8 @@ class _MonitorMixin:
         self._outputs['events'].publish(conv.event_msg(
             header, verdict.verdict, verdict.ok, request.score or 0.0, request.t_min,
             verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
-            request.current_rgb, request.reference_rgb, request.heatmap_rgb))
+            request.current_rgb, request.reference_rgb, request.heatmap_rgb,
+            difference=verdict.difference))
 
     # -- reset, heartbeat, diagnostics ------------------------------------------------------
 
@@ -806,6 +817,7 @@ class _MonitorMixin:
         if self._vlm is not None:
             self._vlm.reset()
         self._episode += 1
+        self._recent.clear()
         self._frames_in_episode = 0
         self._missed_at_score = None
         self._counters.resets += 1

@@ -10,12 +10,13 @@ std_msgs/Header header
 float32 score
 # Calibrated mean score of nominal demonstrations at the matched memory step (score units).
 float32 score_mean
-# Name of the active threshold rule: cp_space, cp_time, gaussian or global_quantile.
+# Name of the active threshold rule: cp_fused, cp_space, cp_time, gaussian or global_quantile.
 string rule
 # What the active rule compares and its threshold for this frame: the rule flags the frame
-# when statistic > threshold. cp_time, gaussian, global_quantile: the score and its upper
-# bound at the matched step (score units). cp_space: the k-th largest calibrated patch
-# deviation, k from patch_fraction_threshold, and the conformal band width h (rho units).
+# when statistic > threshold. The conformal rules (cp_fused, cp_space, cp_time): a
+# normalised deviation (calibrated standard deviations; for cp_space the k-th largest patch
+# deviation, k from patch_fraction_threshold) against the calibrated band width h.
+# gaussian and global_quantile: the score against its bound (score units).
 float32 statistic
 float32 threshold
 # Index of the matched memory step (0 .. T-1) and the task progress it stands for, in [0, 1].
@@ -33,6 +34,7 @@ float32 elapsed_s
 # Decision of the active rule, after debouncing.
 bool anomaly
 # Raw decisions of every rule, for comparison (not debounced).
+bool anomaly_cp_fused
 bool anomaly_cp_time
 bool anomaly_cp_space
 bool anomaly_gaussian
