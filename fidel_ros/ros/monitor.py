@@ -282,7 +282,7 @@ class _MonitorMixin:
         self._joints: collections.deque = collections.deque(maxlen=64)
         # the last scored frames, sent as a clip when vlm.clip_frames > 1
         self._recent: collections.deque = collections.deque(maxlen=4)
-        self._joints_lock = threading.Lock()
+        self._joints_lock = threading.Condition()
         self._counters = Counters()
         self._stamps = StampGaps()
         self._lost_in_transport = 0
@@ -609,6 +609,7 @@ class _MonitorMixin:
         if joint is not None:
             with self._joints_lock:
                 self._joints.append((conv.header_stamp_ns(msg.header), *joint))
+                self._joints_lock.notify_all()
 
     def _on_message_lost(self, status: Any) -> None:
         with self._lock:
@@ -672,6 +673,16 @@ class _MonitorMixin:
         if size is None:
             return None
         with self._joints_lock:
+            # As the bag reader does, wait for a joint state stamped at or after the frame
+            # (the driver may deliver it a moment later), at most joint_slop_s, and only
+            # while joint states are flowing (none for a second: no wait).
+            deadline = time.monotonic() + self._joint_slop_ns / 1e9
+            flowing = bool(self._joints) and stamp_ns - self._joints[-1][0] < 1_000_000_000
+            while flowing and not any(j[0] >= stamp_ns for j in self._joints):
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._running:
+                    break
+                self._joints_lock.wait(left)
             nearest = min(self._joints, key=lambda j: abs(j[0] - stamp_ns), default=None)
         if nearest is None or abs(nearest[0] - stamp_ns) > self._joint_slop_ns:
             with self._lock:
