@@ -202,6 +202,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
 
     # Calibration episodes are scored exactly as the pipeline will score live frames.
     scorer = scorer_for(memory, device=str(encoder.device))
+    memory.metadata.update(scorer.settings())
     calib_a = [score_calibration_episode(scorer, memory.reduce(encoded[n]))
                for n in tqdm(split.calib_a, desc='calibrating E_A', disable=not progress)]
     calib_b = [score_calibration_episode(scorer, memory.reduce(encoded[n]))

@@ -42,6 +42,10 @@ from fidel_ros.alignment import FilterSettings, joint_log_likelihood, PhaseFilte
 from fidel_ros.choices import DEFAULT_SEARCH, SEARCHES
 from fidel_ros.transport import PreparedMemory, relative_epsilon, sinkhorn
 
+# Scorer settings stored in the memory at build time and used live (the thresholds were
+# calibrated on scores computed with them).
+STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'back_penalty',
+                   'lost_ratio', 'reacquire_interval', 'joint_prior')
 # Longest gap between two scored frames that the filter treats as elapsed time; a longer
 # one (a stalled camera, stamps from another clock) counts as this much.
 MAX_ELAPSED_S = 10.0
@@ -167,6 +171,11 @@ class Scorer:
                 f'memory joint_mean and joint_std must be ({self.steps}, J); got '
                 f'{joint_mean.shape} and {joint_std.shape}')
         return joint_mean, np.maximum(joint_std, 1e-6)
+
+    def settings(self) -> dict[str, Any]:
+        """The settings the scores depend on, for the memory file (see ``scorer_for``)."""
+        return {'search': self.search, 'scorer': {n: getattr(self, n) for n in STORED_SETTINGS},
+                'filter': self.filter_settings.to_dict()}
 
     def reset(self) -> None:
         """Start a new episode: the next frame is acquired by a full search."""
@@ -455,9 +464,13 @@ def scorer_for(memory: Any, search: str | None = None,
     metadata = getattr(memory, 'metadata', None) or {}
     calibrated = str(metadata.get('search', 'tracked'))
     search = search or calibrated
+    stored = dict(metadata.get('scorer') or {})
+    unknown = sorted(set(stored) - set(STORED_SETTINGS))
     try:
+        if unknown:
+            raise ValueError(f'unknown scorer settings {unknown}')
         settings = FilterSettings.from_dict(metadata.get('filter'))
+        return Scorer(memory, search=search, filter_settings=settings, device=device, **stored)
     except ValueError as exc:
-        raise ScoringError(f'the memory stores invalid filter settings: {exc}; rebuild it '
+        raise ScoringError(f'the memory stores invalid scorer settings: {exc}; rebuild it '
                            'with fidel build-memory') from exc
-    return Scorer(memory, search=search, filter_settings=settings, device=device)

@@ -116,3 +116,20 @@ def test_runtime_mask_must_be_the_calibrated_one(small_memory_path, tmp_path):
     Image.fromarray(white).save(tmp_path / 'half.png')
     with pytest.raises(PipelineError, match='rebuild the memory'):
         check_mask_matches(Memory.load(small_memory_path), str(tmp_path / 'half.png'))
+
+
+def test_memory_stores_its_alignment_pace_and_scorer_and_replays_with_them(small_memory_path):
+    """Everything the thresholds depend on is in the memory file and used to score live."""
+    from fidel_ros.pipeline import OnlinePipeline
+    from fidel_ros.scoring import STORED_SETTINGS
+
+    memory = Memory.load(small_memory_path)
+    meta = memory.metadata
+    assert meta['alignment'].startswith('dtw to the medoid demonstration')
+    assert meta['reference_episode'] in meta['split']['memory']
+    assert meta['pace']['steps_per_s'] > 0 and meta['pace']['frame_rate_hz'] > 0
+    assert meta['search'] == 'filter' and set(meta['scorer']) == set(STORED_SETTINGS)
+    assert memory.calibration_meta['fused_scales']
+    pipeline = OnlinePipeline.from_memory_file(str(small_memory_path), device='cpu')
+    assert pipeline.scorer.settings() == {k: meta[k] for k in ('search', 'scorer', 'filter')}
+    assert pipeline.threshold_rule == 'cp_fused'
