@@ -4,24 +4,25 @@ from __future__ import annotations
 
 import argparse
 import base64
-import http.client
 from dataclasses import dataclass
+import ipaddress
 import io
 import json
+import logging
 import os
-import socket
 import threading
 import time
 from typing import Any, Mapping, Protocol
-import urllib.error
 import urllib.parse
-import urllib.request
 
+import httpx
 import numpy as np
 from PIL import Image
 
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_verdict)
+
+_log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = 'Qwen/Qwen2.5-VL-7B-Instruct'
 DEFAULT_URL = 'http://localhost:8000/v1'
@@ -147,14 +148,35 @@ def chat_completions_url(url: str) -> str:
     """
     parsed = urllib.parse.urlsplit(url.strip())
     if parsed.scheme not in ('http', 'https') or not parsed.netloc:
-        raise VlmConfigError(
-            f'VLM URL {url!r} is not an http(s) URL: use e.g. --vlm-url {DEFAULT_URL}')
+        raise VlmConfigError(f'VLM URL {redact_url(url.strip())!r} is not an http(s) URL: '
+                             f'use e.g. --vlm-url {DEFAULT_URL}')
     path = parsed.path.rstrip('/')
     if not path:
         path = '/v1/chat/completions'
     elif not path.endswith('/chat/completions'):
         path += '/chat/completions'
     return urllib.parse.urlunsplit((parsed.scheme, parsed.netloc, path, parsed.query, ''))
+
+
+def redact_url(url: str) -> str:
+    """`url` without the user name and password it may embed (for errors and logs)."""
+    parsed = urllib.parse.urlsplit(url)
+    if '@' not in parsed.netloc:
+        return url
+    host = parsed.netloc.rsplit('@', 1)[1]
+    return urllib.parse.urlunsplit((parsed.scheme, f'***@{host}', parsed.path, parsed.query,
+                                    parsed.fragment))
+
+
+def is_loopback_url(url: str) -> bool:
+    """True when the URL's host is this machine (localhost, 127.0.0.0/8, ::1)."""
+    host = (urllib.parse.urlsplit(url).hostname or '').lower()
+    if host == 'localhost' or host.endswith('.localhost'):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def _message_text(body: Any) -> str:
@@ -175,8 +197,17 @@ class OpenAIBackend:
     """Any OpenAI-compatible chat-completions endpoint (vLLM, Ollama, llama.cpp, hosted APIs).
 
     `timeout` bounds a whole judgement: retries (after connection errors, HTTP 429 and 5xx,
-    with exponential backoff) happen only while time is left. A read timeout is not retried.
+    with exponential backoff) happen only while time is left, and the answer is read in
+    chunks against the same deadline, so a server that drips bytes cannot stretch it. A
+    read timeout is not retried.
+
+    Credentials stay with the configured host: redirects are never followed (a 3xx is an
+    error naming where it pointed), a loopback URL never goes through a proxy (other hosts
+    honour http(s)_proxy and no_proxy), and a user name or password in the URL never
+    appears in an error.
     """
+
+    MAX_RESPONSE_BYTES = 4 * 1024 * 1024
 
     name = 'openai'
 
@@ -188,7 +219,12 @@ class OpenAIBackend:
             raise VlmConfigError('the openai backend needs a model name: --vlm-model NAME')
         if retries < 0:
             raise VlmConfigError(f'retries must be >= 0, got {retries}')
-        self.endpoint = chat_completions_url(url)
+        self._url = chat_completions_url(url)
+        self.endpoint = redact_url(self._url)  # what errors and logs show
+        self._secrets = [urllib.parse.unquote(v) for v in
+                         (urllib.parse.urlsplit(self._url).username,
+                          urllib.parse.urlsplit(self._url).password) if v]
+        self._direct = is_loopback_url(self._url)
         self.model = model
         self.api_key_env = api_key_env
         self.max_tokens = int(max_tokens)
@@ -227,44 +263,60 @@ class OpenAIBackend:
             headers['Authorization'] = f'Bearer {key}'
         return headers
 
-    def _post(self, data: bytes, timeout: float) -> bytes:
-        req = urllib.request.Request(self.endpoint, data=data, headers=self._headers(),
-                                     method='POST')
-        with urllib.request.urlopen(req, timeout=timeout) as resp:
-            return resp.read()
+    def _redact(self, text: str) -> str:
+        for secret in self._secrets:
+            text = text.replace(secret, '***')
+        return text
+
+    def _client(self, timeout: float) -> httpx.Client:
+        # trust_env=False for loopback: no proxy may see a request meant for this machine.
+        return httpx.Client(timeout=httpx.Timeout(timeout), follow_redirects=False,
+                            trust_env=not self._direct)
+
+    def _post(self, data: bytes, deadline: float) -> tuple[int, bytes]:
+        """POST and read the whole answer before `deadline`; (status, body)."""
+        with self._client(max(deadline - time.monotonic(), 0.001)) as client:
+            with client.stream('POST', self._url, content=data,
+                               headers=self._headers()) as resp:
+                if resp.is_redirect:
+                    where = redact_url(resp.headers.get('location', '?'))
+                    raise BackendError(
+                        f'HTTP {resp.status_code} from {self.endpoint} redirects to {where}: '
+                        'redirects are not followed (credentials stay with the configured '
+                        'host); set the VLM URL to the final address')
+                chunks, size = [], 0
+                for chunk in resp.iter_bytes():
+                    if time.monotonic() >= deadline:
+                        raise httpx.ReadTimeout('deadline passed while reading the answer')
+                    size += len(chunk)
+                    if size > self.MAX_RESPONSE_BYTES:
+                        raise BackendError(f'malformed response: more than '
+                                           f'{self.MAX_RESPONSE_BYTES} bytes from '
+                                           f'{self.endpoint}')
+                    chunks.append(chunk)
+                return resp.status_code, b''.join(chunks)
 
     def complete(self, prompt: Prompt, timeout: float) -> str:
         data = json.dumps(self.request_body(prompt)).encode('utf-8')
         deadline = time.monotonic() + timeout
         attempt = 0
         while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
+            if deadline - time.monotonic() <= 0:
                 raise BackendTimeout(f'timeout: no answer within {timeout:g} s')
             try:
-                raw = self._post(data, left)
-                break
-            except urllib.error.HTTPError as exc:
-                try:
-                    detail = exc.read(300).decode('utf-8', 'replace').strip()
-                except (OSError, http.client.HTTPException):
-                    detail = ''
+                status, raw = self._post(data, deadline)
+                if 200 <= status < 300:
+                    break
+                detail = raw[:300].decode('utf-8', 'replace').strip()
                 error: BackendError = BackendError(
-                    f'HTTP {exc.code} from {self.endpoint}: {detail or exc.reason}')
-                retry = exc.code == 429 or exc.code >= 500
-            except (TimeoutError, socket.timeout):
+                    f'HTTP {status} from {self.endpoint}: {self._redact(detail) or "no body"}')
+                retry = status == 429 or status >= 500
+            except httpx.TimeoutException:
                 raise BackendTimeout(
                     f'timeout: no answer from {self.endpoint} within {timeout:g} s') from None
-            except urllib.error.URLError as exc:
-                if isinstance(exc.reason, (TimeoutError, socket.timeout)):
-                    raise BackendTimeout(
-                        f'timeout: no answer from {self.endpoint} within {timeout:g} s'
-                    ) from None
-                error = BackendError(f'connection error to {self.endpoint}: {exc.reason}')
-                retry = True
-            except (OSError, http.client.HTTPException) as exc:
-                error = BackendError(
-                    f'connection error to {self.endpoint}: {type(exc).__name__}: {exc}')
+            except (httpx.HTTPError, OSError) as exc:
+                error = BackendError(f'connection error to {self.endpoint}: '
+                                     f'{type(exc).__name__}: {self._redact(str(exc))}')
                 retry = True
             pause = self.backoff_s * 2 ** attempt
             if not retry or attempt >= self.retries or time.monotonic() + pause >= deadline:
@@ -436,7 +488,10 @@ class SemanticFilter:
     """Judges anomalous frames with a backend; never raises for backend problems.
 
     Errors, timeouts and unparseable answers give the `on_error` verdict with ok=False and
-    the reason in Verdict.error; counters record them.
+    the reason in Verdict.error; counters record them. `timeout` is a hard deadline on the
+    whole judgement: the backend runs on a helper thread, and when the deadline passes the
+    policy applies at once and the call is abandoned; an answer it gives later is
+    discarded and counted in `late`.
     """
 
     def __init__(self, backend: Backend, timeout: float = 10.0,
@@ -447,6 +502,8 @@ class SemanticFilter:
         self.on_error = on_error
         self.calls = 0
         self.errors = 0
+        self.abandoned = 0  # calls still running when their deadline passed
+        self.late = 0       # of those, answers that came after the deadline (discarded)
         self._count_lock = threading.Lock()
 
     @property
@@ -457,13 +514,44 @@ class SemanticFilter:
         """Ask whether the anomalous frame in `req` is a failure (bad images raise ValueError)."""
         return self.ask(build_judge_prompt(req))
 
+    def _call(self, prompt: Prompt) -> str:
+        """backend.complete(prompt) under the hard deadline; raises BackendTimeout after it."""
+        box: dict[str, Any] = {}
+        done = threading.Event()
+        abandoned = threading.Event()
+
+        def run() -> None:
+            try:
+                box['text'] = self.backend.complete(prompt, self.timeout)
+            except BaseException as exc:  # handed to the caller's thread
+                box['error'] = exc
+            done.set()
+            if abandoned.is_set() and 'text' in box:
+                with self._count_lock:
+                    self.late += 1
+                _log.warning('VLM answer came after its %g s deadline: discarded',
+                             self.timeout)
+
+        thread = threading.Thread(target=run, name='vlm-call', daemon=True)
+        thread.start()
+        if not done.wait(self.timeout):
+            abandoned.set()
+            if not done.is_set():
+                with self._count_lock:
+                    self.abandoned += 1
+                raise BackendTimeout(f'timeout: no verdict within the {self.timeout:g} s '
+                                     'deadline (call abandoned; a late answer is discarded)')
+        if 'error' in box:
+            raise box['error']
+        return box['text']
+
     def ask(self, prompt: Prompt) -> Verdict:
         """Send any prompt (e.g. the VLM-only baseline's) and parse the answer."""
         start = time.monotonic()
         raw = ''
         error: str | None = None
         try:
-            raw = self.backend.complete(prompt, self.timeout)
+            raw = self._call(prompt)
             verdict, explanation = parse_verdict(raw)
         except UnparseableAnswerError as exc:
             error = f'unparseable answer: {exc}'

@@ -28,6 +28,8 @@ class WorkerStats:
     failures: int = 0      # verdicts 'failure'
     benign: int = 0        # verdicts 'benign'
     stale: int = 0         # verdicts dropped because reset() came during the call
+    abandoned: int = 0     # calls past their deadline: the on_error policy was applied
+    late: int = 0          # answers that came after their deadline (discarded)
     last_latency_s: float = float('nan')
     in_flight: bool = False
     pending: bool = False
@@ -100,7 +102,9 @@ class VlmWorker:
         with self._cond:
             snapshot = WorkerStats(**vars(self._stats))
             snapshot.pending = self._pending is not None
-            return snapshot
+        snapshot.abandoned = int(getattr(self.filter, 'abandoned', 0))
+        snapshot.late = int(getattr(self.filter, 'late', 0))
+        return snapshot
 
     @property
     def busy(self) -> bool:
