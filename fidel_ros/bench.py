@@ -15,6 +15,7 @@ import torch
 
 from fidel_ros.bench_core import bench_detector, bench_reference_emd, matmul_gflops
 from fidel_ros.encoders import build_encoder
+from fidel_ros.settings import set_threads
 
 
 def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,
@@ -36,8 +37,7 @@ def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,
 
 
 def bench_command(args: argparse.Namespace) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     results = []
     print(f'# fidel bench on {platform.processor() or platform.machine()}, '
           f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}')

@@ -15,6 +15,8 @@ import argparse
 import os
 import sys
 
+from fidel_ros.settings import add_threads_argument, arg_type, set_threads
+
 
 def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -54,12 +56,14 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--pca', type=int, default=None, metavar='DIMS',
                    help='reduce patch features to DIMS by PCA fitted on the memory half')
     p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
+    add_threads_argument(p)
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=_run_build_memory)
 
 
 def _run_build_memory(args: argparse.Namespace) -> int:
     from fidel_ros.build import build_memory_command
+    set_threads(args.threads)
     return build_memory_command(args)
 
 
@@ -85,9 +89,9 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--threshold-rule', default='cp_space',
                    choices=['cp_space', 'cp_time', 'gaussian', 'global_quantile'],
                    help='rule behind the anomaly column (default: %(default)s)')
-    p.add_argument('--patch-fraction', type=float, default=None,
-                   help='override the calibrated patch fraction')
-    p.add_argument('--debounce', type=int, default=1,
+    p.add_argument('--patch-fraction', type=arg_type('patch_fraction'), default=None,
+                   help='override the calibrated patch fraction, in [0, 1)')
+    p.add_argument('--debounce', type=arg_type('debounce'), default=1,
                    help='consecutive anomalous frames before the anomaly is raised')
     p.add_argument('--labels', default=None, help='labels CSV, to draw labelled spans')
     p.add_argument('--video', action='store_true', help='write a heatmap video per episode')
@@ -98,6 +102,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--encoder-weights', default=None, metavar='PATH',
                    help='local directory with the encoder weights (hub encoders only)')
     p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
+    add_threads_argument(p)
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     add_vlm_arguments(p)
     p.set_defaults(func=_run_replay)
@@ -105,6 +110,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
 
 def _run_replay(args: argparse.Namespace) -> int:
     from fidel_ros.replay import replay_command
+    set_threads(args.threads)
     return replay_command(args)
 
 
@@ -118,6 +124,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--labels', required=True, help='labels CSV: episode,frame,anomaly,failure')
     p.add_argument('--json', default=None, metavar='FILE',
                    help='also write the report as JSON (default: OUT/evaluation.json)')
+    p.add_argument('--allow-incomplete', action='store_true',
+                   help='evaluate the complete episodes of an interrupted replay, leaving '
+                        'the incomplete ones out (default: refuse)')
     p.set_defaults(func=_run_evaluate)
 
 
@@ -142,7 +151,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                    help='encoders to time (none: skip)')
     p.add_argument('--reference', action='store_true',
                    help='also time the published way (ot.emd2 in a loop over t)')
-    p.add_argument('--threads', type=int, default=None, help='torch threads')
+    add_threads_argument(p)
     p.add_argument('--device', default='cpu', help='cpu or cuda')
     p.add_argument('--json', default=None, metavar='FILE', help='write results as JSON')
     p.set_defaults(func=_run_bench)

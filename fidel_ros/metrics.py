@@ -19,13 +19,15 @@ import argparse
 import json
 import math
 from pathlib import Path
+import sys
 from typing import Any
 
 import numpy as np
 from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_score
 
 from fidel_ros.data.labels import EpisodeLabels, read_labels
-from fidel_ros.data.results import RULE_COLUMNS, read_results
+from fidel_ros.data.results import (incomplete_episodes, read_manifest, ResultsError,
+                                    RULE_COLUMNS, read_results)
 
 MAX_EXAMPLES = 20
 
@@ -147,6 +149,7 @@ def _match(results: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
         'result_episodes_without_labels': sorted(result_episodes - set(labels)),
         'label_frames_without_results': {
             'count': len(label_only), 'examples': label_only[:MAX_EXAMPLES],
+            'all': label_only,
             'note': 'labelled frames of replayed episodes with no result row (frame out of '
                     'range, or a skipped frame)'},
         'result_frames_without_labels': {
@@ -156,11 +159,67 @@ def _match(results: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
             np.array(failure, dtype=np.int64) if has_failure else None, unmatched)
 
 
-def evaluate(results: str | Path, labels: str | Path) -> dict[str, Any]:
+class IncompleteResultsError(ResultsError):
+    """A replay output folder holds episodes that were not replayed to the end."""
+
+
+def check_complete(results: str | Path, allow_incomplete: bool = False
+                   ) -> tuple[list[str] | None, dict[str, str], dict | None]:
+    """(episodes to read or None for all, incomplete episode -> status, manifest).
+
+    A replay output folder's manifest lists every episode and whether it was replayed to the
+    end; incomplete ones are refused unless `allow_incomplete`, and then left out.
+    """
+    path = Path(results)
+    manifest = read_manifest(path) if path.is_dir() else None
+    if manifest is None:
+        return None, {}, None
+    incomplete = incomplete_episodes(manifest)
+    if incomplete and not allow_incomplete:
+        listed = ', '.join(f'{name} ({status})' for name, status in
+                           sorted(incomplete.items())[:5])
+        more = f' and {len(incomplete) - 5} more' if len(incomplete) > 5 else ''
+        raise IncompleteResultsError(
+            f'{path} holds incomplete replay results: {listed}{more}; rerun fidel replay '
+            'into it, or pass --allow-incomplete to evaluate only the complete episodes')
+    complete = [name for name in manifest['episodes'] if name not in incomplete]
+    if not complete:
+        raise IncompleteResultsError(f'{path} holds no complete episode ({len(incomplete)} '
+                                     'incomplete); rerun fidel replay into it')
+    return (complete if incomplete else None), incomplete, manifest
+
+
+def _episode_lengths(columns: dict[str, np.ndarray], manifest: dict | None) -> dict[str, int]:
+    """Frames per replayed episode: from the manifest, else one past the last result row."""
+    lengths: dict[str, int] = {}
+    if manifest is not None:
+        for name, entry in manifest['episodes'].items():
+            if isinstance(entry.get('frames_total'), int):
+                lengths[name] = entry['frames_total']
+    for name, frame in zip(columns['episode'].tolist(), columns['frame'].tolist()):
+        if str(name) not in lengths or (manifest is None and frame >= lengths[str(name)]):
+            lengths[str(name)] = max(lengths.get(str(name), 0), int(frame) + 1)
+    return lengths
+
+
+def evaluate(results: str | Path, labels: str | Path,
+             allow_incomplete: bool = False) -> dict[str, Any]:
     """Evaluate a replay output folder (or scores.csv) against a labels CSV."""
-    columns = read_results(results)
+    episodes, incomplete, manifest = check_complete(results, allow_incomplete)
+    columns = read_results(results, episodes)
     label_map = read_labels(labels)
+    if incomplete:
+        label_map = {k: v for k, v in label_map.items() if k not in incomplete}
     index, anomaly, failure, unmatched = _match(columns, label_map)
+    lengths = _episode_lengths(columns, manifest)
+    out_of_range = [[name, frame] for name, frame in
+                    unmatched['label_frames_without_results']['all']
+                    if name in lengths and frame >= lengths[name]]
+    del unmatched['label_frames_without_results']['all']
+    unmatched['label_frames_out_of_range'] = {
+        'count': len(out_of_range), 'examples': out_of_range[:MAX_EXAMPLES],
+        'episode_frames': {name: lengths[name] for name, _ in out_of_range}}
+    unmatched['incomplete_episodes_left_out'] = incomplete
     if index.size == 0:
         raise ValueError(
             f'no result row matches a label row: results episodes '
@@ -229,6 +288,11 @@ def format_markdown(report: dict[str, Any]) -> str:
             f"{_fmt(fail.get('tpr'))} | {_fmt(fail.get('tnr'))} |")
     un = report['unmatched']
     problems = [
+        ('incomplete episodes left out', len(un.get('incomplete_episodes_left_out', {})),
+         sorted(un.get('incomplete_episodes_left_out', {}))[:5]),
+        ('labelled frames out of an episode\'s range',
+         un.get('label_frames_out_of_range', {}).get('count', 0),
+         un.get('label_frames_out_of_range', {}).get('examples', [])[:5]),
         ('labelled episodes without results', len(un['label_episodes_without_results']),
          un['label_episodes_without_results'][:5]),
         ('replayed episodes without labels', len(un['result_episodes_without_labels']),
@@ -249,7 +313,22 @@ def format_markdown(report: dict[str, Any]) -> str:
 
 def evaluate_command(args: argparse.Namespace) -> int:
     """``fidel evaluate OUT --labels LABELS.csv [--json FILE]``."""
-    report = evaluate(args.results, args.labels)
+    report = evaluate(args.results, args.labels,
+                      allow_incomplete=getattr(args, 'allow_incomplete', False))
+    un = report['unmatched']
+    if un['incomplete_episodes_left_out']:
+        names = ', '.join(f'{k} ({v})' for k, v in
+                          sorted(un['incomplete_episodes_left_out'].items()))
+        print(f'fidel evaluate: WARNING: incomplete episodes left out: {names}',
+              file=sys.stderr)
+    rng = un['label_frames_out_of_range']
+    for name, frame in rng['examples'][:5]:
+        print(f'fidel evaluate: warning: labels give episode {name!r} frame {frame}, but '
+              f'the episode has {rng["episode_frames"][name]} frames (0-based); check the '
+              'labels file', file=sys.stderr)
+    if rng['count'] > 5:
+        print(f'fidel evaluate: warning: {rng["count"] - 5} more labelled frames out of '
+              'range', file=sys.stderr)
     print(format_markdown(report))
     results = Path(args.results)
     json_path = Path(args.json) if getattr(args, 'json', None) else (

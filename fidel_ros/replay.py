@@ -3,21 +3,32 @@
 Replay runs exactly the pipeline the live node runs (`OnlinePipeline`); the semantic filter
 is asked synchronously where the node asks it asynchronously, with the same gating (N
 anomalous frames in a row, a cooldown in stream time) and the same failure latch.
+
+Results are never half-written: each episode is written into OUT/.<episode>.partial/ and
+swapped into OUT/<episode>/ when it is complete (replacing an earlier run's folder whole,
+plots and videos included); OUT/manifest.json says which episodes are complete. SIGINT
+and SIGTERM stop the run between two statements, flush what was written and mark it.
 """
 
 import argparse
 import csv
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 import math
+import os
 from pathlib import Path
 import shutil
+import signal
+import sys
+import threading
+import time
 
 import numpy as np
 from tqdm import tqdm
 
 from fidel_ros.data.bags import EpisodeSource, find_episodes
 from fidel_ros.data.labels import read_labels
-from fidel_ros.data.results import ResultWriter, SCORES_FILE
+from fidel_ros.data.results import (MANIFEST_FORMAT, MANIFEST_FILE, RESULT_COLUMNS,
+                                    ResultWriter, SCORES_FILE, write_json_atomic)
 from fidel_ros.pipeline import FailureLatch, FrameResult, OnlinePipeline, PipelineError
 from fidel_ros.plots import annotate, overlay_heatmap, plot_episode, write_heatmap_video
 from fidel_ros.semantic import (filter_from_args, JudgeRequest, SemanticFilter, Verdict,
@@ -50,13 +61,32 @@ class SemanticGate:
 @dataclass
 class EpisodeReplay:
     name: str
-    frames: int = 0
+    frames: int = 0            # frames scored
+    frames_total: int = 0      # image frames in the recording
     skipped: int = 0
     skip_reasons: list[str] = field(default_factory=list)
     first_anomaly: int | None = None
     first_failure: int | None = None
     vlm_calls: int = 0
     mean_latency_ms: float = float('nan')
+    status: str = 'complete'
+
+
+def staging_dir(out_dir: Path, name: str) -> Path:
+    """Where an episode is written until it is complete."""
+    return out_dir / f'.{name}.partial'
+
+
+def publish_episode(staging: Path, final: Path) -> None:
+    """Move a complete episode folder to its final name, replacing an older one whole."""
+    old = final.with_name(f'.{final.name}.old')
+    if old.exists():
+        shutil.rmtree(old)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(staging, final)
+    if old.exists():
+        shutil.rmtree(old)
 
 
 def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
@@ -84,13 +114,19 @@ def _row(episode: str, index: int, result: FrameResult, failure: bool,
 def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Path,
                    semantic_filter: SemanticFilter, gate: SemanticGate, task: str,
                    image_topic: str, joint_topic: str, camera: str | None,
-                   all_rows: ResultWriter, video: bool = False, vlm_baseline: bool = False,
+                   video: bool = False, vlm_baseline: bool = False,
                    labels: dict | None = None, bag: bool = False,
                    progress: bool = True) -> EpisodeReplay:
-    """Replay one episode; writes OUT/<episode>/scores.csv and plot.png (and the video)."""
+    """Replay one episode; writes OUT/<episode>/scores.csv and plot.png (and the video).
+
+    Everything is written to a staging folder first and moved to OUT/<episode>/ only once
+    the episode is complete: an interrupted episode leaves the earlier results untouched.
+    """
     episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
-    episode_dir = out_dir / source.name
-    episode_dir.mkdir(parents=True, exist_ok=True)
+    episode_dir = staging_dir(out_dir, source.name)
+    if episode_dir.exists():
+        shutil.rmtree(episode_dir)
+    episode_dir.mkdir(parents=True)
     pipeline.reset()
     gate.reset()
     latch = FailureLatch()
@@ -136,9 +172,7 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
                         latch.confirm(result.stamp_ns)
                 elif not result.anomaly:
                     gate.ask_now(False, result.stamp_ns)
-                row = _row(source.name, frame.index, result, latch.failed, verdict)
-                rows.write(row)
-                all_rows.write(row)
+                rows.write(_row(source.name, frame.index, result, latch.failed, verdict))
                 for key, value in (('frame', frame.index), ('score', result.score),
                                    ('mean', result.mean), ('threshold', result.threshold),
                                    ('anomaly', result.anomaly), ('failure', latch.failed)):
@@ -173,6 +207,7 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
     if output_bag is not None:
         output_bag.close()
     summary.frames = len(series['frame'])
+    summary.frames_total = len(episode)
     summary.skipped += episode.skipped
     summary.skip_reasons += list(episode.skip_reasons)
     summary.mean_latency_ms = float(np.mean(latencies) * 1e3) if latencies else math.nan
@@ -188,10 +223,78 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
             writer = csv.writer(handle)
             writer.writerow(['frame', 'verdict', 'ok', 'explanation'])
             writer.writerows(baseline_rows)
+    publish_episode(episode_dir, out_dir / source.name)
     return summary
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM (or SIGINT) arrived; `signum` says which."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, frame) -> None:
+    raise Interrupted(signum)
+
+
+class _StopSignals:
+    """Turn SIGINT and SIGTERM into Interrupted in the main thread while the run lasts."""
+
+    def __enter__(self) -> '_StopSignals':
+        self.saved = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self.saved[signum] = signal.signal(signum, _raise_interrupted)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self.saved.items():
+            signal.signal(signum, handler)
+
+
+def _write_combined(out_dir: Path, names: list[str]) -> None:
+    """OUT/scores.csv: the rows of the given complete episodes, written atomically."""
+    target = out_dir / SCORES_FILE
+    tmp = target.with_name(f'.{SCORES_FILE}.tmp')
+    with tmp.open('w', newline='') as out:
+        header = None
+        for name in names:
+            file = out_dir / name / SCORES_FILE
+            if not file.is_file():
+                continue
+            with file.open(newline='') as handle:
+                first = handle.readline()
+                if header is None:
+                    header = first
+                    out.write(first)
+                shutil.copyfileobj(handle, out)
+        if header is None:
+            out.write(','.join(RESULT_COLUMNS) + '\r\n')
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, target)
+
+
+def _manifest(args: argparse.Namespace, status: str, entries: dict[str, dict]) -> dict:
+    return {'format': MANIFEST_FORMAT, 'version': 1, 'status': status,
+            'memory': str(args.memory), 'updated': time.strftime('%Y-%m-%dT%H:%M:%S%z'),
+            'episodes': entries}
+
+
 def replay_command(args: argparse.Namespace) -> int:
+    with _StopSignals():
+        try:
+            return _replay(args)
+        except Interrupted as stop:
+            print(f'fidel replay: stopped by {signal.Signals(stop.signum).name}: complete '
+                  f'episodes are kept, the others are marked incomplete in '
+                  f'{Path(args.output) / MANIFEST_FILE}', file=sys.stderr)
+            return 128 + stop.signum
+
+
+def _replay(args: argparse.Namespace) -> int:
     sources = find_episodes(args.episodes)
     pipeline = OnlinePipeline.from_memory_file(
         args.memory, search=args.search, device=args.device,
@@ -203,15 +306,34 @@ def replay_command(args: argparse.Namespace) -> int:
     labels = read_labels(args.labels) if args.labels else None
     out_dir = Path(args.output)
     out_dir.mkdir(parents=True, exist_ok=True)
-    summaries = []
-    with ResultWriter(out_dir / SCORES_FILE) as all_rows:
+    entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
+    write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, 'running', entries))
+    summaries: list[EpisodeReplay] = []
+    status = 'interrupted'
+    try:
         for source in tqdm(sources, desc='replay', unit='episode', disable=args.quiet):
-            summaries.append(replay_episode(
-                pipeline, source, out_dir, semantic_filter, gate, task, args.image_topic,
-                args.joint_topic, args.camera, all_rows, video=args.video,
-                vlm_baseline=args.vlm_baseline, labels=labels, bag=args.bag,
-                progress=not args.quiet))
-    semantic_filter.close()
+            entries[source.name] = {'status': 'running'}
+            try:
+                summary = replay_episode(
+                    pipeline, source, out_dir, semantic_filter, gate, task, args.image_topic,
+                    args.joint_topic, args.camera, video=args.video,
+                    vlm_baseline=args.vlm_baseline, labels=labels, bag=args.bag,
+                    progress=not args.quiet)
+            except BaseException as exc:
+                entries[source.name] = {'status': 'interrupted' if isinstance(
+                    exc, KeyboardInterrupt) else 'failed'}
+                raise
+            summaries.append(summary)
+            entries[source.name] = {k: v for k, v in asdict(summary).items()
+                                    if k not in ('name', 'mean_latency_ms')}
+            entries[source.name]['skip_reasons'] = summary.skip_reasons[:20]
+            write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, 'running', entries))
+        status = 'complete'
+    finally:
+        semantic_filter.close()
+        done = [n for n, e in entries.items() if e.get('status') == 'complete']
+        _write_combined(out_dir, done)
+        write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, status, entries))
     print(f'replayed {len(summaries)} episode(s) into {out_dir}')
     for s in summaries:
         flagged = '-' if s.first_anomaly is None else s.first_anomaly
@@ -221,4 +343,10 @@ def replay_command(args: argparse.Namespace) -> int:
               f'{s.mean_latency_ms:.1f} ms/frame')
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')
-    return 0
+    empty = [s for s in summaries if s.frames == 0]
+    for s in empty:
+        reasons = '; '.join(s.skip_reasons[:3]) or 'the recording holds no image frame'
+        print(f'fidel replay: error: episode {s.name} scored no frame '
+              f'({s.frames_total} in the recording, {s.skipped} skipped): {reasons}',
+              file=sys.stderr)
+    return 1 if empty else 0

@@ -2,13 +2,19 @@
 
 The first columns are the stable interface other tools parse (issue 5); the extra columns
 after them may grow. Booleans are written 0/1, missing values as an empty field.
+
+Nothing is half-written under a final name: a CSV is written as ``<name>.partial`` and
+renamed when it is complete, and a replay output folder holds ``manifest.json`` saying
+which episodes are complete (``fidel evaluate`` refuses the others).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import math
-from collections.abc import Mapping
+import os
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TextIO
@@ -33,6 +39,9 @@ _INT_COLUMNS = frozenset({'frame', 'stamp_ns', 't_min'})
 _BOOL_COLUMNS = frozenset(RULE_COLUMNS + ('failure',))
 _TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation'})
 SCORES_FILE = 'scores.csv'
+MANIFEST_FILE = 'manifest.json'
+MANIFEST_FORMAT = 'fidel-replay'
+PARTIAL_SUFFIX = '.partial'
 
 
 class ResultsError(ValueError):
@@ -57,12 +66,16 @@ class ResultWriter:
 
     ``write(row)`` takes a mapping or an object with the columns as attributes; the base
     columns are required, extras may be absent (written empty), other keys are ignored.
+    Rows go to ``<path>.partial``; ``close()`` (and leaving the ``with`` block normally)
+    renames it to ``path``. Leaving on an exception (an interrupt) flushes and closes the
+    partial file but keeps it under its ``.partial`` name.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self.partial_path = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._handle: TextIO | None = self.path.open('w', newline='')
+        self._handle: TextIO | None = self.partial_path.open('w', newline='')
         self._writer = csv.writer(self._handle)
         self._writer.writerow(RESULT_COLUMNS)
         self.rows = 0
@@ -88,17 +101,56 @@ class ResultWriter:
         if self._handle is not None:
             self._handle.flush()
 
-    def close(self) -> None:
-        if self._handle is not None:
-            self._handle.close()
-            self._handle = None
+    def close(self, complete: bool = True) -> None:
+        """Close; when `complete`, the file takes its final name (atomically)."""
+        if self._handle is None:
+            return
+        handle, self._handle = self._handle, None
+        handle.flush()
+        if complete:
+            os.fsync(handle.fileno())
+        handle.close()
+        if complete:
+            os.replace(self.partial_path, self.path)
 
     def __enter__(self) -> 'ResultWriter':
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.close()
+        self.close(complete=exc_type is None)
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write JSON to `path` through a temporary file and a rename."""
+    path = Path(path)
+    tmp = path.with_name(f'.{path.name}.tmp')
+    with tmp.open('w') as handle:
+        json.dump(data, handle, indent=1)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(out_dir: str | Path) -> dict | None:
+    """The replay manifest of an output folder, or None when it has none."""
+    path = Path(out_dir) / MANIFEST_FILE
+    if not path.is_file():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ResultsError(f'{path} is unreadable ({exc}); rerun fidel replay') from None
+    if not isinstance(manifest, dict) or manifest.get('format') != MANIFEST_FORMAT or \
+            not isinstance(manifest.get('episodes'), dict):
+        raise ResultsError(f'{path} is not a fidel replay manifest; rerun fidel replay')
+    return manifest
+
+
+def incomplete_episodes(manifest: Mapping[str, Any]) -> dict[str, str]:
+    """Episode name -> status, for the episodes of a manifest that are not complete."""
+    return {name: str(entry.get('status')) for name, entry in manifest['episodes'].items()
+            if entry.get('status') != 'complete'}
 
 
 def _parse(column: str, text: str, path: Path, line: int) -> Any:
@@ -116,14 +168,18 @@ def _parse(column: str, text: str, path: Path, line: int) -> Any:
                            'not a number') from None
 
 
-def results_files(path: str | Path) -> list[Path]:
+def results_files(path: str | Path, episodes: Iterable[str] | None = None) -> list[Path]:
     """The scores CSV(s) behind a replay output folder or a CSV path.
 
-    A folder gives ``OUT/scores.csv`` if present, else every ``OUT/*/scores.csv``.
+    A folder gives ``OUT/scores.csv`` if present, else every ``OUT/*/scores.csv``;
+    `episodes` restricts a folder to those episodes' own files.
     """
     path = Path(path)
     if path.is_file():
         return [path]
+    if episodes is not None and path.is_dir():
+        return [path / name / SCORES_FILE for name in sorted(episodes)
+                if (path / name / SCORES_FILE).is_file()]
     if not path.is_dir():
         raise FileNotFoundError(f'results {path} do not exist: give the output folder of '
                                 'fidel replay or a scores.csv')
@@ -136,14 +192,15 @@ def results_files(path: str | Path) -> list[Path]:
     return files
 
 
-def read_results(path: str | Path) -> dict[str, np.ndarray]:
+def read_results(path: str | Path, episodes: Iterable[str] | None = None
+                 ) -> dict[str, np.ndarray]:
     """Read results as columns: name -> array (text columns as object arrays).
 
     Integer and 0/1 columns become int64 arrays, other numbers float64 (NaN where empty);
     columns beyond the known ones are kept as text.
     """
     columns: dict[str, list[Any]] = {}
-    for file in results_files(path):
+    for file in results_files(path, episodes):
         with file.open(newline='') as handle:
             reader = csv.DictReader(handle)
             header = list(reader.fieldnames or [])

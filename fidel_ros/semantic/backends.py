@@ -19,6 +19,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
+from ..settings import arg_type
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_verdict)
 
@@ -647,21 +648,25 @@ def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--vlm-model', default=None,
                        help=f'served model name (openai) or local model directory '
                        f'(transformers); default {DEFAULT_MODEL}')
-    group.add_argument('--vlm-timeout', type=float, default=10.0, metavar='SECONDS',
+    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=10.0,
+                       metavar='SECONDS',
                        help='longest one VLM judgement may take (default 10)')
     group.add_argument('--vlm-on-error', choices=ON_ERROR, default='failure',
                        help='verdict on error, timeout or unparseable answer (default failure)')
-    group.add_argument('--vlm-max-tokens', type=int, default=128,
+    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'), default=128,
                        help='longest VLM answer in tokens (default 128)')
     group.add_argument('--vlm-device', default='cpu',
                        help='transformers backend device: cpu, cuda, auto (default cpu)')
-    group.add_argument('--vlm-min-consecutive', type=int, default=1, metavar='N',
+    group.add_argument('--vlm-min-consecutive', type=arg_type('vlm.min_consecutive'),
+                       default=1, metavar='N',
                        help='anomalous frames in a row before the VLM is asked (default 1)')
-    group.add_argument('--vlm-cooldown', type=float, default=5.0, metavar='SECONDS',
+    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'), default=5.0,
+                       metavar='SECONDS',
                        help='pause after a VLM call before the next (default 5)')
     group.add_argument('--vlm-fixed-verdict', choices=VERDICTS, default='failure',
                        help=argparse.SUPPRESS)
-    group.add_argument('--vlm-fixed-delay', type=float, default=0.0, help=argparse.SUPPRESS)
+    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'), default=0.0,
+                       help=argparse.SUPPRESS)
     group.add_argument('--task', default=None,
                        help='task description for the VLM (default: the one in the memory)')
 

@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Callable
 
+from ..settings import check_setting
 from .backends import SemanticFilter, Verdict
 from .prompt import JudgeRequest
 
@@ -48,10 +49,8 @@ class VlmWorker:
     def __init__(self, semantic_filter: SemanticFilter, min_consecutive: int = 1,
                  cooldown_s: float = 5.0, on_verdict: VerdictCallback | None = None,
                  name: str = 'vlm-worker') -> None:
-        if min_consecutive < 1:
-            raise ValueError(f'min_consecutive must be >= 1, got {min_consecutive}')
-        if cooldown_s < 0:
-            raise ValueError(f'cooldown must be >= 0 s, got {cooldown_s}')
+        min_consecutive = int(check_setting('vlm.min_consecutive', min_consecutive))
+        cooldown_s = float(check_setting('vlm.cooldown', cooldown_s))
         self.filter = semantic_filter
         self.min_consecutive = int(min_consecutive)
         self.cooldown_s = float(cooldown_s)
