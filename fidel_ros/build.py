@@ -18,7 +18,8 @@ from fidel_ros.conformal import calibrate, check_calibration_size, EpisodeScores
 from fidel_ros.data.bags import EpisodeSource, find_episodes
 from fidel_ros.encoders import build_encoder, Encoder
 from fidel_ros.masks import load_mask
-from fidel_ros.memory import align_to_steps, build_memory, default_steps, Memory, split_episodes
+from fidel_ros.memory import (align_to_steps, build_memory, check_destination, default_steps,
+                              Memory, MIN_FREE_BYTES, split_episodes)
 from fidel_ros.pipeline import resolve_device
 from fidel_ros.scoring import Scorer
 
@@ -52,8 +53,14 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, keep_steps: int | No
             features.append(encoder.encode(np.stack(batch)).cpu())
             batch.clear()
 
+    size_skipped: list[str] = []
     for frame in episode:
         image_size = image_size or tuple(frame.rgb.shape[:2])
+        if tuple(frame.rgb.shape[:2]) != image_size:  # the reader yields any size
+            size_skipped.append(f'frame {frame.index}: size {frame.rgb.shape[1]}x'
+                                f'{frame.rgb.shape[0]} differs from the episode\'s '
+                                f'{image_size[1]}x{image_size[0]}')
+            continue
         batch.append(frame.rgb)
         joints.append(frame.joints)
         if step_of_frame is not None and frame.index < n_frames:
@@ -69,7 +76,7 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, keep_steps: int | No
     has_joints = all(j is not None for j in joints)
     joint_array = np.stack(joints).astype(np.float64) if has_joints and joints else None
     return EncodedEpisode(source.name, torch.cat(features), joint_array, kept, image_size,
-                          episode.skipped)
+                          episode.skipped + len(size_skipped))
 
 
 def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode) -> EpisodeScores:
@@ -161,6 +168,10 @@ def build_memory_command(args: argparse.Namespace) -> int:
                          'or .db3 files, folders of bags, or LeRobot dataset directories')
     device = resolve_device(args.device)
     encoder = build_encoder(args.encoder, device=device, weights=args.encoder_weights)
+    # Before hours of encoding: the mean and std tensors (float32) are the bulk of the file.
+    grid_h, grid_w = encoder.grid
+    check_destination(args.output, 2 * 4 * (args.steps or 300) * grid_h * grid_w
+                      * encoder.feature_dim + MIN_FREE_BYTES)
     memory, summary = build_memory_from_sources(
         sources, encoder, steps=args.steps, alpha=args.alpha,
         patch_fraction=args.patch_fraction, mask_path=args.mask, seed=args.seed,

@@ -472,7 +472,37 @@ class Thresholds:
             and thresholds.space_stats_b.shape == (thresholds.n_b, thresholds.n_watched))
         if not shapes_ok:
             raise CalibrationError(f'calibration arrays have inconsistent shapes; {fix}')
+        _check_state_values(thresholds, fix)
         return thresholds
+
+
+def _check_state_values(t: Thresholds, fix: str) -> None:
+    """Refuse loaded thresholds whose values cannot come from calibrate() (NaN, rho <= 0, ...)."""
+    problems = []
+    for name, values in (('time.mean', t.time_mean), ('space.mean', t.space_mean)):
+        if not np.isfinite(values).all():
+            problems.append(f'{name} holds NaN or infinite values')
+    for name, values in (('time.rho', t.time_rho), ('space.rho', t.space_rho)):
+        if not (np.isfinite(values) & (values > 0)).all():
+            problems.append(f'{name} must be finite and > 0')
+    for name, values in (('gaussian.upper', t.gaussian_upper),
+                         ('time.stats_b', t.time_stats_b), ('space.stats_b', t.space_stats_b)):
+        if np.isnan(values).any():
+            problems.append(f'{name} holds NaN')
+    for name, value in (('h_time', t.h_time), ('h_space', t.h_space),
+                        ('global_threshold', t.global_threshold)):
+        if not math.isfinite(value):
+            problems.append(f'{name} is {value}')
+    if not 0 < t.alpha < 1:
+        problems.append(f'alpha {t.alpha} is not in (0, 1)')
+    if not 0 <= t.patch_fraction < 1:
+        problems.append(f'patch_fraction {t.patch_fraction} is not in [0, 1)')
+    if t.steps < 1 or t.n_a < 1 or t.n_b < 1:
+        problems.append(f'steps {t.steps}, n_a {t.n_a}, n_b {t.n_b} must be >= 1')
+    if not t.mask.any():
+        problems.append('the mask watches no patch')
+    if problems:
+        raise CalibrationError(f'calibration is corrupt: {"; ".join(problems)}; {fix}')
 
 
 def _check_episode(episode: EpisodeScores, steps: int, n_patches: int) -> None:

@@ -8,11 +8,14 @@ safetensors metadata with the format name, its version and everything needed to 
 from __future__ import annotations
 
 import dataclasses
+import errno
+import hashlib
 import io
 import json
 import math
 import os
 import platform
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +32,46 @@ JOINT_ABS_STD_FLOOR = 1e-4
 REFERENCE_MAX_WIDTH = 320
 REFERENCE_JPEG_QUALITY = 85
 _END = object()
+CHECKSUM_KEY = 'sha256'
+# Room a memory file needs at most, beyond which build-memory refuses before encoding:
+# the mean and std tensors of T=300 steps of float32 are the bulk.
+MIN_FREE_BYTES = 1 << 20
+
+
+def tensors_checksum(tensors: dict[str, Any], header: str) -> str:
+    """SHA-256 over the JSON header and every tensor's name, dtype, shape and bytes."""
+    digest = hashlib.sha256(header.encode('utf-8'))
+    for name in sorted(tensors):
+        tensor = tensors[name].detach().cpu().contiguous()
+        digest.update(f'\0{name}\0{tensor.dtype}\0{tuple(tensor.shape)}\0'.encode())
+        digest.update(tensor.numpy().tobytes())
+    return digest.hexdigest()
+
+
+def check_destination(path: str | os.PathLike[str], needed_bytes: int = MIN_FREE_BYTES) -> Path:
+    """Fail now, naming the path, when a memory file cannot be written there.
+
+    Checks that `path` is not a folder, that its folder exists (or can be made) and takes a
+    new file, and that about `needed_bytes` are free. Meant to run before the encoding.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise MemoryFileError(f'memory output {path} is a folder; give a file name, e.g. '
+                              f'{path / "memory.safetensors"}')
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.probe', dir=path.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise MemoryFileError(f'cannot write the memory to {path}: {exc.strerror or exc}; '
+                              'choose a writable destination with -o') from None
+    free = shutil.disk_usage(path.parent).free
+    if free < needed_bytes:
+        raise MemoryFileError(
+            f'cannot write the memory to {path}: {free} bytes free on that disk, about '
+            f'{needed_bytes} needed; free space or choose another destination with -o')
+    return path
 
 
 class FidelMemoryError(ValueError):
@@ -269,16 +312,26 @@ class Memory:
         except (TypeError, ValueError) as exc:
             raise MemoryFileError(
                 f'memory metadata must be JSON-serialisable (no NaN/inf): {exc}') from exc
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
-        os.close(fd)
+        checksum = tensors_checksum(tensors, text)
+        tmp = None
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
+            os.close(fd)
             save_file(tensors, tmp, metadata={'format': FORMAT_NAME,
                                               'format_version': str(FORMAT_VERSION),
-                                              'fidel': text})
+                                              'fidel': text, CHECKSUM_KEY: checksum})
+            with open(tmp, 'rb') as handle:  # on disk before the rename makes it final
+                os.fsync(handle.fileno())
             os.replace(tmp, path)
+        except OSError as exc:
+            full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+            raise MemoryFileError(
+                f'cannot write the memory to {path}: {exc.strerror or exc}'
+                f'{" (disk full?)" if full else ""}; nothing was written under that name'
+            ) from None
         finally:
-            if os.path.exists(tmp):
+            if tmp is not None and os.path.exists(tmp):
                 os.unlink(tmp)
         return path
 
@@ -311,6 +364,15 @@ class Memory:
                 f'{path} is a fidel memory of format version {version}, but this fidel_ros '
                 f'reads version {FORMAT_VERSION}; rebuild it from the demonstrations with '
                 f'fidel build-memory')
+        stored = raw_meta.get(CHECKSUM_KEY)
+        if stored is None:
+            raise MemoryFileError(
+                f'{path} has no checksum of its tensors (written by an older fidel_ros); '
+                'rebuild it with fidel build-memory')
+        if tensors_checksum(tensors, raw_meta['fidel']) != stored:
+            raise MemoryFileError(
+                f'{path} is corrupt: its tensors do not match the checksum stored when it was '
+                'written; copy it again or rebuild it with fidel build-memory')
         try:
             header = json.loads(raw_meta['fidel'])
             metadata = dict(header['metadata'])
@@ -336,7 +398,10 @@ class Memory:
         )
         try:
             memory._validate()
-        except MemoryFileError as exc:
+            from fidel_ros.conformal import STATE_FORMAT, Thresholds
+            if memory.calibration_meta.get('format') == STATE_FORMAT:
+                Thresholds.from_state(memory.calibration, memory.calibration_meta)
+        except (MemoryFileError, ValueError) as exc:
             raise MemoryFileError(f'{path} is not a valid memory: {exc}') from exc
         return memory
 

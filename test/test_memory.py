@@ -12,7 +12,7 @@ from safetensors.torch import save_file
 from fidel_ros.memory import (
     FORMAT_VERSION, Memory, MemoryBuildError, MemoryFileError, MemoryNotFoundError,
     MemoryVersionError, SplitError, align_to_steps, build_memory, default_steps,
-    split_episodes, step_to_frame)
+    split_episodes, step_to_frame, tensors_checksum)
 
 
 def grouped_samples(n_frames: int, steps: int) -> list[list[int]]:
@@ -210,8 +210,12 @@ def test_round_trip_is_exact(tmp_path):
     assert Memory.load(tmp_path / 'nj.safetensors').joint_mean is None
 
 
-def rewrite(src, dst, tensors=None, header=None, version=None):
-    """Copy a memory file, changing its tensors, JSON header or version."""
+def rewrite(src, dst, tensors=None, header=None, version=None, rehash=True):
+    """Copy a memory file, changing its tensors, JSON header or version.
+
+    rehash: store the checksum of the changed contents (a consistent file with bad values,
+    as a buggy writer would make), so that the value checks behind the checksum are tested.
+    """
     with safe_open(str(src), framework='pt') as handle:
         meta = dict(handle.metadata())
         data = {k: handle.get_tensor(k) for k in handle.keys()}
@@ -220,6 +224,8 @@ def rewrite(src, dst, tensors=None, header=None, version=None):
         meta['fidel'] = json.dumps(header(json.loads(meta['fidel'])))
     if version is not None:
         meta['format_version'] = version
+    if rehash:
+        meta['sha256'] = tensors_checksum(data, meta['fidel'])
     save_file(data, str(dst), metadata=meta)
     return dst
 

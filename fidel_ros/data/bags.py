@@ -92,10 +92,12 @@ def _open_reader(path: Path) -> Reader:
 class Episode:
     """A bag read as a sequence of frames, streamed: iterating never loads the whole bag.
 
-    Frames that cannot be decoded, or whose size differs from the episode's first frame,
-    are skipped: ``skipped`` counts them, ``skipped_frames`` lists their indices and
+    Frames that cannot be decoded are skipped: ``skipped`` counts them, ``skipped_frames`` lists their indices and
     ``skip_reasons`` says why ('frame N: ...').
-    Each iteration re-reads the bag from the start and resets the skip counters.
+    Each iteration re-reads the bag from the start and resets the skip counters. Frames
+    of any size are yielded: their consumer decides (the pipeline skips, one by one, the
+    frames whose size is not the memory's; build-memory those that differ from the
+    demonstrations' size).
     """
 
     def __init__(self, path: str | Path, image_topic: str = DEFAULT_IMAGE_TOPIC,
@@ -148,7 +150,6 @@ class Episode:
         self.skip_reasons = []
         self.skipped_frames = []
         topics = [self.image_topic] + ([self.joint_topic] if self.joint_topic else [])
-        size: tuple[int, int] | None = None
         # pending: (index, stamp, rgb, frame_id) waiting for a later joint state
         pending: deque[tuple[int, int, np.ndarray, str]] = deque()
         before: tuple[int, np.ndarray] | None = None
@@ -181,12 +182,6 @@ class Episode:
                 continue
             except Exception as err:  # noqa: BLE001 - corrupt CDR of one message
                 self._skip(index, f'cannot deserialize {msgtype}: {err}')
-                continue
-            if size is None:
-                size = rgb.shape[:2]
-            elif rgb.shape[:2] != size:
-                self._skip(index, f'frame size {rgb.shape[1]}x{rgb.shape[0]} differs from the '
-                                  f'episode\'s {size[1]}x{size[0]}')
                 continue
             stamp = _stamp_ns(msg, timestamp)
             frame_id = str(getattr(getattr(msg, 'header', None), 'frame_id', ''))

@@ -277,7 +277,6 @@ class LeRobotEpisode:
                 image_feature: bool) -> Iterator[Frame]:
         half = 0.5 / self.dataset.fps
         current: tuple[float, np.ndarray] | None = None
-        size: tuple[int, int] | None = None
         for row in self._rows():
             index = int(row['frame_index'])
             ts = float(row['timestamp'])
@@ -299,12 +298,8 @@ class LeRobotEpisode:
                                       f'{self.info.videos[self.camera_key][0].name}')
                     continue
                 rgb = current[1]
-            if size is None:
-                size = rgb.shape[:2]
-            elif rgb.shape[:2] != size:
-                self._skip(index, f'frame size {rgb.shape[1]}x{rgb.shape[0]} differs from '
-                                  f'the episode\'s {size[1]}x{size[0]}')
-                continue
+            # The frame size is judged by whoever consumes the frame (the memory's
+            # expected input), one frame at a time: not locked to the first frame here.
             # LeRobot stores float32 seconds: keep microseconds, drop the float noise below
             yield Frame(index, int(round(ts * 1e6)) * 1000, rgb, joints, self.camera_key)
 
