@@ -276,6 +276,7 @@ class Memory:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the memory to one .safetensors file (atomically) and return its path."""
+        from safetensors import SafetensorError
         from safetensors.torch import save_file
 
         path = Path(path)
@@ -324,10 +325,14 @@ class Memory:
             with open(tmp, 'rb') as handle:  # on disk before the rename makes it final
                 os.fsync(handle.fileno())
             os.replace(tmp, path)
-        except OSError as exc:
-            full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+        except (OSError, SafetensorError) as exc:
+            # safetensors reports the OS error in its own type: 'I/O error: ... (os error 28)'
+            code = exc.errno if isinstance(exc, OSError) else next(
+                (int(w.strip('()')) for w in str(exc).split() if w.strip('()').isdigit()), None)
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+            full = code in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
             raise MemoryFileError(
-                f'cannot write the memory to {path}: {exc.strerror or exc}'
+                f'cannot write the memory to {path}: {reason}'
                 f'{" (disk full?)" if full else ""}; nothing was written under that name'
             ) from None
         finally:
