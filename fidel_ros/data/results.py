@@ -185,7 +185,9 @@ def results_files(path: str | Path, episodes: Iterable[str] | None = None) -> li
                                 'fidel replay or a scores.csv')
     if (path / SCORES_FILE).is_file():
         return [path / SCORES_FILE]
-    files = sorted(path.glob(f'*/{SCORES_FILE}'))
+    # hidden folders are a replay's staging area (.<episode>.partial), never results
+    files = sorted(f for f in path.glob(f'*/{SCORES_FILE}')
+                   if not f.parent.name.startswith('.'))
     if not files:
         raise FileNotFoundError(f'no {SCORES_FILE} in {path} or its subfolders; run '
                                 'fidel replay -o that folder first')
