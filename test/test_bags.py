@@ -107,12 +107,14 @@ def test_bad_frames_are_skipped_and_counted(tmp_path: Path) -> None:
     ]
     episode = open_episode(_write_images(tmp_path / 'bad', images))
     out = list(episode)
-    assert [f.index for f in out] == [0, 4]
+    # a size change is not the reader's to judge: the pipeline compares each frame with the
+    # memory's input size, as the node does (issue 14, item 6)
+    assert [f.index for f in out] == [0, 2, 4]
+    assert out[1].rgb.shape == (3, 5, 3)
     reasons = dict(zip(episode.skipped_frames, episode.skip_reasons))
-    assert episode.skipped == 3 and episode.skipped_frames == [1, 2, 3]
+    assert episode.skipped == 2 and episode.skipped_frames == [1, 3]
     assert reasons[1].startswith('frame 1: ')
     assert 'yuv422' in reasons[1]
-    assert '5x3' in reasons[2]
     assert 'step*height' in reasons[3]
 
 

@@ -188,3 +188,27 @@ def test_threads_default_and_setting():
                                                         'o'], ['bench']):
         args = build_parser().parse_args(command + ['--threads', '3'])
         assert args.threads == 3
+
+
+def test_labels_with_a_byte_order_mark_and_out_of_range_frames(tmp_path, capsys):
+    from fidel_ros.data.labels import write_labels
+    from fidel_ros.data.results import ResultWriter
+    out = tmp_path / 'out'
+    with ResultWriter(out / 'ep' / 'scores.csv') as writer:
+        for i in range(4):
+            writer.write({'episode': 'ep', 'frame': i, 'stamp_ns': i, 'score': 0.1 * i,
+                          't_min': i, 'progress': 0.0, 'threshold': 0.5,
+                          'patch_fraction': 0.0, 'anomaly_cp_time': i > 1,
+                          'anomaly_cp_space': i > 1, 'anomaly_gaussian': 0,
+                          'anomaly': i > 1, 'failure': i > 2})
+    plain = write_labels(tmp_path / 'plain.csv', [('ep', i, int(i > 1), int(i > 2))
+                                                  for i in range(4)] + [('ep', 9, 1, 1)])
+    bom = tmp_path / 'labels.csv'
+    bom.write_bytes(b'\xef\xbb\xbf' + plain.read_bytes())  # as spreadsheets save CSV
+    labels = read_labels(bom)
+    assert list(labels) == ['ep'] and labels['ep'].frames.tolist() == [0, 1, 2, 3, 9]
+    assert main(['evaluate', str(out), '--labels', str(bom)]) == 0
+    err = capsys.readouterr().err
+    assert "episode 'ep' frame 9" in err and 'has 4 frames' in err
+    report = json.loads((out / 'evaluation.json').read_text())
+    assert report['unmatched']['label_frames_out_of_range']['examples'] == [['ep', 9]]

@@ -216,7 +216,10 @@ def iter_raw_messages(path: str | Path, topics: Sequence[str] | None = None
     """Yield (topic, msgtype, timestamp_ns, raw CDR bytes) in time order.
 
     ``topics=None`` yields every topic. Raises BagError naming the file when the bag is
-    truncated or corrupt, also partway through.
+    truncated or corrupt, also partway through. MCAP chunks that carry a CRC (rosbag2's
+    MCAP plugin writes them, zstd and lz4 chunks included) are verified by rosbags as they
+    are read; a chunk with CRC 0 (absent; rosbags' own writer, so fidel sim's bags) is not,
+    and sqlite3 bags have no checksum: corruption there shows only if it breaks decoding.
     """
     path = Path(path)
     reader = _open_reader(path)

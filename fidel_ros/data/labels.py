@@ -48,7 +48,8 @@ def read_labels(path: str | Path) -> dict[str, EpisodeLabels]:
     if not path.is_file():
         raise FileNotFoundError(f'labels file {path} does not exist')
     rows: dict[str, list[tuple[int, int, int]]] = {}
-    with path.open(newline='') as handle:
+    # utf-8-sig: spreadsheet programs often save CSV with a byte-order mark
+    with path.open(newline='', encoding='utf-8-sig') as handle:
         reader = csv.DictReader(handle)
         header = [h.strip() for h in (reader.fieldnames or [])]
         missing = [c for c in REQUIRED_COLUMNS if c not in header]
