@@ -343,6 +343,12 @@ def _replay(args: argparse.Namespace) -> int:
               f'{s.mean_latency_ms:.1f} ms/frame')
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')
+        episode_labels = labels.get(s.name) if labels else None
+        if episode_labels is not None and len(episode_labels) and \
+                int(episode_labels.frames.max()) >= s.frames_total:
+            print(f'fidel replay: warning: labels give episode {s.name!r} frame '
+                  f'{int(episode_labels.frames.max())}, but it has {s.frames_total} frames '
+                  '(0-based)', file=sys.stderr)
     empty = [s for s in summaries if s.frames == 0]
     for s in empty:
         reasons = '; '.join(s.skip_reasons[:3]) or 'the recording holds no image frame'

@@ -184,8 +184,9 @@ def test_threads_default_and_setting():
         assert torch.get_num_threads() == default_threads()
     finally:
         torch.set_num_threads(before)
-    for command in (['build-memory', 'd', '-o', 'm'], ['replay', 'e', '--memory', 'm', '-o',
-                                                        'o'], ['bench']):
+    commands = (['build-memory', 'd', '-o', 'm'], ['replay', 'e', '--memory', 'm', '-o', 'o'],
+                ['bench'])
+    for command in commands:
         args = build_parser().parse_args(command + ['--threads', '3'])
         assert args.threads == 3
 

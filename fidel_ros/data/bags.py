@@ -92,8 +92,8 @@ def _open_reader(path: Path) -> Reader:
 class Episode:
     """A bag read as a sequence of frames, streamed: iterating never loads the whole bag.
 
-    Frames that cannot be decoded are skipped: ``skipped`` counts them, ``skipped_frames`` lists their indices and
-    ``skip_reasons`` says why ('frame N: ...').
+    Frames that cannot be decoded are skipped: ``skipped`` counts them, ``skipped_frames``
+    lists their indices and ``skip_reasons`` says why ('frame N: ...').
     Each iteration re-reads the bag from the start and resets the skip counters. Frames
     of any size are yielded: their consumer decides (the pipeline skips, one by one, the
     frames whose size is not the memory's; build-memory those that differ from the
