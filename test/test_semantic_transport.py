@@ -241,3 +241,18 @@ def test_credentials_in_the_url_are_sent_to_that_host_only(servers):
                      model=MODEL, timeout=3.0)
     assert f.judge(request()).ok
     assert server.requests[0]['auth'].startswith('Basic ')
+
+
+def test_a_server_that_echoes_the_key_does_not_get_it_into_the_error(servers, monkeypatch):
+    monkeypatch.setenv('OPENAI_API_KEY', 'sk-echoed-secret')
+
+    def echo(handler, server):
+        body = f'bad key {handler.headers.get("Authorization")}'.encode()
+        handler.send_response(401)
+        handler.send_header('Content-Length', str(len(body)))
+        handler.end_headers()
+        handler.wfile.write(body)
+    server = servers(echo)
+    v = build_filter('openai', url=server.url, model=MODEL, timeout=3.0).judge(request())
+    assert not v.ok and 'HTTP 401' in v.error and 'bad key' in v.error
+    assert 'sk-echoed-secret' not in v.error + v.explanation

@@ -265,7 +265,9 @@ class OpenAIBackend:
         return headers
 
     def _redact(self, text: str) -> str:
-        for secret in self._secrets:
+        """Text from the server or the HTTP stack without the URL's or the key's secrets."""
+        key = os.environ.get(self.api_key_env) if self.api_key_env else None
+        for secret in self._secrets + ([key] if key else []):
             text = text.replace(secret, '***')
         return text
 
