@@ -296,11 +296,15 @@ def replay_command(args: argparse.Namespace) -> int:
 
 def _replay(args: argparse.Namespace) -> int:
     sources = find_episodes(args.episodes)
-    pipeline = OnlinePipeline.from_memory_file(
-        args.memory, search=args.search, device=args.device,
-        threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
-        debounce=args.debounce, encoder_weights=args.encoder_weights)
-    semantic_filter = filter_from_args(args)
+    semantic_filter = filter_from_args(args)  # a bad VLM setting fails before the encoder loads
+    try:
+        pipeline = OnlinePipeline.from_memory_file(
+            args.memory, search=args.search, device=args.device,
+            threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
+            debounce=args.debounce, encoder_weights=args.encoder_weights)
+    except BaseException:
+        semantic_filter.close()
+        raise
     gate = SemanticGate(args.vlm_min_consecutive, args.vlm_cooldown)
     task = args.task or pipeline.task
     labels = read_labels(args.labels) if args.labels else None
