@@ -23,7 +23,8 @@ from fidel_ros.encoders import build_encoder, Encoder
 from fidel_ros.masks import load_mask
 from fidel_ros.alignment import align_episodes, FilterSettings
 from fidel_ros.choices import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_SEARCH
-from fidel_ros.memory import build_memory, default_steps, Memory, split_episodes, step_to_frame
+from fidel_ros.memory import (build_memory, check_destination, default_steps, Memory,
+                              MIN_FREE_BYTES, split_episodes, step_to_frame)
 from fidel_ros.pipeline import resolve_device
 from fidel_ros.scoring import Scorer, scorer_for
 
@@ -56,8 +57,14 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
             features.append(encoder.encode(np.stack(batch)).cpu())
             batch.clear()
 
+    size_skipped: list[str] = []
     for frame in episode:
         image_size = image_size or tuple(frame.rgb.shape[:2])
+        if tuple(frame.rgb.shape[:2]) != image_size:  # the reader yields any size
+            size_skipped.append(f'frame {frame.index}: size {frame.rgb.shape[1]}x'
+                                f'{frame.rgb.shape[0]} differs from the episode\'s '
+                                f'{image_size[1]}x{image_size[0]}')
+            continue
         batch.append(frame.rgb)
         joints.append(frame.joints)
         stamps.append(int(frame.stamp_ns))
@@ -74,7 +81,7 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
     joint_array = np.stack(joints).astype(np.float64) if has_joints and joints else None
     return EncodedEpisode(source.name, torch.cat(features), joint_array,
                           np.array(stamps, dtype=np.int64), np.array(indices, dtype=np.int64),
-                          image_size, episode.skipped)
+                          image_size, episode.skipped + len(size_skipped))
 
 
 def read_frames(source: EpisodeSource, indices: np.ndarray, image_topic: str,
@@ -241,6 +248,10 @@ def build_memory_command(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     encoder = build_encoder(args.encoder, device=device, weights=args.encoder_weights,
                             domain=args.domain)
+    # Before hours of encoding: the mean and std tensors (float32) are the bulk of the file.
+    grid_h, grid_w = encoder.grid
+    check_destination(args.output, 2 * 4 * (args.steps or 300) * grid_h * grid_w
+                      * encoder.feature_dim + MIN_FREE_BYTES)
     memory, summary = build_memory_from_sources(
         sources, encoder, steps=args.steps, alpha=args.alpha,
         patch_fraction=args.patch_fraction, mask_path=args.mask, seed=args.seed,
