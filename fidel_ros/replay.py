@@ -76,8 +76,10 @@ class EpisodeReplay:
 
 
 def staging_dir(out_dir: Path, name: str) -> Path:
-    """Where an episode is written until it is complete."""
-    return out_dir / f'.{name}.partial'
+    """Where an episode is written until it is complete: a hidden sibling of its final
+    folder (names of LeRobot episodes hold their dataset: OUT/<dataset>/.<episode>.partial)."""
+    final = out_dir / name
+    return final.parent / f'.{final.name}.partial'
 
 
 def publish_episode(staging: Path, final: Path) -> None:
@@ -87,6 +89,7 @@ def publish_episode(staging: Path, final: Path) -> None:
         shutil.rmtree(old)
     if final.exists():
         os.replace(final, old)
+    final.parent.mkdir(parents=True, exist_ok=True)
     os.replace(staging, final)
     if old.exists():
         shutil.rmtree(old)
