@@ -70,6 +70,9 @@ SEARCHES = ('filter', 'tracked', 'full')
 NOMINAL_KINDS = ('nominal', 'slow')
 METAWORLD_KINDS = ('distractor', 'lighting', 'drop', 'miss', 'slow', 'knocked', 'wrong_target',
                    'put_back', 'passerby', 'shake')
+# Toy kinds, including the benign passerby and shake; failed tasks run to 2x the length.
+TOY_KINDS = ('foreign_object', 'light_change', 'displaced_object', 'put_back', 'wrong_target',
+             'passerby', 'shake')
 SWEEP_ALPHAS = (0.05, 0.1, 0.2, 0.3)
 IMAGE_TOPIC = '/camera/image_raw'
 JOINT_TOPIC = '/joint_states'
@@ -563,7 +566,8 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
 
         started = time.monotonic()
         generate_toy_scenarios(out / 'toy', n_demos=toy_demos, n_tests=toy_tests, seed=seed,
-                               size=(size, size), progress=progress)
+                               size=(size, size), progress=progress, kinds=TOY_KINDS,
+                               time_cap=2.0)
         generate_s = round(time.monotonic() - started, 1)
         report = Study(out / 'toy', encoder, seed=seed, bank_size=bank_size,
                        progress=progress).run(out / 'toy_memory.safetensors')
@@ -582,12 +586,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                     'scenarios, at demo speed and time-warped.')
     parser.add_argument('--out', type=Path, required=True, help='output folder (resumable)')
     parser.add_argument('--demos', type=int, default=40, help='Meta-World demonstrations')
-    parser.add_argument('--tests', type=int, default=48,
+    parser.add_argument('--tests', type=int, default=66,
                         help='Meta-World test episodes (cycling nominal and each kind)')
     parser.add_argument('--size', type=int, default=128, help='image size in pixels')
     parser.add_argument('--seed', type=int, default=0, help='scenario and split seed')
     parser.add_argument('--toy-demos', type=int, default=36, help='toy demonstrations')
-    parser.add_argument('--toy-tests', type=int, default=20, help='toy test episodes')
+    parser.add_argument('--toy-tests', type=int, default=32, help='toy test episodes')
     parser.add_argument('--scenes', nargs='+', default=['metaworld', 'toy'],
                         choices=['metaworld', 'toy'])
     parser.add_argument('--encoder', default='efficientnet-lite0')
