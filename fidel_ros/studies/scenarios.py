@@ -221,13 +221,20 @@ class Study:
 
     def __init__(self, scene_dir: str | Path, encoder: Encoder, alpha: float | None = None,
                  patch_fraction: float = 0.05, seed: int = 0, bank_size: int = 16384,
-                 warps: Sequence[str] = WARPS, progress: bool = True) -> None:
+                 warps: Sequence[str] = WARPS, progress: bool = True,
+                 searches: Sequence[str] = SEARCHES) -> None:
         self.scene_dir = Path(scene_dir)
         self.encoder = CachingEncoder(encoder)
         self.patch_fraction = patch_fraction
         self.seed = seed
         self.bank_size = bank_size
         self.warps = tuple(warps)
+        if 'filter' not in searches or set(searches) - set(SEARCHES):
+            raise StudyError(f'searches must include filter and be among {SEARCHES}; got '
+                             f'{list(searches)}')
+        self.searches = tuple(s for s in SEARCHES if s in searches)
+        self.methods = tuple(m for m in METHODS if not m.startswith('fidel_')
+                             or m == 'fidel_fused' or m[len('fidel_'):] in self.searches)
         for warp in self.warps:
             warp_indices(1, warp)
         self.progress = progress
@@ -268,13 +275,13 @@ class Study:
         pace = int(np.median([len(demos[n].features) for n in split['memory']]))
         bank = patch_bank([demos[n].features for n in split['memory']], self.bank_size,
                           self.seed)
-        scorers = {s: scorer_for(memory, search=s) for s in SEARCHES}
+        scorers = {s: scorer_for(memory, search=s) for s in self.searches}
         calibration = {s: {part: [_as_episode_scores(_episode_scores(
             scorers[s], demos[n].features, demos[n].joints, demos[n].stamps_ns), n)
-            for n in split[part]] for part in ('calib_a', 'calib_b')} for s in SEARCHES}
-        thresholds = {s: {} for s in SEARCHES}
+            for n in split[part]] for part in ('calib_a', 'calib_b')} for s in self.searches}
+        thresholds = {s: {} for s in self.searches}
         n_b = len(split['calib_b'])
-        for s in SEARCHES:
+        for s in self.searches:
             for alpha in sorted({*SWEEP_ALPHAS, self.alpha}):
                 if min_calibration_size(alpha) <= n_b:
                     thresholds[s][alpha] = calibrate(
@@ -317,6 +324,7 @@ class Study:
 
         report = {
             'scene_dir': str(self.scene_dir), 'alpha': self.alpha,
+            'searches': list(self.searches), 'methods': list(self.methods),
             'patch_fraction': self.patch_fraction, 'seed': self.seed,
             'memory': {'steps': steps, 'grid': list(memory.grid),
                        'feature_dim': memory.feature_dim, 'encoder': self.encoder.name,
@@ -340,7 +348,8 @@ class Study:
 
     def _score_test(self, test: TestEpisode, scorers: dict[str, Scorer], bank: torch.Tensor,
                     memory: Memory, pace: int) -> dict[str, dict[str, WarpedScores]]:
-        full = _episode_scores(scorers['full'], test.features, test.joints)
+        full = _episode_scores(scorers['full'], test.features, test.joints) \
+            if 'full' in scorers else None
         patchcore, patch_heat = patchcore_scores(test.features, bank)
         n = len(test.features)
         out: dict[str, dict[str, WarpedScores]] = {}
@@ -351,11 +360,7 @@ class Study:
             by_pace = phase_steps(len(index), memory.steps, pace=pace)
             out[warp] = {
                 'fidel_filter': _episode_scores(scorers['filter'], features, joints, stamps),
-                'fidel_tracked': _episode_scores(scorers['tracked'], features, joints, stamps),
-                'fidel_full': WarpedScores(full.scores[index], full.steps[index],
-                                           full.heatmaps[index], full.joint_scores[index],
-                                           (np.maximum.accumulate(full.steps[index])
-                                            - full.steps[index]).astype(np.float64)),
+
                 'patchcore': WarpedScores(patchcore[index], None, patch_heat[index]),
                 'padim_length': WarpedScores(
                     padim_scores(features, memory.mean, memory.std, by_length)[0], by_length,
@@ -364,6 +369,14 @@ class Study:
                     padim_scores(features, memory.mean, memory.std, by_pace)[0], by_pace,
                     None),
             }
+            if 'tracked' in scorers:
+                out[warp]['fidel_tracked'] = _episode_scores(scorers['tracked'], features,
+                                                             joints, stamps)
+            if full is not None:
+                steps = full.steps[index]
+                out[warp]['fidel_full'] = WarpedScores(
+                    full.scores[index], steps, full.heatmaps[index], full.joint_scores[index],
+                    (np.maximum.accumulate(steps) - steps).astype(np.float64))
         return out
 
     def _groups(self, tests: list[TestEpisode]) -> dict[str, list[TestEpisode]]:
@@ -389,7 +402,7 @@ class Study:
                 out[warp][group] = {
                     method: score_metrics(np.concatenate(
                         [results[t.name][warp][method].scores for t in members]), labels)
-                    for method in METHODS}
+                    for method in self.methods}
         return out
 
     def _decisions(self, results: dict[str, dict[str, dict[str, WarpedScores]]],
@@ -407,7 +420,7 @@ class Study:
                 labels = np.concatenate([t.anomaly[warp_indices(len(t.anomaly), warp)]
                                          for t in members])
                 out[warp][group] = {}
-                for search in SEARCHES:
+                for search in self.searches:
                     decisions = [self._decisions(results, thresholds[search][self.alpha],
                                                  t.name, warp, search) for t in members]
                     out[warp][group][search] = {
@@ -422,7 +435,7 @@ class Study:
         (per warp and kind), and of anomalous episodes alarmed at or after their onset."""
         rows = []
         anomalous = [t for t in tests if t.kind not in NOMINAL_KINDS]
-        for search in SEARCHES:
+        for search in self.searches:
             for alpha, calibrated in sorted(thresholds[search].items()):
                 for rule in RULES:
                     row: dict[str, Any] = {'search': search, 'alpha': alpha, 'rule': rule}
@@ -455,8 +468,9 @@ class Study:
             if not members:
                 continue
             for warp in self.warps:
-                for method in ('fidel_filter', 'fidel_tracked', 'fidel_full', 'padim_length',
-                               'padim_pace'):
+                for method in [m for m in self.methods if m in (
+                        'fidel_filter', 'fidel_tracked', 'fidel_full', 'padim_length',
+                        'padim_pace')]:
                     values = [tmin_agreement(results[t.name][warp][method].steps,
                                              warp_indices(len(t.anomaly), warp),
                                              len(t.anomaly), steps) for t in members]
@@ -497,10 +511,12 @@ def format_report(title: str, report: dict[str, Any]) -> str:
              f"{memory['bank_patches']} patches; demo pace {memory['pace_frames']} frames.",
              f'Test episodes: {episodes}.',
              f"Time: {', '.join(f'{k} {v}' for k, v in report['timing'].items())}.", '']
-    methods = [METHOD_TITLES[m] for m in METHODS]
+    method_keys = report.get('methods', METHODS)
+    searches = report.get('searches', SEARCHES)
+    methods = [METHOD_TITLES[m] for m in method_keys]
     for warp, groups in report['frame_metrics'].items():
         lines += [f'Frame AUROC / F1@opt, warp {warp}:', '']
-        rows = [[group] + [f"{_fmt(v[m]['auroc'])} / {_fmt(v[m]['f1'])}" for m in METHODS]
+        rows = [[group] + [f"{_fmt(v[m]['auroc'])} / {_fmt(v[m]['f1'])}" for m in method_keys]
                 for group, v in groups.items()]
         lines += _table(['kind'] + methods, rows) + ['']
     lines += [f"Threshold rules at alpha {report['alpha']} (TPR / TNR / balanced accuracy), "
@@ -513,8 +529,8 @@ def format_report(title: str, report: dict[str, Any]) -> str:
             for rule in RULES:
                 rows.append([warp, group, rule] + [
                     f"{_fmt(m['tpr'])} / {_fmt(m['tnr'])} / {_fmt(m['balanced_accuracy'])}"
-                    for m in (by_search[s][rule] for s in SEARCHES)])
-    lines += _table(['warp', 'kind', 'rule', *SEARCHES], rows) + ['']
+                    for m in (by_search[s][rule] for s in searches)])
+    lines += _table(['warp', 'kind', 'rule', *searches], rows) + ['']
     fa = report['false_alarms']
     columns = [k for k in fa[0] if k.split('_')[0] in NOMINAL_KINDS and not k.endswith('_n')]
     counts = {k.split('_')[0]: fa[0][k] for k in fa[0] if k.endswith('_n')}
@@ -535,7 +551,8 @@ def format_report(title: str, report: dict[str, Any]) -> str:
 
 def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, size: int,
                   seed: int, toy_demos: int, toy_tests: int, encoder_name: str,
-                  bank_size: int, progress: bool = True) -> dict[str, Any]:
+                  bank_size: int, progress: bool = True,
+                  searches: Sequence[str] = SEARCHES) -> dict[str, Any]:
     """Generate (or reuse) the scene sets, run the study on each, write report.md/json."""
     out.mkdir(parents=True, exist_ok=True)
     encoder = build_encoder(encoder_name)
@@ -556,7 +573,8 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
                                        seed=seed, size=size, kinds=kinds, progress=progress)
         generate_s = round(time.monotonic() - started, 1)
         report = Study(out / 'metaworld', encoder, seed=seed, bank_size=bank_size,
-                       progress=progress).run(out / 'metaworld_memory.safetensors')
+                       progress=progress, searches=searches).run(
+                           out / 'metaworld_memory.safetensors')
         report['timing']['generate_s'] = generate_s
         report['task'] = generated['task']
         reports['metaworld'] = report
@@ -570,7 +588,7 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
                                time_cap=2.0)
         generate_s = round(time.monotonic() - started, 1)
         report = Study(out / 'toy', encoder, seed=seed, bank_size=bank_size,
-                       progress=progress).run(out / 'toy_memory.safetensors')
+                       progress=progress, searches=searches).run(out / 'toy_memory.safetensors')
         report['timing']['generate_s'] = generate_s
         reports['toy'] = report
         sections.append(format_report('Toy tabletop (with put_back)', report))
@@ -600,6 +618,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--threads', type=int, default=1,
                         help='torch threads (default 1: on a shared, busy CPU two threads '
                              'ran the encoder several times slower than one)')
+    parser.add_argument('--searches', nargs='+', default=list(SEARCHES), choices=SEARCHES,
+                        help='FIDeL searches to compare (filter is always needed; full costs '
+                             'most of the run time)')
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
     if args.threads < 1:
@@ -614,7 +635,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(err))
     result = run_scenarios(args.out, args.scenes, args.demos, args.tests, args.size,
                            args.seed, args.toy_demos, args.toy_tests, args.encoder,
-                           args.bank_size, progress=not args.no_progress)
+                           args.bank_size, progress=not args.no_progress,
+                           searches=args.searches)
     print(result['markdown'])
     print(f'written: {args.out / "report.md"}, {args.out / "report.json"}')
     return 0
