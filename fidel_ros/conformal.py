@@ -25,9 +25,13 @@ STATE_VERSION = 2
 # Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
 READABLE_STATE_VERSIONS = (1, 2)
 # Evidence the fused rule combines (see Thresholds._channels) and the smallest scale of
-# each: normalised deviations below 0.5 or fewer than 1 step back are not a scale.
+# each: normalised deviations below 0.5 are not a scale, nor is going back by less than
+# 5 % of the memory steps (at least 2): a robot that pauses makes the alignment wobble
+# back by a step or two (measured on Meta-World, docs/benchmarks.md), a task put back
+# where it started by a third of the task or more.
 FUSED_CHANNELS = ('time', 'joint', 'regress')
-FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 1.0}
+FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 2.0}
+REGRESS_FLOOR_REL = 0.05
 
 
 class CalibrationError(ValueError):
@@ -756,7 +760,9 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
         for name, values in partial._channels(episode, decided.time_statistic,
                                               decided.space_statistic).items():
             sups.setdefault(name, []).append(float(np.nanmax(values)))
-    scales = {name: max(float(np.quantile(values, 1 - alpha)), FUSED_SCALE_FLOORS[name])
+    floors = dict(FUSED_SCALE_FLOORS,
+                  regress=max(FUSED_SCALE_FLOORS['regress'], REGRESS_FLOOR_REL * steps))
+    scales = {name: max(float(np.quantile(values, 1 - alpha)), floors[name])
               for name, values in sups.items()
               if name in fused_channels and len(values) == len(episodes_a)}
     partial = replace(partial, fused_scales=scales)
