@@ -25,9 +25,13 @@ STATE_VERSION = 2
 # Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
 READABLE_STATE_VERSIONS = (1, 2)
 # Evidence the fused rule combines (see Thresholds._channels) and the smallest scale of
-# each: normalised deviations below 0.5 or fewer than 1 step back are not a scale.
+# each: normalised deviations below 0.5 are not a scale, nor is going back by less than
+# 5 % of the memory steps (at least 2): a robot that pauses makes the alignment wobble
+# back by a step or two (measured on Meta-World, docs/benchmarks.md), a task put back
+# where it started by a third of the task or more.
 FUSED_CHANNELS = ('time', 'joint', 'regress')
-FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 1.0}
+FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 2.0}
+REGRESS_FLOOR_REL = 0.05
 
 
 class CalibrationError(ValueError):
@@ -596,6 +600,7 @@ class Thresholds:
             and thresholds.fused_stats_b.shape == (thresholds.n_b,))
         if not shapes_ok:
             raise CalibrationError(f'calibration arrays have inconsistent shapes; {fix}')
+        _check_state_values(thresholds, fix)
         return thresholds
 
 
@@ -605,6 +610,35 @@ def _read_scales(scales: Any, fix: str) -> dict[str, float]:
             or not math.isfinite(value) or value <= 0 for name, value in scales.items()):
         raise CalibrationError(f'calibration fused_scales {scales!r} are malformed; {fix}')
     return {str(name): float(value) for name, value in scales.items()}
+
+
+def _check_state_values(t: Thresholds, fix: str) -> None:
+    """Refuse loaded thresholds whose values cannot come from calibrate() (NaN, rho <= 0, ...)."""
+    problems = []
+    for name, values in (('time.mean', t.time_mean), ('space.mean', t.space_mean)):
+        if not np.isfinite(values).all():
+            problems.append(f'{name} holds NaN or infinite values')
+    for name, values in (('time.rho', t.time_rho), ('space.rho', t.space_rho)):
+        if not (np.isfinite(values) & (values > 0)).all():
+            problems.append(f'{name} must be finite and > 0')
+    for name, values in (('gaussian.upper', t.gaussian_upper),
+                         ('time.stats_b', t.time_stats_b), ('space.stats_b', t.space_stats_b)):
+        if np.isnan(values).any():
+            problems.append(f'{name} holds NaN')
+    for name, value in (('h_time', t.h_time), ('h_space', t.h_space),
+                        ('global_threshold', t.global_threshold)):
+        if not math.isfinite(value):
+            problems.append(f'{name} is {value}')
+    if not 0 < t.alpha < 1:
+        problems.append(f'alpha {t.alpha} is not in (0, 1)')
+    if not 0 <= t.patch_fraction < 1:
+        problems.append(f'patch_fraction {t.patch_fraction} is not in [0, 1)')
+    if t.steps < 1 or t.n_a < 1 or t.n_b < 1:
+        problems.append(f'steps {t.steps}, n_a {t.n_a}, n_b {t.n_b} must be >= 1')
+    if not t.mask.any():
+        problems.append('the mask watches no patch')
+    if problems:
+        raise CalibrationError(f'calibration is corrupt: {"; ".join(problems)}; {fix}')
 
 
 def _check_episode(episode: EpisodeScores, steps: int, n_patches: int) -> None:
@@ -726,7 +760,9 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
         for name, values in partial._channels(episode, decided.time_statistic,
                                               decided.space_statistic).items():
             sups.setdefault(name, []).append(float(np.nanmax(values)))
-    scales = {name: max(float(np.quantile(values, 1 - alpha)), FUSED_SCALE_FLOORS[name])
+    floors = dict(FUSED_SCALE_FLOORS,
+                  regress=max(FUSED_SCALE_FLOORS['regress'], REGRESS_FLOOR_REL * steps))
+    scales = {name: max(float(np.quantile(values, 1 - alpha)), floors[name])
               for name, values in sups.items()
               if name in fused_channels and len(values) == len(episodes_a)}
     partial = replace(partial, fused_scales=scales)

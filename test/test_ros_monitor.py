@@ -60,7 +60,8 @@ def test_help() -> None:
     (['--params-file', str(REPO / 'config' / 'monitor.yaml')], 'parameter memory is required'),
     (['-p', 'memory:=/nonexistent', '-p', 'threshold_rule:=median'], 'cp_space, cp_time'),
     (['-p', 'memory:=/nonexistent', '-p', 'patch_fraction:=2.0'], 'patch_fraction'),
-    (['-p', 'memory:=/nonexistent', '-p', 'patch_fraction:=1.0'], 'not in [0, 1)'),
+    (['-p', 'memory:=/nonexistent', '-p', 'patch_fraction:=1.0'], 'in [0, 1)'),
+    (['-p', 'memory:=/nonexistent', '-p', 'torch_threads:=0'], 'torch_threads must be'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.on_error:=panic'], 'on_error'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.cooldown:=-1.0'], 'vlm.cooldown'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.min_consecutive:=0'], 'vlm.min_consecutive'),
@@ -338,6 +339,7 @@ def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path
         pub = peer.node.create_publisher(CompressedImage, '/camera/image_raw/compressed', 10)
         assert node.wait_output('monitoring', 90), node.output()
         assert wait_for(lambda: pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)  # discovery completes on both sides before the first (best-effort) frame
         for sec, data in ((1, b'\xff\xd8 not really a jpeg'), (2, rgb_to_jpeg(good, 95))):
             msg = CompressedImage(format='jpeg', data=data)
             msg.header.stamp.sec = sec

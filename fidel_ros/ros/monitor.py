@@ -56,6 +56,7 @@ from fidel_ros.data.images import ImageDecodeError, SUPPORTED_ENCODINGS
 from fidel_ros.heatmap import calibrated_overlay
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
+from fidel_ros.settings import RANGES, SettingError, check_setting
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
 
@@ -204,21 +205,30 @@ def descriptor(text: str, default: Any, runtime: bool = False,
     return desc
 
 
-# Ranges of the numeric VLM parameters: exactly what the semantic filter accepts.
-_VLM_RANGES: dict[str, dict[str, Any]] = {
-    'timeout': {'float_range': (0.001, 3600.0)},
-    'cooldown': {'float_range': (0.0, 86400.0)},
-    'fixed_delay': {'float_range': (0.0, 3600.0)},
-    'min_consecutive': {'int_range': (1, 1000)},
-    'max_new_tokens': {'int_range': (1, 100000)},
-}
+def ranged(name: str) -> dict[str, str]:
+    """Descriptor keywords of a setting of fidel_ros.settings: its range, as text.
+
+    The ranges (shared with `fidel replay`) are checked by check_range() at start-up and on
+    each runtime change; ROS's numeric ranges cannot say "open" or "unbounded".
+    """
+    extra = ' or -1 (the calibrated fraction)' if name == 'patch_fraction' else ''
+    return {'constraints': f'in {RANGES[name].text()}{extra}'}
+
+
+def check_range(name: str, value: Any) -> None:
+    """MonitorSetupError unless ``value`` is in the setting's range (patch_fraction: or -1)."""
+    if name == 'patch_fraction' and value == -1.0:
+        return
+    try:
+        check_setting(name, value)
+    except SettingError as exc:
+        extra = '; use -1 for the calibrated fraction' if name == 'patch_fraction' else ''
+        raise MonitorSetupError(f'{exc}{extra}') from None
 
 
 def check_patch_fraction(value: float) -> None:
     """-1 (the calibrated fraction) or [0, 1), what conformal.Thresholds accepts."""
-    if value != -1.0 and not 0.0 <= value < 1.0:
-        raise MonitorSetupError(f'patch_fraction {value} is not in [0, 1); use -1 for the '
-                                'fraction the memory was calibrated with')
+    check_range('patch_fraction', value)
 
 
 def check_device(device: str) -> None:
@@ -307,7 +317,7 @@ class _MonitorMixin:
         d('patch_fraction', -1.0, descriptor(
             'CP-space: fraction of watched patches above their bound that makes a frame '
             'anomalous; -1 keeps the fraction the memory was calibrated with.', 0.0,
-            runtime=True, constraints='-1, or 0 <= value < 1'))
+            runtime=True, **ranged('patch_fraction')))
         d('mask', '', descriptor(
             'Optional mask image (PNG, camera size, white = watched); it must be the one the '
             'memory was calibrated with (fidel build-memory --mask).', ''))
@@ -316,16 +326,16 @@ class _MonitorMixin:
             'was calibrated with (another one is refused).', ''))
         d('device', 'cpu', descriptor('Torch device: cpu, cuda, cuda:N or auto.', ''))
         d('torch_threads', 1, descriptor(
-            'CPU threads for torch (0: torch default). One thread is faster on small machines '
-            'shared with DDS, the camera driver and the policy: see docs/benchmarks.md.', 0,
-            int_range=(0, 256)))
+            'CPU threads for torch. One thread is faster on small machines shared with DDS, '
+            'the camera driver and the policy: see docs/benchmarks.md.', 0,
+            **ranged('torch_threads')))
         d('encoder_weights', '', descriptor(
             'Optional local weights of the memory\'s encoder (default: the packaged ones).', ''))
         d('task_description', '', descriptor(
             'Task told to the VLM; empty uses the task stored in the memory.', '', runtime=True))
         d('debounce', 1, descriptor(
             'Anomalous frames in a row before the anomaly flag is raised.', 0, runtime=True,
-            int_range=(1, 1000)))
+            **ranged('debounce')))
         d('heatmap.enabled', True, descriptor(
             'Publish the heatmap overlay on ~/heatmap and ~/heatmap/compressed.', True,
             runtime=True))
@@ -352,7 +362,8 @@ class _MonitorMixin:
             float_range=(0.01, 10.0)))
         for name, default, text in VLM_PARAMETERS:
             d(f'vlm.{name}', default, descriptor(f'VLM: {text}.', default,
-                                                 **_VLM_RANGES.get(name, {})))
+                                                 **(ranged(f'vlm.{name}')
+                                                    if f'vlm.{name}' in RANGES else {})))
 
     def _param(self, name: str) -> Any:
         return self.get_parameter(name).value
@@ -370,7 +381,8 @@ class _MonitorMixin:
             if p(name) not in allowed:
                 raise MonitorSetupError(
                     f'parameter {name} is {p(name)!r}: use one of {", ".join(allowed)}')
-        check_patch_fraction(float(p('patch_fraction')))
+        for name in RANGES:
+            check_range(name, p(name))
         check_device(str(p('device')))
         try:
             check_policy(float(p('vlm.timeout')), str(p('vlm.on_error')))
@@ -534,8 +546,7 @@ class _MonitorMixin:
 
         from fidel_ros.pipeline import OnlinePipeline
         p = self._param
-        if int(p('torch_threads')) > 0:
-            torch.set_num_threads(int(p('torch_threads')))
+        torch.set_num_threads(int(p('torch_threads')))
         fraction = float(p('patch_fraction'))
         kwargs: dict[str, Any] = {}
         if p('mask'):
@@ -561,14 +572,15 @@ class _MonitorMixin:
                 return SetParametersResult(
                     successful=False,
                     reason=f'{param.name} cannot change at runtime; restart the node')
-            if param.name == 'patch_fraction':
-                value = float(param.value)
-                try:
-                    check_patch_fraction(value)
+            try:
+                if param.name in RANGES:
+                    check_range(param.name, param.value)
+                if param.name == 'patch_fraction':
+                    value = float(param.value)
                     self.pipeline.thresholds.with_patch_fraction(
                         self._calibrated_fraction if value == -1.0 else value)
-                except ValueError as exc:
-                    return SetParametersResult(successful=False, reason=str(exc))
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
         if not configured:
             return SetParametersResult(successful=True)
         with self._lock:

@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Callable
 
+from ..settings import check_setting
 from .backends import SemanticFilter, Verdict
 from .prompt import JudgeRequest
 
@@ -28,6 +29,8 @@ class WorkerStats:
     failures: int = 0      # verdicts 'failure'
     benign: int = 0        # verdicts 'benign'
     stale: int = 0         # verdicts dropped because reset() came during the call
+    abandoned: int = 0     # calls past their deadline: the on_error policy was applied
+    late: int = 0          # answers that came after their deadline (discarded)
     last_latency_s: float = float('nan')
     in_flight: bool = False
     pending: bool = False
@@ -47,10 +50,8 @@ class VlmWorker:
                  cooldown_s: float = 5.0, on_verdict: VerdictCallback | None = None,
                  name: str = 'vlm-worker', clock: Callable[[], float] | None = None) -> None:
         # clock (seconds) times the cooldown: the ROS node passes its clock (sim time)
-        if min_consecutive < 1:
-            raise ValueError(f'min_consecutive must be >= 1, got {min_consecutive}')
-        if cooldown_s < 0:
-            raise ValueError(f'cooldown must be >= 0 s, got {cooldown_s}')
+        min_consecutive = int(check_setting('vlm.min_consecutive', min_consecutive))
+        cooldown_s = float(check_setting('vlm.cooldown', cooldown_s))
         self.filter = semantic_filter
         self.min_consecutive = int(min_consecutive)
         self.cooldown_s = float(cooldown_s)
@@ -104,7 +105,9 @@ class VlmWorker:
         with self._cond:
             snapshot = WorkerStats(**vars(self._stats))
             snapshot.pending = self._pending is not None
-            return snapshot
+        snapshot.abandoned = int(getattr(self.filter, 'abandoned', 0))
+        snapshot.late = int(getattr(self.filter, 'late', 0))
+        return snapshot
 
     @property
     def busy(self) -> bool:
