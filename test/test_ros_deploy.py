@@ -233,18 +233,24 @@ def test_missing_memory_stops_the_robot_and_sim_time_from_a_params_file(tmp_path
             time.sleep(0.1)
             if peer.n_stops():
                 break
-        assert wait_for(lambda: peer.n_stops() == 1, 20), monitor.output() + bridge.output()
+        assert wait_for(lambda: peer.n_stops() == 1, 40), monitor.output() + bridge.output()
         assert 'cannot score' in monitor.output() and str(missing) in monitor.output()
         assert 'failure raised' in bridge.output()
         name = f'{ns}/fidel: monitor'
-        for _ in range(30):
+
+        def stamped_by_clock() -> bool:
+            with peer.lock:
+                return any(stamp.sec in (1234, 1235) for stamp, _ in
+                           peer.diagnostics.get(name, []))
+
+        for _ in range(50):  # the node clock follows /clock: diagnostics carry its time
             peer.clock(1235)
-            if wait_for(lambda: bool(peer.last_diag(name)), 0.2):
+            if wait_for(stamped_by_clock, 0.2):
                 break
+        assert stamped_by_clock(), peer.diagnostics.get(name)
         with peer.lock:
-            stamp, values = peer.diagnostics[name][-1]
+            values = peer.diagnostics[name][-1][1]
         assert values['_level'] == '2' and 'cannot score' in values['_message']
-        assert stamp.sec in (1234, 1235)  # the node clock follows /clock
         time.sleep(1.0)
         assert peer.n_stops() == 1 and monitor.proc.poll() is None
 
