@@ -12,9 +12,10 @@ slower camera and a paused robot are the same model with another elapsed time. S
 speed-ups within the demos' range are cheap; going back costs ``backward`` per step (no
 demonstration goes back, and a scene that returns to an earlier-looking state is exactly
 what must not match its earlier phase); a small floor of mass on every step from the
-current phase on lets the filter re-acquire a robot that got ahead of it. The emission is the likelihood of the joint
-state at each step (Student-t per joint: a gripper that opens during a drop does not drag
-the arm's phase away), or, without joints, a softmin of the visual nearest-patch cost.
+current phase on lets the filter re-acquire a robot that got ahead of it. The emission is
+the likelihood of the joint state at each step (Student-t per joint: a gripper that opens
+during a drop does not drag the arm's phase away), or, without joints, a softmin of the
+visual nearest-patch cost.
 """
 
 from __future__ import annotations
@@ -150,7 +151,8 @@ class FilterSettings:
     relative std of an advance and ``min_spread`` its floor in steps; ``backward`` the
     factor by which each step of going back is less likely than staying; ``floor`` the mass
     spread uniformly at each prediction over the steps from the current phase (the 1 %
-    quantile of the belief) to the end, for re-acquisition; ``dof`` the Student-t degrees of freedom
+    quantile of the belief) to the end, for re-acquisition; ``dof`` the Student-t degrees of
+    freedom
     of the joint emission; ``visual_temperature`` the softmin temperature of the visual
     emission relative to the nominal cost level; ``beam`` the predicted mass, relative to
     the most likely step, below which a step's visual cost is not evaluated.

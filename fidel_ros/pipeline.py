@@ -12,6 +12,7 @@ path and replay asks it synchronously (see fidel_ros.replay); both latch the fai
 """
 
 from dataclasses import dataclass
+import math
 import time
 
 import numpy as np
@@ -63,6 +64,8 @@ class FrameResult:
     latency_s: float
     encode_s: float
     score_s: float
+    phase_spread: float = math.nan  # filter: posterior std of the aligned step (steps)
+    regress: float = 0.0            # steps the alignment went back from its furthest
 
 
 def resolve_device(device: str) -> str:
@@ -200,10 +203,12 @@ class OnlinePipeline:
         done = time.perf_counter()
         return FrameResult(
             stamp_ns=int(stamp_ns), score=statistic, threshold=threshold,
-            rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean, t_min=frame.t_min, progress=frame.progress,
+            rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean,
+            t_min=frame.t_min, progress=frame.progress,
             patch_fraction=decision.patch_fraction,
             patch_fraction_threshold=self.thresholds.patch_fraction,
-            joint_score=frame.joint_score, anomaly=anomaly,
+            joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
+            anomaly=anomaly,
             anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
             anomaly_cp_fused=decision.cp_fused,
             anomaly_gaussian=decision.gaussian,

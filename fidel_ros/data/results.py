@@ -28,7 +28,8 @@ BASE_COLUMNS: tuple[str, ...] = (
 )
 EXTRA_COLUMNS: tuple[str, ...] = (
     'anomaly_global_quantile', 'mean', 'joint_score', 'vlm_verdict', 'vlm_explanation',
-    'latency_ms', 'anomaly_cp_fused', 'transport_cost', 'rule', 'vlm_difference',
+    'latency_ms', 'anomaly_cp_fused', 'transport_cost', 'rule', 'phase_spread', 'regress',
+    'vlm_difference',
 )
 RESULT_COLUMNS: tuple[str, ...] = BASE_COLUMNS + EXTRA_COLUMNS
 RULE_COLUMNS: tuple[str, ...] = (
