@@ -13,8 +13,8 @@ H[p*] = min_p C_{t_min}[p, p*]. Two ways to choose t_min:
   scored by transport at the filter's most likely step only. Elapsed time comes from the
   frame stamps, so dropped frames and another camera rate are the same model.
 - ``tracked``: a temporally consistent alignment by a window ratchet (kept for comparison).
-  After a reset the first frame is acquired by a full search; each later frame evaluates only the steps from ``back_steps`` behind the
-  previous t_min to ``window`` ahead of it (further when the estimated pace is faster, and
+  After a reset the first frame is acquired by a full search; each later frame evaluates
+  only the steps from ``back_steps`` behind the previous t_min to ``window`` ahead of it (further when the estimated pace is faster, and
   as many times further as frames were dropped since the last scored one), with a penalty
   for going back. Progress is therefore bounded and mostly forward, which keeps the
   speed invariance of the min over steps while a frame that looks like an *earlier* time of the
