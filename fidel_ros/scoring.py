@@ -2,7 +2,7 @@
 
 For a query frame's patch features q (P, F): the ground cost C_t to every memory step t, the
 entropic transport cost W_t, the score D_A = W_{t_min} and the heatmap
-H[p*] = min_p C_{t_min}[p, p*]. Two ways to choose t_min:
+H[p*] = min_p C_{t_min}[p, p*]. Three ways to choose t_min:
 
 - ``full``: the paper's argmin over all T steps. Steps whose lower bound (``lower_bounds``)
   already exceeds the best cost found cannot be the argmin and are skipped (``prune``), so the
@@ -12,14 +12,14 @@ H[p*] = min_p C_{t_min}[p, p*]. Two ways to choose t_min:
   a softmin of the cheap visual lower bound over a beam of likely steps); the frame is
   scored by transport at the filter's most likely step only. Elapsed time comes from the
   frame stamps, so dropped frames and another camera rate are the same model.
-- ``tracked``: a temporally consistent alignment by a window ratchet (kept for comparison).
-  After a reset the first frame is acquired by a full search; each later frame evaluates
-  only the steps from ``back_steps`` behind the previous t_min to ``window`` ahead of it (further when the estimated pace is faster, and
-  as many times further as frames were dropped since the last scored one), with a penalty
-  for going back. Progress is therefore bounded and mostly forward, which keeps the
-  speed invariance of the min over steps while a frame that looks like an *earlier* time of the
-  task (an object put back where it started) no longer matches that earlier time.
-  Loss of track: when the tracked cost exceeds ``lost_ratio`` times its running level, the
+- ``tracked``: a temporally consistent alignment by a window ratchet (kept for comparison). After
+  a reset the first frame is acquired by a full search; each later frame evaluates only the steps
+  from ``back_steps`` behind the previous t_min to ``window`` ahead of it (further when the
+  estimated pace is faster, and as many times further as frames were dropped since the last
+  scored one), with a penalty for going back. Progress is therefore bounded and mostly forward,
+  which keeps the speed invariance of the min over steps while a frame that looks like an
+  *earlier* time of the task (an object put back where it started) no longer matches that earlier
+  time. Loss of track: when the tracked cost exceeds ``lost_ratio`` times its running level, the
   search is widened to every step ahead of the previous t_min (the robot may have moved faster
   than the window allows) and the better match is kept. It is never widened backwards: a scene
   that returns to an earlier-looking state is exactly what this strategy must report.
