@@ -4,11 +4,13 @@ Ground cost (DESIGN step 5), per memory step t, memory patch p and query patch p
     C_t[p, p*] = sqrt((1/F) * sum_f (q[p*, f] - mu[t, p, f])^2 / sigma[t, p, f]^2)
 computed by expanding the square into one matrix product per frame, never a P x P x F tensor.
 
-Entropic OT (DESIGN step 6) between uniform marginals, batched over memory steps. The
-iterations run on the Gibbs kernel with potentials absorbed into it whenever the scalings
-grow (the log-stabilised scheme of Schmitzer 2019, POT's ``sinkhorn_stabilized``): each
-iteration is two batched matrix-vector products instead of two passes of ``exp`` over
-B x P x Q values, and the kernel's exponents are clamped at ``EXP_FLOOR``.
+Entropic OT (DESIGN step 6) between uniform marginals, batched over memory steps. With
+epsilon relative to the cost scale (``relative_epsilon``) the Gibbs kernel K = exp(-C/eps),
+balanced by the starting potentials, fits float32 comfortably: it is built once per call and
+each iteration is two batched vector-matrix products; convergence (the marginals, or the
+transport cost's extrapolated change) is checked every few iterations. A kernel float32
+cannot hold (a small absolute epsilon, a bad warm start) falls back to log-domain
+iterations in float64.
 """
 
 from dataclasses import dataclass
@@ -16,13 +18,21 @@ import math
 
 import torch
 
-# Below about -87 float32 exp underflows and torch takes a much slower path (DESIGN sec. 6).
+# Below about -87 float32 exp underflows and torch takes a much slower path (DESIGN sec. 6);
+# transport_plan clamps the exponents there.
 EXP_FLOOR = -80.0
 # Cost elements per block of steps when only lower bounds are needed: about 4 MB of float32,
 # small enough to stay in cache, large enough for an efficient matrix product (measured).
 BLOCK_ELEMENTS = 1 << 20
-# Absorb the scalings into the potentials when one leaves [1/ABSORB_AT, ABSORB_AT].
-ABSORB_AT = 1e6
+# Largest spread of the balanced kernel's exponents run in the kernel domain: exp(-50) is
+# about 2e-22, far from float32's smallest normal (1e-38), so neither the kernel nor the
+# scalings (bounded by exp(50) in either direction) under- or overflow.
+KERNEL_SPAN = 50.0
+# Iterations between convergence checks: a check costs a mat-vec product and a device sync.
+CHECK_EVERY = 5
+# Two successive convergence rates of the transport cost agree within this fraction before
+# the cost's remaining change is extrapolated from them.
+RATE_AGREEMENT = 0.25
 
 
 class TransportInputError(ValueError):
@@ -190,7 +200,9 @@ def _check_cost(cost: torch.Tensor, epsilon: float) -> None:
         raise TransportInputError(f'cost must be (B, P, Q); got {tuple(cost.shape)}')
     if not epsilon > 0 or not math.isfinite(epsilon):
         raise TransportInputError(f'epsilon must be a positive finite number; got {epsilon}')
-    if not bool(torch.isfinite(cost).all()):
+    # The sum is finite when every element is (one pass instead of isfinite's three); only
+    # when it is not, look closer (finite costs can add up to inf).
+    if not math.isfinite(float(cost.sum())) and not bool(torch.isfinite(cost).all()):
         raise TransportInputError('cost contains NaN or inf; check the features and the memory')
 
 
@@ -206,57 +218,173 @@ def _kernel(scaled: torch.Tensor, log_u: torch.Tensor, log_v: torch.Tensor) -> t
     return exponent.clamp_(min=EXP_FLOOR).exp_()
 
 
+class _Stopping:
+    """Convergence bookkeeping shared by both iterations.
+
+    A problem stops when its L1 marginal error is below ``tol`` or when the change of its
+    transport cost still to come, extrapolated geometrically from the last changes between
+    checks (Sinkhorn converges linearly), is below ``cost_rtol`` of the cost. The cost
+    settles long before the marginals; the raw change between checks would understate what
+    is left when convergence is slow. It is an estimate: measured, the cost stopped within
+    2x ``cost_rtol`` of the converged one. A problem that has stopped is frozen (its
+    scalings stop changing), so its result does not depend on the problems batched with it.
+    """
+
+    def __init__(self, batch: int, tol: float, cost_rtol: float, check_every: int,
+                 device: torch.device) -> None:
+        self.tol, self.cost_rtol, self.check_every = tol, cost_rtol, check_every
+        self.done = torch.zeros(batch, dtype=torch.bool, device=device)
+        self.error = torch.full((batch,), float('inf'), device=device)
+        self.previous: torch.Tensor | None = None
+        self.change: torch.Tensor | None = None
+        self.ratio: torch.Tensor | None = None
+        self.any_done = False
+
+    def check_now(self, n_iter: int) -> bool:
+        # From the second iteration on: before the first update a balanced start has exact
+        # rows and would look converged whatever its columns.
+        return n_iter >= 2 and (n_iter - 2) % self.check_every == 0
+
+    def all_done(self, cost: torch.Tensor, error: torch.Tensor) -> bool:
+        error = error.to(self.error.dtype)
+        self.error = torch.where(self.done, self.error, error)
+        done = error < self.tol
+        if self.previous is not None and self.cost_rtol > 0:
+            change = cost - self.previous
+            if self.change is not None:
+                ratio = change / torch.where(self.change == 0, 1.0, self.change)
+                if self.ratio is not None:
+                    # What is left of a geometric series, at the slower of the last two
+                    # rates; no estimate until two successive rates agree: early on, and
+                    # where one mode of the error overtakes another (the cost turns back),
+                    # the changes shrink faster than what is left.
+                    slower = torch.maximum(ratio, self.ratio)
+                    contracting = ((torch.minimum(ratio, self.ratio) >= 0) & (slower < 1)
+                                   & ((ratio - self.ratio).abs() <= RATE_AGREEMENT * slower))
+                    remaining = torch.where(contracting, change.abs() * slower
+                                            / (1 - slower).clamp(min=1e-12), torch.inf)
+                    done |= remaining < self.cost_rtol * cost.abs()
+                self.ratio = ratio
+            self.change = change
+        self.previous = cost
+        self.done |= done
+        self.any_done = bool(self.done.any())
+        return bool(self.done.all())
+
+    def keep(self, old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+        if not self.any_done:
+            return new
+        return torch.where(self.done.view(-1, *([1] * (new.ndim - 1))), old, new)
+
+
+def _sinkhorn_kernel(kernel: torch.Tensor, cost: torch.Tensor, max_iter: int,
+                     stopping: _Stopping
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """Scaling iterations u = a / K v, v = b / K^T u on a kernel whose exponents all lie in
+    [-KERNEL_SPAN, 0]: no scaling can under- or overflow, so no stabilisation is needed.
+
+    The scalings are row vectors and both products are vector-matrix ones, ``v K^T`` and
+    ``u K`` on contiguous K^T and K: measured, 3-4x faster than ``bmm(K, v)`` with a column
+    vector, which walks the kernel across its rows.
+    """
+    batch, rows, cols = kernel.shape
+    kernel_t = kernel.transpose(1, 2).contiguous()
+    plan_cost = kernel * cost
+    u = torch.ones(batch, 1, rows, dtype=kernel.dtype, device=kernel.device)
+    v = torch.ones(batch, 1, cols, dtype=kernel.dtype, device=kernel.device)
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):
+        kv = torch.bmm(v, kernel_t)
+        if stopping.check_now(n_iter):
+            # Row marginal error of the current plan (its columns hold exactly).
+            error = (u * kv).sub_(1.0 / rows).abs_().sum(dim=(1, 2))
+            transported = (torch.bmm(u, plan_cost) * v).sum(dim=(1, 2))
+            if stopping.all_done(transported, error):
+                n_iter -= 1
+                break
+        new_u = kv.reciprocal_().mul_(1.0 / rows)
+        new_v = torch.bmm(new_u, kernel).reciprocal_().mul_(1.0 / cols)
+        u, v = stopping.keep(u, new_u), stopping.keep(v, new_v)
+    transported = (torch.bmm(u, plan_cost) * v).sum(dim=(1, 2))
+    return transported, u.squeeze(1).log(), v.squeeze(1).log(), n_iter
+
+
+def _sinkhorn_log(scaled: torch.Tensor, cost: torch.Tensor, log_u: torch.Tensor,
+                  log_v: torch.Tensor, max_iter: int, stopping: _Stopping
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """Log-domain iterations (two log-sum-exps over B x P x Q per iteration), for kernels
+    whose dynamic range float32 cannot hold. They run in float64: in float32 the
+    log-sum-exps stall at marginal errors of about 1e-6."""
+    scaled, cost, log_u, log_v = (x.to(torch.float64) for x in (scaled, cost, log_u, log_v))
+    rows, cols = scaled.shape[1:]
+    log_a, log_b = -math.log(rows), -math.log(cols)
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):
+        if stopping.check_now(n_iter):
+            plan = (log_u.unsqueeze(2) + log_v.unsqueeze(1) - scaled).exp_()
+            error = (plan.sum(dim=2) - 1.0 / rows).abs().sum(dim=1)
+            if stopping.all_done((plan * cost).sum(dim=(1, 2)), error):
+                n_iter -= 1
+                break
+        new_u = log_a - torch.logsumexp(log_v.unsqueeze(1) - scaled, dim=2)
+        new_v = log_b - torch.logsumexp(new_u.unsqueeze(2) - scaled, dim=1)
+        log_u, log_v = stopping.keep(log_u, new_u), stopping.keep(log_v, new_v)
+    plan = (log_u.unsqueeze(2) + log_v.unsqueeze(1) - scaled).exp_()
+    single = torch.float32
+    return ((plan * cost).sum(dim=(1, 2)).to(single), log_u.to(single), log_v.to(single),
+            n_iter)
+
+
 def sinkhorn(cost: torch.Tensor, epsilon: float, max_iter: int = 100, tol: float = 1e-3,
-             log_u0: torch.Tensor | None = None,
-             log_v0: torch.Tensor | None = None) -> SinkhornResult:
+             log_u0: torch.Tensor | None = None, log_v0: torch.Tensor | None = None,
+             cost_rtol: float | None = None, check_every: int = CHECK_EVERY) -> SinkhornResult:
     """Entropic OT between uniform marginals for a batch of cost matrices (B, P, Q).
 
-    ``epsilon`` is absolute, in the units of ``cost`` (see ``relative_epsilon``). Iterates
-    until the L1 marginal error of every problem is below ``tol`` or ``max_iter`` is reached.
-    ``log_u0`` (B, P) and ``log_v0`` (B, Q) warm-start from earlier potentials, e.g. those
-    of the previous frame; a row-balancing half step makes any warm start safe.
+    ``epsilon`` is absolute, in the units of ``cost`` (see ``relative_epsilon``). Every
+    ``check_every`` iterations, stops when the L1 marginal error of every problem is below
+    ``tol`` or when no transport cost changed by more than ``cost_rtol`` (relative) since the
+    last check (default ``tol / 100``; 0 disables it): the cost settles long before the
+    marginals. ``log_u0`` (B, P) and ``log_v0`` (B, Q) warm-start from earlier potentials,
+    e.g. those of the previous frame; a row-balancing half step makes any warm start safe.
+
+    With epsilon relative to the cost scale the Gibbs kernel ``K = exp(-C / epsilon)``,
+    balanced by the start's potentials, spans at most ``KERNEL_SPAN`` in its exponents: it is
+    built once and each iteration is two batched matrix-vector products. Otherwise (a small
+    absolute epsilon, a bad warm start) the iteration runs in the log domain.
     """
     _check_cost(cost, epsilon)
     if max_iter < 1:
         raise TransportInputError(f'max_iter must be at least 1; got {max_iter}')
+    if check_every < 1:
+        raise TransportInputError(f'check_every must be at least 1; got {check_every}')
+    if cost_rtol is None:
+        cost_rtol = tol / 100
     batch, rows, cols = cost.shape
-    scaled = cost.to(torch.float32) / epsilon
-    if log_u0 is None or log_v0 is None:
-        log_u, log_v = _initial_log_scalings(scaled)
-    else:
+    cost = cost.to(torch.float32)
+    scaled = cost / epsilon
+    starts = []
+    if log_u0 is not None and log_v0 is not None:
         if log_u0.shape != (batch, rows) or log_v0.shape != (batch, cols):
             raise TransportInputError(
                 f'warm start must be ({batch}, {rows}) and ({batch}, {cols}); got '
                 f'{tuple(log_u0.shape)} and {tuple(log_v0.shape)}')
         log_v = log_v0.to(scaled)
         log_u = -torch.logsumexp(log_v.unsqueeze(1) - scaled, dim=2) - math.log(rows)
-    a = torch.full((batch, rows), 1.0 / rows, dtype=scaled.dtype, device=scaled.device)
-    b = torch.full((batch, cols), 1.0 / cols, dtype=scaled.dtype, device=scaled.device)
-    kernel = _kernel(scaled, log_u, log_v)
-    u = torch.ones_like(a)
-    v = torch.ones_like(b)
-    error = torch.full((batch,), float('inf'), dtype=scaled.dtype, device=scaled.device)
-    n_iter = 0
-    for n_iter in range(1, max_iter + 1):
-        kv = torch.bmm(kernel, v.unsqueeze(2)).squeeze(2)
-        error = (u * kv - a).abs().sum(dim=1)
-        if n_iter > 1 and float(error.max()) < tol:
-            n_iter -= 1
-            break
-        u = a / kv
-        v = b / torch.bmm(kernel.transpose(1, 2), u.unsqueeze(2)).squeeze(2)
-        largest = float(torch.maximum(u.max(), v.max()))
-        smallest = float(torch.minimum(u.min(), v.min()))
-        if largest > ABSORB_AT or smallest < 1.0 / ABSORB_AT:
-            log_u = log_u + u.log()
-            log_v = log_v + v.log()
-            u = torch.ones_like(a)
-            v = torch.ones_like(b)
-            kernel = _kernel(scaled, log_u, log_v)
-    plan_kernel = kernel * cost.to(torch.float32)
-    transport_cost = (u.unsqueeze(1) @ plan_kernel @ v.unsqueeze(2)).reshape(batch)
-    return SinkhornResult(cost=transport_cost, log_u=log_u + u.log(), log_v=log_v + v.log(),
-                          n_iter=n_iter, marginal_error=error)
+        starts.append((log_u, log_v))
+    starts.append(_initial_log_scalings(scaled))
+    for log_u, log_v in starts:
+        exponent = log_u.unsqueeze(2) + log_v.unsqueeze(1) - scaled
+        if float(exponent.amin()) >= -KERNEL_SPAN:
+            stopping = _Stopping(batch, tol, cost_rtol, check_every, cost.device)
+            transported, du, dv, n_iter = _sinkhorn_kernel(exponent.exp_(), cost, max_iter,
+                                                           stopping)
+            return SinkhornResult(cost=transported, log_u=log_u + du, log_v=log_v + dv,
+                                  n_iter=n_iter, marginal_error=stopping.error)
+    stopping = _Stopping(batch, tol, cost_rtol, check_every, cost.device)
+    transported, log_u, log_v, n_iter = _sinkhorn_log(scaled, cost, *starts[0], max_iter,
+                                                      stopping)
+    return SinkhornResult(cost=transported, log_u=log_u, log_v=log_v, n_iter=n_iter,
+                          marginal_error=stopping.error)
 
 
 def transport_plan(cost: torch.Tensor, epsilon: float, result: SinkhornResult | None = None,

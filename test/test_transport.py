@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from fidel_ros.transport import (
-    cost_matrices, lower_bounds, PreparedMemory, relative_epsilon, sinkhorn, transport_plan,
-    TransportInputError)
+    _initial_log_scalings, CHECK_EVERY, cost_matrices, KERNEL_SPAN, lower_bounds,
+    PreparedMemory, relative_epsilon, sinkhorn, transport_plan, TransportInputError)
 
 
 def _direct_cost(query: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
@@ -57,7 +57,8 @@ def test_prepared_memory_selects_steps_and_rejects_bad_stats():
 @pytest.mark.parametrize('epsilon', [0.05, 0.3])
 def test_sinkhorn_plan_and_cost_agree_with_pot(epsilon):
     cost = _random_costs(4, 12, 9)
-    result = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-7)
+    # The plan must meet the marginals: stop on them alone, not on the cost's change.
+    result = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-7, cost_rtol=0.0)
     plan = transport_plan(cost, epsilon, result)
     a, b = np.full(12, 1 / 12), np.full(9, 1 / 9)
     for i in range(4):
@@ -86,7 +87,8 @@ def test_sinkhorn_approaches_exact_emd_as_epsilon_shrinks():
 def test_marginals_hold_to_tolerance():
     cost = _random_costs(5, 16, 16, seed=4)
     epsilon = relative_epsilon(cost, 0.25)
-    result = sinkhorn(cost, epsilon, max_iter=2000, tol=1e-4)
+    # cost_rtol=0: stop on the marginals alone (by default the cost's change stops it first).
+    result = sinkhorn(cost, epsilon, max_iter=2000, tol=1e-4, cost_rtol=0.0)
     plan = transport_plan(cost, epsilon, result)
     assert result.n_iter < 2000
     assert float(result.marginal_error.max()) < 1e-4
@@ -119,14 +121,48 @@ def test_no_nan_or_inf_for_large_costs_and_tiny_sigma():
 def test_warm_start_converges_at_once_and_survives_a_bad_start():
     cost = _random_costs(3, 12, 12, seed=6)
     epsilon = 0.1
-    cold = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-4)
+    # On the marginals alone: from potentials that meet them, the first check stops.
+    cold = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-4, cost_rtol=0.0)
     warm = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-4, log_u0=cold.log_u,
-                    log_v0=cold.log_v)
+                    log_v0=cold.log_v, cost_rtol=0.0)
     assert warm.n_iter <= 2 < cold.n_iter
     torch.testing.assert_close(warm.cost, cold.cost, rtol=1e-4, atol=1e-6)
     bad = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-4, log_u0=torch.zeros(3, 12),
-                   log_v0=torch.full((3, 12), 500.0) * torch.arange(12.0))
+                   log_v0=torch.full((3, 12), 500.0) * torch.arange(12.0), cost_rtol=0.0)
     torch.testing.assert_close(bad.cost, cold.cost, rtol=1e-4, atol=1e-6)
+
+
+def test_stopping_on_the_cost_change_saves_iterations_not_accuracy():
+    cost = _random_costs(6, 30, 30, seed=9)
+    epsilon = relative_epsilon(cost, 0.25)
+    converged = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-7, cost_rtol=0.0)
+    early = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-7, cost_rtol=1e-3)
+    assert early.n_iter < converged.n_iter
+    torch.testing.assert_close(early.cost, converged.cost, rtol=2e-3, atol=0.0)  # 2x cost_rtol
+    every = sinkhorn(cost, epsilon, max_iter=5000, tol=1e-7, cost_rtol=0.0, check_every=1)
+    assert abs(every.n_iter - converged.n_iter) < CHECK_EVERY
+    torch.testing.assert_close(every.cost, converged.cost, rtol=1e-5, atol=0.0)
+
+
+def _exponent_floor(cost: torch.Tensor, epsilon: float) -> float:
+    log_u, log_v = _initial_log_scalings(cost / epsilon)
+    return float((log_u[:, :, None] + log_v[:, None, :] - cost / epsilon).amin())
+
+
+@pytest.mark.parametrize('divide', [1.0, 20.0])
+def test_kernel_and_log_domain_paths_agree_with_pot(divide):
+    # A relative epsilon keeps the kernel's exponents within KERNEL_SPAN (kernel domain); one
+    # 20 times smaller does not (log domain).
+    cost = _random_costs(3, 15, 11, seed=10)
+    epsilon = relative_epsilon(cost, 0.25) / divide
+    assert (_exponent_floor(cost, epsilon) > -KERNEL_SPAN) == (divide == 1.0)
+    result = sinkhorn(cost, epsilon, max_iter=20000, tol=1e-6, cost_rtol=0.0)
+    a, b = np.full(15, 1 / 15), np.full(11, 1 / 11)
+    for i in range(3):
+        expected = float(ot.sinkhorn2(a, b, cost[i].double().numpy(), epsilon,
+                                      method='sinkhorn_log', numItermax=100000,
+                                      stopThr=1e-10))
+        assert float(result.cost[i]) == pytest.approx(expected, rel=1e-4)
 
 
 def test_lower_bounds_never_exceed_exact_emd():
