@@ -11,12 +11,16 @@ import hashlib
 import json
 import warnings
 from importlib import metadata as importlib_metadata
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from fidel_ros import encoder_runtime
+from fidel_ros.encoder_runtime import RuntimeUnavailableError
 
 DEFAULT_ENCODER = 'efficientnet-lite0'
 
@@ -57,6 +61,10 @@ class EncoderMismatchError(EncoderError):
 
 class FrameError(EncoderError):
     """A frame is not an RGB uint8 array of shape (H, W, 3)."""
+
+
+class EncoderRuntimeError(EncoderError):
+    """The requested encoder runtime cannot run here."""
 
 
 class PCAReducer:
@@ -162,6 +170,7 @@ class Encoder:
         sha = _weights_sha256(self._backbone)
         self._backbone.to(self.device)
         self._forward = forward
+        self._torch_forward = forward
         self._mean = torch.tensor(mean, dtype=torch.float32, device=self.device).view(1, 3, 1, 1)
         self._std = torch.tensor(std, dtype=torch.float32, device=self.device).view(1, 3, 1, 1)
         with torch.inference_mode():
@@ -179,7 +188,42 @@ class Encoder:
             'grid': list(self.grid),
             'weights_sha256': sha,
             **details,
+            'runtime': encoder_runtime.TORCH,
         }
+
+    @property
+    def runtime(self) -> str:
+        """'torch' or 'onnxruntime': what runs the backbone's forward pass."""
+        return str(self._base_config['runtime'])
+
+    def use_runtime(self, runtime: str = 'auto', cache_dir: Path | None = None) -> None:
+        """Run the forward pass with ``runtime`` ('auto': ONNX Runtime on the CPU when it is
+        installed, else torch). The ONNX graph is exported once and cached (see
+        fidel_ros.encoder_runtime); under 'auto' a failed export falls back to torch."""
+        try:
+            resolved = encoder_runtime.resolve_runtime(runtime, self.device)
+        except (ValueError, RuntimeUnavailableError) as exc:
+            raise EncoderRuntimeError(str(exc)) from exc
+        if resolved == self.runtime:
+            return
+        if resolved == encoder_runtime.TORCH:
+            self._forward = self._torch_forward
+        else:
+            description = {k: v for k, v in self._base_config.items()
+                           if k not in _INFORMATIONAL_KEYS and k != 'runtime'}
+            try:
+                path = encoder_runtime.export_onnx(self._backbone, self._torch_forward,
+                                                   self.input_size, description, cache_dir)
+                self._forward = encoder_runtime.OnnxForward(path)
+            except Exception as exc:  # the exporter and the runtime raise many types
+                if runtime != 'auto':
+                    raise EncoderRuntimeError(
+                        f'cannot run encoder {self.name!r} with onnxruntime: {exc}; use '
+                        'runtime torch') from exc
+                warnings.warn(f'encoder {self.name!r}: ONNX export failed ({exc}); running it '
+                              'with torch', RuntimeWarning, stacklevel=2)
+                return
+        self._base_config['runtime'] = resolved
 
     @property
     def feature_dim(self) -> int:
@@ -284,16 +328,25 @@ def _check_frame(frame: Any, what: str) -> None:
         raise FrameError(f'{what} is empty: shape {frame.shape}')
 
 
-def _multiscale(fmaps: list[torch.Tensor], local_pool: int) -> torch.Tensor:
-    """PatchCore-style aggregation: local average, pool to the coarsest grid, concatenate."""
-    target = fmaps[-1].shape[-2:]
+def _multiscale(fmaps: list[torch.Tensor], local_pool: int,
+                target: tuple[int, int] | None = None) -> torch.Tensor:
+    """PatchCore-style aggregation: local average, pool to the coarsest grid, concatenate.
+
+    ``target`` is that grid as plain ints where it is known: an ONNX export cannot pool to a
+    size it reads from a traced shape."""
+    target = target or tuple(int(s) for s in fmaps[-1].shape[-2:])
     parts = []
     for fmap in fmaps:
         if local_pool > 1:
             fmap = F.avg_pool2d(fmap, local_pool, stride=1, padding=local_pool // 2,
                                 count_include_pad=False)
-        if fmap.shape[-2:] != target:
-            fmap = F.adaptive_avg_pool2d(fmap, target)
+        height, width = int(fmap.shape[-2]), int(fmap.shape[-1])
+        if (height, width) != target:
+            if height % target[0] == 0 and width % target[1] == 0:
+                # What adaptive pooling computes when the sizes divide, and exportable.
+                fmap = F.avg_pool2d(fmap, (height // target[0], width // target[1]))
+            else:
+                fmap = F.adaptive_avg_pool2d(fmap, target)
         parts.append(fmap)
     return torch.cat(parts, 1) if len(parts) > 1 else parts[0]
 
@@ -366,9 +419,15 @@ def _build_efficientnet(name: str, device: str, weights: str | None,
     else:
         source = 'random'
     trunk = _EfficientNetTrunk(model, taps)
+    grid: list[tuple[int, int]] = []
 
     def forward(x: torch.Tensor) -> torch.Tensor:
-        return _multiscale(trunk(x), local_pool)
+        fmaps = trunk(x)
+        # Frames are always resized to input_size: the grid of the first call (the encoder's
+        # probe) holds for all, and stays a constant when the forward pass is exported.
+        if not grid:
+            grid.append((int(fmaps[-1].shape[-2]), int(fmaps[-1].shape[-1])))
+        return _multiscale(fmaps, local_pool, grid[0])
 
     details = {
         'architecture': 'efficientnet-lite0',
@@ -460,12 +519,22 @@ ENCODER_NAMES = (*_EFFICIENTNET_VARIANTS, 'efficientnet-lite0-random', *HUB_IDS,
 
 
 def build_encoder(name: str = DEFAULT_ENCODER, device: str = 'cpu', weights: str | None = None,
-                  input_size: int | tuple[int, int] | None = None, seed: int = 0) -> Encoder:
+                  input_size: int | tuple[int, int] | None = None, seed: int = 0,
+                  runtime: str = 'auto') -> Encoder:
     """Build a frozen encoder by name.
 
     ``weights`` is a local weights file (EfficientNet) or a directory / hub id (transformers
     models, loaded with ``local_files_only=True``). ``seed`` only affects random variants.
+    ``runtime`` runs the forward pass: 'auto' (ONNX Runtime on the CPU when installed, else
+    torch), 'torch' or 'onnxruntime' (see ``Encoder.use_runtime``).
     """
+    encoder = _build_torch_encoder(name, device, weights, input_size, seed)
+    encoder.use_runtime(runtime)
+    return encoder
+
+
+def _build_torch_encoder(name: str, device: str, weights: str | None,
+                         input_size: int | tuple[int, int] | None, seed: int) -> Encoder:
     if name not in ENCODER_NAMES:
         raise UnknownEncoderError(
             f'unknown encoder {name!r}; choose one of {", ".join(ENCODER_NAMES)}')
@@ -512,16 +581,18 @@ def build_encoder(name: str = DEFAULT_ENCODER, device: str = 'cpu', weights: str
 
 def encoder_from_config(config: dict[str, Any], device: str = 'cpu',
                         weights: str | None = None,
-                        reduction_state: dict[str, torch.Tensor] | None = None) -> Encoder:
+                        reduction_state: dict[str, torch.Tensor] | None = None,
+                        runtime: str = 'auto') -> Encoder:
     """Rebuild the encoder a memory was made with and check that it matches.
 
     ``config`` is ``memory.encoder_config``, ``reduction_state`` is ``memory.reduction``.
+    ``runtime`` may differ from the memory's where the two are interchangeable.
     """
     if not isinstance(config, dict) or 'name' not in config:
         raise EncoderError('the memory records no encoder config (no encoder name)')
     encoder = build_encoder(str(config['name']), device=device, weights=weights,
                             input_size=tuple(config.get('input_size', (224, 224))),
-                            seed=int(config.get('seed', 0)))
+                            seed=int(config.get('seed', 0)), runtime=runtime)
     if reduction_state:
         encoder.set_reducer(PCAReducer.from_state(reduction_state))
     check_compatible(config, encoder.config)
@@ -532,6 +603,12 @@ def check_compatible(memory_config: dict[str, Any], encoder_config: dict[str, An
     """Raise EncoderMismatchError naming the keys where the two configs differ."""
     mem = json.loads(json.dumps(memory_config))
     enc = json.loads(json.dumps(encoder_config))
+    # Memories from before runtimes were recorded were all built with torch; runtimes whose
+    # features agree (a tested tolerance) are interchangeable, others must be equal.
+    mem.setdefault('runtime', encoder_runtime.TORCH)
+    enc.setdefault('runtime', encoder_runtime.TORCH)
+    if {mem['runtime'], enc['runtime']} <= encoder_runtime.INTERCHANGEABLE:
+        del mem['runtime'], enc['runtime']
     keys = sorted((set(mem) | set(enc)) - _INFORMATIONAL_KEYS)
     diffs = [k for k in keys if mem.get(k, '<missing>') != enc.get(k, '<missing>')]
     if diffs:

@@ -13,6 +13,20 @@ def _fresh_domain_id() -> int:
     return 1 + (os.getpid() * 7 + next(_domain_counter)) % 100
 
 
+@pytest.fixture(scope='session', autouse=True)
+def fidel_cache_dir(tmp_path_factory):
+    """Exported encoder graphs go to a temporary cache, so tests leave nothing in ~/.cache
+    (child processes inherit the variable)."""
+    path = tmp_path_factory.mktemp('fidel_cache')
+    previous = os.environ.get('FIDEL_CACHE_DIR')
+    os.environ['FIDEL_CACHE_DIR'] = str(path)
+    yield path
+    if previous is None:
+        os.environ.pop('FIDEL_CACHE_DIR', None)
+    else:
+        os.environ['FIDEL_CACHE_DIR'] = previous
+
+
 @pytest.fixture
 def ros_env() -> dict:
     """Environment for child processes that talk DDS: localhost discovery, a fresh domain."""
