@@ -6,17 +6,25 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-import av
-import matplotlib
 import numpy as np
 from PIL import Image as PILImage, ImageDraw, ImageFont
 
 from fidel_ros.data.images import check_rgb
 
-matplotlib.use('Agg')
-from matplotlib import colormaps  # noqa: E402  (after selecting the backend)
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
+# matplotlib (pyplot about 0.3 s) and PyAV (0.1 s) are imported where they are used: most
+# importers of this module (replay, the monitor) need neither before their first frame.
+
+
+def _pyplot() -> Any:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _patch(**kwargs: Any) -> Any:
+    from matplotlib.patches import Patch
+    return Patch(**kwargs)
 
 
 def _grid(heatmap: np.ndarray, grid: tuple[int, int] | None) -> np.ndarray:
@@ -48,6 +56,7 @@ def overlay_heatmap(rgb: np.ndarray, heatmap: np.ndarray, *, vmin: float | None 
     height, width = rgb.shape[:2]
     up = np.asarray(PILImage.fromarray(norm.astype(np.float32), mode='F')
                     .resize((width, height), PILImage.BILINEAR))
+    from matplotlib import colormaps  # no pyplot: about 0.1 s, once
     color = colormaps[cmap](np.clip(up, 0.0, 1.0))[:, :, :3] * 255.0
     out = (1.0 - alpha) * rgb.astype(np.float32) + alpha * color
     if mask is not None:
@@ -81,6 +90,7 @@ def write_heatmap_video(path: str | Path, frames: Iterable[np.ndarray], fps: flo
     path.parent.mkdir(parents=True, exist_ok=True)
     captions_iter = iter(captions) if captions is not None else None
     written = 0
+    import av
     with av.open(str(path), 'w', format='mp4') as container:
         stream: Any = None
         size: tuple[int, int] | None = None
@@ -142,17 +152,18 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
     if x.shape != y.shape:
         raise ValueError(f'frames ({x.shape}) and scores ({y.shape}) differ in length')
     half = 0.5 * (float(np.median(np.diff(x))) if x.size > 1 else 1.0)
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(11, 3.6), dpi=110)
     try:
         legend = []
         if anomaly_flags is not None:
             for a, b in _spans(x, np.asarray(anomaly_flags, bool), half):
                 ax.axvspan(a, b, color='tab:orange', alpha=0.25, lw=0)
-            legend.append(Patch(color='tab:orange', alpha=0.25, label='flagged anomalous'))
+            legend.append(_patch(color='tab:orange', alpha=0.25, label='flagged anomalous'))
         if failure_flags is not None:
             for a, b in _spans(x, np.asarray(failure_flags, bool), half):
                 ax.axvspan(a, b, color='tab:red', alpha=0.3, lw=0)
-            legend.append(Patch(color='tab:red', alpha=0.3, label='failure'))
+            legend.append(_patch(color='tab:red', alpha=0.3, label='failure'))
         line, = ax.plot(x, y, color='tab:blue', lw=1.4, label='score $D_A$')
         legend.insert(0, line)
         if mean is not None:
@@ -186,7 +197,7 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
     return path
 
 
-def _label_bars(ax: Any, labels: Any, half: float) -> list[Patch]:
+def _label_bars(ax: Any, labels: Any, half: float) -> list[Any]:
     """Labelled spans as bars along the bottom of the axes (axes-fraction heights)."""
     frames = np.asarray(labels.frames, dtype=np.float64)
     transform = ax.get_xaxis_transform()
@@ -199,5 +210,5 @@ def _label_bars(ax: Any, labels: Any, half: float) -> list[Patch]:
         for a, b in _runs(np.asarray(flags, bool)):
             ax.fill_between([frames[a] - half, frames[b] + half], bottom, bottom + 0.035,
                             transform=transform, color=color, lw=0)
-        handles.append(Patch(color=color, label=name))
+        handles.append(_patch(color=color, label=name))
     return handles
