@@ -36,8 +36,7 @@ def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,
 
 
 def bench_command(args: argparse.Namespace) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    # Threads and denormal flushing are set by fidel_ros.runtime_threads.configure (cli).
     results = []
     print(f'# fidel bench on {platform.processor() or platform.machine()}, '
           f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}')

@@ -58,7 +58,14 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_build_memory)
 
 
+def _threads(args: argparse.Namespace) -> None:
+    """Threads (``--threads``, default 1) and denormal flushing, before any encoder exists."""
+    from fidel_ros.runtime_threads import configure
+    configure(getattr(args, 'threads', None))
+
+
 def _run_build_memory(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.build import build_memory_command
     return build_memory_command(args)
 
@@ -98,12 +105,16 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--encoder-weights', default=None, metavar='PATH',
                    help='local directory with the encoder weights (hub encoders only)')
     p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
+    p.add_argument('--jobs', type=int, default=1, metavar='N',
+                   help='score episodes in N processes of one thread each; the results are '
+                        'those of a serial run (default: %(default)s)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     add_vlm_arguments(p)
     p.set_defaults(func=_run_replay)
 
 
 def _run_replay(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.replay import replay_command
     return replay_command(args)
 
@@ -149,6 +160,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.bench import bench_command
     return bench_command(args)
 
@@ -197,6 +209,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_demo(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.demo import demo_command
     return demo_command(args)
 

@@ -132,6 +132,8 @@ class OnnxForward:
         options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
         # No busy-waiting worker threads: this machine's cores are shared with the scorer.
         options.add_session_config_entry('session.intra_op.allow_spinning', '0')
+        # As torch does after runtime_threads.configure: denormals take a slow path.
+        options.add_session_config_entry('session.set_denormal_as_zero', '1')
         self.path = path
         self.session = onnxruntime.InferenceSession(str(path), options,
                                                     providers=['CPUExecutionProvider'])

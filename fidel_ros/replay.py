@@ -9,8 +9,11 @@ import argparse
 import csv
 from dataclasses import dataclass, field
 import math
+import multiprocessing
+import multiprocessing.util
 from pathlib import Path
 import shutil
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -191,8 +194,87 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
     return summary
 
 
+def _pipeline_from_args(args: argparse.Namespace) -> OnlinePipeline:
+    return OnlinePipeline.from_memory_file(
+        args.memory, search=args.search, device=args.device,
+        threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
+        debounce=args.debounce, encoder_weights=args.encoder_weights)
+
+
+class _RowBuffer:
+    """Collects the rows a worker would have written to OUT/scores.csv."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def write(self, row: dict) -> None:
+        self.rows.append(row)
+
+
+# Per worker process of `--jobs`: the pipeline and the semantic filter, built on its first
+# episode (an error there reaches the parent as the task's error; a Pool initializer that
+# fails would be restarted for ever).
+_WORKER: dict[str, Any] = {}
+
+
+def _replay_in_worker(args: argparse.Namespace, source: Any) -> tuple[EpisodeReplay, list[dict]]:
+    if not _WORKER:
+        from fidel_ros.runtime_threads import configure
+        configure(1)
+        pipeline = _pipeline_from_args(args)
+        semantic_filter = filter_from_args(args)
+        multiprocessing.util.Finalize(None, semantic_filter.close, exitpriority=10)
+        _WORKER.update(pipeline=pipeline, filter=semantic_filter, task=args.task or pipeline.task,
+                       gate=SemanticGate(args.vlm_min_consecutive, args.vlm_cooldown),
+                       labels=read_labels(args.labels) if args.labels else None)
+    rows = _RowBuffer()
+    summary = replay_episode(
+        _WORKER['pipeline'], source, Path(args.output), _WORKER['filter'], _WORKER['gate'],
+        _WORKER['task'], args.image_topic, args.joint_topic, args.camera, rows,
+        video=args.video, vlm_baseline=args.vlm_baseline, labels=_WORKER['labels'], bag=args.bag,
+        progress=False)
+    return summary, rows.rows
+
+
+def _replay_parallel(args: argparse.Namespace, sources: list, jobs: int) -> list[EpisodeReplay]:
+    """Episodes in ``jobs`` processes of one thread each. Each episode starts from a reset
+    pipeline, as in a serial run, so its rows are the same; OUT/scores.csv gets them in
+    episode order. Workers are spawned, not forked: a fork of a process whose OpenMP pool is
+    running can deadlock."""
+    out_dir = Path(args.output)
+    summaries = []
+    context = multiprocessing.get_context('spawn')
+    pool = context.Pool(jobs)
+    try:
+        with ResultWriter(out_dir / SCORES_FILE) as all_rows:
+            results = pool.imap(_replay_star, [(args, source) for source in sources])
+            for summary, rows in tqdm(results, total=len(sources), desc='replay',
+                                      unit='episode', disable=args.quiet):
+                for row in rows:
+                    all_rows.write(row)
+                summaries.append(summary)
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+    return summaries
+
+
+def _replay_star(task: tuple[argparse.Namespace, Any]) -> tuple[EpisodeReplay, list[dict]]:
+    return _replay_in_worker(*task)
+
+
 def replay_command(args: argparse.Namespace) -> int:
     sources = find_episodes(args.episodes)
+    jobs = getattr(args, 'jobs', None)
+    jobs = 1 if jobs is None else int(jobs)
+    if jobs < 1:
+        raise ValueError(f'--jobs must be at least 1; got {jobs}')
+    if jobs > 1 and len(sources) > 1:
+        Path(args.output).mkdir(parents=True, exist_ok=True)
+        summaries = _replay_parallel(args, sources, min(jobs, len(sources)))
+        _print_summaries(summaries, Path(args.output))
+        return 0
     pipeline = OnlinePipeline.from_memory_file(
         args.memory, search=args.search, device=args.device,
         threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
@@ -212,6 +294,11 @@ def replay_command(args: argparse.Namespace) -> int:
                 vlm_baseline=args.vlm_baseline, labels=labels, bag=args.bag,
                 progress=not args.quiet))
     semantic_filter.close()
+    _print_summaries(summaries, out_dir)
+    return 0
+
+
+def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path) -> None:
     print(f'replayed {len(summaries)} episode(s) into {out_dir}')
     for s in summaries:
         flagged = '-' if s.first_anomaly is None else s.first_anomaly
@@ -221,4 +308,3 @@ def replay_command(args: argparse.Namespace) -> int:
               f'{s.mean_latency_ms:.1f} ms/frame')
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')
-    return 0
