@@ -354,12 +354,11 @@ def _make_node_classes() -> tuple[type, type]:
                     f'patch_fraction {value} is not in (0, 1]; use -1 for the calibrated one')
 
         def _load_pipeline(self) -> Any:
-            import torch
-
             from fidel_ros.pipeline import OnlinePipeline
             p = self._param
             if int(p('torch_threads')) > 0:
-                torch.set_num_threads(int(p('torch_threads')))
+                from fidel_ros.runtime_threads import configure
+                configure(int(p('torch_threads')))  # threads, denormals: as fidel replay
             fraction = float(p('patch_fraction'))
             kwargs: dict[str, Any] = {}
             if p('mask'):
