@@ -151,6 +151,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--frames', type=int, default=20, help='frames timed per setting')
     p.add_argument('--encoder', nargs='*', default=['efficientnet-lite0'],
                    help='encoders to time (none: skip)')
+    p.add_argument('--runtime', nargs='+', default=['auto'],
+                   choices=['auto', 'torch', 'onnxruntime'],
+                   help='encoder runtimes to time (default: %(default)s)')
+    p.add_argument('--random-weights', action='store_true',
+                   help='time resnet18 / dinov2-* with random weights built from their '
+                        'configs (for machines without their weights)')
     p.add_argument('--reference', action='store_true',
                    help='also time the published way (ot.emd2 in a loop over t)')
     p.add_argument('--threads', type=int, default=None, help='torch threads')
