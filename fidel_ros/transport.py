@@ -24,10 +24,12 @@ EXP_FLOOR = -80.0
 # Cost elements per block of steps when only lower bounds are needed: about 4 MB of float32,
 # small enough to stay in cache, large enough for an efficient matrix product (measured).
 BLOCK_ELEMENTS = 1 << 20
-# Largest spread of the balanced kernel's exponents run in the kernel domain: exp(-50) is
-# about 2e-22, far from float32's smallest normal (1e-38), so neither the kernel nor the
-# scalings (bounded by exp(50) in either direction) under- or overflow.
+# The kernel domain needs every row and column of the start's kernel to hold an entry of at
+# least exp(-KERNEL_SPAN) (a cold start's hold 1); entries below exp(EXP_FLOOR) carry no mass
+# that float32 could represent next to them and are clamped there, off the slow denormal
+# path. Scalings beyond SCALING_LIMIT (either way) hand over to the log domain.
 KERNEL_SPAN = 50.0
+SCALING_LIMIT = 1e15
 # Iterations between convergence checks: a check costs a mat-vec product and a device sync.
 CHECK_EVERY = 5
 # Two successive convergence rates of the transport cost agree within this fraction before
@@ -277,11 +279,18 @@ class _Stopping:
         return torch.where(self.done.view(-1, *([1] * (new.ndim - 1))), old, new)
 
 
+def _bounded(u: torch.Tensor, v: torch.Tensor) -> bool:
+    scalings = torch.cat([u.reshape(-1), v.reshape(-1)])
+    return bool(torch.isfinite(scalings).all()) and float(scalings.max()) < SCALING_LIMIT \
+        and float(scalings.min()) > 1.0 / SCALING_LIMIT
+
+
 def _sinkhorn_kernel(kernel: torch.Tensor, cost: torch.Tensor, max_iter: int,
                      stopping: _Stopping
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
-    """Scaling iterations u = a / K v, v = b / K^T u on a kernel whose exponents all lie in
-    [-KERNEL_SPAN, 0]: no scaling can under- or overflow, so no stabilisation is needed.
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, bool]:
+    """Scaling iterations u = a / K v, v = b / K^T u on a balanced, clamped kernel. When
+    the scalings leave [1/SCALING_LIMIT, SCALING_LIMIT] (checked with the convergence) it
+    stops and returns those of the last check, and False: the log domain takes over.
 
     The scalings are row vectors and both products are vector-matrix ones, ``v K^T`` and
     ``u K`` on contiguous K^T and K: measured, 3-4x faster than ``bmm(K, v)`` with a column
@@ -293,9 +302,15 @@ def _sinkhorn_kernel(kernel: torch.Tensor, cost: torch.Tensor, max_iter: int,
     u = torch.ones(batch, 1, rows, dtype=kernel.dtype, device=kernel.device)
     v = torch.ones(batch, 1, cols, dtype=kernel.dtype, device=kernel.device)
     n_iter = 0
+    good = (u, v, 0)
     for n_iter in range(1, max_iter + 1):
         kv = torch.bmm(v, kernel_t)
         if stopping.check_now(n_iter):
+            if not _bounded(u, v):
+                u, v, n_iter = good
+                return (torch.bmm(u, plan_cost) * v).sum(dim=(1, 2)), u.squeeze(1).log(), \
+                    v.squeeze(1).log(), n_iter, False
+            good = (u, v, n_iter - 1)
             # Row marginal error of the current plan (its columns hold exactly).
             error = (u * kv).sub_(1.0 / rows).abs_().sum(dim=(1, 2))
             transported = (torch.bmm(u, plan_cost) * v).sum(dim=(1, 2))
@@ -306,7 +321,7 @@ def _sinkhorn_kernel(kernel: torch.Tensor, cost: torch.Tensor, max_iter: int,
         new_v = torch.bmm(new_u, kernel).reciprocal_().mul_(1.0 / cols)
         u, v = stopping.keep(u, new_u), stopping.keep(v, new_v)
     transported = (torch.bmm(u, plan_cost) * v).sum(dim=(1, 2))
-    return transported, u.squeeze(1).log(), v.squeeze(1).log(), n_iter
+    return transported, u.squeeze(1).log(), v.squeeze(1).log(), n_iter, True
 
 
 def _sinkhorn_log(scaled: torch.Tensor, cost: torch.Tensor, log_u: torch.Tensor,
@@ -372,19 +387,29 @@ def sinkhorn(cost: torch.Tensor, epsilon: float, max_iter: int = 100, tol: float
         log_u = -torch.logsumexp(log_v.unsqueeze(1) - scaled, dim=2) - math.log(rows)
         starts.append((log_u, log_v))
     starts.append(_initial_log_scalings(scaled))
+    stopping = _Stopping(batch, tol, cost_rtol, check_every, cost.device)
+    done_iter = 0
+    log_u, log_v = starts[0]
     for log_u, log_v in starts:
         exponent = log_u.unsqueeze(2) + log_v.unsqueeze(1) - scaled
-        if float(exponent.amin()) >= -KERNEL_SPAN:
-            stopping = _Stopping(batch, tol, cost_rtol, check_every, cost.device)
-            transported, du, dv, n_iter = _sinkhorn_kernel(exponent.exp_(), cost, max_iter,
-                                                           stopping)
-            return SinkhornResult(cost=transported, log_u=log_u + du, log_v=log_v + dv,
-                                  n_iter=n_iter, marginal_error=stopping.error)
+        weakest = torch.minimum(exponent.amax(dim=2).amin(), exponent.amax(dim=1).amin())
+        if float(weakest) >= -KERNEL_SPAN:
+            kernel = exponent.clamp_(min=EXP_FLOOR).exp_()
+            transported, du, dv, done_iter, stable = _sinkhorn_kernel(kernel, cost, max_iter,
+                                                                      stopping)
+            log_u, log_v = log_u + du, log_v + dv
+            if stable:
+                return SinkhornResult(cost=transported, log_u=log_u, log_v=log_v,
+                                      n_iter=done_iter, marginal_error=stopping.error)
+            break
+    if done_iter >= max_iter:
+        return SinkhornResult(cost=transported, log_u=log_u, log_v=log_v, n_iter=done_iter,
+                              marginal_error=stopping.error)
     stopping = _Stopping(batch, tol, cost_rtol, check_every, cost.device)
-    transported, log_u, log_v, n_iter = _sinkhorn_log(scaled, cost, *starts[0], max_iter,
-                                                      stopping)
-    return SinkhornResult(cost=transported, log_u=log_u, log_v=log_v, n_iter=n_iter,
-                          marginal_error=stopping.error)
+    transported, log_u, log_v, n_iter = _sinkhorn_log(scaled, cost, log_u, log_v,
+                                                      max_iter - done_iter, stopping)
+    return SinkhornResult(cost=transported, log_u=log_u, log_v=log_v,
+                          n_iter=done_iter + n_iter, marginal_error=stopping.error)
 
 
 def transport_plan(cost: torch.Tensor, epsilon: float, result: SinkhornResult | None = None,

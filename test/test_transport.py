@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from fidel_ros.transport import (
-    _initial_log_scalings, CHECK_EVERY, cost_matrices, KERNEL_SPAN, lower_bounds,
+    CHECK_EVERY, cost_matrices, lower_bounds,
     PreparedMemory, relative_epsilon, sinkhorn, transport_plan, TransportInputError)
 
 
@@ -144,25 +144,29 @@ def test_stopping_on_the_cost_change_saves_iterations_not_accuracy():
     torch.testing.assert_close(every.cost, converged.cost, rtol=1e-5, atol=0.0)
 
 
-def _exponent_floor(cost: torch.Tensor, epsilon: float) -> float:
-    log_u, log_v = _initial_log_scalings(cost / epsilon)
-    return float((log_u[:, :, None] + log_v[:, None, :] - cost / epsilon).amin())
-
-
-@pytest.mark.parametrize('divide', [1.0, 20.0])
+@pytest.mark.parametrize('divide', [1.0, 20.0, 100.0])
 def test_kernel_and_log_domain_paths_agree_with_pot(divide):
-    # A relative epsilon keeps the kernel's exponents within KERNEL_SPAN (kernel domain); one
-    # 20 times smaller does not (log domain).
+    # A relative epsilon runs in the kernel domain; 20 and 100 times smaller, the scalings
+    # outgrow float32 and the log domain takes over from where the kernel domain stopped.
     cost = _random_costs(3, 15, 11, seed=10)
     epsilon = relative_epsilon(cost, 0.25) / divide
-    assert (_exponent_floor(cost, epsilon) > -KERNEL_SPAN) == (divide == 1.0)
-    result = sinkhorn(cost, epsilon, max_iter=20000, tol=1e-6, cost_rtol=0.0)
+    result = sinkhorn(cost, epsilon, max_iter=50000, tol=1e-6, cost_rtol=0.0)
     a, b = np.full(15, 1 / 15), np.full(11, 1 / 11)
     for i in range(3):
         expected = float(ot.sinkhorn2(a, b, cost[i].double().numpy(), epsilon,
-                                      method='sinkhorn_log', numItermax=100000,
+                                      method='sinkhorn_log', numItermax=200000,
                                       stopThr=1e-10))
         assert float(result.cost[i]) == pytest.approx(expected, rel=1e-4)
+
+
+def test_batched_problems_do_not_depend_on_each_other():
+    # Converged problems are frozen: each result is the one it gets alone.
+    cost = _random_costs(5, 20, 20, seed=11)
+    epsilon = relative_epsilon(cost, 0.25)
+    batched = sinkhorn(cost, epsilon, max_iter=300, tol=1e-3)
+    for i in range(5):
+        alone = sinkhorn(cost[i:i + 1], epsilon, max_iter=300, tol=1e-3)
+        torch.testing.assert_close(batched.cost[i:i + 1], alone.cost, rtol=1e-6, atol=0.0)
 
 
 def test_lower_bounds_never_exceed_exact_emd():
