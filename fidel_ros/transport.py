@@ -13,6 +13,7 @@ cannot hold (a small absolute epsilon, a bad warm start) falls back to log-domai
 iterations in float64.
 """
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 import math
 
@@ -377,23 +378,28 @@ def sinkhorn(cost: torch.Tensor, epsilon: float, max_iter: int = 100, tol: float
     batch, rows, cols = cost.shape
     cost = cost.to(torch.float32)
     scaled = cost / epsilon
-    starts = []
+    warm = None
     if log_u0 is not None and log_v0 is not None:
         if log_u0.shape != (batch, rows) or log_v0.shape != (batch, cols):
             raise TransportInputError(
                 f'warm start must be ({batch}, {rows}) and ({batch}, {cols}); got '
                 f'{tuple(log_u0.shape)} and {tuple(log_v0.shape)}')
         log_v = log_v0.to(scaled)
-        log_u = -torch.logsumexp(log_v.unsqueeze(1) - scaled, dim=2) - math.log(rows)
-        starts.append((log_u, log_v))
-    starts.append(_initial_log_scalings(scaled))
+        # Row balancing (each row's largest kernel entry 1): the first iteration sets the
+        # rows' scalings from the columns' anyway, so only the kernel's range matters here.
+        warm = (-(log_v.unsqueeze(1) - scaled).amax(dim=2), log_v)
+
+    def starts() -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        if warm is not None:
+            yield warm
+        yield _initial_log_scalings(scaled)  # only when there is no usable warm start
+
     stopping = _Stopping(batch, tol, cost_rtol, check_every, cost.device)
     done_iter = 0
-    log_u, log_v = starts[0]
-    for log_u, log_v in starts:
+    for log_u, log_v in starts():
         exponent = log_u.unsqueeze(2) + log_v.unsqueeze(1) - scaled
-        weakest = torch.minimum(exponent.amax(dim=2).amin(), exponent.amax(dim=1).amin())
-        if float(weakest) >= -KERNEL_SPAN:
+        # Every row's largest exponent is 0 by construction; a warm start's columns may not be.
+        if float(exponent.amax(dim=1).amin()) >= -KERNEL_SPAN:
             kernel = exponent.clamp_(min=EXP_FLOOR).exp_()
             transported, du, dv, done_iter, stable = _sinkhorn_kernel(kernel, cost, max_iter,
                                                                       stopping)
