@@ -253,9 +253,11 @@ def _replay_parallel(args: argparse.Namespace, sources: list, jobs: int) -> list
                 for row in rows:
                     all_rows.write(row)
                 summaries.append(summary)
-        pool.close()
-    finally:
+        pool.close()  # workers finish and exit, closing their semantic filters
+    except BaseException:
         pool.terminate()
+        raise
+    finally:
         pool.join()
     return summaries
 
