@@ -141,3 +141,16 @@ class OnnxForward:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         pixels = np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
         return torch.from_numpy(self.session.run(None, {'pixels': pixels})[0])
+
+
+def onnx_forward(backbone: nn.Module, forward: Callable[[torch.Tensor], torch.Tensor],
+                 input_size: tuple[int, int], description: dict[str, Any],
+                 directory: Path | None = None) -> OnnxForward:
+    """An ONNX Runtime forward pass from the cache, exported if missing; a cached graph the
+    runtime cannot load (a truncated or damaged file) is exported anew, once."""
+    path = export_onnx(backbone, forward, input_size, description, directory)
+    try:
+        return OnnxForward(path)
+    except Exception:  # onnxruntime raises its own types for unreadable graphs
+        path.unlink(missing_ok=True)
+        return OnnxForward(export_onnx(backbone, forward, input_size, description, directory))

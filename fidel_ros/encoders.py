@@ -212,9 +212,8 @@ class Encoder:
             description = {k: v for k, v in self._base_config.items()
                            if k not in _INFORMATIONAL_KEYS and k != 'runtime'}
             try:
-                path = encoder_runtime.export_onnx(self._backbone, self._torch_forward,
-                                                   self.input_size, description, cache_dir)
-                self._forward = encoder_runtime.OnnxForward(path)
+                self._forward = encoder_runtime.onnx_forward(
+                    self._backbone, self._torch_forward, self.input_size, description, cache_dir)
             except Exception as exc:  # the exporter and the runtime raise many types
                 if runtime != 'auto':
                     raise EncoderRuntimeError(

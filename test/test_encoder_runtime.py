@@ -82,3 +82,29 @@ def test_runtime_errors_are_clear(monkeypatch):
     with pytest.raises(EncoderRuntimeError, match='pip install onnxruntime'):
         build_encoder('random-resnet', runtime='onnxruntime')
     assert build_encoder('random-resnet').runtime == 'torch'
+
+
+def test_a_damaged_cached_graph_is_exported_anew(tmp_path, monkeypatch):
+    monkeypatch.setenv('FIDEL_CACHE_DIR', str(tmp_path))
+    good = build_encoder('random-resnet', seed=6, runtime='onnxruntime')
+    path = good._forward.path
+    expected = good.encode([scene(8)])
+    path.write_bytes(path.read_bytes()[:200])  # e.g. a disk that filled up
+    again = build_encoder('random-resnet', seed=6, runtime='onnxruntime')
+    assert again.runtime == 'onnxruntime' and again._forward.path == path
+    torch.testing.assert_close(again.encode([scene(8)]), expected)
+
+
+def test_configure_sets_threads_and_denormal_flushing():
+    from fidel_ros.runtime_threads import configure
+    before = torch.get_num_threads()
+    try:
+        assert configure() == 1 == torch.get_num_threads()
+        assert configure(2, flush_denormal=True) == 2
+        assert torch.tensor([1e-40], dtype=torch.float32).item() == 0.0  # flushed
+        configure(1, flush_denormal=False)
+        assert torch.tensor([1e-40], dtype=torch.float32).item() != 0.0
+        with pytest.raises(ValueError, match='threads must be at least 1'):
+            configure(0)
+    finally:
+        configure(before)
