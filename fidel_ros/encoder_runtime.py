@@ -113,6 +113,7 @@ def export_onnx(backbone: nn.Module, forward: Callable[[torch.Tensor], torch.Ten
             torch.onnx.export(module, (example,), partial, opset_version=OPSET, dynamo=False,
                               input_names=['pixels'], output_names=['features'],
                               dynamic_axes={'pixels': {0: 'batch'}, 'features': {0: 'batch'}})
+        os.chmod(partial, 0o644)  # mkstemp's 0600 would hide it from other users
         os.replace(partial, path)
     finally:
         if os.path.exists(partial):
