@@ -15,6 +15,8 @@ from collections import deque
 import csv
 from dataclasses import asdict, dataclass, field
 import math
+import multiprocessing
+import multiprocessing.util
 import os
 from pathlib import Path
 import shutil
@@ -36,6 +38,7 @@ from fidel_ros.pipeline import FailureLatch, FrameResult, OnlinePipeline, Pipeli
 from fidel_ros.plots import annotate, overlay_heatmap, plot_episode, write_heatmap_video
 from fidel_ros.semantic import (filter_from_args, JudgeRequest, SemanticFilter, Verdict,
                                 VlmOnlyBaseline)
+from fidel_ros.settings import set_threads
 
 
 @dataclass
@@ -320,41 +323,103 @@ def replay_command(args: argparse.Namespace) -> int:
             return 128 + stop.signum
 
 
+def _pipeline_from_args(args: argparse.Namespace) -> OnlinePipeline:
+    return OnlinePipeline.from_memory_file(
+        args.memory, search=args.search, device=args.device,
+        threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
+        debounce=args.debounce, encoder_weights=args.encoder_weights)
+
+
+class _Runner:
+    """What replays episodes in one process: the pipeline, the semantic filter and the gate,
+    built once; every episode starts from a reset pipeline, so an episode's rows are the
+    same whichever process replays it."""
+
+    def __init__(self, args: argparse.Namespace, image_topic: str, camera: str | None,
+                 pipeline: OnlinePipeline | None = None) -> None:
+        self.args, self.image_topic, self.camera = args, image_topic, camera
+        self.filter = filter_from_args(args)  # a bad VLM setting fails before the encoder
+        try:
+            self.pipeline = pipeline or _pipeline_from_args(args)
+        except BaseException:
+            self.filter.close()
+            raise
+        self.gate = SemanticGate(args.vlm_min_consecutive, args.vlm_cooldown)
+        self.task = args.task or self.pipeline.task
+        self.labels = read_labels(args.labels) if args.labels else None
+
+    def replay(self, source: EpisodeSource, progress: bool) -> EpisodeReplay:
+        args = self.args
+        return replay_episode(
+            self.pipeline, source, Path(args.output), self.filter, self.gate, self.task,
+            self.image_topic, args.joint_topic, self.camera, video=args.video,
+            vlm_baseline=args.vlm_baseline, labels=self.labels, bag=args.bag,
+            progress=progress)
+
+    def close(self) -> None:
+        if self.filter is not None:
+            self.filter.close()
+            self.filter = None
+
+
+# The runner of a `--jobs` worker process, built on its first episode (an error there
+# reaches the parent as that episode's error; a Pool initializer that fails would be
+# restarted for ever).
+_WORKER: dict[str, _Runner] = {}
+
+
+def _replay_in_worker(task: tuple[argparse.Namespace, str, str | None, EpisodeSource]
+                      ) -> EpisodeReplay:
+    args, image_topic, camera, source = task
+    if not _WORKER:
+        set_threads(1)
+        runner = _Runner(args, image_topic, camera)
+        multiprocessing.util.Finalize(None, runner.close, exitpriority=10)
+        _WORKER['runner'] = runner
+    return _WORKER['runner'].replay(source, progress=False)
+
+
 def _replay(args: argparse.Namespace) -> int:
     sources = find_episodes(args.episodes, state_key=args.state_key,
                             episodes=parse_episode_selection(args.episode_selection))
-    semantic_filter = filter_from_args(args)  # a bad VLM setting fails before the encoder loads
+    jobs = int(getattr(args, 'jobs', 1))
+    if jobs < 1:
+        raise ValueError(f'--jobs must be at least 1; got {jobs}')
+    jobs = min(jobs, max(len(sources), 1))
+    runner = _Runner(args, args.image_topic, args.camera)
     try:
-        pipeline = OnlinePipeline.from_memory_file(
-            args.memory, search=args.search, device=args.device,
-            threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
-            debounce=args.debounce, encoder_weights=args.encoder_weights)
-        image_topic, camera, notes = resolve_input(pipeline.memory.metadata, args.image_topic,
-                                                   args.camera, args.force_camera)
-        notes += _input_notes(pipeline, sources, image_topic, args.joint_topic, camera)
+        image_topic, camera, notes = resolve_input(runner.pipeline.memory.metadata,
+                                                   args.image_topic, args.camera,
+                                                   args.force_camera)
+        runner.image_topic, runner.camera = image_topic, camera
+        notes += _input_notes(runner.pipeline, sources, image_topic, args.joint_topic, camera)
     except BaseException:
-        semantic_filter.close()
+        runner.close()
         raise
     for note in notes:
         print(note, file=sys.stderr)
-    gate = SemanticGate(args.vlm_min_consecutive, args.vlm_cooldown)
-    task = args.task or pipeline.task
-    labels = read_labels(args.labels) if args.labels else None
+    labels = runner.labels
     out_dir = Path(args.output)
     out_dir.mkdir(parents=True, exist_ok=True)
     entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
     write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, 'running', entries))
     summaries: list[EpisodeReplay] = []
     status = 'interrupted'
+    pool = None
     try:
+        if jobs > 1:
+            # Workers are spawned, not forked: a fork of a process whose OpenMP pool is
+            # running can deadlock. Each runs one thread; results come back in order.
+            runner.close()
+            pool = multiprocessing.get_context('spawn').Pool(jobs)
+            results = pool.imap(_replay_in_worker,
+                                [(args, image_topic, camera, source) for source in sources])
+        else:
+            results = (runner.replay(source, progress=not args.quiet) for source in sources)
         for source in tqdm(sources, desc='replay', unit='episode', disable=args.quiet):
             entries[source.name] = {'status': 'running'}
             try:
-                summary = replay_episode(
-                    pipeline, source, out_dir, semantic_filter, gate, task, image_topic,
-                    args.joint_topic, camera, video=args.video,
-                    vlm_baseline=args.vlm_baseline, labels=labels, bag=args.bag,
-                    progress=not args.quiet)
+                summary = next(results)
             except BaseException as exc:
                 entries[source.name] = {'status': 'interrupted' if isinstance(
                     exc, KeyboardInterrupt) else 'failed'}
@@ -366,10 +431,22 @@ def _replay(args: argparse.Namespace) -> int:
             write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, 'running', entries))
         status = 'complete'
     finally:
-        semantic_filter.close()
+        if pool is not None:
+            if status == 'complete':
+                pool.close()  # workers finish and exit, closing their semantic filters
+            else:
+                pool.terminate()
+            pool.join()
+        runner.close()
         done = [n for n, e in entries.items() if e.get('status') == 'complete']
         _write_combined(out_dir, done)
         write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, status, entries))
+    return _print_summaries(summaries, out_dir, labels)
+
+
+def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
+                     labels: dict | None) -> int:
+    """The per-episode summary; 1 when an episode scored no frame (with the reasons)."""
     print(f'replayed {len(summaries)} episode(s) into {out_dir}')
     for s in summaries:
         flagged = '-' if s.first_anomaly is None else s.first_anomaly
