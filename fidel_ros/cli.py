@@ -83,9 +83,14 @@ def _add_lerobot_selection(p: argparse.ArgumentParser) -> None:
                    help='LeRobot feature holding the joint states (default: %(default)s)')
 
 
+def _threads(args: argparse.Namespace) -> None:
+    """Threads (``--threads``) and denormal flushing, before any encoder exists."""
+    set_threads(getattr(args, 'threads', None))
+
+
 def _run_build_memory(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.build import build_memory_command
-    set_threads(args.threads)
     return build_memory_command(args)
 
 
@@ -131,14 +136,17 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                    help='local directory with the encoder weights (hub encoders only)')
     p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
     add_threads_argument(p)
+    p.add_argument('--jobs', type=int, default=1, metavar='N',
+                   help='score episodes in N processes of one thread each; the results are '
+                        'those of a serial run (default: %(default)s)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     add_vlm_arguments(p)
     p.set_defaults(func=_run_replay)
 
 
 def _run_replay(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.replay import replay_command
-    set_threads(args.threads)
     return replay_command(args)
 
 
@@ -176,6 +184,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--frames', type=int, default=20, help='frames timed per setting')
     p.add_argument('--encoder', nargs='*', default=['efficientnet-lite0'],
                    help='encoders to time (none: skip)')
+    p.add_argument('--runtime', nargs='+', default=['auto'],
+                   choices=['auto', 'torch', 'onnxruntime'],
+                   help='encoder runtimes to time (default: %(default)s)')
+    p.add_argument('--random-weights', action='store_true',
+                   help='time resnet18 / dinov2-* with random weights built from their '
+                        'configs (for machines without their weights)')
     p.add_argument('--reference', action='store_true',
                    help='also time the published way (ot.emd2 in a loop over t)')
     add_threads_argument(p)
@@ -185,6 +199,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.bench import bench_command
     return bench_command(args)
 
@@ -233,6 +248,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_demo(args: argparse.Namespace) -> int:
+    _threads(args)
     from fidel_ros.demo import demo_command
     return demo_command(args)
 

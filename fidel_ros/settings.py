@@ -110,13 +110,22 @@ def default_threads(cores: int | None = None) -> int:
     return 1 if cores <= 4 else min(8, cores // 2)
 
 
-def set_threads(threads: int | None) -> int:
-    """torch.set_num_threads(threads or default_threads()); returns the count used."""
-    import torch
+def set_threads(threads: int | None, flush_denormal: bool = True) -> int:
+    """torch.set_num_threads(threads or default_threads()) and flush denormal floats to
+    zero; returns the count used. Every command that encodes or scores (build-memory,
+    replay, bench, demo, the monitor node) calls it before it builds an encoder: ONNX
+    Runtime sessions take their thread count from torch's when they are created.
+
+    Denormals (below 1e-38 in float32) take a slow path on x86 CPUs; the encoder's
+    activations produce some, and flushing them measured up to 1.5x faster for torch's
+    EfficientNet-Lite0 (docs/benchmarks.md). Nothing this project computes depends on them.
+    """
+    import torch  # lazily: `fidel --help` must not pay for torch
 
     count = default_threads() if threads is None else int(check_setting('torch_threads',
                                                                         threads))
     torch.set_num_threads(count)
+    torch.set_flush_denormal(flush_denormal)
     return count
 
 

@@ -542,11 +542,10 @@ class _MonitorMixin:
         self._publish_failure()
 
     def _load_pipeline(self) -> Any:
-        import torch
-
         from fidel_ros.pipeline import OnlinePipeline
+        from fidel_ros.settings import set_threads
         p = self._param
-        torch.set_num_threads(int(p('torch_threads')))
+        set_threads(int(p('torch_threads')))  # threads, denormals: as fidel replay
         fraction = float(p('patch_fraction'))
         kwargs: dict[str, Any] = {}
         if p('mask'):
