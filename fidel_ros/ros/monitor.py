@@ -469,12 +469,14 @@ class _MonitorMixin:
         # was full) are reported by the message-lost event and counted too.
         events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
         services = MutuallyExclusiveCallbackGroup()
+        self._joint_sub = self.create_subscription(
+            JointState, 'joint_states', self._on_joints, sensor_qos,
+            callback_group=MutuallyExclusiveCallbackGroup())
         self._entities = [
             self.create_subscription(image_type, self._image_topic, self._on_image, sensor_qos,
                                      callback_group=MutuallyExclusiveCallbackGroup(),
                                      event_callbacks=events),
-            self.create_subscription(JointState, 'joint_states', self._on_joints, sensor_qos,
-                                     callback_group=MutuallyExclusiveCallbackGroup()),
+            self._joint_sub,
             self.create_service(Trigger, '~/reset', self._on_reset, callback_group=services),
         ]
         if self.lifecycle:
@@ -688,7 +690,10 @@ class _MonitorMixin:
             # (the driver may deliver it a moment later), at most joint_slop_s, and only
             # while joint states are flowing (none for a second: no wait).
             deadline = time.monotonic() + self._joint_slop_ns / 1e9
-            flowing = bool(self._joints) and stamp_ns - self._joints[-1][0] < 1_000_000_000
+            if self._joints:
+                flowing = stamp_ns - self._joints[-1][0] < 1_000_000_000
+            else:  # none yet: the first one may be on its way
+                flowing = self._joint_sub.get_publisher_count() > 0
             while flowing and not any(j[0] >= stamp_ns for j in self._joints):
                 left = deadline - time.monotonic()
                 if left <= 0 or not self._running:
