@@ -66,8 +66,8 @@ def test_output_bag_matches_scores_csv(toy_scenarios, replay_out):
     assert len(messages) == len(rows)
     for msg, row in zip(messages, rows):
         assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == int(row['stamp_ns'])
-        assert msg.score == pytest.approx(float(row['transport_cost']), rel=1e-6)
-        assert msg.statistic == pytest.approx(float(row['score']), rel=1e-6)
+        assert msg.transport_cost == pytest.approx(float(row['transport_cost']), rel=1e-6)
+        assert msg.score == pytest.approx(float(row['score']), rel=1e-6)
         assert msg.rule == row['rule']
         assert msg.memory_step == int(row['t_min'])
         assert msg.threshold == pytest.approx(float(row['threshold']), rel=1e-6)

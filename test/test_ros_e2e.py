@@ -190,7 +190,7 @@ def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
         if _stamp(msg) != START_NS + (first + i) * PERIOD_NS:
             break
         expected.append(replayed[_stamp(msg)])
-        got.append(msg.score)
+        got.append(msg.transport_cost)
     assert len(got) >= min(5, len(scores))
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
 

@@ -184,7 +184,7 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
         assert (score.header.stamp.sec, score.header.stamp.nanosec) == (1, 0)
         assert score.header.frame_id == 'cam' and np.isfinite(score.score)
         assert score.latency_s > 0 and score.rule == 'cp_fused'  # the default rule
-        assert np.isfinite(score.statistic) and np.isfinite(score.threshold)
+        assert np.isfinite(score.transport_cost) and np.isfinite(score.threshold)
         assert wait_for(lambda: len(peer.heatmaps) == 1, 10)
         heatmap = peer.heatmaps[0]
         assert (heatmap.height, heatmap.width, heatmap.encoding) == (h, w, 'rgb8')
@@ -247,9 +247,9 @@ def test_conversions_round_trip() -> None:
         anomaly_cp_fused=False, anomaly_gaussian=False, anomaly_global_quantile=False,
         heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0)
     score = conv.score_msg(header, conv.score_fields(result, 0.1, 0.25))
-    assert (score.score, score.memory_step, score.anomaly, score.anomaly_cp_space) == (
-        1.5, 7, True, True)
-    assert (score.rule, score.threshold, score.statistic) == ('cp_space', 2.0, 3.5)
+    assert (score.transport_cost, score.memory_step, score.anomaly,
+            score.anomaly_cp_space) == (1.5, 7, True, True)
+    assert (score.rule, score.threshold, score.score) == ('cp_space', 2.0, 3.5)
     assert score.elapsed_s == pytest.approx(0.1) and not score.anomaly_cp_fused
     assert np.isnan(score.joint_score) and score.latency_s == 0.25
     assert not score.anomaly_global_quantile

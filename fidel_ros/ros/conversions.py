@@ -72,12 +72,12 @@ def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, A
     """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike.
 
     ``result`` is a pipeline FrameResult: its ``score`` and ``threshold`` are what the
-    active rule compares; the message's ``score`` is D_A (``transport_cost``).
+    active rule compares, as in the message and in scores.csv.
     """
     return dict(
-        score=float(result.transport_cost), score_mean=float(result.mean),
-        rule=str(result.rule), statistic=float(result.score),
-        threshold=float(result.threshold), memory_step=int(result.t_min),
+        rule=str(result.rule), score=float(result.score), threshold=float(result.threshold),
+        transport_cost=float(result.transport_cost),
+        transport_cost_mean=float(result.mean), memory_step=int(result.t_min),
         progress=float(result.progress), patch_fraction=float(result.patch_fraction),
         patch_fraction_threshold=float(result.patch_fraction_threshold),
         joint_score=float(result.joint_score), elapsed_s=float(elapsed_s),

@@ -1,24 +1,25 @@
 # The monitor's verdict on one camera frame, published on ~/score for every scored frame.
-# Units: "score units" are those of the anomaly score D_A (a normalised Euclidean distance
-# per patch, unitless); "rho units" are calibrated standard deviations of a patch's cost.
+# Units: "cost units" are those of the transport cost D_A (a normalised Euclidean distance
+# per patch, unitless).
 
 # Stamp and frame_id of the camera frame that was scored (copied from the image message).
 std_msgs/Header header
 
-# Anomaly score D_A: optimal-transport cost between the frame's patch features and the
-# memory step it matches best (score units).
-float32 score
-# Calibrated mean score of nominal demonstrations at the matched memory step (score units).
-float32 score_mean
 # Name of the active threshold rule: cp_fused, cp_space, cp_time, gaussian or global_quantile.
 string rule
-# What the active rule compares and its threshold for this frame: the rule flags the frame
-# when statistic > threshold. The conformal rules (cp_fused, cp_space, cp_time): a
-# normalised deviation (calibrated standard deviations; for cp_space the k-th largest patch
-# deviation, k from patch_fraction_threshold) against the calibrated band width h.
-# gaussian and global_quantile: the score against its bound (score units).
-float32 statistic
+# The anomaly score of the active rule and its threshold for this frame: the rule flags the
+# frame when score > threshold (the same `score` as in fidel replay's scores.csv). The
+# conformal rules: cp_fused the largest of its channels (visual deviation, joint deviation,
+# steps gone back), each in units of its calibrated scale; cp_time the normalised transport
+# cost; cp_space the k-th largest normalised patch deviation (k from
+# patch_fraction_threshold); all against the calibrated band width h. gaussian and
+# global_quantile: transport_cost against its bound (cost units).
+float32 score
 float32 threshold
+# D_A: optimal-transport cost between the frame's patch features and the matched memory
+# step (cost units), and the calibrated mean of nominal demonstrations there.
+float32 transport_cost
+float32 transport_cost_mean
 # Index of the matched memory step (0 .. T-1) and the task progress it stands for, in [0, 1].
 uint32 memory_step
 float32 progress
