@@ -39,8 +39,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from fidel_msgs.msg import AnomalyScore, FailureEvent
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType, SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -56,6 +55,7 @@ from fidel_ros.data.images import ImageDecodeError, SUPPORTED_ENCODINGS
 from fidel_ros.heatmap import calibrated_overlay
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
+from fidel_ros.ros.parameters import descriptor
 from fidel_ros.settings import RANGES, SettingError, check_setting
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
@@ -184,25 +184,6 @@ def skip_kind(msg: Any) -> str:
 def compressed_topic(resolved_image: str) -> str:
     """image_transport's name for the compressed stream of ``resolved_image``."""
     return resolved_image.rstrip('/') + '/compressed'
-
-
-_KINDS = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
-
-
-def descriptor(text: str, default: Any, runtime: bool = False,
-               float_range: tuple[float, float] | None = None,
-               int_range: tuple[int, int] | None = None,
-               constraints: str = '') -> ParameterDescriptor:
-    desc = ParameterDescriptor(description=text, type=_KINDS[type(default)],
-                               read_only=not runtime, additional_constraints=constraints)
-    if float_range is not None:
-        desc.floating_point_range = [FloatingPointRange(
-            from_value=float_range[0], to_value=float_range[1], step=0.0)]
-    if int_range is not None:
-        desc.integer_range = [IntegerRange(
-            from_value=int_range[0], to_value=int_range[1], step=1)]
-    return desc
 
 
 def ranged(name: str) -> dict[str, str]:

@@ -22,14 +22,13 @@ import time
 from typing import Any, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType)
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 
 from fidel_ros.ros.common import program_args, split_ros_args
+from fidel_ros.ros.parameters import descriptor
 
 SERVICE_TYPES = ('trigger', 'empty', 'setbool')
 FAILURE_TOPIC = 'fidel/failure'
@@ -53,54 +52,40 @@ def backoff_delay(attempt: int, initial: float, factor: float, maximum: float) -
     return min(maximum, initial * factor ** max(0, attempt - 1))
 
 
-def descriptor(text: str, kind: int, read_only: bool = True,
-               float_range: tuple[float, float] | None = None,
-               int_range: tuple[int, int] | None = None) -> ParameterDescriptor:
-    desc = ParameterDescriptor(description=text, type=kind, read_only=read_only)
-    if float_range is not None:
-        desc.floating_point_range = [FloatingPointRange(
-            from_value=float_range[0], to_value=float_range[1], step=0.0)]
-    if int_range is not None:
-        desc.integer_range = [IntegerRange(
-            from_value=int_range[0], to_value=int_range[1], step=1)]
-    return desc
-
-
 class StopBridge(Node):
     """Calls the stop service once per stop event (see the module docstring)."""
 
     def __init__(self) -> None:
         super().__init__('fidel_stop_bridge')
-        s, d, b, i = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_DOUBLE,
-                      ParameterType.PARAMETER_BOOL, ParameterType.PARAMETER_INTEGER)
-        declare = self.declare_parameter
-        declare('stop_service', '/robot/stop', descriptor(
-            'Name of the robot\'s stop service.', s))
-        declare('stop_service_type', 'trigger', descriptor(
-            'Type of the stop service: trigger (std_srvs/Trigger), empty (std_srvs/Empty) '
-            'or setbool (std_srvs/SetBool).', s))
-        declare('setbool_value', True, descriptor(
-            'The data field sent when stop_service_type is setbool.', b))
-        declare('retry_initial_s', 0.5, descriptor(
-            'Delay before the first retry, in seconds.', d, float_range=(0.01, 60.0)))
-        declare('retry_max_s', 5.0, descriptor(
-            'Longest delay between retries, in seconds.', d, float_range=(0.01, 600.0)))
-        declare('retry_factor', 2.0, descriptor(
-            'Backoff factor between consecutive retries.', d, float_range=(1.0, 10.0)))
-        declare('call_timeout_s', 5.0, descriptor(
-            'A call without a response after this many seconds is retried.', d,
-            float_range=(0.1, 600.0)))
-        declare('max_attempts', 0, descriptor(
-            'Give up after this many attempts per stop event (0: never give up).', i,
-            int_range=(0, 1000000)))
-        declare('heartbeat_timeout_s', 2.0, descriptor(
-            'Stop the robot when the monitor has been silent on fidel/failure this long '
-            '(it re-publishes every heartbeat_period_s, default 0.5 s); 0: off.', d,
-            float_range=(0.0, 3600.0)))
-        declare('startup_timeout_s', 5.0, descriptor(
-            'Log an error and report it on /diagnostics when no monitor publishes '
-            'fidel/failure within this many seconds of start-up.', d,
-            float_range=(0.1, 3600.0)))
+
+        def declare(name: str, default: Any, text: str, **ranges: Any) -> None:
+            self.declare_parameter(name, default, descriptor(text, default, **ranges))
+
+        declare('stop_service', '/robot/stop', 'Name of the robot\'s stop service.')
+        declare('stop_service_type', 'trigger',
+                'Type of the stop service: trigger (std_srvs/Trigger), empty (std_srvs/Empty) '
+                'or setbool (std_srvs/SetBool).')
+        declare('setbool_value', True, 'The data field sent when stop_service_type is setbool.')
+        declare('retry_initial_s', 0.5, 'Delay before the first retry, in seconds.',
+                float_range=(0.01, 60.0))
+        declare('retry_max_s', 5.0, 'Longest delay between retries, in seconds.',
+                float_range=(0.01, 600.0))
+        declare('retry_factor', 2.0, 'Backoff factor between consecutive retries.',
+                float_range=(1.0, 10.0))
+        declare('call_timeout_s', 5.0,
+                'A call without a response after this many seconds is retried.',
+                float_range=(0.1, 600.0))
+        declare('max_attempts', 0,
+                'Give up after this many attempts per stop event (0: never give up).',
+                int_range=(0, 1000000))
+        declare('heartbeat_timeout_s', 2.0,
+                'Stop the robot when the monitor has been silent on fidel/failure this long '
+                '(it re-publishes every heartbeat_period_s, default 0.5 s); 0: off.',
+                float_range=(0.0, 3600.0))
+        declare('startup_timeout_s', 5.0,
+                'Log an error and report it on /diagnostics when no monitor publishes '
+                'fidel/failure within this many seconds of start-up.',
+                float_range=(0.1, 3600.0))
 
         param = self.get_parameter
         self.service_name = str(param('stop_service').value)
