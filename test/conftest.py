@@ -1,16 +1,16 @@
 """Shared pytest fixtures: an isolated DDS domain per test and small memories on toy scenes."""
 
-import itertools
 import os
 
 import pytest
 
-_domain_counter = itertools.count()
+from ros_helpers import next_domain_id
 
 
 def _fresh_domain_id() -> int:
-    # Distinct per process and per call, so parallel test runs on one machine never meet.
-    return 1 + (os.getpid() * 7 + next(_domain_counter)) % 100
+    # One sequence for every test of the session (ros_helpers'), so a fixture's domain never
+    # meets the domain another test took from a second counter.
+    return next_domain_id()
 
 
 @pytest.fixture(scope='session', autouse=True)
