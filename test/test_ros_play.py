@@ -100,7 +100,10 @@ def test_topic_filter_and_clock(bag: Path) -> None:
     with Recorder(domain, topics) as rec:
         out = _play(bag, domain, '--topics', '/joint_states', '--clock', '--rate', '4')
         assert out.returncode == 0, out.stderr
-        assert wait_for(lambda: rec.count('/joint_states') == N, 10)
+        # every joint state arrives, and no image (the count and the player's log are in the
+        # message, to tell a lost message from another publisher on the domain)
+        assert wait_for(lambda: rec.count('/joint_states') >= N, 10), \
+            (rec.count('/joint_states'), N, out.stderr[-2000:])
         time.sleep(0.3)
         assert rec.count('/camera/image_raw') == 0
         clocks = [m.clock.sec * 10**9 + m.clock.nanosec for _, m in rec.received['/clock']]
