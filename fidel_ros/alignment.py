@@ -26,6 +26,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from fidel_ros.memory import step_to_frame
+
 
 class AlignmentError(ValueError):
     """Signals or filter settings that cannot be aligned; the message says what to fix."""
@@ -89,14 +91,6 @@ def dtw(cost: np.ndarray) -> tuple[float, np.ndarray]:
     return float(acc[-1, -1]), np.array(path[::-1], dtype=np.int64)
 
 
-def resample(signal: np.ndarray, steps: int) -> np.ndarray:
-    """The signal's rows at ``steps`` points of normalised progress (nearest row)."""
-    n = len(signal)
-    if steps == 1 or n == 1:
-        return signal[np.zeros(steps, dtype=np.int64)]
-    return signal[np.rint(np.arange(steps) / (steps - 1) * (n - 1)).astype(np.int64)]
-
-
 def medoid(signals: Sequence[np.ndarray]) -> int:
     """Index of the episode with the least summed DTW distance (per path cell) to the rest."""
     n = len(signals)
@@ -132,9 +126,7 @@ def align_episodes(signals: Sequence[np.ndarray], steps: int) -> Alignment:
         raise AlignmentError(f'steps must be >= 1, got {steps}')
     scaled = standardise(signals)
     centre = medoid(scaled)
-    n_centre = len(scaled[centre])
-    reference_frames = (np.zeros(steps, dtype=np.int64) if steps == 1 or n_centre == 1 else
-                        np.rint(np.arange(steps) / (steps - 1) * (n_centre - 1)).astype(np.int64))
+    reference_frames = step_to_frame(len(scaled[centre]), steps)
     reference = scaled[centre][reference_frames]
     pairs = [dtw(squared_distances(s, reference))[1] for s in scaled]
     return Alignment(medoid=centre, steps=steps, pairs=pairs, reference_frames=reference_frames)
