@@ -19,7 +19,10 @@ published while the node is not active.
 Threads: the camera and joint-state callbacks only store the newest message (a one-slot
 mailbox; an overwritten frame is counted as dropped); a scoring thread runs the
 ``OnlinePipeline``; the VLM runs in the semantic filter's ``VlmWorker`` thread; services,
-parameters, heartbeat and diagnostics run on a MultiThreadedExecutor.
+parameters and diagnostics run on a SingleThreadedExecutor (its callbacks are short but for
+configure, which loads the memory), and the heartbeat has a thread of its own on the steady
+clock, so it beats on while the memory loads. (rclpy's MultiThreadedExecutor received only a third
+of a 60 Hz camera's frames here: docs/benchmarks.md, "Live".)
 """
 
 from __future__ import annotations
@@ -40,7 +43,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from fidel_msgs.msg import AnomalyScore, FailureEvent
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -113,6 +115,37 @@ class Mailbox:
     def pending(self) -> Any:
         with self._cond:
             return self._item
+
+
+@dataclass
+class Heartbeat:
+    """Calls ``beat`` every ``period_s`` seconds (monotonic clock) on a thread of its own,
+    whatever the executor is doing, until stop()."""
+
+    def __init__(self, period_s: float, beat: Callable[[], None]) -> None:
+        self._period_s, self._beat = period_s, beat
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(target=self._run, name='fidel-heartbeat', daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopped.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2 * self._period_s + 1.0)
+
+    def _run(self) -> None:
+        due = time.monotonic()
+        while not self._stopped.is_set():
+            try:
+                self._beat()
+            except Exception:  # noqa: BLE001 - the context is shutting down under us
+                if self._stopped.is_set():
+                    return
+                raise
+            due += self._period_s
+            self._stopped.wait(max(0.0, due - time.monotonic()))
 
 
 @dataclass
@@ -262,9 +295,9 @@ class _MonitorMixin:
         # Not a lifecycle publisher: the latched failure state is published in every state.
         self.failure_pub = self.create_publisher(Bool, '~/failure', latched)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._heartbeat_group = MutuallyExclusiveCallbackGroup()
-        self.create_timer(float(self._param('heartbeat_period_s')), self._heartbeat,
-                          callback_group=self._heartbeat_group, clock=self._steady)
+        self._heartbeat_thread = Heartbeat(float(self._param('heartbeat_period_s')),
+                                           self._heartbeat)
+        self._heartbeat_thread.start()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _reset_state(self) -> None:
@@ -284,7 +317,7 @@ class _MonitorMixin:
         self._frames_in_episode = 0
         self._last_scored_stamp: int | None = None
         self._missed_at_score: int | None = None
-        self._rates: tuple[float, int, int, int] | None = None
+        self._rates: tuple[float, int, int, int, int] | None = None
 
     # -- settings -----------------------------------------------------------------------
 
@@ -449,19 +482,16 @@ class _MonitorMixin:
         # Frames the middleware dropped before the callback saw them (its queue of qos_depth
         # was full) are reported by the message-lost event and counted too.
         events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
-        services = MutuallyExclusiveCallbackGroup()
         self._joint_sub = self.create_subscription(
-            JointState, 'joint_states', self._on_joints, sensor_qos,
-            callback_group=MutuallyExclusiveCallbackGroup())
+            JointState, 'joint_states', self._on_joints, sensor_qos)
         self._entities = [
             self.create_subscription(image_type, self._image_topic, self._on_image, sensor_qos,
-                                     callback_group=MutuallyExclusiveCallbackGroup(),
                                      event_callbacks=events),
             self._joint_sub,
-            self.create_service(Trigger, '~/reset', self._on_reset, callback_group=services),
+            self.create_service(Trigger, '~/reset', self._on_reset),
         ]
         if self.lifecycle:
-            self._entities.append(self._diagnostics_timer(services))
+            self._entities.append(self._diagnostics_timer())
 
     def activate(self) -> None:
         """Start the scoring thread and the VLM worker."""
@@ -514,6 +544,12 @@ class _MonitorMixin:
         with self._lock:
             self._configured = False
             self._state = 'unconfigured'
+
+    def teardown(self) -> None:
+        """Stop the heartbeat and undo configure(); call before destroy_node()."""
+        self._heartbeat_thread.stop()
+        if self._configured:
+            self.cleanup()
 
     def cannot_score(self, reason: str) -> None:
         """The monitor cannot score: say why, hold the stop (failure true) until it can."""
@@ -875,11 +911,16 @@ class _MonitorMixin:
             c = self._counters
             latencies = list(c.latencies)
             received, scored, dropped = self._mailbox.received, c.scored, self._mailbox.dropped
-            previous, self._rates = self._rates, (now, received, scored, dropped)
+            # Frames the camera sent that never reached the callback (seen as stamp gaps or
+            # reported lost by DDS) are frames this node could not keep up with, too.
+            lost = c.lost_by_stamp + self._lost_in_transport
+            previous, self._rates = self._rates, (now, received, scored, dropped, lost)
             if previous is not None and now > previous[0]:
                 dt = now - previous[0]
                 input_hz, scored_hz = (received - previous[1]) / dt, (scored - previous[2]) / dt
-                dropped_window = (dropped - previous[3], received - previous[1])
+                lost_now = lost - previous[4]
+                dropped_window = (dropped - previous[3] + lost_now,
+                                  received - previous[1] + lost_now)
             else:
                 input_hz = scored_hz = math.nan
                 dropped_window = (0, 0)
@@ -926,13 +967,13 @@ class _MonitorMixin:
         if received and dropped / received > MAX_DROPPED_FRACTION:
             return DiagnosticStatus.WARN, (
                 f'cannot keep up: scoring {values["scored_hz"]} Hz of {values["input_hz"]} Hz '
-                f'input ({dropped} of {received} frames dropped in the last second)')
+                f'received ({dropped} of {received} camera frames dropped or lost before the '
+                'node in the last second)')
         latched = ' (failure latched)' if values['failure_latched'] == 'True' else ''
         return DiagnosticStatus.OK, f'monitoring at {values["scored_hz"]} Hz{latched}'
 
-    def _diagnostics_timer(self, group: Any) -> Any:
-        return self.create_timer(1.0, self._publish_diagnostics, callback_group=group,
-                                 clock=self._steady)
+    def _diagnostics_timer(self) -> Any:
+        return self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
 
     def _publish_diagnostics(self) -> None:
         values = self.diagnostics()
@@ -968,10 +1009,8 @@ class Monitor(_MonitorMixin, Node):
         # The plain node reports on /diagnostics from the start, cannot-score included.
         self._outputs_always = {'diagnostics': self.create_publisher(DiagnosticArray,
                                                                      '/diagnostics', 10)}
-        self._diagnostics_timer(MutuallyExclusiveCallbackGroup())
-        self._setup_timer = self.create_timer(0.0, self._setup_once,
-                                              callback_group=MutuallyExclusiveCallbackGroup(),
-                                              clock=self._steady)
+        self._diagnostics_timer()
+        self._setup_timer = self.create_timer(0.0, self._setup_once, clock=self._steady)
 
     def _output_publisher(self, kind: Any, name: str, qos: Any) -> Any:
         return self.create_publisher(kind, name, qos)
@@ -987,10 +1026,6 @@ class Monitor(_MonitorMixin, Node):
             self.cannot_score(str(exc))
             return
         self.activate()
-
-    def teardown(self) -> None:
-        if self._configured:
-            self.cleanup()
 
 
 class LifecycleMonitor(_MonitorMixin, LifecycleNode):
@@ -1038,10 +1073,6 @@ class LifecycleMonitor(_MonitorMixin, LifecycleNode):
         self.cleanup()
         return TransitionCallbackReturn.SUCCESS
 
-    def teardown(self) -> None:
-        if self._configured:
-            self.cleanup()
-
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -1063,7 +1094,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(own)
 
     from rclpy.exceptions import NameValidationException, ParameterException
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=['monitor', *ros_args])
     node: Any = None
@@ -1073,7 +1104,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (ValueError, ParameterException, NameValidationException) as exc:
             print(f'monitor: cannot start: {exc}', file=sys.stderr)
             return 2
-        executor = MultiThreadedExecutor(num_threads=4)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
