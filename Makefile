@@ -35,17 +35,17 @@ $(BUILD_STAMP): $(DEPS_STAMP) package.xml setup.py setup.cfg msg_defs/package.xm
 	@touch $@
 
 test: setup
-	@bash -c 'source scripts/env.sh && python -m pytest test $(PYTEST_ARGS)'
+	@bash -c 'source scripts/env.sh && python -m pytest test benchmarks $(PYTEST_ARGS)'
 
 # Everything except the scenario tests marked slow.
 test-fast: setup
-	@bash -c 'source scripts/env.sh && python -m pytest test -m "not slow" $(PYTEST_ARGS)'
+	@bash -c 'source scripts/env.sh && python -m pytest test benchmarks -m "not slow" $(PYTEST_ARGS)'
 
 demo: setup
 	@bash -c 'source scripts/env.sh && fidel demo $(DEMO_ARGS)'
 
 lint: setup
-	@bash -c 'source scripts/env.sh && python -m flake8 fidel_ros test scripts setup.py'
+	@bash -c 'source scripts/env.sh && python -m flake8 fidel_ros test benchmarks scripts setup.py'
 
 clean:
 	rm -rf build install log

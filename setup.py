@@ -7,7 +7,7 @@ package_name = 'fidel_ros'
 setup(
     name=package_name,
     version='0.1.0',
-    packages=find_packages(exclude=['test', 'test.*']),
+    packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -26,7 +26,7 @@ setup(
             'monitor = fidel_ros.ros.monitor:main',
             'stop_bridge = fidel_ros.ros.stop_bridge:main',
             'play = fidel_ros.ros.play:main',
-            'fidel = fidel_ros.cli:main',
+            'fidel = fidel_ros.tools.cli:main',
         ],
     },
 )

@@ -50,7 +50,7 @@ def toy_scenarios(tmp_path_factory):
 @pytest.fixture(scope='session')
 def small_memory_path(toy_scenarios, tmp_path_factory):
     """A calibrated memory (alpha 0.25) built by `fidel build-memory` from the toy demos."""
-    from fidel_ros.cli import main
+    from fidel_ros.tools.cli import main
     path = tmp_path_factory.mktemp('memory') / 'toy_memory.safetensors'
     code = main(['build-memory', str(toy_scenarios / 'demos'), '-o', str(path),
                  '--alpha', '0.25', '--task', 'toy task', '--quiet', '--device', 'cpu'])

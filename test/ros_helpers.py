@@ -150,8 +150,8 @@ def wait_for(predicate: Callable[[], bool], timeout: float, interval: float = 0.
 def demo_episode(memory_path: Path, demos_dir: Path
                  ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
     """Frames and joint states of the first demonstration the memory was built from."""
-    from fidel_ros.data.bags import open_episode
-    from fidel_ros.memory import Memory
+    from fidel_ros.io.bags import open_episode
+    from fidel_ros.core.memory import Memory
     name = Memory.load(memory_path).metadata['split']['memory'][0]
     bags = [p for p in Path(demos_dir).iterdir() if p.name == name or p.stem == name]
     assert bags, f'no bag of demonstration {name} in {demos_dir}'
@@ -182,7 +182,7 @@ def write_bag(path: Path, frames: list[np.ndarray], period_ns: int = 100_000_000
 
     Joint states are named like the toy scenes' (the memory pairs joints by name).
     """
-    from fidel_ros.data.bags import write_episode_bag
+    from fidel_ros.io.bags import write_episode_bag
     from fidel_ros.sim.toy import JOINT_NAMES
     if joints and any(j is not None for j in joints):
         kwargs.setdefault('joint_names', list(JOINT_NAMES))

@@ -42,3 +42,13 @@ def test_fidel_msgs_interfaces_are_indexed():
     share = pathlib.Path(get_package_share_directory('fidel_msgs'))
     assert (share / 'msg' / 'AnomalyScore.msg').is_file()
     assert (share / 'msg' / 'FailureEvent.msg').is_file()
+
+
+def test_research_studies_are_not_installed():
+    # benchmarks/ is run from the checkout; the built distribution holds fidel_ros only.
+    egg_info = pathlib.Path(__file__).resolve().parents[1] / 'build' / 'fidel_ros' / \
+        'fidel_ros.egg-info'
+    assert (egg_info / 'top_level.txt').read_text().split() == ['fidel_ros']
+    sources = (egg_info / 'SOURCES.txt').read_text().splitlines()
+    assert any(s.startswith('fidel_ros/core/') for s in sources)
+    assert not [s for s in sources if s.startswith('benchmarks/')]

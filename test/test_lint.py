@@ -20,7 +20,7 @@ ROS_PACKAGES_IMPORTED_AS = {
 
 def test_flake8_clean():
     result = subprocess.run(
-        [sys.executable, '-m', 'flake8', 'fidel_ros', 'test', 'scripts', 'setup.py'],
+        [sys.executable, '-m', 'flake8', 'fidel_ros', 'test', 'benchmarks', 'scripts', 'setup.py'],
         cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, f'flake8 found problems:\n{result.stdout}{result.stderr}'
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from fidel_ros.data.images import image_msg_to_rgb, rgb_to_image_fields, rgb_to_jpeg
+from fidel_ros.io.images import image_msg_to_rgb, rgb_to_image_fields, rgb_to_jpeg
 
 __all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'image_msg_to_rgb',
            'joint_positions', 'order_joints', 'score_fields', 'score_msg',

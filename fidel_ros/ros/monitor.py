@@ -52,13 +52,13 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
-from fidel_ros.choices import DEFAULT_RULE, SEARCHES as CORE_SEARCHES, THRESHOLD_RULES
-from fidel_ros.data.images import ImageDecodeError, SUPPORTED_ENCODINGS
-from fidel_ros.heatmap import calibrated_overlay
+from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES as CORE_SEARCHES, THRESHOLD_RULES
+from fidel_ros.io.images import ImageDecodeError, SUPPORTED_ENCODINGS
+from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.ros.parameters import descriptor
-from fidel_ros.settings import RANGES, SettingError, check_setting
+from fidel_ros.core.settings import RANGES, SettingError, check_setting
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
 
@@ -220,7 +220,7 @@ def compressed_topic(resolved_image: str) -> str:
 
 
 def ranged(name: str) -> dict[str, str]:
-    """Descriptor keywords of a setting of fidel_ros.settings: its range, as text.
+    """Descriptor keywords of a setting of fidel_ros.core.settings: its range, as text.
 
     The ranges (shared with `fidel replay`) are checked by check_range() at start-up and on
     each runtime change; ROS's numeric ranges cannot say "open" or "unbounded".
@@ -262,7 +262,7 @@ class MonitorRequest(JudgeRequest):
 
 
 def _pipeline_takes_seconds() -> bool:
-    from fidel_ros.pipeline import OnlinePipeline
+    from fidel_ros.runtime.pipeline import OnlinePipeline
     return 'elapsed_s' in inspect.signature(OnlinePipeline.process).parameters
 
 
@@ -451,7 +451,7 @@ class _MonitorMixin:
             f'monitoring {self._image_topic} ({p("image_transport")}) with memory '
             f'{self.memory_path}, rule {self._rule}, search {self.pipeline.search}, '
             f'VLM {self._vlm_backend}')
-        from fidel_ros.data.storage import live_input_notes
+        from fidel_ros.io.storage import live_input_notes
         for note in live_input_notes(self.pipeline.memory.metadata, self._image_topic,
                                      p('image_transport'),
                                      self.pipeline.encoder.config.get('domain')):
@@ -561,8 +561,8 @@ class _MonitorMixin:
         self._publish_failure()
 
     def _load_pipeline(self) -> Any:
-        from fidel_ros.pipeline import OnlinePipeline
-        from fidel_ros.settings import set_threads
+        from fidel_ros.runtime.pipeline import OnlinePipeline
+        from fidel_ros.core.settings import set_threads
         p = self._param
         set_threads(int(p('torch_threads')))  # threads, denormals: as fidel replay
         fraction = float(p('patch_fraction'))
@@ -730,7 +730,7 @@ class _MonitorMixin:
             return None
 
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
-        from fidel_ros.pipeline import PipelineError
+        from fidel_ros.runtime.pipeline import PipelineError
         started = time.monotonic()
         try:
             rgb = conv.image_msg_to_rgb(msg)
@@ -990,7 +990,7 @@ class _MonitorMixin:
 
 
 def _latch() -> Any:
-    from fidel_ros.pipeline import FailureLatch
+    from fidel_ros.runtime.pipeline import FailureLatch
     return FailureLatch()
 
 

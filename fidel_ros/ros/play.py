@@ -141,7 +141,7 @@ class Player:
 
     def play_once(self, time_offset_ns: int = 0) -> int:
         """Play the bag once; returns the bag duration in ns (first to last message)."""
-        from fidel_ros.data.bags import iter_raw_messages
+        from fidel_ros.io.bags import iter_raw_messages
         start_ns: int | None = None
         wall_start = time.monotonic()
         last_ns = 0
@@ -162,7 +162,7 @@ class Player:
 
 def run(node: Any, args: argparse.Namespace) -> int:
     """Play as the parsed arguments say; returns the exit status."""
-    from fidel_ros.data.bags import list_topics
+    from fidel_ros.io.bags import list_topics
     available = {name: kind for name, (kind, _count) in list_topics(args.bag).items()}
     topics = select_topics(available, args.topics)
     if not args.topics:

@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
-from ..settings import arg_type
+from ..core.settings import arg_type
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_answer)
 

@@ -8,7 +8,7 @@ import threading
 import time
 from typing import Callable
 
-from ..settings import check_setting
+from ..core.settings import check_setting
 from .backends import SemanticFilter, Verdict
 from .prompt import JudgeRequest
 

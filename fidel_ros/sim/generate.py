@@ -234,7 +234,7 @@ class _Generator:
         }
 
     def _write_bag(self, split: str, name: str, trace: Trace) -> None:
-        from fidel_ros.data.bags import write_episode_bag
+        from fidel_ros.io.bags import write_episode_bag
         period = round(1e9 / self.settings['rate_hz'])
         partial = self.out / '.partial' / name
         if partial.exists():

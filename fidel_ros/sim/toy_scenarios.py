@@ -15,7 +15,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from fidel_ros.data.bags import write_episode_bag
+from fidel_ros.io.bags import write_episode_bag
 from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, JOINT_NAMES, make_episode, TASK, \
     ToySceneError
 

@@ -1,0 +1,14 @@
+"""Names of the choices that the core, the CLI and the node all offer, in one place.
+
+This module imports nothing, so the CLI can build its parser without loading torch.
+"""
+
+# Temporal alignment of a query frame to the memory steps (fidel_ros.core.scoring).
+SEARCHES = ('filter', 'tracked', 'full')
+DEFAULT_SEARCH = 'filter'
+# How the demonstrations are aligned onto the memory steps (fidel_ros.tools.build).
+ALIGNMENTS = ('dtw', 'progress')
+DEFAULT_ALIGNMENT = 'dtw'
+# Threshold rules of fidel_ros.core.conformal; the monitor and replay apply the configured one.
+THRESHOLD_RULES = ('cp_fused', 'cp_space', 'cp_time', 'gaussian', 'global_quantile')
+DEFAULT_RULE = 'cp_fused'

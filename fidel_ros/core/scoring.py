@@ -1,0 +1,476 @@
+"""Per-frame anomaly scores against a memory of demonstrations (DESIGN steps 5-8).
+
+For a query frame's patch features q (P, F): the ground cost C_t to every memory step t, the
+entropic transport cost W_t, the score D_A = W_{t_min} and the heatmap
+H[p*] = min_p C_{t_min}[p, p*]. Three ways to choose t_min:
+
+- ``full``: the paper's argmin over all T steps. Steps whose lower bound (``lower_bounds``)
+  already exceeds the best cost found cannot be the argmin and are skipped (``prune``), so the
+  result is that of the exhaustive search while Sinkhorn runs on a few steps only.
+- ``filter`` (default): a forward filter over (memory step, speed)
+  (``fidel_ros.core.alignment.PhaseFilter``) driven by the joint states (or, without joints, by
+  a softmin of the cheap visual lower bound over a beam of likely steps); the frame is
+  scored by transport at the filter's most likely step only. Elapsed time comes from the
+  frame stamps, so dropped frames and another camera rate are the same model.
+- ``tracked``: a temporally consistent alignment by a window ratchet (kept for comparison). After
+  a reset the first frame is acquired by a full search; each later frame evaluates only the steps
+  from ``back_steps`` behind the previous t_min to ``window`` ahead of it (further when the
+  estimated pace is faster, and as many times further as frames were dropped since the last
+  scored one), with a penalty for going back. Progress is therefore bounded and mostly forward,
+  which keeps the speed invariance of the min over steps while a frame that looks like an
+  *earlier* time of the task (an object put back where it started) no longer matches that earlier
+  time. Loss of track: when the tracked cost exceeds ``lost_ratio`` times its running level, the
+  search is widened to every step ahead of the previous t_min (the robot may have moved faster
+  than the window allows) and the better match is kept. It is never widened backwards: a scene
+  that returns to an earlier-looking state is exactly what this strategy must report.
+
+Epsilon: unless an absolute ``epsilon`` is given, each frame uses ``epsilon_rel`` times the
+median nearest-neighbour cost of its best step by lower bound (``relative_epsilon``). All steps
+of a frame share one epsilon, so the min over steps is fair, and the choice follows the cost
+scale of the features without tuning; the full and tracked searches get the same epsilon
+whenever they agree on that step.
+"""
+
+from dataclasses import dataclass, field
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from fidel_ros.core.alignment import FilterSettings, joint_log_likelihood, PhaseFilter
+from fidel_ros.core.choices import DEFAULT_SEARCH, SEARCHES
+from fidel_ros.core.transport import PreparedMemory, relative_epsilon, sinkhorn
+
+# Scorer settings stored in the memory at build time and used live (the thresholds were
+# calibrated on scores computed with them).
+STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'back_penalty',
+                   'lost_ratio', 'reacquire_interval', 'joint_prior')
+# Longest gap between two scored frames that the filter treats as elapsed time; a longer
+# one (a stalled camera, stamps from another clock) counts as this much.
+MAX_ELAPSED_S = 10.0
+
+
+class ScoringError(ValueError):
+    """The scorer was configured wrongly or given features or joints that do not fit."""
+
+
+@dataclass
+class FrameScore:
+    """The score of one frame; ``step_costs`` is NaN for steps that were not evaluated."""
+
+    score: float
+    t_min: int
+    progress: float
+    heatmap: np.ndarray
+    step_costs: np.ndarray
+    joint_score: float
+    n_steps_evaluated: int
+    mode: str = 'full'
+    epsilon: float = math.nan
+    n_iter: int = 0
+    spread: float = math.nan      # filter: posterior std of the step (steps)
+    surprise: float = math.nan    # filter: -log predictive likelihood of the frame
+    speed: float = math.nan       # filter: posterior mean speed (x the demos' pace)
+    regress: float = 0.0          # steps behind the furthest step of the episode so far
+
+
+@dataclass
+class _Track:
+    t: int
+    speed: float = 1.0
+    level: float = math.nan
+    frames_lost: int = 0
+    warm: dict[int, torch.Tensor] = field(default_factory=dict)
+
+
+@dataclass
+class _Search:
+    costs: np.ndarray
+    objective: np.ndarray
+    epsilon: float
+    n_iter: int
+    warm: dict[int, torch.Tensor]
+
+
+def _as_tensor(value: Any, name: str) -> torch.Tensor:
+    if isinstance(value, np.ndarray):
+        value = torch.from_numpy(value)
+    if not isinstance(value, torch.Tensor):
+        raise ScoringError(f'{name} must be a torch.Tensor or numpy array; got {type(value)}')
+    return value
+
+
+class Scorer:
+    """Scores frames against a memory; stateful per episode (call ``reset`` between them).
+
+    ``memory`` is any object with ``mean`` and ``std`` (T, P, F) and optionally
+    ``joint_mean`` and ``joint_std`` (T, J) (``fidel_ros.core.memory.Memory``).
+    """
+
+    def __init__(self, memory: Any, search: str = DEFAULT_SEARCH, epsilon: float | None = None,
+                 epsilon_rel: float = 0.25, max_iter: int = 30, tol: float = 1e-2,
+                 window: int = 6, back_steps: int = 1, back_penalty: float = 0.05,
+                 lost_ratio: float = 1.5, reacquire_interval: int = 5,
+                 joint_prior: float = 0.0, warm_start: bool = True, prune: bool = True,
+                 chunk: int = 8, filter_settings: FilterSettings | None = None,
+                 device: str | torch.device = 'cpu') -> None:
+        if search not in SEARCHES:
+            raise ScoringError(f'search must be one of {SEARCHES}; got {search!r}')
+        if epsilon is not None and not epsilon > 0:
+            raise ScoringError(f'epsilon must be positive (or None for relative); got {epsilon}')
+        for name, value in (('epsilon_rel', epsilon_rel), ('max_iter', max_iter),
+                            ('window', window), ('lost_ratio', lost_ratio),
+                            ('reacquire_interval', reacquire_interval), ('chunk', chunk)):
+            if not value > 0:
+                raise ScoringError(f'{name} must be positive; got {value}')
+        if tol < 0 or back_steps < 0 or back_penalty < 0 or joint_prior < 0:
+            raise ScoringError('tol, back_steps, back_penalty and joint_prior must not be '
+                               'negative')
+        mean = _as_tensor(getattr(memory, 'mean', None), 'memory.mean')
+        std = _as_tensor(getattr(memory, 'std', None), 'memory.std')
+        self.device = torch.device(device)
+        self.prepared = PreparedMemory.from_stats(mean, std, device=self.device)
+        self.steps = self.prepared.steps
+        self.joint_mean, self.joint_std = self._joint_stats(memory)
+        self.search = search
+        self.epsilon = epsilon
+        self.epsilon_rel = epsilon_rel
+        self.max_iter = int(max_iter)
+        self.tol = tol
+        self.window = int(window)
+        self.back_steps = int(back_steps)
+        self.back_penalty = back_penalty
+        self.lost_ratio = lost_ratio
+        self.reacquire_interval = int(reacquire_interval)
+        self.joint_prior = joint_prior
+        self.warm_start = warm_start
+        self.prune = prune
+        self.chunk = int(chunk)
+        self._track: _Track | None = None
+        self.filter_settings = filter_settings or FilterSettings()
+        self.steps_per_s, self.frame_rate_hz = _pace(memory, self.steps)
+        self.phase = PhaseFilter(self.steps, self.steps_per_s, self.filter_settings)
+        self._filter_warm: dict[int, torch.Tensor] = {}
+        self._visual_level = math.nan
+        self._furthest = 0
+        # Squared costs of the steps a frame looks at, reused from frame to frame.
+        self._buffer = torch.empty(self.steps * self.prepared.patches ** 2, device=self.device)
+        # Sinkhorn potentials of the previous frame per step, to warm-start the full search.
+        self._full_warm: dict[int, torch.Tensor] = {}
+
+    def _joint_stats(self, memory: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
+        joint_mean = getattr(memory, 'joint_mean', None)
+        joint_std = getattr(memory, 'joint_std', None)
+        if joint_mean is None or joint_std is None:
+            return None, None
+        joint_mean = np.asarray(_as_tensor(joint_mean, 'memory.joint_mean').cpu(), np.float64)
+        joint_std = np.asarray(_as_tensor(joint_std, 'memory.joint_std').cpu(), np.float64)
+        if joint_mean.shape != joint_std.shape or joint_mean.shape[:1] != (self.steps,):
+            raise ScoringError(
+                f'memory joint_mean and joint_std must be ({self.steps}, J); got '
+                f'{joint_mean.shape} and {joint_std.shape}')
+        return joint_mean, np.maximum(joint_std, 1e-6)
+
+    def settings(self) -> dict[str, Any]:
+        """The settings the scores depend on, for the memory file (see ``scorer_for``)."""
+        return {'search': self.search, 'scorer': {n: getattr(self, n) for n in STORED_SETTINGS},
+                'filter': self.filter_settings.to_dict()}
+
+    def reset(self) -> None:
+        """Start a new episode: the next frame is acquired by a full search."""
+        self._track = None
+        self._full_warm = {}
+        self.phase.reset()
+        self._filter_warm = {}
+        self._visual_level = math.nan
+        self._furthest = 0
+
+    def score_episode(self, features: torch.Tensor | np.ndarray,
+                      joints: np.ndarray | None = None,
+                      stamps_ns: np.ndarray | None = None) -> list[FrameScore]:
+        """Score every frame (N, P, F) of one episode in order, after a reset; the elapsed
+        time between frames comes from ``stamps_ns`` (N,) when given, as live."""
+        features = _as_tensor(features, 'features')
+        if features.ndim != 3:
+            raise ScoringError(f'episode features must be (N, P, F); got {tuple(features.shape)}')
+        if joints is not None and len(joints) != len(features):
+            raise ScoringError(
+                f'got {len(joints)} joint states for {len(features)} frames; give one per frame')
+        if stamps_ns is not None and len(stamps_ns) != len(features):
+            raise ScoringError(
+                f'got {len(stamps_ns)} stamps for {len(features)} frames; give one per frame')
+        self.reset()
+        out = []
+        for i in range(len(features)):
+            elapsed_s = None
+            if stamps_ns is not None and i > 0:
+                elapsed_s = (int(stamps_ns[i]) - int(stamps_ns[i - 1])) * 1e-9
+            out.append(self.score(features[i], None if joints is None else joints[i],
+                                  elapsed_s=elapsed_s))
+        return out
+
+    def joint_distances(self, joints: np.ndarray | None, steps: np.ndarray) -> np.ndarray:
+        """RMS over joints of (q - joint_mean[t]) / joint_std[t] for the given steps; NaN if
+        there are no joints or the memory has no joint statistics."""
+        if joints is None or self.joint_mean is None:
+            return np.full(len(steps), np.nan)
+        joints = np.asarray(joints, np.float64).reshape(-1)
+        if joints.shape[0] != self.joint_mean.shape[1]:
+            raise ScoringError(
+                f'got {joints.shape[0]} joint positions; the memory has '
+                f'{self.joint_mean.shape[1]}')
+        z = (joints[None, :] - self.joint_mean[steps]) / self.joint_std[steps]
+        return np.sqrt(np.mean(z * z, axis=1))
+
+    def score(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None = None,
+              elapsed: int = 1, elapsed_s: float | None = None) -> FrameScore:
+        """Score one frame's patch features (P, F), with its joint positions if known.
+
+        ``elapsed`` is the number of camera frames since the previously scored one (more than
+        1 when frames were dropped): the tracked window reaches that many times further.
+        ``elapsed_s``, the stamp difference in seconds, is what the filter uses when given
+        and plausible (else ``elapsed`` frames at the demonstrations' frame rate).
+        """
+        if not isinstance(elapsed, (int, np.integer)) or elapsed < 1:
+            raise ScoringError(f'elapsed must be a whole number of frames >= 1; got {elapsed!r}')
+        if self.search == 'filter':
+            frame = self._score_filtered(features, joints,
+                                         self._elapsed_seconds(elapsed, elapsed_s))
+        else:
+            frame = self._score_searched(features, joints, int(elapsed))
+        frame.regress = float(max(self._furthest - frame.t_min, 0))
+        self._furthest = max(self._furthest, frame.t_min)
+        return frame
+
+    def _score_searched(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+                        elapsed: int) -> FrameScore:
+        """The full or tracked search (the min over a set of steps)."""
+        query = self.prepared.query_terms(self._check_features(features))
+        joint_dist = self.joint_distances(joints, np.arange(self.steps))
+        track = self._track
+        if self.search == 'full' or track is None:
+            steps = np.arange(self.steps)
+            warm = self._full_warm if self.search == 'full' else None
+            result = self._evaluate(query, steps, np.ones(self.steps), joint_dist, warm)
+            mode = 'full'
+        else:
+            result, steps, mode = self._tracked(query, track, joint_dist, elapsed)
+        t_min = int(np.nanargmin(result.objective))
+        cost_t = self._costs(query, np.array([t_min]))[0]
+        heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
+        score = float(result.costs[t_min])
+        self._update_track(track, t_min, score, mode, result.warm, elapsed)
+        return FrameScore(
+            score=score, t_min=t_min, progress=t_min / max(self.steps - 1, 1),
+            heatmap=heatmap, step_costs=result.costs,
+            joint_score=float(joint_dist[t_min]),
+            n_steps_evaluated=int(np.isfinite(result.costs).sum()), mode=mode,
+            epsilon=result.epsilon, n_iter=result.n_iter)
+
+    def _elapsed_seconds(self, elapsed: int, elapsed_s: float | None) -> float:
+        if elapsed_s is not None and math.isfinite(elapsed_s) and elapsed_s > 0:
+            return min(float(elapsed_s), MAX_ELAPSED_S)
+        return min(elapsed / self.frame_rate_hz, MAX_ELAPSED_S)
+
+    def _score_filtered(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+                        elapsed_s: float) -> FrameScore:
+        """Filter the phase, then score the frame by transport at the most likely step."""
+        features = self._check_features(features)
+        query = self.prepared.query_terms(features)
+        prior = self.phase.predict(elapsed_s)
+        use_joints = joints is not None and self.joint_mean is not None
+        if use_joints:
+            self._check_joints(joints)
+            log_evidence = joint_log_likelihood(joints, self.joint_mean, self.joint_std,
+                                                self.filter_settings.dof)
+        else:
+            log_evidence = self._visual_evidence(query, self.phase.beam(prior))
+        belief = self.phase.update(prior, log_evidence)
+        step = belief.step
+        result = self._evaluate(query, np.array([step]), np.ones(1),
+                                np.full(self.steps, np.nan), self._filter_warm)
+        self._filter_warm = {**self._filter_warm, **result.warm}
+        cost_t = self._costs(query, np.array([step]))[0]
+        heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
+        joint_score = float(self.joint_distances(joints, np.array([step]))[0]) \
+            if use_joints else math.nan
+        return FrameScore(
+            score=float(result.costs[step]), t_min=step,
+            progress=step / max(self.steps - 1, 1), heatmap=heatmap,
+            step_costs=result.costs, joint_score=joint_score, n_steps_evaluated=1,
+            mode='filter', epsilon=result.epsilon, n_iter=result.n_iter,
+            spread=belief.spread, surprise=belief.surprise, speed=belief.speed)
+
+    def _visual_evidence(self, query: torch.Tensor, beam: np.ndarray) -> np.ndarray:
+        """Softmin of the transport lower bound over the beam: a cost ``visual_temperature``
+        times the nominal level above the best is e times less likely."""
+        _, bounds = self.prepared.squared_costs(query, torch.as_tensor(beam), out=self._buffer)
+        bounds = bounds.cpu().numpy().astype(np.float64)
+        best = float(bounds.min())
+        level = best if not math.isfinite(self._visual_level) else self._visual_level
+        self._visual_level = 0.9 * level + 0.1 * best if math.isfinite(self._visual_level) \
+            else best
+        scale = self.filter_settings.visual_temperature * max(self._visual_level, 1e-9)
+        log_evidence = np.full(self.steps, -np.inf)
+        log_evidence[beam] = -(bounds - best) / scale
+        return log_evidence
+
+    def _check_features(self, features: torch.Tensor | np.ndarray) -> torch.Tensor:
+        features = _as_tensor(features, 'features')
+        expected = (self.prepared.patches, self.prepared.feature_dim)
+        if tuple(features.shape) != expected:
+            raise ScoringError(
+                f'features must be {expected} (patches, feature dim) like the memory; got '
+                f'{tuple(features.shape)}: use the encoder that built the memory')
+        return features
+
+    def _check_joints(self, joints: np.ndarray) -> None:
+        size = np.asarray(joints).reshape(-1).shape[0]
+        if self.joint_mean is not None and size != self.joint_mean.shape[1]:
+            raise ScoringError(f'got {size} joint positions; the memory has '
+                               f'{self.joint_mean.shape[1]}')
+
+    def _costs(self, query: torch.Tensor, steps: np.ndarray) -> torch.Tensor:
+        return self.prepared.costs_from_terms(query, torch.as_tensor(steps))
+
+    def _tracked(self, query: torch.Tensor, track: _Track, joint_dist: np.ndarray,
+                 elapsed: int) -> tuple[_Search, np.ndarray, str]:
+        ahead = max(self.window, int(math.ceil(2.0 * track.speed)) + 1) * elapsed
+        low = max(0, track.t - self.back_steps)
+        high = min(self.steps - 1, track.t + ahead)
+        steps = np.arange(low, high + 1)
+        penalty = 1.0 + self.back_penalty * np.maximum(track.t - steps, 0)
+        result = self._evaluate(query, steps, penalty, joint_dist, track.warm)
+        best = float(np.nanmin(result.costs))
+        lost = math.isfinite(track.level) and best > self.lost_ratio * track.level
+        if not lost:
+            return result, steps, 'tracked'
+        track.frames_lost += 1
+        if high >= self.steps - 1 or (track.frames_lost - 1) % self.reacquire_interval:
+            return result, steps, 'lost'
+        # Widen forwards only, with the epsilon of the tracked window so costs compare.
+        wider = np.arange(low, self.steps)
+        penalty = 1.0 + self.back_penalty * np.maximum(track.t - wider, 0)
+        widened = self._evaluate(query, wider, penalty, joint_dist, track.warm,
+                                 epsilon=result.epsilon)
+        if np.nanmin(widened.objective) < np.nanmin(result.objective):
+            return widened, wider, 'reacquired'
+        return result, steps, 'lost'
+
+    def _update_track(self, track: _Track | None, t_min: int, score: float, mode: str,
+                      warm: dict[int, torch.Tensor], elapsed: int) -> None:
+        if self.search == 'full':
+            self._full_warm = warm
+            return
+        if track is None:
+            self._track = _Track(t=t_min, level=score, warm=warm)
+            return
+        if mode in ('tracked', 'reacquired'):
+            step = min(max(t_min - track.t, 0), 2 * self.window * elapsed) / elapsed
+            track.speed = 0.8 * track.speed + 0.2 * step
+            track.level = score if mode == 'reacquired' else 0.9 * track.level + 0.1 * score
+            track.frames_lost = 0
+        track.t = t_min
+        track.warm = warm
+
+    def _evaluate(self, query: torch.Tensor, steps: np.ndarray, penalty: np.ndarray,
+                  joint_dist: np.ndarray, warm: dict[int, torch.Tensor] | None,
+                  epsilon: float | None = None) -> _Search:
+        """Transport costs for ``steps``, skipping those that cannot win when pruning.
+
+        The objective is cost * penalty (+ joint_prior * joint distance); its lower bound is
+        the same expression with the cost's lower bound.
+        """
+        squared, bounds = self.prepared.squared_costs(query, torch.as_tensor(steps),
+                                                      out=self._buffer)
+        bounds = bounds.cpu().numpy().astype(np.float64)
+        prior = np.zeros(len(steps))
+        if self.joint_prior > 0 and np.isfinite(joint_dist).all():
+            prior = self.joint_prior * joint_dist[steps]
+        bound_objective = bounds * penalty + prior
+        order = np.argsort(bound_objective, kind='stable')
+        if epsilon is None:
+            epsilon = self.epsilon
+        if epsilon is None:
+            epsilon = relative_epsilon(self._from_squared(squared, order[:1])[0].T,
+                                       self.epsilon_rel)
+        step_costs = np.full(self.steps, np.nan)
+        objective = np.full(self.steps, np.nan)
+        new_warm: dict[int, torch.Tensor] = {}
+        best = math.inf
+        n_iter = 0
+        for start in range(0, len(order), self.chunk if self.prune else len(order)):
+            chunk = order[start:start + (self.chunk if self.prune else len(order))]
+            if self.prune:
+                chunk = chunk[bound_objective[chunk] < best]
+                if len(chunk) == 0:
+                    break
+            log_v0 = self._warm_start(steps[chunk], warm, epsilon)
+            log_u0 = None if log_v0 is None else torch.zeros(
+                len(chunk), self.prepared.patches, device=self.device)
+            result = sinkhorn(self._from_squared(squared, chunk), epsilon,
+                              max_iter=self.max_iter, tol=self.tol, log_u0=log_u0,
+                              log_v0=log_v0)
+            n_iter = max(n_iter, result.n_iter)
+            values = result.cost.cpu().numpy().astype(np.float64)
+            step_costs[steps[chunk]] = values
+            objective[steps[chunk]] = values * penalty[chunk] + prior[chunk]
+            best = min(best, float(np.nanmin(objective[steps[chunk]])))
+            for i, step in enumerate(steps[chunk]):
+                new_warm[int(step)] = result.log_v[i] * epsilon
+        return _Search(costs=step_costs, objective=objective, epsilon=epsilon, n_iter=n_iter,
+                       warm=new_warm)
+
+    def _from_squared(self, squared: torch.Tensor, positions: np.ndarray) -> torch.Tensor:
+        index = torch.as_tensor(positions, device=squared.device)
+        return self.prepared.costs_from_squared(squared.index_select(0, index))
+
+    def _warm_start(self, steps: np.ndarray, warm: dict[int, torch.Tensor] | None,
+                    epsilon: float) -> torch.Tensor | None:
+        """Log column scalings from the previous frame's potentials per step (those of the
+        nearest cached step for one not evaluated then), at this frame's epsilon."""
+        if not self.warm_start or not warm:
+            return None
+        cached = np.array(sorted(warm))
+        nearest = [int(cached[np.argmin(np.abs(cached - step))]) for step in steps]
+        return torch.stack([warm[step] for step in nearest]) / epsilon
+
+
+def _pace(memory: Any, steps: int) -> tuple[float, float]:
+    """(memory steps per second, camera frames per second) of the demonstrations.
+
+    From the memory's ``pace`` metadata (build-memory measures it from the stamps); a memory
+    without it is taken to advance (T - 1) / (median length - 1) steps per frame at 1 frame/s.
+    """
+    metadata = getattr(memory, 'metadata', None) or {}
+    pace = metadata.get('pace') or {}
+    steps_per_s = float(pace.get('steps_per_s') or 0.0)
+    frame_rate = float(pace.get('frame_rate_hz') or 0.0)
+    if steps_per_s > 0 and frame_rate > 0:
+        return steps_per_s, frame_rate
+    lengths = metadata.get('episode_lengths') or [steps]
+    frames = max(float(np.median(lengths)), 2.0)
+    return max(steps - 1, 1) / (frames - 1), 1.0
+
+
+def scorer_for(memory: Any, search: str | None = None,
+               device: str | torch.device = 'cpu') -> Scorer:
+    """The scorer a memory was calibrated with: its search and filter settings, as stored.
+
+    Build-memory calibrates with this scorer and the pipeline scores live frames with it,
+    so the thresholds apply to exactly the scores they were calibrated on.
+    """
+    metadata = getattr(memory, 'metadata', None) or {}
+    calibrated = str(metadata.get('search', 'tracked'))
+    search = search or calibrated
+    stored = dict(metadata.get('scorer') or {})
+    unknown = sorted(set(stored) - set(STORED_SETTINGS))
+    try:
+        if unknown:
+            raise ValueError(f'unknown scorer settings {unknown}')
+        settings = FilterSettings.from_dict(metadata.get('filter'))
+        return Scorer(memory, search=search, filter_settings=settings, device=device, **stored)
+    except ValueError as exc:
+        raise ScoringError(f'the memory stores invalid scorer settings: {exc}; rebuild it '
+                           'with fidel build-memory') from exc

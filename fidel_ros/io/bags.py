@@ -1,0 +1,410 @@
+"""ROS 2 bags (rosbag2, sqlite3 or MCAP) as streamed episodes, read and written with rosbags."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.typesys import Stores, get_typestore
+
+from fidel_ros.io.images import (ImageDecodeError, check_rgb, image_msg_to_rgb,
+                                 rgb_to_image_fields, rgb_to_jpeg)
+
+DEFAULT_IMAGE_TOPIC = '/camera/image_raw'
+DEFAULT_JOINT_TOPIC = '/joint_states'
+IMAGE_TYPE = 'sensor_msgs/msg/Image'
+COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'
+JOINT_TYPE = 'sensor_msgs/msg/JointState'
+IMAGE_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
+BAG_SUFFIXES = ('.mcap', '.db3')
+# images held back while waiting for the joint state that follows them
+_MAX_PENDING = 32
+
+_TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+class BagError(ValueError):
+    """A bag cannot be read or written as asked."""
+
+
+class EpisodeNotFoundError(FileNotFoundError):
+    """A path given as an episode or a folder of episodes holds none."""
+
+
+@dataclass
+class Frame:
+    """One image of an episode with the joint state nearest in time."""
+
+    index: int
+    stamp_ns: int
+    rgb: np.ndarray
+    joints: np.ndarray | None
+    frame_id: str = ''
+
+
+def typestore() -> Any:
+    """The ROS 2 Jazzy typestore used for all (de)serialisation here."""
+    return _TYPESTORE
+
+
+def _stamp_ns(msg: Any, fallback: int) -> int:
+    stamp = getattr(getattr(msg, 'header', None), 'stamp', None)
+    if stamp is None:
+        return fallback
+    value = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return value if value > 0 else fallback
+
+
+def is_bag_path(path: Path) -> bool:
+    """True for a rosbag2 directory or a bare .mcap/.db3 file."""
+    if path.is_dir():
+        return (path / 'metadata.yaml').is_file()
+    return path.is_file() and path.suffix in BAG_SUFFIXES
+
+
+def episode_name(path: str | Path) -> str:
+    """Episode name of a bag: the directory's name, or a bare file's stem."""
+    path = Path(path)
+    return path.name if path.is_dir() else path.stem
+
+
+def _open_reader(path: Path) -> Reader:
+    if not path.exists():
+        raise EpisodeNotFoundError(f'bag {path} does not exist')
+    if not is_bag_path(path):
+        raise BagError(
+            f'{path} is not a ROS 2 bag: expected a directory with metadata.yaml, '
+            'or a .mcap or .db3 file')
+    try:
+        reader = Reader(path)
+        reader.open()
+    except (ReaderError, OSError, ValueError, KeyError, IndexError) as err:
+        raise BagError(f'cannot open bag {path}: {err} (truncated or corrupt? an MCAP file '
+                       'cut short can often be repaired with `mcap recover`)') from None
+    return reader
+
+
+class Episode:
+    """A bag read as a sequence of frames, streamed: iterating never loads the whole bag.
+
+    Frames that cannot be decoded are skipped: ``skipped`` counts them, ``skipped_frames``
+    lists their indices and ``skip_reasons`` says why ('frame N: ...').
+    Each iteration re-reads the bag from the start and resets the skip counters. Frames
+    of any size are yielded: their consumer decides (the pipeline skips, one by one, the
+    frames whose size is not the memory's; build-memory those that differ from the
+    demonstrations' size).
+    """
+
+    def __init__(self, path: str | Path, image_topic: str = DEFAULT_IMAGE_TOPIC,
+                 joint_topic: str | None = DEFAULT_JOINT_TOPIC) -> None:
+        self.path = Path(path)
+        self.name = episode_name(self.path)
+        self.image_topic = image_topic
+        reader = _open_reader(self.path)
+        try:
+            topics = {name: (info.msgtype, info.msgcount) for name, info in reader.topics.items()}
+        finally:
+            reader.close()
+        images = sorted(name for name, (kind, _) in topics.items() if kind in IMAGE_TYPES)
+        if image_topic not in topics:
+            listed = ', '.join(f'{t} ({topics[t][0]})' for t in images) or 'none'
+            raise BagError(
+                f'bag {self.path} has no topic {image_topic!r}; its image topics are: {listed}. '
+                'Choose one with --image-topic.')
+        self.image_type, self._count = topics[image_topic]
+        if self.image_type not in IMAGE_TYPES:
+            raise BagError(
+                f'topic {image_topic!r} in bag {self.path} is {self.image_type}, not an image '
+                f'topic; image topics are: {", ".join(images) or "none"}')
+        self.joint_topic = joint_topic if joint_topic in topics else None
+        if self.joint_topic is not None and topics[self.joint_topic][0] != JOINT_TYPE:
+            raise BagError(
+                f'topic {joint_topic!r} in bag {self.path} is {topics[joint_topic][0]}, '
+                f'not {JOINT_TYPE}')
+        self.skipped = 0
+        self.skip_reasons: list[str] = []
+        self.skipped_frames: list[int] = []
+        # names of the joint state's positions, once a joint state has been read
+        self.joint_names: list[str] | None = None
+
+    @property
+    def has_joints(self) -> bool:
+        return self.joint_topic is not None
+
+    def __len__(self) -> int:
+        return int(self._count)
+
+    def __repr__(self) -> str:
+        return f'Episode({self.name!r}, {len(self)} frames, path={str(self.path)!r})'
+
+    def _skip(self, index: int, reason: str) -> None:
+        self.skipped += 1
+        self.skipped_frames.append(index)
+        self.skip_reasons.append(f'frame {index}: {reason}')
+
+    def __iter__(self) -> Iterator[Frame]:
+        self.skipped = 0
+        self.skip_reasons = []
+        self.skipped_frames = []
+        topics = [self.image_topic] + ([self.joint_topic] if self.joint_topic else [])
+        # pending: (index, stamp, rgb, frame_id) waiting for a later joint state
+        pending: deque[tuple[int, int, np.ndarray, str]] = deque()
+        before: tuple[int, np.ndarray] | None = None
+        index = -1
+
+        def nearest(stamp: int, after: tuple[int, np.ndarray] | None) -> np.ndarray | None:
+            options = [j for j in (before, after) if j is not None]
+            if not options:
+                return None
+            return min(options, key=lambda j: abs(j[0] - stamp))[1]
+
+        for topic, msgtype, timestamp, raw in iter_raw_messages(self.path, topics):
+            if topic == self.joint_topic:
+                try:
+                    msg = _TYPESTORE.deserialize_cdr(raw, msgtype)
+                    joint = (_stamp_ns(msg, timestamp), np.array(msg.position, dtype=np.float64))
+                    if self.joint_names is None and len(msg.name) == len(msg.position):
+                        self.joint_names = [str(name) for name in msg.name] or None
+                except Exception:  # noqa: BLE001 - a bad joint message is just ignored
+                    continue
+                while pending and pending[0][1] <= joint[0]:
+                    i, stamp, rgb, frame_id = pending.popleft()
+                    yield Frame(i, stamp, rgb, nearest(stamp, joint), frame_id)
+                before = joint
+                continue
+            index += 1
+            try:
+                msg = _TYPESTORE.deserialize_cdr(raw, msgtype)
+                rgb = image_msg_to_rgb(msg)
+            except ImageDecodeError as err:
+                self._skip(index, str(err))
+                continue
+            except Exception as err:  # noqa: BLE001 - corrupt CDR of one message
+                self._skip(index, f'cannot deserialize {msgtype}: {err}')
+                continue
+            stamp = _stamp_ns(msg, timestamp)
+            frame_id = str(getattr(getattr(msg, 'header', None), 'frame_id', ''))
+            if self.joint_topic is None:
+                yield Frame(index, stamp, rgb, None, frame_id)
+                continue
+            pending.append((index, stamp, rgb, frame_id))
+            while len(pending) > _MAX_PENDING:
+                i, stamp, rgb, frame_id = pending.popleft()
+                yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id)
+        while pending:
+            i, stamp, rgb, frame_id = pending.popleft()
+            yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id)
+
+
+def open_episode(path: Any, image_topic: str = DEFAULT_IMAGE_TOPIC,
+                 joint_topic: str | None = DEFAULT_JOINT_TOPIC,
+                 camera: str | None = None) -> Any:
+    """Open a bag (directory, .mcap, .db3) or an ``EpisodeSource`` as an episode.
+
+    ``camera`` (a LeRobot camera key) only applies to LeRobot sources. A missing joint
+    topic is not an error: the frames then carry ``joints=None``.
+    """
+    if isinstance(path, EpisodeSource):
+        return path.open(image_topic=image_topic, joint_topic=joint_topic,
+                         camera=camera)
+    return Episode(path, image_topic=image_topic, joint_topic=joint_topic)
+
+
+def iter_raw_messages(path: str | Path, topics: Sequence[str] | None = None
+                      ) -> Iterator[tuple[str, str, int, bytes]]:
+    """Yield (topic, msgtype, timestamp_ns, raw CDR bytes) in time order.
+
+    ``topics=None`` yields every topic. Raises BagError naming the file when the bag is
+    truncated or corrupt, also partway through. MCAP chunks that carry a CRC (rosbag2's
+    MCAP plugin writes them, zstd and lz4 chunks included) are verified by rosbags as they
+    are read; a chunk with CRC 0 (absent; rosbags' own writer, so fidel sim's bags) is not,
+    and sqlite3 bags have no checksum: corruption there shows only if it breaks decoding.
+    """
+    path = Path(path)
+    reader = _open_reader(path)
+    try:
+        connections = [c for c in reader.connections if topics is None or c.topic in topics]
+        if not connections:
+            return
+        try:
+            for connection, timestamp, raw in reader.messages(connections=connections):
+                yield connection.topic, connection.msgtype, int(timestamp), bytes(raw)
+        except (ReaderError, OSError, ValueError, KeyError, IndexError, EOFError) as err:
+            raise BagError(f'cannot read bag {path}: {err} (truncated or corrupt?)') from None
+        except Exception as err:  # noqa: BLE001 - storage libraries raise their own types
+            if type(err).__module__.split('.')[0] in ('mcap', 'sqlite3', 'zstandard', 'lz4'):
+                raise BagError(f'cannot read bag {path}: {err} (truncated or corrupt?)') \
+                    from None
+            raise
+    finally:
+        reader.close()
+
+
+def list_topics(path: str | Path) -> dict[str, tuple[str, int]]:
+    """Topics of a bag: name -> (message type, message count)."""
+    reader = _open_reader(Path(path))
+    try:
+        return {name: (info.msgtype, info.msgcount) for name, info in reader.topics.items()}
+    finally:
+        reader.close()
+
+
+def write_episode_bag(path: str | Path,
+                      frames: Iterable[tuple[int, np.ndarray, np.ndarray | None]],
+                      storage: str = 'mcap', compressed: bool = False,
+                      image_topic: str = DEFAULT_IMAGE_TOPIC,
+                      joint_topic: str = DEFAULT_JOINT_TOPIC,
+                      joint_names: Sequence[str] | None = None,
+                      frame_id: str = 'camera', encoding: str = 'rgb8',
+                      jpeg_quality: int = 90, version: int = 9) -> Path:
+    """Write (stamp_ns, rgb, joint positions or None) tuples as a rosbag2 bag directory.
+
+    Images are sensor_msgs/Image (``encoding``: rgb8, bgr8, rgba8, bgra8, mono8) or, with
+    ``compressed``, sensor_msgs/CompressedImage JPEG; joint positions, when given, become
+    sensor_msgs/JointState at the same stamp. Header stamps and bag timestamps equal
+    ``stamp_ns``. Returns the bag directory.
+    """
+    path = Path(path)
+    plugins = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+    if storage not in plugins:
+        raise BagError(f'unknown bag storage {storage!r}; use mcap or sqlite3')
+    if path.exists():
+        raise BagError(f'{path} exists already; rosbag2 bags are never overwritten')
+    Image = _TYPESTORE.types[IMAGE_TYPE]
+    CompressedImage = _TYPESTORE.types[COMPRESSED_TYPE]
+    JointState = _TYPESTORE.types[JOINT_TYPE]
+    Header = _TYPESTORE.types['std_msgs/msg/Header']
+    Time = _TYPESTORE.types['builtin_interfaces/msg/Time']
+    empty = np.zeros(0, np.float64)
+    try:
+        writer = Writer(path, version=version, storage_plugin=plugins[storage])
+    except WriterError as err:
+        raise BagError(f'cannot write bag {path}: {err}') from None
+    with writer:
+        image_type = COMPRESSED_TYPE if compressed else IMAGE_TYPE
+        image_conn = writer.add_connection(image_topic, image_type, typestore=_TYPESTORE)
+        joint_conn = None
+        for n, (stamp_ns, rgb, joints) in enumerate(frames):
+            stamp_ns = int(stamp_ns)
+            if stamp_ns < 0:
+                raise BagError(f'frame {n}: negative stamp {stamp_ns}')
+            time = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+            header = Header(stamp=time, frame_id=frame_id)
+            if compressed:
+                data = np.frombuffer(rgb_to_jpeg(check_rgb(rgb), jpeg_quality), np.uint8)
+                msg: Any = CompressedImage(header=header, format='jpeg', data=data)
+            else:
+                msg = Image(header=header, **rgb_to_image_fields(rgb, encoding))
+            writer.write(image_conn, stamp_ns, _TYPESTORE.serialize_cdr(msg, image_type))
+            if joints is None:
+                continue
+            position = np.asarray(joints, dtype=np.float64).reshape(-1)
+            if joint_conn is None:
+                joint_conn = writer.add_connection(joint_topic, JOINT_TYPE, typestore=_TYPESTORE)
+            names = list(joint_names) if joint_names is not None else [
+                f'joint_{i}' for i in range(position.size)]
+            if len(names) != position.size:
+                raise BagError(f'frame {n}: {position.size} joint positions but '
+                               f'{len(names)} joint names')
+            state = JointState(header=Header(stamp=time, frame_id=''), name=names,
+                               position=position, velocity=empty, effort=empty)
+            writer.write(joint_conn, stamp_ns, _TYPESTORE.serialize_cdr(state, JOINT_TYPE))
+    return path
+
+
+@dataclass(frozen=True)
+class EpisodeSource:
+    """Where one episode comes from: a bag, or one episode of a LeRobot dataset."""
+
+    name: str
+    path: Path
+    kind: str = 'bag'  # 'bag' or 'lerobot'
+    episode_index: int | None = None
+    state_key: str = 'observation.state'  # LeRobot: the feature holding the joint states
+
+    def open(self, image_topic: str = DEFAULT_IMAGE_TOPIC,
+             joint_topic: str | None = DEFAULT_JOINT_TOPIC,
+             camera: str | None = None) -> Any:
+        """Open as an episode (``Episode`` or ``LeRobotEpisode``)."""
+        if self.kind == 'lerobot':
+            from fidel_ros.io.lerobot import LeRobotDataset
+            assert self.episode_index is not None
+            return LeRobotDataset(self.path).episode(self.episode_index, camera=camera,
+                                                     state_key=self.state_key)
+        return Episode(self.path, image_topic=image_topic, joint_topic=joint_topic)
+
+    def __fspath__(self) -> str:
+        # lets bag sources be passed where a path is expected
+        if self.kind != 'bag':
+            raise TypeError(f'LeRobot episode {self.name!r} is not a single file or directory')
+        return str(self.path)
+
+
+def _is_lerobot(path: Path) -> bool:
+    return (path / 'meta' / 'info.json').is_file()
+
+
+def find_episodes(paths: Iterable[str | Path],
+                  lerobot_lister: Callable[..., list[EpisodeSource]] | None = None,
+                  episodes: set[int] | None = None,
+                  state_key: str | None = None) -> list[EpisodeSource]:
+    """Expand bag directories, bare .mcap/.db3 files, folders of bags and LeRobot datasets.
+
+    Folders are searched one level deep (sorted by name). LeRobot episodes are named
+    ``<dataset directory>/episode_000000``; ``episodes`` selects episode indices of every
+    LeRobot dataset given (see lerobot.parse_episode_selection) and ``state_key`` is their
+    joint-state feature. Raises EpisodeNotFoundError for a path that does not exist or holds
+    no episode, BagError for duplicate episode names (results and labels are keyed by name).
+    """
+    found = _find(paths, lerobot_lister, episodes)
+    if episodes is not None and not any(s.kind == 'lerobot' for s in found):
+        raise BagError('--episodes selects episodes of LeRobot datasets, but none was given; '
+                       'name the bags to use instead')
+    if state_key is not None:
+        found = [replace(s, state_key=state_key) if s.kind == 'lerobot' else s
+                 for s in found]
+    names: dict[str, Path] = {}
+    for source in found:
+        if source.name in names:
+            what = ('two LeRobot datasets in directories of the same name both have an '
+                    'episode' if source.kind == 'lerobot' else 'two episodes are both')
+            raise BagError(
+                f'{what} named {source.name!r} ({names[source.name]} and {source.path}); '
+                'rename one directory, results and labels are keyed by episode name')
+        names[source.name] = source.path
+    return found
+
+
+def _find(paths: Iterable[str | Path],
+          lerobot_lister: Callable[..., list[EpisodeSource]] | None,
+          episodes: set[int] | None) -> list[EpisodeSource]:
+    found: list[EpisodeSource] = []
+    for raw in paths:
+        path = Path(raw)
+        if not path.exists():
+            raise EpisodeNotFoundError(f'{path} does not exist')
+        if is_bag_path(path):
+            found.append(EpisodeSource(episode_name(path), path))
+        elif path.is_dir() and _is_lerobot(path):
+            if lerobot_lister is None:
+                from fidel_ros.io.lerobot import list_lerobot_episodes
+                lerobot_lister = list_lerobot_episodes
+            found.extend(lerobot_lister(path, episodes) if episodes is not None
+                         else lerobot_lister(path))
+        elif path.is_dir():
+            inner = [p for p in sorted(path.iterdir()) if is_bag_path(p) or
+                     (p.is_dir() and _is_lerobot(p))]
+            if not inner:
+                raise EpisodeNotFoundError(
+                    f'{path} holds no ROS 2 bag (directory with metadata.yaml, .mcap or .db3 '
+                    'file) and is not a LeRobot dataset (meta/info.json)')
+            found.extend(_find(inner, lerobot_lister, episodes))
+        else:
+            raise BagError(f'{path} is not a bag: expected a .mcap or .db3 file, a bag '
+                           'directory, a folder of bags or a LeRobot dataset')
+    return found

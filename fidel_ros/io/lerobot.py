@@ -1,0 +1,458 @@
+"""LeRobot datasets on disk (v2.x and v3.0 layouts) as streamed episodes.
+
+v2.x: ``meta/info.json`` with ``data_path`` / ``video_path`` templates (keys
+``episode_chunk``, ``episode_index``, ``video_key``), ``meta/episodes.jsonl``, one parquet
+file and one MP4 per camera per episode.
+v3.0: ``meta/episodes/chunk-*/file-*.parquet`` rows give, per episode, the data file
+(``data/chunk_index``, ``data/file_index``) and, per camera, the video file and the span
+``videos/<key>/from_timestamp`` .. ``to_timestamp`` inside it; several episodes share files.
+
+Frames are decoded with PyAV one at a time; ``observation.state`` (or another state key)
+gives the joint states. Each parquet row is one frame; its video frame is the one nearest to
+``from_timestamp + timestamp``. Rows without a decodable video frame are skipped and counted.
+
+Episodes are named ``<dataset>/episode_000000`` (the dataset directory's name, then
+LeRobot's own file stem), so that several datasets can be replayed and labelled together.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+from collections.abc import Generator, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import av
+import numpy as np
+import pyarrow.parquet as pq
+from PIL import Image as PILImage
+
+from fidel_ros.io.bags import EpisodeSource, Frame
+
+STATE_KEY = 'observation.state'
+
+
+class LeRobotError(ValueError):
+    """A LeRobot dataset is malformed or does not hold what was asked for."""
+
+
+def parse_episode_selection(text: str | None) -> set[int] | None:
+    """'0-9,12' -> {0, ..., 9, 12} (inclusive ranges, as LeRobot's tools take them)."""
+    if text is None or not str(text).strip():
+        return None
+    selected: set[int] = set()
+    for item in str(text).split(','):
+        item = item.strip()
+        match = re.fullmatch(r'(\d+)(?:\s*-\s*(\d+))?', item)
+        if match is None:
+            raise LeRobotError(f'bad episode selection {item!r} in {text!r}: use indices and '
+                               'inclusive ranges, e.g. --episodes 0-9,12')
+        first = int(match.group(1))
+        last = int(match.group(2)) if match.group(2) is not None else first
+        if last < first:
+            raise LeRobotError(f'bad episode range {item!r}: {last} < {first}')
+        selected.update(range(first, last + 1))
+    return selected
+
+
+@dataclass(frozen=True)
+class _EpisodeInfo:
+    index: int
+    length: int
+    tasks: tuple[str, ...]
+    data_file: Path
+    # camera key -> (video file, offset of the episode in it in seconds)
+    videos: dict[str, tuple[Path, float]]
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise LeRobotError(f'{path} is missing: not a LeRobot dataset') from None
+    except json.JSONDecodeError as err:
+        raise LeRobotError(f'{path} is not valid JSON: {err}') from None
+
+
+def _format(template: str, **values: Any) -> str:
+    try:
+        return template.format(**values)
+    except (KeyError, IndexError, ValueError) as err:
+        raise LeRobotError(f'cannot fill path template {template!r}: {err}') from None
+
+
+class LeRobotDataset:
+    """Index of a LeRobot dataset directory (metadata only; frames stream on demand)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise LeRobotError(f'{self.root} is not a directory')
+        self.info: dict[str, Any] = _read_json(self.root / 'meta' / 'info.json')
+        self.version = str(self.info.get('codebase_version', ''))
+        if not self.version.startswith(('v2', 'v3')):
+            raise LeRobotError(
+                f'{self.root}: unsupported LeRobot codebase_version {self.version!r} '
+                '(supported: v2.x, v3.0)')
+        self.fps = float(self.info.get('fps', 0) or 0)
+        if self.fps <= 0:
+            raise LeRobotError(f'{self.root}/meta/info.json has no positive fps')
+        features = self.info.get('features')
+        if not isinstance(features, dict):
+            raise LeRobotError(f'{self.root}/meta/info.json has no features dict')
+        self.features: dict[str, Any] = features
+        self.camera_keys = [k for k, v in features.items()
+                            if isinstance(v, dict) and v.get('dtype') in ('video', 'image')]
+        if self.version.startswith('v2'):
+            self._episodes = self._index_v2()
+        else:
+            self._episodes = self._index_v3()
+
+    @property
+    def name(self) -> str:
+        """The dataset's name in episode names: its directory's name."""
+        return self.root.resolve().name
+
+    def tasks(self) -> list[str]:
+        """Task texts of the dataset's episodes, most frequent first (ties by first seen)."""
+        counts: dict[str, int] = {}
+        for index in self.episode_indices:
+            for task in self._episodes[index].tasks:
+                counts[task] = counts.get(task, 0) + 1
+        if not counts:
+            counts = {t: 1 for t in self._tasks_table()}
+        return sorted(counts, key=lambda t: -counts[t])
+
+    def _tasks_table(self) -> list[str]:
+        """meta/tasks.jsonl (v2) or meta/tasks.parquet (v3), in task_index order."""
+        meta = self.root / 'meta'
+        rows: list[tuple[int, str]] = []
+        try:
+            if (meta / 'tasks.jsonl').is_file():
+                for line in (meta / 'tasks.jsonl').read_text().splitlines():
+                    if line.strip():
+                        row = json.loads(line)
+                        rows.append((int(row.get('task_index', len(rows))), str(row['task'])))
+            elif (meta / 'tasks.parquet').is_file():
+                # LeRobot v3 writes the task text as the (pandas) index of the table
+                table = pq.read_table(meta / 'tasks.parquet').to_pylist()
+                for n, row in enumerate(table):
+                    text = row.get('task', row.get('__index_level_0__'))
+                    if text is not None:
+                        rows.append((int(row.get('task_index', n)), str(text)))
+        except Exception as err:  # noqa: BLE001 - json and pyarrow raise several types
+            raise LeRobotError(f'{meta}: cannot read the tasks table: {err}') from None
+        return [text for _, text in sorted(rows)]
+
+    def camera_storage(self, camera_key: str | None = None) -> dict[str, Any]:
+        """How a camera's frames are stored: video (codec, pixel format) or images (format)."""
+        key = self._camera(camera_key)
+        feature = self.features[key]
+        if feature['dtype'] == 'image':
+            for index in self.episode_indices[:1]:
+                row = next(iter(self.episode(index, key)._rows()), None)
+                value = row.get(key) if row else None
+                data = value.get('bytes') if isinstance(value, dict) else value
+                if data:
+                    from fidel_ros.io.storage import image_bytes_storage
+                    return image_bytes_storage(bytes(data))
+            return {'kind': 'image'}
+        info = feature.get('info') or {}
+        codec = info.get('video.codec')
+        storage: dict[str, Any] = {'kind': 'video', 'codec': codec,
+                                   'pix_fmt': info.get('video.pix_fmt')}
+        if not codec:
+            for index in self.episode_indices[:1]:
+                file = self._episodes[index].videos.get(key, (None, 0.0))[0]
+                if file is not None and file.is_file():
+                    try:
+                        with av.open(str(file)) as container:
+                            stream = container.streams.video[0]
+                            storage.update(codec=stream.codec_context.name,
+                                           pix_fmt=stream.codec_context.pix_fmt)
+                    except av.FFmpegError:
+                        pass
+        return storage
+
+    @property
+    def episode_indices(self) -> list[int]:
+        return sorted(self._episodes)
+
+    def _camera(self, camera_key: str | None) -> str:
+        if camera_key is None:
+            videos = [k for k in self.camera_keys if self.features[k]['dtype'] == 'video']
+            if not (videos or self.camera_keys):
+                raise LeRobotError(f'{self.root}: the dataset has no video or image feature')
+            return (videos or self.camera_keys)[0]
+        if camera_key not in self.camera_keys:
+            raise LeRobotError(
+                f'{self.root}: no camera {camera_key!r}; cameras are: '
+                f'{", ".join(self.camera_keys) or "none"}')
+        return camera_key
+
+    def _index_v2(self) -> dict[int, _EpisodeInfo]:
+        path = self.root / 'meta' / 'episodes.jsonl'
+        chunks_size = int(self.info.get('chunks_size', 1000))
+        data_tpl = str(self.info.get('data_path', ''))
+        video_tpl = str(self.info.get('video_path') or '')
+        episodes: dict[int, _EpisodeInfo] = {}
+        try:
+            lines = path.read_text().splitlines()
+        except FileNotFoundError:
+            raise LeRobotError(f'{path} is missing (LeRobot {self.version} layout)') from None
+        for number, line in enumerate(lines, start=1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                index, length = int(row['episode_index']), int(row['length'])
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+                raise LeRobotError(f'{path}:{number}: bad episode line ({err})') from None
+            chunk = index // chunks_size
+            data_file = self.root / _format(data_tpl, episode_chunk=chunk, episode_index=index)
+            videos = {}
+            for key in self.camera_keys:
+                if self.features[key]['dtype'] == 'video' and video_tpl:
+                    rel = _format(video_tpl, episode_chunk=chunk, episode_index=index,
+                                  video_key=key)
+                    videos[key] = (self.root / rel, 0.0)
+            tasks = tuple(str(t) for t in row.get('tasks', []) or [])
+            episodes[index] = _EpisodeInfo(index, length, tasks, data_file, videos)
+        return episodes
+
+    def _index_v3(self) -> dict[int, _EpisodeInfo]:
+        files = sorted((self.root / 'meta' / 'episodes').glob('chunk-*/file-*.parquet'))
+        if not files:
+            raise LeRobotError(
+                f'{self.root}/meta/episodes/chunk-*/file-*.parquet is missing '
+                f'(LeRobot {self.version} layout)')
+        data_tpl = str(self.info.get('data_path', ''))
+        video_tpl = str(self.info.get('video_path') or '')
+        episodes: dict[int, _EpisodeInfo] = {}
+        for file in files:
+            try:
+                table = pq.read_table(file).to_pylist()
+            except Exception as err:  # noqa: BLE001 - pyarrow raises several types
+                raise LeRobotError(f'cannot read {file}: {err}') from None
+            for row in table:
+                try:
+                    index = int(row['episode_index'])
+                    data_file = self.root / _format(
+                        data_tpl, chunk_index=int(row['data/chunk_index']),
+                        file_index=int(row['data/file_index']))
+                    videos = {}
+                    for key in self.camera_keys:
+                        if self.features[key]['dtype'] != 'video':
+                            continue
+                        rel = _format(video_tpl, video_key=key,
+                                      chunk_index=int(row[f'videos/{key}/chunk_index']),
+                                      file_index=int(row[f'videos/{key}/file_index']))
+                        videos[key] = (self.root / rel,
+                                       float(row[f'videos/{key}/from_timestamp']))
+                    length = int(row['length'])
+                except (KeyError, TypeError, ValueError) as err:
+                    raise LeRobotError(f'{file}: episode row lacks field {err}') from None
+                tasks = tuple(str(t) for t in row.get('tasks') or [])
+                episodes[index] = _EpisodeInfo(index, length, tasks, data_file, videos)
+        return episodes
+
+    def sources(self, episodes: set[int] | None = None) -> list[EpisodeSource]:
+        """One EpisodeSource per episode (or per selected episode), in index order."""
+        if episodes is not None:
+            missing = sorted(episodes - set(self._episodes))
+            if missing:
+                raise LeRobotError(
+                    f'{self.root}: no episode(s) {_ranges(missing)}; the dataset holds '
+                    f'{_ranges(self.episode_indices)}')
+        return [EpisodeSource(episode_name_for(i, self.name), self.root, 'lerobot', i)
+                for i in self.episode_indices if episodes is None or i in episodes]
+
+    def episode(self, index: int, camera: str | None = None,
+                state_key: str = STATE_KEY) -> 'LeRobotEpisode':
+        """Open one episode; ``camera`` (a feature key) defaults to the first video."""
+        if index not in self._episodes:
+            raise LeRobotError(f'{self.root}: no episode {index}; episodes are '
+                               f'{_ranges(self.episode_indices)}')
+        if state_key != STATE_KEY and state_key not in self.features:
+            numeric = [k for k, v in self.features.items() if isinstance(v, dict)
+                       and v.get('dtype') in ('float32', 'float64')]
+            raise LeRobotError(f'{self.root}: no state key {state_key!r}; numeric features '
+                               f'are: {", ".join(numeric) or "none"}')
+        return LeRobotEpisode(self, self._episodes[index], self._camera(camera), state_key)
+
+
+def _ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0-2,5'."""
+    runs: list[list[int]] = []
+    for i in sorted(indices):
+        if runs and runs[-1][1] == i - 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ','.join(str(a) if a == b else f'{a}-{b}' for a, b in runs) or 'none'
+
+
+def episode_name_for(index: int, dataset: str | None = None) -> str:
+    """Name of a LeRobot episode in results and labels: ``<dataset>/episode_000000``."""
+    stem = f'episode_{index:06d}'
+    return f'{dataset}/{stem}' if dataset else stem
+
+
+def list_lerobot_episodes(root: Path, episodes: set[int] | None = None) -> list[EpisodeSource]:
+    """The episodes of a LeRobot dataset as sources (used by ``find_episodes``)."""
+    return LeRobotDataset(root).sources(episodes)
+
+
+def _decode_frame(frame: Any) -> np.ndarray:
+    return frame.to_ndarray(format='rgb24')
+
+
+class LeRobotEpisode:
+    """One LeRobot episode, iterated as ``Frame`` objects (same interface as bags.Episode)."""
+
+    def __init__(self, dataset: LeRobotDataset, info: _EpisodeInfo, camera_key: str,
+                 state_key: str = STATE_KEY) -> None:
+        self.dataset = dataset
+        self.info = info
+        self.camera_key = camera_key
+        self.state_key = state_key
+        self.name = episode_name_for(info.index, dataset.name)
+        self.path = dataset.root
+        self.task = info.tasks[0] if info.tasks else ''
+        self.skipped = 0
+        self.skip_reasons: list[str] = []
+        self.skipped_frames: list[int] = []
+        self.has_joints = state_key in dataset.features
+
+    @property
+    def storage(self) -> dict[str, Any]:
+        """How this episode's camera frames are stored (see LeRobotDataset.camera_storage)."""
+        return self.dataset.camera_storage(self.camera_key)
+
+    def __len__(self) -> int:
+        return self.info.length
+
+    def __repr__(self) -> str:
+        return f'LeRobotEpisode({self.name!r}, {len(self)} frames, camera={self.camera_key!r})'
+
+    def _rows(self) -> Iterator[dict[str, Any]]:
+        """Parquet rows of this episode, streamed in batches."""
+        file = self.info.data_file
+        if not file.is_file():
+            raise LeRobotError(f'data file {file} of episode {self.info.index} is missing')
+        columns = ['episode_index', 'frame_index', 'timestamp']
+        if self.has_joints:
+            columns.append(self.state_key)
+        if self.dataset.features[self.camera_key]['dtype'] == 'image':
+            columns.append(self.camera_key)
+        try:
+            parquet = pq.ParquetFile(file)
+            for batch in parquet.iter_batches(batch_size=256, columns=columns):
+                for row in batch.to_pylist():
+                    if int(row['episode_index']) == self.info.index:
+                        yield row
+        except LeRobotError:
+            raise
+        except Exception as err:  # noqa: BLE001 - pyarrow raises several types
+            raise LeRobotError(f'cannot read {file}: {err}') from None
+
+    def _video_frames(self) -> Generator[tuple[float, np.ndarray], None, None]:
+        """(time relative to the episode start, rgb) of the episode's video frames."""
+        file, offset = self.info.videos[self.camera_key]
+        if not file.is_file():
+            raise LeRobotError(f'video {file} of episode {self.info.index} is missing')
+        half = 0.5 / self.dataset.fps
+        try:
+            with av.open(str(file)) as container:
+                stream = container.streams.video[0]
+                if offset > 0 and stream.time_base is not None:
+                    container.seek(int(offset / stream.time_base), stream=stream,
+                                   backward=True, any_frame=False)
+                for frame in container.decode(stream):
+                    if frame.time is None:
+                        continue
+                    t = float(frame.time) - offset
+                    if t < -half:
+                        continue
+                    yield t, _decode_frame(frame)
+        except av.FFmpegError as err:
+            raise LeRobotError(f'cannot decode video {file}: {err}') from None
+
+    def __iter__(self) -> Iterator[Frame]:
+        self.skipped = 0
+        self.skip_reasons = []
+        self.skipped_frames = []
+        image_feature = self.dataset.features[self.camera_key]['dtype'] == 'image'
+        video = None if image_feature else self._video_frames()
+        try:
+            yield from self._frames(video, image_feature)
+        finally:
+            if video is not None:
+                video.close()
+
+    def _frames(self, video: Generator[tuple[float, np.ndarray], None, None] | None,
+                image_feature: bool) -> Iterator[Frame]:
+        half = 0.5 / self.dataset.fps
+        current: tuple[float, np.ndarray] | None = None
+        for row in self._rows():
+            index = int(row['frame_index'])
+            ts = float(row['timestamp'])
+            joints = None
+            if self.has_joints and row.get(self.state_key) is not None:
+                joints = np.asarray(row[self.state_key], dtype=np.float64).reshape(-1)
+            if image_feature:
+                rgb = self._image_from_row(row, index)
+                if rgb is None:
+                    continue
+            else:
+                assert video is not None
+                while current is None or current[0] < ts - half:
+                    current = next(video, None)
+                    if current is None:
+                        break
+                if current is None or abs(current[0] - ts) > half:
+                    self._skip(index, f'no video frame at t={ts:.3f}s in '
+                                      f'{self.info.videos[self.camera_key][0].name}')
+                    continue
+                rgb = current[1]
+            # The frame size is judged by whoever consumes the frame (the memory's
+            # expected input), one frame at a time: not locked to the first frame here.
+            # LeRobot stores float32 seconds: keep microseconds, drop the float noise below
+            yield Frame(index, int(round(ts * 1e6)) * 1000, rgb, joints, self.camera_key)
+
+    def _image_from_row(self, row: dict[str, Any], index: int) -> np.ndarray | None:
+        value = row.get(self.camera_key)
+        data = value.get('bytes') if isinstance(value, dict) else value
+        if not data:
+            self._skip(index, f'no image bytes in column {self.camera_key!r}')
+            return None
+        try:
+            with PILImage.open(io.BytesIO(data)) as img:
+                return np.asarray(img.convert('RGB'), dtype=np.uint8)
+        except (OSError, ValueError) as err:
+            self._skip(index, f'cannot decode image: {err}')
+            return None
+
+    def _skip(self, index: int, reason: str) -> None:
+        self.skipped += 1
+        self.skipped_frames.append(index)
+        self.skip_reasons.append(f'frame {index}: {reason}')
+
+
+def dataset_tasks(sources: list[EpisodeSource]) -> list[str]:
+    """Task texts of the LeRobot episodes among ``sources``, most frequent first."""
+    counts: dict[str, int] = {}
+    datasets: dict[Path, LeRobotDataset] = {}
+    for source in sources:
+        if source.kind != 'lerobot' or source.episode_index is None:
+            continue
+        if source.path not in datasets:
+            datasets[source.path] = LeRobotDataset(source.path)
+        dataset = datasets[source.path]
+        info = dataset._episodes[source.episode_index]
+        for task in info.tasks or tuple(dataset.tasks()[:1]):
+            counts[task] = counts.get(task, 0) + 1
+    return sorted(counts, key=lambda t: -counts[t])

@@ -1,0 +1,269 @@
+"""The online pipeline: one frame in, one decision out.
+
+The live node and `fidel replay` both run frames through `OnlinePipeline`, so what is
+evaluated offline is exactly what runs on the robot:
+
+    RGB frame -> encoder -> patch features -> scorer (OT against the memory)
+              -> thresholds (conformal) -> debounced anomaly flag
+
+The semantic filter is not called here: the node runs it asynchronously off the scoring
+path and replay asks it synchronously (see fidel_ros.tools.replay); both latch the failure with
+`FailureLatch`.
+"""
+
+from dataclasses import dataclass
+import math
+import time
+
+import numpy as np
+import torch
+
+from fidel_ros.core.conformal import Debouncer, Thresholds
+from fidel_ros.core.encoders import check_compatible, Encoder, encoder_from_config
+from fidel_ros.core.memory import Memory
+from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
+from fidel_ros.core.scoring import scorer_for
+
+SEARCH_STRATEGIES = SEARCHES
+# Used for the semantic filter when neither the memory nor the user gives a description.
+GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
+
+
+class PipelineError(ValueError):
+    """A setting or a frame the pipeline cannot work with; the message says how to fix it."""
+
+
+@dataclass
+class FrameResult:
+    """Everything the monitor knows about one frame.
+
+    ``score`` is the anomaly statistic of the active threshold rule (``rule``) and
+    ``threshold`` what it is compared with: the frame is anomalous when score > threshold
+    (before debouncing). ``transport_cost`` is the paper's D_A, the transport cost to the
+    memory at the aligned step ``t_min``, and ``mean`` its calibrated nominal level there.
+    """
+
+    stamp_ns: int
+    score: float
+    threshold: float
+    rule: str
+    transport_cost: float
+    mean: float
+    t_min: int
+    progress: float
+    patch_fraction: float
+    patch_fraction_threshold: float
+    joint_score: float
+    anomaly: bool
+    anomaly_cp_time: bool
+    anomaly_cp_space: bool
+    anomaly_cp_fused: bool
+    anomaly_gaussian: bool
+    anomaly_global_quantile: bool
+    heatmap: np.ndarray
+    latency_s: float
+    encode_s: float
+    score_s: float
+    phase_spread: float = math.nan  # filter: posterior std of the aligned step (steps)
+    regress: float = 0.0            # steps the alignment went back from its furthest
+
+
+def resolve_device(device: str) -> str:
+    """'auto' picks CUDA when present; an explicit 'cuda' without a GPU is refused."""
+    if device == 'auto':
+        return 'cuda' if torch.cuda.is_available() else 'cpu'
+    if device.startswith('cuda') and not torch.cuda.is_available():
+        raise PipelineError(f'device {device!r} requested but CUDA is not available on this '
+                            'machine; use device cpu or auto')
+    if device != 'cpu' and not device.startswith('cuda'):
+        raise PipelineError(f'unknown device {device!r}: use cpu, cuda, cuda:N or auto')
+    return device
+
+
+class OnlinePipeline:
+    """Scores frames of one episode at a time against a memory of demonstrations."""
+
+    def __init__(self, memory: Memory, encoder: Encoder, search: str | None = None,
+                 threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
+                 debounce: int = 1, device: str = 'cpu') -> None:
+        calibrated = calibrated_search(memory)
+        search = search or calibrated
+        if search not in SEARCH_STRATEGIES:
+            raise PipelineError(f'unknown search {search!r}: use one of {SEARCH_STRATEGIES}')
+        if search != calibrated:
+            raise PipelineError(
+                f'the memory was calibrated with search {calibrated!r}, not {search!r}: scores '
+                'of another search are not exchangeable with the calibration episodes, so the '
+                f'thresholds would not hold; rebuild it with `fidel build-memory --search '
+                f'{search}` or leave the search unset')
+        if threshold_rule not in THRESHOLD_RULES:
+            raise PipelineError(
+                f'unknown threshold rule {threshold_rule!r}: use one of {THRESHOLD_RULES}')
+        if not memory.calibration:
+            raise PipelineError('the memory holds no calibrated thresholds; rebuild it with '
+                                '`fidel build-memory`, which calibrates on held-out demos')
+        check_compatible(memory.encoder_config, encoder.config)
+        self.memory = memory
+        self.encoder = encoder
+        self.search = search
+        self.threshold_rule = threshold_rule
+        self.thresholds = Thresholds.from_state(memory.calibration, memory.calibration_meta)
+        if patch_fraction is not None:
+            self.set_patch_fraction(patch_fraction)
+        self.scorer = scorer_for(memory, search=search, device=device)
+        self._last_stamp_ns = 0
+        self.debouncer = Debouncer(debounce)
+
+    @classmethod
+    def from_memory_file(cls, path: str, search: str | None = None, device: str = 'cpu',
+                         threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
+                         debounce: int = 1, encoder_weights: str | None = None,
+                         mask: str | None = None) -> 'OnlinePipeline':
+        """Load a memory and the encoder that built it.
+
+        A mask is calibrated into the memory (`fidel build-memory --mask`); `mask` here is
+        checked against it, since the false-alarm guarantee holds for that mask only.
+        """
+        device = resolve_device(device)
+        memory = Memory.load(path)
+        if mask:
+            check_mask_matches(memory, mask)
+        # The same encoder, preprocessing and PCA as the memory was built with, or a refusal.
+        encoder = encoder_from_config(memory.encoder_config, device=device,
+                                      weights=encoder_weights,
+                                      reduction_state=memory.reduction)
+        return cls(memory, encoder, search=search, threshold_rule=threshold_rule,
+                   patch_fraction=patch_fraction, debounce=debounce, device=device)
+
+    @property
+    def task(self) -> str:
+        """The task description stored in the memory, or a generic one."""
+        return self.memory.task or GENERIC_TASK
+
+    @property
+    def expected_image_size(self) -> tuple[int, int] | None:
+        """(H, W) of the demonstration frames, or None if the memory does not say."""
+        size = self.memory.metadata.get('image_size')
+        return (int(size[0]), int(size[1])) if size else None
+
+    @property
+    def patch_fraction(self) -> float:
+        return self.thresholds.patch_fraction
+
+    def set_patch_fraction(self, fraction: float) -> None:
+        self.thresholds = self.thresholds.with_patch_fraction(fraction)
+
+    def set_debounce(self, min_consecutive: int) -> None:
+        self.debouncer = Debouncer(min_consecutive)
+
+    def reset(self) -> None:
+        """Start a new episode: forget the temporal alignment and the debounce count."""
+        self.scorer.reset()
+        self.debouncer.reset()
+        self._last_stamp_ns = 0
+
+    def check_frame(self, rgb: np.ndarray) -> None:
+        if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
+            shape = getattr(rgb, 'shape', None)
+            raise PipelineError(f'expected an RGB frame of shape (H, W, 3), got {shape}')
+        if rgb.dtype != np.uint8:
+            raise PipelineError(f'expected a uint8 RGB frame, got dtype {rgb.dtype}')
+        expected = self.expected_image_size
+        if expected is not None and tuple(rgb.shape[:2]) != expected:
+            raise PipelineError(
+                f'frame is {rgb.shape[1]}x{rgb.shape[0]} but the memory was built from '
+                f'{expected[1]}x{expected[0]} frames; use the same camera resolution as the '
+                'demonstrations or rebuild the memory')
+
+    def process(self, rgb: np.ndarray, joints: np.ndarray | None = None,
+                stamp_ns: int = 0, elapsed_frames: int = 1) -> FrameResult:
+        """Encode, score and threshold one frame of the current episode.
+
+        ``elapsed_frames`` counts the camera frames since the previously processed one
+        (1 + those dropped or skipped in between), so the temporal alignment can catch up;
+        the phase filter uses the stamp difference to the previous frame instead when both
+        stamps are set (the node and replay pass header stamps, calibration did the same).
+        """
+        start = time.perf_counter()
+        self.check_frame(rgb)
+        features = self.encoder.encode(rgb[None])[0]
+        encoded = time.perf_counter()
+        elapsed_s = None
+        if stamp_ns > 0 and self._last_stamp_ns > 0:
+            elapsed_s = (int(stamp_ns) - self._last_stamp_ns) * 1e-9
+        self._last_stamp_ns = int(stamp_ns)
+        frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
+                                  elapsed_s=elapsed_s)
+        decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap,
+                                          frame.joint_score, frame.regress)
+        raw = decision.flag(self.threshold_rule)
+        statistic, threshold = self.thresholds.rule_score(self.threshold_rule, decision,
+                                                          frame.score, frame.t_min)
+        anomaly = self.debouncer.update(raw)
+        done = time.perf_counter()
+        return FrameResult(
+            stamp_ns=int(stamp_ns), score=statistic, threshold=threshold,
+            rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean,
+            t_min=frame.t_min, progress=frame.progress,
+            patch_fraction=decision.patch_fraction,
+            patch_fraction_threshold=self.thresholds.patch_fraction,
+            joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
+            anomaly=anomaly,
+            anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
+            anomaly_cp_fused=decision.cp_fused,
+            anomaly_gaussian=decision.gaussian,
+            anomaly_global_quantile=decision.global_quantile,
+            heatmap=frame.heatmap.reshape(self.memory.grid),
+            latency_s=done - start, encode_s=encoded - start, score_s=done - encoded)
+
+    def warm_up(self) -> None:
+        """Run one blank frame through the pipeline, then reset.
+
+        The first frame pays for lazy allocations and a full search; doing it at start-up
+        keeps it from delaying (and dropping) the first real frames of the first episode.
+        """
+        height, width = self.expected_image_size or (224, 224)
+        self.process(np.zeros((height, width, 3), np.uint8))
+        self.reset()
+
+    def reference_frame(self, t_min: int) -> np.ndarray:
+        return self.memory.reference_frame(t_min)
+
+
+def calibrated_search(memory: Memory) -> str:
+    """The alignment the memory's thresholds were calibrated with."""
+    return str(memory.metadata.get('search', 'tracked'))
+
+
+def check_mask_matches(memory: Memory, mask_path: str) -> None:
+    """Refuse a patch mask other than the one the memory's thresholds were calibrated with."""
+    from fidel_ros.core.masks import load_mask
+    thresholds = Thresholds.from_state(memory.calibration, memory.calibration_meta)
+    size = memory.metadata.get('image_size')
+    wanted = load_mask(mask_path, memory.grid, tuple(size) if size else None)
+    if not np.array_equal(wanted, thresholds.mask):
+        raise PipelineError(
+            f'mask {mask_path} watches {int(wanted.sum())} of {wanted.size} patches but the '
+            f'memory was calibrated watching {int(thresholds.mask.sum())}: the thresholds '
+            'hold for the calibrated mask only; rebuild the memory with '
+            f'`fidel build-memory ... --mask {mask_path}`')
+
+
+class FailureLatch:
+    """The e-stop convention: once a failure is confirmed it stays until reset."""
+
+    def __init__(self) -> None:
+        self.failed = False
+        self.onset_stamp_ns: int | None = None
+
+    def confirm(self, stamp_ns: int) -> bool:
+        """Latch a confirmed failure; returns True on the rising edge only."""
+        if self.failed:
+            return False
+        self.failed = True
+        self.onset_stamp_ns = stamp_ns
+        return True
+
+    def reset(self) -> None:
+        self.failed = False
+        self.onset_stamp_ns = None

@@ -1,0 +1,92 @@
+"""Synthetic scored episodes for the conformal rules: exchangeable nominal episodes.
+
+Nominal episodes are random time warps and per-patch noise around one common trajectory of
+patch features, scored against that trajectory (the memory) by an exact per-step nearest
+distance (D_A = min over steps of the mean patch distance, heatmap = the patch distances at
+t_min); a Deviation moves some patches from a given progress on. The tests of
+fidel_ros.core.conformal and the coverage study (benchmarks/coverage.py) draw from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fidel_ros.core.conformal import EpisodeScores
+
+
+@dataclass(frozen=True)
+class SyntheticTask:
+    """A common trajectory of patch features (T, P, F) with a noise level per patch (P,)."""
+
+    trajectory: np.ndarray
+    patch_noise: np.ndarray
+
+    @property
+    def steps(self) -> int:
+        return int(self.trajectory.shape[0])
+
+    @property
+    def n_patches(self) -> int:
+        return int(self.trajectory.shape[1])
+
+
+@dataclass(frozen=True)
+class Deviation:
+    """A localised anomaly: from progress `start` on, the given patches move by
+    `magnitude` times their noise std in every feature."""
+
+    patches: tuple[int, ...]
+    magnitude: float
+    start: float = 0.5
+
+
+def make_task(seed: int, steps: int = 16, n_patches: int = 36,
+              features: int = 8) -> SyntheticTask:
+    rng = np.random.default_rng(seed)
+    trajectory = np.cumsum(rng.normal(0.0, 0.2, (steps, n_patches, features)), axis=0)
+    return SyntheticTask(trajectory, rng.uniform(0.15, 0.45, n_patches))
+
+
+def score_features(task: SyntheticTask, features: np.ndarray,
+                   name: str = '') -> EpisodeScores:
+    """Exact per-step nearest-distance scores of features (N, P, F) against the trajectory."""
+    traj = task.trajectory
+    sq = (np.einsum('npf,npf->np', features, features)[:, None]
+          + np.einsum('tpf,tpf->tp', traj, traj)[None]
+          - 2 * np.matmul(features.transpose(1, 0, 2), traj.transpose(1, 2, 0)).transpose(1, 2, 0))
+    cost = np.sqrt(np.maximum(sq, 0.0) / features.shape[-1])  # (N, T, P)
+    per_step = cost.mean(axis=-1)
+    t_min = np.argmin(per_step, axis=1)
+    frames = np.arange(features.shape[0])
+    return EpisodeScores(per_step[frames, t_min], t_min,
+                         cost[frames, t_min].astype(np.float32), name)
+
+
+def sample_episode(task: SyntheticTask, rng: np.random.Generator,
+                   length: tuple[int, int] = (24, 40), warp: float = 0.5,
+                   deviation: Deviation | None = None, name: str = '') -> EpisodeScores:
+    """One scored episode: random length and speed profile, noise, optional deviation."""
+    n = int(rng.integers(length[0], length[1] + 1))
+    speed = np.exp(warp * rng.normal(size=n - 1))
+    progress = np.concatenate([[0.0], np.cumsum(speed)])
+    progress = (progress / progress[-1]) ** np.exp(0.3 * rng.normal())
+    position = progress * (task.steps - 1)
+    lo = np.minimum(np.floor(position).astype(int), task.steps - 2)
+    frac = (position - lo)[:, None, None]
+    features = task.trajectory[lo] * (1 - frac) + task.trajectory[lo + 1] * frac
+    features = features + rng.normal(size=features.shape) * task.patch_noise[None, :, None]
+    if deviation is not None:
+        patches = list(deviation.patches)
+        signs = rng.choice([-1.0, 1.0], (len(patches), features.shape[-1]))
+        offset = deviation.magnitude * task.patch_noise[patches, None] * signs
+        late = progress >= deviation.start
+        features[np.ix_(late, patches)] += offset
+    scored = score_features(task, features, name)
+    # Joint deviation at the aligned step: RMS of 7 standard normals, wider mid-task (the
+    # fused rule's second channel).
+    spread = 1.0 + 0.5 * np.sin(np.pi * scored.t_min / max(task.steps - 1, 1))
+    scored.joint_scores = np.sqrt(np.mean(rng.normal(size=(n, 7)) ** 2, axis=1)) * spread
+    scored.regress = (np.maximum.accumulate(scored.t_min) - scored.t_min).astype(np.float64)
+    return scored

@@ -1,0 +1,107 @@
+"""`fidel bench`: per-stage latency and throughput on this machine.
+
+Encoders are timed on random frames at their input size; the detector (cost matrices and
+Sinkhorn against a random memory) per memory size and alignment by fidel_ros.tools.bench_core,
+which also times the published way of computing it (exact EMD in a Python loop over t).
+"""
+
+import argparse
+import json
+import platform
+import time
+
+import numpy as np
+import torch
+
+from fidel_ros.tools.bench_core import bench_detector, bench_reference_emd, matmul_gflops
+from fidel_ros.core.encoders import build_encoder, Encoder
+
+# The hub encoders' architectures (microsoft/resnet-18, facebook/dinov2-small / -base), for
+# timing them where their weights cannot be had: speed does not depend on the weights.
+_HUB_CONFIGS = {
+    'resnet18': dict(embedding_size=64, hidden_sizes=[64, 128, 256, 512], depths=[2, 2, 2, 2],
+                     layer_type='basic'),
+    'dinov2-small': dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6,
+                         intermediate_size=1536, patch_size=14, image_size=224),
+    'dinov2-base': dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12,
+                        intermediate_size=3072, patch_size=14, image_size=224),
+}
+
+
+def _random_hub_encoder(name: str, device: str) -> Encoder:
+    from transformers import Dinov2Config, Dinov2Model, ResNetConfig, ResNetModel
+
+    from fidel_ros.core.encoders import _dinov2_encoder, _resnet_encoder
+    torch.manual_seed(0)
+    if name == 'resnet18':
+        model = ResNetModel(ResNetConfig(**_HUB_CONFIGS[name]))
+        return _resnet_encoder(name, model, 'random', device, (224, 224))
+    model = Dinov2Model(Dinov2Config(**_HUB_CONFIGS[name]))
+    return _dinov2_encoder(name, model, 'random', device, (224, 224))
+
+
+def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,
+                  image_size: tuple[int, int] = (224, 224), runtime: str = 'auto',
+                  random_weights: bool = False) -> dict:
+    if random_weights and name in _HUB_CONFIGS:
+        encoder = _random_hub_encoder(name, device)
+        encoder.use_runtime(runtime)
+    else:
+        encoder = build_encoder(name, device=device, runtime=runtime)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, size=(batch, *image_size, 3), dtype=np.uint8)
+    encoder.encode(frames)  # warm-up
+    times = []
+    for _ in range(max(1, n_frames // batch)):
+        start = time.perf_counter()
+        encoder.encode(frames)
+        if device.startswith('cuda'):
+            torch.cuda.synchronize()
+        times.append((time.perf_counter() - start) / batch)
+    return {'stage': 'encoder', 'encoder': name, 'runtime': encoder.runtime, 'batch': batch,
+            'grid': list(encoder.grid),
+            'F': encoder.feature_dim, 'ms_per_frame_p50': float(np.median(times) * 1e3),
+            'ms_per_frame_p95': float(np.percentile(times, 95) * 1e3)}
+
+
+def bench_command(args: argparse.Namespace) -> int:
+    # Threads and denormal flushing are set by fidel_ros.core.settings.set_threads (cli).
+    results = []
+    print(f'# fidel bench on {platform.processor() or platform.machine()}, '
+          f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}')
+    gflops = matmul_gflops(device=args.device)
+    print(f'matmul throughput: {gflops:.1f} GFLOP/s (float32)')
+    for name in args.encoder or []:
+        for runtime in args.runtime:
+            for batch in (1, 8):
+                row = bench_encoder(name, args.device, args.frames, batch, runtime=runtime,
+                                    random_weights=args.random_weights)
+                results.append(row)
+                print(f"encoder {name:<18} {row['runtime']:<11} batch {batch}: "
+                      f"{row['ms_per_frame_p50']:6.1f} ms/frame "
+                      f"(p95 {row['ms_per_frame_p95']:.1f}), grid {row['grid']}, F={row['F']}")
+    print('| search | T | P | F | cost ms | sinkhorn ms | total ms/frame | steps/frame |')
+    print('|---|---|---|---|---|---|---|---|')
+    for steps in args.steps:
+        for patches in args.patches:
+            for features in args.features:
+                for search in args.search:
+                    row = bench_detector(steps, patches, features, search, args.frames,
+                                         args.device)
+                    row.update({'stage': 'detector', 'search': search, 'T': steps,
+                                'P': patches, 'F': features})
+                    results.append(row)
+                    print(f"| {search} | {steps} | {patches} | {features} | "
+                          f"{row['cost_ms']:.2f} | {row['sinkhorn_ms']:.2f} | "
+                          f"{row['total_ms']:.2f} | {row['steps_evaluated']:.1f} |")
+                if args.reference:
+                    row = bench_reference_emd(steps, patches, features, max(2, args.frames // 10))
+                    row.update({'stage': 'reference_emd', 'T': steps, 'P': patches,
+                                'F': features})
+                    results.append(row)
+                    print(f"| published (ot.emd2 loop) | {steps} | {patches} | {features} | "
+                          f"| | {row['total_ms']:.1f} | {steps} |")
+    if args.json:
+        with open(args.json, 'w') as handle:
+            json.dump({'matmul_gflops': gflops, 'results': results}, handle, indent=1)
+    return 0

@@ -1,0 +1,159 @@
+"""Latency benchmarks of the detector core on a random memory (wired into ``fidel bench``).
+
+Queries walk through the memory at demo pace (step t at frame t), with noise, so that the
+tracked search behaves as it does on a nominal episode. Times are wall-clock per frame. Random
+features make Sinkhorn converge unrealistically fast, so by default it runs a fixed number of
+iterations (``tol=0``, ``max_iter`` of the scorer): an upper bound of the real cost.
+"""
+
+import time
+from typing import Any
+
+import numpy as np
+import ot
+import torch
+
+from fidel_ros.core.scoring import Scorer
+from fidel_ros.core.transport import PreparedMemory, relative_epsilon, sinkhorn
+
+
+class _RandomMemory:
+    def __init__(self, steps: int, patches: int, dim: int, device: str, seed: int = 0):
+        generator = torch.Generator().manual_seed(seed)
+        base = torch.randn(patches, dim, generator=generator)
+        walk = torch.cumsum(0.05 * torch.randn(steps, patches, dim, generator=generator), 0)
+        self.mean = (base + walk).to(device)
+        self.std = (0.5 + 0.5 * torch.rand(steps, patches, dim, generator=generator)).to(device)
+        # Seven joints moving smoothly through the task, as the filter's evidence.
+        self.joint_mean = torch.cumsum(0.05 * torch.randn(steps, 7, generator=generator), 0)
+        self.joint_std = torch.full((steps, 7), 0.02)
+        self.metadata = {'episode_lengths': [steps]}
+
+
+def _queries(memory: _RandomMemory, n_frames: int, seed: int = 1) -> list[torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    steps = memory.mean.shape[0]
+    return [memory.mean[i % steps] + 0.5 * memory.std[i % steps] * torch.randn(
+        memory.mean.shape[1:], generator=generator).to(memory.mean.device)
+        for i in range(n_frames)]
+
+
+def _sync(device: str) -> None:
+    if str(device).startswith('cuda'):
+        torch.cuda.synchronize()
+
+
+def matmul_gflops(m: int = 2048, k: int = 256, n: int = 256, repeats: int = 20,
+                  device: str = 'cpu') -> float:
+    """Measured float32 matrix-multiply throughput (GFLOP/s) at a cost-matrix-like shape."""
+    a = torch.randn(m, k, device=device)
+    b = torch.randn(k, n, device=device)
+    torch.matmul(a, b)
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        torch.matmul(a, b)
+    _sync(device)
+    return 2.0 * m * k * n * repeats / (time.perf_counter() - start) / 1e9
+
+
+def bench_detector(T: int, P: int, F: int, search: str = 'tracked', n_frames: int = 20,
+                   device: str = 'cpu', **scorer_options: Any) -> dict[str, Any]:
+    """Per-frame milliseconds of cost, Sinkhorn and the whole scorer for one configuration.
+
+    ``cost_ms`` is the cost matrices for the steps a frame looks at (all T for ``full``, the
+    tracking window otherwise): squared costs and lower bounds, as the search computes them;
+    ``sinkhorn_ms`` is Sinkhorn on as many steps as the scorer evaluated on average;
+    ``total_ms`` is the median ``Scorer.score`` time after the first frame, whose time (a
+    full search, for both strategies) is ``acquisition_ms``.
+    """
+    memory = _RandomMemory(T, P, F, device)
+    queries = _queries(memory, n_frames + 1)
+    scorer = Scorer(memory, search=search, device=device, **{'tol': 0.0, **scorer_options})
+    joints = [memory.joint_mean[i % T].numpy() for i in range(n_frames + 1)]
+    start = time.perf_counter()
+    scorer.score(queries[0], joints[0])
+    _sync(device)
+    acquisition = time.perf_counter() - start
+    queries = queries[1:]
+    results, times = [], []
+    for q, j in zip(queries, joints[1:]):
+        start = time.perf_counter()
+        results.append(scorer.score(q, j))
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    # The median resists other processes on a shared machine better than the mean.
+    total = float(np.median(times))
+    evaluated = float(np.mean([r.n_steps_evaluated for r in results]))
+    iterations = float(np.mean([r.n_iter for r in results]))
+
+    prepared = PreparedMemory.from_stats(memory.mean, memory.std, device=device)
+    looked_at = {'full': T, 'filter': 1}.get(search, min(T, scorer.window + scorer.back_steps + 1))
+    steps = torch.arange(looked_at, device=device)
+    terms = [prepared.query_terms(q) for q in queries]
+    buffer = torch.empty(looked_at * P * P, device=device)
+    start = time.perf_counter()
+    for t in terms:
+        prepared.squared_costs(t, steps, out=buffer)
+    _sync(device)
+    cost_time = (time.perf_counter() - start) / n_frames
+    batch = max(1, int(round(evaluated)))
+    costs = [prepared.costs_from_terms(t, steps[:batch]) for t in terms]
+    epsilon = relative_epsilon(costs[0][0].T, scorer.epsilon_rel)
+    start = time.perf_counter()
+    for c in costs:
+        sinkhorn(c, epsilon, max_iter=scorer.max_iter, tol=scorer.tol)
+    _sync(device)
+    sinkhorn_time = (time.perf_counter() - start) / n_frames
+
+    flops = 2.0 * looked_at * P * 2 * F * P
+    gflops = matmul_gflops(m=min(looked_at * P, 8192), k=2 * F, n=P, device=device)
+    return {
+        'T': T, 'P': P, 'F': F, 'search': search, 'device': str(device),
+        'threads': torch.get_num_threads(), 'n_frames': n_frames,
+        'cost_ms': 1000 * cost_time, 'sinkhorn_ms': 1000 * sinkhorn_time,
+        'total_ms': 1000 * total, 'acquisition_ms': 1000 * acquisition,
+        'steps_evaluated': evaluated,
+        'sinkhorn_iterations': iterations, 'cost_gflop': flops / 1e9,
+        'matmul_gflops': gflops, 'cost_ms_at_matmul_peak': 1000 * flops / (gflops * 1e9),
+    }
+
+
+def bench_reference_emd(T: int, P: int, F: int, n_frames: int = 2) -> dict[str, Any]:
+    """The published way: exact EMD (``ot.emd2``) in a Python loop over all T steps."""
+    memory = _RandomMemory(T, P, F, 'cpu')
+    queries = _queries(memory, n_frames)
+    prepared = PreparedMemory.from_stats(memory.mean, memory.std)
+    weights = np.full(P, 1.0 / P)
+    start = time.perf_counter()
+    for q in queries:
+        costs = prepared.costs(q).double().numpy()
+        values = [ot.emd2(weights, weights, costs[t]) for t in range(T)]
+        int(np.argmin(values))
+    total = (time.perf_counter() - start) / n_frames
+    return {'T': T, 'P': P, 'F': F, 'search': 'reference-emd', 'device': 'cpu',
+            'threads': torch.get_num_threads(), 'n_frames': n_frames,
+            'total_ms': 1000 * total}
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """A markdown table of benchmark rows."""
+    columns = ('T', 'P', 'F', 'search', 'cost_ms', 'sinkhorn_ms', 'total_ms', 'acquisition_ms',
+               'steps_evaluated', 'sinkhorn_iterations', 'cost_ms_at_matmul_peak')
+    lines = ['| ' + ' | '.join(columns) + ' |', '|' + '---|' * len(columns)]
+    for row in rows:
+        cells = []
+        for column in columns:
+            value = row.get(column, '')
+            cells.append(f'{value:.1f}' if isinstance(value, float) else str(value))
+        lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
+if __name__ == '__main__':
+    grid = [(T, P, F) for T in (100, 300) for P in (49, 196, 256) for F in (64, 128, 384)]
+    table = [bench_detector(T, P, F, search, n_frames=10)
+             for T, P, F in grid for search in ('tracked', 'full')]
+    table += [bench_reference_emd(T, 196, 128, n_frames=1) for T in (100, 300)]
+    print(f'matmul GFLOP/s: {matmul_gflops():.1f}, threads {torch.get_num_threads()}')
+    print(format_table(table))

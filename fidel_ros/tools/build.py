@@ -1,0 +1,283 @@
+"""`fidel build-memory`: demonstrations in, a calibrated memory file out.
+
+Steps (DESIGN.md section 1): split the demonstrations into the memory half Y and the
+calibration halves E_A and E_B (refusing a split too small for alpha before any encoding),
+encode every frame, build the per-step statistics from Y, score E_A and E_B against that
+memory, calibrate the conformal thresholds, and save it all in one safetensors file.
+"""
+
+import argparse
+import sys
+from dataclasses import dataclass
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from fidel_ros.core.conformal import calibrate, check_calibration_size, EpisodeScores
+from fidel_ros.io.bags import EpisodeSource, find_episodes
+from fidel_ros.io.lerobot import dataset_tasks, parse_episode_selection
+from fidel_ros.io.storage import describe, source_metadata
+from fidel_ros.core.encoders import build_encoder, Encoder
+from fidel_ros.core.masks import load_mask
+from fidel_ros.core.alignment import align_episodes, FilterSettings
+from fidel_ros.core.choices import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_SEARCH
+from fidel_ros.core.memory import (build_memory, check_destination, default_steps, Memory,
+                                   MIN_FREE_BYTES, split_episodes, step_to_frame)
+from fidel_ros.runtime.pipeline import resolve_device
+from fidel_ros.core.scoring import Scorer, scorer_for
+
+
+class BuildError(ValueError):
+    """The demonstrations cannot make a memory; the message says why and what to do."""
+
+
+@dataclass
+class EncodedEpisode:
+    name: str
+    features: torch.Tensor                 # (N, P, F)
+    joints: np.ndarray | None              # (N, J)
+    stamps_ns: np.ndarray | None = None    # (N,) header stamps of the encoded frames
+    frame_indices: np.ndarray | None = None  # (N,) image message index of each row
+    image_size: tuple[int, int] | None = None
+    skipped: int = 0
+    joint_names: list[str] | None = None
+
+
+def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
+                   joint_topic: str, camera: str | None,
+                   progress: tqdm | None = None) -> EncodedEpisode:
+    """Encode all frames of one episode in batches, with their stamps and joint states."""
+    episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
+    features, joints, batch, stamps, indices = [], [], [], [], []
+    image_size = None
+
+    def flush() -> None:
+        if batch:
+            features.append(encoder.encode(np.stack(batch)).cpu())
+            batch.clear()
+
+    size_skipped: list[str] = []
+    for frame in episode:
+        image_size = image_size or tuple(frame.rgb.shape[:2])
+        if tuple(frame.rgb.shape[:2]) != image_size:  # the reader yields any size
+            size_skipped.append(f'frame {frame.index}: size {frame.rgb.shape[1]}x'
+                                f'{frame.rgb.shape[0]} differs from the episode\'s '
+                                f'{image_size[1]}x{image_size[0]}')
+            continue
+        batch.append(frame.rgb)
+        joints.append(frame.joints)
+        stamps.append(int(frame.stamp_ns))
+        indices.append(int(frame.index))
+        if len(batch) == encoder.batch_size:
+            flush()
+        if progress is not None:
+            progress.update(1)
+    flush()
+    if not features:
+        raise BuildError(f'{source.name}: no decodable image frames '
+                         f'({episode.skipped} skipped: {episode.skip_reasons[:3]})')
+    has_joints = all(j is not None for j in joints)
+    joint_array = np.stack(joints).astype(np.float64) if has_joints and joints else None
+    return EncodedEpisode(source.name, torch.cat(features), joint_array,
+                          np.array(stamps, dtype=np.int64), np.array(indices, dtype=np.int64),
+                          image_size, episode.skipped + len(size_skipped),
+                          getattr(episode, 'joint_names', None))
+
+
+def read_frames(source: EpisodeSource, indices: np.ndarray, image_topic: str,
+                joint_topic: str, camera: str | None) -> list[np.ndarray]:
+    """The RGB frames with the given image message indices, in the order given."""
+    wanted = {int(i) for i in indices}
+    frames: dict[int, np.ndarray] = {}
+    for frame in source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera):
+        if frame.index in wanted:
+            frames[frame.index] = frame.rgb
+    missing = sorted(wanted - set(frames))
+    if missing:
+        raise BuildError(f'{source.name}: frames {missing[:5]} could not be read again for the '
+                         'reference frames; the recording changed while building')
+    return [frames[int(i)] for i in indices]
+
+
+def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode) -> EpisodeScores:
+    """Score a calibration episode exactly as live frames are: in order, with the elapsed
+    time between frames from their stamps."""
+    frames = scorer.score_episode(episode.features, episode.joints, episode.stamps_ns)
+    return EpisodeScores(scores=np.array([f.score for f in frames], dtype=np.float64),
+                         t_min=np.array([f.t_min for f in frames], dtype=np.int64),
+                         heatmaps=np.stack([f.heatmap for f in frames]).astype(np.float32),
+                         name=episode.name,
+                         joint_scores=np.array([f.joint_score for f in frames], np.float64),
+                         regress=np.array([f.regress for f in frames], np.float64))
+
+
+def alignment_signals(episodes: list[EncodedEpisode]) -> tuple[list[np.ndarray], str]:
+    """What the demonstrations are aligned on: their joint states when every episode has
+    them, else their image features pooled over patches."""
+    if all(e.joints is not None for e in episodes):
+        return [e.joints for e in episodes], 'dtw to the medoid demonstration, on joint states'
+    return ([e.features.mean(dim=1).to(torch.float64).numpy() for e in episodes],
+            'dtw to the medoid demonstration, on pooled image features')
+
+
+def measure_pace(episode: EncodedEpisode, steps: int) -> dict[str, float] | None:
+    """Memory steps per second and frames per second of the reference demonstration, from
+    its stamps; None when the stamps do not give a positive duration."""
+    stamps = episode.stamps_ns
+    if stamps is None or len(stamps) < 2:
+        return None
+    duration = (int(stamps[-1]) - int(stamps[0])) * 1e-9
+    if not duration > 0:
+        return None
+    return {'steps_per_s': max(steps - 1, 1) / duration,
+            'frame_rate_hz': (len(stamps) - 1) / duration}
+
+
+def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
+                              steps: int | None, alpha: float, patch_fraction: float,
+                              mask_path: str | None, seed: int, task: str,
+                              image_topic: str = '/camera/image_raw',
+                              joint_topic: str = '/joint_states', camera: str | None = None,
+                              pca_dims: int | None = None, search: str = DEFAULT_SEARCH,
+                              alignment: str = DEFAULT_ALIGNMENT,
+                              filter_settings: FilterSettings | None = None,
+                              progress: bool = True) -> tuple[Memory, dict]:
+    """Build and calibrate a memory; returns it with a summary of what was done.
+
+    ``alignment``: 'dtw' (each memory demonstration warped onto the medoid one, whose frames
+    become the reference frames) or 'progress' (uniform time scaling).
+    """
+    if alignment not in ALIGNMENTS:
+        raise BuildError(f'unknown alignment {alignment!r}: use one of {ALIGNMENTS}')
+    started = time.monotonic()
+    names = [s.name for s in sources]
+    if len(set(names)) != len(names):
+        raise BuildError('two demonstrations have the same name; episode names come from the '
+                         'bag directory or file name and must be unique')
+    split = split_episodes(names, seed)
+    check_calibration_size(len(split.calib_b), alpha)
+    by_name = {s.name: s for s in sources}
+    settings = filter_settings or FilterSettings()
+
+    lengths = {name: len(by_name[name].open(image_topic=image_topic, joint_topic=joint_topic,
+                                            camera=camera)) for name in names}
+    if steps is None:
+        steps = default_steps([lengths[n] for n in split.memory])
+    total_frames = sum(lengths.values())
+    bar = tqdm(total=total_frames, desc='encoding', unit='frame', disable=not progress)
+    encoded = {}
+    for name in split.memory + split.calib_a + split.calib_b:
+        encoded[name] = encode_episode(by_name[name], encoder, image_topic, joint_topic,
+                                       camera, bar)
+    bar.close()
+
+    sizes = {e.image_size for e in encoded.values()}
+    if len(sizes) != 1:
+        raise BuildError(f'demonstrations have different frame sizes {sorted(sizes)}; record '
+                         'them all with the same camera resolution')
+    image_size = sizes.pop()
+    grid = encoder.grid
+    mask = load_mask(mask_path, grid, image_size) if mask_path else None
+
+    memory_episodes = [encoded[n] for n in split.memory]
+    if alignment == 'dtw':
+        signals, method = alignment_signals(memory_episodes)
+        aligned = align_episodes(signals, steps)
+        frame_steps, reference = aligned.pairs, memory_episodes[aligned.medoid]
+        reference_rows = aligned.reference_frames
+    else:
+        method, frame_steps = 'normalised progress', None
+        reference = memory_episodes[0]
+        reference_rows = step_to_frame(len(reference.features), steps)
+    assert reference.frame_indices is not None
+    reference_frames = read_frames(by_name[reference.name],
+                                   reference.frame_indices[reference_rows], image_topic,
+                                   joint_topic, camera)
+    pace = measure_pace(reference, steps)
+    memory = build_memory(
+        features=[e.features for e in memory_episodes],
+        joints=[e.joints for e in memory_episodes],
+        reference_frames=reference_frames, encoder_config=encoder.config, grid=grid,
+        steps=steps, pca_dims=pca_dims, frame_steps=frame_steps, alignment=method,
+        metadata={'task': task, 'seed': seed, 'image_size': list(image_size),
+                  'split': {'memory': split.memory, 'calib_a': split.calib_a,
+                            'calib_b': split.calib_b},
+                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search,
+                  'reference_episode': reference.name, 'pace': pace,
+                  'filter': settings.to_dict(),
+                  # the live node reorders joint states by these names
+                  'joint_names': reference.joint_names if reference.joints is not None
+                  else None,
+                  **source_metadata(sources, image_topic, joint_topic, camera)})
+
+    # Calibration episodes are scored exactly as the pipeline will score live frames.
+    scorer = scorer_for(memory, device=str(encoder.device))
+    memory.metadata.update(scorer.settings())
+    calib_a = [score_calibration_episode(scorer, memory.reduce(encoded[n]))
+               for n in tqdm(split.calib_a, desc='calibrating E_A', disable=not progress)]
+    calib_b = [score_calibration_episode(scorer, memory.reduce(encoded[n]))
+               for n in tqdm(split.calib_b, desc='calibrating E_B', disable=not progress)]
+    thresholds = calibrate(calib_a, calib_b, steps=steps, alpha=alpha,
+                           patch_fraction=patch_fraction, mask=mask)
+    memory.calibration, memory.calibration_meta = thresholds.to_state()
+    summary = {
+        'episodes': len(names), 'frames': total_frames,
+        'skipped_frames': sum(e.skipped for e in encoded.values()),
+        'split': {k: len(v) for k, v in
+                  (('memory', split.memory), ('calib_a', split.calib_a),
+                   ('calib_b', split.calib_b))},
+        'steps': steps, 'grid': list(grid), 'feature_dim': memory.feature_dim,
+        'encoder': encoder.name, 'search': search, 'alpha': alpha,
+        'alignment': method, 'reference_episode': reference.name,
+        'patch_fraction': patch_fraction,
+        'thresholds': thresholds.summary(), 'seconds': round(time.monotonic() - started, 1),
+    }
+    return memory, summary
+
+
+def build_memory_command(args: argparse.Namespace) -> int:
+    sources = find_episodes(args.demos, state_key=args.state_key,
+                            episodes=parse_episode_selection(args.episode_selection))
+    if not sources:
+        raise BuildError(f'no recordings found in {args.demos}: give bag directories, .mcap '
+                         'or .db3 files, folders of bags, or LeRobot dataset directories')
+    task = args.task
+    if task is None:
+        tasks = dataset_tasks(sources)
+        task = tasks[0] if tasks else ''
+        if len(tasks) > 1:
+            print(f'note: the demonstrations carry {len(tasks)} tasks; the memory keeps the '
+                  f'most frequent, {task!r}; give --task to choose', file=sys.stderr)
+    device = resolve_device(args.device)
+    encoder = build_encoder(args.encoder, device=device, weights=args.encoder_weights,
+                            domain=args.domain)
+    # Before hours of encoding: the mean and std tensors (float32) are the bulk of the file.
+    grid_h, grid_w = encoder.grid
+    check_destination(args.output, 2 * 4 * (args.steps or 300) * grid_h * grid_w
+                      * encoder.feature_dim + MIN_FREE_BYTES)
+    memory, summary = build_memory_from_sources(
+        sources, encoder, steps=args.steps, alpha=args.alpha,
+        patch_fraction=args.patch_fraction, mask_path=args.mask, seed=args.seed,
+        task=task, image_topic=args.image_topic, joint_topic=args.joint_topic,
+        camera=args.camera, pca_dims=args.pca, search=args.search, alignment=args.alignment,
+        progress=not args.quiet)
+    memory.save(args.output)
+    split = summary['split']
+    print(f"memory written to {args.output}\n"
+          f"  episodes  {summary['episodes']} ({summary['frames']} frames, "
+          f"{summary['skipped_frames']} skipped)\n"
+          f"  split     memory {split['memory']}, calibration E_A {split['calib_a']}, "
+          f"E_B {split['calib_b']} (seed {args.seed})\n"
+          f"  memory    T={summary['steps']} steps, grid {summary['grid'][0]}x"
+          f"{summary['grid'][1]}, F={summary['feature_dim']} ({summary['encoder']}), "
+          f"calibrated for {summary['search']} search\n"
+          f"  alpha     {summary['alpha']}, patch fraction {summary['patch_fraction']}\n"
+          f"  source    {describe(memory.metadata.get('source_storage'))}"
+          f"{', camera ' + memory.metadata['camera'] if memory.metadata.get('camera') else ''}"
+          f"{', domain step ' + encoder.config['domain'] if 'domain' in encoder.config else ''}"
+          f"\n  task      {task!r}\n"
+          f"  thresholds {summary['thresholds']}\n"
+          f"  time      {summary['seconds']} s")
+    return 0

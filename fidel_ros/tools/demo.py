@@ -1,0 +1,146 @@
+"""`fidel demo` (what `make demo` runs): the whole system on simulated episodes.
+
+1. generate a small scenario set (or reuse it): demonstrations and labelled test episodes;
+2. build a memory from the demonstrations (split, statistics, conformal calibration);
+3. start the monitor, the stop bridge and a stand-in robot as real ROS 2 processes, and
+   play a nominal and a failure episode into them (no stop, then one stop);
+4. replay every test episode offline through the same pipeline and evaluate it;
+5. print a summary; everything lands in one output folder.
+"""
+
+import argparse
+import csv
+import json
+from pathlib import Path
+import time
+
+import numpy as np
+
+from fidel_ros.tools.build import build_memory_from_sources
+from fidel_ros.core.conformal import required_demonstrations
+from fidel_ros.io.bags import find_episodes, open_episode
+from fidel_ros.io.labels import read_labels
+from fidel_ros.core.encoders import build_encoder
+from fidel_ros.core.memory import Memory
+from fidel_ros.tools.evaluate import evaluate, format_markdown
+
+DEMO_ALPHA = 0.2
+
+
+def say(message: str) -> None:
+    print(f'[fidel demo] {message}', flush=True)
+
+
+def _scenarios(out: Path, scenes: str, small: bool, seed: int) -> tuple[Path, str]:
+    """Generate or reuse the scenario set; returns its folder and the task description."""
+    n_demos = required_demonstrations(DEMO_ALPHA) + 6
+    folder = out / f'scenarios_{scenes}{"_small" if small else ""}'
+    if scenes == 'metaworld':
+        try:
+            from fidel_ros.sim.generate import generate_scenarios
+        except ImportError as error:
+            say(f'Meta-World is not installed ({error}); using the toy scenes instead')
+            scenes = 'toy'
+    if scenes == 'metaworld':
+        say(f'rendering Meta-World scenarios into {folder} (reused if already there)')
+        summary = generate_scenarios(folder, n_demos=n_demos, n_tests=4 if small else 8,
+                                     seed=seed, size=128,
+                                     max_steps=80 if small else 150)
+        return folder, summary.get('task_description', summary.get('task', ''))
+    from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
+    folder = out / f'scenarios_toy{"_small" if small else ""}'
+    say(f'rendering toy tabletop scenarios into {folder}')
+    summary = generate_toy_scenarios(folder, n_demos=n_demos, n_tests=5 if small else 10,
+                                     seed=seed, size=(96, 96) if small else (128, 128),
+                                     n_frames=30 if small else 40)
+    return folder, summary['task']
+
+
+def _pick_live_episodes(labels: dict, tests: Path) -> tuple[str | None, str | None]:
+    nominal = failure = None
+    for name in sorted(labels):
+        if not (tests / name).exists():
+            continue
+        lab = labels[name]
+        if nominal is None and not lab.anomaly.any():
+            nominal = name
+        if failure is None and lab.failure is not None and lab.failure.any():
+            failure = name
+    return nominal, failure
+
+
+def _live(out: Path, memory_path: Path, tests: Path, labels: dict) -> list[str]:
+    from fidel_ros.ros.live_demo import LiveDemo
+    nominal, failure = _pick_live_episodes(labels, tests)
+    lines = []
+    say('starting monitor, stop_bridge and a stand-in robot (real ROS 2 processes, DDS)')
+    with LiveDemo(memory_path, out / 'logs') as live:
+        live.wait_ready()
+        for name in (nominal, failure):
+            if name is None:
+                continue
+            frame_of_stamp = {f.stamp_ns: f.index for f in open_episode(tests / name)}
+            n_frames = len(frame_of_stamp)
+            say(f'playing {name} ({n_frames} frames) into the monitor')
+            played = live.play(tests / name, name, n_frames)
+            flagged = [frame_of_stamp.get(stamp) for stamp, anomaly, _, _ in played.scores
+                       if anomaly]
+            first = flagged[0] if flagged else None
+            lab = labels[name]
+            onset = int(np.argmax(lab.anomaly)) if lab.anomaly.any() else None
+            line = (f'{name}: {len(played.scores)}/{n_frames} frames scored live '
+                    f'({n_frames - len(played.scores)} dropped), first anomaly at frame '
+                    f'{first if first is not None else "-"}'
+                    f'{f" (labelled onset: frame {onset})" if onset is not None else ""}, '
+                    f'failure latched: {"yes" if played.failure_at else "no"}, '
+                    f'stop service calls: {len(played.stop_calls)}')
+            if played.failure_at and played.stop_calls:
+                called_at = float(played.stop_calls[0].split()[3])
+                line += (f', the robot was stopped {1e3 * (called_at - played.failure_at):.0f} '
+                         'ms after the failure latched')
+            say(line)
+            lines.append(line)
+    return lines
+
+
+def demo_command(args: argparse.Namespace) -> int:
+    started = time.monotonic()
+    out = Path(args.output).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    scenarios, task = _scenarios(out, args.scenes, args.small, args.seed)
+    labels = read_labels(scenarios / 'labels.csv')
+
+    memory_path = out / 'memory.safetensors'
+    say(f'building the memory from {scenarios / "demos"} (alpha {DEMO_ALPHA})')
+    encoder = build_encoder('efficientnet-lite0', device='cpu')
+    memory, summary = build_memory_from_sources(
+        find_episodes([scenarios / 'demos']), encoder, steps=None, alpha=DEMO_ALPHA,
+        patch_fraction=0.05, mask_path=None, seed=args.seed, task=task, progress=True)
+    memory.save(memory_path)
+    say(f"memory: {summary['episodes']} demos ({summary['split']}), T={summary['steps']}, "
+        f"grid {summary['grid']}, built in {summary['seconds']} s -> {memory_path}")
+
+    live_lines = _live(out, memory_path, scenarios / 'tests', labels)
+
+    say('replaying every test episode offline through the same pipeline')
+    from fidel_ros.tools.cli import main as fidel_main
+    replay_dir = out / 'replay'
+    code = fidel_main(['replay', str(scenarios / 'tests'), '--memory', str(memory_path),
+                       '-o', str(replay_dir), '--labels', str(scenarios / 'labels.csv'),
+                       '--video'])
+    if code:
+        return code
+    report = evaluate(replay_dir, scenarios / 'labels.csv')
+    (replay_dir / 'evaluation.json').write_text(json.dumps(report, indent=1))
+    table = format_markdown(report)
+    print(table)
+    Memory.load(memory_path)  # the file the node used loads back
+    say('summary')
+    for line in live_lines:
+        print(f'  live    {line}')
+    with (replay_dir / 'scores.csv').open() as handle:
+        rows = list(csv.DictReader(handle))
+    print(f'  replay  {len(rows)} frames of {len({r["episode"] for r in rows})} test episodes '
+          f'-> {replay_dir} (scores.csv, plot.png and heatmap.mp4 per episode)')
+    print(f'  output  {out}  ({time.monotonic() - started:.0f} s)')
+    return 0

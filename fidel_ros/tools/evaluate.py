@@ -1,0 +1,339 @@
+"""The paper's evaluation protocol on replay results against per-frame labels.
+
+- Raw score against anomaly labels: AUROC, and F1 at the optimal threshold (the best F1
+  over the thresholds of the precision-recall curve; frames with ``score >= threshold``
+  are positive).
+- Each threshold rule column (anomaly_cp_time, anomaly_cp_space, anomaly_gaussian,
+  anomaly_global_quantile, anomaly) against anomaly labels, and the end-to-end
+  ``failure`` column against failure labels: TPR, TNR, balanced accuracy
+  (TPR + TNR) / 2 and weighted accuracy beta * TPR + (1 - beta) * TNR, where beta is the
+  share of normal (label 0) frames. Weighting TPR by the share of normal frames
+  compensates for anomalies being rare; this is our reading of the paper's definition.
+- All overall and per episode. A metric that is undefined (one class only, no frames) is
+  None with a reason. Label and result rows that do not match are counted and listed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+import sys
+from typing import Any
+
+import numpy as np
+from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_score
+
+from fidel_ros.io.labels import EpisodeLabels, read_labels
+from fidel_ros.io.results import (incomplete_episodes, read_manifest, ResultsError,
+                                  RULE_COLUMNS, read_results)
+
+MAX_EXAMPLES = 20
+
+
+def _score_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, Any]:
+    finite = np.isfinite(scores)
+    out: dict[str, Any] = {'auroc': None, 'f1': None, 'f1_threshold': None,
+                           'n_frames': int(finite.sum()), 'n_nan': int((~finite).sum()),
+                           'reasons': {}}
+    y, s = labels[finite], scores[finite]
+    if y.size == 0:
+        out['reasons']['auroc'] = out['reasons']['f1'] = 'no frames with a finite score'
+        return out
+    if np.unique(y).size < 2:
+        which = 'anomalous' if y[0] == 1 else 'normal'
+        out['reasons']['auroc'] = f'all {y.size} frames are {which}: AUROC needs both classes'
+    else:
+        out['auroc'] = float(roc_auc_score(y, s))
+    if not y.any():
+        out['reasons']['f1'] = 'no anomalous frame: F1 is undefined'
+        return out
+    precision, recall, thresholds = precision_recall_curve(y, s)
+    precision, recall = precision[:-1], recall[:-1]  # the last point has no threshold
+    denom = precision + recall
+    f1 = np.divide(2 * precision * recall, denom, out=np.zeros_like(denom), where=denom > 0)
+    best = int(np.argmax(f1))
+    out['f1'] = float(f1[best])
+    out['f1_threshold'] = float(thresholds[best])
+    return out
+
+
+def _rule_metrics(predicted: np.ndarray, labels: np.ndarray) -> dict[str, Any]:
+    tn, fp, fn, tp = (int(v) for v in confusion_matrix(labels, predicted, labels=[0, 1])
+                      .ravel())
+    out: dict[str, Any] = {'tp': tp, 'fp': fp, 'tn': tn, 'fn': fn, 'tpr': None, 'tnr': None,
+                           'balanced_accuracy': None, 'weighted_accuracy': None,
+                           'beta': None, 'reasons': {}}
+    n = tp + fp + tn + fn
+    if n == 0:
+        for key in ('tpr', 'tnr', 'balanced_accuracy', 'weighted_accuracy'):
+            out['reasons'][key] = 'no frames'
+        return out
+    positives, negatives = tp + fn, tn + fp
+    out['beta'] = negatives / n
+    if positives:
+        out['tpr'] = tp / positives
+    else:
+        out['reasons']['tpr'] = 'no positive frame in the labels'
+    if negatives:
+        out['tnr'] = tn / negatives
+    else:
+        out['reasons']['tnr'] = 'no negative frame in the labels'
+    if out['tpr'] is not None and out['tnr'] is not None:
+        out['balanced_accuracy'] = (out['tpr'] + out['tnr']) / 2
+        out['weighted_accuracy'] = out['beta'] * out['tpr'] + (1 - out['beta']) * out['tnr']
+    else:
+        reason = 'needs both positive and negative frames'
+        out['reasons']['balanced_accuracy'] = out['reasons']['weighted_accuracy'] = reason
+    return out
+
+
+def _section(rows: dict[str, np.ndarray], anomaly: np.ndarray,
+             failure: np.ndarray | None) -> dict[str, Any]:
+    section: dict[str, Any] = {
+        'n_frames': int(anomaly.size),
+        'n_anomalous': int(anomaly.sum()),
+        'n_failure': None if failure is None else int(failure.sum()),
+        'score': _score_metrics(rows['score'].astype(np.float64), anomaly),
+        'rules': {},
+        'failure': None,
+    }
+    for rule in RULE_COLUMNS:
+        if rule in rows:
+            section['rules'][rule] = _rule_metrics(_as_flags(rows[rule]), anomaly)
+    if failure is None:
+        section['failure_reason'] = 'the labels have no failure column'
+    else:
+        section['failure'] = _rule_metrics(_as_flags(rows['failure']), failure)
+    return section
+
+
+def _as_flags(values: np.ndarray) -> np.ndarray:
+    flags = np.asarray(values, dtype=np.float64)
+    return np.where(np.isfinite(flags), flags, 0).astype(np.int64)
+
+
+def _match(results: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, Any]]:
+    """Indices of result rows with labels, their labels, and what did not match."""
+    episodes = results['episode']
+    frames = results['frame']
+    has_failure = all(lab.failure is not None for lab in labels.values())
+    lookup: dict[tuple[str, int], tuple[int, int]] = {}
+    for name, lab in labels.items():
+        fail = lab.failure if lab.failure is not None else np.zeros_like(lab.anomaly)
+        for frame, a, f in zip(lab.frames.tolist(), lab.anomaly.tolist(), fail.tolist()):
+            lookup[(name, frame)] = (a, f)
+    rows, anomaly, failure = [], [], []
+    unlabelled: list[list[Any]] = []
+    seen: set[tuple[str, int]] = set()
+    for i, (name, frame) in enumerate(zip(episodes.tolist(), frames.tolist())):
+        key = (str(name), int(frame))
+        if key in seen:
+            raise ValueError(f'results hold episode {key[0]!r} frame {key[1]} twice')
+        seen.add(key)
+        if key in lookup:
+            rows.append(i)
+            anomaly.append(lookup[key][0])
+            failure.append(lookup[key][1])
+        else:
+            unlabelled.append([key[0], key[1]])
+    result_episodes = {str(e) for e in episodes.tolist()}
+    missing_episodes = sorted(set(labels) - result_episodes)
+    label_only = [[name, frame] for (name, frame) in lookup
+                  if name in result_episodes and (name, frame) not in seen]
+    label_only.sort()
+    unmatched = {
+        'label_episodes_without_results': missing_episodes,
+        'result_episodes_without_labels': sorted(result_episodes - set(labels)),
+        'label_frames_without_results': {
+            'count': len(label_only), 'examples': label_only[:MAX_EXAMPLES],
+            'all': label_only,
+            'note': 'labelled frames of replayed episodes with no result row (frame out of '
+                    'range, or a skipped frame)'},
+        'result_frames_without_labels': {
+            'count': len(unlabelled), 'examples': unlabelled[:MAX_EXAMPLES]},
+    }
+    return (np.array(rows, dtype=np.int64), np.array(anomaly, dtype=np.int64),
+            np.array(failure, dtype=np.int64) if has_failure else None, unmatched)
+
+
+class IncompleteResultsError(ResultsError):
+    """A replay output folder holds episodes that were not replayed to the end."""
+
+
+def check_complete(results: str | Path, allow_incomplete: bool = False
+                   ) -> tuple[list[str] | None, dict[str, str], dict | None]:
+    """(episodes to read or None for all, incomplete episode -> status, manifest).
+
+    A replay output folder's manifest lists every episode and whether it was replayed to the
+    end; incomplete ones are refused unless `allow_incomplete`, and then left out.
+    """
+    path = Path(results)
+    manifest = read_manifest(path) if path.is_dir() else None
+    if manifest is None:
+        return None, {}, None
+    incomplete = incomplete_episodes(manifest)
+    if incomplete and not allow_incomplete:
+        listed = ', '.join(f'{name} ({status})' for name, status in
+                           sorted(incomplete.items())[:5])
+        more = f' and {len(incomplete) - 5} more' if len(incomplete) > 5 else ''
+        raise IncompleteResultsError(
+            f'{path} holds incomplete replay results: {listed}{more}; rerun fidel replay '
+            'into it, or pass --allow-incomplete to evaluate only the complete episodes')
+    complete = [name for name in manifest['episodes'] if name not in incomplete]
+    if not complete:
+        raise IncompleteResultsError(f'{path} holds no complete episode ({len(incomplete)} '
+                                     'incomplete); rerun fidel replay into it')
+    return (complete if incomplete else None), incomplete, manifest
+
+
+def _episode_lengths(columns: dict[str, np.ndarray], manifest: dict | None) -> dict[str, int]:
+    """Frames per replayed episode: from the manifest, else one past the last result row."""
+    lengths: dict[str, int] = {}
+    if manifest is not None:
+        for name, entry in manifest['episodes'].items():
+            if isinstance(entry.get('frames_total'), int):
+                lengths[name] = entry['frames_total']
+    for name, frame in zip(columns['episode'].tolist(), columns['frame'].tolist()):
+        if str(name) not in lengths or (manifest is None and frame >= lengths[str(name)]):
+            lengths[str(name)] = max(lengths.get(str(name), 0), int(frame) + 1)
+    return lengths
+
+
+def evaluate(results: str | Path, labels: str | Path,
+             allow_incomplete: bool = False) -> dict[str, Any]:
+    """Evaluate a replay output folder (or scores.csv) against a labels CSV."""
+    episodes, incomplete, manifest = check_complete(results, allow_incomplete)
+    columns = read_results(results, episodes)
+    label_map = read_labels(labels)
+    if incomplete:
+        label_map = {k: v for k, v in label_map.items() if k not in incomplete}
+    index, anomaly, failure, unmatched = _match(columns, label_map)
+    lengths = _episode_lengths(columns, manifest)
+    out_of_range = [[name, frame] for name, frame in
+                    unmatched['label_frames_without_results']['all']
+                    if name in lengths and frame >= lengths[name]]
+    del unmatched['label_frames_without_results']['all']
+    unmatched['label_frames_out_of_range'] = {
+        'count': len(out_of_range), 'examples': out_of_range[:MAX_EXAMPLES],
+        'episode_frames': {name: lengths[name] for name, _ in out_of_range}}
+    unmatched['incomplete_episodes_left_out'] = incomplete
+    if index.size == 0:
+        raise ValueError(
+            f'no result row matches a label row: results episodes '
+            f'{unmatched["result_episodes_without_labels"][:5]}, label episodes '
+            f'{unmatched["label_episodes_without_results"][:5]}; episode names must agree')
+    matched = {name: values[index] for name, values in columns.items()}
+    report: dict[str, Any] = {
+        'results': str(results),
+        'labels': str(labels),
+        'n_result_rows': int(columns['episode'].size),
+        'n_matched': int(index.size),
+        'unmatched': unmatched,
+        'overall': _section(matched, anomaly, failure),
+        'episodes': {},
+    }
+    names = matched['episode'].astype(str)
+    for name in sorted(set(names.tolist())):
+        mask = names == name
+        rows = {key: values[mask] for key, values in matched.items()}
+        report['episodes'][name] = _section(rows, anomaly[mask],
+                                            None if failure is None else failure[mask])
+    return report
+
+
+def _fmt(value: float | None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return '–'
+    return f'{value:.3f}'
+
+
+def format_markdown(report: dict[str, Any]) -> str:
+    """The report as markdown tables: overall, per rule, per episode, unmatched rows."""
+    overall = report['overall']
+    score = overall['score']
+    lines = [
+        '## Evaluation',
+        '',
+        f"{report['n_matched']} labelled frames evaluated ({overall['n_anomalous']} "
+        f"anomalous, {overall['n_failure'] if overall['n_failure'] is not None else '?'} "
+        'failure).',
+        '',
+        '| raw score | AUROC | F1 (optimal) | threshold |',
+        '|---|---|---|---|',
+        f"| overall | {_fmt(score['auroc'])} | {_fmt(score['f1'])} | "
+        f"{_fmt(score['f1_threshold'])} |",
+        '',
+        '| rule | labels | TPR | TNR | balanced acc. | weighted acc. |',
+        '|---|---|---|---|---|---|',
+    ]
+    rules = list(overall['rules'].items())
+    if overall['failure'] is not None:
+        rules.append(('failure', overall['failure']))
+    for rule, m in rules:
+        target = 'failure' if rule == 'failure' else 'anomaly'
+        lines.append(f"| {rule} | {target} | {_fmt(m['tpr'])} | {_fmt(m['tnr'])} | "
+                     f"{_fmt(m['balanced_accuracy'])} | {_fmt(m['weighted_accuracy'])} |")
+    lines += ['', '| episode | frames | anomalous | AUROC | F1 | anomaly TPR | anomaly TNR | '
+              'failure TPR | failure TNR |', '|---|---|---|---|---|---|---|---|---|']
+    for name, section in report['episodes'].items():
+        rule = section['rules'].get('anomaly', {})
+        fail = section['failure'] or {}
+        lines.append(
+            f"| {name} | {section['n_frames']} | {section['n_anomalous']} | "
+            f"{_fmt(section['score']['auroc'])} | {_fmt(section['score']['f1'])} | "
+            f"{_fmt(rule.get('tpr'))} | {_fmt(rule.get('tnr'))} | "
+            f"{_fmt(fail.get('tpr'))} | {_fmt(fail.get('tnr'))} |")
+    un = report['unmatched']
+    problems = [
+        ('incomplete episodes left out', len(un.get('incomplete_episodes_left_out', {})),
+         sorted(un.get('incomplete_episodes_left_out', {}))[:5]),
+        ('labelled frames out of an episode\'s range',
+         un.get('label_frames_out_of_range', {}).get('count', 0),
+         un.get('label_frames_out_of_range', {}).get('examples', [])[:5]),
+        ('labelled episodes without results', len(un['label_episodes_without_results']),
+         un['label_episodes_without_results'][:5]),
+        ('replayed episodes without labels', len(un['result_episodes_without_labels']),
+         un['result_episodes_without_labels'][:5]),
+        ('labelled frames without a result row', un['label_frames_without_results']['count'],
+         un['label_frames_without_results']['examples'][:5]),
+        ('result rows without a label', un['result_frames_without_labels']['count'],
+         un['result_frames_without_labels']['examples'][:5]),
+    ]
+    if any(count for _, count, _ in problems):
+        lines += ['', '### Unmatched rows (not evaluated)', '']
+        for what, count, examples in problems:
+            if count:
+                lines.append(f'- {what}: {count} (e.g. {examples})')
+    lines.append('')
+    return '\n'.join(lines)
+
+
+def evaluate_command(args: argparse.Namespace) -> int:
+    """``fidel evaluate OUT --labels LABELS.csv [--json FILE]``."""
+    report = evaluate(args.results, args.labels,
+                      allow_incomplete=getattr(args, 'allow_incomplete', False))
+    un = report['unmatched']
+    if un['incomplete_episodes_left_out']:
+        names = ', '.join(f'{k} ({v})' for k, v in
+                          sorted(un['incomplete_episodes_left_out'].items()))
+        print(f'fidel evaluate: WARNING: incomplete episodes left out: {names}',
+              file=sys.stderr)
+    rng = un['label_frames_out_of_range']
+    for name, frame in rng['examples'][:5]:
+        print(f'fidel evaluate: warning: labels give episode {name!r} frame {frame}, but '
+              f'the episode has {rng["episode_frames"][name]} frames (0-based); check the '
+              'labels file', file=sys.stderr)
+    if rng['count'] > 5:
+        print(f'fidel evaluate: warning: {rng["count"] - 5} more labelled frames out of '
+              'range', file=sys.stderr)
+    print(format_markdown(report))
+    results = Path(args.results)
+    json_path = Path(args.json) if getattr(args, 'json', None) else (
+        results / 'evaluation.json' if results.is_dir() else
+        results.with_name('evaluation.json'))
+    json_path.write_text(json.dumps(report, indent=2) + '\n')
+    print(f'report written to {json_path}')
+    return 0

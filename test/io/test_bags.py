@@ -1,0 +1,238 @@
+"""ROS 2 bags written here with rosbags (sqlite3 and MCAP), read back as episodes."""
+
+from __future__ import annotations
+
+import shutil
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from fidel_ros.io.bags import (BagError, EpisodeNotFoundError, find_episodes,
+                               iter_raw_messages, open_episode, typestore,
+                               write_episode_bag)
+from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
+
+TS = typestore()
+Image = TS.types['sensor_msgs/msg/Image']
+Header = TS.types['std_msgs/msg/Header']
+Time = TS.types['builtin_interfaces/msg/Time']
+STORAGES = ('mcap', 'sqlite3')
+PLUGINS = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+
+
+def _frames(n: int, h: int = 12, w: int = 16, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return [(1_000_000_000 + i * 50_000_000, rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+             np.array([0.1 * i, -0.2 * i])) for i in range(n)]
+
+
+def _image(stamp_ns: int, height: int, width: int, encoding: str, step: int, data,
+           bigendian: int = 0):
+    header = Header(stamp=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
+                    frame_id='cam')
+    return Image(header=header, height=height, width=width, encoding=encoding,
+                 is_bigendian=bigendian, step=step, data=np.frombuffer(bytes(data), np.uint8))
+
+
+def _write_images(path: Path, images: list, storage: str = 'mcap',
+                  topic: str = '/camera/image_raw') -> Path:
+    with Writer(path, version=9, storage_plugin=PLUGINS[storage]) as writer:
+        conn = writer.add_connection(topic, Image.__msgtype__, typestore=TS)
+        for i, msg in enumerate(images):
+            writer.write(conn, 1_000 + i, TS.serialize_cdr(msg, Image.__msgtype__))
+    return path
+
+
+@pytest.mark.parametrize('storage', STORAGES)
+@pytest.mark.parametrize('compressed', [False, True])
+def test_write_and_read_back(tmp_path: Path, storage: str, compressed: bool) -> None:
+    frames = _frames(6)
+    path = write_episode_bag(tmp_path / 'run_01', frames, storage=storage,
+                             compressed=compressed, frame_id='wrist')
+    episode = open_episode(path)
+    assert episode.name == 'run_01' and len(episode) == 6 and episode.has_joints
+    out = list(episode)
+    assert [f.index for f in out] == list(range(6)) and episode.skipped == 0
+    for frame, (stamp, rgb, joints) in zip(out, frames):
+        expected = compressed_to_rgb(rgb_to_jpeg(rgb, 90)) if compressed else rgb
+        np.testing.assert_array_equal(frame.rgb, expected)
+        np.testing.assert_array_equal(frame.joints, joints)
+        assert frame.stamp_ns == stamp and frame.frame_id == 'wrist'
+
+
+@pytest.mark.parametrize('storage', STORAGES)
+def test_bare_storage_file(tmp_path: Path, storage: str) -> None:
+    frames = _frames(3)
+    path = write_episode_bag(tmp_path / 'bag', frames, storage=storage)
+    bare = next(p for p in path.iterdir() if p.suffix in ('.mcap', '.db3'))
+    moved = shutil.move(str(bare), str(tmp_path / f'demo_7{bare.suffix}'))
+    episode = open_episode(moved)
+    assert episode.name == 'demo_7' and len(episode) == 3
+    np.testing.assert_array_equal(next(iter(episode)).rgb, frames[0][1])
+
+
+def test_encodings_padded_step_and_big_endian(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (4, 5, 3), dtype=np.uint8)
+    padded = np.zeros((4, 5 * 3 + 3), np.uint8)
+    padded[:, :15] = rgb[:, :, ::-1].reshape(4, 15)
+    depth = np.arange(20, dtype=np.uint16).reshape(4, 5) * 3000
+    images = [
+        _image(10, 4, 5, 'bgr8', 18, padded.reshape(-1)),
+        _image(20, 4, 5, 'mono16', 10, depth.astype('>u2').tobytes(), bigendian=1),
+        _image(30, 4, 5, 'rgba8', 20, np.concatenate(
+            [rgb, np.full((4, 5, 1), 255, np.uint8)], 2).reshape(-1)),
+    ]
+    for storage in STORAGES:
+        episode = open_episode(_write_images(tmp_path / storage, images, storage))
+        out = list(episode)
+        assert episode.skipped == 0 and episode.has_joints is False
+        np.testing.assert_array_equal(out[0].rgb, rgb)
+        np.testing.assert_array_equal(out[1].rgb[:, :, 0], np.rint(depth / 257.0))
+        np.testing.assert_array_equal(out[2].rgb, rgb)
+        assert [f.stamp_ns for f in out] == [10, 20, 30] and out[0].joints is None
+
+
+def test_bad_frames_are_skipped_and_counted(tmp_path: Path) -> None:
+    ok = np.zeros(4 * 5 * 3, np.uint8)
+    images = [
+        _image(10, 4, 5, 'rgb8', 15, ok),
+        _image(20, 4, 5, 'yuv422', 10, np.zeros(40, np.uint8)),   # unknown encoding
+        _image(30, 3, 5, 'rgb8', 15, np.zeros(45, np.uint8)),     # size change
+        _image(40, 4, 5, 'rgb8', 15, ok[:-1]),                    # data/step mismatch
+        _image(50, 4, 5, 'rgb8', 15, ok),
+    ]
+    episode = open_episode(_write_images(tmp_path / 'bad', images))
+    out = list(episode)
+    # a size change is not the reader's to judge: the pipeline compares each frame with the
+    # memory's input size, as the node does (issue 14, item 6)
+    assert [f.index for f in out] == [0, 2, 4]
+    assert out[1].rgb.shape == (3, 5, 3)
+    reasons = dict(zip(episode.skipped_frames, episode.skip_reasons))
+    assert episode.skipped == 2 and episode.skipped_frames == [1, 3]
+    assert reasons[1].startswith('frame 1: ')
+    assert 'yuv422' in reasons[1]
+    assert 'step*height' in reasons[3]
+
+
+def test_missing_topic_lists_image_topics(tmp_path: Path) -> None:
+    path = write_episode_bag(tmp_path / 'ep', _frames(2), image_topic='/cam/front/image')
+    with pytest.raises(BagError) as err:
+        open_episode(path)
+    message = str(err.value)
+    assert '/camera/image_raw' in message and '/cam/front/image' in message
+    assert '/joint_states' not in message  # only image topics are offered
+    with pytest.raises(BagError, match='not an image topic'):
+        open_episode(path, image_topic='/joint_states')
+
+
+def test_joints_matched_by_nearest_stamp(tmp_path: Path) -> None:
+    path = tmp_path / 'joints'
+    joint_type = 'sensor_msgs/msg/JointState'
+    JointState = TS.types[joint_type]
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        img = writer.add_connection('/camera/image_raw', Image.__msgtype__, typestore=TS)
+        js = writer.add_connection('/joint_states', joint_type, typestore=TS)
+        events = [(100 * i, 'image', i) for i in range(1, 6)]
+        # joint states at 3x the rate, offset by 10 ns; one at 0 before any image
+        events += [(33 * k + 10, 'joint', k) for k in range(0, 18)]
+        for stamp, kind, k in sorted(events):
+            header = Header(stamp=Time(sec=0, nanosec=stamp), frame_id='')
+            if kind == 'image':
+                msg = _image(stamp, 1, 1, 'mono8', 1, [k])
+                writer.write(img, stamp, TS.serialize_cdr(msg, Image.__msgtype__))
+            else:
+                state = JointState(header=header, name=['a'], position=np.array([float(k)]),
+                                   velocity=np.zeros(0), effort=np.zeros(0))
+                writer.write(js, stamp, TS.serialize_cdr(state, joint_type))
+    out = list(open_episode(path))
+    joint_stamps = np.array([33 * k + 10 for k in range(18)])
+    for frame in out:
+        nearest = int(np.argmin(np.abs(joint_stamps - frame.stamp_ns)))
+        assert frame.joints[0] == nearest, frame.stamp_ns
+    assert [f.index for f in out] == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.parametrize('storage', STORAGES)
+def test_truncated_bag_names_the_file(tmp_path: Path, storage: str) -> None:
+    path = write_episode_bag(tmp_path / 'cut', _frames(20), storage=storage)
+    file = next(p for p in path.iterdir() if p.suffix in ('.mcap', '.db3'))
+    file.write_bytes(file.read_bytes()[: file.stat().st_size // 2])
+    with pytest.raises(BagError, match=str(path)):
+        list(open_episode(path))
+
+
+def test_find_episodes_folder_and_errors(tmp_path: Path) -> None:
+    folder = tmp_path / 'demos'
+    folder.mkdir()
+    write_episode_bag(folder / 'b', _frames(2), storage='sqlite3')
+    write_episode_bag(folder / 'a', _frames(2))
+    extra = write_episode_bag(tmp_path / 'x', _frames(2))
+    bare = shutil.move(str(next(extra.glob('*.mcap'))), str(folder / 'c.mcap'))
+    (folder / 'notes.txt').write_text('ignored')
+    sources = find_episodes([folder])
+    assert [s.name for s in sources] == ['a', 'b', 'c']
+    assert Path(sources[2]) == Path(bare)
+    assert len(open_episode(sources[1])) == 2
+    with pytest.raises(EpisodeNotFoundError, match='does not exist'):
+        find_episodes([tmp_path / 'nope'])
+    empty = tmp_path / 'empty'
+    empty.mkdir()
+    with pytest.raises(EpisodeNotFoundError, match='holds no ROS 2 bag'):
+        find_episodes([empty])
+    with pytest.raises(BagError, match='not a bag'):
+        find_episodes([folder / 'notes.txt'])
+    # the same name twice is refused: results are keyed by name
+    other = tmp_path / 'other'
+    other.mkdir()
+    write_episode_bag(other / 'a', _frames(1))
+    with pytest.raises(BagError, match="named 'a'"):
+        find_episodes([folder, other])
+
+
+def test_iter_raw_messages_in_time_order(tmp_path: Path) -> None:
+    path = write_episode_bag(tmp_path / 'raw', _frames(4), storage='sqlite3')
+    messages = list(iter_raw_messages(path))
+    assert len(messages) == 8
+    stamps = [m[2] for m in messages]
+    assert stamps == sorted(stamps)
+    topic, msgtype, stamp, raw = messages[0]
+    assert isinstance(raw, bytes) and msgtype in ('sensor_msgs/msg/Image',
+                                                  'sensor_msgs/msg/JointState')
+    only = list(iter_raw_messages(path, ['/joint_states']))
+    assert [m[0] for m in only] == ['/joint_states'] * 4
+    assert TS.deserialize_cdr(only[2][3], only[2][1]).position[0] == pytest.approx(0.2)
+
+
+def test_write_refuses_bad_arguments(tmp_path: Path) -> None:
+    path = write_episode_bag(tmp_path / 'ep', _frames(1))
+    with pytest.raises(BagError, match='exists already'):
+        write_episode_bag(path, _frames(1))
+    with pytest.raises(BagError, match='unknown bag storage'):
+        write_episode_bag(tmp_path / 'ep2', _frames(1), storage='rosbag1')
+    with pytest.raises(BagError, match='joint names'):
+        write_episode_bag(tmp_path / 'ep3', _frames(1), joint_names=['only_one'])
+
+
+@pytest.mark.parametrize('storage', STORAGES)
+def test_streaming_keeps_memory_small(tmp_path: Path, storage: str) -> None:
+    # MCAP is read a chunk at a time (about 2 MB here): the bag must be much larger
+    n, h, w = 800, 96, 128
+    rng = np.random.default_rng(5)
+    frame = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    path = write_episode_bag(tmp_path / 'long', ((i * 10**7, frame, np.zeros(6))
+                                                 for i in range(n)), storage=storage)
+    total = n * frame.nbytes
+    tracemalloc.start()
+    try:
+        count = 0
+        for item in open_episode(path):
+            count += int(item.rgb.shape[0] == h)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert count == n
+    assert peak < total / 4, f'peak {peak} bytes for {total} bytes of frames'

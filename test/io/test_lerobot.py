@@ -1,0 +1,180 @@
+"""LeRobot v2.1 and v3.0 datasets written here with pyarrow + PyAV, read back."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import av
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from fidel_ros.io.bags import find_episodes, open_episode
+from fidel_ros.io.lerobot import LeRobotDataset, LeRobotError
+
+FPS = 10
+H, W = 32, 48
+CAMERAS = ('observation.images.top', 'observation.images.wrist')
+
+
+def _level(episode: int, frame: int, camera: int = 0) -> int:
+    """A distinct grey level per (episode, frame, camera), robust to lossy coding."""
+    return 20 + 60 * camera + 40 * episode + 8 * frame
+
+
+def _write_mp4(path: Path, levels: list[int]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), 'w', format='mp4') as container:
+        stream = container.add_stream('libx264', rate=FPS)
+        stream.width, stream.height, stream.pix_fmt = W, H, 'yuv420p'
+        stream.options = {'crf': '10', 'g': '2'}
+        for level in levels:
+            frame = av.VideoFrame.from_ndarray(np.full((H, W, 3), level, np.uint8), 'rgb24')
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def _features() -> dict:
+    names = ['height', 'width', 'channels']
+    features = {key: {'dtype': 'video', 'shape': [H, W, 3], 'names': names} for key in CAMERAS}
+    features['observation.state'] = {'dtype': 'float32', 'shape': [2], 'names': None}
+    for name in ('timestamp',):
+        features[name] = {'dtype': 'float32', 'shape': [1], 'names': None}
+    for name in ('frame_index', 'episode_index', 'index', 'task_index'):
+        features[name] = {'dtype': 'int64', 'shape': [1], 'names': None}
+    return features
+
+
+def _table(episode: int, length: int, start: int) -> pa.Table:
+    return pa.table({
+        'observation.state': [[float(episode), float(i)] for i in range(length)],
+        'timestamp': pa.array([i / FPS for i in range(length)], pa.float32()),
+        'frame_index': list(range(length)),
+        'episode_index': [episode] * length,
+        'index': list(range(start, start + length)),
+        'task_index': [0] * length,
+    })
+
+
+def write_v2(root: Path, lengths: list[int]) -> Path:
+    (root / 'meta').mkdir(parents=True)
+    info = {
+        'codebase_version': 'v2.1', 'fps': FPS, 'chunks_size': 1000,
+        'total_episodes': len(lengths), 'total_frames': sum(lengths),
+        'data_path': 'data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet',
+        'video_path': 'videos/chunk-{episode_chunk:03d}/{video_key}/'
+                      'episode_{episode_index:06d}.mp4',
+        'features': _features(),
+    }
+    (root / 'meta' / 'info.json').write_text(json.dumps(info))
+    lines = [json.dumps({'episode_index': e, 'tasks': ['pick the cube'], 'length': n})
+             for e, n in enumerate(lengths)]
+    (root / 'meta' / 'episodes.jsonl').write_text('\n'.join(lines) + '\n')
+    start = 0
+    for e, n in enumerate(lengths):
+        data = root / 'data' / 'chunk-000' / f'episode_{e:06d}.parquet'
+        data.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(_table(e, n, start), data)
+        start += n
+        for c, key in enumerate(CAMERAS):
+            _write_mp4(root / 'videos' / 'chunk-000' / key / f'episode_{e:06d}.mp4',
+                       [_level(e, i, c) for i in range(n)])
+    return root
+
+
+def write_v3(root: Path, lengths: list[int]) -> Path:
+    (root / 'meta' / 'episodes' / 'chunk-000').mkdir(parents=True)
+    info = {
+        'codebase_version': 'v3.0', 'fps': FPS, 'chunks_size': 1000,
+        'data_path': 'data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet',
+        'video_path': 'videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4',
+        'features': _features(),
+    }
+    (root / 'meta' / 'info.json').write_text(json.dumps(info))
+    rows, tables, start = [], [], 0
+    for e, n in enumerate(lengths):
+        row = {'episode_index': e, 'tasks': ['stack the blocks'], 'length': n,
+               'data/chunk_index': 0, 'data/file_index': 0,
+               'dataset_from_index': start, 'dataset_to_index': start + n}
+        for key in CAMERAS:
+            row[f'videos/{key}/chunk_index'] = 0
+            row[f'videos/{key}/file_index'] = 0
+            row[f'videos/{key}/from_timestamp'] = start / FPS
+            row[f'videos/{key}/to_timestamp'] = (start + n) / FPS
+        rows.append(row)
+        tables.append(_table(e, n, start))
+        start += n
+    pq.write_table(pa.Table.from_pylist(rows), root / 'meta' / 'episodes' / 'chunk-000' /
+                   'file-000.parquet')
+    (root / 'data' / 'chunk-000').mkdir(parents=True)
+    pq.write_table(pa.concat_tables(tables), root / 'data' / 'chunk-000' / 'file-000.parquet')
+    for c, key in enumerate(CAMERAS):
+        levels = [_level(e, i, c) for e, n in enumerate(lengths) for i in range(n)]
+        _write_mp4(root / 'videos' / key / 'chunk-000' / 'file-000.mp4', levels)
+    return root
+
+
+def _check_episode(episode, e: int, n: int, camera: int = 0) -> None:
+    frames = list(episode)
+    assert len(episode) == n
+    assert [f.index for f in frames] == list(range(n))
+    assert episode.skipped == 0
+    for i, frame in enumerate(frames):
+        assert frame.rgb.shape == (H, W, 3) and frame.rgb.dtype == np.uint8
+        assert abs(float(frame.rgb.mean()) - _level(e, i, camera)) < 3.0, (e, i)
+        np.testing.assert_array_equal(frame.joints, [e, i])
+        assert frame.stamp_ns == round(i / FPS * 1e9)
+
+
+@pytest.mark.parametrize('writer', [write_v2, write_v3])
+def test_read_back_both_layouts(tmp_path: Path, writer) -> None:
+    lengths = [5, 7, 4]
+    root = writer(tmp_path / 'ds', lengths)
+    dataset = LeRobotDataset(root)
+    assert dataset.episode_indices == [0, 1, 2]
+    assert dataset.camera_keys == list(CAMERAS)
+    for e, n in enumerate(lengths):
+        _check_episode(dataset.episode(e), e, n)
+    # second camera, and an episode in the middle of a shared v3 video file
+    _check_episode(dataset.episode(1, camera=CAMERAS[1]), 1, 7, camera=1)
+    assert dataset.episode(0).task in ('pick the cube', 'stack the blocks')
+
+
+def test_find_episodes_lists_lerobot_sources(tmp_path: Path) -> None:
+    root = write_v3(tmp_path / 'ds', [3, 2])
+    sources = find_episodes([root])
+    assert [s.name for s in sources] == ['ds/episode_000000', 'ds/episode_000001']
+    episode = open_episode(sources[1], camera=CAMERAS[0])
+    _check_episode(episode, 1, 2)
+
+
+def test_unknown_camera_lists_cameras(tmp_path: Path) -> None:
+    root = write_v2(tmp_path / 'ds', [2])
+    with pytest.raises(LeRobotError, match='observation.images.top'):
+        LeRobotDataset(root).episode(0, camera='observation.images.side')
+
+
+def test_missing_video_and_bad_metadata(tmp_path: Path) -> None:
+    root = write_v2(tmp_path / 'ds', [2])
+    (root / 'videos' / 'chunk-000' / CAMERAS[0] / 'episode_000000.mp4').unlink()
+    with pytest.raises(LeRobotError, match='episode_000000.mp4'):
+        list(LeRobotDataset(root).episode(0))
+    (root / 'meta' / 'info.json').write_text('{"codebase_version": "v1.6", "fps": 10}')
+    with pytest.raises(LeRobotError, match='v1.6'):
+        LeRobotDataset(root)
+
+
+def test_short_video_skips_rows(tmp_path: Path) -> None:
+    root = write_v2(tmp_path / 'ds', [4])
+    _write_mp4(root / 'videos' / 'chunk-000' / CAMERAS[0] / 'episode_000000.mp4.new',
+               [_level(0, i) for i in range(2)])
+    video = root / 'videos' / 'chunk-000' / CAMERAS[0] / 'episode_000000.mp4'
+    (video.parent / 'episode_000000.mp4.new').replace(video)
+    episode = LeRobotDataset(root).episode(0)
+    frames = list(episode)
+    assert [f.index for f in frames] == [0, 1]
+    assert episode.skipped == 2 and episode.skipped_frames == [2, 3]

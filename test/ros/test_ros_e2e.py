@@ -1,0 +1,289 @@
+"""End to end: play -> monitor -> stop bridge -> a robot's stop service, all real processes."""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from ros_helpers import (NodeProcess, RosPeer, anomalous_episode, next_domain_id,  # noqa: E402
+                         wait_for, write_bag)
+
+pytestmark = pytest.mark.ros
+PERIOD_NS = 100_000_000  # 10 Hz
+START_NS = 1_000_000_000
+
+
+@pytest.fixture(scope='module')
+def memory_path(small_memory_path: Path) -> Path:
+    return Path(small_memory_path)
+
+
+@pytest.fixture(scope='module')
+def demos_dir(toy_scenarios: Path) -> Path:
+    return Path(toy_scenarios) / 'demos'
+
+
+@pytest.fixture(scope='module')
+def episode(memory_path: Path, demos_dir: Path, tmp_path_factory: pytest.TempPathFactory
+            ) -> tuple[Path, list[np.ndarray], int]:
+    frames, joints, onset = anomalous_episode(memory_path, demos_dir)
+    bag = write_bag(tmp_path_factory.mktemp('e2e') / 'anomalous', frames, PERIOD_NS, START_NS,
+                    joints=joints, frame_id='cam')
+    return bag, frames, onset
+
+
+def _stamp(msg: Any) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+class Robot(RosPeer):
+    """Offers /robot/stop; records scores, failure flags, events and diagnostics."""
+
+    def __init__(self, domain: int, memory: Path) -> None:
+        super().__init__(domain, 'robot')
+        self.memory = str(memory)  # tells our monitor's diagnostics from any other's
+        from diagnostic_msgs.msg import DiagnosticArray
+        from fidel_msgs.msg import AnomalyScore, FailureEvent
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Bool
+        from std_srvs.srv import Trigger
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.scores: list[tuple[float, Any]] = []
+        self.failure: list[tuple[float, bool]] = []
+        self.events: list[tuple[float, Any]] = []
+        self.stops: list[float] = []
+        self.diag: dict[str, str] = {}
+        self.diag_messages: list[tuple[int, str]] = []  # (level, message)
+        self.node.create_service(Trigger, '/robot/stop', self._on_stop)
+        self.node.create_subscription(AnomalyScore, '/fidel/score', self._keep(self.scores), 1000)
+        self.node.create_subscription(FailureEvent, '/fidel/events', self._keep(self.events), 10)
+        self.node.create_subscription(
+            Bool, '/fidel/failure', lambda m: self._keep(self.failure)(m.data), latched)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+
+    def _keep(self, store: list) -> Any:
+        def keep(msg: Any) -> None:
+            with self.lock:
+                store.append((time.monotonic(), msg))
+        return keep
+
+    def _on_stop(self, request: Any, response: Any) -> Any:
+        with self.lock:
+            self.stops.append(time.monotonic())
+        response.success, response.message = True, 'stopped'
+        return response
+
+    def _on_diag(self, msg: Any) -> None:
+        for status in msg.status:
+            if status.name == '/fidel: monitor' and status.hardware_id == self.memory:
+                with self.lock:
+                    self.diag = {kv.key: kv.value for kv in status.values}
+                    self.diag_messages.append((ord(status.level), status.message))
+
+    def latest_failure(self) -> bool | None:
+        with self.lock:
+            return self.failure[-1][1] if self.failure else None
+
+    def reset_monitor(self) -> Any:
+        from std_srvs.srv import Trigger
+        client = self.node.create_client(Trigger, '/fidel/reset')
+        assert client.wait_for_service(timeout_sec=10)
+        future = client.call_async(Trigger.Request())
+        assert wait_for(future.done, 10)
+        return future.result()
+
+
+def _monitor(domain: int, tmp_path: Path, memory: Path, *params: str) -> NodeProcess:
+    args = ['--ros-args', '-p', f'memory:={memory}', '-r', 'image:=/camera/image_raw',
+            *[x for p in params for x in ('-p', p)]]
+    return NodeProcess('fidel_ros.ros.monitor', args, domain, tmp_path)
+
+
+def _play(domain: int, tmp_path: Path, bag: Path, *extra: str) -> NodeProcess:
+    return NodeProcess('fidel_ros.ros.play', [str(bag), '--wait-for-subscribers', '1',
+                                              '--wait-timeout', '30', *extra], domain, tmp_path)
+
+
+def _accounted(robot: Robot) -> bool:
+    """Every received frame is accounted for: scored, dropped or skipped."""
+    d = robot.diag
+    return bool(d) and int(d['received']) > 0 and \
+        int(d['scored']) + int(d['dropped']) + int(d['skipped']) == int(d['received'])
+
+
+def _settled(robot: Robot, n: int) -> bool:
+    """Every received frame is accounted for, and (best-effort camera QoS) most arrived."""
+    d = robot.diag
+    return bool(d) and int(d['received']) >= 0.8 * n and \
+        int(d['scored']) + int(d['dropped']) + int(d['skipped']) == int(d['received'])
+
+
+def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
+                                                tmp_path: Path) -> None:
+    from fidel_ros.runtime.pipeline import OnlinePipeline
+    bag, frames, onset = episode
+    onset_ns = START_NS + onset * PERIOD_NS
+    domain = next_domain_id()
+    with Robot(domain, memory_path) as robot, \
+            _monitor(domain, tmp_path, memory_path, 'vlm.backend:=none') as monitor, \
+            NodeProcess('fidel_ros.ros.stop_bridge', ['--ros-args', '-p',
+                        'stop_service:=/robot/stop'], domain, tmp_path) as bridge:
+        assert monitor.wait_output('monitoring', 90), monitor.output()
+        assert bridge.wait_output('watching', 30), bridge.output()
+        assert wait_for(lambda: robot.latest_failure() is False, 20)
+        player = _play(domain, tmp_path, bag)
+        assert player.wait(120) == 0, player.output()
+        time.sleep(1.0)
+        assert wait_for(lambda: _settled(robot, len(frames)), 30), (robot.diag, monitor.output())
+        assert wait_for(lambda: len(robot.stops) == 1, 20), bridge.output()
+        time.sleep(1.5)
+        assert len(robot.stops) == 1, 'the stop service must be called exactly once'
+        diag = dict(robot.diag)
+
+        with robot.lock:
+            scores = [m for _, m in robot.scores]
+            events = [m for _, m in robot.events]
+        stamps = [_stamp(m) for m in scores]
+        assert stamps == sorted(stamps) and all(m.header.frame_id == 'cam' for m in scores)
+        assert len(scores) == int(diag['scored'])
+        assert len(scores) >= len(frames) // 2
+        # the bag's joint states reach the pipeline (the memory has joint statistics)
+        assert sum(np.isfinite(m.joint_score) for m in scores) >= len(scores) // 2
+        nominal = [m for m in scores if _stamp(m) < onset_ns]
+        anomalous = [m for m in scores if _stamp(m) >= onset_ns]
+        assert nominal and not any(m.anomaly for m in nominal), [m.score for m in nominal]
+        assert any(m.anomaly for m in anomalous)
+        assert robot.latest_failure() is True
+        assert len(events) == 1 and events[0].verdict == events[0].VERDICT_FAILURE
+        assert _stamp(events[0]) >= onset_ns
+        assert events[0].current_image.format == 'jpeg'
+        from fidel_ros.io.images import compressed_to_rgb
+        assert compressed_to_rgb(bytes(events[0].current_image.data)).shape == frames[0].shape
+
+        assert robot.reset_monitor().success
+        assert wait_for(lambda: robot.latest_failure() is False, 10)
+        assert bridge.wait_output('failure reset', 10), bridge.output()
+        assert len(robot.stops) == 1
+        for proc in (monitor, bridge):
+            assert proc.stop(timeout=10) == 0
+            assert 'Traceback' not in proc.output()
+
+    # the node's scores are `fidel replay`'s for the same bag, over the frames the node scored
+    # in a row from the start (a drop changes what the tracked alignment saw); had DDS lost
+    # the first frame, the reference is the same pipeline started at the node's first frame
+    first = (_stamp(scores[0]) - START_NS) // PERIOD_NS
+    if first == 0:
+        from fidel_ros.tools.cli import main as fidel
+        out = tmp_path / 'replay'
+        assert fidel(['replay', str(bag), '--memory', str(memory_path), '-o', str(out),
+                      '--device', 'cpu', '--quiet']) == 0
+        with open(out / bag.name / 'scores.csv', newline='') as table:
+            replayed = {int(row['stamp_ns']): float(row['transport_cost'])
+                        for row in csv.DictReader(table)}
+    else:
+        pipeline = OnlinePipeline.from_memory_file(str(memory_path))
+        replayed = {START_NS + i * PERIOD_NS: pipeline.process(f, None, 0).transport_cost
+                    for i, f in enumerate(frames) if i >= first}
+    expected, got = [], []
+    for i, msg in enumerate(scores):
+        if _stamp(msg) != START_NS + (first + i) * PERIOD_NS:
+            break
+        expected.append(replayed[_stamp(msg)])
+        got.append(msg.transport_cost)
+    assert len(got) >= min(5, len(scores))
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_slow_vlm_does_not_delay_scores_and_shutdown_is_clean(memory_path: Path, episode: Any,
+                                                              tmp_path: Path) -> None:
+    bag, frames, onset = episode
+    domain = next_domain_id()
+    delay = 3.0
+    with Robot(domain, memory_path) as robot, \
+            _monitor(domain, tmp_path, memory_path, 'vlm.backend:=fixed',
+                     f'vlm.fixed_delay:={delay}', 'vlm.timeout:=30.0',
+                     'vlm.cooldown:=0.0') as monitor:
+        assert monitor.wait_output('monitoring', 90), monitor.output()
+        player = _play(domain, tmp_path, bag, '--loop')
+        try:
+            assert wait_for(lambda: len(robot.events) >= 1, 60), (
+                robot.diag, len(robot.scores), monitor.output())
+            event_at, event = robot.events[0]
+            assert event.backend == 'fixed' and event.vlm_latency_s >= delay * 0.9
+            assert robot.latest_failure() is True
+            with robot.lock:
+                scores = list(robot.scores)
+            first_anomaly = next(t for t, m in scores if m.anomaly)
+            during = [m.latency_s for t, m in scores if first_anomaly < t < event_at]
+            before = [m.latency_s for t, m in scores if t < first_anomaly]
+            # scores kept coming at the camera's pace while the VLM call was in flight ...
+            assert len(during) >= 0.5 * delay * 1e9 / PERIOD_NS
+            # ... with their usual latency (a VLM on the scoring path would add seconds)
+            usual = float(np.percentile(before, 95))
+            assert max(during) < max(4 * usual, usual + 0.5), (usual, max(during))
+
+            # a new episode, a new anomaly, a call in flight: SIGINT exits promptly and cleanly
+            assert robot.reset_monitor().success
+            assert wait_for(lambda: robot.diag.get('vlm_in_flight') == 'True', 30), robot.diag
+            started = time.monotonic()
+            assert monitor.stop(timeout=10) == 0
+            shutdown_s = time.monotonic() - started
+            print(f'SIGINT to exit with a VLM call in flight: {shutdown_s:.2f} s')
+            assert shutdown_s < 4.0
+            assert 'Traceback' not in monitor.output()
+        finally:
+            player.stop()
+
+
+@pytest.mark.slow
+def test_burst_keeps_up_with_the_newest_frame(memory_path: Path, demos_dir: Path,
+                                              tmp_path: Path) -> None:
+    import os
+    frames, _, _ = anomalous_episode(memory_path, demos_dir, onset_fraction=1.0)
+    n, period = 600, 1_000_000_000 // 60
+    bag = write_bag(tmp_path / 'burst', [frames[i % len(frames)] for i in range(n)], period)
+    domain = next_domain_id()
+
+    def rss_mb(pid: int) -> float:
+        with open(f'/proc/{pid}/status') as status:
+            line = next(x for x in status if x.startswith('VmRSS:'))
+        return int(line.split()[1]) / 1024
+
+    with Robot(domain, memory_path) as robot, _monitor(domain, tmp_path, memory_path) as monitor:
+        assert monitor.wait_output('monitoring', 90), monitor.output()
+        player = _play(domain, tmp_path, bag)
+        assert wait_for(lambda: len(robot.scores) >= 5, 60)
+        early = rss_mb(monitor.proc.pid)
+        assert player.wait(120) == 0, player.output()
+        time.sleep(1.0)
+        assert wait_for(lambda: _accounted(robot), 20), str(dict(robot.diag))
+        late = rss_mb(monitor.proc.pid)
+        diag = dict(robot.diag)
+        received, scored, dropped = (int(diag[k]) for k in ('received', 'scored', 'dropped'))
+        # How many of a 60 Hz camera's frames arrive is a matter of speed (measured by
+        # live_bench, docs/benchmarks.md), not asserted here; every one that did is counted.
+        assert scored + dropped + int(diag['skipped']) == received and scored > 0
+        with robot.lock:
+            last = _stamp(robot.scores[-1][1])
+        # the newest frame is always scored in the end
+        assert last >= 1_000_000_000 + (n - 5) * period
+        # When most of the camera's frames go unscored (dropped in the node or lost before
+        # it), the node says so on /diagnostics, with the rate it achieves.
+        with robot.lock:
+            warnings = [m for level, m in robot.diag_messages if level == 1]
+        if scored < n / 2:
+            assert any(m.startswith('cannot keep up: scoring') for m in warnings), \
+                robot.diag_messages
+        assert late - early < 150, (early, late)
+        print(f'burst: received {received}, scored {scored}, dropped {dropped}, '
+              f'p50 {diag["latency_p50_s"]} s, p95 {diag["latency_p95_s"]} s, '
+              f'rss {early:.0f} -> {late:.0f} MB (pid {os.getpid()})')
+        assert monitor.stop() == 0

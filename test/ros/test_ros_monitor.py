@@ -1,0 +1,355 @@
+"""The monitor node: start-up errors, bad frames, parameters and reset (real processes)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from fidel_ros.ros.monitor import Mailbox, percentile  # noqa: E402
+from ros_helpers import (REPO, NodeProcess, RosPeer, demo_episode, next_domain_id,  # noqa: E402
+                         run_module, wait_for)
+
+pytestmark = pytest.mark.ros
+MODULE = 'fidel_ros.ros.monitor'
+
+
+@pytest.fixture(scope='module')
+def memory_path(small_memory_path: Path) -> Path:
+    return Path(small_memory_path)
+
+
+@pytest.fixture(scope='module')
+def demos_dir(toy_scenarios: Path) -> Path:
+    return Path(toy_scenarios) / 'demos'
+
+
+def test_mailbox_keeps_only_the_newest_and_counts_drops() -> None:
+    box = Mailbox()
+    assert box.take(timeout=0.01) is None
+    for i in range(5):
+        box.put(i)
+    assert box.take(timeout=0.01) == 4
+    assert (box.received, box.dropped) == (5, 4)
+    box.put(5)
+    box.clear()
+    assert box.take(timeout=0.01) is None and box.dropped == 5
+    got: list[Any] = []
+    reader = threading.Thread(target=lambda: got.append(box.take(timeout=5)))
+    reader.start()
+    time.sleep(0.05)
+    box.put('late')
+    reader.join(5)
+    assert got == ['late']
+    assert np.isnan(percentile([], 50)) and percentile([1.0, 2.0, 3.0], 50) == 2.0
+
+
+def test_help() -> None:
+    out = run_module(MODULE, ['--help'], next_domain_id())
+    assert out.returncode == 0 and 'memory' in out.stdout
+
+
+@pytest.mark.parametrize('params, message', [
+    ([], 'parameter memory is required'),
+    (['--params-file', str(REPO / 'config' / 'monitor.yaml')], 'parameter memory is required'),
+    (['-p', 'memory:=/nonexistent', '-p', 'threshold_rule:=median'], 'cp_space, cp_time'),
+    (['-p', 'memory:=/nonexistent', '-p', 'patch_fraction:=2.0'], 'patch_fraction'),
+    (['-p', 'memory:=/nonexistent', '-p', 'patch_fraction:=1.0'], 'in [0, 1)'),
+    (['-p', 'memory:=/nonexistent', '-p', 'torch_threads:=0'], 'torch_threads must be'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.on_error:=panic'], 'on_error'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.cooldown:=-1.0'], 'vlm.cooldown'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.min_consecutive:=0'], 'vlm.min_consecutive'),
+    (['-p', 'memory:=/nonexistent', '-p', 'device:=gpu'], 'cpu, cuda, cuda:N or auto'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.backend:=openai',
+      '-p', 'vlm.url:=ftp://gpu-box/v1'], 'not an http(s) URL'),
+])
+def test_cannot_start_exits_non_zero_with_a_message(params: list[str], message: str) -> None:
+    out = run_module(MODULE, ['--ros-args', *params], next_domain_id())
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr and 'Traceback' not in out.stderr + out.stdout
+
+
+@pytest.mark.parametrize('content', [None, b'not a memory at all'])
+def test_a_memory_that_cannot_load_holds_the_stop(content: bytes | None, tmp_path: Path) -> None:
+    # Policy: the node stays up in the cannot-score state, failure=true (heartbeat on),
+    # diagnostics ERROR naming the file; a bad setting instead exits 2 (test above).
+    bad = tmp_path / 'memory.fidel'
+    if content is not None:
+        bad.write_bytes(content)
+    domain = next_domain_id()
+    args = ['--ros-args', '-p', f'memory:={bad}', '-p', 'heartbeat_period_s:=0.2']
+    with MonitorPeer(domain, bad) as peer, NodeProcess(MODULE, args, domain, tmp_path) as node:
+        assert node.wait_output('cannot score', 60), node.output()
+        assert wait_for(lambda: peer.failure and peer.failure[-1] is True, 20), node.output()
+        count = len(peer.failure)
+        assert wait_for(lambda: len(peer.failure) >= count + 3, 5)  # the heartbeat goes on
+        assert all(peer.failure[count:])
+        assert node.proc.poll() is None
+        assert str(bad) in node.output() and 'Traceback' not in node.output()
+
+
+class MonitorPeer(RosPeer):
+    """Publishes camera frames; records the monitor's scores and diagnostics."""
+
+    def __init__(self, domain: int, memory: Path | str = '') -> None:
+        super().__init__(domain, 'monitor_peer')
+        self.memory = str(memory)  # tells our monitor's diagnostics from any other's
+        from diagnostic_msgs.msg import DiagnosticArray
+        from fidel_msgs.msg import AnomalyScore
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Image
+        from std_msgs.msg import Bool
+        self.image_pub = self.node.create_publisher(Image, '/camera/image_raw', 10)
+        self.scores: list[Any] = []
+        self.heatmaps: list[Any] = []
+        self.diagnostics: list[dict[str, str]] = []
+        self.node.create_subscription(Image, '/fidel/heatmap', self.heatmaps.append, 10)
+        self.failure: list[bool] = []
+        self.node.create_subscription(AnomalyScore, '/fidel/score', self._on_score, 100)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(Bool, '/fidel/failure',
+                                      lambda m: self.failure.append(m.data), latched)
+
+    def _on_score(self, msg: Any) -> None:
+        with self.lock:
+            self.scores.append(msg)
+
+    def _on_diag(self, msg: Any) -> None:
+        for status in msg.status:
+            if status.name == '/fidel: monitor' and status.hardware_id == self.memory:
+                values = {kv.key: kv.value for kv in status.values}
+                values['_level'] = str(ord(status.level))
+                values['_message'] = status.message
+                with self.lock:
+                    self.diagnostics.append(values)
+
+    def last_diag(self) -> dict[str, str]:
+        with self.lock:
+            return self.diagnostics[-1] if self.diagnostics else {}
+
+    def publish(self, stamp_ns: int, rgb: np.ndarray | None = None, **fields: Any) -> None:
+        from sensor_msgs.msg import Image
+        msg = Image()
+        msg.header.frame_id = 'cam'
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        if rgb is not None:
+            msg.height, msg.width = rgb.shape[:2]
+            msg.encoding, msg.step = 'rgb8', rgb.shape[1] * 3
+            msg.data = rgb.tobytes()
+        for name, value in fields.items():
+            setattr(msg, name, value)
+        self.image_pub.publish(msg)
+
+    def call(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0) -> Any:
+        client = self.node.create_client(srv_type, name)
+        assert client.wait_for_service(timeout_sec=timeout), f'no service {name}'
+        future = client.call_async(request)
+        assert wait_for(future.done, timeout), f'{name} did not answer'
+        self.node.destroy_client(client)
+        return future.result()
+
+
+def _set_params(peer: MonitorPeer, **values: Any) -> list[Any]:
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+    request = SetParameters.Request(
+        parameters=[Parameter(k.replace('__', '.'), value=v).to_parameter_msg()
+                    for k, v in values.items()])
+    return list(peer.call(SetParameters, '/fidel/set_parameters', request).results)
+
+
+def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, demos_dir: Path,
+                                                           tmp_path: Path) -> None:
+    from std_srvs.srv import Trigger
+    good = demo_episode(memory_path, demos_dir)[0][0]
+    h, w = good.shape[:2]
+    domain = next_domain_id()
+    args = ['--ros-args', '-p', f'memory:={memory_path}', '-r', 'image:=/camera/image_raw']
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        assert wait_for(lambda: peer.failure and not any(peer.failure), 10)
+        peer.publish(1_000_000_000, good)
+        assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
+        score = peer.scores[0]
+        assert (score.header.stamp.sec, score.header.stamp.nanosec) == (1, 0)
+        assert score.header.frame_id == 'cam' and np.isfinite(score.score)
+        assert score.latency_s > 0 and score.rule == 'cp_fused'  # the default rule
+        assert np.isfinite(score.transport_cost) and np.isfinite(score.threshold)
+        assert wait_for(lambda: len(peer.heatmaps) == 1, 10)
+        heatmap = peer.heatmaps[0]
+        assert (heatmap.height, heatmap.width, heatmap.encoding) == (h, w, 'rgb8')
+        assert heatmap.header.stamp == score.header.stamp and heatmap.header.frame_id == 'cam'
+
+        bad = [
+            dict(rgb=good, encoding='nv21'),                       # unsupported encoding
+            dict(rgb=np.zeros((h // 2, w // 2, 3), np.uint8)),     # not the memory's size
+            dict(rgb=None),                                        # empty
+            dict(rgb=good, data=good.tobytes()[:-7]),              # truncated data
+        ]
+        for i, fields in enumerate(bad):
+            peer.publish(2_000_000_000 + i, **fields)
+            time.sleep(0.4)
+        peer.publish(3_000_000_000, good)
+        assert wait_for(lambda: len(peer.scores) == 2, 30), node.output()
+        assert wait_for(lambda: (peer.last_diag().get('skipped'), peer.last_diag().get('scored'))
+                        == ('4', '2'), 10), peer.last_diag()
+        diag = peer.last_diag()
+        assert int(diag['received']) == 6, diag
+        assert int(diag['scored']) + int(diag['dropped']) + int(diag['skipped']) == 6
+        for kind in ('encoding', 'size', 'empty', 'corrupt'):
+            assert kind in diag['skip_reasons']
+        assert node.proc.poll() is None
+        log = node.output()
+        assert 'unsupported image encoding' in log and 'Traceback' not in log
+
+        # runtime parameters: allowed ones change, the others are refused with a reason
+        results = _set_params(peer, patch_fraction=0.5, debounce=2, heatmap__every_n=3)
+        assert all(r.successful for r in results), results
+        refused = _set_params(peer, search='full')[0]
+        assert not refused.successful and refused.reason
+        assert not _set_params(peer, debounce=0)[0].successful
+        # patch_fraction: what conformal accepts, [0, 1) or -1; a refusal says why
+        refused = _set_params(peer, patch_fraction=1.0)[0]
+        assert not refused.successful and '[0, 1)' in refused.reason
+        assert _set_params(peer, patch_fraction=-1.0)[0].successful
+
+        response = peer.call(Trigger, '/fidel/reset', Trigger.Request())
+        assert response.success and 'episode 1' in response.message
+        assert node.stop(timeout=10) == 0
+        assert 'Traceback' not in node.output()
+
+
+def test_conversions_round_trip() -> None:
+    from std_msgs.msg import Header
+
+    from fidel_ros.runtime.pipeline import FrameResult
+    from fidel_ros.ros import conversions as conv
+    header = Header(frame_id='cam')
+    header.stamp.sec, header.stamp.nanosec = 12, 345
+    rgb = np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    msg = conv.rgb_to_image_msg(rgb, header)
+    assert conv.header_stamp_ns(msg.header) == 12_000_000_345 and msg.header is not header
+    np.testing.assert_array_equal(conv.image_msg_to_rgb(msg), rgb)
+    result = FrameResult(
+        stamp_ns=0, score=3.5, threshold=2.0, rule='cp_space', transport_cost=1.5, mean=1.0,
+        t_min=7, progress=0.5, patch_fraction=0.1, patch_fraction_threshold=0.2,
+        joint_score=float('nan'), anomaly=True, anomaly_cp_time=False, anomaly_cp_space=True,
+        anomaly_cp_fused=False, anomaly_gaussian=False, anomaly_global_quantile=False,
+        heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0)
+    score = conv.score_msg(header, conv.score_fields(result, 0.1, 0.25))
+    assert (score.transport_cost, score.memory_step, score.anomaly,
+            score.anomaly_cp_space) == (1.5, 7, True, True)
+    assert (score.rule, score.threshold, score.score) == ('cp_space', 2.0, 3.5)
+    assert score.elapsed_s == pytest.approx(0.1) and not score.anomaly_cp_fused
+    assert np.isnan(score.joint_score) and score.latency_s == 0.25
+    assert not score.anomaly_global_quantile
+    event = conv.event_msg(header, 'benign', False, 1.5, 7, 'why', 'fixed', 'timeout', 3.0,
+                           current_rgb=rgb)
+    assert event.verdict == event.VERDICT_BENIGN and event.error == 'timeout'
+    assert event.current_image.format == 'jpeg' and len(event.reference_image.data) == 0
+    from fidel_ros.io.images import compressed_to_rgb
+    assert compressed_to_rgb(bytes(event.current_image.data)).shape == rgb.shape
+    assert conv.order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'b'], 2).tolist() == [2, 1]
+    with pytest.raises(ValueError, match="lacks joints \\['c'\\]"):
+        conv.order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'c'], 2)
+
+
+def test_lifecycle_configure_fails_cleanly_without_memory(tmp_path: Path) -> None:
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+    domain = next_domain_id()
+    args = ['--lifecycle', '--ros-args', '-p', 'memory:=/nonexistent/memory.fidel']
+    with MonitorPeer(domain) as peer, NodeProcess(MODULE, args, domain, tmp_path) as node:
+        state = peer.call(GetState, '/fidel/get_state', GetState.Request(), timeout=30)
+        assert state.current_state.label == 'unconfigured'
+        change = ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE))
+        assert not peer.call(ChangeState, '/fidel/change_state', change).success
+        assert node.wait_output('does not exist'), node.output()
+        state = peer.call(GetState, '/fidel/get_state', GetState.Request())
+        assert state.current_state.label == 'unconfigured' and node.proc.poll() is None
+        assert wait_for(lambda: peer.failure and peer.failure[-1] is True, 10)  # stop held
+        assert node.stop(timeout=10) == 0
+        assert 'Traceback' not in node.output()
+
+
+def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path,
+                                                               demos_dir: Path,
+                                                               tmp_path: Path) -> None:
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    good = demo_episode(memory_path, demos_dir)[0][0]
+    domain = next_domain_id()
+    args = ['--lifecycle', '--ros-args', '-p', f'memory:={memory_path}',
+            '-r', 'image:=/camera/image_raw', '-p', 'input_timeout_s:=2.0']
+
+    def transition(peer: MonitorPeer, kind: int) -> bool:
+        request = ChangeState.Request(transition=Transition(id=kind))
+        return peer.call(ChangeState, '/fidel/change_state', request, timeout=60).success
+
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        assert transition(peer, Transition.TRANSITION_CONFIGURE), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        peer.publish(1_000_000_000, good)
+        time.sleep(1.5)
+        # configured, not active: frames are ignored, nothing is published but the latched
+        # failure state (the heartbeat)
+        assert peer.scores == [] and peer.diagnostics == []
+        assert peer.failure and not any(peer.failure)
+        assert transition(peer, Transition.TRANSITION_ACTIVATE)
+        peer.publish(2_000_000_000, good)
+        assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
+        assert peer.scores[0].header.stamp.sec == 2
+        assert wait_for(lambda: bool(peer.diagnostics), 5)
+        assert not any(peer.failure)
+        # the camera goes silent while active: after input_timeout_s the failure latches
+        assert wait_for(lambda: peer.failure[-1] is True, 8), node.output()
+        assert wait_for(lambda: 'no usable frame on /camera/image_raw' in
+                        peer.last_diag().get('stop_reason', ''), 5), peer.last_diag()
+        assert transition(peer, Transition.TRANSITION_DEACTIVATE)
+        assert transition(peer, Transition.TRANSITION_CLEANUP)
+        assert node.stop(timeout=10) == 0
+        assert 'Traceback' not in node.output()
+
+
+def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    from sensor_msgs.msg import CompressedImage
+
+    from fidel_ros.io.images import rgb_to_jpeg
+    good = demo_episode(memory_path, demos_dir)[0][0]
+    domain = next_domain_id()
+    # image_transport's naming: <image>/compressed
+    args = ['--ros-args', '-p', f'memory:={memory_path}', '-p', 'image_transport:=compressed',
+            '-r', 'image:=/camera/image_raw']
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        jpeg_heatmaps: list[Any] = []
+        peer.node.create_subscription(CompressedImage, '/fidel/heatmap/compressed',
+                                      jpeg_heatmaps.append, 10)
+        pub = peer.node.create_publisher(CompressedImage, '/camera/image_raw/compressed', 10)
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(lambda: pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)  # discovery completes on both sides before the first (best-effort) frame
+        for sec, data in ((1, b'\xff\xd8 not really a jpeg'), (2, rgb_to_jpeg(good, 95))):
+            msg = CompressedImage(format='jpeg', data=data)
+            msg.header.stamp.sec = sec
+            pub.publish(msg)
+            time.sleep(0.5)
+        assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
+        assert peer.scores[0].header.stamp.sec == 2
+        assert wait_for(lambda: 'corrupt: 1' in peer.last_diag().get('skip_reasons', ''), 10)
+        # the heatmap as JPEG, with the camera's header, for Foxglove / RViz
+        assert wait_for(lambda: len(jpeg_heatmaps) == 1, 10)
+        from fidel_ros.io.images import compressed_to_rgb
+        assert jpeg_heatmaps[0].format == 'jpeg' and jpeg_heatmaps[0].header.stamp.sec == 2
+        assert compressed_to_rgb(bytes(jpeg_heatmaps[0].data)).shape == good.shape

@@ -1,0 +1,371 @@
+"""fidel sim: Meta-World scenario generation (labels, bags, determinism, resume, anomalies)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+# mujoco chooses its GL backend on import; importorskip below imports it.
+os.environ.setdefault('MUJOCO_GL', 'egl')
+pytest.importorskip('metaworld', reason='fidel sim needs metaworld==3.1.1 (pip install .[sim])')
+pytest.importorskip('mujoco', reason='fidel sim needs mujoco==3.3.0 (pip install .[sim])')
+
+from fidel_ros.io.bags import list_topics, open_episode, typestore  # noqa: E402
+from fidel_ros.io.bags import iter_raw_messages  # noqa: E402
+from fidel_ros.io.labels import read_labels  # noqa: E402
+from fidel_ros.sim.anomalies import ANOMALIES, make_anomaly  # noqa: E402
+from fidel_ros.sim.generate import (LABEL_HEADER, START_NS, add_sim_arguments,  # noqa: E402
+                                    generate_scenarios, parse_kinds, parse_size, run_sim)
+from fidel_ros.sim.metaworld_scenes import MetaWorldScene, SimError  # noqa: E402
+from fidel_ros.sim.rollout import rollout  # noqa: E402
+
+SIZE = 64
+SETTINGS = dict(task='pick-place-v3', seed=3, size=SIZE, kinds='lighting,drop',
+                max_steps=120, progress=False)
+
+
+@pytest.fixture(scope='module')
+def scenario(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp('sim') / 'out'
+    summary = generate_scenarios(out, n_demos=2, n_tests=3, **SETTINGS)
+    return out, summary
+
+
+@pytest.fixture(scope='module')
+def scene() -> MetaWorldScene:
+    with MetaWorldScene('pick-place-v3', 32, 32) as s:
+        yield s
+
+
+def _frames(bag: Path) -> list[np.ndarray]:
+    return [f.rgb for f in open_episode(bag)]
+
+
+def test_layout_and_summary(scenario: tuple[Path, dict]) -> None:
+    out, summary = scenario
+    assert sorted(p.name for p in (out / 'demos').iterdir()) == ['demo_000', 'demo_001']
+    assert sorted(p.name for p in (out / 'tests').iterdir()) == [
+        'test_000_nominal', 'test_001_lighting', 'test_002_drop']
+    on_disk = json.loads((out / 'scenarios.json').read_text())
+    assert on_disk['seed'] == 3 and on_disk['task'] == 'pick-place-v3'
+    assert on_disk['kinds'] == ['lighting', 'drop']
+    assert 'puck' in on_disk['task_description']
+    assert on_disk['episodes'] == summary['episodes']
+    by_name = {e['name']: e for e in summary['episodes']}
+    assert all(by_name[n]['success'] for n in ('demo_000', 'demo_001', 'test_000_nominal',
+                                               'test_001_lighting'))
+    # Demonstrations stop shortly after success, so their lengths follow the task.
+    assert all(e['length'] <= 120 for e in summary['episodes'] if e['split'] == 'demos')
+    assert summary['generated'] and not summary['reused']
+    assert summary['timing']['frames_rendered'] == sum(e['length'] for e in summary['episodes'])
+
+
+def test_labels(scenario: tuple[Path, dict]) -> None:
+    out, summary = scenario
+    with (out / 'labels.csv').open(newline='') as handle:
+        rows = list(csv.reader(handle))
+    assert tuple(rows[0]) == LABEL_HEADER
+    labels = read_labels(out / 'labels.csv')
+    tests = {e['name']: e for e in summary['episodes'] if e['split'] == 'tests'}
+    assert set(labels) == set(tests)
+    for name, episode in tests.items():
+        lab = labels[name]
+        n = len(open_episode(out / 'tests' / name))
+        assert n == episode['length'] and np.array_equal(lab.frames, np.arange(n))
+        onset = episode['onset']
+        if episode['kind'] == 'nominal':
+            assert onset == -1 and not lab.anomaly.any() and not lab.failure.any()
+            continue
+        assert 0 < onset < n
+        assert not lab.anomaly[:onset].any() and lab.anomaly[onset:].all()
+        expected = lab.anomaly if not episode['success'] else np.zeros(n, np.int8)
+        np.testing.assert_array_equal(lab.failure, expected)
+    assert not tests['test_001_lighting']['failure']
+    # The expert cannot finish with the gripper forced open after the grasp.
+    assert tests['test_002_drop']['failure'] and labels['test_002_drop'].failure.any()
+    kinds = {r[0]: (r[4], r[5]) for r in rows[1:]}
+    assert kinds['test_002_drop'] == ('drop', str(tests['test_002_drop']['onset']))
+
+
+def test_bag_topics_and_stamps(scenario: tuple[Path, dict]) -> None:
+    out, summary = scenario
+    bag = out / 'tests' / 'test_001_lighting'
+    topics = list_topics(bag)
+    n = summary['episodes'][3]['length']
+    assert topics == {'/camera/image_raw': ('sensor_msgs/msg/Image', n),
+                      '/joint_states': ('sensor_msgs/msg/JointState', n)}
+    frames = list(open_episode(bag))
+    assert [f.stamp_ns - START_NS for f in frames[:3]] == [0, 50_000_000, 100_000_000]
+    assert frames[0].rgb.shape == (SIZE, SIZE, 3) and frames[0].rgb.dtype == np.uint8
+    assert frames[0].joints.shape == (9,) and frames[0].frame_id == 'camera'
+    image = joint = None
+    for topic, msgtype, _, raw in iter_raw_messages(bag):
+        msg = typestore().deserialize_cdr(raw, msgtype)
+        if topic == '/camera/image_raw' and image is None:
+            image = msg
+        if topic == '/joint_states' and joint is None:
+            joint = msg
+    assert image.encoding == 'rgb8' and (image.width, image.height) == (SIZE, SIZE)
+    assert list(joint.name) == [f'right_j{i}' for i in range(7)] + ['r_close', 'l_close']
+    # The lighting change is visible: later frames differ from the earlier ones' brightness.
+    onset = summary['episodes'][3]['onset']
+    before = np.mean([f.rgb.mean() for f in frames[max(0, onset - 3):onset]])
+    after = np.mean([f.rgb.mean() for f in frames[onset:onset + 3]])
+    assert abs(after - before) > 5.0
+
+
+def test_same_seed_same_frames(scenario: tuple[Path, dict], tmp_path: Path) -> None:
+    out, _ = scenario
+    # Fewer demos: episodes must not depend on what was generated before them.
+    again = generate_scenarios(tmp_path / 'again', n_demos=1, n_tests=3, **SETTINGS)
+    assert [e['name'] for e in again['episodes']] == [
+        'demo_000', 'test_000_nominal', 'test_001_lighting', 'test_002_drop']
+    for split, name in [('demos', 'demo_000'), ('tests', 'test_001_lighting'),
+                        ('tests', 'test_002_drop')]:
+        a, b = _frames(out / split / name), _frames(tmp_path / 'again' / split / name)
+        assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert (tmp_path / 'again' / 'labels.csv').read_bytes() == \
+        (out / 'labels.csv').read_bytes()
+    other = generate_scenarios(tmp_path / 'other', n_demos=1, n_tests=0,
+                               **{**SETTINGS, 'seed': 4})
+    assert not np.array_equal(_frames(out / 'demos' / 'demo_000')[0],
+                              _frames(tmp_path / 'other' / 'demos' / 'demo_000')[0])
+    assert other['episodes'][0]['env_seed'] != again['episodes'][0]['env_seed']
+
+
+def test_resume(scenario: tuple[Path, dict], tmp_path: Path) -> None:
+    out = tmp_path / 'copy'
+    shutil.copytree(scenario[0], out)
+    bag = out / 'tests' / 'test_000_nominal'
+    expected = _frames(bag)
+    stamp = (out / 'demos' / 'demo_000' / 'metadata.yaml').stat().st_mtime_ns
+    # An interrupted episode: the bag is there but its metadata (written last) is not.
+    (bag / 'metadata.yaml').unlink()
+    summary = generate_scenarios(out, n_demos=2, n_tests=3, **SETTINGS)
+    assert summary['generated'] == ['test_000_nominal']
+    assert len(summary['reused']) == 4
+    assert (out / 'demos' / 'demo_000' / 'metadata.yaml').stat().st_mtime_ns == stamp
+    resumed = _frames(bag)
+    assert all(np.array_equal(x, y) for x, y in zip(expected, resumed))
+    assert (out / 'labels.csv').read_bytes() == (scenario[0] / 'labels.csv').read_bytes()
+    with pytest.raises(SimError, match='other settings'):
+        generate_scenarios(out, n_demos=2, n_tests=3, **{**SETTINGS, 'size': 48})
+
+
+def test_anomaly_starts_at_onset(scene: MetaWorldScene) -> None:
+    nominal = rollout(scene, 11, render=True, max_frames=120)
+    assert nominal.succeeded
+    for kind in ('distractor', 'lighting'):
+        anomaly = make_anomaly(kind, np.random.default_rng(0))
+        onset = anomaly.plan(nominal)
+        trace = rollout(scene, 11, anomaly, render=True, max_frames=120)
+        assert trace.succeeded and len(trace) == len(nominal)
+        assert all(np.array_equal(a, b) for a, b in
+                   zip(trace.frames[:onset], nominal.frames[:onset]))
+        assert not np.array_equal(trace.frames[onset], nominal.frames[onset])
+        np.testing.assert_array_equal(trace.joints, nominal.joints)
+    # The scene is restored: the nominal run renders as before.
+    assert np.array_equal(rollout(scene, 11, render=True, max_frames=5).frames[4],
+                          nominal.frames[4])
+
+
+def test_failure_kinds_change_the_outcome(scene: MetaWorldScene) -> None:
+    nominal = rollout(scene, 12, render=False, max_frames=120)
+    assert nominal.succeeded and nominal.lift_frame is not None
+    drop = make_anomaly('drop', np.random.default_rng(1))
+    onset = drop.plan(nominal)
+    assert nominal.lift_frame < onset < nominal.first_success
+    trace = rollout(scene, 12, drop, render=False, max_frames=len(nominal) + 30)
+    assert not trace.succeeded
+    np.testing.assert_array_equal(trace.joints[:onset + 1], nominal.joints[:onset + 1])
+    # Object back near the table, no longer carried.
+    assert trace.obj_pos[-1, 2] < nominal.obj_pos[onset, 2]
+    miss = make_anomaly('miss', np.random.default_rng(2))
+    onset = miss.plan(nominal)
+    assert onset < nominal.close_frame
+    trace = rollout(scene, 12, miss, render=False, max_frames=len(nominal) + 30)
+    assert not trace.succeeded
+    assert trace.obj_pos[:, 2].max() < nominal.obj_pos[0, 2] + 0.02
+
+
+def test_slow_is_nominal_but_longer(scene: MetaWorldScene) -> None:
+    nominal = rollout(scene, 13, render=False, max_frames=120)
+    slow = make_anomaly('slow', np.random.default_rng(0))
+    assert slow.plan(nominal) == 0 and not slow.is_anomaly
+    trace = rollout(scene, 13, slow, render=False, max_frames=300)
+    assert trace.succeeded and len(trace) > 1.3 * len(nominal)
+
+
+def test_bad_requests(tmp_path: Path) -> None:
+    with pytest.raises(SimError, match='known kinds'):
+        parse_kinds('drop,explode')
+    assert parse_kinds('all') == tuple(ANOMALIES)
+    assert parse_size('160x120') == (160, 120) and parse_size(64) == (64, 64)
+    with pytest.raises(SimError, match='WxH'):
+        parse_size('big')
+    with pytest.raises(SimError, match='out of range'):
+        parse_size(4)
+    with pytest.raises(SimError, match='unknown Meta-World task'):
+        MetaWorldScene('pick-place-v99')
+    with pytest.raises(SimError, match='nothing to generate'):
+        generate_scenarios(tmp_path / 'x', n_demos=0, n_tests=0, progress=False)
+    with pytest.raises(SimError, match='lifts the object'):
+        make_anomaly('drop', np.random.default_rng(0)).plan(_still_trace())
+
+
+def _still_trace():  # a run in which nothing is ever lifted
+    from fidel_ros.sim.rollout import Trace
+    n = 20
+    return Trace(seed=0, obj_pos=np.zeros((n, 3)), hand_pos=np.zeros((n, 3)),
+                 goal_pos=np.ones(3), grab=np.full(n, -1.0), success=np.zeros(n, bool),
+                 joints=np.zeros((n, 9)))
+
+
+def test_cli(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    parser = add_sim_arguments(argparse.ArgumentParser(prog='fidel sim'))
+    assert run_sim(parser.parse_args(['--list-kinds'])) == 0
+    listed = capsys.readouterr().out
+    assert all(kind in listed for kind in ('distractor', 'lighting', 'drop', 'miss'))
+    args = parser.parse_args(['-o', str(tmp_path / 'o'), '--kinds', 'nope', '--no-progress'])
+    assert run_sim(args) == 2
+    assert 'unknown anomaly kind' in capsys.readouterr().err
+    defaults = parser.parse_args([])
+    assert (defaults.demos, defaults.tests, defaults.max_steps) == (10, 8, 150)
+    assert defaults.time_cap == 2.0 and defaults.kinds == 'distractor,lighting,drop,miss'
+
+
+def test_new_kind_in_a_few_lines(scene: MetaWorldScene) -> None:
+    from fidel_ros.sim.anomalies import Anomaly, register
+
+    class Vanish(Anomaly):
+        kind = 'test-vanish'
+
+        def plan(self, nominal):
+            return self._between(5, 10)
+
+        def begin(self, scene):
+            scene.model.geom_rgba[scene.model.geom('objGeom').id, 3] = 0.0
+
+    register(Vanish)
+    try:
+        with pytest.raises(ValueError, match='registered twice'):
+            register(Vanish)
+        nominal = rollout(scene, 14, render=True, max_frames=20)
+        anomaly = make_anomaly('test-vanish', np.random.default_rng(0))
+        onset = anomaly.plan(nominal)
+        trace = rollout(scene, 14, anomaly, render=True, max_frames=20)
+        assert np.array_equal(trace.frames[onset - 1], nominal.frames[onset - 1])
+        assert not np.array_equal(trace.frames[onset], nominal.frames[onset])
+        np.testing.assert_array_equal(trace.joints, nominal.joints)
+        assert 'test-vanish' in parse_kinds('drop,test-vanish')
+    finally:
+        ANOMALIES.pop('test-vanish', None)
+
+
+NEW_FAILURES = ('knocked', 'wrong_target', 'put_back')
+NEW_BENIGN = ('passerby', 'shake')
+
+
+@pytest.fixture(scope='module')
+def new_kinds(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp('sim_new') / 'out'
+    summary = generate_scenarios(out, n_demos=0, n_tests=6, task='pick-place-v3', seed=5,
+                                 size=32, kinds=NEW_FAILURES + NEW_BENIGN, max_steps=120,
+                                 progress=False)
+    return out, summary
+
+
+def test_new_kinds_labels_and_outcomes(new_kinds: tuple[Path, dict]) -> None:
+    out, summary = new_kinds
+    labels = read_labels(out / 'labels.csv')
+    episodes = {e['kind']: e for e in summary['episodes']}
+    assert set(episodes) == {'nominal', *NEW_FAILURES, *NEW_BENIGN}
+    for kind, e in episodes.items():
+        lab = labels[e['name']]
+        n = e['length']
+        assert len(open_episode(out / 'tests' / e['name'])) == n == len(lab.frames)
+        if kind == 'nominal':
+            continue
+        onset = e['onset']
+        assert 0 < onset < n and lab.anomaly[onset] and not lab.anomaly[:onset].any()
+        assert lab.anomaly.sum() == e['anomaly_frames']
+        if kind in NEW_FAILURES:
+            # Failed tasks run to the cap (2x the nominal run) and are failures from the
+            # onset to the end.
+            assert not e['success'] and e['failure'] and e['first_success'] is None
+            assert n == math.ceil(2.0 * e['nominal_length'])
+            assert lab.anomaly[onset:].all()
+            np.testing.assert_array_equal(lab.failure, np.arange(n) >= onset)
+        else:
+            # Benign, and over before the episode ends (it ends as the nominal run does).
+            assert e['success'] and not e['failure'] and not lab.failure.any()
+            assert n == e['nominal_length']
+            last = int(np.flatnonzero(lab.anomaly)[-1])
+            assert last < n - 1
+            # A shake is one span; a passer-by may be hidden behind the arm for a while.
+            assert lab.anomaly[onset:last + 1].all() or kind == 'passerby'
+    rows = list(csv.reader((out / 'labels.csv').open(newline='')))
+    assert tuple(rows[0]) == LABEL_HEADER
+    assert {r[4] for r in rows[1:]} == {'nominal', *NEW_FAILURES, *NEW_BENIGN}
+
+
+def test_failure_kinds_end_as_described(scene: MetaWorldScene) -> None:
+    nominal = rollout(scene, 21, render=False, max_frames=120)
+    assert nominal.succeeded
+    cap = 2 * len(nominal)
+    start, goal = nominal.obj_pos[0], nominal.goal_pos
+    knocked = make_anomaly('knocked', np.random.default_rng(0))
+    onset = knocked.plan(nominal)
+    assert onset < nominal.close_frame
+    trace = rollout(scene, 21, knocked, render=False, max_frames=cap)
+    assert len(trace) == cap and not trace.success.any()
+    np.testing.assert_array_equal(trace.joints[:onset + 1], nominal.joints[:onset + 1])
+    end = trace.obj_pos[-1]
+    # Out of the hand's reach (x >= -0.5, y >= 0.4), still on the table, never lifted.
+    assert end[0] < -0.52 or end[1] < 0.38
+    assert abs(end[2] - start[2]) < 0.01 and trace.obj_pos[:, 2].max() < start[2] + 0.02
+    wrong = make_anomaly('wrong_target', np.random.default_rng(1))
+    onset = wrong.plan(nominal)
+    assert nominal.lift_frame < onset < nominal.first_success
+    trace = rollout(scene, 21, wrong, render=False, max_frames=cap)
+    assert len(trace) == cap and not trace.success.any()
+    # Held up at the wrong place, far from the goal.
+    assert trace.obj_pos[-1, 2] > start[2] + 0.03
+    assert np.linalg.norm(trace.obj_pos[-1, :2] - goal[:2]) > 0.1
+    assert np.linalg.norm(trace.obj_pos[-1] - (goal + wrong._offset)) < 0.05
+    back = make_anomaly('put_back', np.random.default_rng(2))
+    onset = back.plan(nominal)
+    assert nominal.lift_frame < onset < nominal.first_success
+    trace = rollout(scene, 21, back, render=False, max_frames=cap)
+    assert len(trace) == cap and not trace.success.any()
+    assert trace.obj_pos[onset:, 2].max() > start[2] + 0.02
+    # Back where it started, the hand home: the last frames look like the first ones.
+    assert np.linalg.norm(trace.obj_pos[-1] - start) < 0.02
+    assert np.linalg.norm(trace.hand_pos[-1] - nominal.hand_pos[0]) < 0.03
+    assert np.abs(trace.joints[-1, :7] - nominal.joints[0, :7]).max() < 0.15
+
+
+@pytest.mark.parametrize('kind', NEW_BENIGN)
+def test_benign_kinds_only_change_the_view(scene: MetaWorldScene, kind: str) -> None:
+    nominal = rollout(scene, 22, render=True, max_frames=120)
+    anomaly = make_anomaly(kind, np.random.default_rng(3))
+    onset = anomaly.plan(nominal)
+    assert anomaly.end is not None and onset < anomaly.end < len(nominal)
+    trace = rollout(scene, 22, anomaly, render=True, max_frames=2 * len(nominal))
+    assert trace.succeeded and len(trace) == len(nominal)
+    np.testing.assert_array_equal(trace.joints, nominal.joints)
+    changed = np.array([not np.array_equal(a, b) for a, b in zip(trace.frames, nominal.frames)])
+    # Only the frames labelled anomalous differ; the passer-by is labelled while in view.
+    np.testing.assert_array_equal(changed, trace.anomalous)
+    assert not changed[:onset].any() and not changed[anomaly.end:].any()
+    assert changed.sum() >= 5
+    if kind == 'shake':
+        assert changed[onset:anomaly.end].all()

@@ -1,0 +1,84 @@
+"""The toy tabletop's scenario kinds: what each shows, how it is labelled, the time cap."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fidel_ros.io.bags import open_episode
+from fidel_ros.io.labels import read_labels
+from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, make_episode, ToySceneError
+from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
+
+SIZE = (32, 32)
+NEW = ('wrong_target', 'passerby', 'shake')
+
+
+def test_old_kinds_and_nominal_frames_unchanged_by_the_new_kinds() -> None:
+    # The new kinds draw from their own stream: the frames of the others are what they were.
+    nominal = make_episode(4, n_frames=10, size=SIZE)
+    for kind in ANOMALIES:
+        episode = make_episode(4, n_frames=10, size=SIZE, anomaly=kind)
+        assert np.array_equal(episode.frames[:episode.onset], nominal.frames[:episode.onset])
+
+
+@pytest.mark.parametrize('kind', NEW)
+def test_new_kind_is_visible_and_labelled(kind: str) -> None:
+    nominal = make_episode(7, n_frames=20, size=(48, 48))
+    episode = make_episode(7, n_frames=20, size=(48, 48), anomaly=kind, time_cap=2.0)
+    onset = episode.onset
+    labels = episode.anomaly_labels
+    assert onset is not None and 0 < onset and labels[onset] and not labels[:onset].any()
+    if kind in FAILURE_KINDS:
+        assert len(episode.frames) == 40 and labels[onset:].all()
+        # The arm idles at home once it has put the block down at the wrong place.
+        assert np.array_equal(episode.joints[-1], episode.joints[-2])
+        assert np.allclose(episode.joints[-1], nominal.joints[-1])
+        assert not np.array_equal(episode.frames[-1], nominal.frames[-1])
+    else:
+        # A passing anomaly: over before the episode ends, which it does as the nominal one.
+        assert len(episode.frames) == 20 and not labels[-1] and labels.sum() >= 2
+        np.testing.assert_array_equal(episode.joints, nominal.joints)
+    shown = [i for i in np.flatnonzero(labels) if i < len(nominal.frames)]
+    diffs = [np.abs(episode.frames[i].astype(int) - nominal.frames[i]).mean() for i in shown]
+    if kind in FAILURE_KINDS:
+        # The arm turns away gradually: the frames part from the nominal ones within a few.
+        assert max(diffs[:6]) > 3.0
+    else:
+        assert min(diffs) > 0.3 and np.mean(diffs) > 3.0, diffs
+
+
+def test_scenarios_with_chosen_kinds_and_a_time_cap(tmp_path: Path) -> None:
+    kinds = ['put_back', 'wrong_target', 'passerby', 'shake']
+    summary = generate_toy_scenarios(tmp_path, n_demos=1, n_tests=5, seed=2, size=SIZE,
+                                     n_frames=10, progress=False, kinds=kinds, time_cap=2.0)
+    assert summary['kinds'] == kinds and summary['time_cap'] == 2.0
+    assert json.loads((tmp_path / 'scenarios.json').read_text())['kinds'] == kinds
+    labels = read_labels(tmp_path / 'labels.csv')
+    header = (tmp_path / 'labels.csv').read_text().splitlines()[0]
+    assert header == 'episode,frame,anomaly,failure,kind,onset'
+    tests = {e['kind']: e for e in summary['episodes'] if e['split'] == 'tests'}
+    assert set(tests) == {'nominal', *kinds}
+    for kind, e in tests.items():
+        lab = labels[e['name']]
+        assert len(open_episode(tmp_path / 'tests' / e['name'])) == e['frames'] == len(lab.frames)
+        if kind == 'nominal':
+            assert e['frames'] == 10 and not lab.anomaly.any()
+        elif kind in FAILURE_KINDS:
+            assert e['failure'] and e['frames'] == 20
+            np.testing.assert_array_equal(lab.failure, np.arange(20) >= e['onset'])
+            assert lab.anomaly[e['onset']:].all()
+        else:
+            assert not e['failure'] and e['frames'] == 10 and not lab.failure.any()
+            assert lab.anomaly.any() and not lab.anomaly[-1]
+
+
+def test_bad_kinds_and_caps(tmp_path: Path) -> None:
+    with pytest.raises(ToySceneError, match='unknown toy anomaly kind'):
+        generate_toy_scenarios(tmp_path, n_demos=1, n_tests=2, kinds=['explode'],
+                               progress=False)
+    with pytest.raises(ToySceneError, match='time_cap'):
+        make_episode(0, n_frames=8, size=SIZE, anomaly='put_back', time_cap=0.5)

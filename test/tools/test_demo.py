@@ -1,0 +1,35 @@
+"""`fidel demo --small`: the main job end to end, at reduced size, in a real subprocess."""
+
+import json
+import re
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.ros]
+
+
+def test_small_demo_runs_end_to_end(tmp_path, ros_env):
+    out = tmp_path / 'demo'
+    result = subprocess.run(
+        [sys.executable, '-m', 'fidel_ros.tools.cli', 'demo', '--small', '-o', str(out)],
+        env=ros_env, capture_output=True, text=True, timeout=1500)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    text = result.stdout
+    live = [line for line in text.splitlines() if line.startswith('  live ')]
+    assert len(live) == 2, text[-3000:]
+    nominal_line, failure_line = live
+    assert 'stop service calls: 0' in nominal_line, 'the nominal episode must not stop'
+    assert 'failure latched: yes' in failure_line
+    assert 'stop service calls: 1' in failure_line
+    scored, played = map(int, re.search(r'(\d+)/(\d+) frames scored live',
+                                        failure_line).groups())
+    assert 0 < scored <= played
+    assert re.search(r'first anomaly at frame \d+ \(labelled onset: frame \d+\)',
+                     failure_line)
+    report = json.loads((out / 'replay' / 'evaluation.json').read_text())
+    assert report['overall']['score']['auroc'] > 0.6
+    assert (out / 'memory.safetensors').is_file()
+    assert list((out / 'replay').glob('*/plot.png'))
+    assert list((out / 'replay').glob('*/heatmap.mp4'))

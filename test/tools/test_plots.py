@@ -1,0 +1,75 @@
+"""Score plot, heatmap overlay and heatmap video."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+from PIL import Image as PILImage
+
+from fidel_ros.io.labels import EpisodeLabels
+from fidel_ros.tools.plots import annotate, overlay_heatmap, plot_episode, write_heatmap_video
+
+
+def test_overlay_heatmap_colours_hot_patches() -> None:
+    rgb = np.full((40, 60, 3), 128, np.uint8)
+    heat = np.zeros((2, 3), np.float32)
+    heat[1, 2] = 5.0
+    out = overlay_heatmap(rgb, heat, alpha=0.5)
+    assert out.shape == rgb.shape and out.dtype == np.uint8
+    cold, hot = out[2, 2].astype(int), out[37, 57].astype(int)
+    assert hot.sum() > cold.sum() + 150  # inferno: black at 0, pale yellow at 1
+    # flat (P,) heatmaps need the grid; fixed bounds clip
+    same = overlay_heatmap(rgb, heat.reshape(-1), grid=(2, 3), alpha=0.5)
+    np.testing.assert_array_equal(same, out)
+    clipped = overlay_heatmap(rgb, heat, vmin=0.0, vmax=1000.0, alpha=0.5)
+    assert np.abs(clipped[37, 57].astype(int) - cold).max() <= 2
+    masked = overlay_heatmap(rgb, heat, mask=np.array([1, 1, 1, 1, 1, 0], bool), alpha=0.5)
+    np.testing.assert_array_equal(masked[37, 57], [64, 64, 64])
+    with pytest.raises(ValueError, match='grid'):
+        overlay_heatmap(rgb, heat.reshape(-1))
+
+
+def test_plot_episode_writes_png(tmp_path: Path) -> None:
+    n = 60
+    frames = np.arange(n)
+    scores = 1.0 + 0.1 * np.sin(frames / 5.0)
+    scores[35:45] += 1.5
+    mean = np.full(n, 1.0)
+    threshold = np.full(n, 1.6)
+    flags = scores > threshold
+    failure = np.zeros(n, bool)
+    failure[40:] = True
+    labels = EpisodeLabels(frames=frames, anomaly=(frames >= 34).astype(np.int8),
+                           failure=(frames >= 38).astype(np.int8))
+    path = plot_episode(tmp_path / 'ep' / 'plot.png', frames, scores, mean, threshold, flags,
+                        failure, labels=labels, title='episode ep')
+    image = np.asarray(PILImage.open(path).convert('RGB'))
+    assert image.shape[0] > 200 and image.shape[1] > 600
+    # some red-shaded failure region and the orange anomaly shading are drawn
+    assert len(np.unique(image.reshape(-1, 3), axis=0)) > 50
+    with pytest.raises(ValueError, match='differ in length'):
+        plot_episode(tmp_path / 'bad.png', frames[:-1], scores)
+
+
+def test_heatmap_video_round_trip(tmp_path: Path) -> None:
+    frames = [np.full((31, 45, 3), 30 * i, np.uint8) for i in range(6)]
+    path = write_heatmap_video(tmp_path / 'v.mp4', iter(frames), fps=10,
+                               captions=[f'score {i}' for i in range(6)])
+    with av.open(str(path)) as container:
+        decoded = [f.to_ndarray(format='rgb24') for f in container.decode(video=0)]
+    assert len(decoded) == 6 and decoded[0].shape == (32, 46, 3)
+    # below the caption band the grey level of each frame survives coding
+    for i, image in enumerate(decoded):
+        assert abs(float(image[20:, :44].mean()) - 30 * i) < 4
+    with pytest.raises(ValueError, match='no frames'):
+        write_heatmap_video(tmp_path / 'empty.mp4', [])
+
+
+def test_annotate_draws_text() -> None:
+    rgb = np.full((50, 80, 3), 200, np.uint8)
+    out = annotate(rgb, 'D=1.23')
+    assert (out[:3] == 0).any() and (out[:12] > 150).sum() > 20
+    np.testing.assert_array_equal(out[20:], rgb[20:])

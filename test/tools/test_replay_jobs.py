@@ -1,0 +1,47 @@
+"""`fidel replay --jobs N`: episodes in N processes give exactly the rows of a serial run."""
+
+import csv
+
+from fidel_ros.tools.cli import main
+from fidel_ros.io.labels import read_labels
+
+# Wall-clock time per frame: the only column that may differ between two runs.
+TIMING_COLUMNS = {'latency_ms'}
+
+
+def _rows(path):
+    with path.open() as handle:
+        return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS}
+                for row in csv.DictReader(handle)]
+
+
+def test_parallel_replay_equals_serial(toy_scenarios, small_memory_path, tmp_path, capsys):
+    outputs = {}
+    for jobs in (1, 2):
+        out = tmp_path / f'jobs{jobs}'
+        code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(small_memory_path),
+                     '-o', str(out), '--labels', str(toy_scenarios / 'labels.csv'), '--quiet',
+                     '--device', 'cpu', '--jobs', str(jobs)])
+        assert code == 0
+        outputs[jobs] = out
+    printed = capsys.readouterr().out
+    assert printed.count('replayed 5 episode(s)') == 2
+    serial, parallel = (_rows(outputs[j] / 'scores.csv') for j in (1, 2))
+    assert len(serial) == sum(len(lab) for lab in read_labels(toy_scenarios / 'labels.csv')
+                              .values()) > 0
+    assert parallel == serial  # the same rows in the same (episode) order
+    for episode in read_labels(toy_scenarios / 'labels.csv'):
+        assert _rows(outputs[2] / episode / 'scores.csv') == \
+            _rows(outputs[1] / episode / 'scores.csv')
+        assert (outputs[2] / episode / 'plot.png').stat().st_size > 1000
+
+
+def test_parallel_replay_errors_are_one_line(toy_scenarios, tmp_path, capsys):
+    code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(tmp_path / 'none'),
+                 '-o', str(tmp_path / 'out'), '--quiet', '--jobs', '2'])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert 'Traceback' not in err and err.count('\n') == 1 and 'none' in err
+    assert main(['replay', str(toy_scenarios / 'tests'), '--memory', str(tmp_path / 'none'),
+                 '-o', str(tmp_path / 'out'), '--quiet', '--jobs', '0']) == 2
+    assert '--jobs must be at least 1' in capsys.readouterr().err
