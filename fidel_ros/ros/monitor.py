@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import inspect
 import math
 import sys
 import threading
@@ -59,7 +58,7 @@ from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.ros.parameters import descriptor
 from fidel_ros.core.settings import RANGES, SettingError, check_setting
-from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
+from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
 
 SEARCHES = ('', *CORE_SEARCHES)
@@ -252,20 +251,6 @@ def check_device(device: str) -> None:
     raise MonitorSetupError(f'parameter device is {device!r}: use cpu, cuda, cuda:N or auto')
 
 
-@dataclass
-class MonitorRequest(JudgeRequest):
-    """A VLM request with what the node needs to publish its verdict."""
-
-    header: Any = None
-    t_min: int = 0
-    episode: int = 0
-
-
-def _pipeline_takes_seconds() -> bool:
-    from fidel_ros.runtime.pipeline import OnlinePipeline
-    return 'elapsed_s' in inspect.signature(OnlinePipeline.process).parameters
-
-
 class _MonitorMixin:
     """The monitor's behaviour; the node classes below only decide how entities are made."""
 
@@ -288,6 +273,7 @@ class _MonitorMixin:
         self._outputs: dict[str, Any] = {}
         self._vlm: Any = None
         self._vlm_filter: Any = None
+        self._decisions: Any = None  # the DecisionPath while active
         self._thread: threading.Thread | None = None
         self._reset_state()
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -304,8 +290,6 @@ class _MonitorMixin:
         self._ops: list[Callable[[], None]] = []
         self._mailbox = Mailbox()
         self._joints: collections.deque = collections.deque(maxlen=64)
-        # the last scored frames, sent as a clip when vlm.clip_frames > 1
-        self._recent: collections.deque = collections.deque(maxlen=4)
         self._joints_lock = threading.Condition()
         self._counters = Counters()
         self._stamps = StampGaps()
@@ -425,7 +409,6 @@ class _MonitorMixin:
         self._check_files()
         self.pipeline = self._load_pipeline()
         self.pipeline.warm_up()
-        self._takes_seconds = _pipeline_takes_seconds()
         p = self._param
         self._task = str(p('task_description')) or self.pipeline.task
         self._heatmap_enabled = bool(p('heatmap.enabled'))
@@ -494,11 +477,15 @@ class _MonitorMixin:
             self._entities.append(self._diagnostics_timer())
 
     def activate(self) -> None:
-        """Start the scoring thread and the VLM worker."""
+        """Start the scoring thread and the VLM worker, on replay's decision path."""
+        from fidel_ros.runtime.decision import DecisionPath  # torch: not for --help
         if self._vlm_backend != 'none':
             self._vlm = VlmWorker(self._vlm_filter, min_consecutive=self._min_consecutive,
-                                  cooldown_s=self._cooldown, on_verdict=self._on_verdict,
+                                  cooldown_s=self._cooldown,
                                   clock=lambda: self._node_ns() / 1e9)
+        self._decisions = DecisionPath(self.pipeline, task=self._task, worker=self._vlm,
+                                       on_verdict=self._on_verdict,
+                                       on_failure=self._on_failure, latch=self._latch)
         self._mailbox.clear()
         with self._lock:
             self._active_since_node_ns = self._node_ns()
@@ -522,6 +509,7 @@ class _MonitorMixin:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+        self._decisions = None
 
     def cleanup(self) -> None:
         """Undo configure(): release the memory, the VLM and the ROS entities."""
@@ -612,6 +600,8 @@ class _MonitorMixin:
                     self._ops.append(lambda n=n: self.pipeline.set_debounce(n))
                 elif param.name == 'task_description':
                     self._task = str(param.value) or self.pipeline.task
+                    if self._decisions is not None:
+                        self._decisions.task = self._task
                 elif param.name == 'heatmap.enabled':
                     self._heatmap_enabled = bool(param.value)
                 elif param.name == 'heatmap.every_n':
@@ -689,14 +679,6 @@ class _MonitorMixin:
         seconds = (stamp_ns - last) / 1e9 if last is not None and stamp_ns > last else math.nan
         return (by_stamp if by_stamp is not None else counted), seconds
 
-    def _run_pipeline(self, rgb: np.ndarray, joints: np.ndarray | None, stamp_ns: int,
-                      frames: int, seconds: float) -> Any:
-        # The one place the elapsed time reaches the scorer: seconds of camera time where
-        # the pipeline takes them, else camera frames.
-        if self._takes_seconds and math.isfinite(seconds):
-            return self.pipeline.process(rgb, joints, stamp_ns, elapsed_s=seconds)
-        return self.pipeline.process(rgb, joints, stamp_ns, elapsed_frames=frames)
-
     def _joints_at(self, stamp_ns: int) -> np.ndarray | None:
         """The joint state nearest in stamp within joint_slop_s, in the memory's joint order."""
         size = self.pipeline.memory.joint_dim
@@ -757,14 +739,13 @@ class _MonitorMixin:
         for op in ops:
             op()
         try:
-            result = self._run_pipeline(rgb, self._joints_at(stamp_ns), stamp_ns, frames,
-                                        seconds)
+            decision = self._decisions.step(rgb, self._joints_at(stamp_ns), stamp_ns,
+                                            elapsed_frames=frames, context=msg.header)
         except PipelineError as exc:
             self._skip('invalid', str(exc))
             return
+        result = decision.result
         with self._lock:
-            episode = self._episode
-            failed = self._latch.failed
             self._frames_in_episode += 1
             n_frame = self._frames_in_episode
             self._counters.scored += 1
@@ -772,7 +753,6 @@ class _MonitorMixin:
             self._counters.anomalies += bool(result.anomaly)
             self._counters.queue_age_s = started - received_at
             heatmap_on = self._heatmap_enabled and n_frame % self._heatmap_every == 0
-            task = self._task
         header = msg.header
         latency = time.monotonic() - received_at
         fields = conv.score_fields(result, seconds if math.isfinite(seconds) else 0.0, latency)
@@ -780,74 +760,51 @@ class _MonitorMixin:
         self._outputs['anomaly'].publish(Bool(data=bool(result.anomaly)))
         with self._lock:
             self._counters.latencies.append(latency)
-        overlay = None
         raw_pub, jpeg_pub = self._outputs['heatmap'], self._outputs['heatmap_jpeg']
         if heatmap_on and (raw_pub.get_subscription_count() or jpeg_pub.get_subscription_count()):
-            overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
-                                         result.t_min, self.pipeline.memory.grid)
+            overlay = decision.overlay
+            if overlay is None:
+                overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
+                                             result.t_min, self.pipeline.memory.grid)
             if raw_pub.get_subscription_count():
                 raw_pub.publish(conv.rgb_to_image_msg(overlay, header))
             if jpeg_pub.get_subscription_count():
                 jpeg_pub.publish(conv.compressed_image_msg(overlay, header))
+
+    # -- anomaly -> failure: callbacks of the decision path --------------------------------
+
+    def _on_failure(self, stamp_ns: int, reason: str, header: Any) -> None:
+        """The latch's rising edge (scoring, VLM or heartbeat thread)."""
         with self._lock:
-            recent = tuple(self._recent)
-            self._recent.append(rgb)  # the frames before the next one, for a VLM clip
-        if result.anomaly and not failed:
-            if overlay is None:
-                overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
-                                             result.t_min, self.pipeline.memory.grid)
-            self._on_anomaly(result, rgb, overlay, header, episode, task, recent)
-        elif not result.anomaly and self._vlm is not None:
-            self._vlm.notify_nominal()
-
-    # -- anomaly -> failure -----------------------------------------------------------------
-
-    def _on_anomaly(self, result: Any, rgb: np.ndarray, overlay: np.ndarray, header: Any,
-                    episode: int, task: str, recent: tuple[np.ndarray, ...] = ()) -> None:
-        reference = self.pipeline.reference_frame(int(result.t_min))
-        if self._vlm is None:
-            self._confirm_failure(header, episode, 'anomaly (no VLM configured)')
-            self._outputs['events'].publish(conv.event_msg(
-                header, 'failure', True, result.transport_cost, result.t_min,
-                'no VLM configured: every anomaly is a failure', 'none', None, 0.0,
-                rgb, reference, overlay))
-            return
-        self._vlm.submit(MonitorRequest(
-            task=task, reference_rgb=reference, current_rgb=rgb, heatmap_rgb=overlay,
-            recent_rgb=recent,
-            stamp_ns=conv.header_stamp_ns(header), score=float(result.transport_cost),
-            header=header, t_min=int(result.t_min), episode=episode))
-
-    def _confirm_failure(self, header: Any, episode: int | None, reason: str) -> bool:
-        stamp = conv.header_stamp_ns(header) if header is not None else self._node_ns()
-        with self._lock:
-            if episode is not None and episode != self._episode:
-                return False
-            if not self._latch.confirm(stamp):
-                return False
             self._stop_reason = reason
             self._counters.failures += 1
-        if self._vlm is not None:
-            self._vlm.reset()  # nothing left to judge in this episode
         self._publish_failure()
-        self.get_logger().warn(f'FAILURE latched ({reason}) at stamp {stamp} ns')
-        return True
+        self.get_logger().warn(f'FAILURE latched ({reason}) at stamp {stamp_ns} ns')
 
-    def _on_verdict(self, request: Any, verdict: Any) -> None:
+    def _confirm_failure(self, reason: str) -> None:
+        """A failure the node itself finds (no usable frame for input_timeout_s)."""
+        decisions = self._decisions
+        if decisions is not None:
+            decisions.confirm(self._node_ns(), reason)
+            return
         with self._lock:
-            current = request.episode == self._episode and not self._latch.failed
-        if not current or not self._running:
-            return  # a verdict of an earlier episode, or after the failure latched
-        header = request.header
-        if verdict.verdict == 'failure':
-            self._confirm_failure(header, request.episode, f'VLM: {verdict.explanation}')
-        else:
+            if not self._latch.confirm(self._node_ns()):
+                return
+            self._stop_reason = reason
+            self._counters.failures += 1
+        self._publish_failure()
+
+    def _on_verdict(self, request: Any, verdict: Any, confirmed: bool) -> None:
+        """Every verdict of the current episode: an event on ~/events."""
+        if not self._running:
+            return
+        if verdict.verdict != 'failure':
             self.get_logger().info(f'VLM: benign anomaly ({verdict.explanation})')
         if not verdict.ok:
             with self._lock:
                 self._counters.last_error = f'VLM: {verdict.error}'
         self._outputs['events'].publish(conv.event_msg(
-            header, verdict.verdict, verdict.ok, request.score or 0.0, request.t_min,
+            request.context, verdict.verdict, verdict.ok, request.score or 0.0, request.t_min,
             verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
             request.current_rgb, request.reference_rgb, request.heatmap_rgb,
             difference=verdict.difference))
@@ -855,18 +812,16 @@ class _MonitorMixin:
     # -- reset, heartbeat, diagnostics ------------------------------------------------------
 
     def _new_episode_locked(self, clear_latch: bool) -> None:
-        # the scoring thread resets the pipeline before it scores the next frame
-        if self.pipeline is not None:
-            self._ops.append(self.pipeline.reset)
-        if self._vlm is not None:
-            self._vlm.reset()
+        # the decision path resets the pipeline before it scores the next frame
+        if self._decisions is not None:
+            self._decisions.reset(clear_latch=clear_latch)
+        elif clear_latch:
+            self._latch.reset()
         self._episode += 1
-        self._recent.clear()
         self._frames_in_episode = 0
         self._missed_at_score = None
         self._counters.resets += 1
         if clear_latch:
-            self._latch.reset()
             self._stop_reason = ''
 
     def _on_reset(self, request: Any, response: Any) -> Any:
@@ -901,7 +856,7 @@ class _MonitorMixin:
             since = self._last_frame_node_ns or self._active_since_node_ns
             silent_s = (self._node_ns() - since) / 1e9
         if silent_s > self._input_timeout_s:
-            self._confirm_failure(None, None, f'no usable frame on {self._image_topic} for '
+            self._confirm_failure(f'no usable frame on {self._image_topic} for '
                                   f'{silent_s:.1f} s (input_timeout_s {self._input_timeout_s})')
 
     def diagnostics(self) -> dict[str, str]:
@@ -990,7 +945,7 @@ class _MonitorMixin:
 
 
 def _latch() -> Any:
-    from fidel_ros.runtime.pipeline import FailureLatch
+    from fidel_ros.runtime.decision import FailureLatch  # torch: not for --help
     return FailureLatch()
 
 

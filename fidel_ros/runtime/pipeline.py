@@ -1,14 +1,10 @@
-"""The online pipeline: one frame in, one decision out.
-
-The live node and `fidel replay` both run frames through `OnlinePipeline`, so what is
-evaluated offline is exactly what runs on the robot:
+"""The online pipeline: one frame in, one scored and thresholded frame out.
 
     RGB frame -> encoder -> patch features -> scorer (OT against the memory)
               -> thresholds (conformal) -> debounced anomaly flag
 
-The semantic filter is not called here: the node runs it asynchronously off the scoring
-path and replay asks it synchronously (see fidel_ros.tools.replay); both latch the failure with
-`FailureLatch`.
+The VLM gate and the failure latch come after it, in fidel_ros.runtime.decision; the live
+node and `fidel replay` both run frames through that one decision path.
 """
 
 from dataclasses import dataclass
@@ -247,23 +243,3 @@ def check_mask_matches(memory: Memory, mask_path: str) -> None:
             f'memory was calibrated watching {int(thresholds.mask.sum())}: the thresholds '
             'hold for the calibrated mask only; rebuild the memory with '
             f'`fidel build-memory ... --mask {mask_path}`')
-
-
-class FailureLatch:
-    """The e-stop convention: once a failure is confirmed it stays until reset."""
-
-    def __init__(self) -> None:
-        self.failed = False
-        self.onset_stamp_ns: int | None = None
-
-    def confirm(self, stamp_ns: int) -> bool:
-        """Latch a confirmed failure; returns True on the rising edge only."""
-        if self.failed:
-            return False
-        self.failed = True
-        self.onset_stamp_ns = stamp_ns
-        return True
-
-    def reset(self) -> None:
-        self.failed = False
-        self.onset_stamp_ns = None

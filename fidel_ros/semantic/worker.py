@@ -1,4 +1,8 @@
-"""VlmWorker: asks the semantic filter off the scoring path, one call at a time."""
+"""VlmWorker: the VLM gate, and the calls it lets through, one at a time.
+
+Threaded (the node), it asks the semantic filter off the scoring path; synchronous
+(replay), it asks within submit(). The gate is the same code in both.
+"""
 
 from __future__ import annotations
 
@@ -37,19 +41,23 @@ class WorkerStats:
 
 
 class VlmWorker:
-    """A thread that judges the newest anomalous frame; submit() never blocks.
+    """Judges the newest anomalous frame; with a thread (default), submit() never blocks.
 
-    At most one call is in flight. Requests that arrive meanwhile (or during the cooldown
-    after a call) replace the pending one: only the newest is asked. With
-    min_consecutive=N a request is only taken once N anomalous frames came in a row
-    (notify_nominal() restarts the count). on_verdict(request, verdict) runs on the worker
-    thread, never after stop() has returned.
+    With min_consecutive=N a request is only taken once N anomalous frames came in a row
+    (notify_nominal() restarts the count); after each call a cooldown of cooldown_s
+    passes before the next. Threaded: at most one call is in flight; requests that arrive
+    meanwhile (or during the cooldown) replace the pending one, so only the newest is
+    asked; the cooldown runs on ``clock`` (seconds; the node passes its clock, sim time
+    included); on_verdict(request, verdict) runs on the worker thread, never after stop()
+    has returned. Synchronous (threaded=False): submit() asks at once when the gate is
+    open and calls on_verdict before it returns; the cooldown runs on the requests' stamps
+    (stream time), and a request during the cooldown is not asked.
     """
 
     def __init__(self, semantic_filter: SemanticFilter, min_consecutive: int = 1,
                  cooldown_s: float = 5.0, on_verdict: VerdictCallback | None = None,
-                 name: str = 'vlm-worker', clock: Callable[[], float] | None = None) -> None:
-        # clock (seconds) times the cooldown: the ROS node passes its clock (sim time)
+                 name: str = 'vlm-worker', clock: Callable[[], float] | None = None,
+                 threaded: bool = True) -> None:
         min_consecutive = int(check_setting('vlm.min_consecutive', min_consecutive))
         cooldown_s = float(check_setting('vlm.cooldown', cooldown_s))
         self.filter = semantic_filter
@@ -68,8 +76,10 @@ class VlmWorker:
         self._max_wait = None if clock is None else 0.1
         self._generation = 0
         self._stopped = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+            self._thread.start()
 
     def submit(self, request: JudgeRequest) -> bool:
         """Hand over an anomalous frame; True if it is now the pending request."""
@@ -81,11 +91,20 @@ class VlmWorker:
             if self._consecutive < self.min_consecutive:
                 self._stats.waiting += 1
                 return False
-            if self._pending is not None:
-                self._stats.coalesced += 1
-            self._pending = request
-            self._cond.notify()
-            return True
+            if self._thread is not None:
+                if self._pending is not None:
+                    self._stats.coalesced += 1
+                self._pending = request
+                self._cond.notify()
+                return True
+            now = (request.stamp_ns or 0) * 1e-9
+            if now < self._ready_at:
+                self._stats.coalesced += 1  # a later frame is asked once the cooldown ends
+                return False
+            self._stats.in_flight = True
+            generation = self._generation
+        self._call(request, generation, lambda: now)
+        return True
 
     def notify_nominal(self) -> None:
         """A nominal frame: restart the count of consecutive anomalous frames."""
@@ -141,6 +160,8 @@ class VlmWorker:
         # Wait for a callback that is running right now; never for a VLM call.
         if self._callback_lock.acquire(timeout=max(deadline - time.monotonic(), 0.0)):
             self._callback_lock.release()
+        if self._thread is None:
+            return True
         if not in_flight:
             self._thread.join(max(deadline - time.monotonic(), 0.0))
         return not self._thread.is_alive()
@@ -159,37 +180,41 @@ class VlmWorker:
             return None
 
     def _run(self) -> None:
-        while True:
+        while not self._stopped.is_set():
             taken = self._take()
             if taken is None:
                 return
-            request, generation = taken
-            try:
-                verdict = self.filter.judge(request)
-            except Exception as exc:  # bad request content: apply the policy, keep running
-                verdict = Verdict(self.filter.on_error, f'invalid request: {exc}',
-                                  self.filter.name, ok=False, error=f'invalid request: {exc}')
-            with self._cond:
-                s = self._stats
-                s.in_flight = False
-                s.calls += 1
-                s.errors += not verdict.ok
-                s.failures += verdict.verdict == 'failure'
-                s.benign += verdict.verdict == 'benign'
-                s.last_latency_s = verdict.latency_s
-                stale = generation != self._generation
-                s.stale += stale
-                if not stale:
-                    self.last_verdict = verdict
-                    self._ready_at = self._clock() + self.cooldown_s
-                self._cond.notify_all()
-            if stale:
-                continue
-            with self._callback_lock:
-                if self._stopped.is_set():
-                    return
-                if self.on_verdict is not None:
-                    try:
-                        self.on_verdict(request, verdict)
-                    except Exception:
-                        _log.exception('VLM verdict callback failed')
+            self._call(*taken, self._clock)
+
+    def _call(self, request: JudgeRequest, generation: int, clock: Callable[[], float]
+              ) -> None:
+        """Ask the filter, count the answer, start the cooldown, hand the verdict on."""
+        try:
+            verdict = self.filter.judge(request)
+        except Exception as exc:  # bad request content: apply the policy, keep running
+            verdict = Verdict(self.filter.on_error, f'invalid request: {exc}',
+                              self.filter.name, ok=False, error=f'invalid request: {exc}')
+        with self._cond:
+            s = self._stats
+            s.in_flight = False
+            s.calls += 1
+            s.errors += not verdict.ok
+            s.failures += verdict.verdict == 'failure'
+            s.benign += verdict.verdict == 'benign'
+            s.last_latency_s = verdict.latency_s
+            stale = generation != self._generation
+            s.stale += stale
+            if not stale:
+                self.last_verdict = verdict
+                self._ready_at = clock() + self.cooldown_s
+            self._cond.notify_all()
+        if stale:
+            return
+        with self._callback_lock:
+            if self._stopped.is_set():
+                return
+            if self.on_verdict is not None:
+                try:
+                    self.on_verdict(request, verdict)
+                except Exception:
+                    _log.exception('VLM verdict callback failed')

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-# The first scored frame of a replay, as replay_command gets there (a fresh interpreter).
+# The first scored frame of a replay, as replay() gets there (a fresh interpreter).
 _FIRST_FRAME = '''
 import sys
 from fidel_ros.core.settings import set_threads as configure

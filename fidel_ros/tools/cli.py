@@ -144,10 +144,28 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_replay)
 
 
+def _vlm_settings(args: argparse.Namespace) -> dict:
+    """The --vlm-* flags as semantic-filter settings (node parameter names)."""
+    return {'backend': args.vlm, 'url': args.vlm_url, 'model': args.vlm_model,
+            'timeout': args.vlm_timeout, 'on_error': args.vlm_on_error,
+            'max_new_tokens': args.vlm_max_tokens, 'device': args.vlm_device,
+            'fixed_verdict': args.vlm_fixed_verdict, 'fixed_delay': args.vlm_fixed_delay,
+            'response_format': args.vlm_response_format, 'clip_frames': args.vlm_clip_frames}
+
+
 def _run_replay(args: argparse.Namespace) -> int:
     _threads(args)
-    from fidel_ros.tools.replay import replay_command
-    return replay_command(args)
+    from fidel_ros.tools.replay import replay
+    return replay(
+        args.episodes, args.memory, args.output, search=args.search,
+        threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
+        debounce=args.debounce, device=args.device, encoder_weights=args.encoder_weights,
+        image_topic=args.image_topic, joint_topic=args.joint_topic, camera=args.camera,
+        force_camera=args.force_camera, episode_selection=args.episode_selection,
+        state_key=args.state_key, task=args.task, labels=args.labels, video=args.video,
+        bag=args.bag, vlm_baseline=args.vlm_baseline, vlm=_vlm_settings(args),
+        vlm_min_consecutive=args.vlm_min_consecutive, vlm_cooldown_s=args.vlm_cooldown,
+        jobs=args.jobs, quiet=args.quiet)
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:

@@ -1,8 +1,9 @@
-"""`fidel replay`: the online pipeline over recorded episodes, frame by frame.
+"""`fidel replay`: the node's decision path over recorded episodes, frame by frame.
 
-Replay runs exactly the pipeline the live node runs (`OnlinePipeline`); the semantic filter
-is asked synchronously where the node asks it asynchronously, with the same gating (N
-anomalous frames in a row, a cooldown in stream time) and the same failure latch.
+Replay runs the decision path the live node runs (`fidel_ros.runtime.decision`): the same
+pipeline, VLM gate and failure latch; only its VLM worker is synchronous (the verdict is
+part of the frame's decision, the cooldown runs on the frames' stamps) where the node's is
+a thread.
 
 Results are never half-written: each episode is written into OUT/.<episode>.partial/ and
 swapped into OUT/<episode>/ when it is complete (replacing an earlier run's folder whole,
@@ -10,8 +11,6 @@ plots and videos included); OUT/manifest.json says which episodes are complete. 
 and SIGTERM stop the run between two statements, flush what was written and mark it.
 """
 
-import argparse
-from collections import deque
 import csv
 from dataclasses import asdict, dataclass, field
 import math
@@ -24,45 +23,52 @@ import signal
 import sys
 import threading
 import time
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from fidel_ros.core.choices import DEFAULT_RULE
+from fidel_ros.core.heatmap import calibrated_overlay
+from fidel_ros.core.settings import set_threads
 from fidel_ros.io.bags import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
 from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, RESULT_COLUMNS,
                                   ResultWriter, SCORES_FILE, write_json_atomic)
 from fidel_ros.io.storage import episode_storage, resolve_input, storage_mismatch
-from fidel_ros.runtime.pipeline import FailureLatch, FrameResult, OnlinePipeline, PipelineError
-from fidel_ros.core.heatmap import calibrated_overlay
+from fidel_ros.runtime.decision import Decision, DecisionPath
+from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
+from fidel_ros.semantic import (SemanticFilter, VlmOnlyBaseline, VlmWorker,
+                                filter_from_config)
 from fidel_ros.tools.plots import annotate, plot_episode, write_heatmap_video
-from fidel_ros.semantic import (filter_from_args, JudgeRequest, SemanticFilter, Verdict,
-                                VlmOnlyBaseline)
-from fidel_ros.core.settings import set_threads
 
 
-@dataclass
-class SemanticGate:
-    """When to ask the VLM about an anomalous frame, in stream time (like VlmWorker)."""
+@dataclass(frozen=True)
+class ReplaySettings:
+    """What a replay is told, typed (the arguments of `replay`, one to one)."""
 
-    min_consecutive: int = 1
-    cooldown_s: float = 5.0
-    _consecutive: int = 0
-    _ready_at_ns: int | None = None
-
-    def ask_now(self, anomaly: bool, stamp_ns: int) -> bool:
-        self._consecutive = self._consecutive + 1 if anomaly else 0
-        if self._consecutive < self.min_consecutive:
-            return False
-        return self._ready_at_ns is None or stamp_ns >= self._ready_at_ns
-
-    def asked(self, stamp_ns: int) -> None:
-        self._ready_at_ns = stamp_ns + int(self.cooldown_s * 1e9)
-
-    def reset(self) -> None:
-        self._consecutive = 0
-        self._ready_at_ns = None
+    memory: str
+    output: str
+    search: str | None = None
+    threshold_rule: str = DEFAULT_RULE
+    patch_fraction: float | None = None
+    debounce: int = 1
+    device: str = 'auto'
+    encoder_weights: str | None = None
+    image_topic: str | None = None
+    joint_topic: str = '/joint_states'
+    camera: str | None = None
+    force_camera: bool = False
+    task: str | None = None
+    labels: str | None = None
+    video: bool = False
+    bag: bool = False
+    vlm_baseline: bool = False
+    vlm: Mapping[str, Any] = field(default_factory=dict)
+    vlm_min_consecutive: int = 1
+    vlm_cooldown_s: float = 5.0
+    quiet: bool = False
 
 
 @dataclass
@@ -105,15 +111,15 @@ def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
     return np.repeat(np.repeat(rgb, factor, axis=0), factor, axis=1) if factor > 1 else rgb
 
 
-def _row(episode: str, index: int, result: FrameResult, failure: bool,
-         verdict: Verdict | None) -> dict:
+def _row(episode: str, index: int, decision: Decision) -> dict:
+    result, verdict = decision.result, decision.verdict
     return {
         'episode': episode, 'frame': index, 'stamp_ns': result.stamp_ns,
         'score': result.score, 't_min': result.t_min, 'progress': result.progress,
         'threshold': result.threshold, 'patch_fraction': result.patch_fraction,
         'anomaly_cp_time': result.anomaly_cp_time, 'anomaly_cp_space': result.anomaly_cp_space,
         'anomaly_gaussian': result.anomaly_gaussian, 'anomaly': result.anomaly,
-        'failure': failure, 'anomaly_global_quantile': result.anomaly_global_quantile,
+        'failure': decision.failure, 'anomaly_global_quantile': result.anomaly_global_quantile,
         'mean': result.mean, 'joint_score': result.joint_score,
         'transport_cost': result.transport_cost, 'rule': result.rule,
         'phase_spread': result.phase_spread, 'regress': result.regress,
@@ -125,10 +131,9 @@ def _row(episode: str, index: int, result: FrameResult, failure: bool,
     }
 
 
-def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Path,
-                   semantic_filter: SemanticFilter, gate: SemanticGate, task: str,
+def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                    image_topic: str, joint_topic: str, camera: str | None,
-                   video: bool = False, vlm_baseline: bool = False,
+                   video: bool = False, baseline: VlmOnlyBaseline | None = None,
                    labels: dict | None = None, bag: bool = False,
                    progress: bool = True) -> EpisodeReplay:
     """Replay one episode; writes OUT/<episode>/scores.csv and plot.png (and the video).
@@ -141,22 +146,19 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
     if episode_dir.exists():
         shutil.rmtree(episode_dir)
     episode_dir.mkdir(parents=True)
-    pipeline.reset()
-    gate.reset()
-    latch = FailureLatch()
+    path.reset()
+    pipeline = path.pipeline
     summary = EpisodeReplay(source.name)
     series: dict[str, list] = {k: [] for k in ('frame', 'score', 'threshold',
                                                'anomaly', 'failure')}
     latencies, baseline_rows = [], []
-    recent: deque[np.ndarray] = deque(maxlen=4)  # scored frames before the current one
-    # The paper's VLM-only baseline asks about the last five frames every fifth frame.
-    baseline = VlmOnlyBaseline(semantic_filter, task, n_frames=5, query_every=5) \
-        if vlm_baseline else None
+    if baseline is not None:
+        baseline.reset()
     bar = tqdm(total=len(episode), desc=source.name, unit='frame', disable=not progress,
                leave=False)
     output_bag = None
     if bag:
-        from fidel_ros.io.output_bag import OutputBag
+        from fidel_ros.io.output_bag import OutputBag  # rosbags writer: only with --bag
         bag_path = episode_dir / 'output_bag'
         if bag_path.exists():
             shutil.rmtree(bag_path)
@@ -168,48 +170,34 @@ def replay_episode(pipeline: OnlinePipeline, source: EpisodeSource, out_dir: Pat
             for frame in episode:
                 bar.update(1)
                 try:
-                    result = pipeline.process(frame.rgb, frame.joints, frame.stamp_ns)
+                    decision = path.step(frame.rgb, frame.joints, frame.stamp_ns)
                 except PipelineError as error:
                     summary.skipped += 1
                     summary.skip_reasons.append(f'frame {frame.index}: {error}')
                     continue
-                verdict = None
-                overlay = None
-                if result.anomaly and not latch.failed and gate.ask_now(True, result.stamp_ns):
-                    overlay = calibrated_overlay(frame.rgb, result.heatmap, pipeline.thresholds,
-                                                 result.t_min, pipeline.memory.grid)
-                    verdict = semantic_filter.judge(JudgeRequest(
-                        task=task, reference_rgb=pipeline.reference_frame(result.t_min),
-                        current_rgb=frame.rgb, heatmap_rgb=overlay, frame_index=frame.index,
-                        stamp_ns=result.stamp_ns, score=result.score,
-                        recent_rgb=tuple(recent)))
-                    gate.asked(result.stamp_ns)
-                    summary.vlm_calls += 1
-                    if verdict.verdict == 'failure':
-                        latch.confirm(result.stamp_ns)
-                elif not result.anomaly:
-                    gate.ask_now(False, result.stamp_ns)
-                recent.append(frame.rgb)
-                rows.write(_row(source.name, frame.index, result, latch.failed, verdict))
+                result = decision.result
+                summary.vlm_calls += decision.verdict is not None
+                rows.write(_row(source.name, frame.index, decision))
                 for key, value in (('frame', frame.index), ('score', result.score),
                                    ('threshold', result.threshold),
-                                   ('anomaly', result.anomaly), ('failure', latch.failed)):
+                                   ('anomaly', result.anomaly), ('failure', decision.failure)):
                     series[key].append(value)
                 latencies.append(result.latency_s)
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
-                if summary.first_failure is None and latch.failed:
+                if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
+                overlay = decision.overlay
                 if (video or output_bag is not None) and overlay is None:
                     overlay = calibrated_overlay(frame.rgb, result.heatmap, pipeline.thresholds,
                                                  result.t_min, pipeline.memory.grid)
                 if video:
                     caption = (f'#{frame.index} {result.score:.2f}/{result.threshold:.2f}'
                                f'{" ANOMALY" if result.anomaly else ""}'
-                               f'{" FAILURE" if latch.failed else ""}')
+                               f'{" FAILURE" if decision.failure else ""}')
                     yield annotate(_video_size(overlay), caption)
                 if output_bag is not None:
-                    output_bag.write(result, latch.failed, overlay, frame.frame_id or 'camera')
+                    output_bag.write(result, decision.failure, overlay, frame.frame_id or 'camera')
                 if baseline is not None:
                     answer = baseline.push(frame.rgb)
                     if answer is not None:
@@ -309,55 +297,93 @@ def _write_combined(out_dir: Path, names: list[str]) -> None:
     os.replace(tmp, target)
 
 
-def _manifest(args: argparse.Namespace, status: str, entries: dict[str, dict]) -> dict:
+def _manifest(memory: str, status: str, entries: dict[str, dict]) -> dict:
     return {'format': MANIFEST_FORMAT, 'version': 1, 'status': status,
-            'memory': str(args.memory), 'updated': time.strftime('%Y-%m-%dT%H:%M:%S%z'),
+            'memory': str(memory), 'updated': time.strftime('%Y-%m-%dT%H:%M:%S%z'),
             'episodes': entries}
 
 
-def replay_command(args: argparse.Namespace) -> int:
+def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Path, *,
+           search: str | None = None, threshold_rule: str = DEFAULT_RULE,
+           patch_fraction: float | None = None, debounce: int = 1, device: str = 'auto',
+           encoder_weights: str | None = None, image_topic: str | None = None,
+           joint_topic: str = '/joint_states', camera: str | None = None,
+           force_camera: bool = False, episode_selection: str | None = None,
+           state_key: str = 'observation.state', task: str | None = None,
+           labels: str | None = None, video: bool = False, bag: bool = False,
+           vlm_baseline: bool = False, vlm: Mapping[str, Any] | None = None,
+           vlm_min_consecutive: int = 1, vlm_cooldown_s: float = 5.0, jobs: int = 1,
+           quiet: bool = False) -> int:
+    """Replay recordings through the monitor's decision path into OUT; returns the exit
+    status (0, or 1 when an episode scored no frame; 128 + N when signal N stopped it).
+
+    ``vlm`` holds semantic-filter settings by their node parameter names without the
+    ``vlm.`` prefix (backend, url, model, timeout, on_error, ...; see
+    fidel_ros.semantic.VLM_PARAMETERS); empty: no VLM, every anomaly is a failure.
+    """
+    settings = ReplaySettings(
+        memory=str(memory), output=str(output), search=search, threshold_rule=threshold_rule,
+        patch_fraction=patch_fraction, debounce=debounce, device=device,
+        encoder_weights=encoder_weights, image_topic=image_topic, joint_topic=joint_topic,
+        camera=camera, force_camera=force_camera, task=task, labels=labels, video=video,
+        bag=bag, vlm_baseline=vlm_baseline, vlm=dict(vlm or {}),
+        vlm_min_consecutive=vlm_min_consecutive, vlm_cooldown_s=vlm_cooldown_s, quiet=quiet)
     with _StopSignals():
         try:
-            return _replay(args)
+            return _replay([str(e) for e in episodes], settings, jobs=jobs,
+                           episode_selection=episode_selection, state_key=state_key)
         except Interrupted as stop:
             print(f'fidel replay: stopped by {signal.Signals(stop.signum).name}: complete '
                   f'episodes are kept, the others are marked incomplete in '
-                  f'{Path(args.output) / MANIFEST_FILE}', file=sys.stderr)
+                  f'{Path(output) / MANIFEST_FILE}', file=sys.stderr)
             return 128 + stop.signum
 
 
-def _pipeline_from_args(args: argparse.Namespace) -> OnlinePipeline:
-    return OnlinePipeline.from_memory_file(
-        args.memory, search=args.search, device=args.device,
-        threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
-        debounce=args.debounce, encoder_weights=args.encoder_weights)
+def decision_path(pipeline: OnlinePipeline, semantic_filter: SemanticFilter, *,
+                  task: str | None = None, min_consecutive: int = 1,
+                  cooldown_s: float = 5.0) -> DecisionPath:
+    """Replay's decision path: the node's, with a synchronous VLM worker (none without a
+    VLM: every anomaly is a failure, as in the node)."""
+    worker = None
+    if semantic_filter.name != 'none':
+        worker = VlmWorker(semantic_filter, min_consecutive=min_consecutive,
+                           cooldown_s=cooldown_s, threaded=False)
+    return DecisionPath(pipeline, task=task, worker=worker)
 
 
 class _Runner:
-    """What replays episodes in one process: the pipeline, the semantic filter and the gate,
-    built once; every episode starts from a reset pipeline, so an episode's rows are the
-    same whichever process replays it."""
+    """What replays episodes in one process: the pipeline, the semantic filter and the
+    decision path, built once; every episode starts from a reset path, so an episode's rows
+    are the same whichever process replays it."""
 
-    def __init__(self, args: argparse.Namespace, image_topic: str, camera: str | None,
-                 pipeline: OnlinePipeline | None = None) -> None:
-        self.args, self.image_topic, self.camera = args, image_topic, camera
-        self.filter = filter_from_args(args)  # a bad VLM setting fails before the encoder
+    def __init__(self, settings: ReplaySettings, image_topic: str | None,
+                 camera: str | None) -> None:
+        self.settings, self.image_topic, self.camera = settings, image_topic, camera
+        # a bad VLM setting fails before the encoder loads
+        self.filter: SemanticFilter | None = filter_from_config(dict(settings.vlm))
         try:
-            self.pipeline = pipeline or _pipeline_from_args(args)
+            self.pipeline = OnlinePipeline.from_memory_file(
+                settings.memory, search=settings.search, device=settings.device,
+                threshold_rule=settings.threshold_rule,
+                patch_fraction=settings.patch_fraction, debounce=settings.debounce,
+                encoder_weights=settings.encoder_weights)
         except BaseException:
             self.filter.close()
             raise
-        self.gate = SemanticGate(args.vlm_min_consecutive, args.vlm_cooldown)
-        self.task = args.task or self.pipeline.task
-        self.labels = read_labels(args.labels) if args.labels else None
+        self.path = decision_path(self.pipeline, self.filter, task=settings.task,
+                                  min_consecutive=settings.vlm_min_consecutive,
+                                  cooldown_s=settings.vlm_cooldown_s)
+        # The paper's VLM-only baseline asks about the last five frames every fifth frame.
+        self.baseline = VlmOnlyBaseline(self.filter, self.path.task, n_frames=5,
+                                        query_every=5) if settings.vlm_baseline else None
+        self.labels = read_labels(settings.labels) if settings.labels else None
 
     def replay(self, source: EpisodeSource, progress: bool) -> EpisodeReplay:
-        args = self.args
+        s = self.settings
         return replay_episode(
-            self.pipeline, source, Path(args.output), self.filter, self.gate, self.task,
-            self.image_topic, args.joint_topic, self.camera, video=args.video,
-            vlm_baseline=args.vlm_baseline, labels=self.labels, bag=args.bag,
-            progress=progress)
+            self.path, source, Path(s.output), image_topic=self.image_topic,
+            joint_topic=s.joint_topic, camera=self.camera, video=s.video,
+            baseline=self.baseline, labels=self.labels, bag=s.bag, progress=progress)
 
     def close(self) -> None:
         if self.filter is not None:
@@ -371,41 +397,42 @@ class _Runner:
 _WORKER: dict[str, _Runner] = {}
 
 
-def _replay_in_worker(task: tuple[argparse.Namespace, str, str | None, EpisodeSource]
+def _replay_in_worker(task: tuple[ReplaySettings, str, str | None, EpisodeSource]
                       ) -> EpisodeReplay:
-    args, image_topic, camera, source = task
+    settings, image_topic, camera, source = task
     if not _WORKER:
         set_threads(1)
-        runner = _Runner(args, image_topic, camera)
+        runner = _Runner(settings, image_topic, camera)
         multiprocessing.util.Finalize(None, runner.close, exitpriority=10)
         _WORKER['runner'] = runner
     return _WORKER['runner'].replay(source, progress=False)
 
 
-def _replay(args: argparse.Namespace) -> int:
-    sources = find_episodes(args.episodes, state_key=args.state_key,
-                            episodes=parse_episode_selection(args.episode_selection))
-    jobs = int(getattr(args, 'jobs', 1))
+def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
+            episode_selection: str | None, state_key: str) -> int:
+    sources = find_episodes(episodes, state_key=state_key,
+                            episodes=parse_episode_selection(episode_selection))
     if jobs < 1:
         raise ValueError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))
-    runner = _Runner(args, args.image_topic, args.camera)
+    runner = _Runner(settings, settings.image_topic, settings.camera)
     try:
         image_topic, camera, notes = resolve_input(runner.pipeline.memory.metadata,
-                                                   args.image_topic, args.camera,
-                                                   args.force_camera)
+                                                   settings.image_topic, settings.camera,
+                                                   settings.force_camera)
         runner.image_topic, runner.camera = image_topic, camera
-        notes += _input_notes(runner.pipeline, sources, image_topic, args.joint_topic, camera)
+        notes += _input_notes(runner.pipeline, sources, image_topic, settings.joint_topic,
+                              camera)
     except BaseException:
         runner.close()
         raise
     for note in notes:
         print(note, file=sys.stderr)
     labels = runner.labels
-    out_dir = Path(args.output)
+    out_dir = Path(settings.output)
     out_dir.mkdir(parents=True, exist_ok=True)
     entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
-    write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, 'running', entries))
+    write_json_atomic(out_dir / MANIFEST_FILE, _manifest(settings.memory, 'running', entries))
     summaries: list[EpisodeReplay] = []
     status = 'interrupted'
     pool = None
@@ -416,10 +443,10 @@ def _replay(args: argparse.Namespace) -> int:
             runner.close()
             pool = multiprocessing.get_context('spawn').Pool(jobs)
             results = pool.imap(_replay_in_worker,
-                                [(args, image_topic, camera, source) for source in sources])
+                                [(settings, image_topic, camera, source) for source in sources])
         else:
-            results = (runner.replay(source, progress=not args.quiet) for source in sources)
-        for source in tqdm(sources, desc='replay', unit='episode', disable=args.quiet):
+            results = (runner.replay(source, progress=not settings.quiet) for source in sources)
+        for source in tqdm(sources, desc='replay', unit='episode', disable=settings.quiet):
             entries[source.name] = {'status': 'running'}
             try:
                 summary = next(results)
@@ -431,7 +458,8 @@ def _replay(args: argparse.Namespace) -> int:
             entries[source.name] = {k: v for k, v in asdict(summary).items()
                                     if k not in ('name', 'mean_latency_ms')}
             entries[source.name]['skip_reasons'] = summary.skip_reasons[:20]
-            write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, 'running', entries))
+            write_json_atomic(out_dir / MANIFEST_FILE,
+                              _manifest(settings.memory, 'running', entries))
         status = 'complete'
     finally:
         if pool is not None:
@@ -443,7 +471,7 @@ def _replay(args: argparse.Namespace) -> int:
         runner.close()
         done = [n for n, e in entries.items() if e.get('status') == 'complete']
         _write_combined(out_dir, done)
-        write_json_atomic(out_dir / MANIFEST_FILE, _manifest(args, status, entries))
+        write_json_atomic(out_dir / MANIFEST_FILE, _manifest(settings.memory, status, entries))
     return _print_summaries(summaries, out_dir, labels)
 
 

@@ -1,0 +1,207 @@
+"""The decision path: one camera frame in, one decision out, for the node and for replay.
+
+    frame -> OnlinePipeline: encoder, transport score, conformal thresholds, debounce
+          -> anomaly -> VLM gate (N anomalous frames in a row, a cooldown) -> verdict
+          -> FailureLatch (a confirmed failure stays until reset)
+
+``DecisionPath`` is that sequence as one object. The VLM worker is injected: the node runs
+a threaded ``VlmWorker`` (verdicts arrive later, on the worker's thread, and the cooldown
+runs on the node's clock), replay a synchronous one (the verdict is part of the frame's
+decision and the cooldown runs on the frames' stamps). Without a worker (no VLM) every
+anomaly is a failure, decided at once with the verdict NO_VLM. The node and ``fidel
+replay`` differ only in the worker they inject.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+import threading
+from typing import Any, Callable
+
+import numpy as np
+
+from fidel_ros.core.heatmap import calibrated_overlay
+from fidel_ros.runtime.pipeline import FrameResult, OnlinePipeline
+from fidel_ros.semantic import JudgeRequest, Verdict, VlmWorker
+
+# The verdict on every anomaly when no VLM is configured (the conservative default).
+NO_VLM = Verdict('failure', 'no VLM configured: every anomaly is a failure', 'none')
+# Frames before the current one kept for a VLM clip (SemanticFilter sends clip_frames - 1).
+RECENT_FRAMES = 4
+
+
+class FailureLatch:
+    """The e-stop convention: once a failure is confirmed it stays until reset."""
+
+    def __init__(self) -> None:
+        self.failed = False
+        self.onset_stamp_ns: int | None = None
+
+    def confirm(self, stamp_ns: int) -> bool:
+        """Latch a confirmed failure; returns True on the rising edge only."""
+        if self.failed:
+            return False
+        self.failed = True
+        self.onset_stamp_ns = stamp_ns
+        return True
+
+    def reset(self) -> None:
+        self.failed = False
+        self.onset_stamp_ns = None
+
+
+@dataclass
+class DecisionRequest(JudgeRequest):
+    """A VLM request, with the episode it belongs to and what its caller attached
+    (``context``: the node keeps the frame's ROS header there)."""
+
+    t_min: int = 0
+    episode: int = 0
+    context: Any = None
+
+
+@dataclass
+class Decision:
+    """What the decision path made of one frame.
+
+    ``failure`` is the latch after this frame (with a synchronous worker, this frame's
+    verdict included); ``confirmed`` is True on the frame that latched it. ``request`` is
+    the VLM request submitted for this frame, ``verdict`` its answer when it came at once.
+    ``overlay`` is the calibrated heatmap overlay when one was made for the VLM.
+    """
+
+    result: FrameResult
+    failure: bool
+    confirmed: bool = False
+    reason: str = ''
+    request: DecisionRequest | None = None
+    verdict: Verdict | None = None
+    overlay: np.ndarray | None = None
+
+
+VerdictCallback = Callable[[DecisionRequest, Verdict, bool], None]
+FailureCallback = Callable[[int, str, Any], None]
+
+
+class DecisionPath:
+    """Frames of one episode at a time through the pipeline, the VLM gate and the latch.
+
+    ``step`` runs on one thread (the node's scoring thread, replay's loop); ``reset``,
+    ``confirm`` and the worker's verdicts may come from others. ``on_verdict(request,
+    verdict, confirmed)`` is called for every verdict of the current episode and
+    ``on_failure(stamp_ns, reason, context)`` on the rising edge of the latch; both run on
+    the thread that decided (the worker's, for a threaded worker).
+    """
+
+    def __init__(self, pipeline: OnlinePipeline, *, task: str | None = None,
+                 worker: VlmWorker | None = None, on_verdict: VerdictCallback | None = None,
+                 on_failure: FailureCallback | None = None,
+                 latch: FailureLatch | None = None) -> None:
+        self.pipeline = pipeline
+        self.task = task or pipeline.task
+        self.worker = worker
+        self.on_verdict = on_verdict
+        self.on_failure = on_failure
+        # the node passes the latch it holds in every state (it outlives a deactivation)
+        self.latch = latch if latch is not None else FailureLatch()
+        self.reason = ''          # why the latch is set
+        self.episode = 0
+        self._lock = threading.Lock()
+        self._recent: deque[np.ndarray] = deque(maxlen=RECENT_FRAMES)
+        self._reset_pipeline = False
+        # the verdict a synchronous worker gave within submit(): (request, verdict, confirmed)
+        self._sync_verdict: tuple[DecisionRequest, Verdict, bool] | None = None
+        if worker is not None:
+            worker.on_verdict = self._take_verdict
+
+    @property
+    def failed(self) -> bool:
+        with self._lock:
+            return self.latch.failed
+
+    def reset(self, clear_latch: bool = True) -> int:
+        """A new episode: the alignment, debounce, VLM gate and clip start again (the
+        pipeline on the next step, on the stepping thread); returns the episode number."""
+        with self._lock:
+            self.episode += 1
+            self._recent.clear()
+            self._reset_pipeline = True
+            if clear_latch:
+                self.latch.reset()
+                self.reason = ''
+            episode = self.episode
+        if self.worker is not None:
+            self.worker.reset()
+        return episode
+
+    def step(self, rgb: np.ndarray, joints: np.ndarray | None = None, stamp_ns: int = 0,
+             elapsed_frames: int = 1, context: Any = None) -> Decision:
+        """Decide about one frame (see OnlinePipeline.process for the arguments; ``context``
+        travels with a VLM request to the callbacks). Raises PipelineError for a frame that
+        cannot be scored (the caller counts it as skipped)."""
+        with self._lock:
+            reset, self._reset_pipeline = self._reset_pipeline, False
+            episode = self.episode
+        if reset:
+            self.pipeline.reset()
+        result = self.pipeline.process(rgb, joints, stamp_ns, elapsed_frames=elapsed_frames)
+        decision = Decision(result, failure=self.failed)
+        if result.anomaly and not decision.failure:
+            decision.overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
+                                                  result.t_min, self.pipeline.memory.grid)
+            with self._lock:
+                recent = tuple(self._recent)
+            decision.request = DecisionRequest(
+                task=self.task, reference_rgb=self.pipeline.reference_frame(result.t_min),
+                current_rgb=rgb, heatmap_rgb=decision.overlay, stamp_ns=result.stamp_ns,
+                score=result.transport_cost, recent_rgb=recent, t_min=result.t_min,
+                episode=episode, context=context)
+            self._sync_verdict = None
+            if self.worker is None:
+                self._take_verdict(decision.request, NO_VLM)
+            else:
+                self.worker.submit(decision.request)
+            # No VLM or a synchronous worker: answered (and maybe latched) by now.
+            answered, self._sync_verdict = self._sync_verdict, None
+            if answered is not None and answered[0] is decision.request:
+                decision.verdict, decision.confirmed = answered[1], answered[2]
+        elif not result.anomaly and self.worker is not None:
+            self.worker.notify_nominal()
+        with self._lock:
+            self._recent.append(rgb)
+            decision.failure = self.latch.failed
+            decision.reason = self.reason if decision.failure else ''
+        return decision
+
+    def confirm(self, stamp_ns: int, reason: str, context: Any = None,
+                episode: int | None = None) -> bool:
+        """Latch a failure (of ``episode``, when given: a late one of an earlier episode is
+        ignored); True on the rising edge, which calls on_failure."""
+        with self._lock:
+            if episode is not None and episode != self.episode:
+                return False
+            if not self.latch.confirm(stamp_ns):
+                return False
+            self.reason = reason
+        if self.worker is not None:
+            self.worker.reset()  # nothing is left to judge in this episode
+        if self.on_failure is not None:
+            self.on_failure(stamp_ns, reason, context)
+        return True
+
+    def _take_verdict(self, request: JudgeRequest, verdict: Verdict) -> None:
+        assert isinstance(request, DecisionRequest)
+        with self._lock:
+            current = request.episode == self.episode and not self.latch.failed
+        if not current:
+            return  # a verdict of an earlier episode, or after the failure latched
+        confirmed = False
+        if verdict.verdict == 'failure':
+            reason = ('anomaly (no VLM configured)' if verdict is NO_VLM
+                      else f'VLM: {verdict.explanation}')
+            confirmed = self.confirm(int(request.stamp_ns or 0), reason, request.context,
+                                     request.episode)
+        self._sync_verdict = (request, verdict, confirmed)
+        if self.on_verdict is not None:
+            self.on_verdict(request, verdict, confirmed)
