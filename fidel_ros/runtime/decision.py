@@ -109,7 +109,7 @@ class DecisionPath:
         self.episode = 0
         self._lock = threading.Lock()
         self._recent: deque[np.ndarray] = deque(maxlen=RECENT_FRAMES)
-        self._reset_pipeline = False
+        self._reset_pipeline = True  # a new path starts a new episode
         # the verdict a synchronous worker gave within submit(): (request, verdict, confirmed)
         self._sync_verdict: tuple[DecisionRequest, Verdict, bool] | None = None
         if worker is not None:

@@ -287,3 +287,47 @@ def test_burst_keeps_up_with_the_newest_frame(memory_path: Path, demos_dir: Path
               f'p50 {diag["latency_p50_s"]} s, p95 {diag["latency_p95_s"]} s, '
               f'rss {early:.0f} -> {late:.0f} MB (pid {os.getpid()})')
         assert monitor.stop() == 0
+
+
+def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any,
+                                                 tmp_path: Path) -> None:
+    """One decision path: a bag through the node over DDS and through `fidel replay` gives
+    the same score, threshold, aligned step and anomaly per frame, and the same failure."""
+    from fidel_ros.io.results import read_results
+    from fidel_ros.tools.replay import replay
+    bag, frames, onset = episode
+    out = tmp_path / 'replay'
+    assert replay([bag], memory_path, out, device='cpu', quiet=True) == 0
+    offline = read_results(out / 'scores.csv')
+    domain = next_domain_id()
+    with Robot(domain, memory_path) as robot, \
+            _monitor(domain, tmp_path, memory_path, 'vlm.backend:=none', 'device:=cpu',
+                     'heatmap.enabled:=false') as monitor:
+        assert monitor.wait_output('monitoring', 90), monitor.output()
+        # half speed, so that no frame is dropped and every one is compared
+        player = _play(domain, tmp_path, bag, '--rate', '0.5')
+        assert player.wait(120) == 0, player.output()
+        assert wait_for(lambda: len(robot.scores) >= len(frames) and _accounted(robot), 30), \
+            (len(robot.scores), robot.diag)
+        diag = dict(robot.diag)
+        assert (int(diag['dropped']), int(diag['skipped'])) == (0, 0), diag
+        with robot.lock:
+            live = {_stamp(msg): msg for _, msg in robot.scores}
+            events = [msg for _, msg in robot.events]
+        assert monitor.stop() == 0
+
+    assert sorted(live) == sorted(int(s) for s in offline['stamp_ns'])
+    order = np.argsort(offline['stamp_ns'])
+    stamps = [int(offline['stamp_ns'][i]) for i in order]
+    for column, field in (('score', 'score'), ('threshold', 'threshold'),
+                          ('transport_cost', 'transport_cost'), ('joint_score', 'joint_score')):
+        np.testing.assert_allclose([getattr(live[s], field) for s in stamps],
+                                   offline[column][order], rtol=1e-4, atol=1e-5,
+                                   err_msg=column, equal_nan=True)
+    assert [live[s].memory_step for s in stamps] == [int(v) for v in offline['t_min'][order]]
+    assert [live[s].anomaly for s in stamps] == [bool(v) for v in offline['anomaly'][order]]
+    # the failure: the same frame latches it, live (its event) and offline (its row)
+    failed = [s for s, flag in zip(stamps, offline['failure'][order]) if flag]
+    assert failed, 'the anomalous episode latches a failure offline'
+    assert [_stamp(e) for e in events] == [failed[0]]
+    assert events[0].backend == 'none'
