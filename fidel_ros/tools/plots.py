@@ -12,15 +12,17 @@ from PIL import Image as PILImage, ImageDraw, ImageFont
 from fidel_ros.io.images import check_rgb
 from fidel_ros.core.heatmap import overlay_values as overlay_heatmap  # noqa: F401 (re-exported)
 
-# matplotlib (pyplot about 0.3 s) and PyAV (0.1 s) are imported where they are used: most
-# importers of this module (replay, the monitor) need neither before their first frame.
+# matplotlib (0.6 s) and PyAV (0.1 s) are imported where they are used: most importers of
+# this module (replay, the monitor) need neither before their first frame.
 
 
-def _pyplot() -> Any:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    return plt
+def _figure(width: float, height: float, dpi: int) -> Any:
+    """A matplotlib Figure on the Agg canvas, without pyplot (no global state, no GUI)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    figure = Figure(figsize=(width, height), dpi=dpi)
+    FigureCanvasAgg(figure)
+    return figure
 
 
 def _patch(**kwargs: Any) -> Any:
@@ -112,48 +114,47 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
     if x.shape != y.shape:
         raise ValueError(f'frames ({x.shape}) and scores ({y.shape}) differ in length')
     half = 0.5 * (float(np.median(np.diff(x))) if x.size > 1 else 1.0)
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(11, 3.6), dpi=110)
-    try:
-        legend = []
-        if anomaly_flags is not None:
-            for a, b in _spans(x, np.asarray(anomaly_flags, bool), half):
-                ax.axvspan(a, b, color='tab:orange', alpha=0.25, lw=0)
-            legend.append(_patch(color='tab:orange', alpha=0.25, label='flagged anomalous'))
-        if failure_flags is not None:
-            for a, b in _spans(x, np.asarray(failure_flags, bool), half):
-                ax.axvspan(a, b, color='tab:red', alpha=0.3, lw=0)
-            legend.append(_patch(color='tab:red', alpha=0.3, label='failure'))
-        line, = ax.plot(x, y, color='tab:blue', lw=1.4, label='score $D_A$')
-        legend.insert(0, line)
-        if mean is not None:
-            line, = ax.plot(x, np.asarray(mean, float), color='tab:green', lw=1.0, ls='--',
-                            label='calibrated mean')
-            legend.insert(1, line)
-        if threshold is not None:
-            line, = ax.plot(x, np.asarray(threshold, float), color='black', lw=1.0,
-                            label='threshold')
-            legend.insert(2 if mean is not None else 1, line)
-        if labels is not None:
-            legend += _label_bars(ax, labels, half)
-            # room under the curve for the label bars
-            low, high = ax.get_ylim()
-            ax.set_ylim(low - 0.12 * (high - low), high)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel('anomaly score')
-        if title:
-            ax.set_title(title)
-        if x.size:
-            ax.set_xlim(float(x.min()) - half, float(x.max()) + half)
-        ax.grid(alpha=0.3)
-        ax.legend(handles=legend, loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=8,
-                  frameon=False)
-        fig.tight_layout()
-        path = Path(path_png)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path)
-    finally:
-        plt.close(fig)
+    fig = _figure(11, 3.6, dpi=110)
+    ax = fig.add_subplot()
+    legend = []
+    if anomaly_flags is not None:
+        for a, b in _spans(x, np.asarray(anomaly_flags, bool), half):
+            ax.axvspan(a, b, color='tab:orange', alpha=0.25, lw=0)
+        legend.append(_patch(color='tab:orange', alpha=0.25, label='flagged anomalous'))
+    if failure_flags is not None:
+        for a, b in _spans(x, np.asarray(failure_flags, bool), half):
+            ax.axvspan(a, b, color='tab:red', alpha=0.3, lw=0)
+        legend.append(_patch(color='tab:red', alpha=0.3, label='failure'))
+    line, = ax.plot(x, y, color='tab:blue', lw=1.4, label='score $D_A$')
+    legend.insert(0, line)
+    if mean is not None:
+        line, = ax.plot(x, np.asarray(mean, float), color='tab:green', lw=1.0, ls='--',
+                        label='calibrated mean')
+        legend.insert(1, line)
+    if threshold is not None:
+        line, = ax.plot(x, np.asarray(threshold, float), color='black', lw=1.0,
+                        label='threshold')
+        legend.insert(2 if mean is not None else 1, line)
+    if labels is not None:
+        legend += _label_bars(ax, labels, half)
+        # room under the curve for the label bars
+        low, high = ax.get_ylim()
+        ax.set_ylim(low - 0.12 * (high - low), high)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel('anomaly score')
+    if title:
+        ax.set_title(title)
+    if x.size:
+        ax.set_xlim(float(x.min()) - half, float(x.max()) + half)
+    ax.grid(alpha=0.3)
+    ax.legend(handles=legend, loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=8,
+              frameon=False)
+    # Fixed margins, room for the legend on the right: tight_layout took longer than
+    # drawing the figure (docs/benchmarks.md, "Replay end to end").
+    fig.subplots_adjust(left=0.06, right=0.85, bottom=0.14, top=0.9 if title else 0.95)
+    path = Path(path_png)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, pil_kwargs={'compress_level': 1})
     return path
 
 

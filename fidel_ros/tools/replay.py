@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from fidel_ros.core.choices import DEFAULT_RULE
 from fidel_ros.core.heatmap import calibrated_overlay
+from fidel_ros.core.memory import Memory
 from fidel_ros.core.settings import set_threads
 from fidel_ros.io.bags import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
@@ -233,11 +234,11 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     return summary
 
 
-def _input_notes(pipeline: OnlinePipeline, sources: list[EpisodeSource], image_topic: str,
+def _input_notes(memory: Memory, sources: list[EpisodeSource], image_topic: str,
                  joint_topic: str, camera: str | None) -> list[str]:
     """Warnings about episodes stored unlike the memory's demonstrations (once each)."""
-    memory_storage = pipeline.memory.metadata.get('source_storage')
-    domain = pipeline.encoder.config.get('domain')
+    memory_storage = memory.metadata.get('source_storage')
+    domain = memory.encoder_config.get('domain')
     notes: list[str] = []
     for source in sources:
         episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
@@ -415,20 +416,28 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     if jobs < 1:
         raise ValueError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))
-    runner = _Runner(settings, settings.image_topic, settings.camera)
+    runner = None
+    if jobs == 1:
+        runner = _Runner(settings, settings.image_topic, settings.camera)
+        memory, labels = runner.pipeline.memory, runner.labels
+    else:
+        # The workers load the pipeline; this process only checks the settings and plans.
+        memory = Memory.load(settings.memory)
+        labels = read_labels(settings.labels) if settings.labels else None
+        if settings.vlm.get('backend') != 'transformers':  # a model load is not a check
+            filter_from_config(dict(settings.vlm)).close()
     try:
-        image_topic, camera, notes = resolve_input(runner.pipeline.memory.metadata,
-                                                   settings.image_topic, settings.camera,
-                                                   settings.force_camera)
-        runner.image_topic, runner.camera = image_topic, camera
-        notes += _input_notes(runner.pipeline, sources, image_topic, settings.joint_topic,
-                              camera)
+        image_topic, camera, notes = resolve_input(memory.metadata, settings.image_topic,
+                                                   settings.camera, settings.force_camera)
+        notes += _input_notes(memory, sources, image_topic, settings.joint_topic, camera)
     except BaseException:
-        runner.close()
+        if runner is not None:
+            runner.close()
         raise
+    if runner is not None:
+        runner.image_topic, runner.camera = image_topic, camera
     for note in notes:
         print(note, file=sys.stderr)
-    labels = runner.labels
     out_dir = Path(settings.output)
     out_dir.mkdir(parents=True, exist_ok=True)
     entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
@@ -437,10 +446,9 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     status = 'interrupted'
     pool = None
     try:
-        if jobs > 1:
+        if runner is None:
             # Workers are spawned, not forked: a fork of a process whose OpenMP pool is
             # running can deadlock. Each runs one thread; results come back in order.
-            runner.close()
             pool = multiprocessing.get_context('spawn').Pool(jobs)
             results = pool.imap(_replay_in_worker,
                                 [(settings, image_topic, camera, source) for source in sources])
@@ -468,7 +476,8 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
             else:
                 pool.terminate()
             pool.join()
-        runner.close()
+        if runner is not None:
+            runner.close()
         done = [n for n, e in entries.items() if e.get('status') == 'complete']
         _write_combined(out_dir, done)
         write_json_atomic(out_dir / MANIFEST_FILE, _manifest(settings.memory, status, entries))
