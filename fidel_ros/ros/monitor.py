@@ -44,6 +44,8 @@ from fidel_msgs.msg import AnomalyScore, FailureEvent
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import NameValidationException, ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -53,11 +55,12 @@ from std_srvs.srv import Trigger
 
 from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES as CORE_SEARCHES, THRESHOLD_RULES
 from fidel_ros.io.images import ImageDecodeError, SUPPORTED_ENCODINGS
+from fidel_ros.io.storage import live_input_notes
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.ros.parameters import descriptor
-from fidel_ros.core.settings import RANGES, SettingError, check_setting
+from fidel_ros.core.settings import RANGES, SettingError, check_setting, set_threads
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
 
@@ -434,7 +437,6 @@ class _MonitorMixin:
             f'monitoring {self._image_topic} ({p("image_transport")}) with memory '
             f'{self.memory_path}, rule {self._rule}, search {self.pipeline.search}, '
             f'VLM {self._vlm_backend}')
-        from fidel_ros.io.storage import live_input_notes
         for note in live_input_notes(self.pipeline.memory.metadata, self._image_topic,
                                      p('image_transport'),
                                      self.pipeline.encoder.config.get('domain')):
@@ -549,8 +551,7 @@ class _MonitorMixin:
         self._publish_failure()
 
     def _load_pipeline(self) -> Any:
-        from fidel_ros.runtime.pipeline import OnlinePipeline
-        from fidel_ros.core.settings import set_threads
+        from fidel_ros.runtime.pipeline import OnlinePipeline  # torch: not for --help
         p = self._param
         set_threads(int(p('torch_threads')))  # threads, denormals: as fidel replay
         fraction = float(p('patch_fraction'))
@@ -712,7 +713,7 @@ class _MonitorMixin:
             return None
 
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
-        from fidel_ros.runtime.pipeline import PipelineError
+        from fidel_ros.runtime.pipeline import PipelineError  # torch: not for --help
         started = time.monotonic()
         try:
             rgb = conv.image_msg_to_rgb(msg)
@@ -1047,9 +1048,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``monitor`` executable."""
     own, ros_args = split_ros_args(program_args(argv))
     args = build_parser().parse_args(own)
-
-    from rclpy.exceptions import NameValidationException, ParameterException
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=['monitor', *ros_args])
     node: Any = None
