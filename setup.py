@@ -20,7 +20,9 @@ setup(
     maintainer_email='fidel@example.com',
     description='FIDeL failure monitor for imitation-learning robots (ROS 2 Jazzy).',
     license='Apache-2.0',
-    extras_require={'test': ['pytest']},
+    # fidel_ros.sim's Meta-World scenes (requirements/sim.txt has the tested pins)
+    extras_require={'test': ['pytest'],
+                    'sim': ['metaworld==3.1.1', 'mujoco==3.3.0', 'gymnasium==1.4.0']},
     entry_points={
         'console_scripts': [
             'monitor = fidel_ros.ros.monitor:main',
