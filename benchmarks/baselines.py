@@ -18,8 +18,10 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from fidel_ros.errors import FidelError
 
-class BaselineError(ValueError):
+
+class BaselineError(FidelError, ValueError):
     """Features or memory statistics that the baselines cannot use; says what to fix."""
 
 

@@ -42,6 +42,7 @@ from scipy.stats import spearmanr
 from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_score
 from tqdm import tqdm
 
+from fidel_ros.errors import FidelError
 from fidel_ros.tools.build import build_memory_from_sources, encode_episode, EncodedEpisode
 from fidel_ros.core.conformal import (calibrate, EpisodeScores, min_calibration_size,
                                       required_demonstrations, RULES, Thresholds)
@@ -78,7 +79,7 @@ IMAGE_TOPIC = '/camera/image_raw'
 JOINT_TOPIC = '/joint_states'
 
 
-class StudyError(ValueError):
+class StudyError(FidelError, ValueError):
     """A scenario folder or setting the study cannot use; the message says what to fix."""
 
 

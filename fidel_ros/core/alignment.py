@@ -26,10 +26,11 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from fidel_ros.errors import CoreError
 from fidel_ros.core.memory import step_to_frame
 
 
-class AlignmentError(ValueError):
+class AlignmentError(CoreError, ValueError):
     """Signals or filter settings that cannot be aligned; the message says what to fix."""
 
 

@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from fidel_ros.errors import CoreError
 from fidel_ros.core.choices import THRESHOLD_RULES
 
 RULES = THRESHOLD_RULES
@@ -34,11 +35,11 @@ FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 2.0}
 REGRESS_FLOOR_REL = 0.05
 
 
-class CalibrationError(ValueError):
+class CalibrationError(CoreError, ValueError):
     """The calibration set or its parameters cannot give the requested guarantee."""
 
 
-class ScoreError(ValueError):
+class ScoreError(CoreError, ValueError):
     """Scores, aligned steps or heatmaps are malformed (NaN, wrong shape, out of range)."""
 
 

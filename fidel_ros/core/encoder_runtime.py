@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from fidel_ros.errors import CoreError
+
 TORCH = 'torch'
 ONNXRUNTIME = 'onnxruntime'
 RUNTIMES = ('auto', TORCH, ONNXRUNTIME)
@@ -33,7 +35,7 @@ OPSET = 17
 CACHE_ENV = 'FIDEL_CACHE_DIR'
 
 
-class RuntimeUnavailableError(RuntimeError):
+class RuntimeUnavailableError(CoreError, RuntimeError):
     """The requested runtime cannot run here (not installed, or not for this device)."""
 
 

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fidel_ros.errors import CoreError
 from fidel_ros.core import encoder_runtime
 from fidel_ros.core.encoder_runtime import RuntimeUnavailableError
 
@@ -86,7 +87,7 @@ def _gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
 _INFORMATIONAL_KEYS = frozenset({'weights'})
 
 
-class EncoderError(ValueError):
+class EncoderError(CoreError, ValueError):
     """Base class of encoder errors caused by bad input or settings."""
 
 
@@ -94,7 +95,7 @@ class UnknownEncoderError(EncoderError):
     """The encoder name is not in the registry."""
 
 
-class EncoderWeightsError(FileNotFoundError):
+class EncoderWeightsError(CoreError, FileNotFoundError):
     """The pretrained weights of a hub encoder cannot be found offline."""
 
 

@@ -13,8 +13,10 @@ from typing import Sequence
 import numpy as np
 from PIL import Image, ImageDraw, UnidentifiedImageError
 
+from fidel_ros.errors import CoreError
 
-class MaskError(ValueError):
+
+class MaskError(CoreError, ValueError):
     """A mask cannot be built or does not fit the camera or the patch grid."""
 
 

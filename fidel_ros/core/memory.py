@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from PIL import Image
 
+from fidel_ros.errors import CoreError
+
 FORMAT_NAME = 'fidel-memory'
 FORMAT_VERSION = 1
 ABS_STD_FLOOR = 1e-6
@@ -74,7 +76,7 @@ def check_destination(path: str | os.PathLike[str], needed_bytes: int = MIN_FREE
     return path
 
 
-class FidelMemoryError(ValueError):
+class FidelMemoryError(CoreError, ValueError):
     """Base class of memory errors caused by bad input or files."""
 
 

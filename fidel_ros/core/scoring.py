@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fidel_ros.errors import CoreError
 from fidel_ros.core.alignment import FilterSettings, joint_log_likelihood, PhaseFilter
 from fidel_ros.core.choices import DEFAULT_SEARCH, SEARCHES
 from fidel_ros.core.transport import PreparedMemory, relative_epsilon, sinkhorn
@@ -51,7 +52,7 @@ STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'ba
 MAX_ELAPSED_S = 10.0
 
 
-class ScoringError(ValueError):
+class ScoringError(CoreError, ValueError):
     """The scorer was configured wrongly or given features or joints that do not fit."""
 
 

@@ -13,8 +13,10 @@ import math
 import os
 from typing import Any
 
+from fidel_ros.errors import CoreError
 
-class SettingError(ValueError):
+
+class SettingError(CoreError, ValueError):
     """A setting is outside its range; the message names it, the range and the value."""
 
 

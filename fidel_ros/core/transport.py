@@ -19,6 +19,8 @@ import math
 
 import torch
 
+from fidel_ros.errors import CoreError
+
 # Below about -87 float32 exp underflows and torch takes a much slower path (DESIGN sec. 6);
 # transport_plan clamps the exponents there.
 EXP_FLOOR = -80.0
@@ -38,7 +40,7 @@ CHECK_EVERY = 5
 RATE_AGREEMENT = 0.25
 
 
-class TransportInputError(ValueError):
+class TransportInputError(CoreError, ValueError):
     """Inputs to the cost or Sinkhorn functions have wrong shapes or values."""
 
 

@@ -12,6 +12,7 @@ import numpy as np
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
+from fidel_ros.errors import DataError
 from fidel_ros.io.images import (ImageDecodeError, check_rgb, image_msg_to_rgb,
                                  rgb_to_image_fields, rgb_to_jpeg)
 
@@ -28,11 +29,11 @@ _MAX_PENDING = 32
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 
-class BagError(ValueError):
+class BagError(DataError, ValueError):
     """A bag cannot be read or written as asked."""
 
 
-class EpisodeNotFoundError(FileNotFoundError):
+class EpisodeNotFoundError(DataError, FileNotFoundError):
     """A path given as an episode or a folder of episodes holds none."""
 
 

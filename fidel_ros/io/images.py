@@ -20,8 +20,10 @@ from typing import Any
 import numpy as np
 from PIL import Image as PILImage
 
+from fidel_ros.errors import DataError
 
-class ImageDecodeError(ValueError):
+
+class ImageDecodeError(DataError, ValueError):
     """An image message cannot be converted to RGB."""
 
 

@@ -15,11 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from fidel_ros.errors import DataError
+
 LABEL_COLUMNS = ('episode', 'frame', 'anomaly', 'failure')
 REQUIRED_COLUMNS = ('episode', 'frame', 'anomaly')
 
 
-class LabelsError(ValueError):
+class LabelsError(DataError, ValueError):
     """A labels CSV is malformed."""
 
 

@@ -30,12 +30,13 @@ import numpy as np
 import pyarrow.parquet as pq
 from PIL import Image as PILImage
 
+from fidel_ros.errors import DataError
 from fidel_ros.io.bags import EpisodeSource, Frame
 
 STATE_KEY = 'observation.state'
 
 
-class LeRobotError(ValueError):
+class LeRobotError(DataError, ValueError):
     """A LeRobot dataset is malformed or does not hold what was asked for."""
 
 

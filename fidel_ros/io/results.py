@@ -21,6 +21,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from fidel_ros.errors import DataError
+
 BASE_COLUMNS: tuple[str, ...] = (
     'episode', 'frame', 'stamp_ns', 'score', 't_min', 'progress', 'threshold',
     'patch_fraction', 'anomaly_cp_time', 'anomaly_cp_space', 'anomaly_gaussian', 'anomaly',
@@ -46,7 +48,7 @@ MANIFEST_FORMAT = 'fidel-replay'
 PARTIAL_SUFFIX = '.partial'
 
 
-class ResultsError(ValueError):
+class ResultsError(DataError, ValueError):
     """A results CSV is malformed or missing."""
 
 

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from fidel_ros.errors import DataError
+
 # IJG standard luminance quantisation table (quality 50), natural order
 _IJG_LUMA = np.array([
     16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55,
@@ -165,7 +167,7 @@ def storage_mismatch(memory: dict[str, Any] | None, query: dict[str, Any] | None
             f'{describe(query)}: compression alone can flag every frame; {remedy}')
 
 
-class InputMismatchError(ValueError):
+class InputMismatchError(DataError, ValueError):
     """Frames asked for come from another camera or topic than the memory's."""
 
 

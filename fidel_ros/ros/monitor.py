@@ -52,6 +52,7 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
+from fidel_ros.errors import RosError
 from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES as CORE_SEARCHES, THRESHOLD_RULES
 from fidel_ros.io.images import ImageDecodeError, SUPPORTED_ENCODINGS
 from fidel_ros.core.heatmap import calibrated_overlay
@@ -71,7 +72,7 @@ RUNTIME_PARAMETERS = ('task_description', 'patch_fraction', 'debounce', 'heatmap
 MAX_DROPPED_FRACTION = 0.5
 
 
-class MonitorSetupError(ValueError):
+class MonitorSetupError(RosError, ValueError):
     """The monitor cannot start with these parameters; the message says what to change."""
 
 

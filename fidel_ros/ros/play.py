@@ -14,10 +14,11 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from fidel_ros.errors import RosError
 from fidel_ros.ros.common import program_args, split_ros_args
 
 
-class PlayError(ValueError):
+class PlayError(RosError, ValueError):
     """The bag or an option cannot be played as asked."""
 
 

@@ -27,6 +27,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 
+from fidel_ros.errors import RosError
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.ros.parameters import descriptor
 
@@ -34,7 +35,7 @@ SERVICE_TYPES = ('trigger', 'empty', 'setbool')
 FAILURE_TOPIC = 'fidel/failure'
 
 
-class StopBridgeError(ValueError):
+class StopBridgeError(RosError, ValueError):
     """A stop-bridge setting is invalid."""
 
 

@@ -18,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+from fidel_ros.errors import DecisionError
 from fidel_ros.core.conformal import Debouncer, Thresholds
 from fidel_ros.core.encoders import check_compatible, Encoder, encoder_from_config
 from fidel_ros.core.memory import Memory
@@ -29,7 +30,7 @@ SEARCH_STRATEGIES = SEARCHES
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
 
 
-class PipelineError(ValueError):
+class PipelineError(DecisionError, ValueError):
     """A setting or a frame the pipeline cannot work with; the message says how to fix it."""
 
 

@@ -19,6 +19,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
+from ..errors import SemanticError
 from ..core.settings import arg_type
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_answer)
@@ -36,15 +37,15 @@ RESPONSE_FORMATS = ('auto', 'json_schema', 'json_object', 'none')
 STRUCTURED_LADDER = ('json_schema', 'json_object+schema', 'none')
 
 
-class VlmConfigError(ValueError):
+class VlmConfigError(SemanticError, ValueError):
     """A semantic filter setting is wrong (unknown backend, bad URL, bad policy, ...)."""
 
 
-class VlmSetupError(FileNotFoundError):
+class VlmSetupError(SemanticError, FileNotFoundError):
     """A VLM's weights or files cannot be found."""
 
 
-class BackendError(RuntimeError):
+class BackendError(SemanticError, RuntimeError):
     """A backend call failed; the message says why (it ends up in Verdict.error)."""
 
 

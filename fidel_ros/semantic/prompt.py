@@ -9,6 +9,8 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from fidel_ros.errors import SemanticError
+
 VERDICTS = ('failure', 'benign')
 
 SYSTEM_PROMPT = (
@@ -57,11 +59,11 @@ BASELINE_SYSTEM_PROMPT = (
 Part = Union[str, np.ndarray]
 
 
-class InvalidRequestError(ValueError):
+class InvalidRequestError(SemanticError, ValueError):
     """A judge request carries something that is not a task text or an RGB image."""
 
 
-class UnparseableAnswerError(ValueError):
+class UnparseableAnswerError(SemanticError, ValueError):
     """A VLM answer that states no clear verdict."""
 
 

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from fidel_ros.errors import SimulationError
+
 INSTALL_HINT = ("pip install 'metaworld==3.1.1' 'mujoco==3.3.0' gymnasium packaging "
                 "(or pip install .[sim]); rendering needs Debian's libegl1 libegl-mesa0 "
                 "libgl1-mesa-dri (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa)")
@@ -57,11 +59,11 @@ if not _MUJOCO_PRELOADED and not os.environ.get('MUJOCO_GL'):
     os.environ['MUJOCO_GL'] = headless_gl_backend()
 
 
-class SimError(ValueError):
+class SimError(SimulationError, ValueError):
     """A simulation request that cannot be satisfied (unknown task, impossible anomaly...)."""
 
 
-class SimDependencyError(ImportError):
+class SimDependencyError(SimulationError, ImportError):
     """Meta-World, MuJoCo or an OpenGL backend for offscreen rendering is missing."""
 
 

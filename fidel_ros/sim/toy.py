@@ -28,6 +28,8 @@ import math
 import numpy as np
 from PIL import Image, ImageDraw, ImageFilter
 
+from fidel_ros.errors import SimulationError
+
 ANOMALIES = ('foreign_object', 'displaced_object', 'put_back', 'light_change', 'wrong_target',
              'passerby', 'shake')
 # Kinds that undo the task (failures); the others leave it achievable (benign).
@@ -70,7 +72,7 @@ _PLAN = (
 )
 
 
-class ToySceneError(ValueError):
+class ToySceneError(SimulationError, ValueError):
     """Bad arguments to the toy scene."""
 
 

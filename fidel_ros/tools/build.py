@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from fidel_ros.errors import ToolError
 from fidel_ros.core.conformal import calibrate, check_calibration_size, EpisodeScores
 from fidel_ros.io.bags import EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import dataset_tasks, parse_episode_selection
@@ -29,7 +30,7 @@ from fidel_ros.runtime.pipeline import resolve_device
 from fidel_ros.core.scoring import Scorer, scorer_for
 
 
-class BuildError(ValueError):
+class BuildError(ToolError, ValueError):
     """The demonstrations cannot make a memory; the message says why and what to do."""
 
 

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_score
 
+from fidel_ros.errors import ToolError
 from fidel_ros.io.labels import EpisodeLabels, read_labels
 from fidel_ros.io.results import (incomplete_episodes, read_manifest, ResultsError,
                                   RULE_COLUMNS, read_results)
@@ -131,7 +132,7 @@ def _match(results: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
     for i, (name, frame) in enumerate(zip(episodes.tolist(), frames.tolist())):
         key = (str(name), int(frame))
         if key in seen:
-            raise ValueError(f'results hold episode {key[0]!r} frame {key[1]} twice')
+            raise ResultsError(f'results hold episode {key[0]!r} frame {key[1]} twice')
         seen.add(key)
         if key in lookup:
             rows.append(i)
@@ -159,7 +160,7 @@ def _match(results: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
             np.array(failure, dtype=np.int64) if has_failure else None, unmatched)
 
 
-class IncompleteResultsError(ResultsError):
+class IncompleteResultsError(ToolError, ResultsError):
     """A replay output folder holds episodes that were not replayed to the end."""
 
 
@@ -221,7 +222,7 @@ def evaluate(results: str | Path, labels: str | Path,
         'episode_frames': {name: lengths[name] for name, _ in out_of_range}}
     unmatched['incomplete_episodes_left_out'] = incomplete
     if index.size == 0:
-        raise ValueError(
+        raise ResultsError(
             f'no result row matches a label row: results episodes '
             f'{unmatched["result_episodes_without_labels"][:5]}, label episodes '
             f'{unmatched["label_episodes_without_results"][:5]}; episode names must agree')
