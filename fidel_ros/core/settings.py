@@ -7,7 +7,6 @@ range is exactly what the code behind it accepts. No ROS here.
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
 import math
 import os
@@ -88,17 +87,6 @@ def check_setting(name: str, value: Any) -> int | float:
     return number
 
 
-def arg_type(name: str):
-    """An argparse `type=` that applies the setting's range (argparse then prints one line)."""
-    def parse(text: str) -> int | float:
-        try:
-            return check_setting(name, text)
-        except SettingError as error:
-            raise argparse.ArgumentTypeError(str(error)) from None
-    parse.__name__ = RANGES[name].kind.__name__  # argparse names the type in its message
-    return parse
-
-
 def default_threads(cores: int | None = None) -> int:
     """torch threads by default: 1 on machines with <= 4 cores, else half the cores, <= 8.
 
@@ -129,9 +117,3 @@ def set_threads(threads: int | None, flush_denormal: bool = True) -> int:
     torch.set_num_threads(count)
     torch.set_flush_denormal(flush_denormal)
     return count
-
-
-def add_threads_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('--threads', type=arg_type('torch_threads'), default=None, metavar='N',
-                        help='torch CPU threads (default: 1 on machines with <= 4 cores, '
-                             'else half the cores, at most 8)')

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from fidel_ros.errors import RosError
+from fidel_ros.errors import FidelError, RosError
 from fidel_ros.ros.common import program_args, split_ros_args
 
 
@@ -62,14 +62,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _check_args(args: argparse.Namespace) -> None:
-    if not args.rate > 0:
-        raise PlayError(f'--rate must be positive, got {args.rate}')
-    if not args.clock_hz > 0:
-        raise PlayError(f'--clock-hz must be positive, got {args.clock_hz}')
-    if args.qos_depth < 1:
-        raise PlayError(f'--qos-depth must be at least 1, got {args.qos_depth}')
-    if args.wait_for_subscribers < 0:
+def check_options(*, rate: float = 1.0, clock_hz: float = 40.0, qos_depth: int = 100,
+                  wait_for_subscribers: int = 0) -> None:
+    """PlayError naming the option (as the executable spells it) that is out of range."""
+    if not rate > 0:
+        raise PlayError(f'--rate must be positive, got {rate}')
+    if not clock_hz > 0:
+        raise PlayError(f'--clock-hz must be positive, got {clock_hz}')
+    if qos_depth < 1:
+        raise PlayError(f'--qos-depth must be at least 1, got {qos_depth}')
+    if wait_for_subscribers < 0:
         raise PlayError('--wait-for-subscribers must be 0 or more')
 
 
@@ -161,35 +163,41 @@ class Player:
         return 0 if start_ns is None else last_ns - start_ns
 
 
-def run(node: Any, args: argparse.Namespace) -> int:
-    """Play as the parsed arguments say; returns the exit status."""
+def run(node: Any, bag: Path, *, topics: Sequence[str] | None = None, rate: float = 1.0,
+        clock: bool = False, clock_hz: float = 40.0, loop: bool = False,
+        wait_for_subscribers: int = 0, wait_timeout: float = 10.0,
+        qos_depth: int = 100) -> int:
+    """Play `bag` on `node` (every topic whose type is available, or `topics`); returns the
+    exit status."""
     from fidel_ros.io.bags import list_topics
-    available = {name: kind for name, (kind, _count) in list_topics(args.bag).items()}
-    topics = select_topics(available, args.topics)
-    if not args.topics:
+    check_options(rate=rate, clock_hz=clock_hz, qos_depth=qos_depth,
+                  wait_for_subscribers=wait_for_subscribers)
+    available = {name: kind for name, (kind, _count) in list_topics(bag).items()}
+    played = select_topics(available, topics)
+    if not topics:
         playable = {}
-        for topic, kind in topics.items():
+        for topic, kind in played.items():
             try:
                 message_class(kind)
                 playable[topic] = kind
             except PlayError as exc:
                 node.get_logger().warn(f'skipping {topic}: {exc}')
-        topics = playable
-    if not topics:
-        raise PlayError(f'nothing to play in {args.bag}')
-    player = Player(node, args.bag, topics, rate=args.rate, clock=args.clock,
-                    clock_hz=args.clock_hz, qos_depth=args.qos_depth)
+        played = playable
+    if not played:
+        raise PlayError(f'nothing to play in {bag}')
+    player = Player(node, bag, played, rate=rate, clock=clock, clock_hz=clock_hz,
+                    qos_depth=qos_depth)
     log = node.get_logger()
-    if args.wait_for_subscribers:
-        if not player.wait_for_subscribers(args.wait_for_subscribers, args.wait_timeout):
-            log.warn(f'not every topic has {args.wait_for_subscribers} subscriber(s) after '
-                     f'{args.wait_timeout:.1f} s; playing anyway')
-    log.info(f'playing {args.bag} ({len(topics)} topics) at rate {args.rate}')
+    if wait_for_subscribers:
+        if not player.wait_for_subscribers(wait_for_subscribers, wait_timeout):
+            log.warn(f'not every topic has {wait_for_subscribers} subscriber(s) after '
+                     f'{wait_timeout:.1f} s; playing anyway')
+    log.info(f'playing {bag} ({len(played)} topics) at rate {rate}')
     start = time.monotonic()
     offset = 0
     while node.context.ok():
         duration = player.play_once(offset)
-        if not args.loop:
+        if not loop:
             break
         offset += duration + 1
     log.info(f'published {player.published} messages in {time.monotonic() - start:.2f} s')
@@ -201,11 +209,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     own, ros_args = split_ros_args(program_args(argv))
     args = build_parser().parse_args(own)
     try:
-        _check_args(args)
+        check_options(rate=args.rate, clock_hz=args.clock_hz, qos_depth=args.qos_depth,
+                      wait_for_subscribers=args.wait_for_subscribers)
         if not args.bag.exists():
             raise PlayError(f'bag {args.bag} does not exist')
     except PlayError as exc:
-        print(f'play: {exc}', file=sys.stderr)
+        print(f'play: error: {exc}', file=sys.stderr)
         return 2
 
     import rclpy
@@ -213,9 +222,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     rclpy.init(args=['play', *ros_args])
     node = rclpy.create_node('fidel_play')
     try:
-        return run(node, args)
-    except (PlayError, ValueError, FileNotFoundError) as exc:
-        print(f'play: {exc}', file=sys.stderr)
+        return run(node, args.bag, topics=args.topics, rate=args.rate, clock=args.clock,
+                   clock_hz=args.clock_hz, loop=args.loop,
+                   wait_for_subscribers=args.wait_for_subscribers,
+                   wait_timeout=args.wait_timeout, qos_depth=args.qos_depth)
+    except (FidelError, OSError) as exc:  # a bag that cannot be read, a topic it lacks
+        print(f'play: error: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 0

@@ -27,7 +27,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 
-from fidel_ros.errors import RosError
+from fidel_ros.errors import FidelError, RosError
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.ros.parameters import descriptor
 
@@ -301,8 +301,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         try:
             node = StopBridge()
-        except (ValueError, ParameterException, NameValidationException) as exc:
-            print(f'stop_bridge: {exc}', file=sys.stderr)
+        except (FidelError, ParameterException, NameValidationException) as exc:
+            print(f'stop_bridge: error: {exc}', file=sys.stderr)
             return 2
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):

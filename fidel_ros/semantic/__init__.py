@@ -4,22 +4,23 @@ from .backends import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR, RESPONSE_
                        VLM_PARAMETERS, Backend, BackendError, BackendHTTPError, BackendTimeout,
                        FixedBackend, NoneBackend, OpenAIBackend, SemanticFilter,
                        TransformersBackend, Verdict, VlmConfigError, VlmSetupError,
-                       add_vlm_arguments, build_filter, chat_completions_url, check_policy,
-                       encode_jpeg, filter_from_args, filter_from_config)
+                       build_filter, chat_completions_url, check_policy, encode_jpeg,
+                       filter_from_config)
 from .baseline import VlmOnlyBaseline
 from .prompt import (BASELINE_SCHEMA, BASELINE_SYSTEM_PROMPT, JUDGE_SCHEMA, SYSTEM_PROMPT,
-                     Answer, InvalidRequestError, JudgeRequest, Prompt, UnparseableAnswerError,
-                     build_baseline_prompt, build_judge_prompt, parse_answer, parse_verdict)
+                     VERDICTS, Answer, InvalidRequestError, JudgeRequest, Prompt,
+                     UnparseableAnswerError, build_baseline_prompt, build_judge_prompt,
+                     parse_answer, parse_verdict)
 from .worker import VlmWorker, WorkerStats
 
 __all__ = [
     'BACKENDS', 'BASELINE_SCHEMA', 'BASELINE_SYSTEM_PROMPT', 'DEFAULT_MODEL', 'DEFAULT_URL',
-    'JUDGE_SCHEMA', 'ON_ERROR', 'RESPONSE_FORMATS', 'SYSTEM_PROMPT', 'VLM_PARAMETERS', 'Answer',
+    'JUDGE_SCHEMA', 'ON_ERROR', 'RESPONSE_FORMATS', 'SYSTEM_PROMPT', 'VERDICTS',
+    'VLM_PARAMETERS', 'Answer',
     'Backend', 'BackendError', 'BackendHTTPError', 'BackendTimeout',
     'FixedBackend', 'InvalidRequestError', 'JudgeRequest', 'NoneBackend', 'OpenAIBackend',
     'Prompt', 'SemanticFilter', 'TransformersBackend', 'UnparseableAnswerError', 'Verdict',
     'VlmConfigError', 'VlmOnlyBaseline', 'VlmSetupError', 'VlmWorker', 'WorkerStats',
-    'add_vlm_arguments', 'build_baseline_prompt', 'build_filter', 'build_judge_prompt',
-    'chat_completions_url', 'check_policy', 'encode_jpeg', 'filter_from_args',
-    'filter_from_config', 'parse_answer', 'parse_verdict',
+    'build_baseline_prompt', 'build_filter', 'build_judge_prompt', 'chat_completions_url',
+    'check_policy', 'encode_jpeg', 'filter_from_config', 'parse_answer', 'parse_verdict',
 ]

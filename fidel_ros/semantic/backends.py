@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import base64
 from dataclasses import dataclass
 import ipaddress
@@ -20,7 +19,6 @@ import numpy as np
 from PIL import Image
 
 from ..errors import SemanticError
-from ..core.settings import arg_type
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_answer)
 
@@ -744,53 +742,3 @@ def filter_from_config(cfg: Mapping[str, Any]) -> SemanticFilter:
         fixed_delay_s=float(values['fixed_delay']),
         response_format=str(values['response_format']),
         clip_frames=int(values['clip_frames']))
-
-
-def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add --vlm, --vlm-url, --vlm-model, --vlm-timeout, --vlm-on-error, --task and friends."""
-    group = parser.add_argument_group('semantic filter (VLM)')
-    group.add_argument('--vlm', choices=BACKENDS, default='none',
-                       help='VLM backend (default none: every anomaly is a failure)')
-    group.add_argument('--vlm-url', default=None,
-                       help=f'OpenAI-compatible server base URL, with or without /v1 '
-                       f'(default {DEFAULT_URL})')
-    group.add_argument('--vlm-model', default=None,
-                       help=f'served model name (openai) or local model directory '
-                       f'(transformers); default {DEFAULT_MODEL}')
-    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=10.0,
-                       metavar='SECONDS',
-                       help='longest one VLM judgement may take (default 10)')
-    group.add_argument('--vlm-on-error', choices=ON_ERROR, default='failure',
-                       help='verdict on error, timeout or unparseable answer (default failure)')
-    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'), default=128,
-                       help='longest VLM answer in tokens (default 128)')
-    group.add_argument('--vlm-device', default='cpu',
-                       help='transformers backend device: cpu, cuda, auto (default cpu)')
-    group.add_argument('--vlm-min-consecutive', type=arg_type('vlm.min_consecutive'),
-                       default=1, metavar='N',
-                       help='anomalous frames in a row before the VLM is asked (default 1)')
-    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'), default=5.0,
-                       metavar='SECONDS',
-                       help='pause after a VLM call before the next (default 5)')
-    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS, default='auto',
-                       help='structured output asked of an openai server (default auto: the '
-                            "answer's JSON schema, dropped if the server refuses it)")
-    group.add_argument('--vlm-clip-frames', type=int, default=1, metavar='N',
-                       help='send the last N camera frames (the current one included) as a '
-                            'clip (default 1)')
-    group.add_argument('--vlm-fixed-verdict', choices=VERDICTS, default='failure',
-                       help=argparse.SUPPRESS)
-    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'), default=0.0,
-                       help=argparse.SUPPRESS)
-    group.add_argument('--task', default=None,
-                       help='task description for the VLM (default: the one in the memory)')
-
-
-def filter_from_args(args: argparse.Namespace) -> SemanticFilter:
-    """Build the filter that the flags of add_vlm_arguments describe."""
-    return filter_from_config({
-        'backend': args.vlm, 'url': args.vlm_url, 'model': args.vlm_model,
-        'timeout': args.vlm_timeout, 'on_error': args.vlm_on_error,
-        'max_new_tokens': args.vlm_max_tokens, 'device': args.vlm_device,
-        'fixed_verdict': args.vlm_fixed_verdict, 'fixed_delay': args.vlm_fixed_delay,
-        'response_format': args.vlm_response_format, 'clip_frames': args.vlm_clip_frames})

@@ -23,13 +23,11 @@ policy would, so failures have long tails.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
 import math
 import shutil
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from fidel_ros.sim.anomalies import ANOMALIES, Anomaly, make_anomaly
-from fidel_ros.sim.metaworld_scenes import Camera, MetaWorldScene, SimDependencyError, SimError
+from fidel_ros.sim.metaworld_scenes import Camera, MetaWorldScene, SimError
 from fidel_ros.sim.rollout import Trace, rollout
 
 DEFAULT_TASK = 'pick-place-v3'
@@ -392,68 +390,39 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
     return summary
 
 
-def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Options of ``fidel sim``."""
-    parser.add_argument('-o', '--out', type=Path, default=Path('scenarios'),
-                        help='output folder (default: %(default)s); rerunning resumes')
-    parser.add_argument('--task', default=DEFAULT_TASK,
-                        help='Meta-World v3 task with a scripted expert (default: %(default)s)')
-    parser.add_argument('--demos', type=int, default=DEFAULT_DEMOS,
-                        help='nominal demonstrations (default: %(default)s)')
-    parser.add_argument('--tests', type=int, default=DEFAULT_TESTS,
-                        help='test episodes, cycling nominal and each kind '
-                             '(default: %(default)s)')
-    parser.add_argument('--seed', type=int, default=0, help='random seed (default: 0)')
-    parser.add_argument('--size', default=str(DEFAULT_SIZE),
-                        help='image size N or WxH (default: %(default)s)')
-    parser.add_argument('--kinds', default=','.join(DEFAULT_KINDS),
-                        help=f'comma-separated anomaly kinds, or all; known: '
-                             f'{", ".join(ANOMALIES)} (default: %(default)s)')
-    parser.add_argument('--max-steps', type=int, default=DEFAULT_MAX_STEPS,
-                        help='longest nominal episode in control steps (default: %(default)s)')
-    parser.add_argument('--rate', type=float, default=DEFAULT_RATE_HZ,
-                        help='stamp rate in Hz, one frame per control step '
-                             '(default: %(default)s)')
-    parser.add_argument('--time-cap', type=float, default=DEFAULT_TIME_CAP,
-                        help='anomalous episodes whose task fails run to this many times '
-                             'their nominal length (default: %(default)s)')
-    parser.add_argument('--antialias', action='store_true',
-                        help='4x multisampling (about 3x slower rendering)')
-    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
-    parser.add_argument('--list-kinds', action='store_true',
-                        help='print the anomaly kinds and exit')
-    return parser
+def print_kinds() -> None:
+    """`fidel sim --list-kinds`: each anomaly kind with its description."""
+    for kind, cls in ANOMALIES.items():
+        print(f'{kind:13s} {cls.description}')
 
 
-def run_sim(args: argparse.Namespace) -> int:
-    """Run ``fidel sim`` from parsed arguments; returns the exit status."""
-    if getattr(args, 'list_kinds', False):
-        for kind, cls in ANOMALIES.items():
-            print(f'{kind:13s} {cls.description}')
-        return 0
-    try:
-        summary = generate_scenarios(
-            args.out, task=args.task, n_demos=args.demos, n_tests=args.tests, seed=args.seed,
-            size=args.size, kinds=args.kinds, max_steps=args.max_steps,
-            progress=not args.no_progress, rate_hz=args.rate, time_cap=args.time_cap,
-            antialias=args.antialias)
-    except (SimError, SimDependencyError) as err:
-        print(f'fidel sim: error: {err}', file=sys.stderr)
-        return 2
+def simulate(out: str | Path = 'scenarios', *, task: str = DEFAULT_TASK,
+             demos: int = DEFAULT_DEMOS, tests: int = DEFAULT_TESTS, seed: int = 0,
+             size: int | str | Sequence[int] = DEFAULT_SIZE,
+             kinds: str | Sequence[str] = DEFAULT_KINDS, max_steps: int = DEFAULT_MAX_STEPS,
+             rate: float = DEFAULT_RATE_HZ, time_cap: float = DEFAULT_TIME_CAP,
+             antialias: bool = False, progress: bool = True) -> dict[str, Any]:
+    """`fidel sim`: generate (or complete) the scenario set in `out` and print what it
+    holds; returns its summary (generate_scenarios'). Raises SimError for a request that
+    cannot be met, SimDependencyError without the simulator."""
+    summary = generate_scenarios(
+        out, task=task, n_demos=demos, n_tests=tests, seed=seed, size=size, kinds=kinds,
+        max_steps=max_steps, progress=progress, rate_hz=rate, time_cap=time_cap,
+        antialias=antialias)
     timing = summary['timing']
     episodes = summary['episodes']
-    tests = [e for e in episodes if e['split'] == 'tests']
-    print(f'{args.out}: {len(episodes) - len(tests)} demos, {len(tests)} tests '
+    test_episodes = [e for e in episodes if e['split'] == 'tests']
+    print(f'{out}: {len(episodes) - len(test_episodes)} demos, {len(test_episodes)} tests '
           f'({len(summary["generated"])} generated, {len(summary["reused"])} reused) '
           f'in {timing["seconds"]:.1f} s')
     if timing['render_s_per_frame'] is not None:
         print(f'  {timing["frames_rendered"]} frames, '
               f'{1000 * timing["render_s_per_frame"]:.1f} ms/frame rendering')
-    for e in tests:
+    for e in test_episodes:
         outcome = 'success' if e['success'] else 'FAILED'
         onset = f'onset {e["onset"]:3d}' if e['onset'] >= 0 else 'no anomaly'
         print(f'  {e["name"]:24s} {e["length"]:4d} frames  {onset:11s} {outcome}')
     if summary['stale']:
         print(f'  not in this plan (left in place): {", ".join(summary["stale"])}')
-    print(f'  labels: {Path(args.out) / "labels.csv"}')
-    return 0
+    print(f'  labels: {Path(out) / "labels.csv"}')
+    return summary

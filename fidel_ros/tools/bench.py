@@ -5,8 +5,9 @@ Sinkhorn against a random memory) per memory size and alignment by fidel_ros.too
 which also times the published way of computing it (exact EMD in a Python loop over t).
 """
 
-import argparse
+from collections.abc import Sequence
 import json
+from pathlib import Path
 import platform
 import time
 
@@ -14,7 +15,8 @@ import numpy as np
 import torch
 
 from fidel_ros.tools.bench_core import bench_detector, bench_reference_emd, matmul_gflops
-from fidel_ros.core.encoders import build_encoder, Encoder
+from fidel_ros.core.choices import SEARCHES
+from fidel_ros.core.encoders import build_encoder, DEFAULT_ENCODER, Encoder
 
 # The hub encoders' architectures (microsoft/resnet-18, facebook/dinov2-small / -base), for
 # timing them where their weights cannot be had: speed does not depend on the weights.
@@ -64,44 +66,54 @@ def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,
             'ms_per_frame_p95': float(np.percentile(times, 95) * 1e3)}
 
 
-def bench_command(args: argparse.Namespace) -> int:
-    # Threads and denormal flushing are set by fidel_ros.core.settings.set_threads (cli).
+def bench(*, steps: Sequence[int] = (100, 300), patches: Sequence[int] = (196,),
+          features: Sequence[int] = (128,), searches: Sequence[str] = SEARCHES,
+          frames: int = 20, encoders: Sequence[str] = (DEFAULT_ENCODER,),
+          runtimes: Sequence[str] = ('auto',), random_weights: bool = False,
+          reference: bool = False, device: str = 'cpu',
+          json_path: str | Path | None = None) -> list[dict]:
+    """`fidel bench`: time the encoders and the detector at every size given, print the
+    tables and return the rows (also written to `json_path` as JSON when given).
+
+    Threads and denormal flushing are the caller's (fidel_ros.core.settings.set_threads).
+    """
     results = []
     print(f'# fidel bench on {platform.processor() or platform.machine()}, '
-          f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}')
-    gflops = matmul_gflops(device=args.device)
+          f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}')
+    gflops = matmul_gflops(device=device)
     print(f'matmul throughput: {gflops:.1f} GFLOP/s (float32)')
-    for name in args.encoder or []:
-        for runtime in args.runtime:
+    for name in encoders:
+        for runtime in runtimes:
             for batch in (1, 8):
-                row = bench_encoder(name, args.device, args.frames, batch, runtime=runtime,
-                                    random_weights=args.random_weights)
+                row = bench_encoder(name, device, frames, batch, runtime=runtime,
+                                    random_weights=random_weights)
                 results.append(row)
                 print(f"encoder {name:<18} {row['runtime']:<11} batch {batch}: "
                       f"{row['ms_per_frame_p50']:6.1f} ms/frame "
                       f"(p95 {row['ms_per_frame_p95']:.1f}), grid {row['grid']}, F={row['F']}")
     print('| search | T | P | F | cost ms | sinkhorn ms | total ms/frame | steps/frame |')
     print('|---|---|---|---|---|---|---|---|')
-    for steps in args.steps:
-        for patches in args.patches:
-            for features in args.features:
-                for search in args.search:
-                    row = bench_detector(steps, patches, features, search, args.frames,
-                                         args.device)
-                    row.update({'stage': 'detector', 'search': search, 'T': steps,
-                                'P': patches, 'F': features})
+    for memory_steps in steps:
+        for patch_count in patches:
+            for feature_dim in features:
+                for search in searches:
+                    row = bench_detector(memory_steps, patch_count, feature_dim, search, frames,
+                                         device)
+                    row.update({'stage': 'detector', 'search': search, 'T': memory_steps,
+                                'P': patch_count, 'F': feature_dim})
                     results.append(row)
-                    print(f"| {search} | {steps} | {patches} | {features} | "
+                    print(f"| {search} | {memory_steps} | {patch_count} | {feature_dim} | "
                           f"{row['cost_ms']:.2f} | {row['sinkhorn_ms']:.2f} | "
                           f"{row['total_ms']:.2f} | {row['steps_evaluated']:.1f} |")
-                if args.reference:
-                    row = bench_reference_emd(steps, patches, features, max(2, args.frames // 10))
-                    row.update({'stage': 'reference_emd', 'T': steps, 'P': patches,
-                                'F': features})
+                if reference:
+                    row = bench_reference_emd(memory_steps, patch_count, feature_dim,
+                                              max(2, frames // 10))
+                    row.update({'stage': 'reference_emd', 'T': memory_steps, 'P': patch_count,
+                                'F': feature_dim})
                     results.append(row)
-                    print(f"| published (ot.emd2 loop) | {steps} | {patches} | {features} | "
-                          f"| | {row['total_ms']:.1f} | {steps} |")
-    if args.json:
-        with open(args.json, 'w') as handle:
+                    print(f"| published (ot.emd2 loop) | {memory_steps} | {patch_count} | "
+                          f"{feature_dim} | | | {row['total_ms']:.1f} | {memory_steps} |")
+    if json_path:
+        with open(json_path, 'w') as handle:
             json.dump({'matmul_gflops': gflops, 'results': results}, handle, indent=1)
-    return 0
+    return results

@@ -6,9 +6,10 @@ encode every frame, build the per-step statistics from Y, score E_A and E_B agai
 memory, calibrate the conformal thresholds, and save it all in one safetensors file.
 """
 
-import argparse
-import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+import sys
 import time
 
 import numpy as np
@@ -17,15 +18,17 @@ from tqdm import tqdm
 
 from fidel_ros.errors import ToolError
 from fidel_ros.core.conformal import calibrate, check_calibration_size, EpisodeScores
-from fidel_ros.io.bags import EpisodeSource, find_episodes
-from fidel_ros.io.lerobot import dataset_tasks, parse_episode_selection
+from fidel_ros.io.bags import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, EpisodeSource,
+                               find_episodes)
+from fidel_ros.io.lerobot import dataset_tasks, STATE_KEY
 from fidel_ros.io.storage import describe, source_metadata
-from fidel_ros.core.encoders import build_encoder, Encoder
+from fidel_ros.core.encoders import build_encoder, DEFAULT_ENCODER, Encoder
 from fidel_ros.core.masks import load_mask
 from fidel_ros.core.alignment import align_episodes, FilterSettings
 from fidel_ros.core.choices import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_SEARCH
-from fidel_ros.core.memory import (build_memory, check_destination, default_steps, Memory,
-                                   MIN_FREE_BYTES, split_episodes, step_to_frame)
+from fidel_ros.core.memory import (build_memory as assemble_memory, check_destination,
+                                   default_steps, Memory, MIN_FREE_BYTES, split_episodes,
+                                   step_to_frame)
 from fidel_ros.runtime.pipeline import resolve_device
 from fidel_ros.core.scoring import Scorer, scorer_for
 
@@ -197,7 +200,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                                    reference.frame_indices[reference_rows], image_topic,
                                    joint_topic, camera)
     pace = measure_pace(reference, steps)
-    memory = build_memory(
+    memory = assemble_memory(
         features=[e.features for e in memory_episodes],
         joints=[e.joints for e in memory_episodes],
         reference_frames=reference_frames, encoder_config=encoder.config, grid=grid,
@@ -238,47 +241,76 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     return memory, summary
 
 
-def build_memory_command(args: argparse.Namespace) -> int:
-    sources = find_episodes(args.demos, state_key=args.state_key,
-                            episodes=parse_episode_selection(args.episode_selection))
+@dataclass
+class BuildReport:
+    """What `build_memory` wrote: the memory file, the memory, and a summary of the build."""
+
+    output: Path
+    memory: Memory
+    summary: dict
+
+    def text(self) -> str:
+        """The summary `fidel build-memory` prints."""
+        summary, metadata = self.summary, self.memory.metadata
+        split = summary['split']
+        domain = self.memory.encoder_config.get('domain')
+        return (
+            f"memory written to {self.output}\n"
+            f"  episodes  {summary['episodes']} ({summary['frames']} frames, "
+            f"{summary['skipped_frames']} skipped)\n"
+            f"  split     memory {split['memory']}, calibration E_A {split['calib_a']}, "
+            f"E_B {split['calib_b']} (seed {metadata['seed']})\n"
+            f"  memory    T={summary['steps']} steps, grid {summary['grid'][0]}x"
+            f"{summary['grid'][1]}, F={summary['feature_dim']} ({summary['encoder']}), "
+            f"calibrated for {summary['search']} search\n"
+            f"  alpha     {summary['alpha']}, patch fraction {summary['patch_fraction']}\n"
+            f"  source    {describe(metadata.get('source_storage'))}"
+            f"{', camera ' + metadata['camera'] if metadata.get('camera') else ''}"
+            f"{', domain step ' + domain if domain else ''}"
+            f"\n  task      {self.memory.task!r}\n"
+            f"  thresholds {summary['thresholds']}\n"
+            f"  time      {summary['seconds']} s")
+
+
+def build_memory(demos: Sequence[str | Path], output: str | Path, *,
+                 image_topic: str = DEFAULT_IMAGE_TOPIC, joint_topic: str = DEFAULT_JOINT_TOPIC,
+                 camera: str | None = None, episodes: set[int] | None = None,
+                 state_key: str = STATE_KEY, encoder: str = DEFAULT_ENCODER,
+                 encoder_weights: str | None = None, steps: int | None = None,
+                 alpha: float = 0.1, patch_fraction: float = 0.05, mask: str | None = None,
+                 seed: int = 0, task: str | None = None, domain: str | None = None,
+                 search: str = DEFAULT_SEARCH, alignment: str = DEFAULT_ALIGNMENT,
+                 pca: int | None = None, device: str = 'auto',
+                 progress: bool = True) -> BuildReport:
+    """`fidel build-memory`: encode the demonstrations, build and calibrate a memory, and
+    write it to `output`.
+
+    `demos`: bags, folders of bags or LeRobot dataset directories; `episodes` selects
+    LeRobot episode indices and `state_key` their joint-state feature; `task` defaults to
+    the datasets' task text. Raises a FidelError (BuildError, CalibrationError, ...) saying
+    what to change.
+    """
+    sources = find_episodes(demos, state_key=state_key, episodes=episodes)
     if not sources:
-        raise BuildError(f'no recordings found in {args.demos}: give bag directories, .mcap '
-                         'or .db3 files, folders of bags, or LeRobot dataset directories')
-    task = args.task
+        raise BuildError(f'no recordings found in {list(map(str, demos))}: give bag '
+                         'directories, .mcap or .db3 files, folders of bags, or LeRobot '
+                         'dataset directories')
     if task is None:
         tasks = dataset_tasks(sources)
         task = tasks[0] if tasks else ''
         if len(tasks) > 1:
             print(f'note: the demonstrations carry {len(tasks)} tasks; the memory keeps the '
                   f'most frequent, {task!r}; give --task to choose', file=sys.stderr)
-    device = resolve_device(args.device)
-    encoder = build_encoder(args.encoder, device=device, weights=args.encoder_weights,
-                            domain=args.domain)
+    patch_encoder = build_encoder(encoder, device=resolve_device(device),
+                                  weights=encoder_weights, domain=domain)
     # Before hours of encoding: the mean and std tensors (float32) are the bulk of the file.
-    grid_h, grid_w = encoder.grid
-    check_destination(args.output, 2 * 4 * (args.steps or 300) * grid_h * grid_w
-                      * encoder.feature_dim + MIN_FREE_BYTES)
+    grid_h, grid_w = patch_encoder.grid
+    check_destination(output, 2 * 4 * (steps or 300) * grid_h * grid_w
+                      * patch_encoder.feature_dim + MIN_FREE_BYTES)
     memory, summary = build_memory_from_sources(
-        sources, encoder, steps=args.steps, alpha=args.alpha,
-        patch_fraction=args.patch_fraction, mask_path=args.mask, seed=args.seed,
-        task=task, image_topic=args.image_topic, joint_topic=args.joint_topic,
-        camera=args.camera, pca_dims=args.pca, search=args.search, alignment=args.alignment,
-        progress=not args.quiet)
-    memory.save(args.output)
-    split = summary['split']
-    print(f"memory written to {args.output}\n"
-          f"  episodes  {summary['episodes']} ({summary['frames']} frames, "
-          f"{summary['skipped_frames']} skipped)\n"
-          f"  split     memory {split['memory']}, calibration E_A {split['calib_a']}, "
-          f"E_B {split['calib_b']} (seed {args.seed})\n"
-          f"  memory    T={summary['steps']} steps, grid {summary['grid'][0]}x"
-          f"{summary['grid'][1]}, F={summary['feature_dim']} ({summary['encoder']}), "
-          f"calibrated for {summary['search']} search\n"
-          f"  alpha     {summary['alpha']}, patch fraction {summary['patch_fraction']}\n"
-          f"  source    {describe(memory.metadata.get('source_storage'))}"
-          f"{', camera ' + memory.metadata['camera'] if memory.metadata.get('camera') else ''}"
-          f"{', domain step ' + encoder.config['domain'] if 'domain' in encoder.config else ''}"
-          f"\n  task      {task!r}\n"
-          f"  thresholds {summary['thresholds']}\n"
-          f"  time      {summary['seconds']} s")
-    return 0
+        sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
+        mask_path=mask, seed=seed, task=task, image_topic=image_topic,
+        joint_topic=joint_topic, camera=camera, pca_dims=pca, search=search,
+        alignment=alignment, progress=progress)
+    memory.save(output)
+    return BuildReport(Path(output), memory, summary)

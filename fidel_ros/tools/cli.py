@@ -7,17 +7,100 @@
     fidel sim -o OUT                          labelled episodes from a simulator
     fidel demo                                the whole system on simulated episodes
 
-Heavy modules are imported inside each command so that `fidel --help` answers at once.
-Errors the user can fix are printed as one line (set FIDEL_DEBUG=1 for the traceback).
+This module only parses: each command is a typed Python function that it forwards the
+options to (fidel_ros.tools.build.build_memory, tools.evaluate.evaluate_command,
+tools.bench.bench, tools.demo.demo, sim.generate.simulate). Those modules are imported
+inside each command (torch, the simulator) so that `fidel --help` answers at once.
+Errors the user can fix (a FidelError, or an OSError such as a missing file) are printed as
+one line, `fidel COMMAND: error: MESSAGE`, exit status 2 (FIDEL_DEBUG=1: the traceback).
 """
 
 import argparse
 import os
+from pathlib import Path
 import sys
+from typing import Any
 
 from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_RULE, DEFAULT_SEARCH,
                                     SEARCHES, THRESHOLD_RULES)
-from fidel_ros.core.settings import add_threads_argument, arg_type, set_threads
+from fidel_ros.core.settings import check_setting, RANGES, set_threads, SettingError
+from fidel_ros.errors import FidelError
+from fidel_ros.semantic import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, filter_from_config,
+                                ON_ERROR, RESPONSE_FORMATS, SemanticFilter, VERDICTS)
+
+
+def arg_type(name: str):
+    """An argparse `type=` that applies the setting's range (argparse then prints one line)."""
+    def parse(text: str) -> int | float:
+        try:
+            return check_setting(name, text)
+        except SettingError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+    parse.__name__ = RANGES[name].kind.__name__  # argparse names the type in its message
+    return parse
+
+
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--threads', type=arg_type('torch_threads'), default=None, metavar='N',
+                        help='torch CPU threads (default: 1 on machines with <= 4 cores, '
+                             'else half the cores, at most 8)')
+
+
+def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add --vlm, --vlm-url, --vlm-model, --vlm-timeout, --vlm-on-error, --task and friends."""
+    group = parser.add_argument_group('semantic filter (VLM)')
+    group.add_argument('--vlm', choices=BACKENDS, default='none',
+                       help='VLM backend (default none: every anomaly is a failure)')
+    group.add_argument('--vlm-url', default=None,
+                       help=f'OpenAI-compatible server base URL, with or without /v1 '
+                       f'(default {DEFAULT_URL})')
+    group.add_argument('--vlm-model', default=None,
+                       help=f'served model name (openai) or local model directory '
+                       f'(transformers); default {DEFAULT_MODEL}')
+    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=10.0,
+                       metavar='SECONDS',
+                       help='longest one VLM judgement may take (default 10)')
+    group.add_argument('--vlm-on-error', choices=ON_ERROR, default='failure',
+                       help='verdict on error, timeout or unparseable answer (default failure)')
+    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'), default=128,
+                       help='longest VLM answer in tokens (default 128)')
+    group.add_argument('--vlm-device', default='cpu',
+                       help='transformers backend device: cpu, cuda, auto (default cpu)')
+    group.add_argument('--vlm-min-consecutive', type=arg_type('vlm.min_consecutive'),
+                       default=1, metavar='N',
+                       help='anomalous frames in a row before the VLM is asked (default 1)')
+    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'), default=5.0,
+                       metavar='SECONDS',
+                       help='pause after a VLM call before the next (default 5)')
+    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS, default='auto',
+                       help='structured output asked of an openai server (default auto: the '
+                            "answer's JSON schema, dropped if the server refuses it)")
+    group.add_argument('--vlm-clip-frames', type=int, default=1, metavar='N',
+                       help='send the last N camera frames (the current one included) as a '
+                            'clip (default 1)')
+    group.add_argument('--vlm-fixed-verdict', choices=VERDICTS, default='failure',
+                       help=argparse.SUPPRESS)
+    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'), default=0.0,
+                       help=argparse.SUPPRESS)
+    group.add_argument('--task', default=None,
+                       help='task description for the VLM (default: the one in the memory)')
+
+
+def vlm_config(args: argparse.Namespace) -> dict[str, Any]:
+    """The flags of add_vlm_arguments as VLM_PARAMETERS names (the node's vlm.* names), for
+    fidel_ros.semantic.filter_from_config."""
+    return {'backend': args.vlm, 'url': args.vlm_url, 'model': args.vlm_model,
+            'timeout': args.vlm_timeout, 'on_error': args.vlm_on_error,
+            'max_new_tokens': args.vlm_max_tokens, 'device': args.vlm_device,
+            'fixed_verdict': args.vlm_fixed_verdict, 'fixed_delay': args.vlm_fixed_delay,
+            'response_format': args.vlm_response_format, 'clip_frames': args.vlm_clip_frames,
+            'min_consecutive': args.vlm_min_consecutive, 'cooldown': args.vlm_cooldown}
+
+
+def filter_from_args(args: argparse.Namespace) -> SemanticFilter:
+    """The filter that the flags of add_vlm_arguments describe (for tools/replay.py until
+    it takes typed settings)."""
+    return filter_from_config(vlm_config(args))
 
 
 def _add_build_memory(sub: argparse._SubParsersAction) -> None:
@@ -90,12 +173,21 @@ def _threads(args: argparse.Namespace) -> None:
 
 def _run_build_memory(args: argparse.Namespace) -> int:
     _threads(args)
-    from fidel_ros.tools.build import build_memory_command
-    return build_memory_command(args)
+    from fidel_ros.io.lerobot import parse_episode_selection
+    from fidel_ros.tools.build import build_memory
+    report = build_memory(
+        args.demos, args.output, image_topic=args.image_topic, joint_topic=args.joint_topic,
+        camera=args.camera, episodes=parse_episode_selection(args.episode_selection),
+        state_key=args.state_key, encoder=args.encoder, encoder_weights=args.encoder_weights,
+        steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
+        mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
+        search=args.search, alignment=args.alignment, pca=args.pca, device=args.device,
+        progress=not args.quiet)
+    print(report.text())
+    return 0
 
 
 def _add_replay(sub: argparse._SubParsersAction) -> None:
-    from fidel_ros.semantic import add_vlm_arguments
     p = sub.add_parser(
         'replay', help='run the online pipeline over recorded episodes',
         description='Run the same pipeline as the live monitor over recordings. Writes '
@@ -168,7 +260,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     from fidel_ros.tools.evaluate import evaluate_command
-    return evaluate_command(args)
+    evaluate_command(args.results, args.labels, json_path=args.json,
+                     allow_incomplete=args.allow_incomplete)
+    return 0
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
@@ -200,8 +294,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
 def _run_bench(args: argparse.Namespace) -> int:
     _threads(args)
-    from fidel_ros.tools.bench import bench_command
-    return bench_command(args)
+    from fidel_ros.tools.bench import bench
+    bench(steps=args.steps, patches=args.patches, features=args.features,
+          searches=args.search, frames=args.frames, encoders=args.encoder or (),
+          runtimes=args.runtime, random_weights=args.random_weights,
+          reference=args.reference, device=args.device, json_path=args.json)
+    return 0
 
 
 def _add_sim(sub: argparse._SubParsersAction) -> None:
@@ -211,12 +309,37 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
                     'as ROS 2 bags, with labels.csv. Needs the sim extra (make setup installs '
                     'it).')
     try:
-        from fidel_ros.sim.generate import add_sim_arguments
+        from fidel_ros.sim import generate
+        from fidel_ros.sim.anomalies import ANOMALIES
     except ImportError as error:  # the simulator is an optional extra
         reason = str(error)
         p.set_defaults(func=lambda args: _missing_sim(reason))
         return
-    add_sim_arguments(p)
+    p.add_argument('-o', '--out', type=Path, default=Path('scenarios'),
+                   help='output folder (default: %(default)s); rerunning resumes')
+    p.add_argument('--task', default=generate.DEFAULT_TASK,
+                   help='Meta-World v3 task with a scripted expert (default: %(default)s)')
+    p.add_argument('--demos', type=int, default=generate.DEFAULT_DEMOS,
+                   help='nominal demonstrations (default: %(default)s)')
+    p.add_argument('--tests', type=int, default=generate.DEFAULT_TESTS,
+                   help='test episodes, cycling nominal and each kind (default: %(default)s)')
+    p.add_argument('--seed', type=int, default=0, help='random seed (default: 0)')
+    p.add_argument('--size', default=str(generate.DEFAULT_SIZE),
+                   help='image size N or WxH (default: %(default)s)')
+    p.add_argument('--kinds', default=','.join(generate.DEFAULT_KINDS),
+                   help=f'comma-separated anomaly kinds, or all; known: '
+                        f'{", ".join(ANOMALIES)} (default: %(default)s)')
+    p.add_argument('--max-steps', type=int, default=generate.DEFAULT_MAX_STEPS,
+                   help='longest nominal episode in control steps (default: %(default)s)')
+    p.add_argument('--rate', type=float, default=generate.DEFAULT_RATE_HZ,
+                   help='stamp rate in Hz, one frame per control step (default: %(default)s)')
+    p.add_argument('--time-cap', type=float, default=generate.DEFAULT_TIME_CAP,
+                   help='anomalous episodes whose task fails run to this many times their '
+                        'nominal length (default: %(default)s)')
+    p.add_argument('--antialias', action='store_true',
+                   help='4x multisampling (about 3x slower rendering)')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.add_argument('--list-kinds', action='store_true', help='print the anomaly kinds and exit')
     p.set_defaults(func=_run_sim)
 
 
@@ -227,8 +350,14 @@ def _missing_sim(reason: str) -> int:
 
 
 def _run_sim(args: argparse.Namespace) -> int:
-    from fidel_ros.sim.generate import run_sim
-    return run_sim(args)
+    from fidel_ros.sim.generate import print_kinds, simulate
+    if args.list_kinds:
+        print_kinds()
+        return 0
+    simulate(args.out, task=args.task, demos=args.demos, tests=args.tests, seed=args.seed,
+             size=args.size, kinds=args.kinds, max_steps=args.max_steps, rate=args.rate,
+             time_cap=args.time_cap, antialias=args.antialias, progress=not args.no_progress)
+    return 0
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
@@ -249,8 +378,8 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 def _run_demo(args: argparse.Namespace) -> int:
     _threads(args)
-    from fidel_ros.tools.demo import demo_command
-    return demo_command(args)
+    from fidel_ros.tools.demo import demo
+    return demo(args.output, small=args.small, scenes=args.scenes, seed=args.seed)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -276,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f'fidel {args.command}: interrupted', file=sys.stderr)
         return 130
-    except (ValueError, OSError) as error:
+    except (FidelError, OSError) as error:
         if os.environ.get('FIDEL_DEBUG'):
             raise
         print(f'fidel {args.command}: error: {error}', file=sys.stderr)

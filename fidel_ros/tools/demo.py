@@ -8,10 +8,11 @@
 5. print a summary; everything lands in one output folder.
 """
 
-import argparse
 import csv
 import json
 from pathlib import Path
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -103,11 +104,14 @@ def _live(out: Path, memory_path: Path, tests: Path, labels: dict) -> list[str]:
     return lines
 
 
-def demo_command(args: argparse.Namespace) -> int:
+def demo(output: str | Path = 'demo_out', *, small: bool = False, scenes: str = 'metaworld',
+         seed: int = 0) -> int:
+    """`fidel demo`: the whole system on simulated episodes, everything into `output`;
+    returns the exit status (that of the replay when it fails)."""
     started = time.monotonic()
-    out = Path(args.output).resolve()
+    out = Path(output).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    scenarios, task = _scenarios(out, args.scenes, args.small, args.seed)
+    scenarios, task = _scenarios(out, scenes, small, seed)
     labels = read_labels(scenarios / 'labels.csv')
 
     memory_path = out / 'memory.safetensors'
@@ -115,7 +119,7 @@ def demo_command(args: argparse.Namespace) -> int:
     encoder = build_encoder('efficientnet-lite0', device='cpu')
     memory, summary = build_memory_from_sources(
         find_episodes([scenarios / 'demos']), encoder, steps=None, alpha=DEMO_ALPHA,
-        patch_fraction=0.05, mask_path=None, seed=args.seed, task=task, progress=True)
+        patch_fraction=0.05, mask_path=None, seed=seed, task=task, progress=True)
     memory.save(memory_path)
     say(f"memory: {summary['episodes']} demos ({summary['split']}), T={summary['steps']}, "
         f"grid {summary['grid']}, built in {summary['seconds']} s -> {memory_path}")
@@ -123,11 +127,12 @@ def demo_command(args: argparse.Namespace) -> int:
     live_lines = _live(out, memory_path, scenarios / 'tests', labels)
 
     say('replaying every test episode offline through the same pipeline')
-    from fidel_ros.tools.cli import main as fidel_main
     replay_dir = out / 'replay'
-    code = fidel_main(['replay', str(scenarios / 'tests'), '--memory', str(memory_path),
-                       '-o', str(replay_dir), '--labels', str(scenarios / 'labels.csv'),
-                       '--video'])
+    # `fidel replay` as a process until tools.replay offers a typed replay() to call here.
+    code = subprocess.run(
+        [sys.executable, '-m', 'fidel_ros.tools.cli', 'replay', str(scenarios / 'tests'),
+         '--memory', str(memory_path), '-o', str(replay_dir),
+         '--labels', str(scenarios / 'labels.csv'), '--video'], check=False).returncode
     if code:
         return code
     report = evaluate(replay_dir, scenarios / 'labels.csv')

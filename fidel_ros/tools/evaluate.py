@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -203,7 +202,7 @@ def _episode_lengths(columns: dict[str, np.ndarray], manifest: dict | None) -> d
     return lengths
 
 
-def evaluate(results: str | Path, labels: str | Path,
+def evaluate(results: str | Path, labels: str | Path, *,
              allow_incomplete: bool = False) -> dict[str, Any]:
     """Evaluate a replay output folder (or scores.csv) against a labels CSV."""
     episodes, incomplete, manifest = check_complete(results, allow_incomplete)
@@ -312,10 +311,12 @@ def format_markdown(report: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
-def evaluate_command(args: argparse.Namespace) -> int:
-    """``fidel evaluate OUT --labels LABELS.csv [--json FILE]``."""
-    report = evaluate(args.results, args.labels,
-                      allow_incomplete=getattr(args, 'allow_incomplete', False))
+def evaluate_command(results: str | Path, labels: str | Path, *,
+                     json_path: str | Path | None = None,
+                     allow_incomplete: bool = False) -> dict[str, Any]:
+    """`fidel evaluate`: evaluate, print the warnings and the tables, and write the report
+    as JSON (default: OUT/evaluation.json, beside a CSV given instead); returns the report."""
+    report = evaluate(results, labels, allow_incomplete=allow_incomplete)
     un = report['unmatched']
     if un['incomplete_episodes_left_out']:
         names = ', '.join(f'{k} ({v})' for k, v in
@@ -331,10 +332,10 @@ def evaluate_command(args: argparse.Namespace) -> int:
         print(f'fidel evaluate: warning: {rng["count"] - 5} more labelled frames out of '
               'range', file=sys.stderr)
     print(format_markdown(report))
-    results = Path(args.results)
-    json_path = Path(args.json) if getattr(args, 'json', None) else (
+    results = Path(results)
+    target = Path(json_path) if json_path else (
         results / 'evaluation.json' if results.is_dir() else
         results.with_name('evaluation.json'))
-    json_path.write_text(json.dumps(report, indent=2) + '\n')
-    print(f'report written to {json_path}')
-    return 0
+    target.write_text(json.dumps(report, indent=2) + '\n')
+    print(f'report written to {target}')
+    return report

@@ -28,6 +28,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
+from fidel_ros.errors import ToolError
 from fidel_ros.io.bags import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
@@ -37,8 +38,8 @@ from fidel_ros.io.storage import episode_storage, resolve_input, storage_mismatc
 from fidel_ros.runtime.pipeline import FailureLatch, FrameResult, OnlinePipeline, PipelineError
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.tools.plots import annotate, plot_episode, write_heatmap_video
-from fidel_ros.semantic import (filter_from_args, JudgeRequest, SemanticFilter, Verdict,
-                                VlmOnlyBaseline)
+from fidel_ros.semantic import JudgeRequest, SemanticFilter, Verdict, VlmOnlyBaseline
+from fidel_ros.tools.cli import filter_from_args  # until replay takes typed settings
 from fidel_ros.core.settings import set_threads
 
 
@@ -387,7 +388,7 @@ def _replay(args: argparse.Namespace) -> int:
                             episodes=parse_episode_selection(args.episode_selection))
     jobs = int(getattr(args, 'jobs', 1))
     if jobs < 1:
-        raise ValueError(f'--jobs must be at least 1; got {jobs}')
+        raise ToolError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))
     runner = _Runner(args, args.image_topic, args.camera)
     try:

@@ -7,9 +7,10 @@ import pytest
 
 from fidel_ros.semantic import (FixedBackend, InvalidRequestError, JudgeRequest,
                                 UnparseableAnswerError, VlmConfigError, VlmOnlyBaseline,
-                                VlmSetupError, add_vlm_arguments, build_filter,
-                                build_judge_prompt, chat_completions_url, filter_from_args,
-                                filter_from_config, parse_verdict, SemanticFilter)
+                                VlmSetupError, build_filter, build_judge_prompt,
+                                chat_completions_url, filter_from_config, parse_verdict,
+                                SemanticFilter, VLM_PARAMETERS)
+from fidel_ros.tools.cli import add_vlm_arguments, vlm_config
 
 
 def rgb(h=8, w=10, value=0):
@@ -148,14 +149,15 @@ def test_cli_flags_and_node_config_build_the_same_filter():
                               '--vlm-model', 'qwen', '--vlm-timeout', '3',
                               '--vlm-on-error', 'benign', '--task', 'wipe the table'])
     assert args.task == 'wipe the table'
-    a = filter_from_args(args)
+    assert set(vlm_config(args)) <= {name for name, _, _ in VLM_PARAMETERS}
+    a = filter_from_config(vlm_config(args))
     b = filter_from_config({'backend': 'openai', 'url': 'http://gpu:9000', 'model': 'qwen',
                             'timeout': 3.0, 'on_error': 'benign'})
     for f in (a, b):
         assert (f.name, f.timeout, f.on_error) == ('openai', 3.0, 'benign')
         assert (f.backend.endpoint, f.backend.model) == \
             ('http://gpu:9000/v1/chat/completions', 'qwen')
-    default = filter_from_args(parser.parse_args([]))
+    default = filter_from_config(vlm_config(parser.parse_args([])))
     assert (default.name, default.on_error) == ('none', 'failure')
     with pytest.raises(VlmConfigError, match='unknown VLM setting'):
         filter_from_config({'backend': 'none', 'urll': 'x'})

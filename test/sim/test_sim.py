@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -22,10 +21,11 @@ from fidel_ros.io.bags import list_topics, open_episode, typestore  # noqa: E402
 from fidel_ros.io.bags import iter_raw_messages  # noqa: E402
 from fidel_ros.io.labels import read_labels  # noqa: E402
 from fidel_ros.sim.anomalies import ANOMALIES, make_anomaly  # noqa: E402
-from fidel_ros.sim.generate import (LABEL_HEADER, START_NS, add_sim_arguments,  # noqa: E402
-                                    generate_scenarios, parse_kinds, parse_size, run_sim)
+from fidel_ros.sim.generate import (LABEL_HEADER, START_NS, generate_scenarios,  # noqa: E402
+                                    parse_kinds, parse_size)
 from fidel_ros.sim.metaworld_scenes import MetaWorldScene, SimError  # noqa: E402
 from fidel_ros.sim.rollout import rollout  # noqa: E402
+from fidel_ros.tools.cli import build_parser, main  # noqa: E402
 
 SIZE = 64
 SETTINGS = dict(task='pick-place-v3', seed=3, size=SIZE, kinds='lighting,drop',
@@ -230,14 +230,12 @@ def _still_trace():  # a run in which nothing is ever lifted
 
 
 def test_cli(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
-    parser = add_sim_arguments(argparse.ArgumentParser(prog='fidel sim'))
-    assert run_sim(parser.parse_args(['--list-kinds'])) == 0
+    assert main(['sim', '--list-kinds']) == 0
     listed = capsys.readouterr().out
     assert all(kind in listed for kind in ('distractor', 'lighting', 'drop', 'miss'))
-    args = parser.parse_args(['-o', str(tmp_path / 'o'), '--kinds', 'nope', '--no-progress'])
-    assert run_sim(args) == 2
+    assert main(['sim', '-o', str(tmp_path / 'o'), '--kinds', 'nope', '--no-progress']) == 2
     assert 'unknown anomaly kind' in capsys.readouterr().err
-    defaults = parser.parse_args([])
+    defaults = build_parser().parse_args(['sim'])
     assert (defaults.demos, defaults.tests, defaults.max_steps) == (10, 8, 150)
     assert defaults.time_cap == 2.0 and defaults.kinds == 'distractor,lighting,drop,miss'
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -77,9 +76,9 @@ def test_hand_checked_metrics(tmp_path: Path) -> None:
 
 def test_evaluate_command_writes_json(tmp_path: Path, capsys) -> None:
     out, labels = _write_case(tmp_path)
-    args = argparse.Namespace(results=str(out), labels=str(labels), json=None)
-    assert evaluate_command(args) == 0
+    report = evaluate_command(out, labels)
     saved = json.loads((out / 'evaluation.json').read_text())
+    assert saved == json.loads(json.dumps(report))
     assert saved['overall']['score']['auroc'] == pytest.approx(11 / 12)
     assert '| raw score |' in capsys.readouterr().out
 
