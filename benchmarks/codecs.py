@@ -29,7 +29,8 @@ import pyarrow.parquet as pq
 import torch
 
 from fidel_ros.tools.build import build_memory_from_sources
-from fidel_ros.io.bags import find_episodes, write_episode_bag
+from fidel_ros.io.bags import write_episode_bag
+from fidel_ros.io.episodes import find_episodes
 from fidel_ros.io.storage import describe, episode_storage, storage_mismatch
 from fidel_ros.core.encoders import build_encoder
 from fidel_ros.runtime.pipeline import OnlinePipeline

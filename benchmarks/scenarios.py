@@ -46,7 +46,7 @@ from fidel_ros.errors import FidelError
 from fidel_ros.tools.build import build_memory_from_sources, encode_episode, EncodedEpisode
 from fidel_ros.core.conformal import (calibrate, EpisodeScores, min_calibration_size,
                                       required_demonstrations, RULES, Thresholds)
-from fidel_ros.io.bags import EpisodeSource, find_episodes
+from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.core.encoders import build_encoder, Encoder
 from fidel_ros.core.memory import align_to_steps, Memory

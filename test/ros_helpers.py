@@ -150,7 +150,7 @@ def wait_for(predicate: Callable[[], bool], timeout: float, interval: float = 0.
 def demo_episode(memory_path: Path, demos_dir: Path
                  ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
     """Frames and joint states of the first demonstration the memory was built from."""
-    from fidel_ros.io.bags import open_episode
+    from fidel_ros.io.episodes import open_episode
     from fidel_ros.core.memory import Memory
     name = Memory.load(memory_path).metadata['split']['memory'][0]
     bags = [p for p in Path(demos_dir).iterdir() if p.name == name or p.stem == name]

@@ -20,10 +20,10 @@ from __future__ import annotations
 import io
 import json
 import re
-from collections.abc import Generator, Iterator
+from collections.abc import Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TYPE_CHECKING
 
 import av
 import numpy as np
@@ -31,7 +31,11 @@ import pyarrow.parquet as pq
 from PIL import Image as PILImage
 
 from fidel_ros.errors import DataError
-from fidel_ros.io.bags import EpisodeSource, Frame
+from fidel_ros.io.bags import Frame
+from fidel_ros.io.storage import image_bytes_storage
+
+if TYPE_CHECKING:  # episodes.py builds on this module
+    from fidel_ros.io.episodes import EpisodeSource
 
 STATE_KEY = 'observation.state'
 
@@ -158,7 +162,6 @@ class LeRobotDataset:
                 value = row.get(key) if row else None
                 data = value.get('bytes') if isinstance(value, dict) else value
                 if data:
-                    from fidel_ros.io.storage import image_bytes_storage
                     return image_bytes_storage(bytes(data))
             return {'kind': 'image'}
         info = feature.get('info') or {}
@@ -260,16 +263,16 @@ class LeRobotDataset:
                 episodes[index] = _EpisodeInfo(index, length, tasks, data_file, videos)
         return episodes
 
-    def sources(self, episodes: set[int] | None = None) -> list[EpisodeSource]:
-        """One EpisodeSource per episode (or per selected episode), in index order."""
+    def select(self, episodes: set[int] | None = None) -> list[int]:
+        """The episode indices of the dataset (or the selected ones, each of which must
+        exist), in index order."""
         if episodes is not None:
             missing = sorted(episodes - set(self._episodes))
             if missing:
                 raise LeRobotError(
                     f'{self.root}: no episode(s) {_ranges(missing)}; the dataset holds '
                     f'{_ranges(self.episode_indices)}')
-        return [EpisodeSource(episode_name_for(i, self.name), self.root, 'lerobot', i)
-                for i in self.episode_indices if episodes is None or i in episodes]
+        return [i for i in self.episode_indices if episodes is None or i in episodes]
 
     def episode(self, index: int, camera: str | None = None,
                 state_key: str = STATE_KEY) -> 'LeRobotEpisode':
@@ -300,11 +303,6 @@ def episode_name_for(index: int, dataset: str | None = None) -> str:
     """Name of a LeRobot episode in results and labels: ``<dataset>/episode_000000``."""
     stem = f'episode_{index:06d}'
     return f'{dataset}/{stem}' if dataset else stem
-
-
-def list_lerobot_episodes(root: Path, episodes: set[int] | None = None) -> list[EpisodeSource]:
-    """The episodes of a LeRobot dataset as sources (used by ``find_episodes``)."""
-    return LeRobotDataset(root).sources(episodes)
 
 
 def _decode_frame(frame: Any) -> np.ndarray:
@@ -443,7 +441,7 @@ class LeRobotEpisode:
         self.skip_reasons.append(f'frame {index}: {reason}')
 
 
-def dataset_tasks(sources: list[EpisodeSource]) -> list[str]:
+def dataset_tasks(sources: Sequence[EpisodeSource]) -> list[str]:
     """Task texts of the LeRobot episodes among ``sources``, most frequent first."""
     counts: dict[str, int] = {}
     datasets: dict[Path, LeRobotDataset] = {}

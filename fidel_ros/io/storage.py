@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from fidel_ros.errors import DataError
+from fidel_ros.io.bags import COMPRESSED_TYPE, iter_raw_messages, typestore
 
 # IJG standard luminance quantisation table (quality 50), natural order
 _IJG_LUMA = np.array([
@@ -54,7 +55,6 @@ def image_bytes_storage(data: bytes) -> dict[str, Any]:
 
 def bag_storage(path: Any, image_topic: str) -> dict[str, Any]:
     """Storage of a bag's image topic: raw sensor_msgs/Image or the compressed format."""
-    from fidel_ros.io.bags import COMPRESSED_TYPE, iter_raw_messages, typestore
     for _, msgtype, _, raw in iter_raw_messages(path, [image_topic]):
         if msgtype != COMPRESSED_TYPE:
             msg = typestore().deserialize_cdr(raw, msgtype)

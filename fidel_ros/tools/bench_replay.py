@@ -25,7 +25,7 @@ _FIRST_FRAME = '''
 import sys
 from fidel_ros.core.settings import set_threads as configure
 configure(1)
-from fidel_ros.io.bags import find_episodes
+from fidel_ros.io.episodes import find_episodes
 from fidel_ros.runtime.pipeline import OnlinePipeline
 import fidel_ros.tools.replay  # what `fidel replay` imports before its first frame
 source = find_episodes([sys.argv[1]])[0]
@@ -62,7 +62,7 @@ def _encoder_ms(config: dict, frames: list[np.ndarray], runtime: str, flush: boo
 def run(episodes: list[str], memory: str, jobs: int, encoder_frames: int) -> dict:
     import torch
 
-    from fidel_ros.io.bags import find_episodes
+    from fidel_ros.io.episodes import find_episodes
     from fidel_ros.core.memory import Memory
     torch.set_num_threads(1)
     env = dict(os.environ, OMP_NUM_THREADS='1')

@@ -18,8 +18,8 @@ from tqdm import tqdm
 
 from fidel_ros.errors import ToolError
 from fidel_ros.core.conformal import calibrate, check_calibration_size, EpisodeScores
-from fidel_ros.io.bags import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, EpisodeSource,
-                               find_episodes)
+from fidel_ros.io.bags import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
+from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import dataset_tasks, STATE_KEY
 from fidel_ros.io.storage import describe, source_metadata
 from fidel_ros.core.encoders import build_encoder, DEFAULT_ENCODER, Encoder

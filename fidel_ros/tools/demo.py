@@ -19,7 +19,7 @@ import numpy as np
 
 from fidel_ros.tools.build import build_memory_from_sources
 from fidel_ros.core.conformal import required_demonstrations
-from fidel_ros.io.bags import find_episodes, open_episode
+from fidel_ros.io.episodes import find_episodes, open_episode
 from fidel_ros.io.labels import read_labels
 from fidel_ros.core.encoders import build_encoder
 from fidel_ros.core.memory import Memory

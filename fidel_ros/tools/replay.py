@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fidel_ros.errors import ToolError
-from fidel_ros.io.bags import EpisodeSource, find_episodes
+from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
 from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, RESULT_COLUMNS,

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from fidel_ros.io.bags import (BagError, EpisodeNotFoundError, find_episodes,
-                               iter_raw_messages, open_episode, typestore,
+from fidel_ros.io.bags import (BagError, EpisodeNotFoundError, iter_raw_messages, typestore,
                                write_episode_bag)
+from fidel_ros.io.episodes import find_episodes, open_episode
 from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
 
 TS = typestore()

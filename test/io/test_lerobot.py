@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from fidel_ros.io.bags import find_episodes, open_episode
+from fidel_ros.io.episodes import find_episodes, open_episode
 from fidel_ros.io.lerobot import LeRobotDataset, LeRobotError
 
 FPS = 10

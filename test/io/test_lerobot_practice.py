@@ -15,7 +15,8 @@ import pytest
 
 from fidel_ros.tools.cli import main
 from fidel_ros.core.conformal import check_calibration_size, CalibrationError, min_alpha
-from fidel_ros.io.bags import find_episodes, write_episode_bag
+from fidel_ros.io.bags import write_episode_bag
+from fidel_ros.io.episodes import find_episodes
 from fidel_ros.io.lerobot import (LeRobotDataset, LeRobotError, dataset_tasks,
                                   parse_episode_selection)
 from fidel_ros.io.storage import (InputMismatchError, image_bytes_storage, live_input_notes,

@@ -17,7 +17,8 @@ os.environ.setdefault('MUJOCO_GL', 'egl')
 pytest.importorskip('metaworld', reason='fidel sim needs metaworld==3.1.1 (pip install .[sim])')
 pytest.importorskip('mujoco', reason='fidel sim needs mujoco==3.3.0 (pip install .[sim])')
 
-from fidel_ros.io.bags import list_topics, open_episode, typestore  # noqa: E402
+from fidel_ros.io.bags import list_topics, typestore  # noqa: E402
+from fidel_ros.io.episodes import open_episode  # noqa: E402
 from fidel_ros.io.bags import iter_raw_messages  # noqa: E402
 from fidel_ros.io.labels import read_labels  # noqa: E402
 from fidel_ros.sim.anomalies import ANOMALIES, make_anomaly  # noqa: E402

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fidel_ros.io.bags import open_episode
+from fidel_ros.io.episodes import open_episode
 from fidel_ros.io.labels import read_labels
 from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, make_episode, ToySceneError
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
