@@ -19,7 +19,7 @@ import argparse
 import os
 from pathlib import Path
 import sys
-from typing import Any
+from typing import Any, Callable
 
 from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_RULE, DEFAULT_SEARCH,
                                     SEARCHES, THRESHOLD_RULES)
@@ -29,7 +29,7 @@ from fidel_ros.semantic import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, filter_fro
                                 ON_ERROR, RESPONSE_FORMATS, SemanticFilter, VERDICTS)
 
 
-def arg_type(name: str):
+def arg_type(name: str) -> Callable[[str], int | float]:
     """An argparse `type=` that applies the setting's range (argparse then prints one line)."""
     def parse(text: str) -> int | float:
         try:
