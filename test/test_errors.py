@@ -55,10 +55,11 @@ def test_every_exception_is_a_fidel_error(name: str) -> None:
 
 
 def test_the_package_is_covered() -> None:
-    # The module walk finds the package's exception classes (39 when errors.py was added).
+    # The walk sees every module: 46 exception classes besides errors.py' own when it came.
     found = [cls for name in MODULES if not name.startswith(OPTIONAL)
-             for cls in _exceptions(importlib.import_module(name))]
-    assert len(found) >= 30, found
+             for cls in _exceptions(importlib.import_module(name))
+             if cls.__module__ != 'fidel_ros.errors']
+    assert len(found) >= 40, found
     assert all(issubclass(cls, FidelError) for cls in found)
 
 
