@@ -42,10 +42,11 @@ from scipy.stats import spearmanr
 from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_score
 from tqdm import tqdm
 
+from fidel_ros.errors import FidelError
 from fidel_ros.tools.build import build_memory_from_sources, encode_episode, EncodedEpisode
 from fidel_ros.core.conformal import (calibrate, EpisodeScores, min_calibration_size,
                                       required_demonstrations, RULES, Thresholds)
-from fidel_ros.io.bags import EpisodeSource, find_episodes
+from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.core.encoders import build_encoder, Encoder
 from fidel_ros.core.memory import align_to_steps, Memory
@@ -78,7 +79,7 @@ IMAGE_TOPIC = '/camera/image_raw'
 JOINT_TOPIC = '/joint_states'
 
 
-class StudyError(ValueError):
+class StudyError(FidelError, ValueError):
     """A scenario folder or setting the study cannot use; the message says what to fix."""
 
 

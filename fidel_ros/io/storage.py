@@ -14,6 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from fidel_ros.errors import DataError
+from fidel_ros.io.bags import COMPRESSED_TYPE, iter_raw_messages, typestore
+
 # IJG standard luminance quantisation table (quality 50), natural order
 _IJG_LUMA = np.array([
     16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55,
@@ -52,7 +55,6 @@ def image_bytes_storage(data: bytes) -> dict[str, Any]:
 
 def bag_storage(path: Any, image_topic: str) -> dict[str, Any]:
     """Storage of a bag's image topic: raw sensor_msgs/Image or the compressed format."""
-    from fidel_ros.io.bags import COMPRESSED_TYPE, iter_raw_messages, typestore
     for _, msgtype, _, raw in iter_raw_messages(path, [image_topic]):
         if msgtype != COMPRESSED_TYPE:
             msg = typestore().deserialize_cdr(raw, msgtype)
@@ -165,7 +167,7 @@ def storage_mismatch(memory: dict[str, Any] | None, query: dict[str, Any] | None
             f'{describe(query)}: compression alone can flag every frame; {remedy}')
 
 
-class InputMismatchError(ValueError):
+class InputMismatchError(DataError, ValueError):
     """Frames asked for come from another camera or topic than the memory's."""
 
 

@@ -4,11 +4,10 @@
 2. build a memory from the demonstrations (split, statistics, conformal calibration);
 3. start the monitor, the stop bridge and a stand-in robot as real ROS 2 processes, and
    play a nominal and a failure episode into them (no stop, then one stop);
-4. replay every test episode offline through the same pipeline and evaluate it;
+4. replay every test episode offline through the same decision path and evaluate it;
 5. print a summary; everything lands in one output folder.
 """
 
-import argparse
 import csv
 import json
 from pathlib import Path
@@ -18,11 +17,12 @@ import numpy as np
 
 from fidel_ros.tools.build import build_memory_from_sources
 from fidel_ros.core.conformal import required_demonstrations
-from fidel_ros.io.bags import find_episodes, open_episode
+from fidel_ros.io.episodes import find_episodes, open_episode
 from fidel_ros.io.labels import read_labels
 from fidel_ros.core.encoders import build_encoder
 from fidel_ros.core.memory import Memory
 from fidel_ros.tools.evaluate import evaluate, format_markdown
+from fidel_ros.tools.replay import replay
 
 DEMO_ALPHA = 0.2
 
@@ -103,11 +103,14 @@ def _live(out: Path, memory_path: Path, tests: Path, labels: dict) -> list[str]:
     return lines
 
 
-def demo_command(args: argparse.Namespace) -> int:
+def demo(output: str | Path = 'demo_out', *, small: bool = False, scenes: str = 'metaworld',
+         seed: int = 0) -> int:
+    """`fidel demo`: the whole system on simulated episodes, everything into `output`;
+    returns the exit status (that of the replay when it fails)."""
     started = time.monotonic()
-    out = Path(args.output).resolve()
+    out = Path(output).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    scenarios, task = _scenarios(out, args.scenes, args.small, args.seed)
+    scenarios, task = _scenarios(out, scenes, small, seed)
     labels = read_labels(scenarios / 'labels.csv')
 
     memory_path = out / 'memory.safetensors'
@@ -115,19 +118,17 @@ def demo_command(args: argparse.Namespace) -> int:
     encoder = build_encoder('efficientnet-lite0', device='cpu')
     memory, summary = build_memory_from_sources(
         find_episodes([scenarios / 'demos']), encoder, steps=None, alpha=DEMO_ALPHA,
-        patch_fraction=0.05, mask_path=None, seed=args.seed, task=task, progress=True)
+        patch_fraction=0.05, mask_path=None, seed=seed, task=task, progress=True)
     memory.save(memory_path)
     say(f"memory: {summary['episodes']} demos ({summary['split']}), T={summary['steps']}, "
         f"grid {summary['grid']}, built in {summary['seconds']} s -> {memory_path}")
 
     live_lines = _live(out, memory_path, scenarios / 'tests', labels)
 
-    say('replaying every test episode offline through the same pipeline')
-    from fidel_ros.tools.cli import main as fidel_main
+    say('replaying every test episode offline through the same decision path')
     replay_dir = out / 'replay'
-    code = fidel_main(['replay', str(scenarios / 'tests'), '--memory', str(memory_path),
-                       '-o', str(replay_dir), '--labels', str(scenarios / 'labels.csv'),
-                       '--video'])
+    code = replay([scenarios / 'tests'], memory_path, replay_dir,
+                  labels=str(scenarios / 'labels.csv'), video=True)
     if code:
         return code
     report = evaluate(replay_dir, scenarios / 'labels.csv')

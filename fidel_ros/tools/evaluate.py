@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_score
 
+from fidel_ros.errors import ToolError
 from fidel_ros.io.labels import EpisodeLabels, read_labels
 from fidel_ros.io.results import (incomplete_episodes, read_manifest, ResultsError,
                                   RULE_COLUMNS, read_results)
@@ -131,7 +131,7 @@ def _match(results: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
     for i, (name, frame) in enumerate(zip(episodes.tolist(), frames.tolist())):
         key = (str(name), int(frame))
         if key in seen:
-            raise ValueError(f'results hold episode {key[0]!r} frame {key[1]} twice')
+            raise ResultsError(f'results hold episode {key[0]!r} frame {key[1]} twice')
         seen.add(key)
         if key in lookup:
             rows.append(i)
@@ -159,7 +159,7 @@ def _match(results: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
             np.array(failure, dtype=np.int64) if has_failure else None, unmatched)
 
 
-class IncompleteResultsError(ResultsError):
+class IncompleteResultsError(ToolError, ResultsError):
     """A replay output folder holds episodes that were not replayed to the end."""
 
 
@@ -202,7 +202,7 @@ def _episode_lengths(columns: dict[str, np.ndarray], manifest: dict | None) -> d
     return lengths
 
 
-def evaluate(results: str | Path, labels: str | Path,
+def evaluate(results: str | Path, labels: str | Path, *,
              allow_incomplete: bool = False) -> dict[str, Any]:
     """Evaluate a replay output folder (or scores.csv) against a labels CSV."""
     episodes, incomplete, manifest = check_complete(results, allow_incomplete)
@@ -221,7 +221,7 @@ def evaluate(results: str | Path, labels: str | Path,
         'episode_frames': {name: lengths[name] for name, _ in out_of_range}}
     unmatched['incomplete_episodes_left_out'] = incomplete
     if index.size == 0:
-        raise ValueError(
+        raise ResultsError(
             f'no result row matches a label row: results episodes '
             f'{unmatched["result_episodes_without_labels"][:5]}, label episodes '
             f'{unmatched["label_episodes_without_results"][:5]}; episode names must agree')
@@ -311,10 +311,12 @@ def format_markdown(report: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
-def evaluate_command(args: argparse.Namespace) -> int:
-    """``fidel evaluate OUT --labels LABELS.csv [--json FILE]``."""
-    report = evaluate(args.results, args.labels,
-                      allow_incomplete=getattr(args, 'allow_incomplete', False))
+def evaluate_command(results: str | Path, labels: str | Path, *,
+                     json_path: str | Path | None = None,
+                     allow_incomplete: bool = False) -> dict[str, Any]:
+    """`fidel evaluate`: evaluate, print the warnings and the tables, and write the report
+    as JSON (default: OUT/evaluation.json, beside a CSV given instead); returns the report."""
+    report = evaluate(results, labels, allow_incomplete=allow_incomplete)
     un = report['unmatched']
     if un['incomplete_episodes_left_out']:
         names = ', '.join(f'{k} ({v})' for k, v in
@@ -330,10 +332,10 @@ def evaluate_command(args: argparse.Namespace) -> int:
         print(f'fidel evaluate: warning: {rng["count"] - 5} more labelled frames out of '
               'range', file=sys.stderr)
     print(format_markdown(report))
-    results = Path(args.results)
-    json_path = Path(args.json) if getattr(args, 'json', None) else (
+    results = Path(results)
+    target = Path(json_path) if json_path else (
         results / 'evaluation.json' if results.is_dir() else
         results.with_name('evaluation.json'))
-    json_path.write_text(json.dumps(report, indent=2) + '\n')
-    print(f'report written to {json_path}')
-    return 0
+    target.write_text(json.dumps(report, indent=2) + '\n')
+    print(f'report written to {target}')
+    return report

@@ -32,7 +32,8 @@ from fidel_ros.core.choices import DEFAULT_RULE
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.settings import set_threads
-from fidel_ros.io.bags import EpisodeSource, find_episodes
+from fidel_ros.errors import ToolError
+from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
 from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, RESULT_COLUMNS,
@@ -40,7 +41,7 @@ from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, RESULT_COLUMNS
 from fidel_ros.io.storage import episode_storage, resolve_input, storage_mismatch
 from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
-from fidel_ros.semantic import (SemanticFilter, VlmOnlyBaseline, VlmWorker,
+from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
 from fidel_ros.tools.plots import annotate, plot_episode, write_heatmap_video
 
@@ -67,8 +68,6 @@ class ReplaySettings:
     bag: bool = False
     vlm_baseline: bool = False
     vlm: Mapping[str, Any] = field(default_factory=dict)
-    vlm_min_consecutive: int = 1
-    vlm_cooldown_s: float = 5.0
     quiet: bool = False
 
 
@@ -312,23 +311,22 @@ def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Pat
            force_camera: bool = False, episode_selection: str | None = None,
            state_key: str = 'observation.state', task: str | None = None,
            labels: str | None = None, video: bool = False, bag: bool = False,
-           vlm_baseline: bool = False, vlm: Mapping[str, Any] | None = None,
-           vlm_min_consecutive: int = 1, vlm_cooldown_s: float = 5.0, jobs: int = 1,
+           vlm_baseline: bool = False, vlm: Mapping[str, Any] | None = None, jobs: int = 1,
            quiet: bool = False) -> int:
     """Replay recordings through the monitor's decision path into OUT; returns the exit
     status (0, or 1 when an episode scored no frame; 128 + N when signal N stopped it).
 
-    ``vlm`` holds semantic-filter settings by their node parameter names without the
-    ``vlm.`` prefix (backend, url, model, timeout, on_error, ...; see
-    fidel_ros.semantic.VLM_PARAMETERS); empty: no VLM, every anomaly is a failure.
+    ``vlm`` holds the semantic filter's settings by the node's parameter names without the
+    ``vlm.`` prefix (backend, url, model, timeout, on_error, min_consecutive, cooldown, ...;
+    fidel_ros.semantic.VLM_PARAMETERS), unset ones at their defaults; empty: no VLM, every
+    anomaly is a failure.
     """
     settings = ReplaySettings(
         memory=str(memory), output=str(output), search=search, threshold_rule=threshold_rule,
         patch_fraction=patch_fraction, debounce=debounce, device=device,
         encoder_weights=encoder_weights, image_topic=image_topic, joint_topic=joint_topic,
         camera=camera, force_camera=force_camera, task=task, labels=labels, video=video,
-        bag=bag, vlm_baseline=vlm_baseline, vlm=dict(vlm or {}),
-        vlm_min_consecutive=vlm_min_consecutive, vlm_cooldown_s=vlm_cooldown_s, quiet=quiet)
+        bag=bag, vlm_baseline=vlm_baseline, vlm=dict(vlm or {}), quiet=quiet)
     with _StopSignals():
         try:
             return _replay([str(e) for e in episodes], settings, jobs=jobs,
@@ -371,9 +369,11 @@ class _Runner:
         except BaseException:
             self.filter.close()
             raise
+        gate = {name: default for name, default, _ in VLM_PARAMETERS}
+        gate.update({k: v for k, v in settings.vlm.items() if v is not None})
         self.path = decision_path(self.pipeline, self.filter, task=settings.task,
-                                  min_consecutive=settings.vlm_min_consecutive,
-                                  cooldown_s=settings.vlm_cooldown_s)
+                                  min_consecutive=int(gate['min_consecutive']),
+                                  cooldown_s=float(gate['cooldown']))
         # The paper's VLM-only baseline asks about the last five frames every fifth frame.
         self.baseline = VlmOnlyBaseline(self.filter, self.path.task, n_frames=5,
                                         query_every=5) if settings.vlm_baseline else None
@@ -414,7 +414,7 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     sources = find_episodes(episodes, state_key=state_key,
                             episodes=parse_episode_selection(episode_selection))
     if jobs < 1:
-        raise ValueError(f'--jobs must be at least 1; got {jobs}')
+        raise ToolError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))
     runner = None
     if jobs == 1:
