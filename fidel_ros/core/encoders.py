@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from fidel_ros.core import encoder_runtime
+from fidel_ros.core.device import DeviceError, resolve_device
 from fidel_ros.core.encoder_runtime import RuntimeUnavailableError
 
 DEFAULT_ENCODER = 'efficientnet-lite0'
@@ -561,15 +562,10 @@ def _dinov2_encoder(name: str, model: Any, source: str, device: str,
 
 
 def _resolve_device(device: str) -> str:
-    if device == 'auto':
-        return 'cuda' if torch.cuda.is_available() else 'cpu'
-    if device.startswith('cuda') and not torch.cuda.is_available():
-        warnings.warn(f'device {device!r} requested but CUDA is not available: using the CPU',
-                      RuntimeWarning, stacklevel=3)
-        return 'cpu'
-    if not (device == 'cpu' or device.startswith('cuda')):
-        raise EncoderError(f"unknown device {device!r}: use 'cpu', 'cuda', 'cuda:N' or 'auto'")
-    return device
+    try:
+        return resolve_device(device)
+    except DeviceError as exc:
+        raise EncoderError(str(exc)) from None
 
 
 ENCODER_NAMES = (*_EFFICIENTNET_VARIANTS, 'efficientnet-lite0-random', *HUB_IDS,

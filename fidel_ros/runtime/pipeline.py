@@ -16,9 +16,9 @@ import math
 import time
 
 import numpy as np
-import torch
 
 from fidel_ros.core.conformal import Debouncer, Thresholds
+from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders import check_compatible, Encoder, encoder_from_config
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
@@ -66,18 +66,6 @@ class FrameResult:
     score_s: float
     phase_spread: float = math.nan  # filter: posterior std of the aligned step (steps)
     regress: float = 0.0            # steps the alignment went back from its furthest
-
-
-def resolve_device(device: str) -> str:
-    """'auto' picks CUDA when present; an explicit 'cuda' without a GPU is refused."""
-    if device == 'auto':
-        return 'cuda' if torch.cuda.is_available() else 'cpu'
-    if device.startswith('cuda') and not torch.cuda.is_available():
-        raise PipelineError(f'device {device!r} requested but CUDA is not available on this '
-                            'machine; use device cpu or auto')
-    if device != 'cpu' and not device.startswith('cuda'):
-        raise PipelineError(f'unknown device {device!r}: use cpu, cuda, cuda:N or auto')
-    return device
 
 
 class OnlinePipeline:

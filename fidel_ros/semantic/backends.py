@@ -19,6 +19,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
+from ..core.device import DEVICE_HELP, DeviceError, resolve_device
 from ..core.settings import arg_type
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_answer)
@@ -479,12 +480,15 @@ class TransformersBackend:
                         max_new_tokens: int = 128, max_pixels: int = 512 * 28 * 28,
                         dtype: str | None = None) -> TransformersBackend:
         """Load model, image processor and tokenizer from a local directory or the HF cache."""
+        try:
+            device = resolve_device(device, setting='VLM device')
+        except DeviceError as exc:
+            raise VlmConfigError(str(exc)) from None
         import torch
         from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
         from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import (
             Qwen2VLImageProcessorPil)
 
-        device = _resolve_device(device)
         local = os.path.isdir(os.path.expanduser(name_or_path))
         if not local and (name_or_path.startswith(('.', '/', '~'))
                           or name_or_path.count('/') > 1):
@@ -558,17 +562,6 @@ class TransformersBackend:
 
     def close(self) -> None:
         pass
-
-
-def _resolve_device(device: str) -> str:
-    import torch
-
-    if device == 'auto':
-        return 'cuda' if torch.cuda.is_available() else 'cpu'
-    if device.startswith('cuda') and not torch.cuda.is_available():
-        raise VlmConfigError(f'VLM device {device!r} asked for but CUDA is not available: '
-                             'use --vlm-device cpu')
-    return device
 
 
 def check_policy(timeout: float, on_error: str) -> None:
@@ -764,7 +757,7 @@ def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'), default=128,
                        help='longest VLM answer in tokens (default 128)')
     group.add_argument('--vlm-device', default='cpu',
-                       help='transformers backend device: cpu, cuda, auto (default cpu)')
+                       help=f'transformers backend device: {DEVICE_HELP} (default cpu)')
     group.add_argument('--vlm-min-consecutive', type=arg_type('vlm.min_consecutive'),
                        default=1, metavar='N',
                        help='anomalous frames in a row before the VLM is asked (default 1)')

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from fidel_ros.tools.bench_core import bench_detector, bench_reference_emd, matmul_gflops
+from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders import build_encoder, Encoder
 
 # The hub encoders' architectures (microsoft/resnet-18, facebook/dinov2-small / -base), for
@@ -67,14 +68,15 @@ def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,
 def bench_command(args: argparse.Namespace) -> int:
     # Threads and denormal flushing are set by fidel_ros.core.settings.set_threads (cli).
     results = []
+    device = resolve_device(args.device)
     print(f'# fidel bench on {platform.processor() or platform.machine()}, '
-          f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}')
-    gflops = matmul_gflops(device=args.device)
+          f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}')
+    gflops = matmul_gflops(device=device)
     print(f'matmul throughput: {gflops:.1f} GFLOP/s (float32)')
     for name in args.encoder or []:
         for runtime in args.runtime:
             for batch in (1, 8):
-                row = bench_encoder(name, args.device, args.frames, batch, runtime=runtime,
+                row = bench_encoder(name, device, args.frames, batch, runtime=runtime,
                                     random_weights=args.random_weights)
                 results.append(row)
                 print(f"encoder {name:<18} {row['runtime']:<11} batch {batch}: "
@@ -87,7 +89,7 @@ def bench_command(args: argparse.Namespace) -> int:
             for features in args.features:
                 for search in args.search:
                     row = bench_detector(steps, patches, features, search, args.frames,
-                                         args.device)
+                                         device)
                     row.update({'stage': 'detector', 'search': search, 'T': steps,
                                 'P': patches, 'F': features})
                     results.append(row)

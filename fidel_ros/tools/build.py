@@ -19,13 +19,13 @@ from fidel_ros.core.conformal import calibrate, check_calibration_size, EpisodeS
 from fidel_ros.io.bags import EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import dataset_tasks, parse_episode_selection
 from fidel_ros.io.storage import describe, source_metadata
+from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders import build_encoder, Encoder
 from fidel_ros.core.masks import load_mask
 from fidel_ros.core.alignment import align_episodes, FilterSettings
 from fidel_ros.core.choices import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_SEARCH
 from fidel_ros.core.memory import (build_memory, check_destination, default_steps, Memory,
                                    MIN_FREE_BYTES, split_episodes, step_to_frame)
-from fidel_ros.runtime.pipeline import resolve_device
 from fidel_ros.core.scoring import Scorer, scorer_for
 
 

@@ -17,6 +17,7 @@ import sys
 
 from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_RULE, DEFAULT_SEARCH,
                                     SEARCHES, THRESHOLD_RULES)
+from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
 from fidel_ros.core.settings import add_threads_argument, arg_type, set_threads
 
 
@@ -70,7 +71,8 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         'time scaling (progress) (default: %(default)s)')
     p.add_argument('--pca', type=int, default=None, metavar='DIMS',
                    help='reduce patch features to DIMS by PCA fitted on the memory half')
-    p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
+    p.add_argument('--device', default=DEFAULT_DEVICE,
+                   help=f'{DEVICE_HELP} (default: %(default)s)')
     add_threads_argument(p)
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=_run_build_memory)
@@ -134,7 +136,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                    help='also run the VLM-only baseline (last five frames, no detector)')
     p.add_argument('--encoder-weights', default=None, metavar='PATH',
                    help='local directory with the encoder weights (hub encoders only)')
-    p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
+    p.add_argument('--device', default=DEFAULT_DEVICE,
+                   help=f'{DEVICE_HELP} (default: %(default)s)')
     add_threads_argument(p)
     p.add_argument('--jobs', type=int, default=1, metavar='N',
                    help='score episodes in N processes of one thread each; the results are '
@@ -193,7 +196,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--reference', action='store_true',
                    help='also time the published way (ot.emd2 in a loop over t)')
     add_threads_argument(p)
-    p.add_argument('--device', default='cpu', help='cpu or cuda')
+    p.add_argument('--device', default='cpu', help=f'{DEVICE_HELP} (default: %(default)s)')
     p.add_argument('--json', default=None, metavar='FILE', help='write results as JSON')
     p.set_defaults(func=_run_bench)
 

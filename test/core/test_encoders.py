@@ -232,11 +232,11 @@ def test_pca_reducer_reduces_and_round_trips():
         PCAReducer.fit(train, n_components=65)
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason='checks the fallback without CUDA')
-def test_cuda_request_without_cuda_falls_back_with_warning():
-    with pytest.warns(RuntimeWarning, match='CUDA'):
-        encoder = build_encoder('random-resnet', device='cuda')
-    assert encoder.device == torch.device('cpu')
+def test_cuda_request_without_cuda_is_refused(monkeypatch):
+    # one policy (fidel_ros.core.device): an explicit GPU that is not there is refused
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: False)
+    with pytest.raises(EncoderError, match='CUDA is not available'):
+        build_encoder('random-resnet', device='cuda')
     with pytest.raises(EncoderError, match='device'):
         build_encoder('random-resnet', device='tpu')
 
