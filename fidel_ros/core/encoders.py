@@ -8,7 +8,6 @@ Preprocessing (resize, normalisation) is part of the encoder and recorded in
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import warnings
@@ -24,6 +23,7 @@ from torch import nn
 from fidel_ros.core import encoder_runtime
 from fidel_ros.core.device import DeviceError, resolve_device
 from fidel_ros.core.encoder_runtime import RuntimeUnavailableError
+from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
 
 DEFAULT_ENCODER = 'efficientnet-lite0'
 
@@ -63,12 +63,7 @@ def parse_domain(domain: str | None) -> tuple[str, float] | None:
 
 
 def _jpeg_round_trip(frame: np.ndarray, quality: int) -> np.ndarray:
-    from PIL import Image
-    buf = io.BytesIO()
-    image = Image.fromarray(np.ascontiguousarray(frame), 'RGB')
-    image.save(buf, format='JPEG', quality=quality)
-    with Image.open(buf) as image:
-        return np.asarray(image.convert('RGB'))
+    return compressed_to_rgb(rgb_to_jpeg(np.ascontiguousarray(frame), quality), 'jpeg')
 
 
 def _gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:

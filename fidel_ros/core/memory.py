@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import errno
 import hashlib
-import io
 import json
 import math
 import os
@@ -23,13 +22,14 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
-from PIL import Image
+
+from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
 
 FORMAT_NAME = 'fidel-memory'
 FORMAT_VERSION = 1
 ABS_STD_FLOOR = 1e-6
 JOINT_ABS_STD_FLOOR = 1e-4
-REFERENCE_MAX_WIDTH = 320
+REFERENCE_MAX_SIDE = 320
 REFERENCE_JPEG_QUALITY = 85
 _END = object()
 CHECKSUM_KEY = 'sha256'
@@ -174,19 +174,13 @@ def _pool_steps(x: torch.Tensor, radius: int) -> torch.Tensor:
     return csum[hi] - csum[lo]
 
 
-def _encode_jpeg(rgb: np.ndarray, max_width: int, quality: int) -> bytes:
+def _encode_jpeg(rgb: np.ndarray, max_side: int, quality: int) -> bytes:
     if not (isinstance(rgb, np.ndarray) and rgb.ndim == 3 and rgb.shape[2] == 3
             and rgb.dtype == np.uint8):
         raise MemoryBuildError(
             f'reference frames must be RGB uint8 arrays (H, W, 3), got '
             f'{getattr(rgb, "dtype", type(rgb).__name__)} {getattr(rgb, "shape", "")}')
-    image = Image.fromarray(rgb)
-    if image.width > max_width:
-        height = max(1, round(image.height * max_width / image.width))
-        image = image.resize((max_width, height), Image.BILINEAR)
-    buffer = io.BytesIO()
-    image.save(buffer, format='JPEG', quality=quality)
-    return buffer.getvalue()
+    return rgb_to_jpeg(rgb, quality, max_side=max_side)
 
 
 def _versions() -> dict[str, str]:
@@ -245,8 +239,7 @@ class Memory:
             raise FidelMemoryError('this memory holds no reference frames')
         if not 0 <= t < len(self.reference_frames):
             raise IndexError(f'step {t} out of range 0..{len(self.reference_frames) - 1}')
-        with Image.open(io.BytesIO(self.reference_frames[t])) as image:
-            return np.asarray(image.convert('RGB'))
+        return compressed_to_rgb(self.reference_frames[t], 'jpeg')
 
     def reduce(self, features: Any) -> Any:
         """Apply the memory's PCA (if any) to raw encoder features (..., F_raw).
@@ -708,5 +701,5 @@ def _reference_bytes(source: ReferenceSource, steps: int) -> list[bytes]:
             raise MemoryBuildError('reference_frames is empty; pass None for no frames')
         picks = range(steps) if len(source) == steps else step_to_frame(len(source), steps)
         frames = [source[int(i)] for i in picks]
-    return [_encode_jpeg(np.asarray(f), REFERENCE_MAX_WIDTH, REFERENCE_JPEG_QUALITY)
+    return [_encode_jpeg(np.asarray(f), REFERENCE_MAX_SIDE, REFERENCE_JPEG_QUALITY)
             for f in frames]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 from typing import Any
 
+import cv2
 import numpy as np
 from PIL import Image as PILImage
 
@@ -130,7 +131,6 @@ def image_msg_to_rgb(msg: Any, *, max16: float = 65535.0, max_float: float = 1.0
 
 def _cv_convert(pixels: np.ndarray, encoding: str, max16: float) -> np.ndarray:
     """YUV 4:2:2 and Bayer frames to RGB with OpenCV (as cv_bridge does)."""
-    import cv2
     if encoding in _YUV_CODES:
         if pixels.shape[1] % 2:
             raise ImageDecodeError(f'{encoding} image width {pixels.shape[1]} is odd; 4:2:2 '
@@ -207,13 +207,29 @@ def rgb_to_image_fields(rgb: np.ndarray, encoding: str = 'rgb8') -> dict[str, An
 rgb_to_image_msg_fields = rgb_to_image_fields
 
 
-def rgb_to_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
-    """Encode an RGB uint8 array as JPEG bytes."""
+def rgb_to_jpeg(rgb: np.ndarray, quality: int = 90, max_side: int | None = None) -> bytes:
+    """JPEG bytes of an RGB uint8 array: the one JPEG encoder of the package.
+
+    With ``max_side``, the image is first downscaled (area averaging) so that its longer
+    side is at most ``max_side`` pixels. The bytes equal Pillow's at the same quality
+    (both use libjpeg-turbo with 4:2:0 chroma subsampling).
+    """
+    rgb = check_rgb(rgb)
     if not 1 <= int(quality) <= 100:
         raise ValueError(f'JPEG quality must be in 1..100, got {quality}')
-    buf = io.BytesIO()
-    PILImage.fromarray(check_rgb(rgb)).save(buf, format='JPEG', quality=int(quality))
-    return buf.getvalue()
+    height, width = rgb.shape[:2]
+    if max_side is not None:
+        if int(max_side) < 1:
+            raise ValueError(f'max_side must be >= 1 pixel, got {max_side}')
+        if max(height, width) > max_side:
+            scale = max_side / max(height, width)
+            size = (max(1, round(width * scale)), max(1, round(height * scale)))
+            rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+    ok, data = cv2.imencode('.jpg', np.ascontiguousarray(rgb[:, :, ::-1]),
+                            [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ImageDecodeError(f'OpenCV could not encode a {width}x{height} image as JPEG')
+    return data.tobytes()
 
 
 def rgb_to_png(rgb: np.ndarray) -> bytes:

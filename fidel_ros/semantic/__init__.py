@@ -5,7 +5,7 @@ from .backends import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR, RESPONSE_
                        FixedBackend, NoneBackend, OpenAIBackend, SemanticFilter,
                        TransformersBackend, Verdict, VlmConfigError, VlmSetupError,
                        add_vlm_arguments, build_filter, chat_completions_url, check_policy,
-                       encode_jpeg, filter_from_args, filter_from_config)
+                       filter_from_args, filter_from_config)
 from .baseline import VlmOnlyBaseline
 from .prompt import (BASELINE_SCHEMA, BASELINE_SYSTEM_PROMPT, JUDGE_SCHEMA, SYSTEM_PROMPT,
                      Answer, InvalidRequestError, JudgeRequest, Prompt, UnparseableAnswerError,
@@ -20,6 +20,6 @@ __all__ = [
     'Prompt', 'SemanticFilter', 'TransformersBackend', 'UnparseableAnswerError', 'Verdict',
     'VlmConfigError', 'VlmOnlyBaseline', 'VlmSetupError', 'VlmWorker', 'WorkerStats',
     'add_vlm_arguments', 'build_baseline_prompt', 'build_filter', 'build_judge_prompt',
-    'chat_completions_url', 'check_policy', 'encode_jpeg', 'filter_from_args',
+    'chat_completions_url', 'check_policy', 'filter_from_args',
     'filter_from_config', 'parse_answer', 'parse_verdict',
 ]

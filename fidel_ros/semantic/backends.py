@@ -6,7 +6,6 @@ import argparse
 import base64
 from dataclasses import dataclass
 import ipaddress
-import io
 import json
 import logging
 import os
@@ -16,11 +15,11 @@ from typing import Any, Mapping, Protocol
 import urllib.parse
 
 import httpx
-import numpy as np
 from PIL import Image
 
 from ..core.device import DEVICE_HELP, DeviceError, resolve_device
 from ..core.settings import arg_type
+from ..io.images import rgb_to_jpeg
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_answer)
 
@@ -96,18 +95,6 @@ class Backend(Protocol):
 
     def close(self) -> None:
         ...
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int = 90, max_side: int | None = None) -> bytes:
-    """JPEG bytes of an RGB image, downscaled so its longer side is at most `max_side`."""
-    image = Image.fromarray(rgb, 'RGB')
-    if max_side is not None and max(image.size) > max_side:
-        scale = max_side / max(image.size)
-        image = image.resize((max(1, round(image.width * scale)),
-                              max(1, round(image.height * scale))), Image.BILINEAR)
-    buf = io.BytesIO()
-    image.save(buf, format='JPEG', quality=quality)
-    return buf.getvalue()
 
 
 class NoneBackend:
@@ -282,7 +269,7 @@ class OpenAIBackend:
                 content.append({'type': 'text', 'text': part})
             else:
                 data = base64.b64encode(
-                    encode_jpeg(part, self.jpeg_quality, self.max_image_side)).decode('ascii')
+                    rgb_to_jpeg(part, self.jpeg_quality, self.max_image_side)).decode('ascii')
                 content.append({'type': 'image_url',
                                 'image_url': {'url': f'data:image/jpeg;base64,{data}'}})
         body: dict[str, Any] = {

@@ -12,6 +12,7 @@ from PIL import Image as PILImage
 
 from fidel_ros.io.images import (ImageDecodeError, image_msg_to_rgb, rgb_to_image_fields,
                                  rgb_to_jpeg, rgb_to_png)
+from fidel_ros.io.storage import jpeg_quality
 
 RNG = np.random.default_rng(3)
 RGB = RNG.integers(0, 256, (5, 7, 3), dtype=np.uint8)
@@ -156,3 +157,41 @@ def test_real_rclpy_messages() -> None:
     np.testing.assert_array_equal(image_msg_to_rgb(msg), RGB)
     compressed = sensor_msgs.CompressedImage(format='png', data=rgb_to_png(RGB))
     np.testing.assert_array_equal(image_msg_to_rgb(compressed), RGB)
+
+
+def _smooth(height: int, width: int) -> np.ndarray:
+    yy, xx = np.mgrid[0:height, 0:width]
+    return np.stack([xx * 255 // max(width - 1, 1), yy * 255 // max(height - 1, 1),
+                     (xx + yy) % 256], -1).astype(np.uint8)
+
+
+@pytest.mark.parametrize('quality', [50, 85, 95])
+def test_jpeg_round_trip_keeps_size_colours_and_quality(quality: int) -> None:
+    rgb = _smooth(48, 64)
+    data = rgb_to_jpeg(rgb, quality)
+    back = image_msg_to_rgb(_msg(format='jpeg', data=data))
+    assert back.shape == rgb.shape
+    assert np.abs(back.astype(int) - rgb).mean() < 3.0  # RGB order kept, lossy but close
+    assert jpeg_quality(data) == quality
+    # the same bytes as Pillow's encoder at that quality (what the package used before)
+    buf = io.BytesIO()
+    PILImage.fromarray(rgb).save(buf, format='JPEG', quality=quality)
+    assert data == buf.getvalue()
+
+
+@pytest.mark.parametrize('shape, max_side, expected', [
+    ((480, 640), 320, (240, 320)), ((640, 480), 320, (320, 240)),
+    ((100, 300), 1024, (100, 300)), ((3, 1000), 100, (1, 100))])
+def test_jpeg_max_side_bounds_the_longer_side(shape, max_side, expected) -> None:
+    rgb = _smooth(*shape)
+    back = image_msg_to_rgb(_msg(format='jpeg', data=rgb_to_jpeg(rgb, 90, max_side=max_side)))
+    assert back.shape == (*expected, 3)
+
+
+def test_jpeg_refuses_bad_settings() -> None:
+    with pytest.raises(ValueError, match='quality'):
+        rgb_to_jpeg(RGB, 0)
+    with pytest.raises(ValueError, match='max_side'):
+        rgb_to_jpeg(RGB, 90, max_side=0)
+    with pytest.raises(ImageDecodeError, match='RGB uint8'):
+        rgb_to_jpeg(RGB.astype(np.float32))
