@@ -13,6 +13,7 @@ from pathlib import Path
 
 from fidel_ros.tools.build import (build_memory_from_sources, encode_episode,
                                    score_calibration_episode)
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.core.conformal import calibrate
 from fidel_ros.io.bags import find_episodes
 from fidel_ros.io.labels import read_labels
@@ -38,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     scorer = Scorer(memory, search='tracked')
 
     def scored(source):
-        episode = encode_episode(source, encoder, None, '/camera/image_raw', '/joint_states',
-                                 None)
+        episode = encode_episode(source, encoder, None, DEFAULT_IMAGE_TOPIC,
+                                 DEFAULT_JOINT_TOPIC, None)
         return score_calibration_episode(scorer, episode)
 
     by_name = {s.name: s for s in sources}

@@ -16,12 +16,13 @@ from typing import Sequence
 
 import numpy as np
 
-from fidel_ros.core.conformal import RULES, calibrate
+from fidel_ros.core.choices import THRESHOLD_RULES
+from fidel_ros.core.conformal import calibrate
 from fidel_ros.sim.scores import Deviation, make_task, sample_episode
 
 
 def coverage_study(alphas: Sequence[float] = (0.05, 0.1, 0.2),
-                   rules: Sequence[str] = RULES, n_trials: int = 200, seed: int = 0,
+                   rules: Sequence[str] = THRESHOLD_RULES, n_trials: int = 200, seed: int = 0,
                    n_a: int = 20, n_b: int = 20, n_test: int = 10,
                    patch_fraction: float = 0.05,
                    deviation: Deviation = Deviation((7, 8), 1.5)) -> list[dict]:
@@ -78,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--n-b', type=int, default=20)
     args = parser.parse_args(argv)
-    rows = coverage_study(args.alphas, RULES, args.trials, args.seed, n_b=args.n_b)
+    rows = coverage_study(args.alphas, THRESHOLD_RULES, args.trials, args.seed, n_b=args.n_b)
     first = rows[0]
     print(f"{first['n_trials']} trials, |E_A| = 20, |E_B| = {first['n_b']}, "
           f"{first['n_test']} held-out nominal and deviated episodes per trial")

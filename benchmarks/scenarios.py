@@ -43,8 +43,10 @@ from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_sc
 from tqdm import tqdm
 
 from fidel_ros.tools.build import build_memory_from_sources, encode_episode, EncodedEpisode
+from fidel_ros.core.choices import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, SEARCHES,
+                                    THRESHOLD_RULES)
 from fidel_ros.core.conformal import (calibrate, EpisodeScores, min_calibration_size,
-                                      required_demonstrations, RULES, Thresholds)
+                                      required_demonstrations, Thresholds)
 from fidel_ros.io.bags import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.core.encoders import build_encoder, Encoder
@@ -65,7 +67,6 @@ METHOD_TITLES = {
     'patchcore': 'PatchCore-style', 'padim_length': 'PaDiM-style (knows length)',
     'padim_pace': 'PaDiM-style (demo pace)',
 }
-SEARCHES = ('filter', 'tracked', 'full')
 # Test kinds without anomalous frames: the nominal episodes and their time-warped variants.
 NOMINAL_KINDS = ('nominal', 'slow')
 METAWORLD_KINDS = ('distractor', 'lighting', 'drop', 'miss', 'slow', 'knocked', 'wrong_target',
@@ -74,8 +75,6 @@ METAWORLD_KINDS = ('distractor', 'lighting', 'drop', 'miss', 'slow', 'knocked', 
 TOY_KINDS = ('foreign_object', 'light_change', 'displaced_object', 'put_back', 'wrong_target',
              'passerby', 'shake')
 SWEEP_ALPHAS = (0.05, 0.1, 0.2, 0.3)
-IMAGE_TOPIC = '/camera/image_raw'
-JOINT_TOPIC = '/joint_states'
 
 
 class StudyError(ValueError):
@@ -248,7 +247,8 @@ class Study:
         self.timing: dict[str, float] = {}
 
     def _encode(self, source: EpisodeSource, memory: Memory) -> EncodedEpisode:
-        episode = encode_episode(source, self.encoder, IMAGE_TOPIC, JOINT_TOPIC, None)
+        episode = encode_episode(source, self.encoder, DEFAULT_IMAGE_TOPIC,
+                                 DEFAULT_JOINT_TOPIC, None)
         return memory.reduce(episode)
 
     def _tick(self, stage: str, started: float) -> float:
@@ -425,7 +425,7 @@ class Study:
                                                  t.name, warp, search) for t in members]
                     out[warp][group][search] = {
                         rule: rule_metrics(np.concatenate([d.flags(rule) for d in decisions]),
-                                           labels) for rule in RULES}
+                                           labels) for rule in THRESHOLD_RULES}
         return out
 
     def _false_alarms(self, tests: list[TestEpisode],
@@ -437,7 +437,7 @@ class Study:
         anomalous = [t for t in tests if t.kind not in NOMINAL_KINDS]
         for search in self.searches:
             for alpha, calibrated in sorted(thresholds[search].items()):
-                for rule in RULES:
+                for rule in THRESHOLD_RULES:
                     row: dict[str, Any] = {'search': search, 'alpha': alpha, 'rule': rule}
                     for kind in NOMINAL_KINDS:
                         members = [t for t in tests if t.kind == kind]
@@ -526,7 +526,7 @@ def format_report(title: str, report: dict[str, Any]) -> str:
         for group, by_search in groups.items():
             if warp != '1x' and group != 'all':
                 continue
-            for rule in RULES:
+            for rule in THRESHOLD_RULES:
                 rows.append([warp, group, rule] + [
                     f"{_fmt(m['tpr'])} / {_fmt(m['tnr'])} / {_fmt(m['balanced_accuracy'])}"
                     for m in (by_search[s][rule] for s in searches)])

@@ -4,12 +4,12 @@ episodes (fidel_ros.sim.scores), and what the per-frame baselines lack."""
 import pytest
 
 from benchmarks.coverage import coverage_study, format_table
-from fidel_ros.core.conformal import RULES
+from fidel_ros.core.choices import THRESHOLD_RULES
 
 
 @pytest.fixture(scope='module')
 def study() -> dict:
-    rows = coverage_study([0.1, 0.2], RULES, n_trials=200, seed=3)
+    rows = coverage_study([0.1, 0.2], THRESHOLD_RULES, n_trials=200, seed=3)
     return {(row['alpha'], row['rule']): row for row in rows}
 
 

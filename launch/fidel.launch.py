@@ -18,6 +18,8 @@ from launch.conditions import IfCondition, UnlessCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import LifecycleNode, Node
 
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
+
 
 def generate_launch_description() -> LaunchDescription:
     config = os.path.join(get_package_share_directory('fidel_ros'), 'config')
@@ -33,10 +35,10 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('memory', description='memory file from fidel build-memory'),
         DeclareLaunchArgument('namespace', default_value='',
                               description='namespace of both nodes (e.g. robot1)'),
-        DeclareLaunchArgument('image', default_value='/camera/image_raw',
+        DeclareLaunchArgument('image', default_value=DEFAULT_IMAGE_TOPIC,
                               description='camera topic (raw; with image_transport '
                                           'compressed, <image>/compressed is subscribed)'),
-        DeclareLaunchArgument('joint_states', default_value='/joint_states'),
+        DeclareLaunchArgument('joint_states', default_value=DEFAULT_JOINT_TOPIC),
         DeclareLaunchArgument('image_transport', default_value='raw',
                               description='raw or compressed'),
         DeclareLaunchArgument('use_sim_time', default_value='false',

@@ -12,3 +12,6 @@ DEFAULT_ALIGNMENT = 'dtw'
 # Threshold rules of fidel_ros.core.conformal; the monitor and replay apply the configured one.
 THRESHOLD_RULES = ('cp_fused', 'cp_space', 'cp_time', 'gaussian', 'global_quantile')
 DEFAULT_RULE = 'cp_fused'
+# Topics read from recorded bags when none is given (fidel build-memory, replay, sim bags).
+DEFAULT_IMAGE_TOPIC = '/camera/image_raw'
+DEFAULT_JOINT_TOPIC = '/joint_states'

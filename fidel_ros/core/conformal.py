@@ -19,7 +19,6 @@ import numpy as np
 
 from fidel_ros.core.choices import THRESHOLD_RULES
 
-RULES = THRESHOLD_RULES
 STATE_FORMAT = 'fidel.conformal'
 STATE_VERSION = 2
 # Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
@@ -281,7 +280,7 @@ class Decision:
     fused_statistic: float  # max of the time statistic and the normalised joint deviation
 
     def flag(self, rule: str) -> bool:
-        """The decision of one rule, by name (see RULES)."""
+        """The decision of one rule, by name (see THRESHOLD_RULES)."""
         return bool(getattr(self, _check_rule(rule)))
 
 
@@ -317,8 +316,9 @@ class EpisodeDecisions:
 
 
 def _check_rule(rule: str) -> str:
-    if rule not in RULES:
-        raise ValueError(f'unknown threshold rule {rule!r}; choose one of {", ".join(RULES)}')
+    if rule not in THRESHOLD_RULES:
+        raise ValueError(f'unknown threshold rule {rule!r}; choose one of '
+                         f'{", ".join(THRESHOLD_RULES)}')
     return rule
 
 
@@ -514,7 +514,7 @@ class Thresholds:
         meta = {
             'format': STATE_FORMAT,
             'version': STATE_VERSION,
-            'rules': list(RULES),
+            'rules': list(THRESHOLD_RULES),
             'alpha': self.alpha,
             'patch_fraction': self.patch_fraction,
             'steps': self.steps,

@@ -12,11 +12,10 @@ import numpy as np
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.io.images import (ImageDecodeError, check_rgb, image_msg_to_rgb,
                                  rgb_to_image_fields, rgb_to_jpeg)
 
-DEFAULT_IMAGE_TOPIC = '/camera/image_raw'
-DEFAULT_JOINT_TOPIC = '/joint_states'
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'
 JOINT_TYPE = 'sensor_msgs/msg/JointState'

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC
+
 # IJG standard luminance quantisation table (quality 50), natural order
 _IJG_LUMA = np.array([
     16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55,
@@ -170,7 +172,7 @@ class InputMismatchError(ValueError):
 
 
 def resolve_input(metadata: dict[str, Any], image_topic: str | None, camera: str | None,
-                  force: bool = False, default_topic: str = '/camera/image_raw'
+                  force: bool = False, default_topic: str = DEFAULT_IMAGE_TOPIC
                   ) -> tuple[str, str | None, list[str]]:
     """(image topic, LeRobot camera, warnings) to read, given what the memory was built from.
 

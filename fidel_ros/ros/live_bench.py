@@ -23,6 +23,7 @@ from rclpy.node import Node
 
 from diagnostic_msgs.msg import DiagnosticArray
 from fidel_msgs.msg import AnomalyScore
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC
 from fidel_ros.ros.live_demo import _executable
 
 
@@ -32,7 +33,7 @@ def run(memory: Path, bag: Path, rate: float, log_dir: Path) -> dict:
     log_dir.mkdir(parents=True, exist_ok=True)
     monitor = subprocess.Popen(
         _executable('monitor') + ['--ros-args', '-p', f'memory:={memory}',
-                                  '-r', 'image:=/camera/image_raw',
+                                  '-r', f'image:={DEFAULT_IMAGE_TOPIC}',
                                   '-p', 'heatmap.enabled:=false'],
         env=env, stdout=(log_dir / 'monitor.log').open('w'), stderr=subprocess.STDOUT)
     rclpy.init()

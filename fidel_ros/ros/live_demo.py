@@ -22,6 +22,8 @@ from std_srvs.srv import Trigger
 
 from fidel_msgs.msg import AnomalyScore
 
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
+
 
 def _executable(name: str) -> list[str]:
     """The installed executable, found as `ros2 run` finds it, or the module as a fallback."""
@@ -107,8 +109,8 @@ class LiveDemo:
         self._start('stop_bridge', _executable('stop_bridge') + [
             '--ros-args', '-p', 'stop_service:=/robot/stop', '-p', 'stop_service_type:=trigger'])
         self._start('monitor', _executable('monitor') + [
-            '--ros-args', '-p', f'memory:={self.memory}', '-r', 'image:=/camera/image_raw',
-            '-r', 'joint_states:=/joint_states', '-p', 'heatmap.every_n:=5'])
+            '--ros-args', '-p', f'memory:={self.memory}', '-r', f'image:={DEFAULT_IMAGE_TOPIC}',
+            '-r', f'joint_states:={DEFAULT_JOINT_TOPIC}', '-p', 'heatmap.every_n:=5'])
         for key in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
             if key in self.env:
                 os.environ[key] = self.env[key]

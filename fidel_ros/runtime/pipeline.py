@@ -24,7 +24,6 @@ from fidel_ros.core.memory import Memory
 from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.scoring import scorer_for
 
-SEARCH_STRATEGIES = SEARCHES
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
 
@@ -76,8 +75,8 @@ class OnlinePipeline:
                  debounce: int = 1, device: str = 'cpu') -> None:
         calibrated = calibrated_search(memory)
         search = search or calibrated
-        if search not in SEARCH_STRATEGIES:
-            raise PipelineError(f'unknown search {search!r}: use one of {SEARCH_STRATEGIES}')
+        if search not in SEARCHES:
+            raise PipelineError(f'unknown search {search!r}: use one of {SEARCHES}')
         if search != calibrated:
             raise PipelineError(
                 f'the memory was calibrated with search {calibrated!r}, not {search!r}: scores '

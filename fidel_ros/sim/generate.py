@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.sim.anomalies import ANOMALIES, Anomaly, make_anomaly
 from fidel_ros.sim.metaworld_scenes import Camera, MetaWorldScene, SimDependencyError, SimError
 from fidel_ros.sim.rollout import Trace, rollout
@@ -372,7 +373,7 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
             task, f'the Meta-World task {task.rsplit("-v", 1)[0].replace("-", " ")}'),
         'format': FORMAT_VERSION, 'kinds': list(kinds), 'n_demos': n_demos,
         'n_tests': n_tests, 'joint_names': records[0]['joint_names'],
-        'image_topic': '/camera/image_raw', 'joint_topic': '/joint_states',
+        'image_topic': DEFAULT_IMAGE_TOPIC, 'joint_topic': DEFAULT_JOINT_TOPIC,
         'episodes': [{k: r[k] for k in _SUMMARY_KEYS} for r in records],
     }
     _write_atomic(out / 'scenarios.json', json.dumps(summary, indent=2) + '\n')

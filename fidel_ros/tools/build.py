@@ -23,7 +23,8 @@ from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders import build_encoder, Encoder
 from fidel_ros.core.masks import load_mask
 from fidel_ros.core.alignment import align_episodes, FilterSettings
-from fidel_ros.core.choices import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_SEARCH
+from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
+                                    DEFAULT_JOINT_TOPIC, DEFAULT_SEARCH)
 from fidel_ros.core.memory import (build_memory, check_destination, default_steps, Memory,
                                    MIN_FREE_BYTES, split_episodes, step_to_frame)
 from fidel_ros.core.scoring import Scorer, scorer_for
@@ -138,8 +139,8 @@ def measure_pace(episode: EncodedEpisode, steps: int) -> dict[str, float] | None
 def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               steps: int | None, alpha: float, patch_fraction: float,
                               mask_path: str | None, seed: int, task: str,
-                              image_topic: str = '/camera/image_raw',
-                              joint_topic: str = '/joint_states', camera: str | None = None,
+                              image_topic: str = DEFAULT_IMAGE_TOPIC,
+                              joint_topic: str = DEFAULT_JOINT_TOPIC, camera: str | None = None,
                               pca_dims: int | None = None, search: str = DEFAULT_SEARCH,
                               alignment: str = DEFAULT_ALIGNMENT,
                               filter_settings: FilterSettings | None = None,

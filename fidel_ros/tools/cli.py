@@ -15,7 +15,8 @@ import argparse
 import os
 import sys
 
-from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_RULE, DEFAULT_SEARCH,
+from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
+                                    DEFAULT_JOINT_TOPIC, DEFAULT_RULE, DEFAULT_SEARCH,
                                     SEARCHES, THRESHOLD_RULES)
 from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
 from fidel_ros.core.settings import add_threads_argument, arg_type, set_threads
@@ -31,9 +32,9 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.add_argument('demos', nargs='+', metavar='DEMOS', help='demonstration recordings')
     p.add_argument('-o', '--output', required=True, metavar='MEMORY',
                    help='memory file to write (.safetensors)')
-    p.add_argument('--image-topic', default='/camera/image_raw',
+    p.add_argument('--image-topic', default=DEFAULT_IMAGE_TOPIC,
                    help='image topic in the bags (default: %(default)s)')
-    p.add_argument('--joint-topic', default='/joint_states',
+    p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None,
                    help='LeRobot camera key (default: the first video feature); the memory '
@@ -109,8 +110,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('-o', '--output', required=True, metavar='OUT', help='output folder')
     p.add_argument('--image-topic', default=None,
                    help="image topic in the bags (default: the memory's, else "
-                        '/camera/image_raw; another one is refused without --force-camera)')
-    p.add_argument('--joint-topic', default='/joint_states',
+                        f'{DEFAULT_IMAGE_TOPIC}; another one is refused without --force-camera)')
+    p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None,
                    help="LeRobot camera key (default: the memory's; another one is refused "
