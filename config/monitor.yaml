@@ -19,8 +19,9 @@
     # filter, tracked or full (fidel build-memory --search); '' = the search the memory
     # was calibrated with (another one is refused)
     search: ''
-    # cpu, cuda, cuda:N or auto
-    device: cpu
+    # cpu, cuda, cuda:N or auto (auto: CUDA when present, else the CPU; an explicit cuda
+    # without a GPU is refused)
+    device: auto
     # CPU threads for torch (>= 1); 1 is fastest on small shared machines
     torch_threads: 1
     # optional local weights for the memory's encoder ('' = the packaged ones)

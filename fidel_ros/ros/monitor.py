@@ -52,17 +52,16 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
-from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES as CORE_SEARCHES, THRESHOLD_RULES
+from fidel_ros.core.choices import SEARCHES, THRESHOLD_RULES
 from fidel_ros.io.images import ImageDecodeError, SUPPORTED_ENCODINGS
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
-from fidel_ros.ros.parameters import descriptor
+from fidel_ros.ros.parameters import declare_parameters, MONITOR_PARAMETERS
 from fidel_ros.core.settings import RANGES, SettingError, check_setting
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, JudgeRequest, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
 
-SEARCHES = ('', *CORE_SEARCHES)
 TRANSPORTS = ('raw', 'compressed')
 RUNTIME_PARAMETERS = ('task_description', 'patch_fraction', 'debounce', 'heatmap.enabled',
                       'heatmap.every_n')
@@ -219,16 +218,6 @@ def compressed_topic(resolved_image: str) -> str:
     return resolved_image.rstrip('/') + '/compressed'
 
 
-def ranged(name: str) -> dict[str, str]:
-    """Descriptor keywords of a setting of fidel_ros.core.settings: its range, as text.
-
-    The ranges (shared with `fidel replay`) are checked by check_range() at start-up and on
-    each runtime change; ROS's numeric ranges cannot say "open" or "unbounded".
-    """
-    extra = ' or -1 (the calibrated fraction)' if name == 'patch_fraction' else ''
-    return {'constraints': f'in {RANGES[name].text()}{extra}'}
-
-
 def check_range(name: str, value: Any) -> None:
     """MonitorSetupError unless ``value`` is in the setting's range (patch_fraction: or -1)."""
     if name == 'patch_fraction' and value == -1.0:
@@ -322,62 +311,7 @@ class _MonitorMixin:
     # -- settings -----------------------------------------------------------------------
 
     def _declare(self) -> None:
-        d = self.declare_parameter
-        d('memory', '', descriptor('Memory file built by `fidel build-memory` (required).', ''))
-        d('threshold_rule', DEFAULT_RULE, descriptor(
-            'Decision rule: cp_fused (CP on visual and joint deviation), cp_space (CP '
-            'time+space), cp_time, gaussian, global_quantile.', '',
-            constraints='one of ' + ', '.join(THRESHOLD_RULES)))
-        d('patch_fraction', -1.0, descriptor(
-            'CP-space: fraction of watched patches above their bound that makes a frame '
-            'anomalous; -1 keeps the fraction the memory was calibrated with.', 0.0,
-            runtime=True, **ranged('patch_fraction')))
-        d('mask', '', descriptor(
-            'Optional mask image (PNG, camera size, white = watched); it must be the one the '
-            'memory was calibrated with (fidel build-memory --mask).', ''))
-        d('search', '', descriptor(
-            'Alignment search: ' + ', '.join(CORE_SEARCHES) + '; empty: the one the memory '
-            'was calibrated with (another one is refused).', ''))
-        d('device', 'cpu', descriptor('Torch device: cpu, cuda, cuda:N or auto.', ''))
-        d('torch_threads', 1, descriptor(
-            'CPU threads for torch. One thread is faster on small machines shared with DDS, '
-            'the camera driver and the policy: see docs/benchmarks.md.', 0,
-            **ranged('torch_threads')))
-        d('encoder_weights', '', descriptor(
-            'Optional local weights of the memory\'s encoder (default: the packaged ones).', ''))
-        d('task_description', '', descriptor(
-            'Task told to the VLM; empty uses the task stored in the memory.', '', runtime=True))
-        d('debounce', 1, descriptor(
-            'Anomalous frames in a row before the anomaly flag is raised.', 0, runtime=True,
-            **ranged('debounce')))
-        d('heatmap.enabled', True, descriptor(
-            'Publish the heatmap overlay on ~/heatmap and ~/heatmap/compressed.', True,
-            runtime=True))
-        d('heatmap.every_n', 1, descriptor('Publish the heatmap of every n-th scored frame.', 0,
-                                           runtime=True, int_range=(1, 1000)))
-        d('image_transport', 'raw', descriptor(
-            'raw: sensor_msgs/Image on image; compressed: sensor_msgs/CompressedImage on '
-            '<image>/compressed (image_transport\'s naming).', ''))
-        d('qos_depth', 1, descriptor('History depth of the camera subscription.', 0,
-                                     int_range=(1, 100)))
-        d('joint_slop_s', 0.05, descriptor(
-            'A frame is paired with the joint state nearest in stamp within this many '
-            'seconds; without one it is scored without joints (and counted).', 0.0,
-            float_range=(0.0, 10.0)))
-        d('idle_reset_s', 0.0, descriptor(
-            'Start a new episode (alignment only) after this many seconds without frames; it '
-            'never clears a latched failure (0: never).', 0.0, float_range=(0.0, 86400.0)))
-        d('input_timeout_s', 0.0, descriptor(
-            'While active, no frame for this many seconds latches a failure (the robot is '
-            'stopped until ~/reset); 0: off.', 0.0, float_range=(0.0, 3600.0)))
-        d('heartbeat_period_s', 0.5, descriptor(
-            'Period of the heartbeat: ~/failure is re-published this often (steady clock); '
-            'the stop bridge stops the robot when it stays silent.', 0.0,
-            float_range=(0.01, 10.0)))
-        for name, default, text in VLM_PARAMETERS:
-            d(f'vlm.{name}', default, descriptor(f'VLM: {text}.', default,
-                                                 **(ranged(f'vlm.{name}')
-                                                    if f'vlm.{name}' in RANGES else {})))
+        declare_parameters(self, MONITOR_PARAMETERS)
 
     def _param(self, name: str) -> Any:
         return self.get_parameter(name).value
@@ -390,7 +324,7 @@ class _MonitorMixin:
             raise MonitorSetupError(
                 'parameter memory is required: give the memory file built by '
                 '`fidel build-memory`, e.g. --ros-args -p memory:=/path/to/memory')
-        for name, allowed in (('threshold_rule', THRESHOLD_RULES), ('search', SEARCHES),
+        for name, allowed in (('threshold_rule', THRESHOLD_RULES), ('search', ('', *SEARCHES)),
                               ('image_transport', TRANSPORTS), ('vlm.backend', BACKENDS)):
             if p(name) not in allowed:
                 raise MonitorSetupError(

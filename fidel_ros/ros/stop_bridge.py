@@ -28,7 +28,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 
 from fidel_ros.ros.common import program_args, split_ros_args
-from fidel_ros.ros.parameters import descriptor
+from fidel_ros.ros.parameters import declare_parameters, STOP_BRIDGE_PARAMETERS
 
 SERVICE_TYPES = ('trigger', 'empty', 'setbool')
 FAILURE_TOPIC = 'fidel/failure'
@@ -58,34 +58,7 @@ class StopBridge(Node):
     def __init__(self) -> None:
         super().__init__('fidel_stop_bridge')
 
-        def declare(name: str, default: Any, text: str, **ranges: Any) -> None:
-            self.declare_parameter(name, default, descriptor(text, default, **ranges))
-
-        declare('stop_service', '/robot/stop', 'Name of the robot\'s stop service.')
-        declare('stop_service_type', 'trigger',
-                'Type of the stop service: trigger (std_srvs/Trigger), empty (std_srvs/Empty) '
-                'or setbool (std_srvs/SetBool).')
-        declare('setbool_value', True, 'The data field sent when stop_service_type is setbool.')
-        declare('retry_initial_s', 0.5, 'Delay before the first retry, in seconds.',
-                float_range=(0.01, 60.0))
-        declare('retry_max_s', 5.0, 'Longest delay between retries, in seconds.',
-                float_range=(0.01, 600.0))
-        declare('retry_factor', 2.0, 'Backoff factor between consecutive retries.',
-                float_range=(1.0, 10.0))
-        declare('call_timeout_s', 5.0,
-                'A call without a response after this many seconds is retried.',
-                float_range=(0.1, 600.0))
-        declare('max_attempts', 0,
-                'Give up after this many attempts per stop event (0: never give up).',
-                int_range=(0, 1000000))
-        declare('heartbeat_timeout_s', 2.0,
-                'Stop the robot when the monitor has been silent on fidel/failure this long '
-                '(it re-publishes every heartbeat_period_s, default 0.5 s); 0: off.',
-                float_range=(0.0, 3600.0))
-        declare('startup_timeout_s', 5.0,
-                'Log an error and report it on /diagnostics when no monitor publishes '
-                'fidel/failure within this many seconds of start-up.',
-                float_range=(0.1, 3600.0))
+        declare_parameters(self, STOP_BRIDGE_PARAMETERS)
 
         param = self.get_parameter
         self.service_name = str(param('stop_service').value)

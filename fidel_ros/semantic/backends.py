@@ -728,7 +728,8 @@ def filter_from_config(cfg: Mapping[str, Any]) -> SemanticFilter:
 def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
     """Add --vlm, --vlm-url, --vlm-model, --vlm-timeout, --vlm-on-error, --task and friends."""
     group = parser.add_argument_group('semantic filter (VLM)')
-    group.add_argument('--vlm', choices=BACKENDS, default='none',
+    default = {name: value for name, value, _ in VLM_PARAMETERS}  # the node's defaults
+    group.add_argument('--vlm', choices=BACKENDS, default=default['backend'],
                        help='VLM backend (default none: every anomaly is a failure)')
     group.add_argument('--vlm-url', default=None,
                        help=f'OpenAI-compatible server base URL, with or without /v1 '
@@ -736,30 +737,38 @@ def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--vlm-model', default=None,
                        help=f'served model name (openai) or local model directory '
                        f'(transformers); default {DEFAULT_MODEL}')
-    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=10.0,
+    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=default['timeout'],
                        metavar='SECONDS',
-                       help='longest one VLM judgement may take (default 10)')
-    group.add_argument('--vlm-on-error', choices=ON_ERROR, default='failure',
-                       help='verdict on error, timeout or unparseable answer (default failure)')
-    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'), default=128,
-                       help='longest VLM answer in tokens (default 128)')
-    group.add_argument('--vlm-device', default='cpu',
-                       help=f'transformers backend device: {DEVICE_HELP} (default cpu)')
+                       help='longest one VLM judgement may take (default %(default)s)')
+    group.add_argument('--vlm-on-error', choices=ON_ERROR, default=default['on_error'],
+                       help='verdict on error, timeout or unparseable answer '
+                            '(default %(default)s)')
+    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'),
+                       default=default['max_new_tokens'],
+                       help='longest VLM answer in tokens (default %(default)s)')
+    group.add_argument('--vlm-device', default=default['device'],
+                       help=f'transformers backend device: {DEVICE_HELP} (default %(default)s)')
     group.add_argument('--vlm-min-consecutive', type=arg_type('vlm.min_consecutive'),
-                       default=1, metavar='N',
-                       help='anomalous frames in a row before the VLM is asked (default 1)')
-    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'), default=5.0,
-                       metavar='SECONDS',
-                       help='pause after a VLM call before the next (default 5)')
-    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS, default='auto',
-                       help='structured output asked of an openai server (default auto: the '
-                            "answer's JSON schema, dropped if the server refuses it)")
-    group.add_argument('--vlm-clip-frames', type=int, default=1, metavar='N',
+                       default=default['min_consecutive'], metavar='N',
+                       help='anomalous frames in a row before the VLM is asked '
+                            '(default %(default)s)')
+    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'),
+                       default=default['cooldown'], metavar='SECONDS',
+                       help='pause after a VLM call before the next (default %(default)s)')
+    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS,
+                       default=default['response_format'],
+                       help='structured output asked of an openai server (default '
+                            "%(default)s: the answer's JSON schema, dropped if the server "
+                            'refuses it)')
+    group.add_argument('--vlm-clip-frames', type=int, default=default['clip_frames'],
+                       metavar='N',
                        help='send the last N camera frames (the current one included) as a '
-                            'clip (default 1)')
-    group.add_argument('--vlm-fixed-verdict', choices=VERDICTS, default='failure',
+                            'clip (default %(default)s)')
+    group.add_argument('--vlm-fixed-verdict', choices=VERDICTS,
+                       default=default['fixed_verdict'],
                        help=argparse.SUPPRESS)
-    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'), default=0.0,
+    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'),
+                       default=default['fixed_delay'],
                        help=argparse.SUPPRESS)
     group.add_argument('--task', default=None,
                        help='task description for the VLM (default: the one in the memory)')
