@@ -307,10 +307,6 @@ class EpisodeDecisions:
         """Whether the rule flags any frame of the episode."""
         return bool(np.any(self.flags(rule)))
 
-    def first_alarm(self, rule: str) -> int | None:
-        hits = np.flatnonzero(self.flags(rule))
-        return int(hits[0]) if hits.size else None
-
     def __getitem__(self, index: int) -> Decision:
         return Decision(*(getattr(self, f.name)[index].item() for f in fields(self)))
 
@@ -375,10 +371,6 @@ class Thresholds:
     def time_upper(self) -> np.ndarray:
         """CP-time upper bound per step: mu^t + rho^t h."""
         return self.time_mean + self.time_rho * self.h_time
-
-    def space_upper(self, t_min: int) -> np.ndarray:
-        """CP-time+space upper bound per patch (P,) at step t_min (for display)."""
-        return self.space_mean[t_min] + self.space_rho[t_min] * self.h_space
 
     def with_patch_fraction(self, fraction: float) -> Thresholds:
         """Thresholds for another patch fraction, h_space recalibrated exactly from E_B.

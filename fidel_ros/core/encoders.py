@@ -269,11 +269,6 @@ class Encoder:
         return self.reducer.n_components if self.reducer is not None else self._raw_dim
 
     @property
-    def raw_feature_dim(self) -> int:
-        """Feature dimension before any reduction."""
-        return self._raw_dim
-
-    @property
     def n_patches(self) -> int:
         return self.grid[0] * self.grid[1]
 

@@ -79,10 +79,6 @@ class Verdict:
     latency_s: float = 0.0
     difference: str = ''
 
-    @property
-    def is_failure(self) -> bool:
-        return self.verdict == 'failure'
-
 
 class Backend(Protocol):
     """What a backend does: turn a prompt into the model's raw answer text."""
