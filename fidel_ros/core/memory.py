@@ -22,7 +22,12 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
+from fidel_ros import __version__
+from fidel_ros.core.conformal import STATE_FORMAT, Thresholds
+from fidel_ros.core.encoders import EncoderError, PCAReducer
 from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
 
 FORMAT_NAME = 'fidel-memory'
@@ -184,8 +189,6 @@ def _encode_jpeg(rgb: np.ndarray, max_side: int, quality: int) -> bytes:
 
 
 def _versions() -> dict[str, str]:
-    from fidel_ros import __version__
-
     return {'fidel_ros': __version__, 'torch': torch.__version__, 'numpy': np.__version__,
             'python': platform.python_version()}
 
@@ -253,7 +256,6 @@ class Memory:
             return dataclasses.replace(features, features=self.reduce(features.features))
         if not self.reduction:
             return features
-        from fidel_ros.core.encoders import PCAReducer
 
         return PCAReducer.from_state(self.reduction).transform(features)
 
@@ -269,8 +271,6 @@ class Memory:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the memory to one .safetensors file (atomically) and return its path."""
-        from safetensors import SafetensorError
-        from safetensors.torch import save_file
 
         path = Path(path)
         self._validate()
@@ -336,7 +336,6 @@ class Memory:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> 'Memory':
         """Read and validate a memory file written by :meth:`save`."""
-        from safetensors import safe_open
 
         path = Path(path)
         if not path.exists():
@@ -396,7 +395,6 @@ class Memory:
         )
         try:
             memory._validate()
-            from fidel_ros.core.conformal import STATE_FORMAT, Thresholds
             if memory.calibration_meta.get('format') == STATE_FORMAT:
                 Thresholds.from_state(memory.calibration, memory.calibration_meta)
         except (MemoryFileError, ValueError) as exc:
@@ -587,7 +585,6 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
 def _fit_pca(features: Iterable[torch.Tensor], dims: int, seed: int,
              reduction_state: dict[str, torch.Tensor] | None, encoder_config: dict[str, Any]
              ) -> tuple[list[torch.Tensor], dict[str, torch.Tensor], dict[str, Any]]:
-    from fidel_ros.core.encoders import EncoderError, PCAReducer
 
     if reduction_state or encoder_config.get('reduction'):
         raise MemoryBuildError('the features are already reduced: do not also give pca_dims')

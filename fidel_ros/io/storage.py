@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC
 
@@ -27,7 +28,6 @@ LOSSLESS = ('raw', 'png')
 
 def jpeg_quality(data: bytes) -> int | None:
     """The IJG quality (1-100) a JPEG was most likely written with, from its tables."""
-    from PIL import Image
     try:
         with Image.open(io.BytesIO(data)) as image:
             tables = getattr(image, 'quantization', None) or {}

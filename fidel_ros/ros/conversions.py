@@ -13,6 +13,9 @@ __all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'image_msg_to_r
            'joint_positions', 'order_joints', 'score_fields', 'score_msg',
            'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
 
+# The message classes are imported where used: fidel_ros.io.output_bag takes score_fields
+# from here to write bags with rosbags alone, on machines without ROS.
+
 # FailureEvent.VERDICT_* values
 VERDICT_CODES = {'failure': 1, 'benign': 2}
 

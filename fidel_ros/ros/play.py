@@ -14,6 +14,11 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+import rclpy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+
+from fidel_ros.io.bags import iter_raw_messages, list_topics
 from fidel_ros.ros.common import program_args, split_ros_args
 
 
@@ -88,7 +93,6 @@ class Player:
 
     def __init__(self, node: Any, bag: Path, topics: dict[str, str], rate: float = 1.0,
                  clock: bool = False, clock_hz: float = 40.0, qos_depth: int = 100) -> None:
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         self.node = node
         self.bag = bag
         self.rate = rate
@@ -99,7 +103,6 @@ class Player:
                            for topic, kind in topics.items()}
         self.clock_pub = None
         if clock:
-            from rosgraph_msgs.msg import Clock
             self._clock_cls = Clock
             self.clock_pub = node.create_publisher(Clock, '/clock', 10)
         self.published = 0
@@ -141,7 +144,6 @@ class Player:
 
     def play_once(self, time_offset_ns: int = 0) -> int:
         """Play the bag once; returns the bag duration in ns (first to last message)."""
-        from fidel_ros.io.bags import iter_raw_messages
         start_ns: int | None = None
         wall_start = time.monotonic()
         last_ns = 0
@@ -162,7 +164,6 @@ class Player:
 
 def run(node: Any, args: argparse.Namespace) -> int:
     """Play as the parsed arguments say; returns the exit status."""
-    from fidel_ros.io.bags import list_topics
     available = {name: kind for name, (kind, _count) in list_topics(args.bag).items()}
     topics = select_topics(available, args.topics)
     if not args.topics:
@@ -206,8 +207,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PlayError as exc:
         print(f'play: {exc}', file=sys.stderr)
         return 2
-
-    import rclpy
 
     rclpy.init(args=['play', *ros_args])
     node = rclpy.create_node('fidel_play')

@@ -22,10 +22,14 @@ import time
 from typing import Any, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import rclpy
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import NameValidationException, ParameterException
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
+from std_srvs.srv import Empty, SetBool, Trigger
 
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.ros.parameters import declare_parameters, STOP_BRIDGE_PARAMETERS
@@ -39,7 +43,6 @@ class StopBridgeError(ValueError):
 
 
 def _service_class(kind: str) -> Any:
-    from std_srvs.srv import Empty, SetBool, Trigger
     classes = {'trigger': Trigger, 'empty': Empty, 'setbool': SetBool}
     if kind not in classes:
         raise StopBridgeError(
@@ -263,10 +266,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = program_args(argv)
     own, ros_args = split_ros_args(args)
     build_parser().parse_args(own)
-
-    import rclpy
-    from rclpy.exceptions import NameValidationException, ParameterException
-    from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=['stop_bridge', *ros_args])
     node = None

@@ -23,6 +23,9 @@ from ..io.images import rgb_to_jpeg
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_answer)
 
+# torch and transformers (seconds to import) are imported by the transformers backend where
+# it needs them: the CLI's parser and the openai backend run without them.
+
 _log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = 'Qwen/Qwen2.5-VL-7B-Instruct'

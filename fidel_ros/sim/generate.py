@@ -32,10 +32,12 @@ import shutil
 import sys
 import time
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.sim.anomalies import ANOMALIES, Anomaly, make_anomaly
@@ -124,7 +126,6 @@ def episode_plan(n_demos: int, n_tests: int,
 
 
 def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
     found = {}
     for name in ('metaworld', 'mujoco'):
         try:
@@ -235,6 +236,7 @@ class _Generator:
         }
 
     def _write_bag(self, split: str, name: str, trace: Trace) -> None:
+        # rosbags (about 0.3 s) here: the CLI imports this module to build its parser
         from fidel_ros.io.bags import write_episode_bag
         period = round(1e9 / self.settings['rate_hz'])
         partial = self.out / '.partial' / name
@@ -309,7 +311,6 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
     never later than 3 * ``max_steps``: episodes whose task fails run to that cap.
     The summary is what scenarios.json holds plus 'timing' and 'generated'/'reused' names.
     """
-    from tqdm import tqdm
 
     if n_demos < 0 or n_tests < 0 or n_demos + n_tests == 0:
         raise SimError(f'nothing to generate: {n_demos} demos and {n_tests} tests')

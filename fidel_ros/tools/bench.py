@@ -15,7 +15,7 @@ import torch
 
 from fidel_ros.tools.bench_core import bench_detector, bench_reference_emd, matmul_gflops
 from fidel_ros.core.device import resolve_device
-from fidel_ros.core.encoders import build_encoder, Encoder
+from fidel_ros.core.encoders import _dinov2_encoder, _resnet_encoder, build_encoder, Encoder
 
 # The hub encoders' architectures (microsoft/resnet-18, facebook/dinov2-small / -base), for
 # timing them where their weights cannot be had: speed does not depend on the weights.
@@ -30,9 +30,9 @@ _HUB_CONFIGS = {
 
 
 def _random_hub_encoder(name: str, device: str) -> Encoder:
+    # heavy (about 2 s): only --random-weights needs transformers
     from transformers import Dinov2Config, Dinov2Model, ResNetConfig, ResNetModel
 
-    from fidel_ros.core.encoders import _dinov2_encoder, _resnet_encoder
     torch.manual_seed(0)
     if name == 'resnet18':
         model = ResNetModel(ResNetConfig(**_HUB_CONFIGS[name]))

@@ -19,6 +19,11 @@ import tempfile
 import time
 
 import numpy as np
+import torch
+
+from fidel_ros.core.encoders import build_encoder
+from fidel_ros.core.memory import Memory
+from fidel_ros.io.bags import find_episodes
 
 # The first scored frame of a replay, as replay_command gets there (a fresh interpreter).
 _FIRST_FRAME = '''
@@ -43,9 +48,6 @@ def _wall(command: list[str], env: dict) -> float:
 
 
 def _encoder_ms(config: dict, frames: list[np.ndarray], runtime: str, flush: bool) -> float:
-    import torch
-
-    from fidel_ros.core.encoders import build_encoder
     torch.set_flush_denormal(flush)
     encoder = build_encoder(config['name'], input_size=tuple(config['input_size']),
                             seed=int(config.get('seed', 0)), runtime=runtime)
@@ -60,10 +62,6 @@ def _encoder_ms(config: dict, frames: list[np.ndarray], runtime: str, flush: boo
 
 
 def run(episodes: list[str], memory: str, jobs: int, encoder_frames: int) -> dict:
-    import torch
-
-    from fidel_ros.io.bags import find_episodes
-    from fidel_ros.core.memory import Memory
     torch.set_num_threads(1)
     env = dict(os.environ, OMP_NUM_THREADS='1')
     load_before = os.getloadavg()

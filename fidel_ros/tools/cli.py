@@ -15,11 +15,13 @@ import argparse
 import os
 import sys
 
+from fidel_ros import __version__
 from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
                                     DEFAULT_JOINT_TOPIC, DEFAULT_RULE, DEFAULT_SEARCH,
                                     SEARCHES, THRESHOLD_RULES)
 from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
 from fidel_ros.core.settings import add_threads_argument, arg_type, set_threads
+from fidel_ros.semantic import add_vlm_arguments
 
 
 def _add_build_memory(sub: argparse._SubParsersAction) -> None:
@@ -98,7 +100,6 @@ def _run_build_memory(args: argparse.Namespace) -> int:
 
 
 def _add_replay(sub: argparse._SubParsersAction) -> None:
-    from fidel_ros.semantic import add_vlm_arguments
     p = sub.add_parser(
         'replay', help='run the online pipeline over recorded episodes',
         description='Run the same pipeline as the live monitor over recordings. Writes '
@@ -263,7 +264,6 @@ def build_parser() -> argparse.ArgumentParser:
         description='FIDeL failure monitor: offline tools. Build a memory of expert '
                     'demonstrations, replay recordings through the monitor, evaluate '
                     'against labels, benchmark, simulate.')
-    from fidel_ros import __version__
     parser.add_argument('--version', action='version', version=f'fidel_ros {__version__}')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     sub.required = True

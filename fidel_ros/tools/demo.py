@@ -23,6 +23,10 @@ from fidel_ros.io.labels import read_labels
 from fidel_ros.core.encoders import build_encoder
 from fidel_ros.core.memory import Memory
 from fidel_ros.tools.evaluate import evaluate, format_markdown
+from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
+
+# Imported where used: Meta-World (an optional extra), rclpy (the live part, in tools) and
+# the CLI (which imports this module where its demo command runs).
 
 DEMO_ALPHA = 0.2
 
@@ -47,7 +51,6 @@ def _scenarios(out: Path, scenes: str, small: bool, seed: int) -> tuple[Path, st
                                      seed=seed, size=128,
                                      max_steps=80 if small else 150)
         return folder, summary.get('task_description', summary.get('task', ''))
-    from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
     folder = out / f'scenarios_toy{"_small" if small else ""}'
     say(f'rendering toy tabletop scenarios into {folder}')
     summary = generate_toy_scenarios(folder, n_demos=n_demos, n_tests=5 if small else 10,
