@@ -33,6 +33,7 @@
        not in rosdep's base keys: install them with pip (README, "On a ROS 2 Jazzy machine"). -->
 
   <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

@@ -1,4 +1,4 @@
-"""Compressed video against raw frames: what storage does to scores, and a remedy.
+r"""Compressed video against raw frames: what storage does to scores, and a remedy.
 
 The same toy episodes are stored three ways, as users have them: raw ROS 2 bags
 (sensor_msgs/Image), bags of JPEG CompressedImage, and a LeRobot v2.1 dataset of video
@@ -9,7 +9,7 @@ domain step before the encoder (``--domain``). Reported per memory/query pair: f
 the fraction of nominal frames flagged (cp_space), nominal test episodes with an alarm, and
 the median score of nominal frames.
 
-    nice -n 10 python -m benchmarks.codecs -o /tmp/codec_study \\
+    nice -n 10 python -m benchmarks.codecs -o /tmp/codec_study \
         --domains none blur:1 blur:2 jpeg:75
 """
 

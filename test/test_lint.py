@@ -1,10 +1,12 @@
-"""Style and manifest checks: flake8 with the ROS 2 line length, and both package.xml files."""
+"""Style and manifest checks: flake8 with the ROS 2 line length, pep257 (ament_pep257, as
+ros2/examples runs it), and both package.xml files."""
 
 import ast
 import pathlib
 import subprocess
 import sys
 
+from ament_pep257.main import main as pep257_main
 from catkin_pkg.package import parse_package
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -23,6 +25,24 @@ def test_flake8_clean():
         [sys.executable, '-m', 'flake8', 'fidel_ros', 'test', 'benchmarks', 'scripts', 'setup.py'],
         cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, f'flake8 found problems:\n{result.stdout}{result.stderr}'
+
+
+# The ament convention's ignore list (D100-D107: a docstring on everything; D203, D212,
+# D404), plus what this project writes otherwise: the summary starts on the first line, as
+# PEP 257 shows it (D213); it says what a function gives rather than an imperative (D401);
+# it may wrap onto a second line (D205, D209, D400, D415); its first word may be an
+# identifier such as LeRobot or torch (D403 would capitalise it).
+PEP257_IGNORE = ['D100', 'D101', 'D102', 'D103', 'D104', 'D105', 'D106', 'D107', 'D203',
+                 'D212', 'D404', 'D205', 'D209', 'D213', 'D400', 'D401', 'D403', 'D415']
+
+
+def test_pep257_clean(capsys):
+    status = pep257_main(argv=['--ignore', *PEP257_IGNORE, '--', *(
+        str(ROOT / name) for name in ('fidel_ros', 'test', 'benchmarks', 'scripts', 'launch',
+                                      'setup.py'))])
+    output = capsys.readouterr()
+    problems = [line for line in (output.out + output.err).splitlines() if ': D' in line]
+    assert status == 0 and not problems, 'pep257 found problems:\n' + '\n'.join(problems)
 
 
 def test_fidel_ros_manifest():

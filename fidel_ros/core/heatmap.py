@@ -26,7 +26,7 @@ DEFAULT_Z_MAX = 6.0
 
 
 def deviation(heatmap: np.ndarray, thresholds: Thresholds, t_min: int) -> np.ndarray:
-    """Calibrated deviation (P,) of each patch's cost from its level at step ``t_min``."""
+    """Each patch's calibrated deviation, shape (P,): its cost against its level at ``t_min``."""
     values = np.asarray(heatmap, dtype=np.float64).reshape(-1)
     if values.size != thresholds.n_patches:
         raise ValueError(f'heatmap has {values.size} patches, the calibration '

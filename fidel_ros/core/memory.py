@@ -271,7 +271,6 @@ class Memory:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the memory to one .safetensors file (atomically) and return its path."""
-
         path = Path(path)
         self._validate()
         tensors: dict[str, torch.Tensor] = {
@@ -336,7 +335,6 @@ class Memory:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> 'Memory':
         """Read and validate a memory file written by :meth:`save`."""
-
         path = Path(path)
         if not path.exists():
             raise MemoryNotFoundError(

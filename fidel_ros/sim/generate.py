@@ -311,7 +311,6 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
     never later than 3 * ``max_steps``: episodes whose task fails run to that cap.
     The summary is what scenarios.json holds plus 'timing' and 'generated'/'reused' names.
     """
-
     if n_demos < 0 or n_tests < 0 or n_demos + n_tests == 0:
         raise SimError(f'nothing to generate: {n_demos} demos and {n_tests} tests')
     if max_steps < 10:
