@@ -36,6 +36,7 @@
        extra "sim"); without them `fidel sim` says so in one line. -->
 
   <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

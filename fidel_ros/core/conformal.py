@@ -20,7 +20,6 @@ import numpy as np
 from fidel_ros.errors import CoreError
 from fidel_ros.core.choices import THRESHOLD_RULES
 
-RULES = THRESHOLD_RULES
 STATE_FORMAT = 'fidel.conformal'
 STATE_VERSION = 2
 # Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
@@ -282,7 +281,7 @@ class Decision:
     fused_statistic: float  # max of the time statistic and the normalised joint deviation
 
     def flag(self, rule: str) -> bool:
-        """The decision of one rule, by name (see RULES)."""
+        """The decision of one rule, by name (see THRESHOLD_RULES)."""
         return bool(getattr(self, _check_rule(rule)))
 
 
@@ -309,17 +308,14 @@ class EpisodeDecisions:
         """Whether the rule flags any frame of the episode."""
         return bool(np.any(self.flags(rule)))
 
-    def first_alarm(self, rule: str) -> int | None:
-        hits = np.flatnonzero(self.flags(rule))
-        return int(hits[0]) if hits.size else None
-
     def __getitem__(self, index: int) -> Decision:
         return Decision(*(getattr(self, f.name)[index].item() for f in fields(self)))
 
 
 def _check_rule(rule: str) -> str:
-    if rule not in RULES:
-        raise ValueError(f'unknown threshold rule {rule!r}; choose one of {", ".join(RULES)}')
+    if rule not in THRESHOLD_RULES:
+        raise ValueError(f'unknown threshold rule {rule!r}; choose one of '
+                         f'{", ".join(THRESHOLD_RULES)}')
     return rule
 
 
@@ -376,10 +372,6 @@ class Thresholds:
     def time_upper(self) -> np.ndarray:
         """CP-time upper bound per step: mu^t + rho^t h."""
         return self.time_mean + self.time_rho * self.h_time
-
-    def space_upper(self, t_min: int) -> np.ndarray:
-        """CP-time+space upper bound per patch (P,) at step t_min (for display)."""
-        return self.space_mean[t_min] + self.space_rho[t_min] * self.h_space
 
     def with_patch_fraction(self, fraction: float) -> Thresholds:
         """Thresholds for another patch fraction, h_space recalibrated exactly from E_B.
@@ -515,7 +507,7 @@ class Thresholds:
         meta = {
             'format': STATE_FORMAT,
             'version': STATE_VERSION,
-            'rules': list(RULES),
+            'rules': list(THRESHOLD_RULES),
             'alpha': self.alpha,
             'patch_fraction': self.patch_fraction,
             'steps': self.steps,

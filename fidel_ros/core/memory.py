@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import errno
 import hashlib
-import io
 import json
 import math
 import os
@@ -23,7 +22,13 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
-from PIL import Image
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from fidel_ros import __version__
+from fidel_ros.core.conformal import STATE_FORMAT, Thresholds
+from fidel_ros.core.encoders import EncoderError, PCAReducer
+from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
 
 from fidel_ros.errors import CoreError
 
@@ -31,7 +36,7 @@ FORMAT_NAME = 'fidel-memory'
 FORMAT_VERSION = 1
 ABS_STD_FLOOR = 1e-6
 JOINT_ABS_STD_FLOOR = 1e-4
-REFERENCE_MAX_WIDTH = 320
+REFERENCE_MAX_SIDE = 320
 REFERENCE_JPEG_QUALITY = 85
 _END = object()
 CHECKSUM_KEY = 'sha256'
@@ -176,24 +181,16 @@ def _pool_steps(x: torch.Tensor, radius: int) -> torch.Tensor:
     return csum[hi] - csum[lo]
 
 
-def _encode_jpeg(rgb: np.ndarray, max_width: int, quality: int) -> bytes:
+def _encode_jpeg(rgb: np.ndarray, max_side: int, quality: int) -> bytes:
     if not (isinstance(rgb, np.ndarray) and rgb.ndim == 3 and rgb.shape[2] == 3
             and rgb.dtype == np.uint8):
         raise MemoryBuildError(
             f'reference frames must be RGB uint8 arrays (H, W, 3), got '
             f'{getattr(rgb, "dtype", type(rgb).__name__)} {getattr(rgb, "shape", "")}')
-    image = Image.fromarray(rgb)
-    if image.width > max_width:
-        height = max(1, round(image.height * max_width / image.width))
-        image = image.resize((max_width, height), Image.BILINEAR)
-    buffer = io.BytesIO()
-    image.save(buffer, format='JPEG', quality=quality)
-    return buffer.getvalue()
+    return rgb_to_jpeg(rgb, quality, max_side=max_side)
 
 
 def _versions() -> dict[str, str]:
-    from fidel_ros import __version__
-
     return {'fidel_ros': __version__, 'torch': torch.__version__, 'numpy': np.__version__,
             'python': platform.python_version()}
 
@@ -247,8 +244,7 @@ class Memory:
             raise FidelMemoryError('this memory holds no reference frames')
         if not 0 <= t < len(self.reference_frames):
             raise IndexError(f'step {t} out of range 0..{len(self.reference_frames) - 1}')
-        with Image.open(io.BytesIO(self.reference_frames[t])) as image:
-            return np.asarray(image.convert('RGB'))
+        return compressed_to_rgb(self.reference_frames[t], 'jpeg')
 
     def reduce(self, features: Any) -> Any:
         """Apply the memory's PCA (if any) to raw encoder features (..., F_raw).
@@ -262,7 +258,6 @@ class Memory:
             return dataclasses.replace(features, features=self.reduce(features.features))
         if not self.reduction:
             return features
-        from fidel_ros.core.encoders import PCAReducer
 
         return PCAReducer.from_state(self.reduction).transform(features)
 
@@ -278,9 +273,6 @@ class Memory:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the memory to one .safetensors file (atomically) and return its path."""
-        from safetensors import SafetensorError
-        from safetensors.torch import save_file
-
         path = Path(path)
         self._validate()
         tensors: dict[str, torch.Tensor] = {
@@ -345,8 +337,6 @@ class Memory:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> 'Memory':
         """Read and validate a memory file written by :meth:`save`."""
-        from safetensors import safe_open
-
         path = Path(path)
         if not path.exists():
             raise MemoryNotFoundError(
@@ -405,7 +395,6 @@ class Memory:
         )
         try:
             memory._validate()
-            from fidel_ros.core.conformal import STATE_FORMAT, Thresholds
             if memory.calibration_meta.get('format') == STATE_FORMAT:
                 Thresholds.from_state(memory.calibration, memory.calibration_meta)
         except (MemoryFileError, ValueError) as exc:
@@ -596,7 +585,6 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
 def _fit_pca(features: Iterable[torch.Tensor], dims: int, seed: int,
              reduction_state: dict[str, torch.Tensor] | None, encoder_config: dict[str, Any]
              ) -> tuple[list[torch.Tensor], dict[str, torch.Tensor], dict[str, Any]]:
-    from fidel_ros.core.encoders import EncoderError, PCAReducer
 
     if reduction_state or encoder_config.get('reduction'):
         raise MemoryBuildError('the features are already reduced: do not also give pca_dims')
@@ -710,5 +698,5 @@ def _reference_bytes(source: ReferenceSource, steps: int) -> list[bytes]:
             raise MemoryBuildError('reference_frames is empty; pass None for no frames')
         picks = range(steps) if len(source) == steps else step_to_frame(len(source), steps)
         frames = [source[int(i)] for i in picks]
-    return [_encode_jpeg(np.asarray(f), REFERENCE_MAX_WIDTH, REFERENCE_JPEG_QUALITY)
+    return [_encode_jpeg(np.asarray(f), REFERENCE_MAX_SIDE, REFERENCE_JPEG_QUALITY)
             for f in frames]

@@ -13,6 +13,9 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from PIL import Image
+
+from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC
 
 from fidel_ros.errors import DataError
 from fidel_ros.io.bags import COMPRESSED_TYPE, iter_raw_messages, typestore
@@ -28,7 +31,6 @@ LOSSLESS = ('raw', 'png')
 
 def jpeg_quality(data: bytes) -> int | None:
     """The IJG quality (1-100) a JPEG was most likely written with, from its tables."""
-    from PIL import Image
     try:
         with Image.open(io.BytesIO(data)) as image:
             tables = getattr(image, 'quantization', None) or {}
@@ -172,7 +174,7 @@ class InputMismatchError(DataError, ValueError):
 
 
 def resolve_input(metadata: dict[str, Any], image_topic: str | None, camera: str | None,
-                  force: bool = False, default_topic: str = '/camera/image_raw'
+                  force: bool = False, default_topic: str = DEFAULT_IMAGE_TOPIC
                   ) -> tuple[str, str | None, list[str]]:
     """(image topic, LeRobot camera, warnings) to read, given what the memory was built from.
 

@@ -15,6 +15,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from fidel_ros.errors import FidelError, RosError
+import rclpy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+
+from fidel_ros.io.bags import iter_raw_messages, list_topics
 from fidel_ros.ros.common import program_args, split_ros_args
 
 
@@ -91,7 +96,6 @@ class Player:
 
     def __init__(self, node: Any, bag: Path, topics: dict[str, str], rate: float = 1.0,
                  clock: bool = False, clock_hz: float = 40.0, qos_depth: int = 100) -> None:
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         self.node = node
         self.bag = bag
         self.rate = rate
@@ -102,7 +106,6 @@ class Player:
                            for topic, kind in topics.items()}
         self.clock_pub = None
         if clock:
-            from rosgraph_msgs.msg import Clock
             self._clock_cls = Clock
             self.clock_pub = node.create_publisher(Clock, '/clock', 10)
         self.published = 0
@@ -144,7 +147,6 @@ class Player:
 
     def play_once(self, time_offset_ns: int = 0) -> int:
         """Play the bag once; returns the bag duration in ns (first to last message)."""
-        from fidel_ros.io.bags import iter_raw_messages
         start_ns: int | None = None
         wall_start = time.monotonic()
         last_ns = 0
@@ -169,7 +171,6 @@ def run(node: Any, bag: Path, *, topics: Sequence[str] | None = None, rate: floa
         qos_depth: int = 100) -> int:
     """Play `bag` on `node` (every topic whose type is available, or `topics`); returns the
     exit status."""
-    from fidel_ros.io.bags import list_topics
     check_options(rate=rate, clock_hz=clock_hz, qos_depth=qos_depth,
                   wait_for_subscribers=wait_for_subscribers)
     available = {name: kind for name, (kind, _count) in list_topics(bag).items()}
@@ -216,8 +217,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PlayError as exc:
         print(f'play: error: {exc}', file=sys.stderr)
         return 2
-
-    import rclpy
 
     rclpy.init(args=['play', *ros_args])
     node = rclpy.create_node('fidel_play')

@@ -12,16 +12,15 @@ import math
 import time
 
 import numpy as np
-import torch
 
 from fidel_ros.errors import DecisionError
 from fidel_ros.core.conformal import Debouncer, Thresholds
+from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders import check_compatible, Encoder, encoder_from_config
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.scoring import scorer_for
 
-SEARCH_STRATEGIES = SEARCHES
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
 
@@ -65,18 +64,6 @@ class FrameResult:
     regress: float = 0.0            # steps the alignment went back from its furthest
 
 
-def resolve_device(device: str) -> str:
-    """'auto' picks CUDA when present; an explicit 'cuda' without a GPU is refused."""
-    if device == 'auto':
-        return 'cuda' if torch.cuda.is_available() else 'cpu'
-    if device.startswith('cuda') and not torch.cuda.is_available():
-        raise PipelineError(f'device {device!r} requested but CUDA is not available on this '
-                            'machine; use device cpu or auto')
-    if device != 'cpu' and not device.startswith('cuda'):
-        raise PipelineError(f'unknown device {device!r}: use cpu, cuda, cuda:N or auto')
-    return device
-
-
 class OnlinePipeline:
     """Scores frames of one episode at a time against a memory of demonstrations."""
 
@@ -85,8 +72,8 @@ class OnlinePipeline:
                  debounce: int = 1, device: str = 'cpu') -> None:
         calibrated = calibrated_search(memory)
         search = search or calibrated
-        if search not in SEARCH_STRATEGIES:
-            raise PipelineError(f'unknown search {search!r}: use one of {SEARCH_STRATEGIES}')
+        if search not in SEARCHES:
+            raise PipelineError(f'unknown search {search!r}: use one of {SEARCHES}')
         if search != calibrated:
             raise PipelineError(
                 f'the memory was calibrated with search {calibrated!r}, not {search!r}: scores '

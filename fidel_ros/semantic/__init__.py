@@ -4,7 +4,7 @@ from .backends import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR, RESPONSE_
                        VLM_PARAMETERS, Backend, BackendError, BackendHTTPError, BackendTimeout,
                        FixedBackend, NoneBackend, OpenAIBackend, SemanticFilter,
                        TransformersBackend, Verdict, VlmConfigError, VlmSetupError,
-                       build_filter, chat_completions_url, check_policy, encode_jpeg,
+                       build_filter, chat_completions_url, check_policy,
                        filter_from_config)
 from .baseline import VlmOnlyBaseline
 from .prompt import (BASELINE_SCHEMA, BASELINE_SYSTEM_PROMPT, JUDGE_SCHEMA, SYSTEM_PROMPT,
@@ -22,5 +22,5 @@ __all__ = [
     'Prompt', 'SemanticFilter', 'TransformersBackend', 'UnparseableAnswerError', 'Verdict',
     'VlmConfigError', 'VlmOnlyBaseline', 'VlmSetupError', 'VlmWorker', 'WorkerStats',
     'build_baseline_prompt', 'build_filter', 'build_judge_prompt', 'chat_completions_url',
-    'check_policy', 'encode_jpeg', 'filter_from_config', 'parse_answer', 'parse_verdict',
+    'check_policy', 'filter_from_config', 'parse_answer', 'parse_verdict',
 ]

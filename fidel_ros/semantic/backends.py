@@ -5,7 +5,6 @@ from __future__ import annotations
 import base64
 from dataclasses import dataclass
 import ipaddress
-import io
 import json
 import logging
 import os
@@ -15,12 +14,16 @@ from typing import Any, Mapping, Protocol
 import urllib.parse
 
 import httpx
-import numpy as np
 from PIL import Image
 
 from ..errors import SemanticError
+from ..core.device import DeviceError, resolve_device
+from ..io.images import rgb_to_jpeg
 from .prompt import (JudgeRequest, Prompt, UnparseableAnswerError, VERDICTS,
                      build_judge_prompt, parse_answer)
+
+# torch and transformers (seconds to import) are imported by the transformers backend where
+# it needs them: the CLI's parser and the openai backend run without them.
 
 _log = logging.getLogger(__name__)
 
@@ -78,10 +81,6 @@ class Verdict:
     latency_s: float = 0.0
     difference: str = ''
 
-    @property
-    def is_failure(self) -> bool:
-        return self.verdict == 'failure'
-
 
 class Backend(Protocol):
     """What a backend does: turn a prompt into the model's raw answer text."""
@@ -94,18 +93,6 @@ class Backend(Protocol):
 
     def close(self) -> None:
         ...
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int = 90, max_side: int | None = None) -> bytes:
-    """JPEG bytes of an RGB image, downscaled so its longer side is at most `max_side`."""
-    image = Image.fromarray(rgb, 'RGB')
-    if max_side is not None and max(image.size) > max_side:
-        scale = max_side / max(image.size)
-        image = image.resize((max(1, round(image.width * scale)),
-                              max(1, round(image.height * scale))), Image.BILINEAR)
-    buf = io.BytesIO()
-    image.save(buf, format='JPEG', quality=quality)
-    return buf.getvalue()
 
 
 class NoneBackend:
@@ -280,7 +267,7 @@ class OpenAIBackend:
                 content.append({'type': 'text', 'text': part})
             else:
                 data = base64.b64encode(
-                    encode_jpeg(part, self.jpeg_quality, self.max_image_side)).decode('ascii')
+                    rgb_to_jpeg(part, self.jpeg_quality, self.max_image_side)).decode('ascii')
                 content.append({'type': 'image_url',
                                 'image_url': {'url': f'data:image/jpeg;base64,{data}'}})
         body: dict[str, Any] = {
@@ -478,12 +465,15 @@ class TransformersBackend:
                         max_new_tokens: int = 128, max_pixels: int = 512 * 28 * 28,
                         dtype: str | None = None) -> TransformersBackend:
         """Load model, image processor and tokenizer from a local directory or the HF cache."""
+        try:
+            device = resolve_device(device, setting='VLM device')
+        except DeviceError as exc:
+            raise VlmConfigError(str(exc)) from None
         import torch
         from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
         from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import (
             Qwen2VLImageProcessorPil)
 
-        device = _resolve_device(device)
         local = os.path.isdir(os.path.expanduser(name_or_path))
         if not local and (name_or_path.startswith(('.', '/', '~'))
                           or name_or_path.count('/') > 1):
@@ -557,17 +547,6 @@ class TransformersBackend:
 
     def close(self) -> None:
         pass
-
-
-def _resolve_device(device: str) -> str:
-    import torch
-
-    if device == 'auto':
-        return 'cuda' if torch.cuda.is_available() else 'cpu'
-    if device.startswith('cuda') and not torch.cuda.is_available():
-        raise VlmConfigError(f'VLM device {device!r} asked for but CUDA is not available: '
-                             'use --vlm-device cpu')
-    return device
 
 
 def check_policy(timeout: float, on_error: str) -> None:

@@ -21,12 +21,15 @@ from pathlib import Path
 import sys
 from typing import Any, Callable
 
-from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_RULE, DEFAULT_SEARCH,
+from fidel_ros import __version__
+from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
+                                    DEFAULT_JOINT_TOPIC, DEFAULT_RULE, DEFAULT_SEARCH,
                                     SEARCHES, THRESHOLD_RULES)
+from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
 from fidel_ros.core.settings import check_setting, RANGES, set_threads, SettingError
 from fidel_ros.errors import FidelError
 from fidel_ros.semantic import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR,
-                                RESPONSE_FORMATS, VERDICTS)
+                                RESPONSE_FORMATS, VERDICTS, VLM_PARAMETERS)
 
 
 def arg_type(name: str) -> Callable[[str], int | float]:
@@ -49,7 +52,8 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
 def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
     """Add --vlm, --vlm-url, --vlm-model, --vlm-timeout, --vlm-on-error, --task and friends."""
     group = parser.add_argument_group('semantic filter (VLM)')
-    group.add_argument('--vlm', choices=BACKENDS, default='none',
+    default = {name: value for name, value, _ in VLM_PARAMETERS}  # the node's defaults
+    group.add_argument('--vlm', choices=BACKENDS, default=default['backend'],
                        help='VLM backend (default none: every anomaly is a failure)')
     group.add_argument('--vlm-url', default=None,
                        help=f'OpenAI-compatible server base URL, with or without /v1 '
@@ -57,31 +61,37 @@ def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--vlm-model', default=None,
                        help=f'served model name (openai) or local model directory '
                        f'(transformers); default {DEFAULT_MODEL}')
-    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=10.0,
+    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=default['timeout'],
                        metavar='SECONDS',
-                       help='longest one VLM judgement may take (default 10)')
-    group.add_argument('--vlm-on-error', choices=ON_ERROR, default='failure',
-                       help='verdict on error, timeout or unparseable answer (default failure)')
-    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'), default=128,
-                       help='longest VLM answer in tokens (default 128)')
-    group.add_argument('--vlm-device', default='cpu',
-                       help='transformers backend device: cpu, cuda, auto (default cpu)')
+                       help='longest one VLM judgement may take (default %(default)s)')
+    group.add_argument('--vlm-on-error', choices=ON_ERROR, default=default['on_error'],
+                       help='verdict on error, timeout or unparseable answer '
+                            '(default %(default)s)')
+    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'),
+                       default=default['max_new_tokens'],
+                       help='longest VLM answer in tokens (default %(default)s)')
+    group.add_argument('--vlm-device', default=default['device'],
+                       help=f'transformers backend device: {DEVICE_HELP} (default %(default)s)')
     group.add_argument('--vlm-min-consecutive', type=arg_type('vlm.min_consecutive'),
-                       default=1, metavar='N',
-                       help='anomalous frames in a row before the VLM is asked (default 1)')
-    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'), default=5.0,
-                       metavar='SECONDS',
-                       help='pause after a VLM call before the next (default 5)')
-    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS, default='auto',
-                       help='structured output asked of an openai server (default auto: the '
-                            "answer's JSON schema, dropped if the server refuses it)")
-    group.add_argument('--vlm-clip-frames', type=int, default=1, metavar='N',
+                       default=default['min_consecutive'], metavar='N',
+                       help='anomalous frames in a row before the VLM is asked '
+                            '(default %(default)s)')
+    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'),
+                       default=default['cooldown'], metavar='SECONDS',
+                       help='pause after a VLM call before the next (default %(default)s)')
+    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS,
+                       default=default['response_format'],
+                       help='structured output asked of an openai server (default '
+                            "%(default)s: the answer's JSON schema, dropped if the server "
+                            'refuses it)')
+    group.add_argument('--vlm-clip-frames', type=int, default=default['clip_frames'],
+                       metavar='N',
                        help='send the last N camera frames (the current one included) as a '
-                            'clip (default 1)')
-    group.add_argument('--vlm-fixed-verdict', choices=VERDICTS, default='failure',
-                       help=argparse.SUPPRESS)
-    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'), default=0.0,
-                       help=argparse.SUPPRESS)
+                            'clip (default %(default)s)')
+    group.add_argument('--vlm-fixed-verdict', choices=VERDICTS,
+                       default=default['fixed_verdict'], help=argparse.SUPPRESS)
+    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'),
+                       default=default['fixed_delay'], help=argparse.SUPPRESS)
     group.add_argument('--task', default=None,
                        help='task description for the VLM (default: the one in the memory)')
 
@@ -107,9 +117,9 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.add_argument('demos', nargs='+', metavar='DEMOS', help='demonstration recordings')
     p.add_argument('-o', '--output', required=True, metavar='MEMORY',
                    help='memory file to write (.safetensors)')
-    p.add_argument('--image-topic', default='/camera/image_raw',
+    p.add_argument('--image-topic', default=DEFAULT_IMAGE_TOPIC,
                    help='image topic in the bags (default: %(default)s)')
-    p.add_argument('--joint-topic', default='/joint_states',
+    p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None,
                    help='LeRobot camera key (default: the first video feature); the memory '
@@ -147,7 +157,8 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         'time scaling (progress) (default: %(default)s)')
     p.add_argument('--pca', type=int, default=None, metavar='DIMS',
                    help='reduce patch features to DIMS by PCA fitted on the memory half')
-    p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
+    p.add_argument('--device', default=DEFAULT_DEVICE,
+                   help=f'{DEVICE_HELP} (default: %(default)s)')
     add_threads_argument(p)
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=_run_build_memory)
@@ -193,8 +204,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('-o', '--output', required=True, metavar='OUT', help='output folder')
     p.add_argument('--image-topic', default=None,
                    help="image topic in the bags (default: the memory's, else "
-                        '/camera/image_raw; another one is refused without --force-camera)')
-    p.add_argument('--joint-topic', default='/joint_states',
+                        f'{DEFAULT_IMAGE_TOPIC}; another one is refused without --force-camera)')
+    p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None,
                    help="LeRobot camera key (default: the memory's; another one is refused "
@@ -220,7 +231,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                    help='also run the VLM-only baseline (last five frames, no detector)')
     p.add_argument('--encoder-weights', default=None, metavar='PATH',
                    help='local directory with the encoder weights (hub encoders only)')
-    p.add_argument('--device', default='auto', help='cpu, cuda or auto (default: auto)')
+    p.add_argument('--device', default=DEFAULT_DEVICE,
+                   help=f'{DEVICE_HELP} (default: %(default)s)')
     add_threads_argument(p)
     p.add_argument('--jobs', type=int, default=1, metavar='N',
                    help='score episodes in N processes of one thread each; the results are '
@@ -289,7 +301,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--reference', action='store_true',
                    help='also time the published way (ot.emd2 in a loop over t)')
     add_threads_argument(p)
-    p.add_argument('--device', default='cpu', help='cpu or cuda')
+    p.add_argument('--device', default='cpu', help=f'{DEVICE_HELP} (default: %(default)s)')
     p.add_argument('--json', default=None, metavar='FILE', help='write results as JSON')
     p.set_defaults(func=_run_bench)
 
@@ -390,7 +402,6 @@ def build_parser() -> argparse.ArgumentParser:
         description='FIDeL failure monitor: offline tools. Build a memory of expert '
                     'demonstrations, replay recordings through the monitor, evaluate '
                     'against labels, benchmark, simulate.')
-    from fidel_ros import __version__
     parser.add_argument('--version', action='version', version=f'fidel_ros {__version__}')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     sub.required = True

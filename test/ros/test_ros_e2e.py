@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import time
 from pathlib import Path
 from typing import Any
@@ -128,7 +127,6 @@ def _settled(robot: Robot, n: int) -> bool:
 
 def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
                                                 tmp_path: Path) -> None:
-    from fidel_ros.runtime.pipeline import OnlinePipeline
     bag, frames, onset = episode
     onset_ns = START_NS + onset * PERIOD_NS
     domain = next_domain_id()
@@ -175,31 +173,8 @@ def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
         for proc in (monitor, bridge):
             assert proc.stop(timeout=10) == 0
             assert 'Traceback' not in proc.output()
-
-    # the node's scores are `fidel replay`'s for the same bag, over the frames the node scored
-    # in a row from the start (a drop changes what the tracked alignment saw); had DDS lost
-    # the first frame, the reference is the same pipeline started at the node's first frame
-    first = (_stamp(scores[0]) - START_NS) // PERIOD_NS
-    if first == 0:
-        from fidel_ros.tools.cli import main as fidel
-        out = tmp_path / 'replay'
-        assert fidel(['replay', str(bag), '--memory', str(memory_path), '-o', str(out),
-                      '--device', 'cpu', '--quiet']) == 0
-        with open(out / bag.name / 'scores.csv', newline='') as table:
-            replayed = {int(row['stamp_ns']): float(row['transport_cost'])
-                        for row in csv.DictReader(table)}
-    else:
-        pipeline = OnlinePipeline.from_memory_file(str(memory_path))
-        replayed = {START_NS + i * PERIOD_NS: pipeline.process(f, None, 0).transport_cost
-                    for i, f in enumerate(frames) if i >= first}
-    expected, got = [], []
-    for i, msg in enumerate(scores):
-        if _stamp(msg) != START_NS + (first + i) * PERIOD_NS:
-            break
-        expected.append(replayed[_stamp(msg)])
-        got.append(msg.transport_cost)
-    assert len(got) >= min(5, len(scores))
-    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+    # That these scores are `fidel replay`'s: test_live_and_replay_make_the_same_decisions,
+    # which controls the inputs (half speed, every joint state paired).
 
 
 def test_slow_vlm_does_not_delay_scores_and_shutdown_is_clean(memory_path: Path, episode: Any,
@@ -302,7 +277,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     domain = next_domain_id()
     with Robot(domain, memory_path) as robot, \
             _monitor(domain, tmp_path, memory_path, 'vlm.backend:=none', 'device:=cpu',
-                     'heatmap.enabled:=false') as monitor:
+                     'heatmap.enabled:=false', 'joint_slop_s:=0.09') as monitor:
         assert monitor.wait_output('monitoring', 90), monitor.output()
         # half speed, so that no frame is dropped and every one is compared
         player = _play(domain, tmp_path, bag, '--rate', '0.5')
@@ -310,7 +285,10 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
         assert wait_for(lambda: len(robot.scores) >= len(frames) and _accounted(robot), 30), \
             (len(robot.scores), robot.diag)
         diag = dict(robot.diag)
+        # the same inputs: no frame dropped or skipped, each paired with its own joint state
+        # (joint_slop_s: the node waits up to 90 ms for it, less than the 100 ms period)
         assert (int(diag['dropped']), int(diag['skipped'])) == (0, 0), diag
+        assert int(diag['without_joints']) == 0, diag
         with robot.lock:
             live = {_stamp(msg): msg for _, msg in robot.scores}
             events = [msg for _, msg in robot.events]
@@ -319,8 +297,8 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     assert sorted(live) == sorted(int(s) for s in offline['stamp_ns'])
     order = np.argsort(offline['stamp_ns'])
     stamps = [int(offline['stamp_ns'][i]) for i in order]
-    for column, field in (('score', 'score'), ('threshold', 'threshold'),
-                          ('transport_cost', 'transport_cost'), ('joint_score', 'joint_score')):
+    for column, field in (('joint_score', 'joint_score'), ('transport_cost', 'transport_cost'),
+                          ('score', 'score'), ('threshold', 'threshold')):
         np.testing.assert_allclose([getattr(live[s], field) for s in stamps],
                                    offline[column][order], rtol=1e-4, atol=1e-5,
                                    err_msg=column, equal_nan=True)
