@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import os
+import shutil
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -132,6 +133,26 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
+
+
+def staging_dir(out_dir: Path, name: str) -> Path:
+    """Where an episode is written until it is complete: a hidden sibling of its final
+    folder (names of LeRobot episodes hold their dataset: OUT/<dataset>/.<episode>.partial)."""
+    final = out_dir / name
+    return final.parent / f'.{final.name}.partial'
+
+
+def publish_episode(staging: Path, final: Path) -> None:
+    """Move a complete episode folder to its final name, replacing an older one whole."""
+    old = final.with_name(f'.{final.name}.old')
+    if old.exists():
+        shutil.rmtree(old)
+    if final.exists():
+        os.replace(final, old)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(staging, final)
+    if old.exists():
+        shutil.rmtree(old)
 
 
 def read_manifest(out_dir: str | Path) -> dict | None:

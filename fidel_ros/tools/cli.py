@@ -139,6 +139,11 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--jobs', type=int, default=1, metavar='N',
                    help='score episodes in N processes of one thread each; the results are '
                         'those of a serial run (default: %(default)s)')
+    p.add_argument('--ray', default=None, metavar='ADDRESS', dest='ray_address',
+                   help="score episodes as Ray tasks: 'local' starts Ray on this machine "
+                        "(--jobs CPUs, default all), else a cluster's address ('auto', "
+                        'ray://HOST:10001) whose nodes read EPISODES and --memory at the same '
+                        'paths; needs pip install -r requirements/ray.txt')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     add_vlm_arguments(p)
     p.set_defaults(func=_run_replay)
@@ -165,7 +170,7 @@ def _run_replay(args: argparse.Namespace) -> int:
         state_key=args.state_key, task=args.task, labels=args.labels, video=args.video,
         bag=args.bag, vlm_baseline=args.vlm_baseline, vlm=_vlm_settings(args),
         vlm_min_consecutive=args.vlm_min_consecutive, vlm_cooldown_s=args.vlm_cooldown,
-        jobs=args.jobs, quiet=args.quiet)
+        jobs=args.jobs, ray_address=args.ray_address, quiet=args.quiet)
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:

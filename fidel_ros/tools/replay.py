@@ -35,13 +35,15 @@ from fidel_ros.io.bags import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
 from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, RESULT_COLUMNS,
-                                  ResultWriter, SCORES_FILE, write_json_atomic)
+                                  ResultWriter, SCORES_FILE, publish_episode, staging_dir,
+                                  write_json_atomic)
 from fidel_ros.io.storage import episode_storage, resolve_input, storage_mismatch
 from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
 from fidel_ros.tools.plots import annotate, plot_episode, write_heatmap_video
+from fidel_ros.tools.replay_ray import RayReplay
 
 
 @dataclass(frozen=True)
@@ -83,26 +85,6 @@ class EpisodeReplay:
     vlm_calls: int = 0
     mean_latency_ms: float = float('nan')
     status: str = 'complete'
-
-
-def staging_dir(out_dir: Path, name: str) -> Path:
-    """Where an episode is written until it is complete: a hidden sibling of its final
-    folder (names of LeRobot episodes hold their dataset: OUT/<dataset>/.<episode>.partial)."""
-    final = out_dir / name
-    return final.parent / f'.{final.name}.partial'
-
-
-def publish_episode(staging: Path, final: Path) -> None:
-    """Move a complete episode folder to its final name, replacing an older one whole."""
-    old = final.with_name(f'.{final.name}.old')
-    if old.exists():
-        shutil.rmtree(old)
-    if final.exists():
-        os.replace(final, old)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(staging, final)
-    if old.exists():
-        shutil.rmtree(old)
 
 
 def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
@@ -313,13 +295,15 @@ def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Pat
            labels: str | None = None, video: bool = False, bag: bool = False,
            vlm_baseline: bool = False, vlm: Mapping[str, Any] | None = None,
            vlm_min_consecutive: int = 1, vlm_cooldown_s: float = 5.0, jobs: int = 1,
-           quiet: bool = False) -> int:
+           ray_address: str | None = None, quiet: bool = False) -> int:
     """Replay recordings through the monitor's decision path into OUT; returns the exit
     status (0, or 1 when an episode scored no frame; 128 + N when signal N stopped it).
 
     ``vlm`` holds semantic-filter settings by their node parameter names without the
     ``vlm.`` prefix (backend, url, model, timeout, on_error, ...; see
     fidel_ros.semantic.VLM_PARAMETERS); empty: no VLM, every anomaly is a failure.
+    ``ray_address`` scores the episodes as Ray tasks (fidel_ros.tools.replay_ray): 'local'
+    starts an instance of ``jobs`` CPUs (1: all of this machine's), else a cluster's address.
     """
     settings = ReplaySettings(
         memory=str(memory), output=str(output), search=search, threshold_rule=threshold_rule,
@@ -331,7 +315,8 @@ def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Pat
     with _StopSignals():
         try:
             return _replay([str(e) for e in episodes], settings, jobs=jobs,
-                           episode_selection=episode_selection, state_key=state_key)
+                           episode_selection=episode_selection, state_key=state_key,
+                           ray_address=ray_address)
         except Interrupted as stop:
             print(f'fidel replay: stopped by {signal.Signals(stop.signum).name}: complete '
                   f'episodes are kept, the others are marked incomplete in '
@@ -409,7 +394,8 @@ def _replay_in_worker(task: tuple[ReplaySettings, str, str | None, EpisodeSource
 
 
 def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
-            episode_selection: str | None, state_key: str) -> int:
+            episode_selection: str | None, state_key: str,
+            ray_address: str | None = None) -> int:
     sources = find_episodes(episodes, state_key=state_key,
                             episodes=parse_episode_selection(episode_selection))
     if jobs < 1:
@@ -435,9 +421,14 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     write_json_atomic(out_dir / MANIFEST_FILE, _manifest(settings.memory, 'running', entries))
     summaries: list[EpisodeReplay] = []
     status = 'interrupted'
-    pool = None
+    pool = ray_run = None
     try:
-        if jobs > 1:
+        if ray_address is not None:
+            runner.close()
+            ray_run = RayReplay(ray_address, num_cpus=jobs if jobs > 1 else None)
+            results = ray_run.imap(_replay_in_worker, [(settings, image_topic, camera, source)
+                                                       for source in sources])
+        elif jobs > 1:
             # Workers are spawned, not forked: a fork of a process whose OpenMP pool is
             # running can deadlock. Each runs one thread; results come back in order.
             runner.close()
@@ -468,6 +459,8 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
             else:
                 pool.terminate()
             pool.join()
+        if ray_run is not None:
+            ray_run.close()
         runner.close()
         done = [n for n, e in entries.items() if e.get('status') == 'complete']
         _write_combined(out_dir, done)

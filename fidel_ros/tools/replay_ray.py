@@ -1,0 +1,150 @@
+"""`fidel replay --ray ADDRESS`: episodes as Ray tasks, for datasets beyond one machine.
+
+Each episode is one task (one CPU, one thread) that runs the `--jobs` worker function into
+a scratch folder on its node and returns the episode's summary and folder (a tar) to the
+driver, which publishes it into OUT as a serial run does: OUT is only on the driver's
+disk. Every node must have fidel_ros installed and read the episodes, the memory and the
+labels at the same paths as the driver (shared storage, or a local instance).
+
+The run owns its Ray connection: 'local' starts an instance on this machine, any other
+address joins a running cluster ('auto', 'ray://HOST:10001'); both end with the run, so a
+run's workers (and the runner each builds once) never serve another run.
+"""
+
+from __future__ import annotations
+
+import atexit
+from dataclasses import replace
+import io
+import logging
+from pathlib import Path
+import shutil
+import tarfile
+import tempfile
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
+
+from fidel_ros.io.results import publish_episode, staging_dir
+
+if TYPE_CHECKING:
+    from fidel_ros.io.bags import EpisodeSource
+    from fidel_ros.tools.replay import EpisodeReplay, ReplaySettings
+
+    ReplayTask = tuple[ReplaySettings, str, str | None, EpisodeSource]
+
+LOCAL = 'local'
+INSTALL_HINT = 'pip install -r requirements/ray.txt'
+
+
+class RayReplayError(ValueError):
+    """Ray is missing, or the cluster cannot be reached; the message says how to fix it."""
+
+
+def _import_ray() -> Any:
+    try:
+        import ray  # an optional extra, and slow to import: only for --ray
+    except ImportError as error:
+        raise RayReplayError(f'--ray needs the ray package ({error}): {INSTALL_HINT}') from None
+    return ray
+
+
+# This process's scratch folder when it is a Ray worker: the runner it builds on its first
+# episode keeps its output folder, so every episode it replays lands here.
+_SCRATCH: list[Path] = []
+
+
+def _scratch() -> Path:
+    if not _SCRATCH:
+        _SCRATCH.append(Path(tempfile.mkdtemp(prefix='fidel-replay-ray-')))
+        atexit.register(shutil.rmtree, _SCRATCH[0], ignore_errors=True)
+    return _SCRATCH[0]
+
+
+def _pack(folder: Path) -> bytes:
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode='w') as tar:
+        tar.add(folder, arcname='.')
+    return buffer.getvalue()
+
+
+def _unpack(archive: bytes, folder: Path) -> None:
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(folder, filter='data')
+
+
+def _replay_on_node(replay_one: Callable[[ReplayTask], EpisodeReplay],
+                    task: ReplayTask) -> tuple[EpisodeReplay, bytes]:
+    """A Ray task: one episode replayed into this node's scratch folder, sent back whole."""
+    settings, image_topic, camera, source = task
+    scratch = _scratch()
+    summary = replay_one((replace(settings, output=str(scratch)), image_topic, camera, source))
+    folder = scratch / source.name
+    try:
+        return summary, _pack(folder)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _first_line(error: BaseException) -> str:
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else type(error).__name__
+
+
+class RayReplay:
+    """A Ray connection for one replay: `imap` is the counterpart of `Pool.imap` that also
+    brings each episode's folder back into OUT; `close` cancels what is still running and
+    ends the connection (and a local instance)."""
+
+    def __init__(self, address: str, num_cpus: int | None = None) -> None:
+        self.ray = _import_ray()
+        if self.ray.is_initialized():
+            raise RayReplayError('--ray: Ray is already initialized in this process; a replay '
+                                 'connects on its own (call ray.shutdown() first)')
+        options: dict[str, Any] = {'log_to_driver': False, 'logging_level': logging.ERROR}
+        if address == LOCAL:
+            options.update(address=LOCAL, num_cpus=num_cpus, include_dashboard=False)
+        else:
+            options.update(address=address)
+        try:
+            self.ray.init(**options)
+        except (ConnectionError, RuntimeError, ValueError) as error:
+            raise RayReplayError(f'--ray {address}: cannot start or reach Ray '
+                                 f'({_first_line(error)}); give "local", "auto" or '
+                                 'ray://HOST:10001') from None
+        self._pending: list[Any] = []
+
+    def imap(self, replay_one: Callable[[ReplayTask], EpisodeReplay],
+             tasks: Sequence[ReplayTask]) -> Iterator[EpisodeReplay]:
+        """Submit every episode now; yield their summaries in order, each once its folder
+        is published in OUT (the task's settings.output)."""
+        remote = self.ray.remote(num_cpus=1)(_replay_on_node)
+        self._pending = [remote.remote(replay_one, task) for task in tasks]
+        return self._collect(tasks)
+
+    def _collect(self, tasks: Sequence[ReplayTask]) -> Iterator[EpisodeReplay]:
+        for task in tasks:
+            settings, source = task[0], task[3]
+            try:
+                summary, archive = self.ray.get(self._pending[0])
+            except self.ray.exceptions.RayTaskError as error:
+                # The episode's own error (a bad memory, an unreadable episode), not the
+                # remote traceback: the command prints it as one line.
+                cause = error.cause
+                raise (cause if isinstance(cause, Exception) else error) from error
+            self._pending.pop(0)
+            out_dir = Path(settings.output)
+            staging = staging_dir(out_dir, source.name)
+            _unpack(archive, staging)
+            publish_episode(staging, out_dir / source.name)
+            yield summary
+
+    def close(self) -> None:
+        """Cancel the episodes not yet collected and disconnect (stopping a local instance)."""
+        for ref in self._pending:
+            self.ray.cancel(ref, force=True)
+        self._pending = []
+        if self.ray.is_initialized():
+            self.ray.shutdown()
+

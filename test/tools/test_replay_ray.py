@@ -1,0 +1,66 @@
+"""`fidel replay --ray ADDRESS`: episodes as Ray tasks (a real local Ray instance of two
+CPUs) give exactly the rows of a serial run, written into the same OUT layout."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import ray
+
+from fidel_ros.io.labels import read_labels
+from fidel_ros.io.results import read_manifest
+from fidel_ros.tools.cli import main
+
+# Wall-clock time per frame: the only column that may differ between two runs.
+TIMING_COLUMNS = {'latency_ms'}
+
+
+def _rows(path):
+    with path.open() as handle:
+        return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS}
+                for row in csv.DictReader(handle)]
+
+
+def test_ray_replay_equals_serial(toy_scenarios, small_memory_path, tmp_path, capsys):
+    labels = toy_scenarios / 'labels.csv'
+    outputs = {}
+    for name, extra in (('serial', []), ('ray', ['--ray', 'local', '--jobs', '2'])):
+        out = tmp_path / name
+        code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(small_memory_path),
+                     '-o', str(out), '--labels', str(labels), '--quiet', '--device', 'cpu']
+                    + extra)
+        assert code == 0
+        outputs[name] = out
+    captured = capsys.readouterr()
+    assert captured.out.count('replayed 5 episode(s)') == 2
+    assert 'Traceback' not in captured.err
+    assert not ray.is_initialized()  # the run shut down the instance it started
+
+    serial, on_ray = outputs['serial'], outputs['ray']
+    assert len(_rows(serial / 'scores.csv')) == sum(len(lab) for lab in
+                                                    read_labels(labels).values()) > 0
+    assert _rows(on_ray / 'scores.csv') == _rows(serial / 'scores.csv')  # same order too
+    manifests = read_manifest(serial), read_manifest(on_ray)
+    assert manifests[1]['status'] == 'complete'
+    assert manifests[1]['episodes'] == manifests[0]['episodes']
+    for episode in read_labels(labels):
+        assert manifests[1]['episodes'][episode]['status'] == 'complete'
+        assert _rows(on_ray / episode / 'scores.csv') == _rows(serial / episode / 'scores.csv')
+        assert (on_ray / episode / 'plot.png').stat().st_size > 1000
+    assert sorted(p.name for p in on_ray.iterdir()) == sorted(p.name for p in serial.iterdir())
+    assert not list(on_ray.glob('.*'))  # every staging folder was published
+
+
+def test_ray_replay_without_ray_is_one_line(toy_scenarios, small_memory_path, tmp_path,
+                                            capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, 'ray', None)  # `import ray` raises ImportError
+    code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(small_memory_path),
+                 '-o', str(tmp_path / 'out'), '--quiet', '--device', 'cpu', '--ray', 'local'])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert 'Traceback' not in err and err.count('\n') == 1
+    assert err.startswith('fidel replay: error: --ray needs the ray package')
+    assert 'pip install -r requirements/ray.txt' in err
