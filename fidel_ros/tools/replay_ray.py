@@ -19,8 +19,10 @@ import io
 import logging
 from pathlib import Path
 import shutil
+import signal
 import tarfile
 import tempfile
+import threading
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from fidel_ros.io.results import publish_episode, staging_dir
@@ -107,12 +109,20 @@ class RayReplay:
             options.update(address=LOCAL, num_cpus=num_cpus, include_dashboard=False)
         else:
             options.update(address=address)
+        # ray.init replaces the SIGTERM (and its core worker the SIGINT) handler: the run's
+        # own handlers are put back, so that a signal still marks the manifest.
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            handlers = {n: signal.getsignal(n) for n in (signal.SIGINT, signal.SIGTERM)}
         try:
             self.ray.init(**options)
         except (ConnectionError, RuntimeError, ValueError) as error:
             raise RayReplayError(f'--ray {address}: cannot start or reach Ray '
                                  f'({_first_line(error)}); give "local", "auto" or '
                                  'ray://HOST:10001') from None
+        finally:
+            for signum, handler in handlers.items():
+                signal.signal(signum, handler)
         self._pending: list[Any] = []
 
     def imap(self, replay_one: Callable[[ReplayTask], EpisodeReplay],
@@ -127,7 +137,7 @@ class RayReplay:
         for task in tasks:
             settings, source = task[0], task[3]
             try:
-                summary, archive = self.ray.get(self._pending[0])
+                summary, archive = self._get(self._pending[0])
             except self.ray.exceptions.RayTaskError as error:
                 # The episode's own error (a bad memory, an unreadable episode), not the
                 # remote traceback: the command prints it as one line.
@@ -139,6 +149,29 @@ class RayReplay:
             _unpack(archive, staging)
             publish_episode(staging, out_dir / source.name)
             yield summary
+
+    def _get(self, ref: Any) -> Any:
+        """ray.get, with SIGINT and SIGTERM only noted while Ray waits and then handed to
+        the handlers of the run: one raised inside Ray's wait comes out as a bare
+        KeyboardInterrupt, which no longer says which signal stopped the run."""
+        caught: list[int] = []
+        saved = {}
+        if threading.current_thread() is threading.main_thread():
+            saved = {n: signal.signal(n, lambda signum, frame: caught.append(signum))
+                     for n in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            while not caught and not self.ray.wait([ref], timeout=0.1)[0]:
+                pass
+        finally:
+            for signum, handler in saved.items():
+                signal.signal(signum, handler)
+        if caught:
+            handler = saved[caught[0]]
+            if callable(handler):
+                handler(caught[0], None)  # the run's handler raises Interrupted
+            else:
+                signal.raise_signal(caught[0])  # the default action
+        return self.ray.get(ref)
 
     def close(self) -> None:
         """Cancel the episodes not yet collected and disconnect (stopping a local instance)."""

@@ -64,3 +64,47 @@ def test_ray_replay_without_ray_is_one_line(toy_scenarios, small_memory_path, tm
     assert 'Traceback' not in err and err.count('\n') == 1
     assert err.startswith('fidel replay: error: --ray needs the ray package')
     assert 'pip install -r requirements/ray.txt' in err
+
+
+def test_interrupted_ray_replay_marks_the_rest(toy_scenarios, small_memory_path, tmp_path):
+    """SIGTERM once an episode is published: outstanding tasks are cancelled, Ray is shut
+    down, and the manifest marks every episode that did not arrive as incomplete."""
+    out = tmp_path / 'out'
+    names = sorted(read_labels(toy_scenarios / 'labels.csv'))
+    # A VLM of 0.4 s per call (the baseline asks every 5th frame) keeps the tasks running.
+    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1'}
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'fidel_ros.tools.cli', 'replay', str(toy_scenarios / 'tests'),
+         '--memory', str(small_memory_path), '-o', str(out), '--quiet', '--device', 'cpu',
+         '--ray', 'local', '--jobs', '2', '--vlm-baseline', '--vlm', 'fixed',
+         '--vlm-fixed-verdict', 'benign', '--vlm-fixed-delay', '0.4', '--vlm-cooldown', '0',
+         '--vlm-timeout', '5'],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            manifest = read_manifest(out)
+            if manifest and manifest['status'] == 'running' and any(
+                    e.get('status') == 'complete' for e in manifest['episodes'].values()):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, 'the replay ended before it could be interrupted'
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert 'stopped by SIGTERM' in err and 'Traceback' not in err
+
+    manifest = read_manifest(out)
+    assert manifest['status'] == 'interrupted'
+    status = {n: e['status'] for n, e in manifest['episodes'].items()}
+    complete = [n for n in names if status[n] == 'complete']
+    assert complete and len(complete) < len(names)
+    assert [status[n] for n in names[len(complete):]][0] == 'interrupted'
+    assert all(status[n] == 'pending' for n in names[len(complete) + 1:])
+    for n in names:  # only what arrived was published
+        assert (out / n / 'scores.csv').is_file() == (n in complete)
+    with (out / 'scores.csv').open() as handle:
+        assert {row['episode'] for row in csv.DictReader(handle)} == set(complete)
