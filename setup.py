@@ -20,7 +20,7 @@ setup(
     maintainer_email='fidel@example.com',
     description='FIDeL failure monitor for imitation-learning robots (ROS 2 Jazzy).',
     license='Apache-2.0',
-    extras_require={'test': ['pytest'], 'ray': ['ray==2.60.0']},
+    extras_require={'test': ['pytest'], 'ray': ['ray[client]==2.60.0']},
     entry_points={
         'console_scripts': [
             'monitor = fidel_ros.ros.monitor:main',

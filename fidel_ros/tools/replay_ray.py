@@ -20,6 +20,7 @@ import logging
 from pathlib import Path
 import shutil
 import signal
+import socket
 import tarfile
 import tempfile
 import threading
@@ -89,6 +90,19 @@ def _replay_on_node(replay_one: Callable[[ReplayTask], EpisodeReplay],
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def _check_reachable(address: str) -> None:
+    """An address HOST:PORT (or ray://HOST:PORT) where nothing answers fails at once: Ray
+    would retry it for ever."""
+    host, colon, port = address.removeprefix('ray://').rpartition(':')
+    if not colon or not port.isdigit():
+        return  # 'auto', or Ray says what is wrong with it
+    try:
+        socket.create_connection((host.strip('[]'), int(port)), timeout=5).close()
+    except OSError as error:
+        raise RayReplayError(f'--ray {address}: nothing answers at {host}:{port} ({error}); '
+                             'start the cluster (ray start --head) or give its address') from None
+
+
 def _first_line(error: BaseException) -> str:
     lines = str(error).strip().splitlines()
     return lines[0] if lines else type(error).__name__
@@ -108,6 +122,7 @@ class RayReplay:
         if address == LOCAL:
             options.update(address=LOCAL, num_cpus=num_cpus, include_dashboard=False)
         else:
+            _check_reachable(address)
             options.update(address=address)
         # ray.init replaces the SIGTERM (and its core worker the SIGINT) handler: the run's
         # own handlers are put back, so that a signal still marks the manifest.
@@ -180,4 +195,3 @@ class RayReplay:
         self._pending = []
         if self.ray.is_initialized():
             self.ray.shutdown()
-

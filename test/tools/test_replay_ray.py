@@ -66,6 +66,19 @@ def test_ray_replay_without_ray_is_one_line(toy_scenarios, small_memory_path, tm
     assert 'pip install -r requirements/ray.txt' in err
 
 
+def test_ray_replay_at_an_address_nothing_answers_is_one_line(toy_scenarios, small_memory_path,
+                                                              tmp_path, capsys):
+    for address in ('127.0.0.1:1', 'ray://127.0.0.1:1'):
+        code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(small_memory_path),
+                     '-o', str(tmp_path / 'out'), '--quiet', '--device', 'cpu', '--ray', address])
+        assert code == 2
+        err = capsys.readouterr().err
+        assert 'Traceback' not in err and err.count('\n') == 1
+        assert err.startswith(f'fidel replay: error: --ray {address}: nothing answers at '
+                              '127.0.0.1:1') and 'ray start --head' in err
+    assert not ray.is_initialized()
+
+
 def test_interrupted_ray_replay_marks_the_rest(toy_scenarios, small_memory_path, tmp_path):
     """SIGTERM once an episode is published: outstanding tasks are cancelled, Ray is shut
     down, and the manifest marks every episode that did not arrive as incomplete."""
