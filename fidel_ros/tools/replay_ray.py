@@ -36,6 +36,8 @@ if TYPE_CHECKING:
 
 LOCAL = 'local'
 INSTALL_HINT = 'pip install -r requirements/ray.txt'
+NODE_HINT = ('every node needs fidel_ros and ray installed, and the episodes and the memory '
+             'at the paths the driver was given')
 
 
 class RayReplayError(ValueError):
@@ -153,11 +155,15 @@ class RayReplay:
             settings, source = task[0], task[3]
             try:
                 summary, archive = self._get(self._pending[0])
-            except self.ray.exceptions.RayTaskError as error:
-                # The episode's own error (a bad memory, an unreadable episode), not the
-                # remote traceback: the command prints it as one line.
-                cause = error.cause
-                raise (cause if isinstance(cause, Exception) else error) from error
+            except self.ray.exceptions.RayError as error:
+                cause = getattr(error, 'cause', None)
+                if isinstance(cause, Exception) and \
+                        not isinstance(cause, self.ray.exceptions.RayError):
+                    # the episode's own error (an unreadable episode, say), as a serial run
+                    # raises it, rather than the remote traceback
+                    raise cause from error
+                raise RayReplayError(f'episode {source.name}: its Ray task failed '
+                                     f'({_first_line(cause or error)}); {NODE_HINT}') from error
             self._pending.pop(0)
             out_dir = Path(settings.output)
             staging = staging_dir(out_dir, source.name)
