@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+import threading
 from typing import Any
 
 import numpy as np
@@ -14,6 +15,19 @@ from fidel_ros.core.heatmap import overlay_values as overlay_heatmap  # noqa: F4
 
 # matplotlib (0.6 s) and PyAV (0.1 s) are imported where they are used: most importers of
 # this module (replay, the monitor) need neither before their first frame.
+
+
+def preload() -> None:
+    """Import matplotlib on a background thread: replay calls this before its first frame,
+    so the 0.5 s import runs on the second core while the encoder (which releases the GIL)
+    works, instead of delaying the first plot."""
+    threading.Thread(target=_import_matplotlib, name='fidel-preload', daemon=True).start()
+
+
+def _import_matplotlib() -> None:
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+    import matplotlib.patches  # noqa: F401
 
 
 def _figure(width: float, height: float, dpi: int) -> Any:

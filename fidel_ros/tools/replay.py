@@ -44,7 +44,7 @@ from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
-from fidel_ros.tools.plots import annotate, plot_episode, write_heatmap_video
+from fidel_ros.tools.plots import annotate, plot_episode, preload, write_heatmap_video
 from fidel_ros.tools.replay_ray import RayReplay
 
 
@@ -388,6 +388,7 @@ def _replay_in_worker(task: tuple[ReplaySettings, str, str | None, EpisodeSource
     settings, image_topic, camera, source = task
     if not _WORKER:
         set_threads(1)
+        preload()
         runner = _Runner(settings, image_topic, camera)
         multiprocessing.util.Finalize(None, runner.close, exitpriority=10)
         _WORKER['runner'] = runner
@@ -399,6 +400,7 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
             ray_address: str | None = None) -> int:
     sources = find_episodes(episodes, state_key=state_key,
                             episodes=parse_episode_selection(episode_selection))
+    preload()  # the plots' matplotlib, while the first episode is scored
     if jobs < 1:
         raise ToolError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))
