@@ -25,7 +25,7 @@ from fidel_ros.errors import CoreError
 from fidel_ros.core import encoder_runtime
 from fidel_ros.core.device import DeviceError, resolve_device
 from fidel_ros.core.encoder_runtime import RuntimeUnavailableError
-from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
+from fidel_ros.core.images import compressed_to_rgb, rgb_to_jpeg
 
 DEFAULT_ENCODER = 'efficientnet-lite0'
 

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from fidel_ros.core.conformal import Thresholds
-from fidel_ros.io.images import check_rgb
+from fidel_ros.core.images import check_rgb
 
 # Deviation (in calibrated rho units) drawn at full colour when h_space is not finite.
 DEFAULT_Z_MAX = 6.0

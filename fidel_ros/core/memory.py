@@ -28,7 +28,7 @@ from safetensors.torch import save_file
 from fidel_ros import __version__
 from fidel_ros.core.conformal import STATE_FORMAT, Thresholds
 from fidel_ros.core.encoders import EncoderError, PCAReducer
-from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
+from fidel_ros.core.images import compressed_to_rgb, rgb_to_jpeg
 
 from fidel_ros.errors import CoreError
 

@@ -7,13 +7,13 @@ and registered with rosbags; no ROS installation is needed.
 """
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
-from fidel_ros.runtime.pipeline import FrameResult
-from fidel_ros.ros.conversions import score_fields
+from fidel_ros.io.results import score_fields
 
 NODE_NAMESPACE = '/fidel'
 
@@ -61,9 +61,9 @@ class OutputBag:
                                                      nanosec=stamp_ns % 10**9)
         return types['std_msgs/msg/Header'](stamp=stamp, frame_id=frame_id)
 
-    def write(self, result: FrameResult, failure: bool, overlay_rgb: np.ndarray | None,
+    def write(self, result: Any, failure: bool, overlay_rgb: np.ndarray | None,
               frame_id: str = 'camera') -> None:
-        """One frame's outputs, the fields the live node publishes."""
+        """One frame's outputs (``result``: a runtime FrameResult), as the live node publishes."""
         last, self._last_stamp_ns = self._last_stamp_ns, result.stamp_ns
         elapsed_s = (result.stamp_ns - last) / 1e9 if last and result.stamp_ns > last else 0.0
         fields = score_fields(result, elapsed_s, result.latency_s)

@@ -256,3 +256,24 @@ def read_results(path: str | Path, episodes: Iterable[str] | None = None
         else:
             out[name] = np.array(values, dtype=np.float64)
     return out
+
+
+def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, Any]:
+    """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike.
+
+    ``result`` is a pipeline FrameResult: its ``score`` and ``threshold`` are what the
+    active rule compares, as in the message and in scores.csv.
+    """
+    return dict(
+        rule=str(result.rule), score=float(result.score), threshold=float(result.threshold),
+        transport_cost=float(result.transport_cost),
+        transport_cost_mean=float(result.mean), memory_step=int(result.t_min),
+        progress=float(result.progress), patch_fraction=float(result.patch_fraction),
+        patch_fraction_threshold=float(result.patch_fraction_threshold),
+        joint_score=float(result.joint_score), elapsed_s=float(elapsed_s),
+        anomaly=bool(result.anomaly), anomaly_cp_fused=bool(result.anomaly_cp_fused),
+        anomaly_cp_time=bool(result.anomaly_cp_time),
+        anomaly_cp_space=bool(result.anomaly_cp_space),
+        anomaly_gaussian=bool(result.anomaly_gaussian),
+        anomaly_global_quantile=bool(result.anomaly_global_quantile),
+        latency_s=float(latency_s))

@@ -5,16 +5,17 @@ from __future__ import annotations
 import array
 from typing import Any
 
+from fidel_msgs.msg import AnomalyScore, FailureEvent
 import numpy as np
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Header
 
 from fidel_ros.io.images import image_msg_to_rgb, rgb_to_image_fields, rgb_to_jpeg
+from fidel_ros.io.results import score_fields  # noqa: F401 (the fields, shared with bags)
 
 __all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'image_msg_to_rgb',
            'joint_positions', 'order_joints', 'score_fields', 'score_msg',
            'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
-
-# The message classes are imported where used: fidel_ros.io.output_bag takes score_fields
-# from here to write bags with rosbags alone, on machines without ROS.
 
 # FailureEvent.VERDICT_* values
 VERDICT_CODES = {'failure': 1, 'benign': 2}
@@ -27,7 +28,6 @@ def header_stamp_ns(header: Any) -> int:
 
 def copy_header(header: Any) -> Any:
     """A fresh std_msgs/Header with the same stamp and frame_id."""
-    from std_msgs.msg import Header
     out = Header(frame_id=str(header.frame_id))
     out.stamp.sec = int(header.stamp.sec)
     out.stamp.nanosec = int(header.stamp.nanosec)
@@ -36,7 +36,6 @@ def copy_header(header: Any) -> Any:
 
 def rgb_to_image_msg(rgb: np.ndarray, header: Any) -> Any:
     """A sensor_msgs/Image (rgb8) holding ``rgb``, with a copy of ``header``."""
-    from sensor_msgs.msg import Image
     fields = rgb_to_image_fields(rgb, 'rgb8')
     msg = Image(header=copy_header(header), height=int(fields['height']),
                 width=int(fields['width']), encoding='rgb8', is_bigendian=0,
@@ -71,36 +70,13 @@ def order_joints(positions: np.ndarray, names: tuple[str, ...],
     return positions
 
 
-def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, Any]:
-    """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike.
-
-    ``result`` is a pipeline FrameResult: its ``score`` and ``threshold`` are what the
-    active rule compares, as in the message and in scores.csv.
-    """
-    return dict(
-        rule=str(result.rule), score=float(result.score), threshold=float(result.threshold),
-        transport_cost=float(result.transport_cost),
-        transport_cost_mean=float(result.mean), memory_step=int(result.t_min),
-        progress=float(result.progress), patch_fraction=float(result.patch_fraction),
-        patch_fraction_threshold=float(result.patch_fraction_threshold),
-        joint_score=float(result.joint_score), elapsed_s=float(elapsed_s),
-        anomaly=bool(result.anomaly), anomaly_cp_fused=bool(result.anomaly_cp_fused),
-        anomaly_cp_time=bool(result.anomaly_cp_time),
-        anomaly_cp_space=bool(result.anomaly_cp_space),
-        anomaly_gaussian=bool(result.anomaly_gaussian),
-        anomaly_global_quantile=bool(result.anomaly_global_quantile),
-        latency_s=float(latency_s))
-
-
 def score_msg(header: Any, fields: dict[str, Any]) -> Any:
     """fidel_msgs/AnomalyScore with a copy of the frame's header."""
-    from fidel_msgs.msg import AnomalyScore
     return AnomalyScore(header=copy_header(header), **fields)
 
 
 def compressed_image_msg(rgb: np.ndarray, header: Any, quality: int = 85) -> Any:
     """A sensor_msgs/CompressedImage (JPEG) of ``rgb`` with a copy of ``header``."""
-    from sensor_msgs.msg import CompressedImage
     msg = CompressedImage(header=copy_header(header), format='jpeg')
     msg.data = array.array('B', rgb_to_jpeg(rgb, quality))
     return msg
@@ -111,7 +87,6 @@ def event_msg(header: Any, verdict: str, ok: bool, score: float, memory_step: in
               current_rgb: np.ndarray | None = None, reference_rgb: np.ndarray | None = None,
               heatmap_rgb: np.ndarray | None = None, difference: str = '') -> Any:
     """fidel_msgs/FailureEvent with JPEG images; images that are None stay empty."""
-    from fidel_msgs.msg import FailureEvent
     msg = FailureEvent(
         header=copy_header(header), verdict=VERDICT_CODES.get(verdict, 0), ok=bool(ok),
         score=float(score), memory_step=int(memory_step), explanation=str(explanation),
