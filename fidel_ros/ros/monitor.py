@@ -719,16 +719,14 @@ class _MonitorMixin:
 
     def _confirm_failure(self, reason: str) -> None:
         """A failure the node itself finds (no usable frame for input_timeout_s)."""
-        decisions = self._decisions
+        stamp, decisions = self._node_ns(), self._decisions
         if decisions is not None:
-            decisions.confirm(self._node_ns(), reason)
+            decisions.confirm(stamp, reason)  # calls _on_failure on the rising edge
             return
-        with self._lock:
-            if not self._latch.confirm(self._node_ns()):
-                return
-            self._stop_reason = reason
-            self._counters.failures += 1
-        self._publish_failure()
+        with self._lock:  # deactivated meanwhile: the latch is still the node's
+            edge = self._latch.confirm(stamp)
+        if edge:
+            self._on_failure(stamp, reason, None)
 
     def _on_verdict(self, request: Any, verdict: Any, confirmed: bool) -> None:
         """Every verdict of the current episode: an event on ~/events."""

@@ -110,8 +110,9 @@ class DecisionPath:
         self._lock = threading.Lock()
         self._recent: deque[np.ndarray] = deque(maxlen=RECENT_FRAMES)
         self._reset_pipeline = True  # a new path starts a new episode
-        # the verdict a synchronous worker gave within submit(): (request, verdict, confirmed)
-        self._sync_verdict: tuple[DecisionRequest, Verdict, bool] | None = None
+        # The verdict given on the stepping thread itself (no VLM, a synchronous worker):
+        # (request, verdict, confirmed). Thread-local, so a threaded worker's never shows.
+        self._answered = threading.local()
         if worker is not None:
             worker.on_verdict = self._take_verdict
 
@@ -157,13 +158,13 @@ class DecisionPath:
                 current_rgb=rgb, heatmap_rgb=decision.overlay, stamp_ns=result.stamp_ns,
                 score=result.transport_cost, recent_rgb=recent, t_min=result.t_min,
                 episode=episode, context=context)
-            self._sync_verdict = None
+            self._answered.value = None
             if self.worker is None:
                 self._take_verdict(decision.request, NO_VLM)
             else:
                 self.worker.submit(decision.request)
             # No VLM or a synchronous worker: answered (and maybe latched) by now.
-            answered, self._sync_verdict = self._sync_verdict, None
+            answered = self._answered.value
             if answered is not None and answered[0] is decision.request:
                 decision.verdict, decision.confirmed = answered[1], answered[2]
         elif not result.anomaly and self.worker is not None:
@@ -202,6 +203,6 @@ class DecisionPath:
                       else f'VLM: {verdict.explanation}')
             confirmed = self.confirm(int(request.stamp_ns or 0), reason, request.context,
                                      request.episode)
-        self._sync_verdict = (request, verdict, confirmed)
+        self._answered.value = (request, verdict, confirmed)
         if self.on_verdict is not None:
             self.on_verdict(request, verdict, confirmed)

@@ -343,6 +343,7 @@ class _Runner:
     def __init__(self, settings: ReplaySettings, image_topic: str | None,
                  camera: str | None) -> None:
         self.settings, self.image_topic, self.camera = settings, image_topic, camera
+        preload()  # the plots' matplotlib, while the pipeline loads and the first episode runs
         # a bad VLM setting fails before the encoder loads
         self.filter: SemanticFilter | None = filter_from_config(dict(settings.vlm))
         try:
@@ -388,7 +389,6 @@ def _replay_in_worker(task: tuple[ReplaySettings, str, str | None, EpisodeSource
     settings, image_topic, camera, source = task
     if not _WORKER:
         set_threads(1)
-        preload()
         runner = _Runner(settings, image_topic, camera)
         multiprocessing.util.Finalize(None, runner.close, exitpriority=10)
         _WORKER['runner'] = runner
@@ -400,7 +400,6 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
             ray_address: str | None = None) -> int:
     sources = find_episodes(episodes, state_key=state_key,
                             episodes=parse_episode_selection(episode_selection))
-    preload()  # the plots' matplotlib, while the first episode is scored
     if jobs < 1:
         raise ToolError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))

@@ -2,17 +2,14 @@
 CPUs) give exactly the rows of a serial run, written into the same OUT layout."""
 
 import csv
-import os
-import signal
-import subprocess
 import sys
-import time
 
 import ray
 
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.results import read_manifest
 from fidel_ros.tools.cli import main
+from replay_helpers import sigterm_replay
 
 # Wall-clock time per frame: the only column that may differ between two runs.
 TIMING_COLUMNS = {'latency_ms'}
@@ -84,31 +81,11 @@ def test_interrupted_ray_replay_marks_the_rest(toy_scenarios, small_memory_path,
     down, and the manifest marks every episode that did not arrive as incomplete."""
     out = tmp_path / 'out'
     names = sorted(read_labels(toy_scenarios / 'labels.csv'))
-    # A VLM of 0.4 s per call (the baseline asks every 5th frame) keeps the tasks running.
-    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1'}
-    proc = subprocess.Popen(
-        [sys.executable, '-m', 'fidel_ros.tools.cli', 'replay', str(toy_scenarios / 'tests'),
-         '--memory', str(small_memory_path), '-o', str(out), '--quiet', '--device', 'cpu',
-         '--ray', 'local', '--jobs', '2', '--vlm-baseline', '--vlm', 'fixed',
-         '--vlm-fixed-verdict', 'benign', '--vlm-fixed-delay', '0.4', '--vlm-cooldown', '0',
-         '--vlm-timeout', '5'],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            manifest = read_manifest(out)
-            if manifest and manifest['status'] == 'running' and any(
-                    e.get('status') == 'complete' for e in manifest['episodes'].values()):
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, 'the replay ended before it could be interrupted'
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 128 + signal.SIGTERM, err
-    assert 'stopped by SIGTERM' in err and 'Traceback' not in err
+    # The slowed VLM keeps the tasks running; stop once one episode is published.
+    sigterm_replay(toy_scenarios / 'tests', small_memory_path, out,
+                   ['--ray', 'local', '--jobs', '2'],
+                   lambda manifest: any(e.get('status') == 'complete'
+                                        for e in manifest['episodes'].values()))
 
     manifest = read_manifest(out)
     assert manifest['status'] == 'interrupted'

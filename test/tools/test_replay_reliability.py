@@ -3,12 +3,7 @@ items 3, 5, 6, 9, 11, 13)."""
 
 import csv
 import json
-import os
 from pathlib import Path
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -21,6 +16,7 @@ from fidel_ros.io.results import read_manifest
 from fidel_ros.semantic import SemanticFilter, VlmWorker, build_filter
 from fidel_ros.core.settings import (RANGES, SettingError, check_setting, default_threads,
                                      set_threads)
+from replay_helpers import sigterm_replay
 
 
 def rows(path):
@@ -39,33 +35,12 @@ def test_interrupted_replay_keeps_complete_episodes_and_marks_the_rest(
     assert all((out / n / 'heatmap.mp4').is_file() for n in names)
     first = {n: (out / n / 'scores.csv').read_bytes() for n in names}
 
-    # The rerun is slowed by a VLM that takes 0.4 s per call (the baseline asks every 5th
-    # frame), so SIGTERM lands inside an episode.
-    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1'}
-    proc = subprocess.Popen(
-        [sys.executable, '-m', 'fidel_ros.tools.cli', 'replay', str(toy_scenarios / 'tests'),
-         '--memory', str(small_memory_path), '-o', str(out), '--quiet', '--device', 'cpu',
-         '--vlm-baseline', '--vlm', 'fixed', '--vlm-fixed-verdict', 'benign',
-         '--vlm-fixed-delay', '0.4', '--vlm-cooldown', '0', '--vlm-timeout', '5'],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            manifest = read_manifest(out)
-            done = [n for n, e in manifest['episodes'].items()
-                    if e.get('status') == 'complete'] if manifest else []
-            if manifest and manifest['status'] == 'running' and done and \
-                    list(out.glob('.*.partial/scores.csv.partial')):
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, 'the replay ended before it could be interrupted'
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 128 + signal.SIGTERM, err
-    assert 'stopped by SIGTERM' in err and 'Traceback' not in err
+    # The rerun, slowed by the VLM, is stopped inside an episode.
+    def inside_an_episode(manifest: dict) -> bool:
+        done = [e for e in manifest['episodes'].values() if e.get('status') == 'complete']
+        return bool(done) and bool(list(out.glob('.*.partial/scores.csv.partial')))
+
+    sigterm_replay(toy_scenarios / 'tests', small_memory_path, out, [], inside_an_episode)
 
     manifest = read_manifest(out)
     assert manifest['status'] == 'interrupted'
