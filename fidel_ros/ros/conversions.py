@@ -14,7 +14,7 @@ from fidel_ros.io.images import image_msg_to_rgb, rgb_to_image_fields, rgb_to_jp
 from fidel_ros.io.results import score_fields  # noqa: F401 (the fields, shared with bags)
 
 __all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'image_msg_to_rgb',
-           'joint_positions', 'order_joints', 'score_fields', 'score_msg',
+           'joint_positions', 'score_fields', 'score_msg',
            'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
 
 # FailureEvent.VERDICT_* values
@@ -48,26 +48,6 @@ def joint_positions(msg: Any) -> tuple[np.ndarray, tuple[str, ...]] | None:
     """(positions as float64, joint names) of a sensor_msgs/JointState; None without positions."""
     position = np.asarray(msg.position, dtype=np.float64).reshape(-1)
     return (position, tuple(str(n) for n in msg.name)) if position.size else None
-
-
-def order_joints(positions: np.ndarray, names: tuple[str, ...],
-                 expected: list[str] | None, size: int) -> np.ndarray:
-    """Positions in the memory's joint order (by name when both sides name them).
-
-    Raises ValueError saying which joints are missing or why the sizes differ.
-    """
-    if expected and names:
-        if len(names) != positions.size:
-            raise ValueError(f'joint state has {len(names)} names but {positions.size} '
-                             'positions')
-        index = {name: i for i, name in enumerate(names)}
-        missing = [name for name in expected if name not in index]
-        if missing:
-            raise ValueError(f'joint state lacks joints {missing} of the memory')
-        return positions[[index[name] for name in expected]]
-    if positions.size != size:
-        raise ValueError(f'joint state has {positions.size} positions, the memory {size}')
-    return positions
 
 
 def score_msg(header: Any, fields: dict[str, Any]) -> Any:

@@ -62,6 +62,7 @@ from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.common import program_args, split_ros_args
 from fidel_ros.ros.parameters import declare_parameters, MONITOR_PARAMETERS
 from fidel_ros.core.settings import RANGES, SettingError, check_setting, set_threads
+from fidel_ros.runtime.joints import JointPairing
 from fidel_ros.semantic import (BACKENDS, VLM_PARAMETERS, VlmWorker,
                                 chat_completions_url, check_policy, filter_from_config)
 
@@ -71,6 +72,8 @@ RUNTIME_PARAMETERS = ('task_description', 'patch_fraction', 'debounce', 'heatmap
 # Diagnostics: a WARN when more than this fraction of the frames received in the last
 # period were dropped (the camera outruns the scorer).
 MAX_DROPPED_FRACTION = 0.5
+# History depth of the joint state subscription (see _create_entities).
+JOINT_QUEUE_DEPTH = 100
 
 
 class MonitorSetupError(RosError, ValueError):
@@ -282,8 +285,7 @@ class _MonitorMixin:
     def _reset_state(self) -> None:
         self._ops: list[Callable[[], None]] = []
         self._mailbox = Mailbox()
-        self._joints: collections.deque = collections.deque(maxlen=64)
-        self._joints_lock = threading.Condition()
+        self._joints: JointPairing | None = None
         self._counters = Counters()
         self._stamps = StampGaps()
         self._lost_in_transport = 0
@@ -402,8 +404,18 @@ class _MonitorMixin:
         # Frames the middleware dropped before the callback saw them (its queue of qos_depth
         # was full) are reported by the message-lost event and counted too.
         events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
+        # Joint states are small and may come at hundreds of Hz: a deep queue, so that none
+        # is overwritten while the executor is busy with a frame (the frame would then be
+        # scored without its state).
+        joint_qos = QoSProfile(depth=JOINT_QUEUE_DEPTH,
+                               reliability=qos_profile_sensor_data.reliability,
+                               durability=qos_profile_sensor_data.durability,
+                               history=qos_profile_sensor_data.history)
         self._joint_sub = self.create_subscription(
-            JointState, 'joint_states', self._on_joints, sensor_qos)
+            JointState, 'joint_states', self._on_joints, joint_qos)
+        self._joints = JointPairing(self._joint_slop_ns / 1e9, self._joint_names,
+                                    self.pipeline.memory.joint_dim or 0,
+                                    publishers=self._joint_sub.get_publisher_count)
         self._entities = [
             self.create_subscription(image_type, self._image_topic, self._on_image, sensor_qos,
                                      event_callbacks=events),
@@ -562,10 +574,9 @@ class _MonitorMixin:
 
     def _on_joints(self, msg: Any) -> None:
         joint = conv.joint_positions(msg)
-        if joint is not None:
-            with self._joints_lock:
-                self._joints.append((conv.header_stamp_ns(msg.header), *joint))
-                self._joints_lock.notify_all()
+        pairing = self._joints
+        if joint is not None and pairing is not None:
+            pairing.add(conv.header_stamp_ns(msg.header), *joint)
 
     def _on_message_lost(self, status: Any) -> None:
         with self._lock:
@@ -616,36 +627,17 @@ class _MonitorMixin:
         return (by_stamp if by_stamp is not None else counted), seconds
 
     def _joints_at(self, stamp_ns: int) -> np.ndarray | None:
-        """The joint state nearest in stamp within joint_slop_s, in the memory's joint order."""
-        size = self.pipeline.memory.joint_dim
-        if size is None:
+        """The frame's joint state in the memory's joint order, or None (counted, logged)."""
+        pairing = self._joints
+        if self.pipeline.memory.joint_dim is None or pairing is None:
             return None
-        with self._joints_lock:
-            # As the bag reader does, wait for a joint state stamped at or after the frame
-            # (the driver may deliver it a moment later), at most joint_slop_s, and only
-            # while joint states are flowing (none for a second: no wait).
-            deadline = time.monotonic() + self._joint_slop_ns / 1e9
-            if self._joints:
-                flowing = stamp_ns - self._joints[-1][0] < 1_000_000_000
-            else:  # none yet: the first one may be on its way
-                flowing = self._joint_sub.get_publisher_count() > 0
-            while flowing and not any(j[0] >= stamp_ns for j in self._joints):
-                left = deadline - time.monotonic()
-                if left <= 0 or not self._running:
-                    break
-                self._joints_lock.wait(left)
-            nearest = min(self._joints, key=lambda j: abs(j[0] - stamp_ns), default=None)
-        if nearest is None or abs(nearest[0] - stamp_ns) > self._joint_slop_ns:
+        paired = pairing.pair(stamp_ns, running=lambda: self._running)
+        if paired.positions is None:
             with self._lock:
                 self._counters.without_joints += 1
-            return None
-        try:
-            return conv.order_joints(nearest[1], nearest[2], self._joint_names, size)
-        except ValueError as exc:
-            self.get_logger().warn(f'ignoring joint states: {exc}', throttle_duration_sec=10.0)
-            with self._lock:
-                self._counters.without_joints += 1
-            return None
+            self.get_logger().warn(f'scoring a frame without joint state: {paired.reason}',
+                                   throttle_duration_sec=10.0)
+        return paired.positions
 
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
         from fidel_ros.runtime.pipeline import PipelineError  # torch: not for --help
@@ -752,6 +744,8 @@ class _MonitorMixin:
         elif clear_latch:
             self._latch.reset()
         self._episode += 1
+        if self._joints is not None:
+            self._joints.new_episode()
         self._frames_in_episode = 0
         self._missed_at_score = None
         self._counters.resets += 1

@@ -62,8 +62,11 @@ class Robot(RosPeer):
         self.diag: dict[str, str] = {}
         self.diag_messages: list[tuple[int, str]] = []  # (level, message)
         self.node.create_service(Trigger, '/robot/stop', self._on_stop)
-        self.node.create_subscription(AnomalyScore, '/fidel/score', self._keep(self.scores), 1000)
-        self.node.create_subscription(FailureEvent, '/fidel/events', self._keep(self.events), 10)
+        self._outputs = [
+            self.node.create_subscription(AnomalyScore, '/fidel/score', self._keep(self.scores),
+                                          1000),
+            self.node.create_subscription(FailureEvent, '/fidel/events', self._keep(self.events),
+                                          10)]
         self.node.create_subscription(
             Bool, '/fidel/failure', lambda m: self._keep(self.failure)(m.data), latched)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
@@ -86,6 +89,14 @@ class Robot(RosPeer):
                 with self.lock:
                     self.diag = {kv.key: kv.value for kv in status.values}
                     self.diag_messages.append((ord(status.level), status.message))
+
+    def matched(self) -> bool:
+        """The monitor's outputs reach us: its diagnostics and heartbeat came, and our score
+        and event subscriptions see its publishers (a score published before they do is
+        lost: the publishers are volatile)."""
+        with self.lock:
+            heard = bool(self.diag) and bool(self.failure)
+        return heard and all(sub.get_publisher_count() > 0 for sub in self._outputs)
 
     def latest_failure(self) -> bool | None:
         with self.lock:
@@ -137,6 +148,7 @@ def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
         assert monitor.wait_output('monitoring', 90), monitor.output()
         assert bridge.wait_output('watching', 30), bridge.output()
         assert wait_for(lambda: robot.latest_failure() is False, 20)
+        assert wait_for(robot.matched, 30), monitor.output()
         player = _play(domain, tmp_path, bag)
         assert player.wait(120) == 0, player.output()
         time.sleep(1.0)
@@ -187,6 +199,7 @@ def test_slow_vlm_does_not_delay_scores_and_shutdown_is_clean(memory_path: Path,
                      f'vlm.fixed_delay:={delay}', 'vlm.timeout:=30.0',
                      'vlm.cooldown:=0.0') as monitor:
         assert monitor.wait_output('monitoring', 90), monitor.output()
+        assert wait_for(robot.matched, 30), monitor.output()
         player = _play(domain, tmp_path, bag, '--loop')
         try:
             assert wait_for(lambda: len(robot.events) >= 1, 60), (
@@ -234,6 +247,7 @@ def test_burst_keeps_up_with_the_newest_frame(memory_path: Path, demos_dir: Path
 
     with Robot(domain, memory_path) as robot, _monitor(domain, tmp_path, memory_path) as monitor:
         assert monitor.wait_output('monitoring', 90), monitor.output()
+        assert wait_for(robot.matched, 30), monitor.output()
         player = _play(domain, tmp_path, bag)
         assert wait_for(lambda: len(robot.scores) >= 5, 60)
         early = rss_mb(monitor.proc.pid)
@@ -279,6 +293,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
             _monitor(domain, tmp_path, memory_path, 'vlm.backend:=none', 'device:=cpu',
                      'heatmap.enabled:=false', 'joint_slop_s:=0.09') as monitor:
         assert monitor.wait_output('monitoring', 90), monitor.output()
+        assert wait_for(robot.matched, 30), monitor.output()
         # half speed, so that no frame is dropped and every one is compared
         player = _play(domain, tmp_path, bag, '--rate', '0.5')
         assert player.wait(120) == 0, player.output()

@@ -259,9 +259,6 @@ def test_conversions_round_trip() -> None:
     assert event.current_image.format == 'jpeg' and len(event.reference_image.data) == 0
     from fidel_ros.io.images import compressed_to_rgb
     assert compressed_to_rgb(bytes(event.current_image.data)).shape == rgb.shape
-    assert conv.order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'b'], 2).tolist() == [2, 1]
-    with pytest.raises(ValueError, match="lacks joints \\['c'\\]"):
-        conv.order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'c'], 2)
 
 
 def test_lifecycle_configure_fails_cleanly_without_memory(tmp_path: Path) -> None:
@@ -353,3 +350,47 @@ def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path
         from fidel_ros.io.images import compressed_to_rgb
         assert jpeg_heatmaps[0].format == 'jpeg' and jpeg_heatmaps[0].header.stamp.sec == 2
         assert compressed_to_rgb(bytes(jpeg_heatmaps[0].data)).shape == good.shape
+
+
+def test_a_joint_state_after_its_frame_is_paired_on_the_first_frame_of_an_episode(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """The driver sends the joint state 40 ms after its frame, on the first frame of an
+    episode, also after the joint stream paused between two episodes: each frame is scored
+    with its own state (issue 22: frames were scored without it when no state had come in the
+    last second)."""
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import Trigger
+    from fidel_ros.sim.toy import JOINT_NAMES
+    frames, joints = demo_episode(memory_path, demos_dir)
+    domain = next_domain_id()
+    args = ['--ros-args', '-p', f'memory:={memory_path}', '-r', 'image:=/camera/image_raw',
+            '-p', 'joint_slop_s:=0.3', '-p', 'heatmap.enabled:=false']
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        joint_pub = peer.node.create_publisher(JointState, '/joint_states', 10)
+
+        def send_joints(stamp_ns: int, positions: np.ndarray) -> None:
+            msg = JointState(name=list(JOINT_NAMES), position=[float(x) for x in positions])
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+            joint_pub.publish(msg)
+
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0
+                        and joint_pub.get_subscription_count() > 0, 20)
+        assert wait_for(lambda: peer.failure and not any(peer.failure), 10)
+        for episode, start_ns in enumerate((1_000_000_000, 60_000_000_000)):
+            if episode:
+                time.sleep(1.5)   # the joint stream pauses between the two episodes
+                assert peer.call(Trigger, '/fidel/reset', Trigger.Request()).success
+            for i in range(3):
+                stamp = start_ns + i * 100_000_000
+                peer.publish(stamp, frames[i])
+                time.sleep(0.04)
+                send_joints(stamp, joints[i])
+                time.sleep(0.3)
+            assert wait_for(lambda: len(peer.scores) == 3 * (episode + 1), 30), node.output()
+        assert wait_for(lambda: peer.last_diag().get('scored') == '6', 10), peer.last_diag()
+        assert peer.last_diag()['without_joints'] == '0', peer.last_diag()
+        assert all(np.isfinite(s.joint_score) for s in peer.scores), \
+            [s.joint_score for s in peer.scores]
+        assert node.stop(timeout=10) == 0

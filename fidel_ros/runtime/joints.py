@@ -1,0 +1,148 @@
+"""Which joint state belongs to a camera frame: the nearest in stamp within a slop, by name.
+
+Camera and joint driver publish independently, so a frame's joint state may arrive a moment
+before or after it. ``JointPairing`` keeps the recent states by stamp and, for a frame,
+waits at most the slop for a state stamped at or after the frame while one is expected (a
+publisher exists and has not been silent through several waits), then picks the nearest.
+It has no ROS in it: the node feeds it from its subscription callback.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+import math
+import threading
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+
+# States older than this behind the newest are forgotten; a state stamped further back than
+# this starts a new time base (a recording played again, a clock reset): the rest are dropped.
+HORIZON_S = 2.0
+# Waits in a row that saw no state at all before the pairing stops waiting for one (a
+# publisher that exists but does not publish); any state re-arms it, as does a new episode.
+MAX_FUTILE_WAITS = 3
+
+
+@dataclass(frozen=True)
+class Paired:
+    """The joint state of one frame in the memory's joint order, or None and why not."""
+
+    positions: np.ndarray | None
+    reason: str = ''
+
+
+def order_joints(positions: np.ndarray, names: Sequence[str],
+                 expected: Sequence[str] | None, size: int) -> np.ndarray:
+    """Positions in the memory's joint order (by name when both sides name them).
+
+    Raises ValueError saying which joints are missing or why the sizes differ.
+    """
+    if expected and names:
+        if len(names) != positions.size:
+            raise ValueError(f'joint state has {len(names)} names but {positions.size} '
+                             'positions')
+        index = {name: i for i, name in enumerate(names)}
+        missing = [name for name in expected if name not in index]
+        if missing:
+            raise ValueError(f'joint state lacks joints {missing} of the memory')
+        return positions[[index[name] for name in expected]]
+    if positions.size != size:
+        raise ValueError(f'joint state has {positions.size} positions, the memory {size}')
+    return positions
+
+
+class JointPairing:
+    """Recent joint states by stamp; ``pair`` gives the one that belongs to a frame.
+
+    ``names``/``size``: the memory's joint names (or None) and joint count. ``publishers``
+    says how many publishers the joint topic has (the node's subscription count), so that
+    no frame waits for a state nobody sends. Thread-safe: ``add`` runs on the subscription
+    callback, ``pair`` on the scoring thread.
+    """
+
+    def __init__(self, slop_s: float, names: Sequence[str] | None, size: int,
+                 publishers: Callable[[], int] = lambda: 1,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.slop_ns = int(round(slop_s * 1e9))
+        self.names = list(names) if names else None
+        self.size = int(size)
+        self._publishers = publishers
+        self._clock = clock
+        self._cond = threading.Condition()
+        self._stamps: list[int] = []
+        self._states: list[tuple[np.ndarray, tuple[str, ...]]] = []
+        self._futile_waits = 0
+        self._added = 0
+
+    def add(self, stamp_ns: int, positions: np.ndarray, names: Sequence[str] = ()) -> None:
+        """Keep one joint state (positions as received, names as the message gives them)."""
+        horizon = int(HORIZON_S * 1e9)
+        with self._cond:
+            if self._stamps and stamp_ns < self._stamps[-1] - horizon:
+                self._stamps, self._states = [], []   # a new time base
+            i = bisect.bisect_right(self._stamps, stamp_ns)
+            self._stamps.insert(i, int(stamp_ns))
+            self._states.insert(i, (np.asarray(positions, np.float64).reshape(-1),
+                                    tuple(str(n) for n in names)))
+            old = bisect.bisect_left(self._stamps, self._stamps[-1] - horizon)
+            if old:
+                del self._stamps[:old], self._states[:old]
+            self._futile_waits = 0
+            self._added += 1
+            self._cond.notify_all()
+
+    def new_episode(self) -> None:
+        """A new episode: wait again for the first state even after futile waits."""
+        with self._cond:
+            self._futile_waits = 0
+
+    def pair(self, stamp_ns: int, running: Callable[[], bool] = lambda: True) -> Paired:
+        """The state nearest to ``stamp_ns`` within the slop, in the memory's joint order.
+
+        Waits up to the slop for a state stamped at or after the frame while one is
+        expected, so a state the driver sends just after its frame is paired with it.
+        """
+        with self._cond:
+            if self._expected() and not self._has_state_from(stamp_ns):
+                deadline = self._clock() + self.slop_ns / 1e9
+                added = self._added
+                while not self._has_state_from(stamp_ns) and running():
+                    left = deadline - self._clock()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+                if self._added == added:
+                    self._futile_waits += 1
+            nearest = self._nearest(stamp_ns)
+        if nearest is None:
+            return Paired(None, f'no joint state within joint_slop_s '
+                                f'({self.slop_ns / 1e9:g} s) of the frame')
+        positions, names = nearest
+        try:
+            ordered = order_joints(positions, names, self.names, self.size)
+        except ValueError as exc:
+            return Paired(None, str(exc))
+        if not np.isfinite(ordered).all():
+            return Paired(None, 'joint state holds NaN or infinite positions')
+        return Paired(ordered)
+
+    def _expected(self) -> bool:
+        return self._futile_waits < MAX_FUTILE_WAITS and self._publishers() > 0
+
+    def _has_state_from(self, stamp_ns: int) -> bool:
+        return bool(self._stamps) and self._stamps[-1] >= stamp_ns
+
+    def _nearest(self, stamp_ns: int) -> tuple[np.ndarray, tuple[str, ...]] | None:
+        i = bisect.bisect_left(self._stamps, stamp_ns)
+        best, best_gap = None, math.inf
+        for j in (i - 1, i):
+            if 0 <= j < len(self._stamps):
+                gap = abs(self._stamps[j] - stamp_ns)
+                if gap < best_gap:
+                    best, best_gap = j, gap
+        if best is None or best_gap > self.slop_ns:
+            return None
+        return self._states[best]

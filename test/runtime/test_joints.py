@@ -1,0 +1,92 @@
+"""Joint pairing: the state nearest in stamp within the slop, by name, waiting for a late one."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from fidel_ros.runtime.joints import HORIZON_S, JointPairing, MAX_FUTILE_WAITS, order_joints
+
+MS = 1_000_000
+NAMES = ('a', 'b')
+
+
+def test_nearest_within_the_slop_in_the_memory_order() -> None:
+    pairing = JointPairing(0.05, ['b', 'a'], 2)
+    pairing.add(1000 * MS, np.array([1.0, 2.0]), NAMES)
+    pairing.add(1100 * MS, np.array([3.0, 4.0]), NAMES)
+    assert pairing.pair(1040 * MS).positions.tolist() == [2.0, 1.0]
+    assert pairing.pair(1060 * MS).positions.tolist() == [4.0, 3.0]
+    late = pairing.pair(1300 * MS)
+    assert late.positions is None and 'joint_slop_s (0.05 s)' in late.reason
+
+
+def test_a_state_arriving_after_its_frame_is_waited_for() -> None:
+    """The first frame of an episode, its state sent 30 ms after it: paired, not lost."""
+    pairing = JointPairing(0.2, None, 2)
+    timer = threading.Timer(0.03, pairing.add, (5000 * MS, np.array([1.0, 2.0]), NAMES))
+    timer.start()
+    started = time.monotonic()
+    paired = pairing.pair(5000 * MS)
+    assert paired.positions is not None and paired.positions.tolist() == [1.0, 2.0]
+    assert time.monotonic() - started < 0.2   # woken by the state, not by the deadline
+
+
+def test_after_a_pause_the_first_frame_still_waits_for_its_state() -> None:
+    pairing = JointPairing(0.2, None, 2)
+    pairing.add(1000 * MS, np.array([0.0, 0.0]))
+    assert pairing.pair(1000 * MS).positions is not None
+    # the joint stream stopped for 1.5 s (between two recordings) and resumes with the frame
+    timer = threading.Timer(0.03, pairing.add, (2500 * MS, np.array([5.0, 6.0])))
+    timer.start()
+    assert pairing.pair(2500 * MS).positions.tolist() == [5.0, 6.0]
+
+
+def test_no_wait_without_publisher_and_no_endless_waits_for_a_silent_one() -> None:
+    silent = JointPairing(0.1, None, 2, publishers=lambda: 0)
+    started = time.monotonic()
+    assert silent.pair(1000 * MS).positions is None
+    assert time.monotonic() - started < 0.05
+    quiet = JointPairing(0.05, None, 2)   # a publisher that never publishes
+    waited = []
+    for i in range(MAX_FUTILE_WAITS + 2):
+        started = time.monotonic()
+        assert quiet.pair((1000 + 100 * i) * MS).positions is None
+        waited.append(time.monotonic() - started)
+    assert all(w >= 0.04 for w in waited[:MAX_FUTILE_WAITS])
+    assert all(w < 0.03 for w in waited[MAX_FUTILE_WAITS:])
+    quiet.new_episode()                    # a new episode waits again
+    started = time.monotonic()
+    quiet.pair(9000 * MS)
+    assert time.monotonic() - started >= 0.04
+
+
+def test_a_new_time_base_forgets_the_old_states() -> None:
+    pairing = JointPairing(0.05, None, 2, publishers=lambda: 0)
+    pairing.add(100_000 * MS, np.array([9.0, 9.0]))
+    restart = 100_000 * MS - int((HORIZON_S + 1) * 1e9)
+    pairing.add(restart, np.array([1.0, 1.0]))
+    assert pairing.pair(100_000 * MS).positions is None
+    assert pairing.pair(restart).positions.tolist() == [1.0, 1.0]
+
+
+def test_nan_positions_and_missing_names_are_not_a_joint_state() -> None:
+    pairing = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)
+    pairing.add(1000 * MS, np.array([np.nan, 1.0]), NAMES)
+    nan = pairing.pair(1000 * MS)
+    assert nan.positions is None and 'NaN' in nan.reason
+    pairing.add(2000 * MS, np.array([1.0, 2.0]), ('a', 'c'))
+    missing = pairing.pair(2000 * MS)
+    assert missing.positions is None and "lacks joints ['b']" in missing.reason
+
+
+def test_order_joints() -> None:
+    assert order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'b'], 2).tolist() == [2, 1]
+    assert order_joints(np.array([1.0, 2.0]), (), ['a', 'b'], 2).tolist() == [1, 2]
+    with pytest.raises(ValueError, match="lacks joints \\['c'\\]"):
+        order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'c'], 2)
+    with pytest.raises(ValueError, match='3 positions, the memory 2'):
+        order_joints(np.array([1.0, 2.0, 3.0]), (), None, 2)
