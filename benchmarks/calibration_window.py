@@ -14,10 +14,10 @@ from pathlib import Path
 from fidel_ros.tools.build import (build_memory_from_sources, encode_episode,
                                    score_calibration_episode)
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
-from fidel_ros.core.conformal import calibrate
+from fidel_ros.core.calibration import calibrate
 from fidel_ros.io.episodes import find_episodes
 from fidel_ros.io.labels import read_labels
-from fidel_ros.core.encoders import build_encoder
+from fidel_ros.core.backbones import build_encoder
 from fidel_ros.core.scoring import Scorer
 from fidel_ros.sim.generate import generate_scenarios
 

@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from fidel_ros.core.choices import THRESHOLD_RULES
-from fidel_ros.core.conformal import calibrate
+from fidel_ros.core.calibration import calibrate
 from fidel_ros.sim.scores import Deviation, make_task, sample_episode
 
 

@@ -46,14 +46,19 @@ from fidel_ros.errors import FidelError
 from fidel_ros.tools.build import build_memory_from_sources, encode_episode, EncodedEpisode
 from fidel_ros.core.choices import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, SEARCHES,
                                     THRESHOLD_RULES)
-from fidel_ros.core.conformal import (calibrate, EpisodeScores, min_calibration_size,
-                                      required_demonstrations, Thresholds)
+from fidel_ros.core.calibration import calibrate
+from fidel_ros.core.conformal import EpisodeScores, min_calibration_size, required_demonstrations
+from fidel_ros.core.thresholds import Thresholds
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
-from fidel_ros.core.encoders import build_encoder, Encoder
-from fidel_ros.core.memory import align_to_steps, Memory
+from fidel_ros.core.backbones import build_encoder
+from fidel_ros.core.encoders import Encoder
+from fidel_ros.core.memory import Memory
+from fidel_ros.core.memory_build import align_to_steps
 from fidel_ros.runtime.pipeline import calibrated_search
 from fidel_ros.core.scoring import Scorer, scorer_for
+from fidel_ros.core.memory_file import save_memory
+from fidel_ros.core.threshold_state import thresholds_from_state
 from benchmarks.baselines import (padim_scores, patch_bank, patchcore_scores,
                                   phase_steps)
 
@@ -266,7 +271,7 @@ class Study:
             patch_fraction=self.patch_fraction, mask_path=None, seed=self.seed, task=task,
             progress=self.progress)
         if memory_path is not None:
-            memory.save(memory_path)
+            save_memory(memory, memory_path)
         clock = self._tick('build_memory_s', clock)
         steps = memory.steps
         split = memory.metadata['split']
@@ -288,7 +293,7 @@ class Study:
                     thresholds[s][alpha] = calibrate(
                         calibration[s]['calib_a'], calibration[s]['calib_b'], steps, alpha,
                         patch_fraction=self.patch_fraction)
-        stored = Thresholds.from_state(memory.calibration, memory.calibration_meta)
+        stored = thresholds_from_state(memory.calibration, memory.calibration_meta)
         default = calibrated_search(memory)
         consistent = bool(np.isclose(stored.h_time, thresholds[default][self.alpha].h_time)
                           and np.isclose(stored.h_space,

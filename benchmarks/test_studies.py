@@ -168,7 +168,7 @@ def test_tmin_agreement():
 
 
 def test_caching_encoder_encodes_each_frame_once():
-    from fidel_ros.core.encoders import build_encoder
+    from fidel_ros.core.backbones import build_encoder
 
     encoder = CachingEncoder(build_encoder('random-resnet', input_size=32))
     rng = np.random.default_rng(0)
@@ -182,7 +182,7 @@ def test_caching_encoder_encodes_each_frame_once():
 
 
 def test_study_on_tiny_toy_scenes(tmp_path):
-    from fidel_ros.core.encoders import build_encoder
+    from fidel_ros.core.backbones import build_encoder
     from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
     from benchmarks.scenarios import format_report, METHODS, Study
 

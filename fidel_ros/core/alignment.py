@@ -27,7 +27,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from fidel_ros.errors import CoreError
-from fidel_ros.core.memory import step_to_frame
+from fidel_ros.core.memory_build import step_to_frame
 
 
 class AlignmentError(CoreError, ValueError):

@@ -4,7 +4,7 @@ One overlay serves every consumer (the node's ``~/heatmap``, the VLM request, pl
 replay videos), so what an operator, the VLM and an offline reviewer see is the same image.
 
 A patch's colour is its calibrated deviation at the aligned memory step,
-``z = (H[p] - mu^t_p) / rho^t_p`` (CP-time+space statistics, conformal.Thresholds), mapped
+``z = (H[p] - mu^t_p) / rho^t_p`` (CP-time+space statistics, thresholds.Thresholds), mapped
 linearly from 0 (at or below the nominal level: transparent-dark) to ``2 h`` (twice the
 calibrated band width h_space: full colour), so a patch at its conformal bound sits in the
 middle of the scale. The scale depends on the memory only, never on the frame: the same
@@ -18,7 +18,7 @@ import math
 import cv2
 import numpy as np
 
-from fidel_ros.core.conformal import Thresholds
+from fidel_ros.core.thresholds import Thresholds
 from fidel_ros.core.images import check_rgb
 
 # Deviation (in calibrated rho units) drawn at full colour when h_space is not finite.

@@ -7,7 +7,7 @@ directories) into `EpisodeSource`s; `EpisodeSource.open` reads one as a stream o
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -121,3 +121,17 @@ def _find(paths: Iterable[str | Path], episodes: set[int] | None) -> list[Episod
             raise BagError(f'{path} is not a bag: expected a .mcap or .db3 file, a bag '
                            'directory, a folder of bags or a LeRobot dataset')
     return found
+
+
+def dataset_tasks(sources: Sequence[EpisodeSource]) -> list[str]:
+    """Task texts of the LeRobot episodes among ``sources``, most frequent first."""
+    counts: dict[str, int] = {}
+    datasets: dict[Path, LeRobotDataset] = {}
+    for source in sources:
+        if source.kind != 'lerobot' or source.episode_index is None:
+            continue
+        if source.path not in datasets:
+            datasets[source.path] = LeRobotDataset(source.path)
+        for task in datasets[source.path].episode_tasks(source.episode_index):
+            counts[task] = counts.get(task, 0) + 1
+    return sorted(counts, key=lambda t: -counts[t])

@@ -20,10 +20,10 @@ from __future__ import annotations
 import io
 import json
 import re
-from collections.abc import Generator, Iterator, Sequence
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TYPE_CHECKING
+from typing import Any
 
 import av
 import numpy as np
@@ -33,9 +33,6 @@ from PIL import Image as PILImage
 from fidel_ros.errors import DataError
 from fidel_ros.io.bags import Frame
 from fidel_ros.io.storage import image_bytes_storage
-
-if TYPE_CHECKING:  # episodes.py builds on this module
-    from fidel_ros.io.episodes import EpisodeSource
 
 STATE_KEY = 'observation.state'
 
@@ -130,6 +127,10 @@ class LeRobotDataset:
         if not counts:
             counts = {t: 1 for t in self._tasks_table()}
         return sorted(counts, key=lambda t: -counts[t])
+
+    def episode_tasks(self, index: int) -> tuple[str, ...]:
+        """Task texts of episode ``index``; the dataset's first task when it names none."""
+        return self._episodes[index].tasks or tuple(self.tasks()[:1])
 
     def _tasks_table(self) -> list[str]:
         """meta/tasks.jsonl (v2) or meta/tasks.parquet (v3), in task_index order."""
@@ -439,19 +440,3 @@ class LeRobotEpisode:
         self.skipped += 1
         self.skipped_frames.append(index)
         self.skip_reasons.append(f'frame {index}: {reason}')
-
-
-def dataset_tasks(sources: Sequence[EpisodeSource]) -> list[str]:
-    """Task texts of the LeRobot episodes among ``sources``, most frequent first."""
-    counts: dict[str, int] = {}
-    datasets: dict[Path, LeRobotDataset] = {}
-    for source in sources:
-        if source.kind != 'lerobot' or source.episode_index is None:
-            continue
-        if source.path not in datasets:
-            datasets[source.path] = LeRobotDataset(source.path)
-        dataset = datasets[source.path]
-        info = dataset._episodes[source.episode_index]
-        for task in info.tasks or tuple(dataset.tasks()[:1]):
-            counts[task] = counts.get(task, 0) + 1
-    return sorted(counts, key=lambda t: -counts[t])

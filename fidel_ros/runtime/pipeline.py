@@ -14,12 +14,15 @@ import time
 import numpy as np
 
 from fidel_ros.errors import DecisionError
-from fidel_ros.core.conformal import Debouncer, Thresholds
+from fidel_ros.core.debounce import Debouncer
 from fidel_ros.core.device import resolve_device
-from fidel_ros.core.encoders import check_compatible, Encoder, encoder_from_config
+from fidel_ros.core.backbones import encoder_from_config
+from fidel_ros.core.encoders import check_compatible, Encoder
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.scoring import scorer_for
+from fidel_ros.core.memory_file import load_memory
+from fidel_ros.core.threshold_state import thresholds_from_state
 
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
@@ -91,7 +94,7 @@ class OnlinePipeline:
         self.encoder = encoder
         self.search = search
         self.threshold_rule = threshold_rule
-        self.thresholds = Thresholds.from_state(memory.calibration, memory.calibration_meta)
+        self.thresholds = thresholds_from_state(memory.calibration, memory.calibration_meta)
         if patch_fraction is not None:
             self.set_patch_fraction(patch_fraction)
         self.scorer = scorer_for(memory, search=search, device=device)
@@ -109,7 +112,7 @@ class OnlinePipeline:
         checked against it, since the false-alarm guarantee holds for that mask only.
         """
         device = resolve_device(device)
-        memory = Memory.load(path)
+        memory = load_memory(path)
         if mask:
             check_mask_matches(memory, mask)
         # The same encoder, preprocessing and PCA as the memory was built with, or a refusal.
@@ -222,7 +225,7 @@ def calibrated_search(memory: Memory) -> str:
 def check_mask_matches(memory: Memory, mask_path: str) -> None:
     """Refuse a patch mask other than the one the memory's thresholds were calibrated with."""
     from fidel_ros.core.masks import load_mask
-    thresholds = Thresholds.from_state(memory.calibration, memory.calibration_meta)
+    thresholds = thresholds_from_state(memory.calibration, memory.calibration_meta)
     size = memory.metadata.get('image_size')
     wanted = load_mask(mask_path, memory.grid, tuple(size) if size else None)
     if not np.array_equal(wanted, thresholds.mask):

@@ -6,7 +6,8 @@ from collections import deque
 
 import numpy as np
 
-from .backends import SemanticFilter, Verdict
+from .backend import Verdict
+from .filter import SemanticFilter
 from .prompt import build_baseline_prompt, check_rgb
 
 

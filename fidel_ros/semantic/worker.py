@@ -13,7 +13,8 @@ import time
 from typing import Callable
 
 from ..core.settings import check_setting
-from .backends import SemanticFilter, Verdict
+from .backend import Verdict
+from .filter import SemanticFilter
 from .prompt import JudgeRequest
 
 VerdictCallback = Callable[[JudgeRequest, Verdict], None]

@@ -13,15 +13,12 @@ Adding a kind: subclass ``Anomaly``, set ``kind``, override what it needs, decor
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
-from fidel_ros.sim.metaworld_scenes import SimError
-
-if TYPE_CHECKING:
-    from fidel_ros.sim.metaworld_scenes import MetaWorldScene
-    from fidel_ros.sim.rollout import Trace
+from fidel_ros.sim.metaworld_scenes import MetaWorldScene, SimError
+from fidel_ros.sim.trace import Trace
 
 ANOMALIES: dict[str, type[Anomaly]] = {}
 

@@ -40,7 +40,8 @@ from tqdm import tqdm
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.sim.anomalies import ANOMALIES, Anomaly, make_anomaly
 from fidel_ros.sim.metaworld_scenes import Camera, MetaWorldScene, SimError
-from fidel_ros.sim.rollout import Trace, rollout
+from fidel_ros.sim.rollout import rollout
+from fidel_ros.sim.trace import Trace
 
 DEFAULT_TASK = 'pick-place-v3'
 DEFAULT_KINDS = ('distractor', 'lighting', 'drop', 'miss')

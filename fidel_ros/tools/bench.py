@@ -17,8 +17,9 @@ import torch
 from fidel_ros.tools.bench_core import bench_detector, bench_reference_emd, matmul_gflops
 from fidel_ros.core.choices import SEARCHES
 from fidel_ros.core.device import resolve_device
-from fidel_ros.core.encoders import (_dinov2_encoder, _resnet_encoder, build_encoder,
-                                     DEFAULT_ENCODER, Encoder)
+from fidel_ros.core.backbones import (build_encoder, DEFAULT_ENCODER, _dinov2_encoder,
+                                      _resnet_encoder)
+from fidel_ros.core.encoders import Encoder
 
 # The hub encoders' architectures (microsoft/resnet-18, facebook/dinov2-small / -base), for
 # timing them where their weights cannot be had: speed does not depend on the weights.

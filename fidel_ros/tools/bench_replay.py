@@ -21,8 +21,8 @@ import time
 import numpy as np
 import torch
 
-from fidel_ros.core.encoders import build_encoder
-from fidel_ros.core.memory import Memory
+from fidel_ros.core.backbones import build_encoder
+from fidel_ros.core.memory_file import load_memory
 from fidel_ros.io.episodes import find_episodes
 
 # The first scored frame of a replay, as replay() gets there (a fresh interpreter).
@@ -72,7 +72,7 @@ def run(episodes: list[str], memory: str, jobs: int, encoder_frames: int) -> dic
     n_frames = len(frames)
     step = max(1, n_frames // encoder_frames)
     sample = frames[::step][:encoder_frames]
-    config = Memory.load(memory).encoder_config
+    config = load_memory(memory).encoder_config
     result: dict = {'episodes': len(sources), 'frames': n_frames,
                     'frame_shape': list(frames[0].shape), 'encoder': config['name'],
                     'encoder_frames_timed': len(sample)}

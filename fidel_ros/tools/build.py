@@ -17,20 +17,25 @@ import torch
 from tqdm import tqdm
 
 from fidel_ros.errors import ToolError
-from fidel_ros.core.conformal import calibrate, check_calibration_size, EpisodeScores
-from fidel_ros.io.episodes import EpisodeSource, find_episodes
-from fidel_ros.io.lerobot import dataset_tasks, STATE_KEY
-from fidel_ros.io.storage import describe, source_metadata
+from fidel_ros.core.calibration import calibrate
+from fidel_ros.core.conformal import check_calibration_size, EpisodeScores
 from fidel_ros.core.device import resolve_device
-from fidel_ros.core.encoders import build_encoder, DEFAULT_ENCODER, Encoder
+from fidel_ros.core.backbones import build_encoder, DEFAULT_ENCODER
+from fidel_ros.core.encoders import Encoder
 from fidel_ros.core.masks import load_mask
 from fidel_ros.core.alignment import align_episodes, FilterSettings
 from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
                                     DEFAULT_JOINT_TOPIC, DEFAULT_SEARCH)
-from fidel_ros.core.memory import (build_memory as assemble_memory, check_destination,
-                                   default_steps, Memory, MIN_FREE_BYTES, split_episodes,
-                                   step_to_frame)
+from fidel_ros.core.memory import Memory
+from fidel_ros.core.memory_build import (build_memory as assemble_memory, default_steps,
+                                         step_to_frame)
+from fidel_ros.core.memory_file import check_destination, MIN_FREE_BYTES, save_memory
+from fidel_ros.core.split import split_episodes
 from fidel_ros.core.scoring import Scorer, scorer_for
+from fidel_ros.core.threshold_state import thresholds_to_state
+from fidel_ros.io.episodes import dataset_tasks, EpisodeSource, find_episodes
+from fidel_ros.io.lerobot import STATE_KEY
+from fidel_ros.io.storage import describe, source_metadata
 
 
 class BuildError(ToolError, ValueError):
@@ -225,7 +230,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                for n in tqdm(split.calib_b, desc='calibrating E_B', disable=not progress)]
     thresholds = calibrate(calib_a, calib_b, steps=steps, alpha=alpha,
                            patch_fraction=patch_fraction, mask=mask)
-    memory.calibration, memory.calibration_meta = thresholds.to_state()
+    memory.calibration, memory.calibration_meta = thresholds_to_state(thresholds)
     summary = {
         'episodes': len(names), 'frames': total_frames,
         'skipped_frames': sum(e.skipped for e in encoded.values()),
@@ -312,5 +317,5 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
         mask_path=mask, seed=seed, task=task, image_topic=image_topic,
         joint_topic=joint_topic, camera=camera, pca_dims=pca, search=search,
         alignment=alignment, progress=progress)
-    memory.save(output)
+    save_memory(memory, output)
     return BuildReport(Path(output), memory, summary)

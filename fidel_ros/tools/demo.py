@@ -19,8 +19,8 @@ from fidel_ros.tools.build import build_memory_from_sources
 from fidel_ros.core.conformal import required_demonstrations
 from fidel_ros.io.episodes import find_episodes, open_episode
 from fidel_ros.io.labels import read_labels
-from fidel_ros.core.encoders import build_encoder
-from fidel_ros.core.memory import Memory
+from fidel_ros.core.backbones import build_encoder
+from fidel_ros.core.memory_file import load_memory, save_memory
 from fidel_ros.tools.evaluate import evaluate, format_markdown
 from fidel_ros.tools.replay import replay
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
@@ -121,7 +121,7 @@ def demo(output: str | Path = 'demo_out', *, small: bool = False, scenes: str = 
     memory, summary = build_memory_from_sources(
         find_episodes([scenarios / 'demos']), encoder, steps=None, alpha=DEMO_ALPHA,
         patch_fraction=0.05, mask_path=None, seed=seed, task=task, progress=True)
-    memory.save(memory_path)
+    save_memory(memory, memory_path)
     say(f"memory: {summary['episodes']} demos ({summary['split']}), T={summary['steps']}, "
         f"grid {summary['grid']}, built in {summary['seconds']} s -> {memory_path}")
 
@@ -137,7 +137,7 @@ def demo(output: str | Path = 'demo_out', *, small: bool = False, scenes: str = 
     (replay_dir / 'evaluation.json').write_text(json.dumps(report, indent=1))
     table = format_markdown(report)
     print(table)
-    Memory.load(memory_path)  # the file the node used loads back
+    load_memory(memory_path)  # the file the node used loads back
     say('summary')
     for line in live_lines:
         print(f'  live    {line}')

@@ -12,7 +12,7 @@ and SIGTERM stop the run between two statements, flush what was written and mark
 """
 
 import csv
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 import math
 import multiprocessing
 import multiprocessing.util
@@ -32,6 +32,7 @@ from fidel_ros.core.choices import DEFAULT_RULE
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.settings import set_threads
+from fidel_ros.core.memory_file import load_memory
 from fidel_ros.errors import ToolError
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
@@ -46,45 +47,7 @@ from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline,
                                 filter_from_config)
 from fidel_ros.tools.plots import annotate, plot_episode, preload, write_heatmap_video
 from fidel_ros.tools.replay_ray import RayReplay
-
-
-@dataclass(frozen=True)
-class ReplaySettings:
-    """What a replay is told, typed (the arguments of `replay`, one to one)."""
-
-    memory: str
-    output: str
-    search: str | None = None
-    threshold_rule: str = DEFAULT_RULE
-    patch_fraction: float | None = None
-    debounce: int = 1
-    device: str = 'auto'
-    encoder_weights: str | None = None
-    image_topic: str | None = None
-    joint_topic: str = '/joint_states'
-    camera: str | None = None
-    force_camera: bool = False
-    task: str | None = None
-    labels: str | None = None
-    video: bool = False
-    bag: bool = False
-    vlm_baseline: bool = False
-    vlm: Mapping[str, Any] = field(default_factory=dict)
-    quiet: bool = False
-
-
-@dataclass
-class EpisodeReplay:
-    name: str
-    frames: int = 0            # frames scored
-    frames_total: int = 0      # image frames in the recording
-    skipped: int = 0
-    skip_reasons: list[str] = field(default_factory=list)
-    first_anomaly: int | None = None
-    first_failure: int | None = None
-    vlm_calls: int = 0
-    mean_latency_ms: float = float('nan')
-    status: str = 'complete'
+from fidel_ros.tools.replay_settings import EpisodeReplay, ReplaySettings, ReplayTask
 
 
 def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
@@ -384,8 +347,7 @@ class _Runner:
 _WORKER: dict[str, _Runner] = {}
 
 
-def _replay_in_worker(task: tuple[ReplaySettings, str, str | None, EpisodeSource]
-                      ) -> EpisodeReplay:
+def _replay_in_worker(task: ReplayTask) -> EpisodeReplay:
     settings, image_topic, camera, source = task
     if not _WORKER:
         set_threads(1)
@@ -409,7 +371,7 @@ def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
         memory, labels = runner.pipeline.memory, runner.labels
     else:
         # The workers load the pipeline; this process only checks the settings and plans.
-        memory = Memory.load(settings.memory)
+        memory = load_memory(settings.memory)
         labels = read_labels(settings.labels) if settings.labels else None
         if settings.vlm.get('backend') != 'transformers':  # a model load is not a check
             filter_from_config(dict(settings.vlm)).close()

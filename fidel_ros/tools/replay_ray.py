@@ -24,16 +24,11 @@ import socket
 import tarfile
 import tempfile
 import threading
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from fidel_ros.errors import ToolError
 from fidel_ros.io.results import publish_episode, staging_dir
-
-if TYPE_CHECKING:
-    from fidel_ros.io.bags import EpisodeSource
-    from fidel_ros.tools.replay import EpisodeReplay, ReplaySettings
-
-    ReplayTask = tuple[ReplaySettings, str, str | None, EpisodeSource]
+from fidel_ros.tools.replay_settings import EpisodeReplay, ReplayTask
 
 LOCAL = 'local'
 INSTALL_HINT = 'pip install -r requirements/ray.txt'

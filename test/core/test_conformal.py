@@ -8,10 +8,13 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from fidel_ros.core.conformal import (CalibrationError, Debouncer, EpisodeScores, ScoreError,
-                                      Thresholds, calibrate, check_calibration_size,
-                                      conformal_quantile, min_calibration_size,
-                                      patch_count_threshold, required_demonstrations, split_sizes)
+from fidel_ros.core.calibration import calibrate
+from fidel_ros.core.conformal import (CalibrationError, check_calibration_size, conformal_quantile,
+                                      EpisodeScores, min_calibration_size, patch_count_threshold,
+                                      required_demonstrations, ScoreError, split_sizes)
+from fidel_ros.core.debounce import Debouncer
+from fidel_ros.core.thresholds import Thresholds
+from fidel_ros.core.threshold_state import thresholds_from_state, thresholds_to_state
 from fidel_ros.sim.scores import Deviation, make_task, sample_episode
 
 
@@ -165,7 +168,7 @@ def test_sparse_steps_pool_neighbours_until_min_samples():
     assert narrow.time_rho[2] == pytest.approx(0.005)
     # step 2 widens to steps 1..3: six frames, scores 0, 2, 1, 1.01, 0, 2
     assert wide.time_rho[2] == pytest.approx(np.std([0, 2, 1, 1.01, 0, 2]))
-    assert Thresholds.from_state(*wide.to_state()).min_samples == 6
+    assert thresholds_from_state(*thresholds_to_state(wide)).min_samples == 6
 
 
 def test_only_scores_above_the_band_alarm():
@@ -190,9 +193,9 @@ def test_state_round_trip_through_safetensors(task_and_calib, tmp_path):
     mask = np.ones(task.n_patches, bool)
     mask[0] = False
     th = calibrate(calib[:20], calib[20:], task.steps, 0.1, patch_fraction=0.1, mask=mask)
-    tensors, meta = th.to_state()
+    tensors, meta = thresholds_to_state(th)
     save_file(tensors, str(tmp_path / 'c.safetensors'), metadata={'meta': json.dumps(meta)})
-    back = Thresholds.from_state(load_file(str(tmp_path / 'c.safetensors')),
+    back = thresholds_from_state(load_file(str(tmp_path / 'c.safetensors')),
                                  json.loads(json.dumps(meta)))
     for name in th.__dataclass_fields__:
         np.testing.assert_array_equal(getattr(back, name), getattr(th, name), err_msg=name)
@@ -201,13 +204,14 @@ def test_state_round_trip_through_safetensors(task_and_calib, tmp_path):
     for name in before.__dataclass_fields__:
         np.testing.assert_array_equal(getattr(after, name), getattr(before, name))
     with pytest.raises(CalibrationError, match='lacks space.rho'):
-        Thresholds.from_state({k: v for k, v in tensors.items() if k != 'space.rho'}, meta)
+        thresholds_from_state({k: v for k, v in tensors.items() if k != 'space.rho'}, meta)
     with pytest.raises(CalibrationError, match='version'):
-        Thresholds.from_state(tensors, {**meta, 'version': 99})
+        thresholds_from_state(tensors, {**meta, 'version': 99})
 
 
 def test_state_round_trip_through_memory_file(task_and_calib, tmp_path):
-    memory_module = pytest.importorskip('fidel_ros.core.memory')
+    memory_build = pytest.importorskip('fidel_ros.core.memory_build')
+    memory_file = pytest.importorskip('fidel_ros.core.memory_file')
     import torch
     task, calib, _ = task_and_calib
     th = calibrate(calib[:20], calib[20:], task.steps, 0.1, patch_fraction=0.1)
@@ -215,13 +219,13 @@ def test_state_round_trip_through_memory_file(task_and_calib, tmp_path):
     features = [torch.from_numpy(rng.normal(size=(12, task.n_patches, 4)).astype(np.float32))
                 for _ in range(3)]
     frames = [np.zeros((8, 8, 3), np.uint8) for _ in range(task.steps)]
-    memory = memory_module.build_memory(
+    memory = memory_build.build_memory(
         features=features, joints=[None] * 3, reference_frames=frames,
         encoder_config={'name': 'test'}, grid=(6, 6), steps=task.steps)
-    memory.calibration, memory.calibration_meta = th.to_state()
-    memory.save(tmp_path / 'memory.safetensors')
-    loaded = memory_module.Memory.load(tmp_path / 'memory.safetensors')
-    back = Thresholds.from_state(loaded.calibration, loaded.calibration_meta)
+    memory.calibration, memory.calibration_meta = thresholds_to_state(th)
+    memory_file.save_memory(memory, tmp_path / 'memory.safetensors')
+    loaded = memory_file.load_memory(tmp_path / 'memory.safetensors')
+    back = thresholds_from_state(loaded.calibration, loaded.calibration_meta)
     for name in th.__dataclass_fields__:
         np.testing.assert_array_equal(getattr(back, name), getattr(th, name), err_msg=name)
 
@@ -246,9 +250,9 @@ def test_split_and_required_demonstrations():
 
 
 def test_split_sizes_match_memory_split():
-    memory_module = pytest.importorskip('fidel_ros.core.memory')
+    split_module = pytest.importorskip('fidel_ros.core.split')
     for n in range(2, 45):
-        split = memory_module.split_episodes([f'ep{i}' for i in range(n)], seed=n)
+        split = split_module.split_episodes([f'ep{i}' for i in range(n)], seed=n)
         assert split_sizes(n) == (len(split.memory), len(split.calib_a), len(split.calib_b))
 
 

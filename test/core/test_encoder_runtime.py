@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from fidel_ros.core import encoder_runtime
-from fidel_ros.core.encoders import (
-    build_encoder, check_compatible, EncoderMismatchError, EncoderRuntimeError,
-    encoder_from_config)
+from fidel_ros.core.backbones import build_encoder, encoder_from_config
+from fidel_ros.core.encoder_errors import EncoderMismatchError, EncoderRuntimeError
+from fidel_ros.core.encoders import check_compatible
 
 from test_encoders import scene
 

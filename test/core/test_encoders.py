@@ -1,4 +1,5 @@
-"""Tests of fidel_ros.core.encoders: shapes, pretrained weights, hub loading, configs, PCA."""
+"""Tests of the encoders (fidel_ros.core.encoders, backbones, pca): shapes, pretrained weights,
+hub loading, configs, PCA."""
 
 import json
 from pathlib import Path
@@ -7,9 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from fidel_ros.core.encoders import (
-    ENCODER_NAMES, EncoderError, EncoderMismatchError, EncoderWeightsError, FrameError,
-    PCAReducer, UnknownEncoderError, build_encoder, check_compatible, encoder_from_config)
+from fidel_ros.core.backbones import build_encoder, encoder_from_config, ENCODER_NAMES
+from fidel_ros.core.encoder_errors import (EncoderError, EncoderMismatchError, EncoderWeightsError,
+                                           FrameError, UnknownEncoderError)
+from fidel_ros.core.encoders import check_compatible
+from fidel_ros.core.pca import PCAReducer
 
 
 def scene(seed: int, height: int = 120, width: int = 160) -> np.ndarray:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fidel_ros.core.conformal import EpisodeScores, calibrate
+from fidel_ros.core.calibration import calibrate
+from fidel_ros.core.conformal import EpisodeScores
 from fidel_ros.core.heatmap import calibrated_overlay, deviation, z_max
 
 GRID = (3, 4)

@@ -1,4 +1,5 @@
-"""Tests of fidel_ros.core.memory: split, alignment, statistics, file format and its errors."""
+"""Tests of the memory (fidel_ros.core.memory, memory_build, memory_file, split): split,
+alignment, statistics, file format and its errors."""
 
 import dataclasses
 import json
@@ -9,10 +10,13 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from fidel_ros.core.memory import (
-    FORMAT_VERSION, Memory, MemoryBuildError, MemoryFileError, MemoryNotFoundError,
-    MemoryVersionError, SplitError, align_to_steps, build_memory, default_steps,
-    split_episodes, step_to_frame, tensors_checksum)
+from fidel_ros.core.memory import Memory
+from fidel_ros.core.memory_build import (align_to_steps, build_memory, default_steps,
+                                         MemoryBuildError, step_to_frame)
+from fidel_ros.core.memory_file import (FORMAT_VERSION, load_memory, MemoryFileError,
+                                        MemoryNotFoundError, MemoryVersionError, save_memory,
+                                        tensors_checksum)
+from fidel_ros.core.split import split_episodes, SplitError
 
 
 def grouped_samples(n_frames: int, steps: int) -> list[list[int]]:
@@ -185,10 +189,10 @@ def test_round_trip_is_exact(tmp_path):
                           'counts': np.arange(6, dtype=np.int32).reshape(2, 3)}
     memory.calibration_meta = {'alpha': 0.1, 'rule': 'cp-space', 'n_b': 3}
     memory.reduction = {'mean': torch.randn(7), 'components': torch.randn(7, 3)}
-    path = memory.save(tmp_path / 'sub' / 'demo.safetensors')
+    path = save_memory(memory, tmp_path / 'sub' / 'demo.safetensors')
     assert path.exists() and sorted(p.name for p in path.parent.iterdir()) == [path.name]
 
-    loaded = Memory.load(path)
+    loaded = load_memory(path)
     for name in ('mean', 'std', 'joint_mean', 'joint_std'):
         assert torch.equal(getattr(loaded, name), getattr(memory, name)), name
     assert loaded.reference_frames == memory.reference_frames
@@ -206,8 +210,8 @@ def test_round_trip_is_exact(tmp_path):
     np.testing.assert_array_equal(loaded.reference_frame(1), memory.reference_frame(1))
 
     no_joints = tiny_memory(with_joints=False)
-    no_joints.save(tmp_path / 'nj.safetensors')
-    assert Memory.load(tmp_path / 'nj.safetensors').joint_mean is None
+    save_memory(no_joints, tmp_path / 'nj.safetensors')
+    assert load_memory(tmp_path / 'nj.safetensors').joint_mean is None
 
 
 def rewrite(src, dst, tensors=None, header=None, version=None, rehash=True):
@@ -232,82 +236,83 @@ def rewrite(src, dst, tensors=None, header=None, version=None, rehash=True):
 
 def test_missing_and_corrupt_files_are_refused(tmp_path):
     with pytest.raises(MemoryNotFoundError, match='build-memory') as info:
-        Memory.load(tmp_path / 'nothing.safetensors')
+        load_memory(tmp_path / 'nothing.safetensors')
     assert isinstance(info.value, FileNotFoundError)
 
-    path = tiny_memory().save(tmp_path / 'good.safetensors')
+    path = save_memory(tiny_memory(), tmp_path / 'good.safetensors')
     data = path.read_bytes()
     truncated = tmp_path / 'truncated.safetensors'
     truncated.write_bytes(data[:len(data) // 2])
     with pytest.raises(MemoryFileError, match='truncated'):
-        Memory.load(truncated)
+        load_memory(truncated)
     garbage = tmp_path / 'garbage.safetensors'
     garbage.write_bytes(np.random.default_rng(0).bytes(4096))
     with pytest.raises(MemoryFileError, match='not a fidel memory'):
-        Memory.load(garbage)
+        load_memory(garbage)
     with pytest.raises(MemoryFileError, match='not a file'):
-        Memory.load(tmp_path)
+        load_memory(tmp_path)
 
     other = tmp_path / 'weights.safetensors'
     save_file({'weight': torch.zeros(3)}, str(other), metadata={'format': 'pt'})
     with pytest.raises(MemoryFileError, match="safetensors file but not a fidel memory"):
-        Memory.load(other)
+        load_memory(other)
 
 
 def test_other_version_is_refused(tmp_path):
-    path = tiny_memory().save(tmp_path / 'good.safetensors')
+    path = save_memory(tiny_memory(), tmp_path / 'good.safetensors')
     old = rewrite(path, tmp_path / 'v2.safetensors', version=str(FORMAT_VERSION + 1))
     with pytest.raises(MemoryVersionError) as info:
-        Memory.load(old)
+        load_memory(old)
     message = str(info.value)
     assert f'version {FORMAT_VERSION + 1}' in message and f'version {FORMAT_VERSION}' in message
     assert 'fidel build-memory' in message
 
 
 def test_inconsistent_contents_are_refused(tmp_path):
-    path = tiny_memory().save(tmp_path / 'good.safetensors')
+    path = save_memory(tiny_memory(), tmp_path / 'good.safetensors')
 
     def set_steps(header):
         header['metadata']['steps'] = 6
         return header
 
     with pytest.raises(MemoryFileError, match='shape'):
-        Memory.load(rewrite(path, tmp_path / 'steps.safetensors', header=set_steps))
+        load_memory(rewrite(path, tmp_path / 'steps.safetensors', header=set_steps))
     with pytest.raises(MemoryFileError, match='shape'):
-        Memory.load(rewrite(path, tmp_path / 'std.safetensors',
+        load_memory(rewrite(path, tmp_path / 'std.safetensors',
                             tensors={'std': torch.ones(5, 4, 2)}))
     with pytest.raises(MemoryFileError, match='float32'):
-        Memory.load(rewrite(path, tmp_path / 'dtype.safetensors',
+        load_memory(rewrite(path, tmp_path / 'dtype.safetensors',
                             tensors={'mean': torch.zeros(5, 4, 3, dtype=torch.float64)}))
     bad = torch.zeros(5, 4, 3)
     bad[0, 0, 0] = float('nan')
     with pytest.raises(MemoryFileError, match='NaN'):
-        Memory.load(rewrite(path, tmp_path / 'nan.safetensors', tensors={'mean': bad}))
+        load_memory(rewrite(path, tmp_path / 'nan.safetensors', tensors={'mean': bad}))
     with pytest.raises(MemoryFileError, match='floored'):
-        Memory.load(rewrite(path, tmp_path / 'zero.safetensors',
+        load_memory(rewrite(path, tmp_path / 'zero.safetensors',
                             tensors={'std': torch.zeros(5, 4, 3)}))
     with pytest.raises(MemoryFileError, match='offsets'):
-        Memory.load(rewrite(path, tmp_path / 'off.safetensors',
+        load_memory(rewrite(path, tmp_path / 'off.safetensors',
                             tensors={'reference_offsets': torch.tensor([0, 5, 3],
                                                                        dtype=torch.int64)}))
     with pytest.raises(MemoryFileError, match='JSON'):
-        Memory.load(rewrite(path, tmp_path / 'json.safetensors', header=lambda h: 'oops'))
+        load_memory(rewrite(path, tmp_path / 'json.safetensors', header=lambda h: 'oops'))
 
 
 def test_save_refuses_unserialisable_content(tmp_path):
     memory = tiny_memory()
     memory.calibration = {'names': np.array(['a', 'b'])}
     with pytest.raises(MemoryFileError, match='names'):
-        memory.save(tmp_path / 'm.safetensors')
+        save_memory(memory, tmp_path / 'm.safetensors')
     memory = tiny_memory()
     memory.metadata['bad'] = float('nan')
     with pytest.raises(MemoryFileError, match='JSON'):
-        memory.save(tmp_path / 'm.safetensors')
+        save_memory(memory, tmp_path / 'm.safetensors')
     assert not list(tmp_path.iterdir())
 
 
 def test_memory_from_encoder_features_with_pca(tmp_path):
-    from fidel_ros.core.encoders import PCAReducer, build_encoder, encoder_from_config
+    from fidel_ros.core.backbones import build_encoder, encoder_from_config
+    from fidel_ros.core.pca import PCAReducer
 
     rng = np.random.default_rng(3)
     encoder = build_encoder('random-resnet', seed=2)
@@ -319,7 +324,7 @@ def test_memory_from_encoder_features_with_pca(tmp_path):
     memory = build_memory((reducer.transform(f) for f in raw), None, episodes[0],
                           encoder.config, encoder.grid, steps=4,
                           reduction_state=reducer.to_state(), metadata={'task': 'stack'})
-    loaded = Memory.load(memory.save(tmp_path / 'm.safetensors'))
+    loaded = load_memory(save_memory(memory, tmp_path / 'm.safetensors'))
     rebuilt = encoder_from_config(loaded.encoder_config, reduction_state=loaded.reduction)
     query = rebuilt.encode_one(episodes[1][0])
     assert query.shape == (loaded.n_patches, loaded.feature_dim) == (16, 5)
@@ -337,7 +342,7 @@ def test_build_memory_fits_pca_and_reduces_queries(tmp_path):
     assert memory.encoder_config['reduction'] == {'method': 'pca', 'input_dim': 8,
                                                   'components': 3}
     assert memory.encoder_config['feature_dim'] == 3
-    loaded = Memory.load(memory.save(tmp_path / 'pca.safetensors'))
+    loaded = load_memory(save_memory(memory, tmp_path / 'pca.safetensors'))
     query = feats[0][:2]
     reduced = loaded.reduce(query)
     assert reduced.shape == (2, 4, 3)

@@ -14,7 +14,8 @@ from safetensors.torch import save_file
 import torch
 
 from fidel_ros.tools.cli import main
-from fidel_ros.core.memory import Memory, MemoryFileError, check_destination, tensors_checksum
+from fidel_ros.core.memory_file import (check_destination, load_memory, MemoryFileError,
+                                        save_memory, tensors_checksum)
 
 
 def craft(src, dst, change, rehash=True):
@@ -47,7 +48,7 @@ def test_crafted_bad_calibration_is_refused_on_load(small_memory_path, toy_scena
                                                     key, value, reason, capsys):
     bad = craft(small_memory_path, tmp_path / 'bad.safetensors', set_value(key, 3, value))
     with pytest.raises(MemoryFileError) as info:
-        Memory.load(bad)
+        load_memory(bad)
     assert reason in str(info.value) and str(bad) in str(info.value)
     # the replay refuses it with one line instead of scoring with a memory that never alarms
     code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(bad), '-o',
@@ -58,11 +59,11 @@ def test_crafted_bad_calibration_is_refused_on_load(small_memory_path, toy_scena
 
 
 def test_tensors_changed_behind_the_checksum_are_refused(small_memory_path, tmp_path):
-    assert Memory.load(small_memory_path).calibration
+    assert load_memory(small_memory_path).calibration
     flipped = craft(small_memory_path, tmp_path / 'flipped.safetensors',
                     set_value('calibration.time.mean', 0, 0.125), rehash=False)
     with pytest.raises(MemoryFileError, match='checksum'):
-        Memory.load(flipped)
+        load_memory(flipped)
     # a changed header (e.g. a hand-edited threshold) is covered too
     with safe_open(str(small_memory_path), framework='pt') as handle:
         meta = dict(handle.metadata())
@@ -72,11 +73,11 @@ def test_tensors_changed_behind_the_checksum_are_refused(small_memory_path, tmp_
     meta['fidel'] = json.dumps(header)
     save_file(tensors, str(tmp_path / 'header.safetensors'), metadata=meta)
     with pytest.raises(MemoryFileError, match='checksum'):
-        Memory.load(tmp_path / 'header.safetensors')
+        load_memory(tmp_path / 'header.safetensors')
     del meta['sha256']
     save_file(tensors, str(tmp_path / 'old.safetensors'), metadata=meta)
     with pytest.raises(MemoryFileError, match='no checksum'):
-        Memory.load(tmp_path / 'old.safetensors')
+        load_memory(tmp_path / 'old.safetensors')
 
 
 def test_destination_is_checked_before_any_encoding(toy_scenarios, tmp_path, capsys,
@@ -105,12 +106,12 @@ def test_a_write_that_fails_midway_leaves_no_file_under_the_final_name(small_mem
     target.write_bytes(b'previous memory')
     script = textwrap.dedent(f'''
         import resource, signal, sys
-        from fidel_ros.core.memory import Memory, MemoryFileError
-        memory = Memory.load({str(small_memory_path)!r})
+        from fidel_ros.core.memory_file import load_memory, MemoryFileError, save_memory
+        memory = load_memory({str(small_memory_path)!r})
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
         try:
-            memory.save({str(target)!r})
+            save_memory(memory, {str(target)!r})
         except MemoryFileError as error:
             print(error)
             sys.exit(3)
@@ -124,8 +125,22 @@ def test_a_write_that_fails_midway_leaves_no_file_under_the_final_name(small_mem
 
 
 def test_saved_memory_round_trips_with_its_checksum(small_memory_path, tmp_path):
-    memory = Memory.load(small_memory_path)
-    again = Memory.load(memory.save(tmp_path / 'copy.safetensors'))
+    memory = load_memory(small_memory_path)
+    again = load_memory(save_memory(memory, tmp_path / 'copy.safetensors'))
     assert torch.equal(again.mean, memory.mean)
     for key, value in memory.calibration.items():
         np.testing.assert_array_equal(again.calibration[key], value)
+
+
+def test_loading_a_memory_imports_no_backbone(small_memory_path):
+    script = textwrap.dedent(f'''
+        import sys
+        from fidel_ros.core.memory_file import load_memory
+        load_memory({str(small_memory_path)!r})
+        heavy = ('efficientnet', 'transformers', 'fidel_ros.core.backbones')
+        print(sorted(m for m in sys.modules if m.startswith(heavy)))
+    ''')
+    run = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == '[]'

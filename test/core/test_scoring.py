@@ -10,11 +10,11 @@ from scipy.stats import spearmanr
 from sklearn.metrics import roc_auc_score
 import torch
 
-from fidel_ros.core.encoders import build_encoder
-from fidel_ros.core.memory import build_memory
+from fidel_ros.core.backbones import build_encoder
+from fidel_ros.core.memory_build import build_memory
 from fidel_ros.core.scoring import FrameScore, Scorer, ScoringError
-from fidel_ros.sim.toy import make_episode
 from fidel_ros.core.transport import cost_matrices
+from fidel_ros.sim.toy import make_episode
 
 SIZE = (96, 96)
 LENGTH = 30

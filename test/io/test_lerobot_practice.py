@@ -14,16 +14,17 @@ from PIL import Image
 import pytest
 
 from fidel_ros.tools.cli import main
-from fidel_ros.core.conformal import check_calibration_size, CalibrationError, min_alpha
+from fidel_ros.core.conformal import CalibrationError, check_calibration_size, min_alpha
 from fidel_ros.io.bags import write_episode_bag
-from fidel_ros.io.episodes import find_episodes
-from fidel_ros.io.lerobot import (LeRobotDataset, LeRobotError, dataset_tasks,
-                                  parse_episode_selection)
+from fidel_ros.io.episodes import dataset_tasks, find_episodes
+from fidel_ros.io.lerobot import LeRobotDataset, LeRobotError, parse_episode_selection
 from fidel_ros.io.storage import (InputMismatchError, image_bytes_storage, live_input_notes,
                                   resolve_input, storage_mismatch)
 from fidel_ros.io.images import rgb_to_jpeg
-from fidel_ros.core.encoders import build_encoder, check_compatible, EncoderError
-from fidel_ros.core.memory import Memory
+from fidel_ros.core.backbones import build_encoder
+from fidel_ros.core.encoder_errors import EncoderError
+from fidel_ros.core.encoders import check_compatible
+from fidel_ros.core.memory_file import load_memory
 import test_lerobot
 from test_lerobot import CAMERAS, H, W, write_v2, write_v3
 
@@ -49,7 +50,7 @@ def lab(tmp_path_factory):
 
 
 def test_memory_remembers_camera_storage_task_and_selection(lab):
-    meta = Memory.load(lab['memory']).metadata
+    meta = load_memory(lab['memory']).metadata
     assert meta['camera'] == WRIST
     assert meta['image_topic'] is None  # no bag was read
     assert meta['source_storage'] == {'kind': 'video', 'codec': 'h264', 'pix_fmt': 'yuv420p'}

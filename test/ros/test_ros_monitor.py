@@ -12,7 +12,8 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from fidel_ros.ros.monitor import Mailbox, percentile  # noqa: E402
+from fidel_ros.ros.monitor_diagnostics import percentile  # noqa: E402
+from fidel_ros.ros.monitor_threads import Mailbox  # noqa: E402
 from ros_helpers import (REPO, NodeProcess, RosPeer, demo_episode, next_domain_id,  # noqa: E402
                          run_module, wait_for)
 

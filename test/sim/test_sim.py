@@ -223,7 +223,7 @@ def test_bad_requests(tmp_path: Path) -> None:
 
 
 def _still_trace():  # a run in which nothing is ever lifted
-    from fidel_ros.sim.rollout import Trace
+    from fidel_ros.sim.trace import Trace
     n = 20
     return Trace(seed=0, obj_pos=np.zeros((n, 3)), hand_pos=np.zeros((n, 3)),
                  goal_pos=np.ones(3), grab=np.full(n, -1.0), success=np.zeros(n, bool),

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from fidel_ros.core.memory import Memory
 from fidel_ros.errors import FidelError
 from fidel_ros.io.lerobot import LeRobotError
 from fidel_ros.io.results import ResultsError
@@ -15,6 +14,7 @@ from fidel_ros.tools import evaluate as evaluate_module
 from fidel_ros.tools.build import build_memory
 from fidel_ros.tools.cli import main
 from fidel_ros.tools.evaluate import evaluate, evaluate_command
+from fidel_ros.core.memory_file import load_memory
 
 
 def test_build_memory_is_the_command_as_a_function(toy_scenarios, small_memory_path,
@@ -24,7 +24,7 @@ def test_build_memory_is_the_command_as_a_function(toy_scenarios, small_memory_p
                           alpha=0.25, task='toy task', device='cpu', progress=False)
     assert report.output.is_file() and capsys.readouterr().out == ''
     assert report.text().startswith(f'memory written to {report.output}')
-    built, by_cli = Memory.load(report.output), Memory.load(small_memory_path)
+    built, by_cli = load_memory(report.output), load_memory(small_memory_path)
     assert built.metadata['split'] == by_cli.metadata['split']
     assert built.task == by_cli.task == 'toy task'
     assert report.summary['split'] == {'memory': 6, 'calib_a': 3, 'calib_b': 3}

@@ -11,8 +11,8 @@ from sklearn.metrics import roc_auc_score
 from fidel_ros.tools.cli import main
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.results import BASE_COLUMNS
-from fidel_ros.core.memory import Memory
 from fidel_ros.io.output_bag import fidel_typestore
+from fidel_ros.core.memory_file import load_memory
 
 
 @pytest.fixture(scope='module')
@@ -31,7 +31,7 @@ def _rows(path):
 
 
 def test_memory_records_split_and_calibration(small_memory_path):
-    memory = Memory.load(small_memory_path)
+    memory = load_memory(small_memory_path)
     split = memory.metadata['split']
     assert len(split['memory']) == 6 and len(split['calib_a']) + len(split['calib_b']) == 6
     assert not set(split['memory']) & (set(split['calib_a']) | set(split['calib_b']))
@@ -114,11 +114,11 @@ def test_runtime_mask_must_be_the_calibrated_one(small_memory_path, tmp_path):
     from fidel_ros.runtime.pipeline import check_mask_matches, PipelineError
     white = np.full((96, 96), 255, np.uint8)
     Image.fromarray(white).save(tmp_path / 'all.png')
-    check_mask_matches(Memory.load(small_memory_path), str(tmp_path / 'all.png'))
+    check_mask_matches(load_memory(small_memory_path), str(tmp_path / 'all.png'))
     white[:, :48] = 0
     Image.fromarray(white).save(tmp_path / 'half.png')
     with pytest.raises(PipelineError, match='rebuild the memory'):
-        check_mask_matches(Memory.load(small_memory_path), str(tmp_path / 'half.png'))
+        check_mask_matches(load_memory(small_memory_path), str(tmp_path / 'half.png'))
 
 
 def test_memory_stores_its_alignment_pace_and_scorer_and_replays_with_them(small_memory_path):
@@ -126,7 +126,7 @@ def test_memory_stores_its_alignment_pace_and_scorer_and_replays_with_them(small
     from fidel_ros.runtime.pipeline import OnlinePipeline
     from fidel_ros.core.scoring import STORED_SETTINGS
 
-    memory = Memory.load(small_memory_path)
+    memory = load_memory(small_memory_path)
     meta = memory.metadata
     assert meta['alignment'].startswith('dtw to the medoid demonstration')
     assert meta['reference_episode'] in meta['split']['memory']

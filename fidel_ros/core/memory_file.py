@@ -1,0 +1,280 @@
+"""The memory file: one safetensors file holding tensors for the statistics, the reference
+frames (JPEG bytes), an optional PCA state and the calibration slots, and a JSON header in
+the safetensors metadata with the format name, its version and everything needed to use it;
+a checksum over all of it is checked on reading.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from fidel_ros.core.memory import FidelMemoryError, Memory
+from fidel_ros.core.threshold_state import STATE_FORMAT, thresholds_from_state
+
+FORMAT_NAME = 'fidel-memory'
+FORMAT_VERSION = 1
+CHECKSUM_KEY = 'sha256'
+# Room a memory file needs at most, beyond which build-memory refuses before encoding:
+# the mean and std tensors of T=300 steps of float32 are the bulk.
+MIN_FREE_BYTES = 1 << 20
+
+
+class MemoryFileError(FidelMemoryError):
+    """A memory file is unreadable, truncated, invalid or not a memory at all."""
+
+
+class MemoryNotFoundError(MemoryFileError, FileNotFoundError):
+    """The memory file does not exist."""
+
+
+class MemoryVersionError(MemoryFileError):
+    """The memory file was written in another format version."""
+
+
+def tensors_checksum(tensors: dict[str, Any], header: str) -> str:
+    """SHA-256 over the JSON header and every tensor's name, dtype, shape and bytes."""
+    digest = hashlib.sha256(header.encode('utf-8'))
+    for name in sorted(tensors):
+        tensor = tensors[name].detach().cpu().contiguous()
+        digest.update(f'\0{name}\0{tensor.dtype}\0{tuple(tensor.shape)}\0'.encode())
+        digest.update(tensor.numpy().tobytes())
+    return digest.hexdigest()
+
+
+def check_destination(path: str | os.PathLike[str], needed_bytes: int = MIN_FREE_BYTES) -> Path:
+    """Fail now, naming the path, when a memory file cannot be written there.
+
+    Checks that `path` is not a folder, that its folder exists (or can be made) and takes a
+    new file, and that about `needed_bytes` are free. Meant to run before the encoding.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise MemoryFileError(f'memory output {path} is a folder; give a file name, e.g. '
+                              f'{path / "memory.safetensors"}')
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.probe', dir=path.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise MemoryFileError(f'cannot write the memory to {path}: {exc.strerror or exc}; '
+                              'choose a writable destination with -o') from None
+    free = shutil.disk_usage(path.parent).free
+    if free < needed_bytes:
+        raise MemoryFileError(
+            f'cannot write the memory to {path}: {free} bytes free on that disk, about '
+            f'{needed_bytes} needed; free space or choose another destination with -o')
+    return path
+
+
+def save_memory(memory: Memory, path: str | os.PathLike[str]) -> Path:
+    """Write ``memory`` to one .safetensors file (atomically) and return its path."""
+    path = Path(path)
+    validate_memory(memory)
+    tensors: dict[str, torch.Tensor] = {
+        'mean': memory.mean.detach().cpu().contiguous(),
+        'std': memory.std.detach().cpu().contiguous(),
+    }
+    if memory.joint_mean is not None and memory.joint_std is not None:
+        tensors['joint_mean'] = memory.joint_mean.detach().cpu().contiguous()
+        tensors['joint_std'] = memory.joint_std.detach().cpu().contiguous()
+    blob = b''.join(memory.reference_frames)
+    offsets = np.cumsum([0] + [len(b) for b in memory.reference_frames], dtype=np.int64)
+    tensors['reference_jpeg'] = torch.frombuffer(bytearray(blob), dtype=torch.uint8) \
+        if blob else torch.zeros(0, dtype=torch.uint8)
+    tensors['reference_offsets'] = torch.from_numpy(offsets)
+    for key, value in memory.reduction.items():
+        tensors[f'reduction.{key}'] = value.detach().cpu().contiguous()
+    for key, value in memory.calibration.items():
+        array = np.asarray(value)
+        if array.dtype.kind not in 'biuf':
+            raise MemoryFileError(
+                f'calibration[{key!r}] has dtype {array.dtype}; only numeric or bool '
+                f'arrays can be stored')
+        tensors[f'calibration.{key}'] = torch.from_numpy(np.ascontiguousarray(array).copy())
+    header = {
+        'format': FORMAT_NAME,
+        'format_version': FORMAT_VERSION,
+        'metadata': memory.metadata,
+        'calibration_meta': memory.calibration_meta,
+    }
+    try:
+        text = json.dumps(header, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise MemoryFileError(
+            f'memory metadata must be JSON-serialisable (no NaN/inf): {exc}') from exc
+    checksum = tensors_checksum(tensors, text)
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
+        os.close(fd)
+        save_file(tensors, tmp, metadata={'format': FORMAT_NAME,
+                                          'format_version': str(FORMAT_VERSION),
+                                          'fidel': text, CHECKSUM_KEY: checksum})
+        with open(tmp, 'rb') as handle:  # on disk before the rename makes it final
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except (OSError, SafetensorError) as exc:
+        # safetensors reports the OS error in its own type: 'I/O error: ... (os error 28)'
+        code = exc.errno if isinstance(exc, OSError) else next(
+            (int(w.strip('()')) for w in str(exc).split() if w.strip('()').isdigit()), None)
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        full = code in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+        raise MemoryFileError(
+            f'cannot write the memory to {path}: {reason}'
+            f'{" (disk full?)" if full else ""}; nothing was written under that name'
+        ) from None
+    finally:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def load_memory(path: str | os.PathLike[str]) -> Memory:
+    """Read and validate a memory file written by save_memory."""
+    path = Path(path)
+    if not path.exists():
+        raise MemoryNotFoundError(
+            f'memory file {path} does not exist; build one with fidel build-memory')
+    if not path.is_file():
+        raise MemoryFileError(f'memory path {path} is not a file')
+    try:
+        with safe_open(str(path), framework='pt') as handle:
+            raw_meta = handle.metadata() or {}
+            tensors = {k: handle.get_tensor(k) for k in handle.keys()}
+    except Exception as exc:  # safetensors raises its own error types for bad files
+        raise MemoryFileError(
+            f'{path} is truncated or not a fidel memory file (cannot read it as '
+            f'safetensors: {exc}); rebuild it with fidel build-memory') from exc
+    if raw_meta.get('format') != FORMAT_NAME or 'fidel' not in raw_meta:
+        raise MemoryFileError(
+            f'{path} is a safetensors file but not a fidel memory (no {FORMAT_NAME!r} '
+            f'header); build a memory with fidel build-memory')
+    version = raw_meta.get('format_version')
+    if version != str(FORMAT_VERSION):
+        raise MemoryVersionError(
+            f'{path} is a fidel memory of format version {version}, but this fidel_ros '
+            f'reads version {FORMAT_VERSION}; rebuild it from the demonstrations with '
+            f'fidel build-memory')
+    stored = raw_meta.get(CHECKSUM_KEY)
+    if stored is None:
+        raise MemoryFileError(
+            f'{path} has no checksum of its tensors (written by an older fidel_ros); '
+            'rebuild it with fidel build-memory')
+    if tensors_checksum(tensors, raw_meta['fidel']) != stored:
+        raise MemoryFileError(
+            f'{path} is corrupt: its tensors do not match the checksum stored when it was '
+            'written; copy it again or rebuild it with fidel build-memory')
+    try:
+        header = json.loads(raw_meta['fidel'])
+        metadata = dict(header['metadata'])
+        calibration_meta = dict(header.get('calibration_meta', {}))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise MemoryFileError(f'{path} has a corrupt JSON header: {exc}') from exc
+
+    offsets = tensors.pop('reference_offsets', None)
+    blob = tensors.pop('reference_jpeg', None)
+    frames = _split_frames(path, blob, offsets)
+    memory = Memory(
+        mean=_require(path, tensors, 'mean'),
+        std=_require(path, tensors, 'std'),
+        joint_mean=tensors.get('joint_mean'),
+        joint_std=tensors.get('joint_std'),
+        reference_frames=frames,
+        metadata=metadata,
+        calibration={k[len('calibration.'):]: v.numpy() for k, v in tensors.items()
+                     if k.startswith('calibration.')},
+        calibration_meta=calibration_meta,
+        reduction={k[len('reduction.'):]: v for k, v in tensors.items()
+                   if k.startswith('reduction.')},
+    )
+    try:
+        validate_memory(memory)
+        if memory.calibration_meta.get('format') == STATE_FORMAT:
+            thresholds_from_state(memory.calibration, memory.calibration_meta)
+    except (MemoryFileError, ValueError) as exc:
+        raise MemoryFileError(f'{path} is not a valid memory: {exc}') from exc
+    return memory
+
+
+def validate_memory(memory: Memory) -> None:
+    """Check the memory's shapes, dtypes and values against its metadata (MemoryFileError)."""
+    for key in ('grid', 'steps', 'feature_dim'):
+        if key not in memory.metadata:
+            raise MemoryFileError(f'metadata lacks {key!r}')
+    try:
+        grid_h, grid_w = (int(v) for v in memory.metadata['grid'])
+        steps = int(memory.metadata['steps'])
+        dim = int(memory.metadata['feature_dim'])
+    except (TypeError, ValueError) as exc:
+        raise MemoryFileError(f'metadata grid/steps/feature_dim malformed: {exc}') from exc
+    expected = (steps, grid_h * grid_w, dim)
+    for name in ('mean', 'std'):
+        tensor = getattr(memory, name)
+        _check_tensor(name, tensor, expected)
+    if not bool((memory.std > 0).all()):
+        raise MemoryFileError('std has values <= 0; it must be floored')
+    if (memory.joint_mean is None) != (memory.joint_std is None):
+        raise MemoryFileError('joint_mean and joint_std must be both present or both absent')
+    if memory.joint_mean is not None and memory.joint_std is not None:
+        joint_shape = (steps, int(memory.joint_mean.shape[-1]))
+        _check_tensor('joint_mean', memory.joint_mean, joint_shape)
+        _check_tensor('joint_std', memory.joint_std, joint_shape)
+        if not bool((memory.joint_std > 0).all()):
+            raise MemoryFileError('joint_std has values <= 0; it must be floored')
+    if memory.reference_frames and len(memory.reference_frames) != steps:
+        raise MemoryFileError(
+            f'{len(memory.reference_frames)} reference frames for {steps} steps')
+    if memory.reduction:
+        if set(memory.reduction) != {'mean', 'components'}:
+            raise MemoryFileError(
+                f'PCA state must hold mean and components, got {sorted(memory.reduction)}')
+        raw = int(memory.reduction['mean'].shape[0])
+        _check_tensor('reduction.mean', memory.reduction['mean'], (raw,))
+        _check_tensor('reduction.components', memory.reduction['components'], (raw, dim))
+
+
+def _check_tensor(name: str, tensor: Any, shape: tuple[int, ...]) -> None:
+    if not isinstance(tensor, torch.Tensor):
+        raise MemoryFileError(f'{name} is a {type(tensor).__name__}, expected a torch.Tensor')
+    if tensor.dtype != torch.float32:
+        raise MemoryFileError(f'{name} has dtype {tensor.dtype}, expected float32')
+    if tuple(tensor.shape) != tuple(shape):
+        raise MemoryFileError(
+            f'{name} has shape {tuple(tensor.shape)}, but the metadata (steps, grid, '
+            f'feature_dim) says {tuple(shape)}')
+    if not bool(torch.isfinite(tensor).all()):
+        raise MemoryFileError(f'{name} holds NaN or infinite values')
+
+
+def _require(path: Path, tensors: dict[str, torch.Tensor], key: str) -> torch.Tensor:
+    if key not in tensors:
+        raise MemoryFileError(f'{path} lacks the {key!r} tensor; it is not a complete memory')
+    return tensors[key]
+
+
+def _split_frames(path: Path, blob: torch.Tensor | None,
+                  offsets: torch.Tensor | None) -> list[bytes]:
+    if blob is None or offsets is None:
+        raise MemoryFileError(f'{path} lacks the reference frame tensors')
+    if blob.dtype != torch.uint8 or offsets.dtype != torch.int64 or offsets.ndim != 1:
+        raise MemoryFileError(f'{path} has malformed reference frame tensors')
+    ends = offsets.tolist()
+    if not ends or ends[0] != 0 or ends[-1] != blob.numel() \
+            or any(b < a for a, b in zip(ends, ends[1:])):
+        raise MemoryFileError(f'{path} has inconsistent reference frame offsets')
+    data = blob.numpy().tobytes()
+    return [data[a:b] for a, b in zip(ends, ends[1:])]

@@ -1,0 +1,165 @@
+"""Calibrated thresholds as saved in a memory file: arrays and JSON-able metadata, the
+reader checking that what it reads can come from calibrate()."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Any, Mapping
+
+import numpy as np
+
+from fidel_ros.core.choices import THRESHOLD_RULES
+from fidel_ros.core.conformal import CalibrationError
+from fidel_ros.core.thresholds import FUSED_SCALE_FLOORS, Thresholds
+
+STATE_FORMAT = 'fidel.conformal'
+STATE_VERSION = 2
+# Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
+READABLE_STATE_VERSIONS = (1, 2)
+
+
+def thresholds_to_state(thresholds: Thresholds) -> tuple[dict[str, np.ndarray], dict]:
+    """Arrays and JSON-able metadata for the memory file (see thresholds_from_state)."""
+    tensors = {
+        'time.mean': thresholds.time_mean,
+        'time.rho': thresholds.time_rho,
+        'time.stats_b': thresholds.time_stats_b,
+        'space.mean': thresholds.space_mean,
+        'space.rho': thresholds.space_rho,
+        'space.mask': thresholds.mask.astype(np.uint8),
+        'space.stats_b': thresholds.space_stats_b,
+        'gaussian.upper': thresholds.gaussian_upper,
+        'joint.mean': thresholds.joint_mean,
+        'joint.rho': thresholds.joint_rho,
+        'fused.stats_b': thresholds.fused_stats_b,
+    }
+    tensors = {key: np.ascontiguousarray(value) for key, value in tensors.items()}
+    meta = {
+        'format': STATE_FORMAT,
+        'version': STATE_VERSION,
+        'rules': list(THRESHOLD_RULES),
+        'alpha': thresholds.alpha,
+        'patch_fraction': thresholds.patch_fraction,
+        'steps': thresholds.steps,
+        'n_a': thresholds.n_a,
+        'n_b': thresholds.n_b,
+        'h_time': thresholds.h_time,
+        'h_space': thresholds.h_space,
+        'space_k': thresholds.space_k,
+        'n_watched': thresholds.n_watched,
+        'global_threshold': thresholds.global_threshold,
+        'smooth_steps': thresholds.smooth_steps,
+        'rho_floor_rel': thresholds.rho_floor_rel,
+        'min_samples': thresholds.min_samples,
+        'h_fused': thresholds.h_fused,
+        'fused_scales': dict(thresholds.fused_scales),
+    }
+    return tensors, meta
+
+
+def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> Thresholds:
+    """Rebuild thresholds saved with thresholds_to_state()."""
+    fix = 'rebuild the memory with a current fidel build-memory'
+    if meta.get('format') != STATE_FORMAT \
+            or meta.get('version') not in READABLE_STATE_VERSIONS:
+        raise CalibrationError(
+            f'calibration format {meta.get("format")!r} version {meta.get("version")!r} '
+            f'is not {STATE_FORMAT!r} version {STATE_VERSION}; {fix}')
+    keys = ('time.mean', 'time.rho', 'time.stats_b', 'space.mean', 'space.rho',
+            'space.mask', 'space.stats_b', 'gaussian.upper')
+    missing = [key for key in keys if key not in tensors]
+    missing += [key for key in ('alpha', 'patch_fraction', 'steps', 'n_a', 'n_b', 'h_time',
+                                'h_space', 'global_threshold', 'smooth_steps',
+                                'rho_floor_rel') if key not in meta]
+    if missing:
+        raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
+    arr = {key: np.asarray(tensors[key]) for key in keys}
+    steps = int(meta['steps'])
+    thresholds = Thresholds(
+        alpha=float(meta['alpha']),
+        patch_fraction=float(meta['patch_fraction']),
+        steps=steps,
+        time_mean=arr['time.mean'].astype(np.float64),
+        time_rho=arr['time.rho'].astype(np.float64),
+        h_time=float(meta['h_time']),
+        space_mean=arr['space.mean'].astype(np.float64),
+        space_rho=arr['space.rho'].astype(np.float64),
+        mask=arr['space.mask'].astype(bool),
+        h_space=float(meta['h_space']),
+        gaussian_upper=arr['gaussian.upper'].astype(np.float64),
+        global_threshold=float(meta['global_threshold']),
+        time_stats_b=arr['time.stats_b'].astype(np.float64),
+        space_stats_b=arr['space.stats_b'].astype(np.float64),
+        n_a=int(meta['n_a']),
+        n_b=int(meta['n_b']),
+        smooth_steps=int(meta['smooth_steps']),
+        rho_floor_rel=float(meta['rho_floor_rel']),
+        min_samples=int(meta.get('min_samples', 1)),
+    )
+    if meta.get('version') == 1:
+        thresholds = replace(thresholds, h_fused=thresholds.h_time,
+                             fused_stats_b=thresholds.time_stats_b)
+    else:
+        missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
+                   if key not in tensors] + [key for key in ('h_fused', 'fused_scales')
+                                             if key not in meta]
+        if missing:
+            raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
+        thresholds = replace(
+            thresholds, h_fused=float(meta['h_fused']),
+            fused_scales=_read_scales(meta['fused_scales'], fix),
+            joint_mean=np.asarray(tensors['joint.mean'], np.float64),
+            joint_rho=np.asarray(tensors['joint.rho'], np.float64),
+            fused_stats_b=np.asarray(tensors['fused.stats_b'], np.float64))
+    p = thresholds.n_patches
+    shapes_ok = (
+        thresholds.time_mean.shape == thresholds.time_rho.shape == (steps,)
+        and thresholds.gaussian_upper.shape == (steps,)
+        and thresholds.space_mean.shape == thresholds.space_rho.shape == (steps, p)
+        and thresholds.time_stats_b.shape == (thresholds.n_b,)
+        and thresholds.space_stats_b.shape == (thresholds.n_b, thresholds.n_watched)
+        and thresholds.joint_mean.shape == thresholds.joint_rho.shape
+        and thresholds.joint_mean.shape in ((0,), (steps,))
+        and thresholds.fused_stats_b.shape == (thresholds.n_b,))
+    if not shapes_ok:
+        raise CalibrationError(f'calibration arrays have inconsistent shapes; {fix}')
+    _check_state_values(thresholds, fix)
+    return thresholds
+
+
+def _read_scales(scales: Any, fix: str) -> dict[str, float]:
+    if not isinstance(scales, Mapping) or any(
+            name not in FUSED_SCALE_FLOORS or not isinstance(value, (int, float))
+            or not math.isfinite(value) or value <= 0 for name, value in scales.items()):
+        raise CalibrationError(f'calibration fused_scales {scales!r} are malformed; {fix}')
+    return {str(name): float(value) for name, value in scales.items()}
+
+
+def _check_state_values(t: Thresholds, fix: str) -> None:
+    """Refuse loaded thresholds whose values cannot come from calibrate() (NaN, rho <= 0, ...)."""
+    problems = []
+    for name, values in (('time.mean', t.time_mean), ('space.mean', t.space_mean)):
+        if not np.isfinite(values).all():
+            problems.append(f'{name} holds NaN or infinite values')
+    for name, values in (('time.rho', t.time_rho), ('space.rho', t.space_rho)):
+        if not (np.isfinite(values) & (values > 0)).all():
+            problems.append(f'{name} must be finite and > 0')
+    for name, values in (('gaussian.upper', t.gaussian_upper),
+                         ('time.stats_b', t.time_stats_b), ('space.stats_b', t.space_stats_b)):
+        if np.isnan(values).any():
+            problems.append(f'{name} holds NaN')
+    for name, value in (('h_time', t.h_time), ('h_space', t.h_space),
+                        ('global_threshold', t.global_threshold)):
+        if not math.isfinite(value):
+            problems.append(f'{name} is {value}')
+    if not 0 < t.alpha < 1:
+        problems.append(f'alpha {t.alpha} is not in (0, 1)')
+    if not 0 <= t.patch_fraction < 1:
+        problems.append(f'patch_fraction {t.patch_fraction} is not in [0, 1)')
+    if t.steps < 1 or t.n_a < 1 or t.n_b < 1:
+        problems.append(f'steps {t.steps}, n_a {t.n_a}, n_b {t.n_b} must be >= 1')
+    if not t.mask.any():
+        problems.append('the mask watches no patch')
+    if problems:
+        raise CalibrationError(f'calibration is corrupt: {"; ".join(problems)}; {fix}')

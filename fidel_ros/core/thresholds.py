@@ -1,0 +1,258 @@
+"""The rules' decision for a frame or an episode, from calibrated thresholds (DESIGN.md
+section 1, step 9): CP-fused, CP-time, CP-time+space, Gaussian and global quantile."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Mapping
+
+import numpy as np
+
+from fidel_ros.core.choices import THRESHOLD_RULES
+from fidel_ros.core.conformal import (check_fraction, conformal_quantile, EpisodeScores,
+                                      patch_count_threshold, ScoreError)
+
+# Evidence the fused rule combines (see Thresholds._channels) and the smallest scale of
+# each: normalised deviations below 0.5 are not a scale, nor is going back by less than
+# 5 % of the memory steps (at least 2): a robot that pauses makes the alignment wobble
+# back by a step or two (measured on Meta-World, docs/benchmarks.md), a task put back
+# where it started by a third of the task or more.
+FUSED_CHANNELS = ('time', 'joint', 'regress')
+FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 2.0}
+REGRESS_FLOOR_REL = 0.05
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Decisions of every rule for one frame, and the quantities behind them."""
+
+    cp_time: bool
+    cp_space: bool
+    cp_fused: bool
+    gaussian: bool
+    global_quantile: bool
+    threshold: float  # CP-time upper bound at t_min
+    mean: float  # calibrated mean of D_A at t_min
+    patch_fraction: float  # fraction of watched patches above their bound
+    space_statistic: float  # k-th largest normalised patch deviation
+    time_statistic: float  # (D_A - mean) / rho at t_min
+    fused_statistic: float  # max of the time statistic and the normalised joint deviation
+
+    def flag(self, rule: str) -> bool:
+        """The decision of one rule, by name (see THRESHOLD_RULES)."""
+        return bool(getattr(self, _check_rule(rule)))
+
+
+@dataclass(frozen=True)
+class EpisodeDecisions:
+    """Decision fields as arrays (N,) over the frames of an episode."""
+
+    cp_time: np.ndarray
+    cp_space: np.ndarray
+    cp_fused: np.ndarray
+    gaussian: np.ndarray
+    global_quantile: np.ndarray
+    threshold: np.ndarray
+    mean: np.ndarray
+    patch_fraction: np.ndarray
+    space_statistic: np.ndarray
+    time_statistic: np.ndarray
+    fused_statistic: np.ndarray
+
+    def flags(self, rule: str) -> np.ndarray:
+        return getattr(self, _check_rule(rule))
+
+    def alarm(self, rule: str) -> bool:
+        """Whether the rule flags any frame of the episode."""
+        return bool(np.any(self.flags(rule)))
+
+    def __getitem__(self, index: int) -> Decision:
+        return Decision(*(getattr(self, f.name)[index].item() for f in fields(self)))
+
+
+def _check_rule(rule: str) -> str:
+    if rule not in THRESHOLD_RULES:
+        raise ValueError(f'unknown threshold rule {rule!r}; choose one of '
+                         f'{", ".join(THRESHOLD_RULES)}')
+    return rule
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Calibrated thresholds for all rules; see calibrate()."""
+
+    alpha: float
+    patch_fraction: float
+    steps: int
+    time_mean: np.ndarray  # (T,)
+    time_rho: np.ndarray  # (T,)
+    h_time: float
+    space_mean: np.ndarray  # (T, P)
+    space_rho: np.ndarray  # (T, P)
+    mask: np.ndarray  # (P,) bool, True = watched
+    h_space: float
+    gaussian_upper: np.ndarray  # (T,)
+    global_threshold: float
+    time_stats_b: np.ndarray  # (n_B,) sup-over-time nonconformity of each E_B episode
+    space_stats_b: np.ndarray  # (n_B, n_watched): per k, max over frames of k-th largest
+    n_a: int
+    n_b: int
+    smooth_steps: int
+    rho_floor_rel: float
+    min_samples: int = 1
+    # cp_fused: per-step mean and spread (T,) of the joint deviation at t_min (empty when
+    # the calibration episodes had no joints), the scale of each channel (from E_A), the
+    # band width and the E_B statistics.
+    joint_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    joint_rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fused_scales: Mapping[str, float] = field(default_factory=dict)
+    h_fused: float = math.nan
+    fused_stats_b: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def has_joints(self) -> bool:
+        """Whether the fused rule uses the joints (else it is the CP-time rule)."""
+        return self.joint_mean.size > 0
+
+    @property
+    def n_patches(self) -> int:
+        return int(self.mask.size)
+
+    @property
+    def n_watched(self) -> int:
+        return int(self.mask.sum())
+
+    @property
+    def space_k(self) -> int:
+        return patch_count_threshold(self.patch_fraction, self.n_watched)
+
+    @property
+    def time_upper(self) -> np.ndarray:
+        """CP-time upper bound per step: mu^t + rho^t h."""
+        return self.time_mean + self.time_rho * self.h_time
+
+    def with_patch_fraction(self, fraction: float) -> Thresholds:
+        """Thresholds for another patch fraction, h_space recalibrated exactly from E_B.
+
+        The guarantee holds for the new fraction as long as it is chosen without looking at
+        the calibration results (picking the fraction that makes E_B look best voids it).
+        A new mask needs a full calibrate().
+        """
+        fraction = check_fraction(fraction)
+        k = patch_count_threshold(fraction, self.n_watched)
+        h_space = conformal_quantile(self.space_stats_b[:, k - 1], self.alpha)
+        return replace(self, patch_fraction=fraction, h_space=h_space)
+
+    def decide(self, score: float, t_min: int, heatmap: np.ndarray,
+               joint_score: float = math.nan, regress: float = 0.0) -> Decision:
+        """Decisions of all rules for one frame."""
+        heatmap = np.asarray(heatmap)
+        if heatmap.ndim != 1:
+            raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
+        frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([t_min]),
+                              heatmap[None, :], joint_scores=np.array([joint_score]),
+                              regress=np.array([regress]))
+        return self.decide_episode(frame)[0]
+
+    def rule_score(self, rule: str, decision: Decision, score: float,
+                   t_min: int) -> tuple[float, float]:
+        """(statistic, threshold) that ``rule`` compares for one frame: the frame is flagged
+        when the statistic exceeds the threshold. For the conformal rules the statistic is
+        a normalised deviation and the threshold the calibrated band width; the Gaussian
+        and global-quantile baselines compare D_A itself."""
+        rule = _check_rule(rule)
+        if rule == 'cp_time':
+            return decision.time_statistic, self.h_time
+        if rule == 'cp_space':
+            return decision.space_statistic, self.h_space
+        if rule == 'cp_fused':
+            return decision.fused_statistic, self.h_fused
+        if rule == 'gaussian':
+            return float(score), float(self.gaussian_upper[t_min])
+        return float(score), self.global_threshold
+
+    def decide_episode(self, episode: EpisodeScores) -> EpisodeDecisions:
+        """Decisions of all rules for every frame of an episode (as in replay)."""
+        self._check_episode(episode)
+        t = episode.t_min
+        time_stat = self._time_statistic(episode)
+        z = self._space_deviations(episode)
+        k = self.space_k
+        if len(episode):
+            space_stat = np.partition(z, z.shape[1] - k, axis=1)[:, z.shape[1] - k]
+        else:
+            space_stat = np.zeros(0)
+        above = np.count_nonzero(z > self.h_space, axis=1)
+        fused_stat = self._fused_statistic(episode, time_stat, space_stat)
+        return EpisodeDecisions(
+            cp_time=time_stat > self.h_time,
+            cp_space=space_stat > self.h_space,
+            cp_fused=fused_stat > self.h_fused,
+            gaussian=episode.scores > self.gaussian_upper[t],
+            global_quantile=episode.scores > self.global_threshold,
+            threshold=self.time_upper[t],
+            mean=self.time_mean[t],
+            patch_fraction=above / self.n_watched,
+            space_statistic=space_stat,
+            time_statistic=time_stat,
+            fused_statistic=fused_stat,
+        )
+
+    def _check_episode(self, episode: EpisodeScores) -> None:
+        check_episode(episode, self.steps, self.n_patches)
+
+    def _time_statistic(self, episode: EpisodeScores) -> np.ndarray:
+        t = episode.t_min
+        return (episode.scores - self.time_mean[t]) / self.time_rho[t]
+
+    def _channels(self, episode: EpisodeScores, time_stat: np.ndarray,
+                  space_stat: np.ndarray) -> dict[str, np.ndarray]:
+        """The fused rule's evidence per frame: the CP-time and CP-space statistics, the
+        joint deviation at t_min normalised by its per-step model (NaN without joints), and
+        how many steps the alignment went back from the furthest it had reached."""
+        channels = {'time': time_stat, 'space': space_stat}
+        if self.has_joints and episode.joint_scores is not None:
+            t = episode.t_min
+            channels['joint'] = (episode.joint_scores - self.joint_mean[t]) / self.joint_rho[t]
+        if episode.regress is not None:
+            channels['regress'] = episode.regress
+        return channels
+
+    def _fused_statistic(self, episode: EpisodeScores, time_stat: np.ndarray,
+                         space_stat: np.ndarray) -> np.ndarray:
+        """The largest channel in units of its scale (channels that are missing, or NaN
+        for a frame scored without joints, are left out; with no scales: the time one)."""
+        if not self.fused_scales:
+            return time_stat
+        fused = np.full(time_stat.shape, -np.inf)
+        for name, values in self._channels(episode, time_stat, space_stat).items():
+            if name in self.fused_scales:
+                fused = np.fmax(fused, values / self.fused_scales[name])
+        return fused
+
+    def _space_deviations(self, episode: EpisodeScores) -> np.ndarray:
+        """Normalised deviations (N, n_watched) of the watched patches."""
+        t = episode.t_min
+        heat = episode.heatmaps[:, self.mask].astype(np.float64)
+        return (heat - self.space_mean[t][:, self.mask]) / self.space_rho[t][:, self.mask]
+
+    def summary(self) -> dict:
+        """JSON-able digest for logs and build reports."""
+        return {
+            'alpha': self.alpha, 'patch_fraction': self.patch_fraction, 'steps': self.steps,
+            'n_a': self.n_a, 'n_b': self.n_b, 'h_time': self.h_time, 'h_space': self.h_space,
+            'h_fused': self.h_fused, 'fused_scales': dict(self.fused_scales),
+            'space_k': self.space_k, 'n_watched': self.n_watched, 'n_patches': self.n_patches,
+            'global_threshold': self.global_threshold,
+        }
+
+
+def check_episode(episode: EpisodeScores, steps: int, n_patches: int) -> None:
+    label = f'episode {episode.name!r}' if episode.name else 'episode'
+    if episode.n_patches != n_patches:
+        raise ScoreError(f'{label}: heatmaps have {episode.n_patches} patches, the thresholds '
+                         f'{n_patches}; use the memory (encoder) the thresholds belong to')
+    if len(episode) and int(episode.t_min.max()) >= steps:
+        raise ScoreError(f'{label}: t_min {int(episode.t_min.max())} is outside the '
+                         f'{steps} memory steps')
