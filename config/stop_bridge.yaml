@@ -9,10 +9,13 @@
     stop_service_type: trigger
     # data sent when stop_service_type is setbool
     setbool_value: true
-    # retries while the service is unavailable, times out or refuses (success: false)
+    # backoff after a refusal (success: false) or a failed call; an unavailable service is
+    # called as soon as it appears (the backoff then paces the log and max_attempts)
     retry_initial_s: 0.5
     retry_max_s: 5.0
     retry_factor: 2.0
+    # a call unanswered this long is an error (log, /diagnostics) and is awaited: it is sent
+    # again only when the service goes away with it unanswered
     call_timeout_s: 5.0
     # 0: keep retrying until the stop is confirmed or the failure is reset
     max_attempts: 0

@@ -137,7 +137,9 @@ STOP_BRIDGE_PARAMETERS: tuple[Parameter, ...] = (
     Parameter('retry_factor', 2.0, 'Backoff factor between consecutive retries.',
               float_range=(1.0, 10.0)),
     Parameter('call_timeout_s', 5.0,
-              'A call without a response after this many seconds is retried.',
+              'A call without a response after this many seconds is reported as an error '
+              'and awaited (a request cannot be recalled, so it is not sent again unless '
+              'the service goes away).',
               float_range=(0.1, 600.0)),
     Parameter('max_attempts', 0,
               'Give up after this many attempts per stop event (0: never give up).',

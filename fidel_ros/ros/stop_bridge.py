@@ -3,13 +3,20 @@
 It subscribes the relative ``fidel/failure`` (std_msgs/Bool, reliable, transient local: the
 monitor's latched e-stop signal and heartbeat), so that beside a monitor in the same
 namespace it connects with no remapping. It calls the configured stop service once per
-stop event, retrying with exponential backoff while the service is unavailable, times out
-or refuses. Stop events:
+stop event. Stop events:
 
 - a rising edge of ``fidel/failure`` (a confirmed failure, a monitor that cannot score or
-  whose camera went silent); a reset (false) before the stop is confirmed cancels the call;
+  whose camera went silent); a reset (false) before the call is sent cancels it;
 - the monitor going silent: no message for ``heartbeat_timeout_s`` after one was received
   (the monitor re-publishes the topic every ``heartbeat_period_s``).
+
+At most one call is in flight. A service that is not available is called as soon as it
+appears (checked every tick; the backoff only paces the log and ``max_attempts``). A call
+that fails (a transport error, ``success: false``) is retried with exponential backoff. A
+call without an answer after ``call_timeout_s`` is reported (once) and awaited, not sent
+again: a ROS service request cannot be recalled, so a second one would reach the robot as
+well when it unblocks. It is sent again only when the service goes away with it unanswered
+(the request went with it).
 
 No monitor at all within ``startup_timeout_s`` is an error on the log and /diagnostics.
 """
@@ -80,12 +87,16 @@ class StopBridge(Node):
         self._client = self.create_client(self._srv_class, self.service_name)
         self._raised = False          # the last fidel/failure value
         self._silent = False          # the monitor stopped publishing
-        self._active = False          # a stop call is pending
+        self._active = False          # a stop event is not confirmed yet
         self._cause = ''
         self._attempt = 0
         self._next_attempt_at = 0.0
+        self._waiting_for_service = False   # call as soon as the service appears
+        # The call in flight (sent, unanswered), also after a reset (it cannot be recalled):
+        # a new stop event awaits it rather than sending a second request behind it.
         self._future: Any = None
         self._call_started = 0.0
+        self._timeout_reported = False
         self._started_at = time.monotonic()
         self._last_message_at: float | None = None
         self._startup_error = False
@@ -115,13 +126,18 @@ class StopBridge(Node):
         if msg.data and not self._raised:
             self._raised = True
             self._begin_stop('failure raised')
+            self._tick()
         elif not msg.data and self._raised:
             self._raised = False
             if self._active and self._cause == 'failure raised':
-                self.get_logger().warn(
-                    'failure reset before the stop was confirmed: cancelling the stop call')
-                self._cancel_call()
                 self._active = False
+                if self._future is None:
+                    self.get_logger().warn(
+                        'failure reset before the stop was confirmed: cancelling the stop call')
+                else:
+                    self.get_logger().warn(
+                        'failure reset before the stop was confirmed: the call already sent '
+                        f'to {self.service_name} cannot be recalled; its answer is only logged')
             else:
                 self.get_logger().info('failure reset')
 
@@ -132,8 +148,14 @@ class StopBridge(Node):
         self._cause = cause
         self._attempt = 0
         self._next_attempt_at = 0.0
-        self.get_logger().warn(f'{cause}: stopping the robot')
-        self._tick()
+        self._waiting_for_service = False
+        if self._future is not None:
+            self._attempt = 1  # the call sent before a reset counts as this event's first
+            self.get_logger().warn(
+                f'{cause}: stopping the robot (awaiting the call already sent to '
+                f'{self.service_name})')
+        else:
+            self.get_logger().warn(f'{cause}: stopping the robot')
 
     def _watch_monitor(self, now: float) -> None:
         if self._last_message_at is None:
@@ -161,11 +183,13 @@ class StopBridge(Node):
             request.data = self._setbool_value
         return request
 
-    def _cancel_call(self) -> None:
-        if self._future is not None:
-            self._client.remove_pending_request(self._future)
-            self._future.cancel()
-            self._future = None
+    def _drop_call(self) -> None:
+        """Forget the call in flight (its service went away); its future's callbacks see it
+        is no longer the current call, so nothing runs re-entrantly."""
+        future, self._future = self._future, None
+        if future is not None:
+            self._client.remove_pending_request(future)
+            future.cancel()
 
     def _schedule_retry(self, reason: str) -> None:
         if self._max_attempts and self._attempt >= self._max_attempts:
@@ -173,62 +197,114 @@ class StopBridge(Node):
                                   f'ROBOT WAS NOT STOPPED by {self.service_name}')
             self.get_logger().error(self._last_problem)
             self._active = False
+            self._waiting_for_service = False
             return
         delay = backoff_delay(self._attempt, self._retry_initial, self._retry_factor,
                               self._retry_max)
         self._next_attempt_at = time.monotonic() + delay
-        self.get_logger().warn(f'{reason} (attempt {self._attempt}); retrying in {delay:.2f} s')
+        if self._waiting_for_service:
+            self.get_logger().warn(f'{reason} (attempt {self._attempt}); calling it as soon '
+                                   f'as it appears (next report in {delay:.2f} s)')
+        else:
+            self.get_logger().warn(f'{reason} (attempt {self._attempt}); '
+                                   f'retrying in {delay:.2f} s')
 
     def _tick(self) -> None:
         now = time.monotonic()
         self._watch_monitor(now)
+        if self._future is not None:
+            self._watch_call(now)
+            return
         if not self._active:
             return
-        if self._future is not None:
-            if self._future.done():
-                self._handle_result()
-            elif now - self._call_started > self._call_timeout:
-                self._cancel_call()
-                self._schedule_retry(
-                    f'no response from {self.service_name} within {self._call_timeout:.1f} s')
+        if self._waiting_for_service and self._client.service_is_ready():
+            self._send(now)  # the service appeared: the same attempt goes on at once
             return
         if now < self._next_attempt_at:
             return
         self._attempt += 1
         if not self._client.service_is_ready():
+            self._waiting_for_service = True
             self._schedule_retry(f'stop service {self.service_name} is not available')
             return
+        self._send(now)
+
+    def _send(self, now: float) -> None:
+        self._waiting_for_service = False
         self.get_logger().info(
             f'calling {self.service_name} ({self.service_type}), attempt {self._attempt}')
         self._call_started = now
-        self._future = self._client.call_async(self._request())
-        self._future.add_done_callback(lambda _future: self._tick())
+        self._timeout_reported = False
+        self._future = future = self._client.call_async(self._request())
+        future.add_done_callback(self._on_call_done)
+
+    def _on_call_done(self, future: Any) -> None:
+        # Runs on the executor when the answer comes (or synchronously from cancel(), by
+        # which time the future is no longer the current call): never re-enters _tick.
+        if future is self._future and future.done():
+            self._handle_result()
+
+    def _watch_call(self, now: float) -> None:
+        future = self._future
+        if future.done():
+            self._handle_result()
+            return
+        waited = now - self._call_started
+        if not self._client.service_is_ready():
+            # The server went away with the request: it will never be answered.
+            self._drop_call()
+            if self._active:
+                self._waiting_for_service = True
+                self._next_attempt_at = 0.0
+                self._last_problem = (f'{self.service_name} went away {waited:.1f} s into '
+                                      'the stop call without answering it')
+                self.get_logger().warn(
+                    f'{self._last_problem}: calling it again as soon as it is back')
+            return
+        if not self._timeout_reported and waited > self._call_timeout:
+            self._timeout_reported = True
+            self._last_problem = (
+                f'no response from {self.service_name} within {self._call_timeout:.1f} s '
+                f'(attempt {self._attempt}): still awaiting that call; it is not sent again '
+                'while the service is up (a second request would reach the robot as well)')
+            self.get_logger().error(self._last_problem)
 
     def _handle_result(self) -> None:
         future, self._future = self._future, None
         try:
             response = future.result()
         except Exception as exc:  # noqa: BLE001 - any transport error means retry
-            self._schedule_retry(f'call of {self.service_name} failed: {exc}')
+            response, error = None, f'call of {self.service_name} failed: {exc}'
+        else:
+            error = '' if response is not None else f'call of {self.service_name} was cancelled'
+        success = response is not None and bool(getattr(response, 'success', True))
+        message = str(getattr(response, 'message', '')) if response is not None else ''
+        if not success and not error:
+            error = f'{self.service_name} refused to stop: {message!r}'
+        late = (f' after {time.monotonic() - self._call_started:.1f} s'
+                if self._timeout_reported else '')
+        if not self._active:
+            # the answer to a call sent before the failure was reset
+            outcome = 'stopped the robot' if success else error
+            self.get_logger().info(f'the call sent before the reset answered{late}: {outcome}')
             return
-        if response is None:
-            self._schedule_retry(f'call of {self.service_name} was cancelled')
-            return
-        success = bool(getattr(response, 'success', True))
-        message = str(getattr(response, 'message', ''))
-        if not success:
-            self._schedule_retry(f'{self.service_name} refused to stop: {message!r}')
+        if error:
+            self._schedule_retry(error)
             return
         self._active = False
         self.calls_confirmed += 1
         detail = f': {message}' if message else ''
-        self.get_logger().info(f'robot stop confirmed by {self.service_name}{detail}')
+        self.get_logger().info(f'robot stop confirmed by {self.service_name}{late}{detail}')
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()
         age = 'never' if self._last_message_at is None else f'{now - self._last_message_at:.2f}'
         if self._startup_error or self._silent:
             level, message = DiagnosticStatus.ERROR, self._last_problem
+        elif self._active and self._timeout_reported and self._future is not None:
+            level, message = DiagnosticStatus.ERROR, (
+                f'stop call to {self.service_name} unanswered for '
+                f'{now - self._call_started:.1f} s ({self._cause})')
         elif self._active:
             level, message = DiagnosticStatus.WARN, f'stopping the robot ({self._cause})'
         else:
@@ -237,6 +313,8 @@ class StopBridge(Node):
                   'monitor_silent': self._silent, 'seconds_since_message': age,
                   'publishers': self.count_publishers(self.failure_topic),
                   'stop_pending': self._active, 'stop_cause': self._cause,
+                  'call_in_flight_s': ('no' if self._future is None
+                                       else f'{now - self._call_started:.2f}'),
                   'stops_confirmed': self.calls_confirmed, 'attempts': self._attempt,
                   'last_problem': self._last_problem}
         status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: stop bridge',
@@ -255,7 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
         description='fidel_stop_bridge: on a rising edge of fidel/failure (std_msgs/Bool, '
                     'relative: beside a monitor in the same namespace), or when the monitor '
                     'goes silent for heartbeat_timeout_s, call the robot\'s stop service '
-                    'once, retrying with backoff. Parameters: stop_service (default '
+                    'once (one call in flight; a call unanswered after call_timeout_s is '
+                    'awaited, not repeated), retrying with backoff after a refusal and at once '
+                    'when an unavailable service appears. Parameters: stop_service (default '
                     '/robot/stop), stop_service_type (trigger|empty|setbool), setbool_value, '
                     'retry_initial_s, retry_max_s, retry_factor, call_timeout_s, max_attempts, '
                     'heartbeat_timeout_s, startup_timeout_s. Example: stop_bridge --ros-args '

@@ -19,7 +19,8 @@ MODULE = 'fidel_ros.ros.stop_bridge'
 class StopPeer(RosPeer):
     """Publishes /fidel/failure (latched) and offers a stop service that counts calls."""
 
-    def __init__(self, domain_id: int, kind: str, refuse_first: int = 0) -> None:
+    def __init__(self, domain_id: int, kind: str, refuse_first: int = 0,
+                 hang_s: float = 0.0) -> None:
         super().__init__(domain_id, 'stop_peer')
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import Bool
@@ -29,6 +30,8 @@ class StopPeer(RosPeer):
         self.kind = kind
         self.calls: list[Any] = []
         self.refuse_first = refuse_first
+        self.hang_s = hang_s          # each call blocks the peer's executor this long
+        self.call_times: list[float] = []
         self.service: Any = None
 
     def offer_service(self, name: str = '/robot/stop') -> None:
@@ -39,7 +42,10 @@ class StopPeer(RosPeer):
     def _on_call(self, request: Any, response: Any) -> Any:
         with self.lock:
             self.calls.append(request)
+            self.call_times.append(time.monotonic())
             refuse = len(self.calls) <= self.refuse_first
+        if self.hang_s:
+            time.sleep(self.hang_s)   # a robot controller that answers late
         if hasattr(response, 'success'):
             response.success = not refuse
             response.message = 'refused' if refuse else 'stopped'
@@ -128,3 +134,121 @@ def test_reset_before_service_appears_cancels(tmp_path: Path) -> None:
         peer.offer_service()
         time.sleep(1.5)
         assert peer.n_calls() == 0
+
+
+def test_hanging_service_is_called_once(tmp_path: Path) -> None:
+    """A service that answers after 3x call_timeout_s receives exactly one call for one
+    failure: the bridge awaits the call it sent instead of queueing more behind it, and
+    logs the timeout once."""
+    domain = next_domain_id()
+    with StopPeer(domain, 'trigger', hang_s=2.5) as peer, \
+            _bridge(domain, tmp_path, 'trigger', '-p', 'call_timeout_s:=0.8') as bridge:
+        peer.offer_service()
+        assert bridge.wait_output('watching'), bridge.output()
+        assert wait_for(lambda: peer.node.count_clients('/robot/stop') >= 1, 10)
+        peer.failure(True)
+        assert bridge.wait_output('robot stop confirmed', 20), bridge.output()
+        time.sleep(2.0)  # time for any queued duplicate to reach the service
+        assert peer.n_calls() == 1, bridge.output()
+        assert bridge.output().count('no response from /robot/stop within') == 1, \
+            bridge.output()
+        # a reset while the next failure's call hangs cannot recall it; the failure raised
+        # again awaits that call instead of sending a second one behind it
+        peer.failure(False)
+        time.sleep(0.3)
+        peer.failure(True)
+        assert wait_for(lambda: peer.n_calls() == 2, 10), bridge.output()
+        peer.failure(False)
+        assert bridge.wait_output('cannot be recalled'), bridge.output()
+        peer.failure(True)
+        assert bridge.wait_output('awaiting the call already sent'), bridge.output()
+        assert wait_for(lambda: bridge.output().count('robot stop confirmed') == 2, 10), \
+            bridge.output()
+        time.sleep(1.0)
+        assert peer.n_calls() == 2, bridge.output()
+        assert bridge.stop() == 0
+        assert 'Traceback' not in bridge.output()
+
+
+def test_late_service_called_as_soon_as_it_appears(tmp_path: Path) -> None:
+    """A stop service that appears while the bridge waits between retries is called at once,
+    not at the next backoff step (here 3 s away)."""
+    domain = next_domain_id()
+    with StopPeer(domain, 'trigger') as peer, \
+            _bridge(domain, tmp_path, 'trigger', '-p', 'retry_initial_s:=3.0',
+                    '-p', 'retry_max_s:=5.0') as bridge:
+        assert bridge.wait_output('watching'), bridge.output()
+        peer.failure(True)
+        assert bridge.wait_output('is not available'), bridge.output()
+        time.sleep(0.3)
+        offered = time.monotonic()
+        peer.offer_service()
+        assert wait_for(lambda: peer.n_calls() == 1, 10), bridge.output()
+        delay = peer.call_times[0] - offered
+        assert delay < 1.0, f'called {delay:.2f} s after the service appeared'
+        assert bridge.wait_output('robot stop confirmed'), bridge.output()
+        time.sleep(0.5)
+        assert peer.n_calls() == 1
+
+
+_HUNG_SERVICE = '''
+import signal, sys, time
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from std_srvs.srv import Trigger
+rclpy.init()
+def on_term(*_):
+    raise KeyboardInterrupt  # out of the hung callback: the node leaves the graph cleanly
+signal.signal(signal.SIGTERM, on_term)
+node = rclpy.create_node('hung_robot')
+def on_call(request, response):
+    print('CALLED', flush=True)
+    time.sleep(120)  # a controller that never answers
+    return response
+node.create_service(Trigger, '/robot/stop', on_call)
+print('OFFERED', flush=True)
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+node.destroy_node()
+rclpy.try_shutdown()
+'''
+
+
+def test_call_resent_when_a_hung_service_goes_away(tmp_path: Path) -> None:
+    """The one case in which an unanswered call is sent again: its server went away (the
+    request went with it); the service that comes back is called at once."""
+    import subprocess
+    import sys
+    from ros_helpers import ros_env
+    domain = next_domain_id()
+    log = open(tmp_path / 'hung.log', 'w+')
+    hung = subprocess.Popen([sys.executable, '-c', _HUNG_SERVICE], env=ros_env(domain),
+                            stdout=log, stderr=subprocess.STDOUT, text=True)
+    try:
+        with StopPeer(domain, 'trigger') as peer, \
+                _bridge(domain, tmp_path, 'trigger', '-p', 'call_timeout_s:=0.5') as bridge:
+            assert bridge.wait_output('watching'), bridge.output()
+            assert wait_for(lambda: 'OFFERED' in (tmp_path / 'hung.log').read_text(), 20)
+            assert wait_for(lambda: peer.node.count_services('/robot/stop') == 1, 10)
+            peer.failure(True)
+            assert bridge.wait_output('still awaiting that call'), bridge.output()
+            assert 'CALLED' in (tmp_path / 'hung.log').read_text()
+            time.sleep(1.0)
+            assert bridge.output().count('calling /robot/stop') == 1, bridge.output()
+            hung.terminate()
+            hung.wait(timeout=15)
+            assert bridge.wait_output('went away'), bridge.output()
+            offered = time.monotonic()
+            peer.offer_service()
+            assert wait_for(lambda: peer.n_calls() == 1, 10), bridge.output()
+            assert peer.call_times[0] - offered < 1.0
+            assert bridge.wait_output('robot stop confirmed'), bridge.output()
+            time.sleep(0.5)
+            assert peer.n_calls() == 1
+    finally:
+        if hung.poll() is None:
+            hung.kill()
+            hung.wait(timeout=5)
+        log.close()
