@@ -5,16 +5,22 @@ after them may grow. Booleans are written 0/1, missing values as an empty field.
 
 Nothing is half-written under a final name: a CSV is written as ``<name>.partial`` and
 renamed when it is complete, and a replay output folder holds ``manifest.json`` saying
-which episodes are complete (``fidel evaluate`` refuses the others).
+which episodes are complete (``fidel evaluate`` refuses the others). One replay at a time
+writes a folder: it holds ``OutputLock`` (an OS lock on ``OUT/.fidel-replay.lock``) while
+it runs.
 """
 
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import math
 import os
 import shutil
+import socket
+import threading
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -47,10 +53,15 @@ SCORES_FILE = 'scores.csv'
 MANIFEST_FILE = 'manifest.json'
 MANIFEST_FORMAT = 'fidel-replay'
 PARTIAL_SUFFIX = '.partial'
+LOCK_FILE = '.fidel-replay.lock'
 
 
 class ResultsError(DataError, ValueError):
     """A results CSV is malformed or missing."""
+
+
+class OutputLockedError(ResultsError):
+    """Another process holds the lock on a replay output folder."""
 
 
 def _format(column: str, value: Any) -> str:
@@ -135,6 +146,133 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
+
+
+class OutputLock:
+    """The one writer of a replay output folder: ``fcntl.flock`` on ``OUT/LOCK_FILE``.
+
+    ``acquire()`` creates OUT when missing and takes the lock without waiting: when another
+    process holds it, ``OutputLockedError`` names that holder (pid, host, start time, as it
+    wrote them into the file). The kernel drops the lock when its holder exits, however it
+    exits, so a crashed run never leaves a stale lock; the file it leaves is taken over.
+    The descriptor is close-on-exec, so processes a holder spawns (``--jobs``) neither hold
+    nor release it. The thread that holds it may take it again (the CLI takes it before it
+    imports the replay, which takes it too); the outermost ``release()`` removes the file
+    (and OUT, if this lock created it and it is still empty). A context manager.
+    """
+
+    _held: dict[str, tuple[int, int]] = {}  # real path -> (holding thread, depth)
+    _held_lock = threading.Lock()
+
+    def __init__(self, out_dir: str | Path, command: str = 'fidel replay') -> None:
+        self.out_dir = Path(out_dir)
+        self.path = self.out_dir / LOCK_FILE
+        self.command = command
+        self._fd: int | None = None
+        self._created_dir = False
+        self._nested = False
+
+    def acquire(self) -> 'OutputLock':
+        key = os.path.realpath(self.out_dir)
+        with OutputLock._held_lock:
+            held = OutputLock._held.get(key)
+            if held is not None and held[0] == threading.get_ident():
+                OutputLock._held[key] = (held[0], held[1] + 1)
+                self._nested = True
+                return self
+            if held is not None:
+                raise OutputLockedError(f'{self.out_dir} is being written by another thread '
+                                        'of this process: wait for it or write elsewhere')
+            self._take()
+            OutputLock._held[key] = (threading.get_ident(), 1)
+        return self
+
+    def _take(self) -> None:
+        self._created_dir = not self.out_dir.exists()
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = self._holder(fd)
+                os.close(fd)
+                self._remove_created_dir()
+                raise OutputLockedError(
+                    f'{self.out_dir} is being written by another {holder}: wait for it to '
+                    'finish or write elsewhere (-o)') from None
+            except BaseException:
+                os.close(fd)
+                raise
+            # A holder that released the lock removed the file it locked; a lock on a
+            # removed file locks nothing: take the one now at the path.
+            try:
+                current = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                current = False
+            if current:
+                break
+            os.close(fd)
+        self._fd = fd
+        holder = {'command': self.command, 'pid': os.getpid(), 'host': socket.gethostname(),
+                  'started': time.strftime('%Y-%m-%dT%H:%M:%S%z')}
+        data = (json.dumps(holder) + '\n').encode()
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, data, 0)
+        os.fsync(fd)
+
+    @staticmethod
+    def _holder(fd: int) -> str:
+        """Who holds the lock on ``fd``'s file, from what it wrote there (it writes right
+        after taking the lock: wait a moment for it)."""
+        text = ''
+        for _ in range(20):
+            text = os.pread(fd, 4096, 0).decode(errors='replace').strip()
+            if text:
+                break
+            time.sleep(0.05)
+        try:
+            holder = json.loads(text)
+            return (f'{holder.get("command", "process")} (pid {holder["pid"]} on '
+                    f'{holder["host"]}, started {holder["started"]})')
+        except (ValueError, KeyError, TypeError, AttributeError):
+            return 'process (it did not say who it is)'
+
+    def _remove_created_dir(self) -> None:
+        if self._created_dir:
+            try:
+                self.out_dir.rmdir()
+            except OSError:
+                pass  # not empty: something else was written there
+
+    def release(self) -> None:
+        key = os.path.realpath(self.out_dir)
+        with OutputLock._held_lock:
+            if self._nested:
+                self._nested = False
+                thread, depth = OutputLock._held[key]
+                OutputLock._held[key] = (thread, depth - 1)
+                return
+            if self._fd is None:
+                return
+            OutputLock._held.pop(key, None)
+            self._drop()
+
+    def _drop(self) -> None:
+        fd, self._fd = self._fd, None
+        try:
+            self.path.unlink()  # while still held: a waiting opener retries on the new file
+        except FileNotFoundError:
+            pass
+        finally:
+            os.close(fd)
+        self._remove_created_dir()
+
+    def __enter__(self) -> 'OutputLock':
+        return self.acquire()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
 
 
 def staging_dir(out_dir: Path, name: str) -> Path:

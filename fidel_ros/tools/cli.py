@@ -248,6 +248,14 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_replay(args: argparse.Namespace) -> int:
+    from fidel_ros.io.results import OutputLock
+    # replay() takes this lock itself; taking it here first refuses a second run into the
+    # same OUT before the seconds of importing torch (tens of seconds on a loaded machine)
+    with OutputLock(args.output):
+        return _replay_command(args)
+
+
+def _replay_command(args: argparse.Namespace) -> int:
     _threads(args)
     from fidel_ros.tools.replay import replay
     return replay(

@@ -8,7 +8,9 @@ a thread.
 Results are never half-written: each episode is written into OUT/.<episode>.partial/ and
 swapped into OUT/<episode>/ when it is complete (replacing an earlier run's folder whole,
 plots and videos included); OUT/manifest.json says which episodes are complete. SIGINT
-and SIGTERM stop the run between two statements, flush what was written and mark it.
+and SIGTERM stop the run between two statements, flush what was written and mark it. One
+replay writes an OUT at a time: a second is refused at once, naming the first
+(`fidel_ros.io.results.OutputLock`).
 """
 
 import csv
@@ -36,9 +38,9 @@ from fidel_ros.errors import ToolError
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
-from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, RESULT_COLUMNS,
-                                  ResultWriter, SCORES_FILE, publish_episode, staging_dir,
-                                  write_json_atomic)
+from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, OutputLock,
+                                  RESULT_COLUMNS, ResultWriter, SCORES_FILE, publish_episode,
+                                  staging_dir, write_json_atomic)
 from fidel_ros.io.storage import episode_storage, resolve_input, storage_mismatch
 from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
@@ -398,6 +400,18 @@ def _replay_in_worker(task: tuple[ReplaySettings, str, str | None, EpisodeSource
 def _replay(episodes: list[str], settings: ReplaySettings, *, jobs: int,
             episode_selection: str | None, state_key: str,
             ray_address: str | None = None) -> int:
+    # First of all: a second replay into the same OUT is refused at once, before it loads
+    # anything or touches the first one's files. Only this process (the --ray driver, the
+    # --jobs parent) writes OUT's manifest and scores.csv, so only it holds the lock.
+    with OutputLock(settings.output):
+        return _replay_locked(episodes, settings, jobs=jobs,
+                              episode_selection=episode_selection, state_key=state_key,
+                              ray_address=ray_address)
+
+
+def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
+                   episode_selection: str | None, state_key: str,
+                   ray_address: str | None) -> int:
     sources = find_episodes(episodes, state_key=state_key,
                             episodes=parse_episode_selection(episode_selection))
     if jobs < 1:
