@@ -55,6 +55,21 @@ def tensors_checksum(tensors: dict[str, Any], header: str) -> str:
     return digest.hexdigest()
 
 
+def new_file_mode() -> int:
+    """The mode a file created now gets from the umask (0o666 & ~umask): what the memory
+    file is given, rather than its temporary file's 0600."""
+    try:
+        with open('/proc/self/status') as status:  # reads the umask without changing it
+            for line in status:
+                if line.startswith('Umask:'):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def check_destination(path: str | os.PathLike[str], needed_bytes: int = MIN_FREE_BYTES) -> Path:
     """Fail now, naming the path, when a memory file cannot be written there.
 
@@ -318,6 +333,7 @@ class Memory:
                                               'fidel': text, CHECKSUM_KEY: checksum})
             with open(tmp, 'rb') as handle:  # on disk before the rename makes it final
                 os.fsync(handle.fileno())
+            os.chmod(tmp, new_file_mode())  # mkstemp's 0600 would hide it from other users
             os.replace(tmp, path)
         except (OSError, SafetensorError) as exc:
             # safetensors reports the OS error in its own type: 'I/O error: ... (os error 28)'

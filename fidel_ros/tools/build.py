@@ -1,9 +1,11 @@
 """`fidel build-memory`: demonstrations in, a calibrated memory file out.
 
-Steps (DESIGN.md section 1): split the demonstrations into the memory half Y and the
-calibration halves E_A and E_B (refusing a split too small for alpha before any encoding),
-encode every frame, build the per-step statistics from Y, score E_A and E_B against that
-memory, calibrate the conformal thresholds, and save it all in one safetensors file.
+Steps (DESIGN.md section 1): check what can be checked before encoding (an existing file
+at the destination without force, a split too small for alpha: ``split_problem``, frame
+sizes that differ), split the demonstrations into the memory half Y and the calibration
+halves E_A and E_B, encode every frame, build the per-step statistics from Y, score E_A
+and E_B against that memory, calibrate the conformal thresholds, and save it all in one
+safetensors file.
 """
 
 from collections.abc import Sequence
@@ -17,7 +19,8 @@ import torch
 from tqdm import tqdm
 
 from fidel_ros.errors import ToolError
-from fidel_ros.core.conformal import calibrate, check_calibration_size, EpisodeScores
+from fidel_ros.core.conformal import (calibrate, EpisodeScores, min_alpha,
+                                      min_calibration_size, split_sizes)
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import dataset_tasks, STATE_KEY
 from fidel_ros.io.storage import describe, source_metadata
@@ -139,6 +142,90 @@ def measure_pace(episode: EncodedEpisode, steps: int) -> dict[str, float] | None
             'frame_rate_hz': (len(stamps) - 1) / duration}
 
 
+def split_problem(n_demonstrations: int, alpha: float) -> str | None:
+    """Why ``n_demonstrations`` cannot make a memory calibrated at ``alpha`` (None: they
+    can), with a hint that works. THE one test of "enough demonstrations" (check_split and
+    the front of build_memory use it): it states what calibration needs of the split.
+
+    Today's split (core.memory.split_episodes): ceil(N/2) build the memory, the rest split
+    into E_A (per-step statistics: at least 1 episode) and E_B (the conformal quantile: at
+    least ceil(1/alpha) - 1 episodes, core.conformal.min_calibration_size).
+    """
+    needed_b = min_calibration_size(alpha)  # also refuses an alpha outside (0, 1)
+
+    def enough(n: int) -> bool:
+        _, n_a, n_b = split_sizes(n)
+        return n_a >= 1 and n_b >= needed_b
+
+    if enough(n_demonstrations):
+        return None
+    required = next(n for n in range(1, 4 * needed_b + 8) if enough(n))
+    n_memory, n_a, n_b = split_sizes(n_demonstrations)
+    hint = f'record {required - n_demonstrations} more'
+    if n_a >= 1 and n_b >= 1:  # a larger alpha is enough for this split: the smallest one
+        hint += f' or use alpha >= {min_alpha(n_b)}'
+    else:  # no alpha is enough with E_A or E_B empty: the fewest that take a larger one
+        fewest = next(n for n in range(n_demonstrations, 8) if min(split_sizes(n)[1:]) >= 1)
+        if fewest < required:
+            hint += (f', or {fewest - n_demonstrations} more and use alpha >= '
+                     f'{min_alpha(split_sizes(fewest)[2])}')
+        hint += ' (with E_A or E_B empty no alpha is enough)'
+    return (f'alpha={alpha:g} needs at least {required} demonstrations: half build the '
+            f'memory, the rest split into E_A (at least 1, for the per-step statistics) and '
+            f'E_B (at least {needed_b}, for the conformal quantile); {n_demonstrations} '
+            f'give memory {n_memory}, E_A {n_a}, E_B {n_b}; {hint}')
+
+
+def check_split(n_demonstrations: int, alpha: float) -> None:
+    """Raise BuildError when ``n_demonstrations`` cannot be calibrated at ``alpha``."""
+    problem = split_problem(n_demonstrations, alpha)
+    if problem is not None:
+        raise BuildError(problem)
+
+
+def check_output(output: str | Path, force: bool) -> None:
+    """An existing memory file is replaced only with ``force`` (a folder is left to
+    core.memory.check_destination, which says so)."""
+    path = Path(output)
+    if (path.exists() or path.is_symlink()) and not path.is_dir() and not force:
+        raise BuildError(f'memory file {path} exists: pass --force to replace it, or choose '
+                         'another -o')
+
+
+def _some(names: list[str], most: int = 4) -> str:
+    shown = ', '.join(names[:most])
+    return shown + (f' and {len(names) - most} more' if len(names) > most else '')
+
+
+def check_image_sizes(sources: Sequence[EpisodeSource], image_topic: str, joint_topic: str,
+                      camera: str | None) -> tuple[int, int]:
+    """The frame size (height, width) the demonstrations share, from each one's first
+    frame, before any encoding; names the demonstrations when sizes differ."""
+    by_size: dict[tuple[int, int], list[str]] = {}
+    for source in sources:
+        frames = iter(source.open(image_topic=image_topic, joint_topic=joint_topic,
+                                  camera=camera))
+        try:
+            first = next(frames, None)
+        finally:
+            close = getattr(frames, 'close', None)
+            if close is not None:
+                close()
+        if first is None:
+            where = f'camera {camera}' if camera else image_topic
+            raise BuildError(f'{source.name}: no decodable image frame ({where}); check '
+                             '--image-topic / --camera, or leave it out')
+        height, width = first.rgb.shape[:2]
+        by_size.setdefault((int(height), int(width)), []).append(source.name)
+    if len(by_size) > 1:
+        groups = sorted(by_size.items(), key=lambda item: (-len(item[1]), item[0]))
+        listed = '; '.join(f'{w}x{h}: {_some(names)}' for (h, w), names in groups)
+        raise BuildError(f'the demonstrations differ in frame size (first frames; {listed}): '
+                         'record them all with the same camera resolution, or leave the '
+                         'odd ones out')
+    return next(iter(by_size))
+
+
 def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               steps: int | None, alpha: float, patch_fraction: float,
                               mask_path: str | None, seed: int, task: str,
@@ -161,7 +248,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
         raise BuildError('two demonstrations have the same name; episode names come from the '
                          'bag directory or file name and must be unique')
     split = split_episodes(names, seed)
-    check_calibration_size(len(split.calib_b), alpha)
+    check_split(len(names), alpha)
     by_name = {s.name: s for s in sources}
     settings = filter_settings or FilterSettings()
 
@@ -280,21 +367,26 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                  alpha: float = 0.1, patch_fraction: float = 0.05, mask: str | None = None,
                  seed: int = 0, task: str | None = None, domain: str | None = None,
                  search: str = DEFAULT_SEARCH, alignment: str = DEFAULT_ALIGNMENT,
-                 pca: int | None = None, device: str = 'auto',
+                 pca: int | None = None, device: str = 'auto', force: bool = False,
                  progress: bool = True) -> BuildReport:
     """`fidel build-memory`: encode the demonstrations, build and calibrate a memory, and
     write it to `output`.
 
     `demos`: bags, folders of bags or LeRobot dataset directories; `episodes` selects
     LeRobot episode indices and `state_key` their joint-state feature; `task` defaults to
-    the datasets' task text. Raises a FidelError (BuildError, CalibrationError, ...) saying
-    what to change.
+    the datasets' task text. An existing file at `output` is replaced only with `force`.
+    Whatever can be checked before encoding is (the destination, the split alpha needs,
+    the frame sizes). Raises a FidelError (BuildError, CalibrationError, ...) saying what
+    to change.
     """
+    check_output(output, force)
     sources = find_episodes(demos, state_key=state_key, episodes=episodes)
     if not sources:
         raise BuildError(f'no recordings found in {list(map(str, demos))}: give bag '
                          'directories, .mcap or .db3 files, folders of bags, or LeRobot '
                          'dataset directories')
+    check_split(len(sources), alpha)
+    check_image_sizes(sources, image_topic, joint_topic, camera)
     if task is None:
         tasks = dataset_tasks(sources)
         task = tasks[0] if tasks else ''

@@ -116,7 +116,9 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                     'or .db3), folders of bags, or LeRobot dataset directories.')
     p.add_argument('demos', nargs='+', metavar='DEMOS', help='demonstration recordings')
     p.add_argument('-o', '--output', required=True, metavar='MEMORY',
-                   help='memory file to write (.safetensors)')
+                   help='memory file to write (.safetensors); an existing one needs --force')
+    p.add_argument('--force', action='store_true',
+                   help='replace an existing memory file at MEMORY')
     p.add_argument('--image-topic', default=DEFAULT_IMAGE_TOPIC,
                    help='image topic in the bags (default: %(default)s)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
@@ -187,7 +189,7 @@ def _run_build_memory(args: argparse.Namespace) -> int:
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
         mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
         search=args.search, alignment=args.alignment, pca=args.pca, device=args.device,
-        progress=not args.quiet)
+        force=args.force, progress=not args.quiet)
     print(report.text())
     return 0
 
