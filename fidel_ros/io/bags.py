@@ -28,6 +28,29 @@ _MAX_PENDING = 32
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 
+TRANSPORT_SUFFIX = '/compressed'
+
+
+def same_camera_topics(topic: str) -> tuple[str, str]:
+    """(raw, compressed): the names image_transport gives one camera's image topic, whichever
+    of them ``topic`` is (``/camera/image_raw`` and ``/camera/image_raw/compressed``)."""
+    raw = topic[:-len(TRANSPORT_SUFFIX)] if topic.endswith(TRANSPORT_SUFFIX) else topic
+    return raw, raw + TRANSPORT_SUFFIX
+
+
+def is_same_camera(topic: str, other: str) -> bool:
+    """True when the two topics are one camera: equal, or one the other's ``/compressed``."""
+    return topic == other or same_camera_topics(topic) == same_camera_topics(other)
+
+
+def _transport_alias(topic: str, topics: dict[str, tuple[str, int]]) -> str | None:
+    """The other image_transport name of ``topic`` in a bag that lacks ``topic`` itself,
+    when the bag holds it with the type that name implies (compressed: CompressedImage)."""
+    raw, compressed = same_camera_topics(topic)
+    other, kind = (compressed, COMPRESSED_TYPE) if topic == raw else (raw, IMAGE_TYPE)
+    return other if topics.get(other, ('', 0))[0] == kind else None
+
+
 class BagError(DataError, ValueError):
     """A bag cannot be read or written as asked."""
 
@@ -94,7 +117,10 @@ class Episode:
 
     Frames that cannot be decoded are skipped: ``skipped`` counts them, ``skipped_frames``
     lists their indices and ``skip_reasons`` says why ('frame N: ...').
-    Each iteration re-reads the bag from the start and resets the skip counters. Frames
+    A bag without ``image_topic`` but with its image_transport twin (``<topic>/compressed``
+    as CompressedImage, or the reverse) is read from that twin: ``image_topic`` then says
+    which was read. Each iteration re-reads the bag from the start and resets the skip
+    counters. Frames
     of any size are yielded: their consumer decides (the pipeline skips, one by one, the
     frames whose size is not the memory's; build-memory those that differ from the
     demonstrations' size).
@@ -111,6 +137,9 @@ class Episode:
         finally:
             reader.close()
         images = sorted(name for name, (kind, _) in topics.items() if kind in IMAGE_TYPES)
+        if image_topic not in topics and _transport_alias(image_topic, topics):
+            # the same camera under image_transport's other name (<topic>/compressed)
+            image_topic = self.image_topic = str(_transport_alias(image_topic, topics))
         if image_topic not in topics:
             listed = ', '.join(f'{t} ({topics[t][0]})' for t in images) or 'none'
             raise BagError(

@@ -18,7 +18,7 @@ from PIL import Image
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC
 
 from fidel_ros.errors import DataError
-from fidel_ros.io.bags import COMPRESSED_TYPE, iter_raw_messages, typestore
+from fidel_ros.io.bags import COMPRESSED_TYPE, is_same_camera, iter_raw_messages, typestore
 
 # IJG standard luminance quantisation table (quality 50), natural order
 _IJG_LUMA = np.array([
@@ -180,14 +180,17 @@ def resolve_input(metadata: dict[str, Any], image_topic: str | None, camera: str
 
     Unset values default to the memory's. A different camera key or bag topic is refused
     (another camera scores as an anomaly on every frame) unless ``force``; it then comes
-    with a warning.
+    with a warning. A topic and its ``/compressed`` twin (image_transport's naming) are one
+    camera: accepted as they are.
     """
     notes: list[str] = []
     chosen = []
     for what, given, stored, flag in (
             ('camera', camera, metadata.get('camera'), '--camera'),
             ('image topic', image_topic, metadata.get('image_topic'), '--image-topic')):
-        if given is None or stored is None or given == stored:
+        same = given == stored or (what == 'image topic' and given is not None and
+                                   stored is not None and is_same_camera(given, stored))
+        if given is None or stored is None or same:
             chosen.append(stored if given is None else given)
             continue
         message = (f'the memory was built from {what} {stored!r}, not {given!r}: frames of '
@@ -205,11 +208,12 @@ def live_input_notes(metadata: dict[str, Any], topic: str, transport: str,
     """Warnings for the live node: a topic or a transport unlike the memory's sources.
 
     The node cannot tell a remapped topic of the same camera from another camera, so a
-    different topic is a warning there, not a refusal.
+    different topic is a warning there, not a refusal; the memory's topic and its
+    ``/compressed`` twin (what the node subscribes with image_transport compressed) are one.
     """
     notes = []
     stored = metadata.get('image_topic')
-    if stored and stored != topic:
+    if stored and not is_same_camera(stored, topic):
         notes.append(f'the memory was built from bag topic {stored!r}, the node subscribes '
                      f'{topic!r}: make sure it is the same camera')
     live = {'kind': 'jpeg'} if transport == 'compressed' else {'kind': 'raw'}

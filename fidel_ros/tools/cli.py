@@ -206,7 +206,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('-o', '--output', required=True, metavar='OUT', help='output folder')
     p.add_argument('--image-topic', default=None,
                    help="image topic in the bags (default: the memory's, else "
-                        f'{DEFAULT_IMAGE_TOPIC}; another one is refused without --force-camera)')
+                        f'{DEFAULT_IMAGE_TOPIC}, or its /compressed twin when a bag holds only '
+                        'that; another camera is refused without --force-camera)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None,
