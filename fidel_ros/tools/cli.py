@@ -116,7 +116,9 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                     'or .db3), folders of bags, or LeRobot dataset directories.')
     p.add_argument('demos', nargs='+', metavar='DEMOS', help='demonstration recordings')
     p.add_argument('-o', '--output', required=True, metavar='MEMORY',
-                   help='memory file to write (.safetensors)')
+                   help='memory file to write (.safetensors); an existing one needs --force')
+    p.add_argument('--force', action='store_true',
+                   help='replace an existing memory file at MEMORY')
     p.add_argument('--image-topic', default=DEFAULT_IMAGE_TOPIC,
                    help='image topic in the bags (default: %(default)s)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
@@ -187,7 +189,7 @@ def _run_build_memory(args: argparse.Namespace) -> int:
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
         mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
         search=args.search, alignment=args.alignment, pca=args.pca, device=args.device,
-        progress=not args.quiet)
+        force=args.force, progress=not args.quiet)
     print(report.text())
     return 0
 
@@ -204,7 +206,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('-o', '--output', required=True, metavar='OUT', help='output folder')
     p.add_argument('--image-topic', default=None,
                    help="image topic in the bags (default: the memory's, else "
-                        f'{DEFAULT_IMAGE_TOPIC}; another one is refused without --force-camera)')
+                        f'{DEFAULT_IMAGE_TOPIC}, or its /compressed twin when a bag holds only '
+                        'that; another camera is refused without --force-camera)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
     p.add_argument('--camera', default=None,
@@ -248,6 +251,14 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_replay(args: argparse.Namespace) -> int:
+    from fidel_ros.io.results import OutputLock
+    # replay() takes this lock itself; taking it here first refuses a second run into the
+    # same OUT before the seconds of importing torch (tens of seconds on a loaded machine)
+    with OutputLock(args.output):
+        return _replay_command(args)
+
+
+def _replay_command(args: argparse.Namespace) -> int:
     _threads(args)
     from fidel_ros.tools.replay import replay
     return replay(
