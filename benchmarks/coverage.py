@@ -1,12 +1,21 @@
 """Empirical false-alarm and detection rates of the threshold rules on synthetic episodes.
 
-Nominal episodes are exchangeable: random time warps and per-patch noise around one common
-trajectory of patch features, scored against that trajectory (the memory) by an exact
-per-step nearest distance (D_A = min over steps of the mean patch distance, heatmap = the
-patch distances at t_min). Each trial draws fresh E_A, E_B and held-out episodes, so the
-held-out false-alarm rate estimates the conformal guarantee's left-hand side.
+Two studies:
 
-Run: python -m benchmarks.coverage [--trials N] [--seed S]
+- ``coverage_study`` (the rules): nominal episodes are exchangeable random time warps and
+  per-patch noise around one common trajectory of patch features, scored against that
+  trajectory by an exact per-step nearest distance. Each trial draws fresh calibration and
+  held-out episodes (a split into E_A and E_B, or cross-fitted), so the held-out
+  false-alarm rate estimates the guarantee's left-hand side.
+- ``memory_coverage_study`` (the whole build): each trial draws N synthetic demonstrations
+  (features, joint states, stamps), builds and cross-fits a memory exactly as
+  build-memory does (``fidel_ros.tools.build.cross_fit``: fold memories, the filter, the
+  transport scorer), and scores fresh nominal episodes against the memory of all N, as
+  the node does. It measures what the theory leaves open: that the memory of all N,
+  which the calibration statistics never came from, keeps the false-alarm rate at alpha,
+  and how often one calibration draw's rate exceeds alpha, with and without ``delta``.
+
+Run: python -m benchmarks.coverage [--trials N] [--seed S] [--memory]
 """
 
 from __future__ import annotations
@@ -16,20 +25,27 @@ from typing import Sequence
 
 import numpy as np
 
+import torch
+
 from fidel_ros.core.choices import THRESHOLD_RULES
-from fidel_ros.core.calibration import calibrate
-from fidel_ros.sim.scores import Deviation, make_task, sample_episode
+from fidel_ros.core.calibration import calibrate, calibrate_cross_fitted
+from fidel_ros.core.scoring import scorer_for
+from fidel_ros.sim.scores import Deviation, make_task, sample_demonstration, sample_episode
+from fidel_ros.tools.build import cross_fit, EncodedEpisode
 
 
 def coverage_study(alphas: Sequence[float] = (0.05, 0.1, 0.2),
                    rules: Sequence[str] = THRESHOLD_RULES, n_trials: int = 200, seed: int = 0,
                    n_a: int = 20, n_b: int = 20, n_test: int = 10,
                    patch_fraction: float = 0.05,
-                   deviation: Deviation = Deviation((7, 8), 1.5)) -> list[dict]:
+                   deviation: Deviation = Deviation((7, 8), 1.5),
+                   folds: int = 0) -> list[dict]:
     """Per (alpha, rule): held-out nominal episodes with any alarm, and deviated ones.
 
-    Returns rows with alpha, rule, false_alarm_rate, false_alarm_stderr (over trials, whose
-    rates are independent), detection_rate, n_trials, n_b, n_test.
+    ``folds`` 0: a split (E_A ``n_a``, E_B ``n_b`` episodes); else cross-fitted over
+    ``n_a + n_b`` episodes in that many folds. Returns rows with alpha, rule,
+    false_alarm_rate, false_alarm_stderr (over trials, whose rates are independent),
+    detection_rate, n_trials, n_b, n_test.
     """
     task = make_task(seed)
     rng = np.random.default_rng(seed + 1)
@@ -40,8 +56,13 @@ def coverage_study(alphas: Sequence[float] = (0.05, 0.1, 0.2),
         nominal = [sample_episode(task, rng) for _ in range(n_test)]
         deviated = [sample_episode(task, rng, deviation=deviation) for _ in range(n_test)]
         for alpha in alphas:
-            thresholds = calibrate(calib[:n_a], calib[n_a:], task.steps, alpha,
-                                   patch_fraction=patch_fraction)
+            if folds:
+                thresholds = calibrate_cross_fitted(
+                    calib, [i % folds for i in range(len(calib))], task.steps, alpha,
+                    patch_fraction=patch_fraction)
+            else:
+                thresholds = calibrate(calib[:n_a], calib[n_a:], task.steps, alpha,
+                                       patch_fraction=patch_fraction)
             nominal_dec = [thresholds.decide_episode(e) for e in nominal]
             deviated_dec = [thresholds.decide_episode(e) for e in deviated]
             for rule in rules:
@@ -57,9 +78,74 @@ def coverage_study(alphas: Sequence[float] = (0.05, 0.1, 0.2),
                 'false_alarm_stderr': float(rates.std(ddof=1) / np.sqrt(n_trials))
                 if n_trials > 1 else float('nan'),
                 'detection_rate': float(detections[alpha, rule].mean()),
-                'n_trials': n_trials, 'n_b': n_b, 'n_test': n_test,
+                'n_trials': n_trials, 'n_b': n_b if not folds else n_a + n_b,
+                'n_test': n_test,
             })
     return rows
+
+
+def _encoded(task, rng, name: str, deviation: Deviation | None = None) -> EncodedEpisode:
+    features, joints, stamps = sample_demonstration(task, rng, deviation=deviation)
+    return EncodedEpisode(name, torch.from_numpy(features), joints, stamps)
+
+
+def memory_coverage_study(alpha: float = 0.1, deltas: Sequence[float | None] = (None, 0.1),
+                          n_trials: int = 40, seed: int = 0, n_demos: int = 30,
+                          n_test: int = 60, folds: int = 10,
+                          deviation: Deviation = Deviation((7, 8, 9, 13, 14, 15), 3.0)
+                          ) -> list[dict]:
+    """Per delta: the false-alarm rate of memories built and cross-fitted from synthetic
+    demonstrations, on fresh nominal episodes scored by the memory of all of them.
+
+    Returns rows with delta, false_alarm_rate (mean over trials) and its stderr, the share
+    of trials whose rate exceeded alpha (``above_alpha``: for a training-conditional band at
+    most about delta), detection_rate, n_trials, n_demos, n_test.
+    """
+    task = make_task(seed)
+    rng = np.random.default_rng(seed + 1)
+    rates = {d: np.zeros(n_trials) for d in deltas}
+    detected = {d: np.zeros(n_trials) for d in deltas}
+    grid = (6, 6)
+    for trial in range(n_trials):
+        demos = [_encoded(task, rng, f'demo{i:03d}') for i in range(n_demos)]
+        fitted = cross_fit(demos, {'name': 'synthetic'}, grid, steps=task.steps,
+                           seed=trial, folds=folds)
+        scorer = scorer_for(fitted.memory)
+        nominal = [_encoded(task, rng, 'nominal') for _ in range(n_test)]
+        deviated = [_encoded(task, rng, 'deviated', deviation) for _ in range(n_test // 4)]
+        scored = [scorer.score_episode(e.features, e.joints, e.stamps_ns)
+                  for e in nominal + deviated]
+        for delta in deltas:
+            thresholds, _ = fitted.calibrate(alpha, delta=delta)
+            alarms = []
+            for frames in scored:
+                flags = [thresholds.decide(f.score, f.t_min, f.heatmap, f.joint_score,
+                                           f.regress).cp_fused for f in frames]
+                alarms.append(any(flags))
+            rates[delta][trial] = np.mean(alarms[:n_test])
+            detected[delta][trial] = np.mean(alarms[n_test:])
+    rows = []
+    for delta in deltas:
+        values = rates[delta]
+        rows.append({'alpha': alpha, 'delta': delta, 'false_alarm_rate': float(values.mean()),
+                     'false_alarm_stderr': float(values.std(ddof=1) / np.sqrt(n_trials))
+                     if n_trials > 1 else float('nan'),
+                     'above_alpha': float(np.mean(values > alpha)),
+                     'detection_rate': float(detected[delta].mean()),
+                     'n_trials': n_trials, 'n_demos': n_demos, 'n_test': n_test})
+    return rows
+
+
+def format_memory_table(rows: list[dict]) -> str:
+    """Markdown table of memory_coverage_study rows."""
+    lines = ['| alpha | delta | false alarms (episodes) | ± s.e. | trials above alpha | '
+             'detection |', '|---|---|---|---|---|---|']
+    for row in rows:
+        delta = 'none' if row['delta'] is None else f"{row['delta']:g}"
+        lines.append(f"| {row['alpha']:g} | {delta} | {row['false_alarm_rate']:.3f} | "
+                     f"{row['false_alarm_stderr']:.3f} | {row['above_alpha']:.2f} | "
+                     f"{row['detection_rate']:.3f} |")
+    return '\n'.join(lines)
 
 
 def format_table(rows: list[dict]) -> str:
@@ -78,8 +164,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument('--trials', type=int, default=200)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--n-b', type=int, default=20)
+    parser.add_argument('--folds', type=int, default=0,
+                        help='cross-fit the rules over 20 + N-B episodes in this many folds '
+                             '(default 0: a split)')
+    parser.add_argument('--memory', action='store_true',
+                        help='the memory-level study: build and cross-fit memories')
     args = parser.parse_args(argv)
-    rows = coverage_study(args.alphas, THRESHOLD_RULES, args.trials, args.seed, n_b=args.n_b)
+    if args.memory:
+        rows = memory_coverage_study(alpha=args.alphas[0], n_trials=args.trials,
+                                     seed=args.seed)
+        first = rows[0]
+        print(f"{first['n_trials']} trials, {first['n_demos']} demonstrations, "
+              f"{first['n_test']} held-out nominal episodes per trial")
+        print(format_memory_table(rows))
+        return
+    rows = coverage_study(args.alphas, THRESHOLD_RULES, args.trials, args.seed, n_b=args.n_b,
+                          folds=args.folds)
     first = rows[0]
     print(f"{first['n_trials']} trials, |E_A| = 20, |E_B| = {first['n_b']}, "
           f"{first['n_test']} held-out nominal and deviated episodes per trial")

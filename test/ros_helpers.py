@@ -152,7 +152,7 @@ def demo_episode(memory_path: Path, demos_dir: Path
                  ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
     """Frames and joint states of the first demonstration the memory was built from."""
     from fidel_ros.io.episodes import open_episode
-    name = load_memory(memory_path).metadata['split']['memory'][0]
+    name = sorted(load_memory(memory_path).metadata['folds'])[0]
     bags = [p for p in Path(demos_dir).iterdir() if p.name == name or p.stem == name]
     assert bags, f'no bag of demonstration {name} in {demos_dir}'
     frames = list(open_episode(bags[0]))

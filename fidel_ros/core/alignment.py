@@ -92,19 +92,22 @@ def dtw(cost: np.ndarray) -> tuple[float, np.ndarray]:
     return float(acc[-1, -1]), np.array(path[::-1], dtype=np.int64)
 
 
-def medoid(signals: Sequence[np.ndarray]) -> int:
-    """Index of the episode with the least summed DTW distance (per path cell) to the rest."""
+def dtw_distances(signals: Sequence[np.ndarray]) -> np.ndarray:
+    """(n, n) DTW distance (accumulated cost per path cell) between every two episodes."""
     n = len(signals)
-    if n == 0:
-        raise AlignmentError('no episodes to choose a medoid from')
-    totals = np.zeros(n)
+    distances = np.zeros((n, n))
     for i in range(n):
         for j in range(i + 1, n):
             total, path = dtw(squared_distances(signals[i], signals[j]))
-            distance = total / len(path)
-            totals[i] += distance
-            totals[j] += distance
-    return int(np.argmin(totals))
+            distances[i, j] = distances[j, i] = total / len(path)
+    return distances
+
+
+def medoid(signals: Sequence[np.ndarray]) -> int:
+    """Index of the episode with the least summed DTW distance (per path cell) to the rest."""
+    if len(signals) == 0:
+        raise AlignmentError('no episodes to choose a medoid from')
+    return int(np.argmin(dtw_distances(signals).sum(axis=1)))
 
 
 @dataclass
@@ -117,6 +120,34 @@ class Alignment:
     reference_frames: np.ndarray  # (T,) frame index of the medoid at each step
 
 
+class Aligner:
+    """Aligns any subset of a set of episodes (the memory of each fold, and of all).
+
+    The signals are standardised once over all episodes and their DTW distances computed
+    once, so a subset's medoid costs no new DTW beyond aligning its members to it.
+    """
+
+    def __init__(self, signals: Sequence[np.ndarray]) -> None:
+        self.scaled = standardise(signals)
+        self.distances = dtw_distances(self.scaled)
+
+    def align(self, members: Sequence[int], steps: int) -> Alignment:
+        """Align episodes ``members`` (indices) to their medoid resampled onto ``steps``;
+        ``Alignment.medoid`` and ``pairs`` refer to positions in ``members``."""
+        if steps < 1:
+            raise AlignmentError(f'steps must be >= 1, got {steps}')
+        members = [int(i) for i in members]
+        if not members:
+            raise AlignmentError('no episodes to align')
+        within = self.distances[np.ix_(members, members)]
+        centre = int(np.argmin(within.sum(axis=1)))
+        reference_frames = step_to_frame(len(self.scaled[members[centre]]), steps)
+        reference = self.scaled[members[centre]][reference_frames]
+        pairs = [dtw(squared_distances(self.scaled[i], reference))[1] for i in members]
+        return Alignment(medoid=centre, steps=steps, pairs=pairs,
+                         reference_frames=reference_frames)
+
+
 def align_episodes(signals: Sequence[np.ndarray], steps: int) -> Alignment:
     """Align every episode to the medoid resampled onto ``steps`` memory steps.
 
@@ -125,12 +156,7 @@ def align_episodes(signals: Sequence[np.ndarray], steps: int) -> Alignment:
     """
     if steps < 1:
         raise AlignmentError(f'steps must be >= 1, got {steps}')
-    scaled = standardise(signals)
-    centre = medoid(scaled)
-    reference_frames = step_to_frame(len(scaled[centre]), steps)
-    reference = scaled[centre][reference_frames]
-    pairs = [dtw(squared_distances(s, reference))[1] for s in scaled]
-    return Alignment(medoid=centre, steps=steps, pairs=pairs, reference_frames=reference_frames)
+    return Aligner(signals).align(range(len(signals)), steps)
 
 
 # --- online: a forward filter over (memory step, speed) ---------------------------------

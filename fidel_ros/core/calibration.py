@@ -1,23 +1,29 @@
-"""Calibration of every rule's thresholds on scored calibration episodes E_A and E_B.
+"""Calibration of every rule's thresholds on scored calibration episodes.
 
-Per-step statistics come from E_A, the band widths from the episode-level (sup over time)
-nonconformity of E_B (see fidel_ros.core.conformal).
+Two ways: ``calibrate_cross_fitted`` (what build-memory does) uses every demonstration,
+each scored out of fold; ``calibrate`` uses a split into E_A (per-step models and channel
+scales) and E_B (band widths). Either way the band width of a rule is a calibration
+quantile (``band_quantile``) of the episode-level (sup over time) statistic that rule
+thresholds online, computed on episodes that fitted none of what it depends on.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from statistics import NormalDist
 from typing import Sequence
 
 import numpy as np
 
-from fidel_ros.core.conformal import (CalibrationError, check_alpha, check_calibration_size,
-                                      check_fraction, conformal_quantile, EpisodeScores,
+from fidel_ros.core.conformal import (band_quantile, CalibrationError, check_alpha,
+                                      check_calibration_size, check_fraction, EpisodeScores,
                                       patch_count_threshold)
 from fidel_ros.core.thresholds import (check_episode, FUSED_CHANNELS, FUSED_SCALE_FLOORS,
                                        REGRESS_FLOOR_REL, Thresholds)
+
+
+LEVEL_FLOOR = 0.2
 
 
 def _fill_missing(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -54,7 +60,8 @@ def _window_widths(count: np.ndarray, window: int, min_samples: int) -> np.ndarr
 
 
 def _step_model(values: np.ndarray, t_min: np.ndarray, steps: int, window: int,
-                floor_rel: float, min_samples: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                floor_rel: float, min_samples: int = 1,
+                level_floor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Windowed mean and floored std per aligned step of values (N, C): two (T, C) arrays.
 
     The window around each step widens until it holds min_samples frames.
@@ -82,7 +89,8 @@ def _step_model(values: np.ndarray, t_min: np.ndarray, steps: int, window: int,
     std = _fill_missing(np.sqrt(var), valid)
     scale = math.sqrt(float(np.mean(x.var(axis=0))))
     floor = max(floor_rel * scale, 1e-9 * (1.0 + float(np.max(np.abs(values)))))
-    return mean + shift, np.maximum(std, floor)
+    mean = mean + shift
+    return mean, np.maximum(np.maximum(std, floor), level_floor * np.abs(mean))
 
 
 def _check_mask(mask: np.ndarray | None, n_patches: int) -> np.ndarray:
@@ -97,32 +105,8 @@ def _check_mask(mask: np.ndarray | None, n_patches: int) -> np.ndarray:
     return mask.copy()
 
 
-def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeScores],
-              steps: int, alpha: float, patch_fraction: float = 0.05,
-              mask: np.ndarray | None = None, smooth_steps: int = 2,
-              rho_floor_rel: float = 0.1, min_samples: int = 20,
-              fused_channels: Sequence[str] = FUSED_CHANNELS) -> Thresholds:
-    """Calibrate all rules on scored calibration episodes E_A and E_B.
-
-    Per-step mean and std (modulation rho) of D_A, and of each heatmap patch, come from E_A,
-    pooled over steps t - smooth_steps .. t + smooth_steps (wider where that window holds
-    fewer than min_samples E_A frames: with 4 episodes in E_A on Meta-World this cut the
-    CP-time+space band width from 17 to 5.3, see docs/benchmarks.md), interpolated
-    over steps no frame
-    aligned to, and floored at rho_floor_rel times the overall std (for patches: its RMS over
-    patches). The CP band widths are the conformal quantiles of the E_B sup-over-time
-    statistics: for CP-time the normalised score, for CP-time+space the k-th largest
-    normalised deviation of the watched patches (k from patch_fraction), the statistic the
-    online rule thresholds. The Gaussian baseline uses
-    mean + z_(1-alpha) std per step, the global one the (1 - alpha) quantile of all frame
-    scores, both over E_A and E_B.
-    """
-    alpha = check_alpha(alpha)
-    patch_fraction = check_fraction(patch_fraction)
-    check_calibration_size(len(episodes_b), alpha)
-    if len(episodes_a) < 1:
-        raise CalibrationError('E_A is empty: at least one calibration episode must give the '
-                               'per-step statistics')
+def _check_settings(steps: int, smooth_steps: int, rho_floor_rel: float,
+                    min_samples: int) -> None:
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise CalibrationError(f'steps must be a positive integer (memory steps T), '
                                f'got {steps!r}')
@@ -131,8 +115,13 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
         raise CalibrationError(f'smooth_steps must be an integer >= 0, got {smooth_steps!r}')
     if not math.isfinite(float(rho_floor_rel)) or float(rho_floor_rel) < 0:
         raise CalibrationError(f'rho_floor_rel must be finite and >= 0, got {rho_floor_rel!r}')
-    steps = int(steps)
-    episodes = list(episodes_a) + list(episodes_b)
+    if isinstance(min_samples, bool) or not isinstance(min_samples, (int, np.integer)) \
+            or min_samples < 1:
+        raise CalibrationError(f'min_samples must be an integer >= 1, got {min_samples!r}')
+
+
+def _check_episodes(episodes: Sequence[EpisodeScores], steps: int) -> int:
+    """The patch count the episodes share; CalibrationError for anything unusable."""
     for episode in episodes:
         if not isinstance(episode, EpisodeScores):
             raise CalibrationError(f'calibration episodes must be EpisodeScores, '
@@ -142,65 +131,206 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
     n_patches = episodes[0].n_patches
     for episode in episodes:
         check_episode(episode, steps, n_patches)
-    mask = _check_mask(mask, n_patches)
-    n_watched = int(mask.sum())
+    return n_patches
 
-    def stack(group: Sequence[EpisodeScores]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return (np.concatenate([e.scores for e in group]),
-                np.concatenate([e.t_min for e in group]),
-                np.concatenate([e.heatmaps for e in group]).astype(np.float64))
 
-    scores_a, t_a, heat_a = stack(episodes_a)
-    if isinstance(min_samples, bool) or not isinstance(min_samples, (int, np.integer)) \
-            or min_samples < 1:
-        raise CalibrationError(f'min_samples must be an integer >= 1, got {min_samples!r}')
-    model = {'steps': steps, 'window': smooth_steps, 'floor_rel': float(rho_floor_rel),
-             'min_samples': int(min_samples)}
-    time_mean, time_rho = _step_model(scores_a[:, None], t_a, **model)
-    space_mean, space_rho = _step_model(heat_a, t_a, **model)
-    scores_all, t_all, _ = stack(episodes)
-    g_mean, g_std = _step_model(scores_all[:, None], t_all, **model)
-    z_alpha = NormalDist().inv_cdf(1 - alpha)
+@dataclass(frozen=True)
+class _Settings:
+    steps: int
+    alpha: float
+    patch_fraction: float
+    mask: np.ndarray
+    smooth_steps: int
+    rho_floor_rel: float
+    min_samples: int
+    fused_channels: tuple[str, ...]
+    level_floor: float
 
-    partial = Thresholds(
-        alpha=alpha, patch_fraction=patch_fraction, steps=steps,
+
+def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thresholds:
+    """Per-step models of every channel from ``episodes``; no scales, no bands yet."""
+    def stack(attribute: str) -> np.ndarray:
+        return np.concatenate([getattr(e, attribute) for e in episodes])
+
+    scores, t_min = stack('scores'), stack('t_min')
+    heatmaps = stack('heatmaps').astype(np.float64)
+    model = {'steps': settings.steps, 'window': settings.smooth_steps,
+             'floor_rel': settings.rho_floor_rel, 'min_samples': settings.min_samples}
+    # The fused channels' spread is at least LEVEL_FLOOR of their level: where every
+    # demonstration is nearly identical (the first steps of a task) the spread is tiny, and
+    # a robot that starts a little differently would otherwise be a many-sigma outlier.
+    time_mean, time_rho = _step_model(scores[:, None], t_min,
+                                      level_floor=settings.level_floor, **model)
+    space_mean, space_rho = _step_model(heatmaps, t_min, **model)
+    z_alpha = NormalDist().inv_cdf(1 - settings.alpha)
+    models = Thresholds(
+        alpha=settings.alpha, patch_fraction=settings.patch_fraction, steps=settings.steps,
         time_mean=time_mean[:, 0], time_rho=time_rho[:, 0], h_time=math.inf,
-        space_mean=space_mean, space_rho=space_rho, mask=mask, h_space=math.inf,
-        gaussian_upper=(g_mean + z_alpha * g_std)[:, 0],
-        global_threshold=float(np.quantile(scores_all, 1 - alpha)),
-        time_stats_b=np.zeros(0), space_stats_b=np.zeros((0, n_watched)),
-        n_a=len(episodes_a), n_b=len(episodes_b), smooth_steps=int(smooth_steps),
-        rho_floor_rel=float(rho_floor_rel), min_samples=int(min_samples))
-    time_stats_b = np.array([partial._time_statistic(e).max() for e in episodes_b])
-    # Row j of the descending sort is the (j+1)-th largest deviation of each frame.
-    space_stats_b = np.stack([(-np.sort(-partial._space_deviations(e), axis=1)).max(axis=0)
-                              for e in episodes_b])
-    k = patch_count_threshold(patch_fraction, n_watched)
-    partial = replace(partial, time_stats_b=time_stats_b, space_stats_b=space_stats_b,
-                      h_time=conformal_quantile(time_stats_b, alpha),
-                      h_space=conformal_quantile(space_stats_b[:, k - 1], alpha))
-    # cp_fused: the joint deviation at t_min gets a per-step model of its own from E_A (when
-    # every E_A frame has joints); each channel's scale is the (1 - alpha) quantile of its
-    # E_A episode sups (floored), so the fused statistic is fixed by E_A alone, and its band
-    # width is the conformal quantile of its E_B sups: the guarantee covers the rule as
-    # applied.
-    joint_a = [e.joint_scores for e in episodes_a]
-    if all(j is not None and np.isfinite(j).all() for j in joint_a):
-        joint_mean, joint_rho = _step_model(np.concatenate(joint_a)[:, None], t_a, **model)
-        partial = replace(partial, joint_mean=joint_mean[:, 0], joint_rho=joint_rho[:, 0])
-    sups: dict[str, list[float]] = {}
-    for episode in episodes_a:
-        decided = partial.decide_episode(episode)
-        for name, values in partial._channels(episode, decided.time_statistic,
-                                              decided.space_statistic).items():
-            sups.setdefault(name, []).append(float(np.nanmax(values)))
+        space_mean=space_mean, space_rho=space_rho, mask=settings.mask, h_space=math.inf,
+        gaussian_upper=(time_mean + z_alpha * time_rho)[:, 0],
+        global_threshold=float(np.quantile(scores, 1 - settings.alpha)),
+        time_stats_b=np.zeros(0), space_stats_b=np.zeros((0, int(settings.mask.sum()))),
+        n_a=len(episodes), n_b=0, smooth_steps=settings.smooth_steps,
+        rho_floor_rel=settings.rho_floor_rel, min_samples=settings.min_samples,
+        level_floor=settings.level_floor)
+    # The joint deviation gets a per-step model of its own when every frame has joints.
+    joints = [e.joint_scores for e in episodes]
+    if all(j is not None and np.isfinite(j).all() for j in joints):
+        joint_mean, joint_rho = _step_model(np.concatenate(joints)[:, None], t_min,
+                                            level_floor=settings.level_floor, **model)
+        models = replace(models, joint_mean=joint_mean[:, 0], joint_rho=joint_rho[:, 0])
+    return models
+
+
+def _channel_sups(models: Thresholds, episode: EpisodeScores) -> dict[str, float]:
+    """Sup over the episode's frames of each fused channel, normalised by ``models``."""
+    decided = models.decide_episode(episode)
+    channels = models._channels(episode, decided.time_statistic, decided.space_statistic)
+    return {name: float(np.nanmax(values)) for name, values in channels.items()}
+
+
+def _scales(sups: Sequence[dict[str, float]], settings: _Settings) -> dict[str, float]:
+    """Each fused channel's scale: the (1 - alpha) quantile of its episode sups, floored."""
     floors = dict(FUSED_SCALE_FLOORS,
-                  regress=max(FUSED_SCALE_FLOORS['regress'], REGRESS_FLOOR_REL * steps))
-    scales = {name: max(float(np.quantile(values, 1 - alpha)), floors[name])
-              for name, values in sups.items()
-              if name in fused_channels and len(values) == len(episodes_a)}
-    partial = replace(partial, fused_scales=scales)
-    fused_stats_b = np.array([partial.decide_episode(e).fused_statistic.max()
-                              for e in episodes_b])
-    return replace(partial, fused_stats_b=fused_stats_b,
-                   h_fused=conformal_quantile(fused_stats_b, alpha))
+                  regress=max(FUSED_SCALE_FLOORS['regress'], REGRESS_FLOOR_REL * settings.steps))
+    names = [name for name in settings.fused_channels
+             if sups and all(name in s for s in sups)]
+    return {name: max(float(np.quantile([s[name] for s in sups], 1 - settings.alpha)),
+                      floors[name]) for name in names}
+
+
+def _fit(episodes: Sequence[EpisodeScores], folds: Sequence[int] | None,
+         settings: _Settings) -> Thresholds:
+    """Per-step models from ``episodes`` and the fused rule's channel scales.
+
+    With ``folds`` (one fold label per episode, at least two labels) the scales come from
+    cross-fitted sups: each fold's channels normalised by the models of the other folds,
+    so that no channel is scaled on the episodes that fitted its per-step model (a model
+    fitted on few episodes fits them more tightly than it fits new ones). Without folds,
+    the sups of the episodes themselves.
+    """
+    models = _step_models(episodes, settings)
+    labels = sorted(set(folds)) if folds is not None else []
+    if len(labels) < 2:
+        sups = [_channel_sups(models, e) for e in episodes]
+    else:
+        sups = []
+        for label in labels:
+            others = [e for e, f in zip(episodes, folds) if f != label]
+            fold_models = _step_models(others, settings)
+            sups += [_channel_sups(fold_models, e)
+                     for e, f in zip(episodes, folds) if f == label]
+    return replace(models, fused_scales=_scales(sups, settings))
+
+
+def _band_statistics(fitted: Thresholds, episode: EpisodeScores
+                     ) -> tuple[float, np.ndarray, float]:
+    """An episode's sup over time of the CP-time statistic, of the j-th largest normalised
+    patch deviation for every j (row j of the descending sort), and of the fused one."""
+    decided = fitted.decide_episode(episode)
+    space = (-np.sort(-fitted._space_deviations(episode), axis=1)).max(axis=0)
+    return (float(decided.time_statistic.max()), space,
+            float(decided.fused_statistic.max()))
+
+
+def _with_bands(fitted: Thresholds, statistics: Sequence[tuple[float, np.ndarray, float]],
+                delta: float | None) -> Thresholds:
+    """Thresholds whose band widths are the calibration quantiles of ``statistics``."""
+    time_stats = np.array([s[0] for s in statistics])
+    space_stats = np.stack([s[1] for s in statistics])
+    fused_stats = np.array([s[2] for s in statistics])
+    alpha = fitted.alpha
+    k = patch_count_threshold(fitted.patch_fraction, fitted.n_watched)
+    return replace(fitted, n_b=len(statistics), delta=delta,
+                   time_stats_b=time_stats, h_time=band_quantile(time_stats, alpha, delta),
+                   space_stats_b=space_stats,
+                   h_space=band_quantile(space_stats[:, k - 1], alpha, delta),
+                   fused_stats_b=fused_stats,
+                   h_fused=band_quantile(fused_stats, alpha, delta))
+
+
+def _settings(episodes: Sequence[EpisodeScores], steps: int, alpha: float,
+              patch_fraction: float, mask: np.ndarray | None, smooth_steps: int,
+              rho_floor_rel: float, min_samples: int,
+              fused_channels: Sequence[str], level_floor: float = LEVEL_FLOOR) -> _Settings:
+    _check_settings(steps, smooth_steps, rho_floor_rel, min_samples)
+    if not math.isfinite(float(level_floor)) or float(level_floor) < 0:
+        raise CalibrationError(f'level_floor must be finite and >= 0, got {level_floor!r}')
+    n_patches = _check_episodes(episodes, int(steps))
+    return _Settings(steps=int(steps), alpha=check_alpha(alpha),
+                     patch_fraction=check_fraction(patch_fraction),
+                     mask=_check_mask(mask, n_patches), smooth_steps=int(smooth_steps),
+                     rho_floor_rel=float(rho_floor_rel), min_samples=int(min_samples),
+                     fused_channels=tuple(fused_channels), level_floor=float(level_floor))
+
+
+def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeScores],
+              steps: int, alpha: float, patch_fraction: float = 0.05,
+              mask: np.ndarray | None = None, smooth_steps: int = 2,
+              rho_floor_rel: float = 0.1, min_samples: int = 20,
+              fused_channels: Sequence[str] = FUSED_CHANNELS,
+              delta: float | None = None, level_floor: float = LEVEL_FLOOR) -> Thresholds:
+    """Calibrate all rules on two disjoint sets of scored calibration episodes (a split).
+
+    Per-step mean and std (modulation rho) of D_A, of each heatmap patch and of the joint
+    deviation come from E_A, pooled over steps t - smooth_steps .. t + smooth_steps (wider
+    where that window holds fewer than min_samples E_A frames: with 4 episodes in E_A on
+    Meta-World this cut the CP-time+space band width from 17 to 5.3, see
+    docs/benchmarks.md), interpolated over steps no frame aligned to, and floored at
+    rho_floor_rel times the overall std (for patches: its RMS over patches) and, for the
+    visual and joint channels, at level_floor times their mean there; so are the fused
+    rule's channel scales. The band widths are the calibration quantiles
+    (``band_quantile``) of the E_B sup-over-time statistics: for CP-time the normalised
+    score, for CP-time+space the k-th largest normalised deviation of the watched patches
+    (k from patch_fraction), for cp_fused the largest scaled channel: the statistics the
+    online rules threshold. The Gaussian baseline uses mean + z_(1-alpha) rho per step,
+    the global one the (1 - alpha) quantile of the E_A frame scores.
+    """
+    alpha = check_alpha(alpha)
+    check_calibration_size(len(episodes_b), alpha, delta)
+    if len(episodes_a) < 1:
+        raise CalibrationError('E_A is empty: at least one calibration episode must give the '
+                               'per-step statistics')
+    settings = _settings(list(episodes_a) + list(episodes_b), steps, alpha, patch_fraction,
+                         mask, smooth_steps, rho_floor_rel, min_samples, fused_channels,
+                         level_floor)
+    fitted = _fit(list(episodes_a), None, settings)
+    return _with_bands(fitted, [_band_statistics(fitted, e) for e in episodes_b], delta)
+
+
+def calibrate_cross_fitted(episodes: Sequence[EpisodeScores], folds: Sequence[int],
+                           steps: int, alpha: float, patch_fraction: float = 0.05,
+                           mask: np.ndarray | None = None, smooth_steps: int = 2,
+                           rho_floor_rel: float = 0.1, min_samples: int = 20,
+                           fused_channels: Sequence[str] = FUSED_CHANNELS,
+                           delta: float | None = None,
+                           level_floor: float = LEVEL_FLOOR) -> Thresholds:
+    """Calibrate all rules on every demonstration, each scored out of fold.
+
+    ``episodes``: every demonstration scored against the memory built without its fold
+    (``folds[i]`` is episode i's fold). The statistic of each episode is computed with
+    per-step models and scales fitted on the other folds only (``_fit``), so no episode's
+    statistic was fitted on it; the band widths are the calibration quantiles of those N
+    out-of-fold sups, and the models that ship are fitted on all N episodes. See the
+    README ("The guarantee") for what this guarantees.
+    """
+    alpha = check_alpha(alpha)
+    episodes = list(episodes)
+    if len(folds) != len(episodes):
+        raise CalibrationError(f'got {len(folds)} fold labels for {len(episodes)} episodes')
+    labels = sorted(set(folds))
+    if len(labels) < 2:
+        raise CalibrationError('cross-fitting needs at least two folds')
+    check_calibration_size(len(episodes), alpha, delta)
+    settings = _settings(episodes, steps, alpha, patch_fraction, mask, smooth_steps,
+                         rho_floor_rel, min_samples, fused_channels, level_floor)
+    statistics: dict[int, tuple[float, np.ndarray, float]] = {}
+    for label in labels:
+        inside = [i for i, f in enumerate(folds) if f == label]
+        outside = [i for i, f in enumerate(folds) if f != label]
+        fitted = _fit([episodes[i] for i in outside], [folds[i] for i in outside], settings)
+        for i in inside:
+            statistics[i] = _band_statistics(fitted, episodes[i])
+    final = _fit(episodes, list(folds), settings)
+    final = _with_bands(final, [statistics[i] for i in range(len(episodes))], delta)
+    return replace(final, folds=len(labels))

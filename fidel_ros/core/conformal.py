@@ -2,11 +2,12 @@
 on, the conformal quantile, the calibration-set size an alpha needs and the patch count of
 the CP-time+space rule.
 
-Thresholds are calibrated on the calibration half Z of the demonstrations, never on the
-episodes that built the memory: per-step statistics come from E_A, the band width h from the
-episode-level (sup over time) nonconformity of E_B. Under exchangeability of nominal
-episodes, a new nominal episode raises a CP-time (or CP-time+space) alarm with probability at
-most alpha. The Gaussian and global-quantile rules are baselines without that guarantee.
+Thresholds are calibrated on demonstrations scored by memories that never saw them (out of
+fold, fidel_ros.core.calibration): the band width of a rule is a calibration quantile of the
+episode-level (sup over time) statistic that rule thresholds. Under exchangeability of
+nominal episodes a new nominal episode raises an alarm of a conformal rule with probability
+at most about alpha (README, "The guarantee"). The Gaussian and global-quantile rules are
+baselines without that guarantee.
 """
 
 from __future__ import annotations
@@ -92,13 +93,6 @@ class EpisodeScores:
         return int(self.heatmaps.shape[1])
 
 
-def split_sizes(n_total: int) -> tuple[int, int, int]:
-    """Sizes (memory Y, E_A, E_B) of memory.split_episodes: Y gets ceil(N/2), E_B the
-    larger half of the rest."""
-    z = n_total // 2
-    return n_total - z, z // 2, z - z // 2
-
-
 def check_alpha(alpha: Any) -> float:
     try:
         value = float(alpha)
@@ -109,51 +103,94 @@ def check_alpha(alpha: Any) -> float:
     return value
 
 
-def min_calibration_size(alpha: float) -> int:
-    """Smallest |E_B| for which the (1 - alpha) conformal quantile is finite."""
-    return math.ceil(1 / Fraction(check_alpha(alpha))) - 1
+def check_delta(delta: Any) -> float | None:
+    """None (a marginal guarantee) or a number in (0, 1)."""
+    if delta is None:
+        return None
+    try:
+        value = float(delta)
+    except (TypeError, ValueError):
+        raise CalibrationError(f'delta must be a number in (0, 1) or None, '
+                               f'got {delta!r}') from None
+    if not 0.0 < value < 1.0:
+        raise CalibrationError(f'delta must be in (0, 1) (e.g. 0.1), got {delta!r}')
+    return value
 
 
-def required_demonstrations(alpha: float) -> int:
-    """Smallest total number of demonstrations whose split gives enough E_B episodes."""
-    needed = min_calibration_size(alpha)
-    n_total = 4 * max(needed, 1)
-    while n_total > 1 and split_sizes(n_total - 1)[2] >= needed:
-        n_total -= 1
-    return n_total
+def calibration_rank(n: int, alpha: float, delta: float | None = None) -> int | None:
+    """Rank (1-based, among n sorted calibration statistics) of the band width; None when
+    n statistics are too few.
 
-
-def min_alpha(n_b: int) -> str:
-    """The smallest alpha, rounded up to 3 significant digits, that n_b E_B episodes accept.
-
-    Exactly 1 / (n_b + 1); printed rounded up (1/3 -> 0.334), since rounded down it is refused.
+    Marginal (delta None): ceil((1 - alpha)(n + 1)), so that a new exchangeable episode
+    exceeds it with probability at most alpha. Training-conditional (delta given): the
+    smallest rank r whose coverage, distributed as Beta(r, n + 1 - r) over calibration
+    draws, falls below 1 - alpha with probability at most delta, i.e.
+    P(Binomial(n, 1 - alpha) >= r) <= delta: then, with probability at least 1 - delta
+    over the calibration episodes, the false-alarm rate of the band is at most alpha.
     """
-    exact = Fraction(1, n_b + 1)
+    alpha = check_alpha(alpha)
+    delta = check_delta(delta)
+    if delta is None:
+        rank = math.ceil((1 - Fraction(alpha)) * (n + 1))
+        return rank if rank <= n else None
+    coverage = 1.0 - alpha
+    tail = 0.0  # P(Binomial(n, coverage) >= r), for r from n down
+    for r in range(n, 0, -1):
+        tail += math.exp(math.lgamma(n + 1) - math.lgamma(r + 1) - math.lgamma(n - r + 1)
+                         + r * math.log(coverage) + (n - r) * math.log(alpha))
+        if tail > delta:
+            return r + 1 if r < n else None
+    return 1
+
+
+def min_calibration_size(alpha: float, delta: float | None = None) -> int:
+    """Fewest calibration episodes that give a finite band at alpha (and delta)."""
+    n = 1
+    while calibration_rank(n, alpha, delta) is None:
+        n += 1
+    return n
+
+
+def min_alpha(n: int) -> str:
+    """The smallest alpha, rounded up to 3 significant digits, that n calibration episodes
+    accept (marginal guarantee).
+
+    Exactly 1 / (n + 1); printed rounded up (1/3 -> 0.334), since rounded down it is refused.
+    """
+    exact = Fraction(1, n + 1)
     digits = 3 - math.floor(math.log10(exact)) - 1
     value = Fraction(math.ceil(exact * 10 ** digits), 10 ** digits)
     return f'{float(value):.{max(digits, 0)}f}'.rstrip('0').rstrip('.')
 
 
-def check_calibration_size(n_b: int, alpha: float) -> None:
-    """Raise CalibrationError when n_b E_B episodes cannot give a finite threshold."""
+def check_calibration_size(n: int, alpha: float, delta: float | None = None) -> None:
+    """Raise CalibrationError when n calibration episodes cannot give a finite band."""
     alpha = check_alpha(alpha)
-    needed = min_calibration_size(alpha)
-    if n_b >= needed:
+    delta = check_delta(delta)
+    needed = min_calibration_size(alpha, delta)
+    if n >= needed:
         return
     hint = 'record more demonstrations'
-    if n_b > 0:
-        hint += f' or use alpha >= {min_alpha(n_b)}'
+    if n > 0 and delta is None:
+        hint += f' or use alpha >= {min_alpha(n)}'
+    elif n > 0:
+        hint += ' or use a larger delta or alpha'
+    guarantee = f'alpha={alpha:g}' + (f' with delta={delta:g}' if delta is not None else '')
     raise CalibrationError(
-        f'alpha={alpha:g} needs at least {needed} calibration episodes in E_B '
-        f'({required_demonstrations(alpha)} demonstrations in total: half build the memory, '
-        f'the other half split into E_A and E_B); you gave {n_b} in E_B; {hint}')
+        f'{guarantee} needs at least {needed} calibration episodes (every demonstration '
+        f'calibrates, scored out of fold); you gave {n}; {hint}')
+
+
+def band_quantile(values: np.ndarray, alpha: float, delta: float | None = None) -> float:
+    """The calibration_rank-th smallest value; inf when the values are too few."""
+    values = np.sort(np.asarray(values, dtype=np.float64).ravel())
+    rank = calibration_rank(values.size, alpha, delta)
+    return float(values[rank - 1]) if rank is not None else math.inf
 
 
 def conformal_quantile(values: np.ndarray, alpha: float) -> float:
     """The ceil((1 - alpha)(n + 1))-th smallest value; inf when that rank exceeds n."""
-    values = np.sort(np.asarray(values, dtype=np.float64).ravel())
-    rank = math.ceil((1 - Fraction(check_alpha(alpha))) * (values.size + 1))
-    return float(values[rank - 1]) if rank <= values.size else math.inf
+    return band_quantile(values, alpha)
 
 
 def patch_count_threshold(fraction: float, n_watched: int) -> int:

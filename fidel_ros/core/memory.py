@@ -1,7 +1,7 @@
 """The memory of expert demonstrations: per-step patch-feature statistics.
 
 Its file format is fidel_ros.core.memory_file, how it is built from the demonstrations
-fidel_ros.core.memory_build, the split of the demonstrations fidel_ros.core.split.
+fidel_ros.core.memory_build.
 """
 
 from __future__ import annotations

@@ -190,7 +190,7 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
     })
     return Memory(mean=mean.to(torch.float32), std=std.to(torch.float32),
                   joint_mean=joint_mean, joint_std=joint_std,
-                  reference_frames=_reference_bytes(reference_frames, steps),
+                  reference_frames=reference_frame_bytes(reference_frames, steps),
                   metadata=meta, reduction=dict(reduction_state or {}))
 
 
@@ -300,7 +300,8 @@ class _StepMoments:
         return mean, (sumsq / n - mean ** 2).clamp_min(0).sqrt()
 
 
-def _reference_bytes(source: ReferenceSource, steps: int) -> list[bytes]:
+def reference_frame_bytes(source: ReferenceSource, steps: int) -> list[bytes]:
+    """The reference frames (one per step) as JPEG bytes, as the memory stores them."""
     if source is None:
         return []
     if callable(source):

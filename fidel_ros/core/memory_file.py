@@ -21,7 +21,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from fidel_ros.core.memory import FidelMemoryError, Memory
-from fidel_ros.core.threshold_state import STATE_FORMAT, thresholds_from_state
+from fidel_ros.core.threshold_state import calibration_from_state, STATE_FORMAT
 
 FORMAT_NAME = 'fidel-memory'
 FORMAT_VERSION = 1
@@ -220,7 +220,7 @@ def load_memory(path: str | os.PathLike[str]) -> Memory:
     try:
         validate_memory(memory)
         if memory.calibration_meta.get('format') == STATE_FORMAT:
-            thresholds_from_state(memory.calibration, memory.calibration_meta)
+            calibration_from_state(memory.calibration, memory.calibration_meta)
     except (MemoryFileError, ValueError) as exc:
         raise MemoryFileError(f'{path} is not a valid memory: {exc}') from exc
     return memory

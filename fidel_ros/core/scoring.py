@@ -46,7 +46,9 @@ from fidel_ros.core.transport import PreparedMemory, relative_epsilon, sinkhorn
 # Scorer settings stored in the memory at build time and used live (the thresholds were
 # calibrated on scores computed with them).
 STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'back_penalty',
-                   'lost_ratio', 'reacquire_interval', 'joint_prior')
+                   'lost_ratio', 'reacquire_interval', 'joint_prior', 'joint_window')
+# Half-width of the phase window of the joint deviation, as a fraction of the memory steps.
+JOINT_WINDOW_REL = 0.12
 # Longest gap between two scored frames that the filter treats as elapsed time; a longer
 # one (a stalled camera, stamps from another clock) counts as this much.
 MAX_ELAPSED_S = 10.0
@@ -113,7 +115,8 @@ class Scorer:
                  epsilon_rel: float = 0.25, max_iter: int = 30, tol: float = 1e-2,
                  window: int = 6, back_steps: int = 1, back_penalty: float = 0.05,
                  lost_ratio: float = 1.5, reacquire_interval: int = 5,
-                 joint_prior: float = 0.0, warm_start: bool = True, prune: bool = True,
+                 joint_prior: float = 0.0, joint_window: int | None = None,
+                 warm_start: bool = True, prune: bool = True,
                  chunk: int = 8, filter_settings: FilterSettings | None = None,
                  device: str | torch.device = 'cpu') -> None:
         if search not in SEARCHES:
@@ -145,6 +148,13 @@ class Scorer:
         self.lost_ratio = lost_ratio
         self.reacquire_interval = int(reacquire_interval)
         self.joint_prior = joint_prior
+        if joint_window is None:
+            joint_window = default_joint_window(self.steps)
+        if isinstance(joint_window, bool) or not isinstance(joint_window, (int, np.integer)) \
+                or joint_window < 0:
+            raise ScoringError(f'joint_window must be a whole number of steps >= 0; got '
+                               f'{joint_window!r}')
+        self.joint_window = int(joint_window)
         self.warm_start = warm_start
         self.prune = prune
         self.chunk = int(chunk)
@@ -224,6 +234,25 @@ class Scorer:
         z = (joints[None, :] - self.joint_mean[steps]) / self.joint_std[steps]
         return np.sqrt(np.mean(z * z, axis=1))
 
+    def joint_deviation(self, joints: np.ndarray | None, step: int) -> float:
+        """How far the joint state is from where the demonstrations' joints go near phase
+        ``step``: per joint, the smallest |q - joint_mean| / joint_std over the steps within
+        ``joint_window`` of it, then the RMS over joints (NaN without joints).
+
+        Each joint is judged along its own path, not at the exact phase: a policy slower
+        or faster than the demonstrations shifts when a joint reaches a point (the gripper
+        closes earlier or later along the arm's motion) without leaving the path, while a
+        gripper that closes on nothing or an arm sent elsewhere leaves it at every phase.
+        """
+        if joints is None or self.joint_mean is None:
+            return math.nan
+        self._check_joints(joints)
+        low = max(0, step - self.joint_window)
+        high = min(self.steps, step + self.joint_window + 1)
+        q = np.asarray(joints, np.float64).reshape(-1)
+        z = np.abs(q[None, :] - self.joint_mean[low:high]) / self.joint_std[low:high]
+        return float(np.sqrt(np.mean(z.min(axis=0) ** 2)))
+
     def score(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None = None,
               elapsed: int = 1, elapsed_s: float | None = None) -> FrameScore:
         """Score one frame's patch features (P, F), with its joint positions if known.
@@ -265,7 +294,7 @@ class Scorer:
         return FrameScore(
             score=score, t_min=t_min, progress=t_min / max(self.steps - 1, 1),
             heatmap=heatmap, step_costs=result.costs,
-            joint_score=float(joint_dist[t_min]),
+            joint_score=self.joint_deviation(joints, t_min),
             n_steps_evaluated=int(np.isfinite(result.costs).sum()), mode=mode,
             epsilon=result.epsilon, n_iter=result.n_iter)
 
@@ -294,8 +323,7 @@ class Scorer:
         self._filter_warm = {**self._filter_warm, **result.warm}
         cost_t = self._costs(query, np.array([step]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
-        joint_score = float(self.joint_distances(joints, np.array([step]))[0]) \
-            if use_joints else math.nan
+        joint_score = self.joint_deviation(joints, step) if use_joints else math.nan
         return FrameScore(
             score=float(result.costs[step]), t_min=step,
             progress=step / max(self.steps - 1, 1), heatmap=heatmap,
@@ -436,6 +464,11 @@ class Scorer:
         cached = np.array(sorted(warm))
         nearest = [int(cached[np.argmin(np.abs(cached - step))]) for step in steps]
         return torch.stack([warm[step] for step in nearest]) / epsilon
+
+
+def default_joint_window(steps: int) -> int:
+    """The joint deviation's phase window for a memory of ``steps`` steps."""
+    return max(1, int(round(JOINT_WINDOW_REL * steps)))
 
 
 def _pace(memory: Any, steps: int) -> tuple[float, float]:

@@ -14,9 +14,7 @@ from fidel_ros.core.conformal import CalibrationError
 from fidel_ros.core.thresholds import FUSED_SCALE_FLOORS, Thresholds
 
 STATE_FORMAT = 'fidel.conformal'
-STATE_VERSION = 2
-# Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
-READABLE_STATE_VERSIONS = (1, 2)
+STATE_VERSION = 3
 
 
 def thresholds_to_state(thresholds: Thresholds) -> tuple[dict[str, np.ndarray], dict]:
@@ -54,6 +52,9 @@ def thresholds_to_state(thresholds: Thresholds) -> tuple[dict[str, np.ndarray], 
         'min_samples': thresholds.min_samples,
         'h_fused': thresholds.h_fused,
         'fused_scales': dict(thresholds.fused_scales),
+        'delta': thresholds.delta,
+        'folds': thresholds.folds,
+        'level_floor': thresholds.level_floor,
     }
     return tensors, meta
 
@@ -61,8 +62,7 @@ def thresholds_to_state(thresholds: Thresholds) -> tuple[dict[str, np.ndarray], 
 def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> Thresholds:
     """Rebuild thresholds saved with thresholds_to_state()."""
     fix = 'rebuild the memory with a current fidel build-memory'
-    if meta.get('format') != STATE_FORMAT \
-            or meta.get('version') not in READABLE_STATE_VERSIONS:
+    if meta.get('format') != STATE_FORMAT or meta.get('version') != STATE_VERSION:
         raise CalibrationError(
             f'calibration format {meta.get("format")!r} version {meta.get("version")!r} '
             f'is not {STATE_FORMAT!r} version {STATE_VERSION}; {fix}')
@@ -97,21 +97,22 @@ def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -
         rho_floor_rel=float(meta['rho_floor_rel']),
         min_samples=int(meta.get('min_samples', 1)),
     )
-    if meta.get('version') == 1:
-        thresholds = replace(thresholds, h_fused=thresholds.h_time,
-                             fused_stats_b=thresholds.time_stats_b)
-    else:
-        missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
-                   if key not in tensors] + [key for key in ('h_fused', 'fused_scales')
-                                             if key not in meta]
-        if missing:
-            raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
-        thresholds = replace(
-            thresholds, h_fused=float(meta['h_fused']),
-            fused_scales=_read_scales(meta['fused_scales'], fix),
-            joint_mean=np.asarray(tensors['joint.mean'], np.float64),
-            joint_rho=np.asarray(tensors['joint.rho'], np.float64),
-            fused_stats_b=np.asarray(tensors['fused.stats_b'], np.float64))
+    missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
+               if key not in tensors] + [key for key in ('h_fused', 'fused_scales', 'delta',
+                                                         'folds', 'level_floor') if key not in meta]
+    if missing:
+        raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
+    delta = meta['delta']
+    if delta is not None and not (isinstance(delta, (int, float)) and 0 < delta < 1):
+        raise CalibrationError(f'calibration delta {delta!r} is not None or in (0, 1); {fix}')
+    thresholds = replace(
+        thresholds, h_fused=float(meta['h_fused']),
+        fused_scales=_read_scales(meta['fused_scales'], fix),
+        joint_mean=np.asarray(tensors['joint.mean'], np.float64),
+        joint_rho=np.asarray(tensors['joint.rho'], np.float64),
+        fused_stats_b=np.asarray(tensors['fused.stats_b'], np.float64),
+        delta=None if delta is None else float(delta), folds=int(meta['folds']),
+        level_floor=float(meta['level_floor']))
     p = thresholds.n_patches
     shapes_ok = (
         thresholds.time_mean.shape == thresholds.time_rho.shape == (steps,)
@@ -163,3 +164,32 @@ def _check_state_values(t: Thresholds, fix: str) -> None:
         problems.append('the mask watches no patch')
     if problems:
         raise CalibrationError(f'calibration is corrupt: {"; ".join(problems)}; {fix}')
+
+
+WITHOUT_JOINTS = 'without_joints'
+
+
+def calibration_to_state(thresholds: Thresholds, without_joints: Thresholds | None = None
+                         ) -> tuple[dict[str, np.ndarray], dict]:
+    """The memory's calibration: the thresholds of frames scored with joint states and,
+    for a memory with joints, those of frames scored without (the filter then aligns on the
+    image: another statistic, calibrated on its own)."""
+    tensors, meta = thresholds_to_state(thresholds)
+    if without_joints is not None:
+        other, other_meta = thresholds_to_state(without_joints)
+        tensors.update({f'{WITHOUT_JOINTS}.{key}': value for key, value in other.items()})
+        meta[WITHOUT_JOINTS] = other_meta
+    return tensors, meta
+
+
+def calibration_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]
+                           ) -> tuple[Thresholds, Thresholds | None]:
+    """The thresholds with and (if calibrated) without joint states, from calibration_to_state."""
+    thresholds = thresholds_from_state(tensors, meta)
+    other_meta = meta.get(WITHOUT_JOINTS)
+    if other_meta is None:
+        return thresholds, None
+    prefix = f'{WITHOUT_JOINTS}.'
+    other = {key[len(prefix):]: value for key, value in tensors.items()
+             if key.startswith(prefix)}
+    return thresholds, thresholds_from_state(other, other_meta)

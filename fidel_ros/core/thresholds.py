@@ -10,7 +10,7 @@ from typing import Mapping
 import numpy as np
 
 from fidel_ros.core.choices import THRESHOLD_RULES
-from fidel_ros.core.conformal import (check_fraction, conformal_quantile, EpisodeScores,
+from fidel_ros.core.conformal import (band_quantile, check_fraction, EpisodeScores,
                                       patch_count_threshold, ScoreError)
 
 # Evidence the fused rule combines (see Thresholds._channels) and the smallest scale of
@@ -109,6 +109,12 @@ class Thresholds:
     fused_scales: Mapping[str, float] = field(default_factory=dict)
     h_fused: float = math.nan
     fused_stats_b: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # None: the bands hold marginally; else training-conditionally at this delta.
+    delta: float | None = None
+    # Cross-fitted calibration: the number of folds (0: a split into E_A and E_B).
+    folds: int = 0
+    # The visual and joint spreads are floored at this fraction of their level.
+    level_floor: float = 0.0
 
     @property
     def has_joints(self) -> bool:
@@ -141,7 +147,7 @@ class Thresholds:
         """
         fraction = check_fraction(fraction)
         k = patch_count_threshold(fraction, self.n_watched)
-        h_space = conformal_quantile(self.space_stats_b[:, k - 1], self.alpha)
+        h_space = band_quantile(self.space_stats_b[:, k - 1], self.alpha, self.delta)
         return replace(self, patch_fraction=fraction, h_space=h_space)
 
     def decide(self, score: float, t_min: int, heatmap: np.ndarray,
@@ -244,7 +250,8 @@ class Thresholds:
             'n_a': self.n_a, 'n_b': self.n_b, 'h_time': self.h_time, 'h_space': self.h_space,
             'h_fused': self.h_fused, 'fused_scales': dict(self.fused_scales),
             'space_k': self.space_k, 'n_watched': self.n_watched, 'n_patches': self.n_patches,
-            'global_threshold': self.global_threshold,
+            'global_threshold': self.global_threshold, 'delta': self.delta,
+            'folds': self.folds,
         }
 
 

@@ -22,7 +22,8 @@ from fidel_ros.core.memory import Memory
 from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.scoring import scorer_for
 from fidel_ros.core.memory_file import load_memory
-from fidel_ros.core.threshold_state import thresholds_from_state
+from fidel_ros.core.threshold_state import calibration_from_state
+from fidel_ros.core.thresholds import Thresholds
 
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
@@ -94,7 +95,10 @@ class OnlinePipeline:
         self.encoder = encoder
         self.search = search
         self.threshold_rule = threshold_rule
-        self.thresholds = thresholds_from_state(memory.calibration, memory.calibration_meta)
+        # Frames with joint states and frames without are scored by different alignments
+        # (the filter follows the joints, else the image): each has its own calibration.
+        self.thresholds, self.thresholds_without_joints = calibration_from_state(
+            memory.calibration, memory.calibration_meta)
         if patch_fraction is not None:
             self.set_patch_fraction(patch_fraction)
         self.scorer = scorer_for(memory, search=search, device=device)
@@ -139,6 +143,9 @@ class OnlinePipeline:
 
     def set_patch_fraction(self, fraction: float) -> None:
         self.thresholds = self.thresholds.with_patch_fraction(fraction)
+        if self.thresholds_without_joints is not None:
+            self.thresholds_without_joints = \
+                self.thresholds_without_joints.with_patch_fraction(fraction)
 
     def set_debounce(self, min_consecutive: int) -> None:
         self.debouncer = Debouncer(min_consecutive)
@@ -181,11 +188,12 @@ class OnlinePipeline:
         self._last_stamp_ns = int(stamp_ns)
         frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
                                   elapsed_s=elapsed_s)
-        decision = self.thresholds.decide(frame.score, frame.t_min, frame.heatmap,
-                                          frame.joint_score, frame.regress)
+        thresholds = self.thresholds_for(joints)
+        decision = thresholds.decide(frame.score, frame.t_min, frame.heatmap,
+                                     frame.joint_score, frame.regress)
         raw = decision.flag(self.threshold_rule)
-        statistic, threshold = self.thresholds.rule_score(self.threshold_rule, decision,
-                                                          frame.score, frame.t_min)
+        statistic, threshold = thresholds.rule_score(self.threshold_rule, decision,
+                                                     frame.score, frame.t_min)
         anomaly = self.debouncer.update(raw)
         done = time.perf_counter()
         return FrameResult(
@@ -202,6 +210,12 @@ class OnlinePipeline:
             anomaly_global_quantile=decision.global_quantile,
             heatmap=frame.heatmap.reshape(self.memory.grid),
             latency_s=done - start, encode_s=encoded - start, score_s=done - encoded)
+
+    def thresholds_for(self, joints: np.ndarray | None) -> Thresholds:
+        """The thresholds calibrated for a frame with (or without) its joint state."""
+        if joints is None and self.thresholds_without_joints is not None:
+            return self.thresholds_without_joints
+        return self.thresholds
 
     def warm_up(self) -> None:
         """Run one blank frame through the pipeline, then reset.
@@ -225,7 +239,7 @@ def calibrated_search(memory: Memory) -> str:
 def check_mask_matches(memory: Memory, mask_path: str) -> None:
     """Refuse a patch mask other than the one the memory's thresholds were calibrated with."""
     from fidel_ros.core.masks import load_mask
-    thresholds = thresholds_from_state(memory.calibration, memory.calibration_meta)
+    thresholds = calibration_from_state(memory.calibration, memory.calibration_meta)[0]
     size = memory.metadata.get('image_size')
     wanted = load_mask(mask_path, memory.grid, tuple(size) if size else None)
     if not np.array_equal(wanted, thresholds.mask):

@@ -22,6 +22,7 @@ class SyntheticTask:
 
     trajectory: np.ndarray
     patch_noise: np.ndarray
+    joint_trajectory: np.ndarray | None = None   # (T, J): the joints along the task
 
     @property
     def steps(self) -> int:
@@ -46,7 +47,9 @@ def make_task(seed: int, steps: int = 16, n_patches: int = 36,
               features: int = 8) -> SyntheticTask:
     rng = np.random.default_rng(seed)
     trajectory = np.cumsum(rng.normal(0.0, 0.2, (steps, n_patches, features)), axis=0)
-    return SyntheticTask(trajectory, rng.uniform(0.15, 0.45, n_patches))
+    noise = rng.uniform(0.15, 0.45, n_patches)
+    joints = np.cumsum(rng.normal(0.0, 0.3, (steps, 4)), axis=0)
+    return SyntheticTask(trajectory, noise, joints)
 
 
 def score_features(task: SyntheticTask, features: np.ndarray,
@@ -62,6 +65,37 @@ def score_features(task: SyntheticTask, features: np.ndarray,
     frames = np.arange(features.shape[0])
     return EpisodeScores(per_step[frames, t_min], t_min,
                          cost[frames, t_min].astype(np.float32), name)
+
+
+def sample_demonstration(task: SyntheticTask, rng: np.random.Generator,
+                         length: tuple[int, int] = (24, 40), warp: float = 0.5,
+                         deviation: Deviation | None = None, joint_noise: float = 0.05
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Features (N, P, F), joint states (N, J) and 10 Hz stamps (N,) of one episode: a
+    random length and speed profile along the task, noise, an optional deviation. For the
+    memory-level coverage study, which builds memories from such episodes."""
+    n = int(rng.integers(length[0], length[1] + 1))
+    speed = np.exp(warp * rng.normal(size=n - 1))
+    progress = np.concatenate([[0.0], np.cumsum(speed)])
+    progress = (progress / progress[-1]) ** np.exp(0.3 * rng.normal())
+    position = progress * (task.steps - 1)
+    lo = np.minimum(np.floor(position).astype(int), task.steps - 2)
+    frac = position - lo
+    features = task.trajectory[lo] * (1 - frac[:, None, None]) \
+        + task.trajectory[lo + 1] * frac[:, None, None]
+    features = features + rng.normal(size=features.shape) * task.patch_noise[None, :, None]
+    if deviation is not None:
+        patches = list(deviation.patches)
+        signs = rng.choice([-1.0, 1.0], (len(patches), features.shape[-1]))
+        late = progress >= deviation.start
+        features[np.ix_(late, patches)] += \
+            deviation.magnitude * task.patch_noise[patches, None] * signs
+    assert task.joint_trajectory is not None
+    joints = task.joint_trajectory[lo] * (1 - frac[:, None]) \
+        + task.joint_trajectory[lo + 1] * frac[:, None]
+    joints = joints + rng.normal(0.0, joint_noise, joints.shape)
+    stamps = 1_000_000_000 + np.arange(n, dtype=np.int64) * 100_000_000
+    return features.astype(np.float32), joints, stamps
 
 
 def sample_episode(task: SyntheticTask, rng: np.random.Generator,

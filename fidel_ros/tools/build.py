@@ -1,11 +1,12 @@
 """`fidel build-memory`: demonstrations in, a calibrated memory file out.
 
-Steps (DESIGN.md section 1): check what can be checked before encoding (an existing file
-at the destination without force, a split too small for alpha: ``split_problem``, frame
-sizes that differ), split the demonstrations into the memory half Y and the calibration
-halves E_A and E_B, encode every frame, build the per-step statistics from Y, score E_A
-and E_B against that memory, calibrate the conformal thresholds, and save it all in one
-safetensors file.
+Steps (DESIGN.md section 1, with cross-fitted calibration in place of its split): check
+what can be checked before encoding (an existing file at the destination without force,
+too few demonstrations for alpha: ``demonstrations_problem``, frame sizes that differ),
+encode every frame, build the per-step statistics from every demonstration, deal the
+demonstrations into folds and score each fold against the memory of the others, calibrate
+the conformal thresholds on those out-of-fold scores, and save it all in one safetensors
+file.
 """
 
 from collections.abc import Sequence
@@ -13,32 +14,39 @@ from dataclasses import dataclass
 from pathlib import Path
 import sys
 import time
+from typing import Any, Callable
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from fidel_ros.errors import ToolError
-from fidel_ros.core.calibration import calibrate
-from fidel_ros.core.conformal import (EpisodeScores, min_alpha, min_calibration_size,
-                                      split_sizes)
+from fidel_ros.core.calibration import calibrate_cross_fitted
+from fidel_ros.core.conformal import EpisodeScores, min_alpha, min_calibration_size
 from fidel_ros.core.device import resolve_device
 from fidel_ros.core.backbones import build_encoder, DEFAULT_ENCODER
 from fidel_ros.core.encoders import Encoder
 from fidel_ros.core.masks import load_mask
-from fidel_ros.core.alignment import align_episodes, FilterSettings
+from fidel_ros.core.alignment import Aligner, FilterSettings
 from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
                                     DEFAULT_JOINT_TOPIC, DEFAULT_SEARCH)
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.memory_build import (build_memory as assemble_memory, default_steps,
-                                         step_to_frame)
+                                         reference_frame_bytes, step_to_frame)
 from fidel_ros.core.memory_file import check_destination, MIN_FREE_BYTES, save_memory
-from fidel_ros.core.split import split_episodes
 from fidel_ros.core.scoring import Scorer, scorer_for
-from fidel_ros.core.threshold_state import thresholds_to_state
+from fidel_ros.core.threshold_state import calibration_to_state
+from fidel_ros.core.thresholds import Thresholds
 from fidel_ros.io.episodes import dataset_tasks, EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import STATE_KEY
 from fidel_ros.io.storage import describe, source_metadata
+
+
+# What a fold's memory takes from the shipped one, so its scores are the live ones'.
+FOLD_METADATA = ('pace', 'search', 'filter', 'scorer', 'joint_names')
+# Fewest demonstrations: each fold's memory needs a few (its per-step std and medoid).
+MIN_DEMONSTRATIONS = 4
+DEFAULT_FOLDS = 10
 
 
 class BuildError(ToolError, ValueError):
@@ -113,10 +121,13 @@ def read_frames(source: EpisodeSource, indices: np.ndarray, image_topic: str,
     return [frames[int(i)] for i in indices]
 
 
-def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode) -> EpisodeScores:
+def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode,
+                              joints: bool = True) -> EpisodeScores:
     """Score a calibration episode exactly as live frames are: in order, with the elapsed
-    time between frames from their stamps."""
-    frames = scorer.score_episode(episode.features, episode.joints, episode.stamps_ns)
+    time between frames from their stamps (and its joint states unless ``joints`` is
+    False: the path of frames that come without them)."""
+    frames = scorer.score_episode(episode.features, episode.joints if joints else None,
+                                  episode.stamps_ns)
     return EpisodeScores(scores=np.array([f.score for f in frames], dtype=np.float64),
                          t_min=np.array([f.t_min for f in frames], dtype=np.int64),
                          heatmaps=np.stack([f.heatmap for f in frames]).astype(np.float32),
@@ -147,45 +158,46 @@ def measure_pace(episode: EncodedEpisode, steps: int) -> dict[str, float] | None
             'frame_rate_hz': (len(stamps) - 1) / duration}
 
 
-def split_problem(n_demonstrations: int, alpha: float) -> str | None:
-    """Why ``n_demonstrations`` cannot make a memory calibrated at ``alpha`` (None: they
-    can), with a hint that works. THE one test of "enough demonstrations" (check_split and
-    the front of build_memory use it): it states what calibration needs of the split.
-
-    Today's split (core.memory.split_episodes): ceil(N/2) build the memory, the rest split
-    into E_A (per-step statistics: at least 1 episode) and E_B (the conformal quantile: at
-    least ceil(1/alpha) - 1 episodes, core.conformal.min_calibration_size).
+def demonstrations_problem(n_demonstrations: int, alpha: float,
+                           delta: float | None = None) -> str | None:
+    """Why ``n_demonstrations`` cannot make a memory calibrated at ``alpha`` (and
+    ``delta``), with a hint that works; None when they can. The one test of "enough
+    demonstrations": calibration is cross-fitted, so every demonstration builds the memory
+    and, scored out of fold, calibrates it; the band needs
+    ``core.conformal.min_calibration_size(alpha, delta)`` of them, and each fold's memory
+    at least MIN_FOLD_MEMORY.
     """
-    needed_b = min_calibration_size(alpha)  # also refuses an alpha outside (0, 1)
-
-    def enough(n: int) -> bool:
-        _, n_a, n_b = split_sizes(n)
-        return n_a >= 1 and n_b >= needed_b
-
-    if enough(n_demonstrations):
+    needed = max(min_calibration_size(alpha, delta), MIN_DEMONSTRATIONS)
+    if n_demonstrations >= needed:
         return None
-    required = next(n for n in range(1, 4 * needed_b + 8) if enough(n))
-    n_memory, n_a, n_b = split_sizes(n_demonstrations)
-    hint = f'record {required - n_demonstrations} more'
-    if n_a >= 1 and n_b >= 1:  # a larger alpha is enough for this split: the smallest one
-        hint += f' or use alpha >= {min_alpha(n_b)}'
-    else:  # no alpha is enough with E_A or E_B empty: the fewest that take a larger one
-        fewest = next(n for n in range(n_demonstrations, 8) if min(split_sizes(n)[1:]) >= 1)
-        if fewest < required:
-            hint += (f', or {fewest - n_demonstrations} more and use alpha >= '
-                     f'{min_alpha(split_sizes(fewest)[2])}')
-        hint += ' (with E_A or E_B empty no alpha is enough)'
-    return (f'alpha={alpha:g} needs at least {required} demonstrations: half build the '
-            f'memory, the rest split into E_A (at least 1, for the per-step statistics) and '
-            f'E_B (at least {needed_b}, for the conformal quantile); {n_demonstrations} '
-            f'give memory {n_memory}, E_A {n_a}, E_B {n_b}; {hint}')
+    guarantee = f'alpha={alpha:g}' + (f' with delta={delta:g}' if delta is not None else '')
+    hint = f'record {needed - n_demonstrations} more'
+    if delta is None and n_demonstrations >= MIN_DEMONSTRATIONS:
+        hint += f' or use alpha >= {min_alpha(n_demonstrations)}'
+    elif delta is not None and n_demonstrations >= MIN_DEMONSTRATIONS \
+            and n_demonstrations >= min_calibration_size(alpha):
+        hint += ' or leave delta out (a marginal guarantee)'
+    return (f'{guarantee} needs at least {needed} demonstrations (each one calibrates the '
+            f'memory, scored by the memory of the other folds); you gave {n_demonstrations}; '
+            f'{hint}')
 
 
-def check_split(n_demonstrations: int, alpha: float) -> None:
-    """Raise BuildError when ``n_demonstrations`` cannot be calibrated at ``alpha``."""
-    problem = split_problem(n_demonstrations, alpha)
+def check_demonstrations(n_demonstrations: int, alpha: float,
+                         delta: float | None = None) -> None:
+    """Raise BuildError when ``n_demonstrations`` cannot be calibrated at alpha (delta)."""
+    problem = demonstrations_problem(n_demonstrations, alpha, delta)
     if problem is not None:
         raise BuildError(problem)
+
+
+def assign_folds(names: Sequence[str], folds: int, seed: int) -> dict[str, int]:
+    """Fold of each demonstration: a seeded shuffle dealt round-robin into ``folds`` folds
+    (as even as can be); it depends only on the set of names and the seed."""
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
+        raise BuildError(f'folds must be a whole number >= 2, got {folds!r}')
+    ordered = sorted(str(n) for n in names)
+    order = np.random.default_rng(seed).permutation(len(ordered))
+    return {ordered[i]: position % folds for position, i in enumerate(order)}
 
 
 def check_output(output: str | Path, force: bool) -> None:
@@ -239,96 +251,185 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               pca_dims: int | None = None, search: str = DEFAULT_SEARCH,
                               alignment: str = DEFAULT_ALIGNMENT,
                               filter_settings: FilterSettings | None = None,
+                              folds: int = DEFAULT_FOLDS, delta: float | None = None,
                               progress: bool = True) -> tuple[Memory, dict]:
-    """Build and calibrate a memory; returns it with a summary of what was done.
-
-    ``alignment``: 'dtw' (each memory demonstration warped onto the medoid one, whose frames
-    become the reference frames) or 'progress' (uniform time scaling).
-    """
-    if alignment not in ALIGNMENTS:
-        raise BuildError(f'unknown alignment {alignment!r}: use one of {ALIGNMENTS}')
+    """Encode the demonstrations, then build and calibrate a memory from them
+    (``calibrated_memory``); returns it with a summary of what was done."""
     started = time.monotonic()
-    names = [s.name for s in sources]
+    names = sorted(s.name for s in sources)
     if len(set(names)) != len(names):
         raise BuildError('two demonstrations have the same name; episode names come from the '
                          'bag directory or file name and must be unique')
-    split = split_episodes(names, seed)
-    check_split(len(names), alpha)
+    check_demonstrations(len(names), alpha, delta)
     by_name = {s.name: s for s in sources}
-    settings = filter_settings or FilterSettings()
-
     lengths = {name: len(by_name[name].open(image_topic=image_topic, joint_topic=joint_topic,
                                             camera=camera)) for name in names}
-    if steps is None:
-        steps = default_steps([lengths[n] for n in split.memory])
-    total_frames = sum(lengths.values())
-    bar = tqdm(total=total_frames, desc='encoding', unit='frame', disable=not progress)
-    encoded = {}
-    for name in split.memory + split.calib_a + split.calib_b:
-        encoded[name] = encode_episode(by_name[name], encoder, image_topic, joint_topic,
-                                       camera, bar)
+    bar = tqdm(total=sum(lengths.values()), desc='encoding', unit='frame',
+               disable=not progress)
+    encoded = [encode_episode(by_name[name], encoder, image_topic, joint_topic, camera, bar)
+               for name in names]
     bar.close()
-
-    sizes = {e.image_size for e in encoded.values()}
+    sizes = {e.image_size for e in encoded}
     if len(sizes) != 1:
         raise BuildError(f'demonstrations have different frame sizes {sorted(sizes)}; record '
                          'them all with the same camera resolution')
     image_size = sizes.pop()
-    grid = encoder.grid
-    mask = load_mask(mask_path, grid, image_size) if mask_path else None
+    assert image_size is not None
+    mask = load_mask(mask_path, encoder.grid, image_size) if mask_path else None
 
-    memory_episodes = [encoded[n] for n in split.memory]
-    if alignment == 'dtw':
-        signals, method = alignment_signals(memory_episodes)
-        aligned = align_episodes(signals, steps)
-        frame_steps, reference = aligned.pairs, memory_episodes[aligned.medoid]
-        reference_rows = aligned.reference_frames
-    else:
-        method, frame_steps = 'normalised progress', None
-        reference = memory_episodes[0]
-        reference_rows = step_to_frame(len(reference.features), steps)
-    assert reference.frame_indices is not None
-    reference_frames = read_frames(by_name[reference.name],
-                                   reference.frame_indices[reference_rows], image_topic,
-                                   joint_topic, camera)
-    pace = measure_pace(reference, steps)
-    memory = assemble_memory(
-        features=[e.features for e in memory_episodes],
-        joints=[e.joints for e in memory_episodes],
-        reference_frames=reference_frames, encoder_config=encoder.config, grid=grid,
-        steps=steps, pca_dims=pca_dims, frame_steps=frame_steps, alignment=method,
-        metadata={'task': task, 'seed': seed, 'image_size': list(image_size),
-                  'split': {'memory': split.memory, 'calib_a': split.calib_a,
-                            'calib_b': split.calib_b},
-                  'image_topic': image_topic, 'joint_topic': joint_topic, 'search': search,
-                  'reference_episode': reference.name, 'pace': pace,
-                  'filter': settings.to_dict(),
-                  # the live node reorders joint states by these names
-                  'joint_names': reference.joint_names if reference.joints is not None
-                  else None,
-                  **source_metadata(sources, image_topic, joint_topic, camera)})
+    def reference_frames(episode: EncodedEpisode, rows: np.ndarray) -> list[np.ndarray]:
+        assert episode.frame_indices is not None
+        return read_frames(by_name[episode.name], episode.frame_indices[rows], image_topic,
+                           joint_topic, camera)
 
-    # Calibration episodes are scored exactly as the pipeline will score live frames.
-    scorer = scorer_for(memory, device=str(encoder.device))
-    memory.metadata.update(scorer.settings())
-    calib_a = [score_calibration_episode(scorer, memory.reduce(encoded[n]))
-               for n in tqdm(split.calib_a, desc='calibrating E_A', disable=not progress)]
-    calib_b = [score_calibration_episode(scorer, memory.reduce(encoded[n]))
-               for n in tqdm(split.calib_b, desc='calibrating E_B', disable=not progress)]
-    thresholds = calibrate(calib_a, calib_b, steps=steps, alpha=alpha,
-                           patch_fraction=patch_fraction, mask=mask)
-    memory.calibration, memory.calibration_meta = thresholds_to_state(thresholds)
+    memory, summary = calibrated_memory(
+        encoded, encoder.config, encoder.grid, steps=steps, alpha=alpha,
+        patch_fraction=patch_fraction, mask=mask, seed=seed, pca_dims=pca_dims,
+        search=search, alignment=alignment, filter_settings=filter_settings, folds=folds,
+        delta=delta, reference_frames=reference_frames, device=str(encoder.device),
+        progress=progress)
+    memory.metadata.update({
+        'task': task, 'image_size': list(image_size), 'image_topic': image_topic,
+        'joint_topic': joint_topic, **source_metadata(sources, image_topic, joint_topic, camera)})
+    summary.update({'encoder': encoder.name, 'seconds': round(time.monotonic() - started, 1)})
+    return memory, summary
+
+
+@dataclass
+class CrossFit:
+    """A memory of every demonstration (not yet calibrated) and each demonstration scored
+    out of fold: by the memory of the other folds, exactly as the node scores frames."""
+
+    memory: Memory
+    names: list[str]
+    folds: list[int]                       # fold of each demonstration, as ``names``
+    with_joints: list[EpisodeScores]       # scored with its joint states (if any)
+    without_joints: list[EpisodeScores] | None  # scored without (memories with joints)
+    alignment: str
+    reference: str
+
+    def calibrate(self, alpha: float, patch_fraction: float = 0.05,
+                  mask: np.ndarray | None = None, delta: float | None = None
+                  ) -> tuple[Thresholds, Thresholds | None]:
+        """The cross-fitted thresholds with and (if the memory has joints) without joints."""
+        settings = {'steps': self.memory.steps, 'alpha': alpha,
+                    'patch_fraction': patch_fraction, 'mask': mask, 'delta': delta}
+        thresholds = calibrate_cross_fitted(self.with_joints, self.folds, **settings)
+        without = None if self.without_joints is None else \
+            calibrate_cross_fitted(self.without_joints, self.folds, **settings)
+        return thresholds, without
+
+
+def cross_fit(encoded: Sequence[EncodedEpisode], encoder_config: dict[str, Any],
+              grid: tuple[int, int], *, steps: int | None, seed: int = 0,
+              pca_dims: int | None = None, search: str = DEFAULT_SEARCH,
+              alignment: str = DEFAULT_ALIGNMENT,
+              filter_settings: FilterSettings | None = None, folds: int = DEFAULT_FOLDS,
+              reference_frames: Callable[[EncodedEpisode, np.ndarray],
+                                         list[np.ndarray]] | None = None,
+              device: str = 'cpu', progress: bool = False) -> CrossFit:
+    """The memory of every encoded demonstration and their out-of-fold scores.
+
+    The demonstrations are dealt into ``folds`` folds (seeded); each fold is scored by the
+    memory built from the other folds, with the pace and scorer settings of the memory of
+    all (so its scores are the ones live frames get), with its joint states and, for a
+    memory with joints, also without them. ``reference_frames(episode, rows)`` reads the
+    reference episode's frames at those rows (None: the memory keeps no reference frames).
+
+    ``alignment``: 'dtw' (each demonstration warped onto the medoid one, whose frames
+    become the reference frames) or 'progress' (uniform time scaling).
+    """
+    if alignment not in ALIGNMENTS:
+        raise BuildError(f'unknown alignment {alignment!r}: use one of {ALIGNMENTS}')
+    encoded = sorted(encoded, key=lambda e: e.name)
+    names = [e.name for e in encoded]
+    if len(names) < MIN_DEMONSTRATIONS:
+        raise BuildError(f'cross-fitting needs at least {MIN_DEMONSTRATIONS} '
+                         f'demonstrations; got {len(names)}')
+    fold_of = assign_folds(names, min(folds, len(names)), seed)
+    settings = filter_settings or FilterSettings()
+    if steps is None:
+        steps = default_steps([len(e.features) for e in encoded])
+    signals, method = alignment_signals(list(encoded))
+    aligner = Aligner(signals) if alignment == 'dtw' else None
+    if aligner is None:
+        method = 'normalised progress'
+
+    def memory_of(episodes: Sequence[EncodedEpisode], members: list[int], config: dict,
+                  **extra: Any) -> tuple[Memory, EncodedEpisode, np.ndarray]:
+        """The memory of ``episodes[members]``, its reference episode and frame rows."""
+        chosen = [episodes[i] for i in members]
+        if aligner is not None:
+            aligned = aligner.align(members, steps)
+            extra['frame_steps'] = aligned.pairs
+            reference, rows = chosen[aligned.medoid], aligned.reference_frames
+        else:
+            reference, rows = chosen[0], step_to_frame(len(chosen[0].features), steps)
+        built = assemble_memory(
+            features=[e.features for e in chosen], joints=[e.joints for e in chosen],
+            reference_frames=None, encoder_config=config, grid=grid, steps=steps,
+            alignment=method, **extra)
+        return built, reference, rows
+
+    # The memory that ships, from every demonstration (its PCA, if any, reduces all folds).
+    memory, reference, reference_rows = memory_of(encoded, list(range(len(names))),
+                                                  encoder_config, pca_dims=pca_dims)
+    if reference_frames is not None:
+        memory.reference_frames = reference_frame_bytes(
+            reference_frames(reference, reference_rows), steps)
+    memory.metadata.update({
+        'seed': seed, 'folds': {name: fold_of[name] for name in names}, 'search': search,
+        'reference_episode': reference.name, 'pace': measure_pace(reference, steps),
+        'filter': settings.to_dict(),
+        # the live node reorders joint states by these names
+        'joint_names': reference.joint_names if reference.joints is not None else None})
+    memory.metadata.update(scorer_for(memory).settings())
+    reduced = [memory.reduce(e) for e in encoded]
+
+    with_joints: dict[int, EpisodeScores] = {}
+    without_joints: dict[int, EpisodeScores] = {}
+    has_joints = memory.joint_mean is not None
+    labels = sorted(set(fold_of.values()))
+    for label in tqdm(labels, desc='calibrating', unit='fold', disable=not progress):
+        inside = [i for i, name in enumerate(names) if fold_of[name] == label]
+        outside = [i for i, name in enumerate(names) if fold_of[name] != label]
+        fold_memory, _, _ = memory_of(reduced, outside, memory.encoder_config,
+                                      reduction_state=memory.reduction or None)
+        fold_memory.metadata.update({key: memory.metadata[key] for key in FOLD_METADATA
+                                     if key in memory.metadata})
+        scorer = scorer_for(fold_memory, device=device)
+        for i in inside:
+            with_joints[i] = score_calibration_episode(scorer, reduced[i])
+            if has_joints:
+                without_joints[i] = score_calibration_episode(scorer, reduced[i],
+                                                              joints=False)
+    order = range(len(names))
+    return CrossFit(memory=memory, names=names, folds=[fold_of[n] for n in names],
+                    with_joints=[with_joints[i] for i in order],
+                    without_joints=[without_joints[i] for i in order] if has_joints else None,
+                    alignment=method, reference=reference.name)
+
+
+def calibrated_memory(encoded: Sequence[EncodedEpisode], encoder_config: dict[str, Any],
+                      grid: tuple[int, int], *, steps: int | None, alpha: float,
+                      patch_fraction: float = 0.05, mask: np.ndarray | None = None,
+                      delta: float | None = None, **fit: Any) -> tuple[Memory, dict]:
+    """A memory of every encoded demonstration, calibrated on their out-of-fold scores
+    (``cross_fit``, which takes the other keywords); returns it with a summary."""
+    check_demonstrations(len(encoded), alpha, delta)
+    fitted = cross_fit(encoded, encoder_config, grid, steps=steps, **fit)
+    thresholds, without = fitted.calibrate(alpha, patch_fraction, mask, delta)
+    memory = fitted.memory
+    memory.calibration, memory.calibration_meta = calibration_to_state(thresholds, without)
     summary = {
-        'episodes': len(names), 'frames': total_frames,
-        'skipped_frames': sum(e.skipped for e in encoded.values()),
-        'split': {k: len(v) for k, v in
-                  (('memory', split.memory), ('calib_a', split.calib_a),
-                   ('calib_b', split.calib_b))},
-        'steps': steps, 'grid': list(grid), 'feature_dim': memory.feature_dim,
-        'encoder': encoder.name, 'search': search, 'alpha': alpha,
-        'alignment': method, 'reference_episode': reference.name,
-        'patch_fraction': patch_fraction,
-        'thresholds': thresholds.summary(), 'seconds': round(time.monotonic() - started, 1),
+        'episodes': len(fitted.names), 'frames': sum(len(e.features) for e in encoded),
+        'skipped_frames': sum(e.skipped for e in encoded),
+        'folds': len(set(fitted.folds)), 'steps': memory.steps, 'grid': list(grid),
+        'feature_dim': memory.feature_dim, 'search': memory.metadata['search'],
+        'alpha': alpha, 'delta': delta, 'alignment': fitted.alignment,
+        'reference_episode': fitted.reference, 'patch_fraction': patch_fraction,
+        'thresholds': thresholds.summary(),
+        'thresholds_without_joints': None if without is None else without.summary(),
     }
     return memory, summary
 
@@ -344,18 +445,20 @@ class BuildReport:
     def text(self) -> str:
         """The summary `fidel build-memory` prints."""
         summary, metadata = self.summary, self.memory.metadata
-        split = summary['split']
         domain = self.memory.encoder_config.get('domain')
         return (
             f"memory written to {self.output}\n"
             f"  episodes  {summary['episodes']} ({summary['frames']} frames, "
             f"{summary['skipped_frames']} skipped)\n"
-            f"  split     memory {split['memory']}, calibration E_A {split['calib_a']}, "
-            f"E_B {split['calib_b']} (seed {metadata['seed']})\n"
+            f"  calibration cross-fitted over {summary['folds']} folds (seed "
+            f"{metadata['seed']}): every demonstration in the memory and, out of fold, in "
+            f"the calibration\n"
             f"  memory    T={summary['steps']} steps, grid {summary['grid'][0]}x"
             f"{summary['grid'][1]}, F={summary['feature_dim']} ({summary['encoder']}), "
             f"calibrated for {summary['search']} search\n"
-            f"  alpha     {summary['alpha']}, patch fraction {summary['patch_fraction']}\n"
+            f"  alpha     {summary['alpha']}"
+            f"{'' if summary['delta'] is None else ', delta ' + str(summary['delta'])}"
+            f", patch fraction {summary['patch_fraction']}\n"
             f"  source    {describe(metadata.get('source_storage'))}"
             f"{', camera ' + metadata['camera'] if metadata.get('camera') else ''}"
             f"{', domain step ' + domain if domain else ''}"
@@ -373,6 +476,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                  seed: int = 0, task: str | None = None, domain: str | None = None,
                  search: str = DEFAULT_SEARCH, alignment: str = DEFAULT_ALIGNMENT,
                  pca: int | None = None, device: str = 'auto', force: bool = False,
+                 folds: int = DEFAULT_FOLDS, delta: float | None = None,
                  progress: bool = True) -> BuildReport:
     """`fidel build-memory`: encode the demonstrations, build and calibrate a memory, and
     write it to `output`.
@@ -380,9 +484,10 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
     `demos`: bags, folders of bags or LeRobot dataset directories; `episodes` selects
     LeRobot episode indices and `state_key` their joint-state feature; `task` defaults to
     the datasets' task text. An existing file at `output` is replaced only with `force`.
-    Whatever can be checked before encoding is (the destination, the split alpha needs,
-    the frame sizes). Raises a FidelError (BuildError, CalibrationError, ...) saying what
-    to change.
+    Calibration is cross-fitted over `folds` folds; `delta` asks for a training-conditional
+    guarantee (README, "The guarantee"). Whatever can be checked before encoding is (the
+    destination, the number of demonstrations alpha and delta need, the frame sizes).
+    Raises a FidelError (BuildError, CalibrationError, ...) saying what to change.
     """
     check_output(output, force)
     sources = find_episodes(demos, state_key=state_key, episodes=episodes)
@@ -390,7 +495,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
         raise BuildError(f'no recordings found in {list(map(str, demos))}: give bag '
                          'directories, .mcap or .db3 files, folders of bags, or LeRobot '
                          'dataset directories')
-    check_split(len(sources), alpha)
+    check_demonstrations(len(sources), alpha, delta)
     check_image_sizes(sources, image_topic, joint_topic, camera)
     if task is None:
         tasks = dataset_tasks(sources)
@@ -408,6 +513,6 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
         sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
         mask_path=mask, seed=seed, task=task, image_topic=image_topic,
         joint_topic=joint_topic, camera=camera, pca_dims=pca, search=search,
-        alignment=alignment, progress=progress)
+        alignment=alignment, folds=folds, delta=delta, progress=progress)
     save_memory(memory, output)
     return BuildReport(Path(output), memory, summary)

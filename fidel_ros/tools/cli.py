@@ -141,7 +141,16 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         'CP-time+space (default: %(default)s)')
     p.add_argument('--mask', default=None, metavar='PNG',
                    help='patch mask image, white = watched (same size as the camera frames)')
-    p.add_argument('--seed', type=int, default=0, help='seed of the split (default: 0)')
+    p.add_argument('--folds', type=int, default=10,
+                   help='calibration folds: each fold of the demonstrations is scored by the '
+                        'memory of the others (default: %(default)s, or one per '
+                        'demonstration when there are fewer)')
+    p.add_argument('--delta', type=float, default=None,
+                   help='training-conditional guarantee: with probability 1 - DELTA over the '
+                        'demonstrations, the false-alarm rate is at most alpha (needs more '
+                        'demonstrations; default: none, a guarantee on average)')
+    p.add_argument('--seed', type=int, default=0,
+                   help='seed of the fold assignment (default: 0)')
     p.add_argument('--task', default=None,
                    help='task description, for the semantic filter (default: the LeRobot '
                         "dataset's task text, else none)")
@@ -158,7 +167,7 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         'medoid demonstration (on joint states when present) or uniform '
                         'time scaling (progress) (default: %(default)s)')
     p.add_argument('--pca', type=int, default=None, metavar='DIMS',
-                   help='reduce patch features to DIMS by PCA fitted on the memory half')
+                   help='reduce patch features to DIMS by PCA fitted on the demonstrations')
     p.add_argument('--device', default=DEFAULT_DEVICE,
                    help=f'{DEVICE_HELP} (default: %(default)s)')
     add_threads_argument(p)
@@ -189,7 +198,7 @@ def _run_build_memory(args: argparse.Namespace) -> int:
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
         mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
         search=args.search, alignment=args.alignment, pca=args.pca, device=args.device,
-        force=args.force, progress=not args.quiet)
+        force=args.force, folds=args.folds, delta=args.delta, progress=not args.quiet)
     print(report.text())
     return 0
 

@@ -16,7 +16,6 @@ import time
 import numpy as np
 
 from fidel_ros.tools.build import build_memory_from_sources
-from fidel_ros.core.conformal import required_demonstrations
 from fidel_ros.io.episodes import find_episodes, open_episode
 from fidel_ros.io.labels import read_labels
 from fidel_ros.core.backbones import build_encoder
@@ -27,7 +26,8 @@ from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 # Imported where used: Meta-World (an optional extra) and rclpy (the live part, in tools).
 
-DEMO_ALPHA = 0.2
+DEMO_ALPHA = 0.1
+DEMO_DEMONSTRATIONS = 20
 
 
 def say(message: str) -> None:
@@ -36,7 +36,7 @@ def say(message: str) -> None:
 
 def _scenarios(out: Path, scenes: str, small: bool, seed: int) -> tuple[Path, str]:
     """Generate or reuse the scenario set; returns its folder and the task description."""
-    n_demos = required_demonstrations(DEMO_ALPHA) + 6
+    n_demos = DEMO_DEMONSTRATIONS
     folder = out / f'scenarios_{scenes}{"_small" if small else ""}'
     if scenes == 'metaworld':
         try:
@@ -122,7 +122,8 @@ def demo(output: str | Path = 'demo_out', *, small: bool = False, scenes: str = 
         find_episodes([scenarios / 'demos']), encoder, steps=None, alpha=DEMO_ALPHA,
         patch_fraction=0.05, mask_path=None, seed=seed, task=task, progress=True)
     save_memory(memory, memory_path)
-    say(f"memory: {summary['episodes']} demos ({summary['split']}), T={summary['steps']}, "
+    say(f"memory: {summary['episodes']} demos (calibrated over {summary['folds']} folds), "
+        f"T={summary['steps']}, "
         f"grid {summary['grid']}, built in {summary['seconds']} s -> {memory_path}")
 
     live_lines = _live(out, memory_path, scenarios / 'tests', labels)

@@ -9,9 +9,9 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 from fidel_ros.core.calibration import calibrate
-from fidel_ros.core.conformal import (CalibrationError, check_calibration_size, conformal_quantile,
-                                      EpisodeScores, min_calibration_size, patch_count_threshold,
-                                      required_demonstrations, ScoreError, split_sizes)
+from fidel_ros.core.conformal import (band_quantile, calibration_rank, CalibrationError,
+                                      check_calibration_size, conformal_quantile, EpisodeScores,
+                                      min_calibration_size, patch_count_threshold, ScoreError)
 from fidel_ros.core.debounce import Debouncer
 from fidel_ros.core.thresholds import Thresholds
 from fidel_ros.core.threshold_state import thresholds_from_state, thresholds_to_state
@@ -120,7 +120,7 @@ def test_conformal_quantile_rank():
 def test_calibration_statistics(task_and_calib):
     task, calib, _ = task_and_calib
     a, b = calib[:20], calib[20:]
-    th = calibrate(a, b, task.steps, 0.1, smooth_steps=0, rho_floor_rel=0.0)
+    th = calibrate(a, b, task.steps, 0.1, smooth_steps=0, rho_floor_rel=0.0, level_floor=0.0)
     scores = np.concatenate([e.scores for e in a])
     t = np.concatenate([e.t_min for e in a])
     step = int(np.bincount(t).argmax())
@@ -129,16 +129,13 @@ def test_calibration_statistics(task_and_calib):
     # h is the conformal quantile of the E_B sup-over-time statistics.
     sup = [np.max((e.scores - th.time_mean[e.t_min]) / th.time_rho[e.t_min]) for e in b]
     assert th.h_time == conformal_quantile(np.array(sup), 0.1)
-    # Baselines use E_A and E_B.
-    all_scores = np.concatenate([e.scores for e in calib])
-    all_t = np.concatenate([e.t_min for e in calib])
-    assert th.global_threshold == pytest.approx(np.quantile(all_scores, 0.9))
-    at = all_scores[all_t == step]
+    # Baselines use E_A too.
+    assert th.global_threshold == pytest.approx(np.quantile(scores, 0.9))
     z = NormalDist().inv_cdf(0.9)
-    assert th.gaussian_upper[step] == pytest.approx(at.mean() + z * at.std())
+    assert th.gaussian_upper[step] == pytest.approx(th.time_mean[step] + z * th.time_rho[step])
     # Per-step statistics come from E_A only.
     other = calibrate(a, calib[:10] + b[10:], task.steps, 0.1, smooth_steps=0,
-                      rho_floor_rel=0.0)
+                      rho_floor_rel=0.0, level_floor=0.0)
     np.testing.assert_array_equal(other.time_mean, th.time_mean)
     np.testing.assert_array_equal(other.space_rho, th.space_rho)
 
@@ -148,9 +145,13 @@ def test_missing_steps_interpolated_and_rho_floored():
     a = [EpisodeScores(np.array([1.0, 1.0, 3.0, 3.0]), np.array([0, 0, 4, 4]), heat)]
     b = [EpisodeScores(np.array([1.0]), np.array([0]), heat[:1]) for _ in range(9)]
     th = calibrate(a, b, steps=5, alpha=0.1, smooth_steps=0, rho_floor_rel=0.5,
-                   min_samples=1)
+                   min_samples=1, level_floor=0.0)
     np.testing.assert_allclose(th.time_mean, [1.0, 1.5, 2.0, 2.5, 3.0])
     np.testing.assert_allclose(th.time_rho, 0.5 * 1.0)  # overall std of E_A scores is 1
+    # ... and at level_floor times the level where that is larger
+    th = calibrate(a, b, steps=5, alpha=0.1, smooth_steps=0, rho_floor_rel=0.5,
+                   min_samples=1, level_floor=0.2)
+    np.testing.assert_allclose(th.time_rho, [0.5, 0.5, 0.5, 0.5, 0.6])
     assert np.all(th.space_rho > 0)
 
 
@@ -162,9 +163,9 @@ def test_sparse_steps_pool_neighbours_until_min_samples():
     a = [EpisodeScores(scores, t_min, heat)]
     b = [EpisodeScores(np.array([1.0]), np.array([0]), heat[:1]) for _ in range(9)]
     narrow = calibrate(a, b, steps=5, alpha=0.1, smooth_steps=0, rho_floor_rel=0.0,
-                       min_samples=1)
+                       min_samples=1, level_floor=0.0)
     wide = calibrate(a, b, steps=5, alpha=0.1, smooth_steps=0, rho_floor_rel=0.0,
-                     min_samples=6)
+                     min_samples=6, level_floor=0.0)
     assert narrow.time_rho[2] == pytest.approx(0.005)
     # step 2 widens to steps 1..3: six frames, scores 0, 2, 1, 1.01, 0, 2
     assert wide.time_rho[2] == pytest.approx(np.std([0, 2, 1, 1.01, 0, 2]))
@@ -241,27 +242,36 @@ def test_with_patch_fraction_recalibrates_exactly(task_and_calib):
         base.with_patch_fraction(1.0)
 
 
-def test_split_and_required_demonstrations():
-    assert split_sizes(39) == (20, 9, 10)
-    for alpha in (0.5, 0.3, 0.2, 0.1, 0.05, 0.01):
-        n = required_demonstrations(alpha)
-        assert split_sizes(n)[2] >= min_calibration_size(alpha) > split_sizes(n - 1)[2]
-    assert min_calibration_size(0.05) == 19 and required_demonstrations(0.05) == 74
+def test_calibration_rank_marginal_and_training_conditional():
+    from math import comb
+    assert [calibration_rank(n, 0.1) for n in (8, 9, 19, 40)] == [None, 9, 18, 37]
+    assert min_calibration_size(0.1) == 9 and min_calibration_size(0.05) == 19
+    # With probability >= 1 - delta over calibration draws the coverage of the chosen rank
+    # is >= 1 - alpha: P(Binomial(n, 1 - alpha) >= r) <= delta, and r - 1 fails it.
+    for n, alpha, delta in ((22, 0.1, 0.1), (40, 0.1, 0.1), (100, 0.05, 0.05)):
+        r = calibration_rank(n, alpha, delta)
 
-
-def test_split_sizes_match_memory_split():
-    split_module = pytest.importorskip('fidel_ros.core.split')
-    for n in range(2, 45):
-        split = split_module.split_episodes([f'ep{i}' for i in range(n)], seed=n)
-        assert split_sizes(n) == (len(split.memory), len(split.calib_a), len(split.calib_b))
+        def tail(rank: int) -> float:
+            return sum(comb(n, k) * (1 - alpha) ** k * alpha ** (n - k)
+                       for k in range(rank, n + 1))
+        assert r is not None and tail(r) <= delta < tail(r - 1)
+        assert r > calibration_rank(n, alpha)   # stricter than the marginal rank
+    # What delta costs in demonstrations: (1 - alpha)^n <= delta.
+    assert min_calibration_size(0.1, 0.1) == 22 and min_calibration_size(0.1, 0.05) == 29
+    assert min_calibration_size(0.05, 0.1) == 45 and calibration_rank(21, 0.1, 0.1) is None
+    values = np.arange(1.0, 41.0)
+    assert band_quantile(values, 0.1) == 37.0 and band_quantile(values, 0.1, 0.1) == 39.0
+    assert band_quantile(values[:21], 0.1, 0.1) == math.inf
 
 
 def test_too_few_calibration_episodes_refused(task_and_calib):
     with pytest.raises(CalibrationError) as error:
         check_calibration_size(4, 0.05)
     message = str(error.value)
-    assert 'alpha=0.05 needs at least 19' in message and '74 demonstrations' in message
-    assert 'you gave 4 in E_B' in message and 'alpha >= 0.2' in message
+    assert 'alpha=0.05 needs at least 19 calibration episodes' in message
+    assert 'you gave 4' in message and 'alpha >= 0.2' in message
+    with pytest.raises(CalibrationError, match='alpha=0.1 with delta=0.1 needs at least 22'):
+        check_calibration_size(20, 0.1, 0.1)
     check_calibration_size(4, 0.2)
     task, calib, _ = task_and_calib
     with pytest.raises(CalibrationError, match='needs at least 19'):

@@ -16,7 +16,6 @@ from fidel_ros.core.memory_build import (align_to_steps, build_memory, default_s
 from fidel_ros.core.memory_file import (FORMAT_VERSION, load_memory, MemoryFileError,
                                         MemoryNotFoundError, MemoryVersionError, save_memory,
                                         tensors_checksum)
-from fidel_ros.core.split import split_episodes, SplitError
 
 
 def grouped_samples(n_frames: int, steps: int) -> list[list[int]]:
@@ -37,29 +36,6 @@ def tiny_memory(seed: int = 0, steps: int = 5, with_joints: bool = True) -> Memo
     refs = [rng.integers(0, 255, (24, 32, 3), dtype=np.uint8) for _ in range(steps)]
     return build_memory(feats, joints, refs, {'name': 'random-resnet', 'grid': [2, 2]}, (2, 2),
                         steps, metadata={'task': 'put the cube in the bowl', 'seed': seed})
-
-
-def test_split_sizes_and_determinism():
-    for n in range(1, 12):
-        names = [f'ep{i:02d}' for i in range(n)]
-        split = split_episodes(names, seed=7)
-        assert len(split.memory) == -(-n // 2)
-        rest = n - len(split.memory)
-        assert len(split.calib_a) == rest // 2 and len(split.calib_b) == rest - rest // 2
-        parts = split.memory + split.calib_a + split.calib_b
-        assert sorted(parts) == sorted(names)
-        assert split == split_episodes(list(reversed(names)), seed=7)
-    names = [f'ep{i:02d}' for i in range(12)]
-    splits = {tuple(split_episodes(names, seed=s).memory) for s in range(5)}
-    assert len(splits) > 1
-    assert split_episodes(names, 3).to_dict()['calib_b'] == split_episodes(names, 3).calib_b
-
-
-def test_split_refuses_bad_input():
-    with pytest.raises(SplitError, match='at least one'):
-        split_episodes([], seed=0)
-    with pytest.raises(SplitError, match='ep1'):
-        split_episodes(['ep1', 'ep2', 'ep1'], seed=0)
 
 
 @pytest.mark.parametrize('n_frames, steps', [(10, 10), (37, 10), (100, 7), (5, 9), (1, 4),

@@ -55,7 +55,7 @@ def test_memory_remembers_camera_storage_task_and_selection(lab):
     assert meta['image_topic'] is None  # no bag was read
     assert meta['source_storage'] == {'kind': 'video', 'codec': 'h264', 'pix_fmt': 'yuv420p'}
     assert meta['task'] == 'stack the blocks'  # the dataset's task, --task not given
-    names = sorted(sum(meta['split'].values(), []))
+    names = sorted(meta['folds'])
     wanted = [f'lab_a/episode_{i:06d}' for i in [*range(10), 12, 13, 14, 15]]
     assert names == wanted
 

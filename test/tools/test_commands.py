@@ -25,9 +25,9 @@ def test_build_memory_is_the_command_as_a_function(toy_scenarios, small_memory_p
     assert report.output.is_file() and capsys.readouterr().out == ''
     assert report.text().startswith(f'memory written to {report.output}')
     built, by_cli = load_memory(report.output), load_memory(small_memory_path)
-    assert built.metadata['split'] == by_cli.metadata['split']
+    assert built.metadata['folds'] == by_cli.metadata['folds']
     assert built.task == by_cli.task == 'toy task'
-    assert report.summary['split'] == {'memory': 6, 'calib_a': 3, 'calib_b': 3}
+    assert report.summary['folds'] == 10 and report.summary['episodes'] == 12
     torch.testing.assert_close(built.mean, by_cli.mean)
     assert built.calibration.keys() == by_cli.calibration.keys()
     for name, values in built.calibration.items():

@@ -13,6 +13,7 @@ from fidel_ros.io.labels import read_labels
 from fidel_ros.io.results import BASE_COLUMNS
 from fidel_ros.io.output_bag import fidel_typestore
 from fidel_ros.core.memory_file import load_memory
+from fidel_ros.core.threshold_state import calibration_from_state
 
 
 @pytest.fixture(scope='module')
@@ -30,13 +31,17 @@ def _rows(path):
         return list(csv.DictReader(handle))
 
 
-def test_memory_records_split_and_calibration(small_memory_path):
+def test_memory_records_folds_and_calibration(small_memory_path):
+    """Every demonstration is in the memory and in the cross-fitted calibration, with and
+    without joint states."""
     memory = load_memory(small_memory_path)
-    split = memory.metadata['split']
-    assert len(split['memory']) == 6 and len(split['calib_a']) + len(split['calib_b']) == 6
-    assert not set(split['memory']) & (set(split['calib_a']) | set(split['calib_b']))
+    folds = memory.metadata['folds']
+    assert len(folds) == 12 and sorted(set(folds.values())) == list(range(10))
+    assert memory.metadata['n_memory_episodes'] == 12
     assert memory.task == 'toy task'
-    assert memory.calibration, 'thresholds must be stored in the memory file'
+    thresholds, without = calibration_from_state(memory.calibration, memory.calibration_meta)
+    assert (thresholds.n_b, thresholds.folds) == (12, 10) and thresholds.has_joints
+    assert without is not None and not without.has_joints and without.n_b == 12
 
 
 def test_replay_writes_one_row_per_frame_with_the_stable_columns(toy_scenarios, replay_out):
@@ -97,7 +102,7 @@ def test_build_memory_refuses_too_few_demos_for_alpha(toy_scenarios, tmp_path, c
                  '--alpha', '0.05', '--quiet'])
     assert code == 2
     err = capsys.readouterr().err
-    assert 'alpha=0.05' in err and 'E_B' in err
+    assert 'alpha=0.05 needs at least 19 demonstrations' in err and 'you gave 12' in err
     assert not (tmp_path / 'm').exists()
 
 
@@ -129,7 +134,7 @@ def test_memory_stores_its_alignment_pace_and_scorer_and_replays_with_them(small
     memory = load_memory(small_memory_path)
     meta = memory.metadata
     assert meta['alignment'].startswith('dtw to the medoid demonstration')
-    assert meta['reference_episode'] in meta['split']['memory']
+    assert meta['reference_episode'] in meta['folds']
     assert meta['pace']['steps_per_s'] > 0 and meta['pace']['frame_rate_hz'] > 0
     assert meta['search'] == 'filter' and set(meta['scorer']) == set(STORED_SETTINGS)
     assert memory.calibration_meta['fused_scales']
