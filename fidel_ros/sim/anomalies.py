@@ -233,6 +233,75 @@ class Slow(Anomaly):
         return action
 
 
+class _ArmSpeed(Anomaly):
+    """Nominal: the arm commanded at a speed drawn per episode from ``speeds`` times the
+    demonstrations', from the first step (the scene's action scale, so saturated actions
+    are scaled too: another motion, not a time warp of the nominal one)."""
+
+    is_anomaly = False
+    outcome = 'succeed'
+    speeds: ClassVar[tuple[float, float]] = (1.0, 1.0)
+
+    def plan(self, nominal: Trace) -> int:
+        self.speed = float(self.rng.uniform(*self.speeds))
+        self.onset = 0
+        return 0
+
+    def begin(self, scene: MetaWorldScene) -> None:
+        scene.set_arm_speed(self.speed)
+
+    def is_anomalous(self, scene: MetaWorldScene, step: int,
+                     frame: np.ndarray | None) -> bool:
+        return False
+
+
+@register
+class Slower(_ArmSpeed):
+    kind = 'slower'
+    description = ("nominal: the arm is commanded at 0.5-0.8x the demonstrations' speed "
+                   '(drawn per episode) from the start; the task succeeds (anomaly=0)')
+    speeds = (0.5, 0.8)
+    # A run at 0.5x lasts about twice the nominal one, plus the gripper's fixed time.
+    length_factor = 2.5
+
+
+@register
+class Faster(_ArmSpeed):
+    kind = 'faster'
+    description = ("nominal: the arm is commanded at 1.15-1.3x the demonstrations' speed "
+                   '(drawn per episode) from the start; the task succeeds (anomaly=0)')
+    speeds = (1.15, 1.3)
+
+
+@register
+class Paused(Anomaly):
+    kind = 'paused'
+    description = ('nominal: the arm holds still (no position command, the gripper as '
+                   'commanded) for 15-30 % of the nominal length, starting in 20-70 % of the '
+                   'task, then carries on; the task succeeds (anomaly=0)')
+    is_anomaly = False
+    outcome = 'succeed'
+    # The nominal length, the pause (at most 30 %) and the arm settling after it.
+    length_factor = 1.6
+
+    def plan(self, nominal: Trace) -> int:
+        n = len(nominal)
+        onset = self._in_middle(nominal, 0.2, 0.7)
+        self.pause = max(1, round(float(self.rng.uniform(0.15, 0.3)) * n))
+        self.end = onset + self.pause
+        return onset
+
+    def is_anomalous(self, scene: MetaWorldScene, step: int,
+                     frame: np.ndarray | None) -> bool:
+        return False
+
+    def act(self, action: np.ndarray, step: int) -> np.ndarray:
+        assert self.end is not None
+        if step < self.end:
+            action[:3] = 0.0
+        return action
+
+
 def _close_frame(anomaly: Anomaly, nominal: Trace) -> int:
     close = nominal.close_frame
     if close is None or close < 4:

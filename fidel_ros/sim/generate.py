@@ -29,7 +29,7 @@ import json
 import math
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,7 @@ from tqdm import tqdm
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.sim.anomalies import ANOMALIES, Anomaly, make_anomaly
 from fidel_ros.sim.metaworld_scenes import Camera, MetaWorldScene, SimError
+from fidel_ros.sim.plans import interleave
 from fidel_ros.sim.rollout import Trace, rollout
 
 DEFAULT_TASK = 'pick-place-v3'
@@ -67,7 +68,7 @@ TASK_DESCRIPTIONS = {
     'button-press-topdown-v3': 'press the button from above',
 }
 _SUMMARY_KEYS = ('name', 'split', 'kind', 'env_seed', 'length', 'nominal_length', 'onset',
-                 'anomaly_frames', 'success', 'first_success', 'failure')
+                 'anomaly_frames', 'success', 'first_success', 'failure', 'variant')
 
 
 def _episode_seeds(seed: int, split: str, index: int, attempt: int) -> tuple[int, int]:
@@ -112,15 +113,38 @@ def parse_kinds(kinds: str | Sequence[str] | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(items))
 
 
-def episode_plan(n_demos: int, n_tests: int,
-                 kinds: Sequence[str]) -> list[tuple[str, int, str, str]]:
-    """(split, index, kind, name) of every episode; test kinds cycle nominal, *kinds."""
-    cycle = ['nominal', *kinds]
+def episode_plan(n_demos: int, n_tests: int, kinds: Sequence[str],
+                 counts: Mapping[str, int] | None = None) -> list[tuple[str, int, str, str]]:
+    """(split, index, kind, name) of every episode; test kinds cycle nominal, *kinds, or,
+    with ``counts`` ({kind: episodes}, 'nominal' among them), that many of each, spread
+    evenly (n_tests and kinds are then unused)."""
     plan = [('demos', i, 'nominal', f'demo_{i:03d}') for i in range(n_demos)]
-    for i in range(n_tests):
-        kind = cycle[i % len(cycle)]
+    if counts is not None:
+        test_kinds = interleave(counts)
+    else:
+        cycle = ['nominal', *kinds]
+        test_kinds = [cycle[i % len(cycle)] for i in range(n_tests)]
+    for i, kind in enumerate(test_kinds):
         plan.append(('tests', i, kind, f'test_{i:03d}_{kind}'))
     return plan
+
+
+def parse_counts(counts: str | Mapping[str, int]) -> dict[str, int]:
+    """{kind: episodes} from a mapping or 'nominal=40,slower=12,drop=6'; kinds checked."""
+    if isinstance(counts, str):
+        items: dict[str, int] = {}
+        for part in filter(None, (p.strip() for p in counts.split(','))):
+            kind, _, number = part.partition('=')
+            try:
+                items[kind.strip()] = int(number)
+            except ValueError:
+                raise SimError(f'test count {part!r} is not KIND=N') from None
+    else:
+        items = {str(k): v for k, v in counts.items()}
+    parse_kinds([k for k in items if k != 'nominal'])
+    if any(not isinstance(n, int) or n < 0 for n in items.values()):
+        raise SimError(f'test counts must be whole numbers >= 0; got {items}')
+    return items
 
 
 def _versions() -> dict[str, str]:
@@ -221,6 +245,14 @@ class _Generator:
         self._write_bag(split, name, trace)
         onset = int(np.flatnonzero(labelled)[0]) if is_anomaly else -1
         failed = is_anomaly and not trace.succeeded
+        # What a nominal variant did: the arm's speed factor, the pause's first frame and
+        # length.
+        variant: dict[str, Any] = {}
+        if anomaly is not None and hasattr(anomaly, 'speed'):
+            variant['arm_speed'] = float(anomaly.speed)
+        if anomaly is not None and hasattr(anomaly, 'pause'):
+            variant['pause_start'] = int(anomaly.onset or 0)
+            variant['pause_frames'] = int(anomaly.pause)
         # A failed task is a failure from the anomaly's onset to the end of the episode.
         failure_frames = (np.arange(n) >= onset) if failed else np.zeros(n, dtype=bool)
         return {
@@ -229,7 +261,7 @@ class _Generator:
             'onset': onset, 'anomaly_frames': int(labelled.sum()), 'success': trace.succeeded,
             'first_success': trace.first_success, 'failure': failed,
             'anomaly': labelled.astype(int).tolist(),
-            'failure_frames': failure_frames.astype(int).tolist(),
+            'failure_frames': failure_frames.astype(int).tolist(), 'variant': variant,
             'joint_names': list(self.scene.joint_names), 'settings': s,
         }
 
@@ -300,8 +332,13 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
                        max_steps: int = DEFAULT_MAX_STEPS, progress: bool = True, *,
                        rate_hz: float = DEFAULT_RATE_HZ, tail: int = 8,
                        time_cap: float = DEFAULT_TIME_CAP, camera: Camera | None = None,
-                       antialias: bool = False) -> dict[str, Any]:
+                       antialias: bool = False,
+                       counts: str | Mapping[str, int] | None = None) -> dict[str, Any]:
     """Generate (or complete) a scenario set in ``out_dir``; returns its summary.
+
+    Test episodes cycle nominal and ``kinds`` (``n_tests`` of them), or, with ``counts``
+    ({kind: episodes} or 'nominal=40,slower=12,drop=6'), are that many of each kind spread
+    evenly over the plan.
 
     Episodes end ``tail`` frames after the task first succeeds. Nominal ones must succeed
     within ``max_steps`` frames; anomalous ones stop at the latest at ``time_cap`` times the
@@ -319,6 +356,12 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
         raise SimError(f'tail must be >= 0, got {tail}')
     if not time_cap >= 1.0:
         raise SimError(f'time_cap must be at least 1 (times the nominal length), got {time_cap}')
+    if counts is not None:
+        counts = parse_counts(counts)
+        kinds = tuple(k for k in counts if k != 'nominal')
+        n_tests = sum(counts.values())
+        if n_demos < 0 or n_demos + n_tests == 0:
+            raise SimError(f'nothing to generate: {n_demos} demos and {n_tests} tests')
     kinds = parse_kinds(kinds)
     width, height = parse_size(size)
     camera = camera or Camera()
@@ -333,7 +376,7 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
                    'azimuth': camera.azimuth, 'elevation': camera.elevation},
         'versions': _versions(),
     }
-    plan = episode_plan(n_demos, n_tests, kinds)
+    plan = episode_plan(n_demos, n_tests, kinds, counts)
     out.mkdir(parents=True, exist_ok=True)
     (out / '.episodes').mkdir(exist_ok=True)
     shutil.rmtree(out / '.partial', ignore_errors=True)
@@ -372,7 +415,10 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
         'format': FORMAT_VERSION, 'kinds': list(kinds), 'n_demos': n_demos,
         'n_tests': n_tests, 'joint_names': records[0]['joint_names'],
         'image_topic': DEFAULT_IMAGE_TOPIC, 'joint_topic': DEFAULT_JOINT_TOPIC,
-        'episodes': [{k: r[k] for k in _SUMMARY_KEYS} for r in records],
+        'test_counts': {kind: sum(1 for split, _, k, _ in plan
+                                  if split == 'tests' and k == kind)
+                        for kind in ('nominal', *kinds)},
+        'episodes': [{k: r.get(k) for k in _SUMMARY_KEYS} for r in records],
     }
     _write_atomic(out / 'scenarios.json', json.dumps(summary, indent=2) + '\n')
     planned = {name for *_, name in plan}
@@ -392,9 +438,11 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
 
 
 def print_kinds() -> None:
-    """`fidel sim --list-kinds`: each anomaly kind with its description."""
+    """`fidel sim --list-kinds`: each scenario kind with its description, nominal kinds
+    (another execution of the task, labelled anomaly=0) marked."""
     for kind, cls in ANOMALIES.items():
-        print(f'{kind:13s} {cls.description}')
+        mark = ' [nominal]' if not cls.is_anomaly else ''
+        print(f'{kind:13s} {cls.description}{mark}')
 
 
 def simulate(out: str | Path = 'scenarios', *, task: str = DEFAULT_TASK,

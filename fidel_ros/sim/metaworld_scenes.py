@@ -10,6 +10,7 @@ It must be chosen before mujoco is first imported.
 from __future__ import annotations
 
 import ctypes.util
+import math
 import os
 import sys
 import warnings
@@ -164,6 +165,9 @@ class MetaWorldScene:
         self._object_dof = self._object_joint_dof()
         # Camera shake: offsets added to (lookat x, y, z, azimuth, elevation) when rendering.
         self.camera_offset = np.zeros(5)
+        # Meta-World clips the action to [-1, 1], then moves the mocap by action *
+        # action_scale per step: the arm's commanded speed is this scale.
+        self._default_action_scale = float(env.action_scale)
         self._defaults = self._snapshot()
         self._renderer: Any = None
         self._cam: Any = None
@@ -198,7 +202,8 @@ class MetaWorldScene:
         }
 
     def restore_model(self) -> None:
-        """Undo every model change (lights, geoms) made since construction."""
+        """Undo every model change (lights, geoms, arm speed) made since construction."""
+        self.set_arm_speed(1.0)
         m, d = self.model, self._defaults
         m.light_diffuse[:] = d['light_diffuse']
         m.light_ambient[:] = d['light_ambient']
@@ -232,6 +237,20 @@ class MetaWorldScene:
             warnings.simplefilter('ignore')
             self.obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
         return self.obs, info
+
+    @property
+    def arm_speed(self) -> float:
+        """The arm's commanded speed as a factor of Meta-World's default (1: the demos')."""
+        return float(self.env.action_scale) / self._default_action_scale
+
+    def set_arm_speed(self, factor: float) -> None:
+        """Command the arm at ``factor`` times the default speed: every position action moves
+        the hand ``factor`` times as far, saturated ones too (Meta-World clips the action
+        before scaling it, so scaling the action itself does nothing where it saturates).
+        ``reset`` and ``restore_model`` set it back to 1."""
+        if not (math.isfinite(factor) and factor > 0):
+            raise SimError(f'arm speed factor must be positive, got {factor}')
+        self.env.action_scale = self._default_action_scale * float(factor)
 
     def forward(self) -> None:
         """Recompute positions after a model change, so the next render shows it."""

@@ -20,6 +20,14 @@ Anomalies (``anomaly_labels`` is True from ``onset`` on, or while it lasts):
 
 Episodes of the failure kinds can run past the nominal length (``time_cap``): the arm then
 idles at home, as a policy that thinks it is done would, until the cap.
+
+Nominal kinds (``NOMINAL_KINDS``: labelled anomaly=0, the task succeeds; ``nominal_variant``
+draws their settings per episode):
+- ``slower``: the same plan at 0.5-0.8x the demonstrations' pace (more frames, each a
+  different pose: not repeated frames).
+- ``faster``: the same at 1.15-1.3x.
+- ``paused``: the arm holds still for 15-30 % of the nominal length, starting somewhere in
+  20-70 % of the task (fresh sensor noise on every frame), then carries on.
 """
 
 from dataclasses import dataclass
@@ -32,6 +40,9 @@ from fidel_ros.errors import SimulationError
 
 ANOMALIES = ('foreign_object', 'displaced_object', 'put_back', 'light_change', 'wrong_target',
              'passerby', 'shake')
+# Nominal kinds: another pace or a pause, the task succeeding (labelled anomaly=0).
+NOMINAL_KINDS = ('slower', 'faster', 'paused')
+_SPEEDS = {'slower': (0.5, 0.8), 'faster': (1.15, 1.3)}
 # Kinds that undo the task (failures); the others leave it achievable (benign).
 FAILURE_KINDS = ('put_back', 'displaced_object', 'wrong_target')
 # Default onset (fraction of the nominal episode) and, for passing kinds, duration.
@@ -88,6 +99,22 @@ class ToyEpisode:
     task: str = TASK
     anomaly: str | None = None
     onset: int | None = None
+    # (first held frame, frames held) of a paused episode.
+    pause: tuple[int, int] | None = None
+
+
+def nominal_variant(kind: str, seed: int, n_frames: int = 40) -> dict:
+    """make_episode's keyword arguments (``speed``, ``pause``) for one episode of a nominal
+    kind, drawn from ``seed`` (a stream of its own: the episode's other draws are those of
+    the nominal episode of the same seed)."""
+    if kind not in NOMINAL_KINDS:
+        raise ToySceneError(f'unknown toy nominal kind {kind!r}; choose one of {NOMINAL_KINDS}')
+    rng = np.random.default_rng([seed, 2])
+    if kind in _SPEEDS:
+        return {'speed': float(rng.uniform(*_SPEEDS[kind]))}
+    start = int(rng.integers(round(0.2 * n_frames), round(0.7 * n_frames) + 1))
+    held = max(1, int(round(rng.uniform(0.15, 0.3) * n_frames)))
+    return {'pause': (start, held)}
 
 
 def _project(x, y, z=0.0):
@@ -361,8 +388,13 @@ def _put_back_plan(state: np.ndarray, block: np.ndarray, held: bool, start: np.n
 
 def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str | None = None,
                  onset: int | None = None, size: tuple[int, int] = (128, 128),
-                 noise: float = 2.0, time_cap: float = 1.0) -> ToyEpisode:
+                 noise: float = 2.0, time_cap: float = 1.0,
+                 pause: tuple[int, int] | None = None) -> ToyEpisode:
     """Render one episode; ``n_frames`` is its length at ``speed`` 1 (it lasts n_frames/speed).
+
+    ``pause`` = (start, frames): the arm holds still from frame ``start`` for ``frames``
+    frames (the task's progress stops, the sensor noise does not), then carries on; the
+    episode lasts that much longer. Nominal episodes only.
 
     ``onset`` is the first anomalous frame (default: a kind-dependent point of the task).
     An episode of a failure kind lasts ``time_cap`` times the nominal length (the arm idles
@@ -377,11 +409,18 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
     if not time_cap >= 1.0:
         raise ToySceneError(f'time_cap must be at least 1; got {time_cap}')
     height, width = int(size[0]), int(size[1])
+    if pause is not None and anomaly is not None:
+        raise ToySceneError(f'a pause is for nominal episodes; got anomaly {anomaly!r} too')
     if height < 16 or width < 16:
         raise ToySceneError(f'size must be at least 16 x 16 pixels; got {size}')
     rng = np.random.default_rng(seed)
     count = max(4, int(round(n_frames / speed)))
     total = max(count, int(round(count * time_cap))) if anomaly in FAILURE_KINDS else count
+    pause_from, pause_len = (0, 0) if pause is None else (int(pause[0]), int(pause[1]))
+    if pause is not None and not (0 <= pause_from < count and pause_len >= 1):
+        raise ToySceneError(f'pause must start at a frame in [0, {count}) and last >= 1 frame; '
+                            f'got {pause}')
+    total += pause_len
     end = total
     if anomaly is not None:
         onset = int(round(_ONSETS[anomaly] * (count - 1))) if onset is None else int(onset)
@@ -427,8 +466,12 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
     back_plan = None
     knocked_done = False
 
+    def clock(t: float) -> float:
+        """Time along the plan (in frames) at frame time ``t``: stopped during the pause."""
+        return t if t <= pause_from else max(pause_from, t - pause_len)
+
     def warp(t: float) -> float:
-        tau = t / (count - 1)
+        tau = clock(t) / (count - 1)
         return tau + a1 * math.sin(math.pi * tau) / math.pi + a2 * math.sin(
             2 * math.pi * tau) / (2 * math.pi)
 
@@ -484,6 +527,8 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
         pixels = np.asarray(small, np.float32) + rng.normal(0.0, noise, (height, width, 3))
         frames[i] = np.clip(np.round(pixels), 0, 255).astype(np.uint8)
     name = f'toy_{seed}' + (f'_{anomaly}' if anomaly else '') + (
-        f'_x{speed:g}' if speed != 1.0 else '')
+        f'_x{speed:g}' if speed != 1.0 else '') + (
+        f'_pause{pause_from}+{pause_len}' if pause is not None else '')
     return ToyEpisode(frames=frames, joints=joints, anomaly_labels=labels, progress=progress,
-                      name=name, anomaly=anomaly, onset=onset)
+                      name=name, anomaly=anomaly, onset=onset,
+                      pause=None if pause is None else (pause_from, pause_len))

@@ -10,14 +10,15 @@ use it; `fidel sim` (Meta-World on MuJoCo) is the realistic one.
 
 import csv
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from tqdm import tqdm
 
 from fidel_ros.io.bags import write_episode_bag
-from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, JOINT_NAMES, make_episode, TASK, \
-    ToySceneError
+from fidel_ros.sim.plans import interleave
+from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, JOINT_NAMES, make_episode, \
+    NOMINAL_KINDS, nominal_variant, TASK, ToySceneError
 
 # The default test cycle: nominal, then these kinds.
 TEST_KINDS = (None, 'foreign_object', 'light_change', 'displaced_object', 'put_back')
@@ -37,40 +38,65 @@ def _write(out: Path, split: str, name: str, episode) -> Path:
     return path
 
 
+def _check_kinds(kinds: Sequence[str | None]) -> None:
+    unknown = [k for k in kinds if k not in ANOMALIES and k not in NOMINAL_KINDS]
+    if unknown:
+        raise ToySceneError(f'unknown toy anomaly kind(s) {", ".join(map(str, unknown))}; '
+                            f'known: {", ".join(ANOMALIES)} and the nominal kinds '
+                            f'{", ".join(NOMINAL_KINDS)}')
+
+
 def generate_toy_scenarios(out_dir: str | Path, n_demos: int = 12, n_tests: int = 5,
                            seed: int = 0, size: tuple[int, int] = (128, 128),
                            n_frames: int = 40, progress: bool = True,
                            kinds: Sequence[str] | None = None,
-                           time_cap: float = 1.0) -> dict:
+                           time_cap: float = 1.0,
+                           counts: Mapping[str, int] | None = None) -> dict:
     """Write a toy scenario set (reusing episodes already written); returns its summary.
 
     Test episodes cycle nominal and ``kinds`` (default: foreign_object, light_change,
-    displaced_object, put_back); episodes of failure kinds last ``time_cap`` times the
-    nominal length. Labels: anomaly=1 on the frames showing the anomaly, failure=1 from
-    the onset to the end in episodes of a failure kind.
+    displaced_object, put_back), or, with ``counts`` ({kind: episodes}, 'nominal' among
+    them), are that many of each kind spread evenly over the plan (``n_tests`` and
+    ``kinds`` are then unused). Kinds are the anomalies and the nominal kinds (slower,
+    faster, paused: labelled anomaly=0, failure=0). Episodes of failure kinds last
+    ``time_cap`` times the nominal length. Labels: anomaly=1 on the frames showing the
+    anomaly, failure=1 from the onset to the end in episodes of a failure kind.
     """
-    cycle = TEST_KINDS if kinds is None else (None, *kinds)
-    unknown = [k for k in cycle[1:] if k not in ANOMALIES]
-    if unknown:
-        raise ToySceneError(f'unknown toy anomaly kind(s) {", ".join(map(str, unknown))}; '
-                            f'known: {", ".join(ANOMALIES)}')
+    if counts is not None:
+        counts = dict(counts)
+        if any(not isinstance(n, int) or n < 0 for n in counts.values()):
+            raise ToySceneError(f'test counts must be whole numbers >= 0; got {counts}')
+        _check_kinds([k for k in counts if k != 'nominal'])
+        test_kinds = [None if k == 'nominal' else k for k in interleave(counts)]
+        listed = [k for k in counts if k != 'nominal']
+    else:
+        cycle = TEST_KINDS if kinds is None else (None, *kinds)
+        _check_kinds(cycle[1:])
+        test_kinds = [cycle[i % len(cycle)] for i in range(n_tests)]
+        listed = list(cycle[1:])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, episodes = [], []
-    plan = [('demos', f'demo_{i:03d}', None, 1.0) for i in range(n_demos)]
-    for i in range(n_tests):
-        kind = cycle[i % len(cycle)]
-        plan.append(('tests', f'test_{i:03d}_{kind or "nominal"}', kind, 1.0))
-    for index, (split, name, kind, speed) in enumerate(tqdm(plan, desc='toy scenes',
-                                                            unit='episode',
-                                                            disable=not progress)):
-        episode = make_episode(seed * 1000 + index, n_frames=n_frames, speed=speed,
-                               anomaly=kind, size=size, time_cap=time_cap)
+    plan = [('demos', f'demo_{i:03d}', None) for i in range(n_demos)]
+    for i, kind in enumerate(test_kinds):
+        plan.append(('tests', f'test_{i:03d}_{kind or "nominal"}', kind))
+    for index, (split, name, kind) in enumerate(tqdm(plan, desc='toy scenes', unit='episode',
+                                                     disable=not progress)):
+        episode_seed = seed * 1000 + index
+        variant = nominal_variant(kind, episode_seed, n_frames) if kind in NOMINAL_KINDS \
+            else {}
+        anomaly = kind if kind in ANOMALIES else None
+        episode = make_episode(episode_seed, n_frames=n_frames, anomaly=anomaly, size=size,
+                               time_cap=time_cap, **variant)
         _write(out, split, name, episode)
         failure = kind in FAILURE_KINDS
-        episodes.append({'name': name, 'split': split, 'kind': kind or 'nominal',
-                         'frames': len(episode.frames), 'onset': episode.onset,
-                         'failure': failure})
+        record = {'name': name, 'split': split, 'kind': kind or 'nominal',
+                  'frames': len(episode.frames), 'onset': episode.onset, 'failure': failure}
+        if variant:
+            record['variant'] = {'speed': variant.get('speed', 1.0), **(
+                {'pause_start': episode.pause[0], 'pause_frames': episode.pause[1]}
+                if episode.pause else {})}
+        episodes.append(record)
         if split == 'tests':
             for frame, anomalous in enumerate(episode.anomaly_labels):
                 failed = failure and episode.onset is not None and frame >= episode.onset
@@ -84,7 +110,10 @@ def generate_toy_scenarios(out_dir: str | Path, n_demos: int = 12, n_tests: int 
         writer.writeheader()
         writer.writerows(rows)
     summary = {'scenes': 'toy', 'task': TASK, 'seed': seed, 'size': list(size),
-               'rate_hz': RATE_HZ, 'time_cap': time_cap,
-               'kinds': [k for k in cycle[1:]], 'episodes': episodes}
+               'rate_hz': RATE_HZ, 'time_cap': time_cap, 'n_frames': n_frames,
+               'kinds': listed,
+               'test_counts': {k or 'nominal': sum(1 for t in test_kinds if t == k)
+                               for k in dict.fromkeys([None, *listed])},
+               'episodes': episodes}
     (out / 'scenarios.json').write_text(json.dumps(summary, indent=1))
     return summary

@@ -368,3 +368,129 @@ def test_benign_kinds_only_change_the_view(scene: MetaWorldScene, kind: str) -> 
     assert changed.sum() >= 5
     if kind == 'shake':
         assert changed[onset:anomaly.end].all()
+
+
+NOMINAL_VARIANTS = ('slower', 'faster', 'paused')
+
+
+def _hand_speeds(trace) -> np.ndarray:
+    return np.linalg.norm(np.diff(trace.hand_pos, axis=0), axis=1)
+
+
+@pytest.mark.parametrize('seed', (13, 22))
+def test_speed_kinds_command_another_arm_speed_and_stay_nominal(scene: MetaWorldScene,
+                                                                seed: int) -> None:
+    nominal = rollout(scene, seed, render=False, max_frames=120)
+    assert nominal.succeeded
+    lengths = {}
+    for kind, (low, high) in (('slower', (0.5, 0.8)), ('faster', (1.15, 1.3))):
+        anomaly = make_anomaly(kind, np.random.default_rng(seed))
+        assert anomaly.plan(nominal) == 0 and not anomaly.is_anomaly
+        assert anomaly.outcome == 'succeed' and low <= anomaly.speed <= high
+        trace = rollout(scene, seed, anomaly, render=False, max_frames=300)
+        assert scene.arm_speed == pytest.approx(anomaly.speed)
+        assert trace.succeeded and not trace.anomalous.any()
+        lengths[kind] = len(trace)
+        # The hand's top speed scales with the factor (the saturated actions too: the
+        # scene's action scale, not the action, is scaled).
+        ratio = _hand_speeds(trace).max() / _hand_speeds(nominal).max()
+        assert ratio == pytest.approx(anomaly.speed, abs=0.1)
+    assert lengths['slower'] > len(nominal) > lengths['faster']
+    # Episodes stay independent: the next reset commands the demonstrations' speed again.
+    again = rollout(scene, seed, render=False, max_frames=120)
+    assert scene.arm_speed == 1.0
+    np.testing.assert_array_equal(again.joints, nominal.joints)
+    scene.set_arm_speed(0.7)
+    scene.restore_model()
+    assert scene.arm_speed == 1.0
+    with pytest.raises(SimError, match='positive'):
+        scene.set_arm_speed(0.0)
+
+
+@pytest.mark.parametrize('seed', (13, 21))
+def test_paused_holds_still_then_resumes(scene: MetaWorldScene, seed: int) -> None:
+    nominal = rollout(scene, seed, render=False, max_frames=120)
+    paused = make_anomaly('paused', np.random.default_rng(seed))
+    onset = paused.plan(nominal)
+    n = len(nominal)
+    assert not paused.is_anomaly and paused.outcome == 'succeed'
+    assert round(0.2 * n) <= onset <= round(0.7 * n)
+    assert round(0.15 * n) <= paused.pause <= round(0.3 * n) and paused.end == onset + paused.pause
+    trace = rollout(scene, seed, paused, render=False, max_frames=math.ceil(1.6 * n))
+    assert trace.succeeded and not trace.anomalous.any()
+    np.testing.assert_array_equal(trace.joints[:onset + 1], nominal.joints[:onset + 1])
+    speeds = _hand_speeds(trace)
+    # The hand settles onto its last commanded position (it lags it while moving), stays
+    # there to the pause's end, then moves on; the run lasts about the pause longer.
+    settled = speeds[onset + 6:paused.end]
+    assert settled.max() < 0.003 < speeds[:onset].max()
+    assert speeds[paused.end:paused.end + 10].max() > 2 * settled.max()
+    assert abs(len(trace) - (n + paused.pause)) <= 6
+
+
+@pytest.fixture(scope='module')
+def nominal_variants(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp('sim_variants') / 'out'
+    counts = {'nominal': 1, **{k: 1 for k in NOMINAL_VARIANTS}, 'drop': 1}
+    summary = generate_scenarios(out, n_demos=0, task='pick-place-v3', seed=6, size=32,
+                                 counts=counts, max_steps=120, progress=False)
+    return out, summary
+
+
+def test_nominal_variants_are_labelled_nominal_and_succeed(
+        nominal_variants: tuple[Path, dict]) -> None:
+    out, summary = nominal_variants
+    assert summary['test_counts'] == {'nominal': 1, 'slower': 1, 'faster': 1, 'paused': 1,
+                                      'drop': 1}
+    assert summary['kinds'] == [*NOMINAL_VARIANTS, 'drop']
+    labels = read_labels(out / 'labels.csv')
+    episodes = {e['kind']: e for e in summary['episodes']}
+    assert set(episodes) == {'nominal', *NOMINAL_VARIANTS, 'drop'}
+    for kind in NOMINAL_VARIANTS:
+        e = episodes[kind]
+        lab = labels[e['name']]
+        assert e['success'] and not e['failure'] and e['onset'] == -1
+        assert e['anomaly_frames'] == 0 and len(lab.frames) == e['length']
+        assert not lab.anomaly.any() and not lab.failure.any()
+    # nominal_length: the nominal run of the same environment seed.
+    slower, faster, paused = (episodes[k] for k in NOMINAL_VARIANTS)
+    assert slower['length'] > slower['nominal_length']
+    assert faster['length'] < faster['nominal_length']
+    assert 0.5 <= slower['variant']['arm_speed'] <= 0.8
+    assert 1.15 <= faster['variant']['arm_speed'] <= 1.3
+    assert paused['variant']['pause_frames'] >= 1
+    assert abs(paused['length'] - paused['nominal_length']
+               - paused['variant']['pause_frames']) <= 6
+    rows = list(csv.reader((out / 'labels.csv').open(newline='')))
+    assert {r[4] for r in rows[1:]} == {'nominal', *NOMINAL_VARIANTS, 'drop'}
+    assert episodes['drop']['failure'] and labels[episodes['drop']['name']].anomaly.any()
+
+
+def test_list_kinds_marks_the_nominal_kinds(capsys: pytest.CaptureFixture) -> None:
+    assert main(['sim', '--list-kinds']) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+    for kind in ('slow', *NOMINAL_VARIANTS):
+        assert lines[kind].endswith('[nominal]')
+    for kind in ('drop', 'distractor', 'passerby'):
+        assert '[nominal]' not in lines[kind]
+
+
+def test_counts_plan_and_parse() -> None:
+    from fidel_ros.sim.generate import episode_plan, parse_counts
+    from fidel_ros.sim.plans import interleave
+
+    assert interleave({'nominal': 4, 'slower': 2, 'drop': 1}) == [
+        'nominal', 'slower', 'nominal', 'drop', 'nominal', 'slower', 'nominal']
+    assert interleave({'nominal': 0}) == []
+    with pytest.raises(SimError, match='whole numbers'):
+        interleave({'nominal': -1})
+    assert parse_counts('nominal=2, slower=1') == {'nominal': 2, 'slower': 1}
+    with pytest.raises(SimError, match='KIND=N'):
+        parse_counts('nominal')
+    with pytest.raises(SimError, match='unknown anomaly kind'):
+        parse_counts({'nominal': 1, 'sideways': 1})
+    plan = episode_plan(1, 0, (), counts={'nominal': 2, 'paused': 1})
+    assert [name for *_, name in plan] == ['demo_000', 'test_000_nominal', 'test_001_paused',
+                                           'test_002_nominal']
+    # Without counts, the old cycle.
+    assert [k for _, _, k, _ in episode_plan(0, 3, ('drop',))] == ['nominal', 'drop', 'nominal']

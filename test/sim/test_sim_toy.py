@@ -10,7 +10,8 @@ import pytest
 
 from fidel_ros.io.episodes import open_episode
 from fidel_ros.io.labels import read_labels
-from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, make_episode, ToySceneError
+from fidel_ros.sim.toy import ANOMALIES, FAILURE_KINDS, make_episode, NOMINAL_KINDS, \
+    nominal_variant, ToySceneError
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 SIZE = (32, 32)
@@ -82,3 +83,76 @@ def test_bad_kinds_and_caps(tmp_path: Path) -> None:
                                progress=False)
     with pytest.raises(ToySceneError, match='time_cap'):
         make_episode(0, n_frames=8, size=SIZE, anomaly='put_back', time_cap=0.5)
+
+
+@pytest.mark.parametrize('seed', (3, 11))
+def test_speed_kinds_render_the_plan_over_more_or_fewer_frames(seed: int) -> None:
+    nominal = make_episode(seed, n_frames=20, size=SIZE)
+    slower = nominal_variant('slower', seed, 20)
+    faster = nominal_variant('faster', seed, 20)
+    assert set(slower) == set(faster) == {'speed'}
+    assert 0.5 <= slower['speed'] <= 0.8 and 1.15 <= faster['speed'] <= 1.3
+    slow = make_episode(seed, n_frames=20, size=SIZE, **slower)
+    fast = make_episode(seed, n_frames=20, size=SIZE, **faster)
+    assert len(slow.frames) == round(20 / slower['speed']) > 20
+    assert len(fast.frames) == round(20 / faster['speed']) < 20
+    for episode in (slow, fast):
+        assert not episode.anomaly_labels.any() and episode.onset is None
+        # The same plan from the same start to the same end, through other poses.
+        np.testing.assert_allclose(episode.joints[[0, -1]], nominal.joints[[0, -1]])
+    # A slower motion, not repeated frames: the arm moves between (almost) every frame.
+    moving = np.abs(np.diff(slow.joints, axis=0)).max(axis=1) > 0
+    assert moving.mean() > 0.6
+    assert not any(np.array_equal(a, b) for a, b in zip(slow.joints[4:-4], slow.joints[5:-4]))
+
+
+@pytest.mark.parametrize('seed', (3, 11))
+def test_paused_holds_still_with_fresh_noise_then_resumes(seed: int) -> None:
+    n = 20
+    variant = nominal_variant('paused', seed, n)
+    start, held = variant['pause']
+    assert round(0.2 * n) <= start <= round(0.7 * n) and round(0.15 * n) <= held <= round(0.3 * n)
+    nominal = make_episode(seed, n_frames=n, size=SIZE)
+    episode = make_episode(seed, n_frames=n, size=SIZE, **variant)
+    assert episode.pause == (start, held) and len(episode.frames) == n + held
+    assert not episode.anomaly_labels.any()
+    # The nominal run up to the pause, the pose held (with new sensor noise each frame),
+    # then the rest of the nominal run.
+    np.testing.assert_array_equal(episode.joints[:start + 1], nominal.joints[:start + 1])
+    assert (episode.joints[start:start + held + 1] == episode.joints[start]).all()
+    np.testing.assert_allclose(episode.joints[start + held:], nominal.joints[start:])
+    still = episode.frames[start:start + held + 1].astype(int)
+    assert all(not np.array_equal(a, b) for a, b in zip(still[:-1], still[1:]))
+    assert max(np.abs(a - b).mean() for a, b in zip(still[:-1], still[1:])) < 3.5
+    with pytest.raises(ToySceneError, match='nominal episodes'):
+        make_episode(seed, n_frames=n, size=SIZE, anomaly='shake', pause=(5, 2))
+    with pytest.raises(ToySceneError, match='pause must start'):
+        make_episode(seed, n_frames=n, size=SIZE, pause=(n, 2))
+    with pytest.raises(ToySceneError, match='nominal kind'):
+        nominal_variant('drop', seed)
+
+
+def test_scenarios_with_counts_and_nominal_kinds(tmp_path: Path) -> None:
+    counts = {'nominal': 3, **{k: 1 for k in NOMINAL_KINDS}, 'put_back': 1}
+    summary = generate_toy_scenarios(tmp_path, n_demos=1, seed=2, size=SIZE, n_frames=10,
+                                     progress=False, counts=counts, time_cap=2.0)
+    assert summary['test_counts'] == counts
+    assert summary['kinds'] == [*NOMINAL_KINDS, 'put_back']
+    tests = [e for e in summary['episodes'] if e['split'] == 'tests']
+    assert [e['kind'] for e in tests] == ['nominal', 'nominal', 'slower', 'faster', 'paused',
+                                          'put_back', 'nominal']
+    labels = read_labels(tmp_path / 'labels.csv')
+    rows = (tmp_path / 'labels.csv').read_text().splitlines()[1:]
+    assert {r.split(',')[4] for r in rows} == {'nominal', *NOMINAL_KINDS, 'put_back'}
+    for e in tests:
+        lab = labels[e['name']]
+        assert len(open_episode(tmp_path / 'tests' / e['name'])) == e['frames'] == len(lab.frames)
+        if e['kind'] in ('nominal', *NOMINAL_KINDS):
+            assert not lab.anomaly.any() and not lab.failure.any() and e['onset'] is None
+    by_kind = {e['kind']: e for e in tests}
+    assert by_kind['slower']['frames'] > 10 > by_kind['faster']['frames']
+    assert by_kind['paused']['frames'] == 10 + by_kind['paused']['variant']['pause_frames']
+    assert by_kind['put_back']['frames'] == 20
+    with pytest.raises(ToySceneError, match='unknown toy anomaly kind'):
+        generate_toy_scenarios(tmp_path, n_demos=0, counts={'nominal': 1, 'sideways': 1},
+                               progress=False)
