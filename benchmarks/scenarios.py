@@ -19,9 +19,15 @@ the phase-indexed baseline are run again on each warped sequence.
 Reported per scene set: frame AUROC and F1 at the optimal threshold per anomaly kind
 (frames of that kind's episodes pooled with those of the nominal test episodes); TPR, TNR
 and balanced accuracy of each threshold rule; episode-level false-alarm rates on nominal
-test episodes against alpha; t_min agreement on nominal frames.
+test episodes against alpha; t_min agreement on nominal frames. For the default detector
+(filter search, cp_fused) also both sides of the decision: per nominal kind (demo pace
+and the executions of another pace: slow, slower, faster, paused) the share of episodes
+alarmed with its standard error, and per anomaly kind the detection delay from the
+labelled onset to the first alarm (median and 90th percentile, frames and seconds, missed
+episodes) and the channel that led at the first alarm (benchmarks.delays).
 
 Run: python -m benchmarks.scenarios --out DIR [--demos N --tests N --size S --seed S]
+     [--nominal N --speed-tests N --per-kind N] [--metaworld-dir DIR --toy-dir DIR]
 """
 
 from __future__ import annotations
@@ -44,8 +50,8 @@ from tqdm import tqdm
 
 from fidel_ros.errors import FidelError
 from fidel_ros.tools.build import build_memory_from_sources, encode_episode, EncodedEpisode
-from fidel_ros.core.choices import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, SEARCHES,
-                                    THRESHOLD_RULES)
+from fidel_ros.core.choices import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE,
+                                    DEFAULT_SEARCH, SEARCHES, THRESHOLD_RULES)
 from fidel_ros.core.conformal import (calibrate, EpisodeScores, min_calibration_size,
                                       required_demonstrations, Thresholds)
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
@@ -56,6 +62,8 @@ from fidel_ros.runtime.pipeline import calibrated_search
 from fidel_ros.core.scoring import Scorer, scorer_for
 from benchmarks.baselines import (padim_scores, patch_bank, patchcore_scores,
                                   phase_steps)
+from benchmarks.delays import (CHANNEL_TITLES, detection_delay, first_alarm, format_share,
+                               fused_channels, leading_channel, share, summarize_delays)
 
 WARPS = ('1x', '2x', '0.5x', 'pause')
 METHODS = ('fidel_fused', 'fidel_filter', 'fidel_tracked', 'fidel_full', 'patchcore',
@@ -68,13 +76,20 @@ METHOD_TITLES = {
     'patchcore': 'PatchCore-style', 'padim_length': 'PaDiM-style (knows length)',
     'padim_pace': 'PaDiM-style (demo pace)',
 }
-# Test kinds without anomalous frames: the nominal episodes and their time-warped variants.
-NOMINAL_KINDS = ('nominal', 'slow')
+# Test kinds without anomalous frames: the nominal episodes at the demos' pace and the
+# executions at another pace (the task succeeding, labelled nominal).
+NOMINAL_KINDS = ('nominal', 'slow', 'slower', 'faster', 'paused')
+# The cycle of --tests (kept as it was, so that earlier sets regenerate identically).
 METAWORLD_KINDS = ('distractor', 'lighting', 'drop', 'miss', 'slow', 'knocked', 'wrong_target',
                    'put_back', 'passerby', 'shake')
+# With per-kind counts (--nominal, --speed-tests, --per-kind): the nominal kinds of another
+# pace and the anomaly kinds.
+METAWORLD_SPEED_KINDS = ('slower', 'faster', 'paused', 'slow')
+METAWORLD_ANOMALY_KINDS = tuple(k for k in METAWORLD_KINDS if k not in NOMINAL_KINDS)
 # Toy kinds, including the benign passerby and shake; failed tasks run to 2x the length.
 TOY_KINDS = ('foreign_object', 'light_change', 'displaced_object', 'put_back', 'wrong_target',
              'passerby', 'shake')
+TOY_SPEED_KINDS = ('slower', 'faster', 'paused')
 SWEEP_ALPHAS = (0.05, 0.1, 0.2, 0.3)
 
 
@@ -342,6 +357,14 @@ class Study:
         report['rule_metrics'] = self._rule_metrics(tests, results, thresholds)
         report['false_alarms'] = self._false_alarms(tests, results, thresholds)
         report['tmin_agreement'] = self._tmin(tests, results, steps)
+        default = thresholds[DEFAULT_SEARCH][self.alpha]
+        report['default_detector'] = {'search': DEFAULT_SEARCH, 'rule': DEFAULT_RULE,
+                                      'alpha': self.alpha,
+                                      'fused_scales': dict(default.fused_scales),
+                                      'h_fused': default.h_fused}
+        report['episode_alarms'] = self._episode_alarms(tests, results, default)
+        report['nominal_alarms'] = self._nominal_alarms(report['episode_alarms'])
+        report['delays'] = self._delays(report['episode_alarms'])
         self._tick('metrics_s', clock)
         self.timing['total_s'] = round(time.monotonic() - started, 1)
         report['timing'] = dict(self.timing)
@@ -461,6 +484,71 @@ class Study:
                     rows.append(row)
         return rows
 
+    def _episode_alarms(self, tests: list[TestEpisode],
+                        results: dict[str, dict[str, dict[str, WarpedScores]]],
+                        thresholds: Thresholds) -> list[dict[str, Any]]:
+        """Per test episode, for the default detector at 1x: its labelled onset, first alarm,
+        first alarm at or after the onset, the delay between them, the channel that led
+        there, and whether it alarms at each warp."""
+        rows = []
+        for t in tests:
+            scores = _as_episode_scores(results[t.name]['1x'][f'fidel_{DEFAULT_SEARCH}'],
+                                        t.name)
+            flags = thresholds.decide_episode(scores).flags(DEFAULT_RULE)
+            channels = fused_channels(thresholds, scores)
+            onsets = np.flatnonzero(t.anomaly == 1)
+            onset = int(onsets[0]) if onsets.size else None
+            first = first_alarm(flags)
+            after = first_alarm(flags, onset) if onset is not None else None
+            at = after if onset is not None else first
+            rows.append({
+                'name': t.name, 'kind': t.kind, 'frames': len(t.anomaly),
+                'period_s': t.frame_period_ns / 1e9, 'onset': onset,
+                'failure': bool(t.failure.any()), 'first_alarm': first,
+                'alarm_before_onset': bool(onset is not None and first is not None
+                                           and first < onset),
+                'first_alarm_after_onset': after,
+                'delay_frames': detection_delay(flags, onset) if onset is not None else None,
+                'channel': None if at is None else leading_channel(channels, at),
+                'alarmed': {warp: self._decisions(results, thresholds, t.name, warp,
+                                                  DEFAULT_SEARCH).alarm(DEFAULT_RULE)
+                            for warp in self.warps},
+            })
+        return rows
+
+    def _nominal_alarms(self, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Per nominal kind: the share of its episodes the default detector alarms (each
+        warp), the channels that led at the first alarms and the first alarms' frames."""
+        out = []
+        for kind in NOMINAL_KINDS:
+            members = [r for r in rows if r['kind'] == kind]
+            if not members:
+                continue
+            alarmed = [r for r in members if r['alarmed']['1x']]
+            out.append({
+                'kind': kind,
+                **{warp: share(sum(r['alarmed'][warp] for r in members), len(members))
+                   for warp in self.warps},
+                'channels': _count(r['channel'] for r in alarmed),
+                'first_alarm_median': float(np.median([r['first_alarm'] for r in alarmed]))
+                if alarmed else None})
+        return out
+
+    def _delays(self, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Per anomaly kind at 1x: detection delays, missed episodes, episodes alarmed before
+        the onset, and the channel that led at the first alarm after the onset."""
+        out = []
+        for kind in sorted({r['kind'] for r in rows} - set(NOMINAL_KINDS)):
+            members = [r for r in rows if r['kind'] == kind]
+            period = float(np.median([r['period_s'] for r in members]))
+            out.append({'kind': kind, 'failure': any(r['failure'] for r in members),
+                        **summarize_delays([r['delay_frames'] for r in members], period),
+                        'alarmed_before_onset': sum(r['alarm_before_onset'] for r in members),
+                        'channels': _count(r['channel'] for r in members
+                                           if r['delay_frames'] is not None),
+                        'period_s': period})
+        return out
+
     def _tmin(self, tests: list[TestEpisode],
               results: dict[str, dict[str, dict[str, WarpedScores]]], steps: int) -> list[dict]:
         rows = []
@@ -484,6 +572,15 @@ class Study:
         return rows
 
 
+def _count(names: Any) -> dict[str, int]:
+    """How often each channel name occurs (None: 'none'), most frequent first."""
+    counts: dict[str, int] = {}
+    for name in names:
+        key = CHANNEL_TITLES.get(name, name) if name is not None else 'none'
+        counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items(), key=lambda item: -item[1]))
+
+
 def _fmt(value: Any, digits: int = 2) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return 'n/a'
@@ -495,6 +592,39 @@ def _fmt(value: Any, digits: int = 2) -> str:
 def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
     lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
     lines += ['| ' + ' | '.join(_fmt(v) for v in row) + ' |' for row in rows]
+    return lines
+
+
+def _channels_text(counts: dict[str, int]) -> str:
+    return ', '.join(f'{name} {n}' for name, n in counts.items()) or '-'
+
+
+def _decision_sides(report: dict[str, Any]) -> list[str]:
+    """The default detector's two sides: nominal episodes alarmed, detection delays."""
+    if 'nominal_alarms' not in report:
+        return []
+    d = report['default_detector']
+    lines = [f"Nominal episodes alarmed by the default detector ({d['search']}, {d['rule']}, "
+             f"alpha {d['alpha']}; share +- its standard error; channel: the largest scaled "
+             'channel at the first alarm; first alarm: median frame):', '']
+    nominal = report['nominal_alarms']
+    warps = [w for w in WARPS if nominal and w in nominal[0]]
+    others = [w for w in warps if w != '1x']
+    rows = [[r['kind'], format_share(r['1x'])] + [_fmt(r[w]['share']) for w in others]
+            + [_channels_text(r['channels']), _fmt(r['first_alarm_median'], 0)]
+            for r in nominal]
+    lines += _table(['kind', 'alarmed 1x'] + others
+                    + ['channel at first alarm (1x)', 'first alarm'], rows) + ['']
+    lines += ['Detection delay of the default detector at 1x (frames and seconds from the '
+              'labelled onset to the first alarm at or after it, median and 90th percentile '
+              'over the detected episodes; missed: no alarm from the onset on; early: '
+              'alarmed before the onset):', '']
+    rows = [[r['kind'], 'failure' if r['failure'] else 'benign',
+             f"{r['detected']}/{r['episodes']}", r['missed'], r['alarmed_before_onset'],
+             _fmt(r['median_frames'], 1), _fmt(r['p90_frames'], 1), _fmt(r['median_s']),
+             _fmt(r['p90_s']), _channels_text(r['channels'])] for r in report['delays']]
+    lines += _table(['kind', 'task', 'detected', 'missed', 'early', 'median frames',
+                     'p90 frames', 'median s', 'p90 s', 'channel at first alarm'], rows) + ['']
     return lines
 
 
@@ -542,6 +672,7 @@ def format_report(title: str, report: dict[str, Any]) -> str:
             + [r['detected_1x'], r['failed_detected_1x']] for r in fa]
     lines += _table(['search', 'alpha', 'rule'] + columns + ['anomalous 1x', 'failed 1x'],
                     rows) + ['']
+    lines += _decision_sides(report)
     lines += ['Alignment on nominal frames (Spearman of the aligned step vs recorded frame '
               'index; mean |step - step by normalised progress|):', '']
     rows = [[r['kind'], r['warp'], METHOD_TITLES[r['method']], _fmt(r['spearman'], 3),
@@ -550,11 +681,39 @@ def format_report(title: str, report: dict[str, Any]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def plan_counts(nominal: int | None, speed_tests: int | None, per_kind: int | None,
+                speed_kinds: Sequence[str], anomaly_kinds: Sequence[str]
+                ) -> dict[str, int] | None:
+    """The per-kind test plan of --nominal / --speed-tests / --per-kind (None: none given,
+    the --tests cycle); an option left out counts 6 of its kinds."""
+    if nominal is None and speed_tests is None and per_kind is None:
+        return None
+    values = {'nominal': nominal, 'speed': speed_tests, 'per-kind': per_kind}
+    bad = {k: v for k, v in values.items() if v is not None and v < 0}
+    if bad:
+        raise StudyError(f'episode counts must be >= 0; got {bad}')
+    counts = {'nominal': 6 if nominal is None else nominal}
+    counts.update({k: 6 if speed_tests is None else speed_tests for k in speed_kinds})
+    counts.update({k: 6 if per_kind is None else per_kind for k in anomaly_kinds})
+    if not any(counts.values()):
+        raise StudyError('the test plan is empty: every count is 0')
+    return counts
+
+
 def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, size: int,
                   seed: int, toy_demos: int, toy_tests: int, encoder_name: str,
                   bank_size: int, progress: bool = True,
-                  searches: Sequence[str] = SEARCHES) -> dict[str, Any]:
-    """Generate (or reuse) the scene sets, run the study on each, write report.md/json."""
+                  searches: Sequence[str] = SEARCHES, *,
+                  metaworld_counts: dict[str, int] | None = None,
+                  toy_counts: dict[str, int] | None = None,
+                  metaworld_dir: Path | None = None, toy_dir: Path | None = None,
+                  warps: Sequence[str] = WARPS, alpha: float | None = None) -> dict[str, Any]:
+    """Generate (or reuse) the scene sets, run the study on each, write report.md/json.
+
+    Test plans cycle nominal and each kind (n_tests, toy_tests), or follow
+    ``metaworld_counts`` / ``toy_counts`` ({kind: episodes}). ``metaworld_dir`` /
+    ``toy_dir``: an existing scene folder to study as it is (nothing generated). ``alpha``:
+    None picks 0.1 where the demonstrations allow it, else 0.2."""
     out.mkdir(parents=True, exist_ok=True)
     encoder = build_encoder(encoder_name)
     reports: dict[str, Any] = {
@@ -562,34 +721,50 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
                     'torch_threads': torch.get_num_threads(), 'torch': torch.__version__},
         'command': {'demos': n_demos, 'tests': n_tests, 'size': size, 'seed': seed,
                     'toy_demos': toy_demos, 'toy_tests': toy_tests, 'encoder': encoder_name,
-                    'bank_size': bank_size}}
+                    'bank_size': bank_size, 'metaworld_counts': metaworld_counts,
+                    'toy_counts': toy_counts, 'warps': list(warps),
+                    'metaworld_dir': None if metaworld_dir is None else str(metaworld_dir),
+                    'toy_dir': None if toy_dir is None else str(toy_dir), 'alpha': alpha}}
     sections = []
     if 'metaworld' in scenes:
-        from fidel_ros.sim.anomalies import ANOMALIES
-        from fidel_ros.sim.generate import generate_scenarios
-
-        kinds = [k for k in METAWORLD_KINDS if k in ANOMALIES]
         started = time.monotonic()
-        generated = generate_scenarios(out / 'metaworld', n_demos=n_demos, n_tests=n_tests,
-                                       seed=seed, size=size, kinds=kinds, progress=progress)
+        if metaworld_dir is None:
+            from fidel_ros.sim.anomalies import ANOMALIES
+            from fidel_ros.sim.generate import generate_scenarios
+
+            scene_dir = out / 'metaworld'
+            kinds = [k for k in METAWORLD_KINDS if k in ANOMALIES]
+            generated = generate_scenarios(scene_dir, n_demos=n_demos, n_tests=n_tests,
+                                           seed=seed, size=size, kinds=kinds,
+                                           progress=progress, counts=metaworld_counts)
+            task = generated['task']
+        else:
+            scene_dir = Path(metaworld_dir)
+            task = _scene_summary(scene_dir).get('task', 'pick-place-v3')
         generate_s = round(time.monotonic() - started, 1)
-        report = Study(out / 'metaworld', encoder, seed=seed, bank_size=bank_size,
-                       progress=progress, searches=searches).run(
+        report = Study(scene_dir, encoder, alpha=alpha, seed=seed, bank_size=bank_size,
+                       progress=progress, searches=searches, warps=warps).run(
                            out / 'metaworld_memory.safetensors')
         report['timing']['generate_s'] = generate_s
-        report['task'] = generated['task']
+        report['task'] = task
         reports['metaworld'] = report
-        sections.append(format_report(f"Meta-World {generated['task']}", report))
+        sections.append(format_report(f'Meta-World {task}', report))
     if 'toy' in scenes:
-        from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
-
         started = time.monotonic()
-        generate_toy_scenarios(out / 'toy', n_demos=toy_demos, n_tests=toy_tests, seed=seed,
-                               size=(size, size), progress=progress, kinds=TOY_KINDS,
-                               time_cap=2.0)
+        if toy_dir is None:
+            from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
+
+            scene_dir = out / 'toy'
+            generate_toy_scenarios(scene_dir, n_demos=toy_demos, n_tests=toy_tests,
+                                   seed=seed, size=(size, size), progress=progress,
+                                   kinds=TOY_KINDS, time_cap=2.0, counts=toy_counts)
+        else:
+            scene_dir = Path(toy_dir)
+            _scene_summary(scene_dir)
         generate_s = round(time.monotonic() - started, 1)
-        report = Study(out / 'toy', encoder, seed=seed, bank_size=bank_size,
-                       progress=progress, searches=searches).run(out / 'toy_memory.safetensors')
+        report = Study(scene_dir, encoder, alpha=alpha, seed=seed, bank_size=bank_size,
+                       progress=progress, searches=searches, warps=warps).run(
+                           out / 'toy_memory.safetensors')
         report['timing']['generate_s'] = generate_s
         reports['toy'] = report
         sections.append(format_report('Toy tabletop (with put_back)', report))
@@ -597,6 +772,14 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
     (out / 'report.md').write_text(text)
     (out / 'report.json').write_text(json.dumps(reports, indent=1) + '\n')
     return {'markdown': text, **reports}
+
+
+def _scene_summary(scene_dir: Path) -> dict[str, Any]:
+    path = Path(scene_dir) / 'scenarios.json'
+    if not path.is_file():
+        raise StudyError(f'{path} is missing: --metaworld-dir / --toy-dir take a folder '
+                         'written by fidel sim or fidel_ros.sim.toy_scenarios')
+    return json.loads(path.read_text())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -607,10 +790,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--demos', type=int, default=40, help='Meta-World demonstrations')
     parser.add_argument('--tests', type=int, default=66,
                         help='Meta-World test episodes (cycling nominal and each kind)')
+    parser.add_argument('--nominal', type=int, default=None,
+                        help='Meta-World nominal test episodes at the demos\' pace; with '
+                             '--speed-tests or --per-kind it replaces the --tests cycle by '
+                             'per-kind counts (an option left out counts 6)')
+    parser.add_argument('--speed-tests', type=int, default=None,
+                        help='Meta-World test episodes per nominal kind of another pace ('
+                             + ', '.join(METAWORLD_SPEED_KINDS) + ')')
+    parser.add_argument('--per-kind', type=int, default=None,
+                        help='Meta-World test episodes per anomaly kind ('
+                             + ', '.join(METAWORLD_ANOMALY_KINDS) + ')')
     parser.add_argument('--size', type=int, default=128, help='image size in pixels')
     parser.add_argument('--seed', type=int, default=0, help='scenario and split seed')
     parser.add_argument('--toy-demos', type=int, default=36, help='toy demonstrations')
     parser.add_argument('--toy-tests', type=int, default=32, help='toy test episodes')
+    parser.add_argument('--toy-nominal', type=int, default=None,
+                        help='toy nominal test episodes (per-kind counts, as --nominal)')
+    parser.add_argument('--toy-speed-tests', type=int, default=None,
+                        help='toy test episodes per nominal kind of another pace ('
+                             + ', '.join(TOY_SPEED_KINDS) + ')')
+    parser.add_argument('--toy-per-kind', type=int, default=None,
+                        help='toy test episodes per anomaly kind')
+    parser.add_argument('--metaworld-dir', type=Path, default=None,
+                        help='study this existing Meta-World scene folder (fidel sim\'s '
+                             'layout) instead of generating one')
+    parser.add_argument('--toy-dir', type=Path, default=None,
+                        help='study this existing toy scene folder instead of generating one')
     parser.add_argument('--scenes', nargs='+', default=['metaworld', 'toy'],
                         choices=['metaworld', 'toy'])
     parser.add_argument('--encoder', default='efficientnet-lite0')
@@ -622,22 +827,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--searches', nargs='+', default=list(SEARCHES), choices=SEARCHES,
                         help='FIDeL searches to compare (filter is always needed; full costs '
                              'most of the run time)')
+    parser.add_argument('--warps', nargs='+', default=list(WARPS), choices=WARPS,
+                        help='time warps to score (1x is always needed; each costs about '
+                             'one more scoring of every test episode)')
+    parser.add_argument('--alpha', type=float, default=None,
+                        help='target false-alarm rate (default: 0.1 where the demonstrations '
+                             'allow it, else 0.2)')
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
     if args.threads < 1:
         parser.error(f'--threads must be >= 1, got {args.threads}')
+    if '1x' not in args.warps:
+        parser.error('--warps must include 1x')
     torch.set_num_threads(args.threads)
     try:
-        if 'metaworld' in args.scenes:
+        metaworld_counts = plan_counts(args.nominal, args.speed_tests, args.per_kind,
+                                       METAWORLD_SPEED_KINDS, METAWORLD_ANOMALY_KINDS)
+        toy_counts = plan_counts(args.toy_nominal, args.toy_speed_tests, args.toy_per_kind,
+                                 TOY_SPEED_KINDS, TOY_KINDS)
+        if 'metaworld' in args.scenes and args.metaworld_dir is None and args.alpha is None:
             auto_alpha(args.demos)
-        if 'toy' in args.scenes:
+        if 'toy' in args.scenes and args.toy_dir is None and args.alpha is None:
             auto_alpha(args.toy_demos)
     except StudyError as err:
         parser.error(str(err))
+    warps = [w for w in WARPS if w in args.warps]
     result = run_scenarios(args.out, args.scenes, args.demos, args.tests, args.size,
                            args.seed, args.toy_demos, args.toy_tests, args.encoder,
                            args.bank_size, progress=not args.no_progress,
-                           searches=args.searches)
+                           searches=args.searches, metaworld_counts=metaworld_counts,
+                           toy_counts=toy_counts, metaworld_dir=args.metaworld_dir,
+                           toy_dir=args.toy_dir, warps=warps, alpha=args.alpha)
     print(result['markdown'])
     print(f'written: {args.out / "report.md"}, {args.out / "report.json"}')
     return 0

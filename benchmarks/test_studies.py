@@ -209,3 +209,66 @@ def test_study_on_tiny_toy_scenes(tmp_path):
     assert all(0.0 <= r['nominal_1x'] <= 1.0 for r in rows)
     text = format_report('tiny', report)
     assert 'Frame AUROC / F1@opt, warp pause' in text and 'PatchCore-style' in text
+
+
+def test_study_reports_both_sides_of_the_decision(tmp_path):
+    from fidel_ros.core.encoders import build_encoder
+    from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
+    from benchmarks.scenarios import format_report, NOMINAL_KINDS, run_scenarios
+
+    counts = {'nominal': 3, 'slower': 1, 'faster': 1, 'paused': 1, 'put_back': 2,
+              'shake': 1}
+    scenes = tmp_path / 'scenes'
+    generate_toy_scenarios(scenes, n_demos=4, seed=1, size=(32, 32), n_frames=8,
+                           progress=False, counts=counts, time_cap=2.0)
+    assert build_encoder('random-resnet').name
+    result = run_scenarios(tmp_path / 'out', ['toy'], 0, 0, 32, 1, 4, 0, 'random-resnet',
+                           200, progress=False, searches=['filter'], toy_dir=scenes,
+                           warps=['1x', 'pause'], alpha=0.5)
+    # Nothing generated beside the given folder; the memory and the report are written.
+    assert not (tmp_path / 'out' / 'toy').exists()
+    assert (tmp_path / 'out' / 'toy_memory.safetensors').is_file()
+    report = result['toy']
+    assert set(report['frame_metrics']) == {'1x', 'pause'}
+    assert set(report['frame_metrics']['1x']) == {'put_back', 'shake', 'all', 'failure labels'}
+    nominal = {r['kind']: r for r in report['nominal_alarms']}
+    assert set(nominal) == {'nominal', 'slower', 'faster', 'paused'} <= set(NOMINAL_KINDS)
+    assert nominal['nominal']['1x']['n'] == 3 and nominal['slower']['1x']['n'] == 1
+    for r in nominal.values():
+        assert 0 <= r['1x']['hits'] <= r['1x']['n'] and 'pause' in r
+        assert sum(r['channels'].values()) == r['1x']['hits']
+    delays = {r['kind']: r for r in report['delays']}
+    assert set(delays) == {'put_back', 'shake'}
+    assert delays['put_back']['failure'] and not delays['shake']['failure']
+    assert delays['put_back']['episodes'] == 2
+    assert delays['put_back']['detected'] + delays['put_back']['missed'] == 2
+    rows = {r['name']: r for r in report['episode_alarms']}
+    assert len(rows) == sum(counts.values())
+    for r in rows.values():
+        if r['kind'] in NOMINAL_KINDS:
+            assert r['onset'] is None and r['delay_frames'] is None
+        else:
+            assert r['onset'] is not None and r['period_s'] == pytest.approx(0.1)
+            if r['delay_frames'] is not None:
+                assert r['first_alarm_after_onset'] == r['onset'] + r['delay_frames']
+                assert r['channel'] in ('time', 'joint', 'regress', 'space')
+    text = format_report('tiny', report)
+    assert 'Nominal episodes alarmed by the default detector' in text
+    assert 'Detection delay of the default detector' in text
+    assert f"/{nominal['nominal']['1x']['n']} = " in text
+    assert (tmp_path / 'out' / 'report.md').read_text() == result['markdown']
+
+
+def test_plan_counts():
+    from benchmarks.scenarios import (METAWORLD_ANOMALY_KINDS, METAWORLD_SPEED_KINDS,
+                                      plan_counts)
+
+    assert plan_counts(None, None, None, ('slower',), ('drop',)) is None
+    counts = plan_counts(50, None, 0, METAWORLD_SPEED_KINDS, METAWORLD_ANOMALY_KINDS)
+    assert counts['nominal'] == 50 and counts['slower'] == counts['slow'] == 6
+    assert all(counts[k] == 0 for k in METAWORLD_ANOMALY_KINDS)
+    assert 'slow' not in METAWORLD_ANOMALY_KINDS and 'drop' in METAWORLD_ANOMALY_KINDS
+    with pytest.raises(StudyError, match='>= 0'):
+        plan_counts(-1, None, None, (), ())
+    with pytest.raises(StudyError, match='empty'):
+        plan_counts(0, 0, 0, ('slower',), ('drop',))
