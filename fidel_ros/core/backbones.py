@@ -46,19 +46,19 @@ def _multiscale(fmaps: list[torch.Tensor], local_pool: int,
 
     ``target`` is that grid as plain ints where it is known: an ONNX export cannot pool to a
     size it reads from a traced shape."""
-    target = target or tuple(int(s) for s in fmaps[-1].shape[-2:])
+    grid = target or (int(fmaps[-1].shape[-2]), int(fmaps[-1].shape[-1]))
     parts = []
     for fmap in fmaps:
         if local_pool > 1:
             fmap = F.avg_pool2d(fmap, local_pool, stride=1, padding=local_pool // 2,
                                 count_include_pad=False)
         height, width = int(fmap.shape[-2]), int(fmap.shape[-1])
-        if (height, width) != target:
-            if height % target[0] == 0 and width % target[1] == 0:
+        if (height, width) != grid:
+            if height % grid[0] == 0 and width % grid[1] == 0:
                 # What adaptive pooling computes when the sizes divide, and exportable.
-                fmap = F.avg_pool2d(fmap, (height // target[0], width // target[1]))
+                fmap = F.avg_pool2d(fmap, (height // grid[0], width // grid[1]))
             else:
-                fmap = F.adaptive_avg_pool2d(fmap, target)
+                fmap = F.adaptive_avg_pool2d(fmap, grid)
         parts.append(fmap)
     return torch.cat(parts, 1) if len(parts) > 1 else parts[0]
 
@@ -66,7 +66,7 @@ def _multiscale(fmaps: list[torch.Tensor], local_pool: int,
 class _EfficientNetTrunk(nn.Module):
     """Stem and the first blocks of EfficientNet-Lite; the head is never run."""
 
-    def __init__(self, model: nn.Module, taps: Sequence[int]) -> None:
+    def __init__(self, model: Any, taps: Sequence[int]) -> None:
         super().__init__()
         self.conv_stem = model._conv_stem
         self.bn0 = model._bn0
@@ -274,14 +274,14 @@ def _build_torch_encoder(name: str, device: str, weights: str | None,
 
     torch.manual_seed(seed)
     if name == 'random-resnet':
-        config = ResNetConfig(embedding_size=16, hidden_sizes=[16, 32, 64, 128],
+        resnet = ResNetConfig(embedding_size=16, hidden_sizes=[16, 32, 64, 128],
                               depths=[1, 1, 1, 1], layer_type='basic')
-        encoder = _resnet_encoder(name, ResNetModel(config), f'random(seed={seed})', device,
+        encoder = _resnet_encoder(name, ResNetModel(resnet), f'random(seed={seed})', device,
                                   size)
     else:
-        config = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
-                              intermediate_size=64, patch_size=8, image_size=size[0])
-        encoder = _dinov2_encoder(name, Dinov2Model(config), f'random(seed={seed})', device,
+        dinov2 = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
+                              patch_size=8, image_size=size[0])
+        encoder = _dinov2_encoder(name, Dinov2Model(dinov2), f'random(seed={seed})', device,
                                   size)
     encoder._base_config['seed'] = seed
     return encoder

@@ -112,8 +112,8 @@ def save_memory(memory: Memory, path: str | os.PathLike[str]) -> Path:
     tensors['reference_offsets'] = torch.from_numpy(offsets)
     for key, value in memory.reduction.items():
         tensors[f'reduction.{key}'] = value.detach().cpu().contiguous()
-    for key, value in memory.calibration.items():
-        array = np.asarray(value)
+    for key, stored in memory.calibration.items():
+        array = np.asarray(stored)
         if array.dtype.kind not in 'biuf':
             raise MemoryFileError(
                 f'calibration[{key!r}] has dtype {array.dtype}; only numeric or bool '

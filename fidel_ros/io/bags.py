@@ -6,7 +6,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
@@ -153,7 +153,7 @@ class Episode:
         self.joint_topic = joint_topic if joint_topic in topics else None
         if self.joint_topic is not None and topics[self.joint_topic][0] != JOINT_TYPE:
             raise BagError(
-                f'topic {joint_topic!r} in bag {self.path} is {topics[joint_topic][0]}, '
+                f'topic {joint_topic!r} in bag {self.path} is {topics[self.joint_topic][0]}, '
                 f'not {JOINT_TYPE}')
         self.skipped = 0
         self.skip_reasons: list[str] = []
@@ -195,7 +195,7 @@ class Episode:
         for topic, msgtype, timestamp, raw in iter_raw_messages(self.path, topics):
             if topic == self.joint_topic:
                 try:
-                    msg = _TYPESTORE.deserialize_cdr(raw, msgtype)
+                    msg: Any = _TYPESTORE.deserialize_cdr(raw, msgtype)
                     joint = (_stamp_ns(msg, timestamp), np.array(msg.position, dtype=np.float64))
                     if self.joint_names is None and len(msg.name) == len(msg.position):
                         self.joint_names = [str(name) for name in msg.name] or None
@@ -260,7 +260,7 @@ def iter_raw_messages(path: str | Path, topics: Sequence[str] | None = None
         reader.close()
 
 
-def list_topics(path: str | Path) -> dict[str, tuple[str, int]]:
+def list_topics(path: str | Path) -> dict[str, tuple[str | None, int]]:
     """Topics of a bag: name -> (message type, message count)."""
     reader = _open_reader(Path(path))
     try:
@@ -276,7 +276,7 @@ def write_episode_bag(path: str | Path,
                       joint_topic: str = DEFAULT_JOINT_TOPIC,
                       joint_names: Sequence[str] | None = None,
                       frame_id: str = 'camera', encoding: str = 'rgb8',
-                      jpeg_quality: int = 90, version: int = 9) -> Path:
+                      jpeg_quality: int = 90, version: Literal[8, 9] = 9) -> Path:
     """Write (stamp_ns, rgb, joint positions or None) tuples as a rosbag2 bag directory.
 
     Images are sensor_msgs/Image (``encoding``: rgb8, bgr8, rgba8, bgra8, mono8) or, with

@@ -218,7 +218,7 @@ def live_input_notes(metadata: dict[str, Any], topic: str, transport: str,
                      f'{topic!r}: make sure it is the same camera')
     live = {'kind': 'jpeg'} if transport == 'compressed' else {'kind': 'raw'}
     memory_storage = metadata.get('source_storage')
-    if transport == 'compressed' and (memory_storage or {}).get('kind') == 'jpeg':
+    if transport == 'compressed' and memory_storage and memory_storage.get('kind') == 'jpeg':
         live = dict(memory_storage)  # the quality of live JPEG is unknown until decoded
     note = storage_mismatch(memory_storage, live, domain)
     if note is not None:

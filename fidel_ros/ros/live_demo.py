@@ -44,7 +44,7 @@ class PlayedEpisode:
     frames_played: int
     scores: list[tuple[int, bool, float, float]] = field(default_factory=list)
     failure_at: float | None = None
-    stop_calls: list[float] = field(default_factory=list)
+    stop_calls: list[str] = field(default_factory=list)  # the robot's 'STOP called' lines
     played_at: float = 0.0
 
 

@@ -5,6 +5,7 @@ on /diagnostics. A plain class that the node composes; the node only decides how
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -319,10 +320,11 @@ class Monitoring:
                 if param.name == 'patch_fraction':
                     value = float(param.value)
                     fraction = self._calibrated_fraction if value == -1.0 else value
-                    self._ops.append(lambda f=fraction: self.pipeline.set_patch_fraction(f))
+                    self._ops.append(functools.partial(self.pipeline.set_patch_fraction,
+                                                       fraction))
                 elif param.name == 'debounce':
-                    n = int(param.value)
-                    self._ops.append(lambda n=n: self.pipeline.set_debounce(n))
+                    self._ops.append(functools.partial(self.pipeline.set_debounce,
+                                                       int(param.value)))
                 elif param.name == 'task_description':
                     self._task = str(param.value) or self.pipeline.task
                     if self._decisions is not None:

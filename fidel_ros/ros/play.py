@@ -173,7 +173,8 @@ def run(node: Any, bag: Path, *, topics: Sequence[str] | None = None, rate: floa
     exit status."""
     check_options(rate=rate, clock_hz=clock_hz, qos_depth=qos_depth,
                   wait_for_subscribers=wait_for_subscribers)
-    available = {name: kind for name, (kind, _count) in list_topics(bag).items()}
+    available = {name: kind for name, (kind, _count) in list_topics(bag).items()
+                 if kind is not None}
     played = select_topics(available, topics)
     if not topics:
         playable = {}

@@ -30,7 +30,8 @@ class VlmOnlyBaseline:
         self.n_frames = int(n_frames)
         self.frame_stride = int(frame_stride)
         self.query_every = int(query_every)
-        self._history: deque[np.ndarray] = deque(maxlen=(self.n_frames - 1) * frame_stride + 1)
+        self._window = (self.n_frames - 1) * self.frame_stride + 1
+        self._history: deque[np.ndarray] = deque(maxlen=self._window)
         self._count = 0
 
     def reset(self) -> None:
@@ -46,7 +47,7 @@ class VlmOnlyBaseline:
         """Add the newest frame; return the Verdict when this frame triggers a query."""
         self._history.append(check_rgb(rgb, 'frame').copy())
         self._count += 1
-        full = len(self._history) == self._history.maxlen
-        if not full or (self._count - self._history.maxlen) % self.query_every:
+        full = len(self._history) == self._window
+        if not full or (self._count - self._window) % self.query_every:
             return None
         return self.filter.ask(build_baseline_prompt(self.task, self.window()))

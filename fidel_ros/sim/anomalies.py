@@ -149,7 +149,7 @@ def _lift_frame(anomaly: Anomaly, nominal: Trace) -> int:
 class Drop(Anomaly):
     kind = 'drop'
     description = 'the gripper opens after the grasp and stays open: the object falls (failure)'
-    outcome = 'fail'
+    outcome: ClassVar[str | None] = 'fail'
 
     def plan(self, nominal: Trace) -> int:
         lift = _lift_frame(self, nominal)

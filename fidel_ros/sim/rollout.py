@@ -29,11 +29,12 @@ def rollout(scene: MetaWorldScene, seed: int, anomaly: Anomaly | None = None, *,
     first: int | None = None
     render_s = 0.0
     for k in range(max_frames):
-        active = anomaly is not None and onset is not None and k >= onset
-        if active and k == onset:
-            anomaly.begin(scene)
-        if active:
-            anomaly.update(scene, k)
+        # the anomaly from its onset on, else None
+        active = anomaly if anomaly is not None and onset is not None and k >= onset else None
+        if active is not None and k == onset:
+            active.begin(scene)
+        if active is not None:
+            active.update(scene, k)
         objs.append(scene.object_position())
         hands.append(np.array(obs[:3], dtype=np.float64))
         succ.append(success)
@@ -42,16 +43,16 @@ def rollout(scene: MetaWorldScene, seed: int, anomaly: Anomaly | None = None, *,
             t0 = time.perf_counter()
             frames.append(scene.render())
             render_s += time.perf_counter() - t0
-        anomalous.append(active and anomaly.is_anomalous(scene, k, frames[-1] if render
-                                                         else None))
+        anomalous.append(active is not None and active.is_anomalous(
+            scene, k, frames[-1] if render else None))
         if (first is not None and k >= first + tail) or k == max_frames - 1:
             grabs.append(np.nan)
             break
-        seen = anomaly.observe(obs.copy(), k) if active else obs
+        seen = active.observe(obs.copy(), k) if active is not None else obs
         action = scene.expert_action(seen)
         grabs.append(float(action[3]))
-        if active:
-            action = anomaly.act(action.copy(), k)
+        if active is not None:
+            action = active.act(action.copy(), k)
         obs, info = scene.step(action)
         success = bool(info['success'])
         if success and first is None:

@@ -182,7 +182,7 @@ def _table_mask(height: int, width: int) -> np.ndarray:
 
 
 def _draw_person(image: Image.Image, table: np.ndarray, u: float, stride: float,
-                 colours: tuple[tuple[int, int, int], ...]) -> Image.Image:
+                 colours: tuple[tuple[int, ...], ...]) -> Image.Image:
     """A person (torso, arms, head) centred at image fraction ``u``, behind the table."""
     width, height = image.size
     layer = Image.new('RGBA', image.size, (0, 0, 0, 0))
@@ -430,6 +430,7 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
             end = min(count, onset + max(2, int(round(_DURATIONS[anomaly] * count))))
     else:
         onset = None
+    first = total if onset is None else onset  # the first anomalous frame (none: total)
 
     start = _BLOCK_START + rng.normal(0.0, 0.015, 2)
     place = _TARGET + rng.normal(0.0, 0.01, 2)
@@ -476,21 +477,21 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
             2 * math.pi * tau) / (2 * math.pi)
 
     for i in range(total):
-        anomalous = onset is not None and onset <= i < end
+        anomalous = first <= i < end
         labels[i] = anomalous
-        replanned = anomaly in ('put_back', 'wrong_target') and onset is not None and i >= onset
+        replanned = anomaly in ('put_back', 'wrong_target') and i >= first
         progress[i] = np.nan if replanned else min(1.0, warp(i))
         # Sub-steps between frames, so that a coarse frame rate never skips a grasp.
         for t in (np.linspace(i - 1, i, 9)[1:] if i > 0 else (0.0,)):
-            if anomaly in ('put_back', 'wrong_target') and t >= onset:
+            if anomaly in ('put_back', 'wrong_target') and t >= first:
                 if back_plan is None:
-                    back_plan = _put_back_plan(_interpolate(plan, warp(onset)), block, held,
+                    back_plan = _put_back_plan(_interpolate(plan, warp(first)), block, held,
                                                start if anomaly == 'put_back' else wrong,
-                                               (count - 1 - onset) / (count - 1))
-                state = _interpolate(back_plan, (t - onset) / (count - 1))
+                                               (count - 1 - first) / (count - 1))
+                state = _interpolate(back_plan, (t - first) / (count - 1))
             else:
                 state = _interpolate(plan, warp(t))
-            if anomaly == 'displaced_object' and t >= onset and not knocked_done and not held:
+            if anomaly == 'displaced_object' and t >= first and not knocked_done and not held:
                 block, knocked_done = knocked.copy(), True
             ee, z, grip = state[:2], float(state[2]), float(state[3])
             if not held and grip > 0.5 and np.linalg.norm(ee - block) < 0.06 and z < 0.1:
@@ -504,8 +505,8 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
         joints[i] = (shoulder, elbow, z, grip)
 
         canvas = _Canvas(background * brightness)
-        if anomaly == 'passerby' and anomalous:
-            a = (i - onset) / max(1, end - onset - 1)
+        if anomaly == 'passerby' and anomalous and table is not None:
+            a = (i - first) / max(1, end - first - 1)
             canvas.image = _draw_person(canvas.image, table, walk[0] + a * (walk[1] - walk[0]),
                                         math.sin(2 * math.pi * a * 2.5), person)
             canvas.draw = ImageDraw.Draw(canvas.image)
@@ -518,7 +519,7 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
         _draw_arm(canvas, ee, z, grip)
         image = canvas.finish()
         if anomaly == 'light_change' and anomalous:
-            ramp = min(1.0, (i - onset + 1) / 3.0)
+            ramp = min(1.0, (i - first + 1) / 3.0)
             image = image * (1.0 - ramp * np.array([0.3, 0.42, 0.55]))
         if anomaly == 'shake' and anomalous:
             image = _shake(image, *shake[i])

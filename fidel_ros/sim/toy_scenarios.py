@@ -77,7 +77,8 @@ def generate_toy_scenarios(out_dir: str | Path, n_demos: int = 12, n_tests: int 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, episodes = [], []
-    plan = [('demos', f'demo_{i:03d}', None) for i in range(n_demos)]
+    plan: list[tuple[str, str, str | None]] = [
+        ('demos', f'demo_{i:03d}', None) for i in range(n_demos)]
     for i, kind in enumerate(test_kinds):
         plan.append(('tests', f'test_{i:03d}_{kind or "nominal"}', kind))
     for index, (split, name, kind) in enumerate(tqdm(plan, desc='toy scenes', unit='episode',

@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 import platform
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,7 +24,7 @@ from fidel_ros.core.encoders import Encoder
 
 # The hub encoders' architectures (microsoft/resnet-18, facebook/dinov2-small / -base), for
 # timing them where their weights cannot be had: speed does not depend on the weights.
-_HUB_CONFIGS = {
+_HUB_CONFIGS: dict[str, dict[str, Any]] = {
     'resnet18': dict(embedding_size=64, hidden_sizes=[64, 128, 256, 512], depths=[2, 2, 2, 2],
                      layer_type='basic'),
     'dinov2-small': dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6,
@@ -39,10 +40,10 @@ def _random_hub_encoder(name: str, device: str) -> Encoder:
 
     torch.manual_seed(0)
     if name == 'resnet18':
-        model = ResNetModel(ResNetConfig(**_HUB_CONFIGS[name]))
-        return _resnet_encoder(name, model, 'random', device, (224, 224))
-    model = Dinov2Model(Dinov2Config(**_HUB_CONFIGS[name]))
-    return _dinov2_encoder(name, model, 'random', device, (224, 224))
+        resnet = ResNetModel(ResNetConfig(**_HUB_CONFIGS[name]))
+        return _resnet_encoder(name, resnet, 'random', device, (224, 224))
+    dinov2 = Dinov2Model(Dinov2Config(**_HUB_CONFIGS[name]))
+    return _dinov2_encoder(name, dinov2, 'random', device, (224, 224))
 
 
 def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,

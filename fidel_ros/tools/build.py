@@ -62,7 +62,11 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
                    progress: tqdm | None = None) -> EncodedEpisode:
     """Encode all frames of one episode in batches, with their stamps and joint states."""
     episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
-    features, joints, batch, stamps, indices = [], [], [], [], []
+    features: list[torch.Tensor] = []
+    joints: list[np.ndarray | None] = []
+    batch: list[np.ndarray] = []
+    stamps: list[int] = []
+    indices: list[int] = []
     image_size = None
 
     def flush() -> None:
@@ -91,7 +95,8 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
         raise BuildError(f'{source.name}: no decodable image frames '
                          f'({episode.skipped} skipped: {episode.skip_reasons[:3]})')
     has_joints = all(j is not None for j in joints)
-    joint_array = np.stack(joints).astype(np.float64) if has_joints and joints else None
+    joint_array = (np.stack([j for j in joints if j is not None]).astype(np.float64)
+                   if has_joints and joints else None)
     return EncodedEpisode(source.name, torch.cat(features), joint_array,
                           np.array(stamps, dtype=np.int64), np.array(indices, dtype=np.int64),
                           image_size, episode.skipped + len(size_skipped),
@@ -129,7 +134,8 @@ def alignment_signals(episodes: list[EncodedEpisode]) -> tuple[list[np.ndarray],
     """What the demonstrations are aligned on: their joint states when every episode has
     them, else their image features pooled over patches."""
     if all(e.joints is not None for e in episodes):
-        return [e.joints for e in episodes], 'dtw to the medoid demonstration, on joint states'
+        return ([e.joints for e in episodes if e.joints is not None],
+                'dtw to the medoid demonstration, on joint states')
     return ([e.features.mean(dim=1).to(torch.float64).numpy() for e in episodes],
             'dtw to the medoid demonstration, on pooled image features')
 
@@ -269,7 +275,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                                        camera, bar)
     bar.close()
 
-    sizes = {e.image_size for e in encoded.values()}
+    sizes = {e.image_size for e in encoded.values() if e.image_size is not None}
     if len(sizes) != 1:
         raise BuildError(f'demonstrations have different frame sizes {sorted(sizes)}; record '
                          'them all with the same camera resolution')

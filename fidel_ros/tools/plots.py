@@ -69,7 +69,7 @@ def write_heatmap_video(path: str | Path, frames: Iterable[np.ndarray], fps: flo
     import av
     with av.open(str(path), 'w', format='mp4') as container:
         stream: Any = None
-        size: tuple[int, int] | None = None
+        size: tuple[int, ...] = ()  # of the first frame
         for rgb in frames:
             rgb = check_rgb(rgb)
             if captions_iter is not None:

@@ -332,6 +332,7 @@ class _Runner:
 
     def replay(self, source: EpisodeSource, progress: bool) -> EpisodeReplay:
         s = self.settings
+        assert self.image_topic is not None, 'the input is resolved before any episode'
         return replay_episode(
             self.path, source, Path(s.output), image_topic=self.image_topic,
             joint_topic=s.joint_topic, camera=self.camera, video=s.video,

@@ -172,7 +172,7 @@ class RayReplay:
         the handlers of the run: one raised inside Ray's wait comes out as a bare
         KeyboardInterrupt, which no longer says which signal stopped the run."""
         caught: list[int] = []
-        saved = {}
+        saved: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
             saved = {n: signal.signal(n, lambda signum, frame: caught.append(signum))
                      for n in (signal.SIGINT, signal.SIGTERM)}
