@@ -9,7 +9,7 @@ DEFAULT_SEARCH = 'filter'
 # How the demonstrations are aligned onto the memory steps (fidel_ros.tools.build).
 ALIGNMENTS = ('dtw', 'progress')
 DEFAULT_ALIGNMENT = 'dtw'
-# Threshold rules of fidel_ros.core.conformal; the monitor and replay apply the configured one.
+# Threshold rules of fidel_ros.core.thresholds; the monitor and replay apply the configured one.
 THRESHOLD_RULES = ('cp_fused', 'cp_space', 'cp_time', 'gaussian', 'global_quantile')
 DEFAULT_RULE = 'cp_fused'
 # Topics read from recorded bags when none is given (fidel build-memory, replay, sim bags).

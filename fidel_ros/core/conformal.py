@@ -93,7 +93,7 @@ class EpisodeScores:
 
 
 def split_sizes(n_total: int) -> tuple[int, int, int]:
-    """Sizes (memory Y, E_A, E_B) of memory.split_episodes: Y gets ceil(N/2), E_B the
+    """Sizes (memory Y, E_A, E_B) of split.split_episodes: Y gets ceil(N/2), E_B the
     larger half of the rest."""
     z = n_total // 2
     return n_total - z, z // 2, z - z // 2

@@ -229,8 +229,8 @@ def check_compatible(memory_config: dict[str, Any], encoder_config: dict[str, An
     """Raise EncoderMismatchError naming the keys where the two configs differ."""
     mem = json.loads(json.dumps(memory_config))
     enc = json.loads(json.dumps(encoder_config))
-    # Memories from before runtimes were recorded were all built with torch; runtimes whose
-    # features agree (a tested tolerance) are interchangeable, others must be equal.
+    # A config that records no runtime was built with torch; runtimes whose features agree
+    # (a tested tolerance) are interchangeable, others must be equal.
     mem.setdefault('runtime', encoder_runtime.TORCH)
     enc.setdefault('runtime', encoder_runtime.TORCH)
     if {mem['runtime'], enc['runtime']} <= encoder_runtime.INTERCHANGEABLE:

@@ -15,7 +15,7 @@ from fidel_ros.core.thresholds import FUSED_SCALE_FLOORS, Thresholds
 
 STATE_FORMAT = 'fidel.conformal'
 STATE_VERSION = 2
-# Version 1 states (before cp_fused) still load; their fused rule is the CP-time rule.
+# Version 1 states hold no cp_fused calibration; read, their fused rule is the CP-time rule.
 READABLE_STATE_VERSIONS = (1, 2)
 
 

@@ -24,7 +24,7 @@ REGRESS_FLOOR_REL = 0.05
 
 
 @dataclass(frozen=True)
-class Decision:
+class FrameDecisions:
     """Decisions of every rule for one frame, and the quantities behind them."""
 
     cp_time: bool
@@ -46,7 +46,7 @@ class Decision:
 
 @dataclass(frozen=True)
 class EpisodeDecisions:
-    """Decision fields as arrays (N,) over the frames of an episode."""
+    """FrameDecisions fields as arrays (N,) over the frames of an episode."""
 
     cp_time: np.ndarray
     cp_space: np.ndarray
@@ -67,8 +67,8 @@ class EpisodeDecisions:
         """Whether the rule flags any frame of the episode."""
         return bool(np.any(self.flags(rule)))
 
-    def __getitem__(self, index: int) -> Decision:
-        return Decision(*(getattr(self, f.name)[index].item() for f in fields(self)))
+    def __getitem__(self, index: int) -> FrameDecisions:
+        return FrameDecisions(*(getattr(self, f.name)[index].item() for f in fields(self)))
 
 
 def _check_rule(rule: str) -> str:
@@ -145,7 +145,7 @@ class Thresholds:
         return replace(self, patch_fraction=fraction, h_space=h_space)
 
     def decide(self, score: float, t_min: int, heatmap: np.ndarray,
-               joint_score: float = math.nan, regress: float = 0.0) -> Decision:
+               joint_score: float = math.nan, regress: float = 0.0) -> FrameDecisions:
         """Decisions of all rules for one frame."""
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
@@ -155,7 +155,7 @@ class Thresholds:
                               regress=np.array([regress]))
         return self.decide_episode(frame)[0]
 
-    def rule_score(self, rule: str, decision: Decision, score: float,
+    def rule_score(self, rule: str, decision: FrameDecisions, score: float,
                    t_min: int) -> tuple[float, float]:
         """(statistic, threshold) that ``rule`` compares for one frame: the frame is flagged
         when the statistic exceeds the threshold. For the conformal rules the statistic is

@@ -1,7 +1,7 @@
 """Per-frame results of a replay: ``scores.csv`` (one row per scored image frame).
 
-The first columns are the stable interface other tools parse (issue 5); the extra columns
-after them may grow. Booleans are written 0/1, missing values as an empty field.
+The first columns are the stable interface other tools parse; the extra columns after
+them may grow. Booleans are written 0/1, missing values as an empty field.
 
 Nothing is half-written under a final name: a CSV is written as ``<name>.partial`` and
 renamed when it is complete, and a replay output folder holds ``manifest.json`` saying

@@ -3,8 +3,8 @@
 Nominal episodes are random time warps and per-patch noise around one common trajectory of
 patch features, scored against that trajectory (the memory) by an exact per-step nearest
 distance (D_A = min over steps of the mean patch distance, heatmap = the patch distances at
-t_min); a Deviation moves some patches from a given progress on. The tests of
-fidel_ros.core.conformal and the coverage study (benchmarks/coverage.py) draw from it.
+t_min); a Deviation moves some patches from a given progress on. The tests of the
+conformal rules and the coverage study (benchmarks/coverage.py) draw from it.
 """
 
 from __future__ import annotations

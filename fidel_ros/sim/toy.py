@@ -444,8 +444,8 @@ def make_episode(seed: int, n_frames: int = 40, speed: float = 1.0, anomaly: str
     brightness = 1.0 + rng.normal(0.0, 0.02)
     mug_at = np.array([rng.uniform(-0.25, 0.2), rng.uniform(0.05, 0.2)])
     knocked = start + np.array([rng.uniform(0.25, 0.4), rng.uniform(-0.28, -0.2)])
-    # A separate stream for the newer kinds, so that the frames of the older ones (and of
-    # nominal episodes) stay as they were.
+    # A stream of its own for the kinds below: the frames of the other kinds and of
+    # nominal episodes do not depend on it.
     more = np.random.default_rng([seed, 1])
     wrong = np.array([more.uniform(-0.05, 0.15), more.uniform(0.0, 0.1)])
     person = (tuple(int(c) for c in more.integers(40, 220, size=3)),

@@ -3,7 +3,7 @@
     python -m fidel_ros.tools.bench_replay EPISODES... --memory MEMORY [--jobs 2] [--json FILE]
 
 Measures, on the same frames and one thread: the memory's encoder alone with plain torch
-(no denormal flushing, as before issue 16), with torch and flushing, and with ONNX Runtime;
+(no denormal flushing), with torch and flushing, and with ONNX Runtime;
 `fidel replay` end to end as a user runs it (a fresh process, start-up included), serially
 and with ``--jobs``; the time from process start to the first scored frame; `fidel --help`.
 Ratios are what to compare: the machine may be shared, and the load average is reported.

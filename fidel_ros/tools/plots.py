@@ -13,6 +13,16 @@ from PIL import Image as PILImage, ImageDraw, ImageFont
 from fidel_ros.io.images import check_rgb
 from fidel_ros.core.heatmap import overlay_values as overlay_heatmap  # noqa: F401 (re-exported)
 
+# What each threshold rule compares with its threshold (the result's score; see
+# Thresholds.rule_score): the legend of the per-episode plot names it.
+STATISTIC_LABELS = {
+    'cp_fused': 'CP-fused statistic',
+    'cp_space': 'CP-time+space statistic',
+    'cp_time': 'CP-time statistic',
+    'gaussian': 'score $D_A$',
+    'global_quantile': 'score $D_A$',
+}
+
 # matplotlib (0.6 s) and PyAV (0.1 s) are imported where they are used: most importers of
 # this module (replay, the monitor) need neither before their first frame.
 
@@ -115,9 +125,11 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
                  threshold: Sequence[float] | np.ndarray | None = None,
                  anomaly_flags: Sequence[bool] | np.ndarray | None = None,
                  failure_flags: Sequence[bool] | np.ndarray | None = None,
-                 labels: Any = None, title: str = '', xlabel: str = 'frame') -> Path:
+                 labels: Any = None, title: str = '', xlabel: str = 'frame',
+                 score_label: str = 'score') -> Path:
     """Score over time with the calibrated mean and the threshold, like the paper's figure.
 
+    ``score_label`` names the statistic drawn (see STATISTIC_LABELS) in the legend.
     ``frames`` are the x values (frame indices, or times with ``xlabel``); flagged
     anomalous and failure frames are shaded; ``labels`` (an object with ``frames``,
     ``anomaly`` and optional ``failure`` arrays, e.g. labels.EpisodeLabels, frames on the
@@ -139,7 +151,7 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
         for a, b in _spans(x, np.asarray(failure_flags, bool), half):
             ax.axvspan(a, b, color='tab:red', alpha=0.3, lw=0)
         legend.append(_patch(color='tab:red', alpha=0.3, label='failure'))
-    line, = ax.plot(x, y, color='tab:blue', lw=1.4, label='score $D_A$')
+    line, = ax.plot(x, y, color='tab:blue', lw=1.4, label=score_label)
     legend.insert(0, line)
     if mean is not None:
         line, = ax.plot(x, np.asarray(mean, float), color='tab:green', lw=1.0, ls='--',

@@ -47,7 +47,8 @@ from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
-from fidel_ros.tools.plots import annotate, plot_episode, preload, write_heatmap_video
+from fidel_ros.tools.plots import (annotate, plot_episode, preload, STATISTIC_LABELS,
+                                   write_heatmap_video)
 from fidel_ros.tools.replay_ray import RayReplay
 from fidel_ros.tools.replay_settings import EpisodeReplay, ReplaySettings, ReplayTask
 
@@ -170,7 +171,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                  scores=np.array(series['score']), threshold=np.array(series['threshold']),
                  anomaly_flags=np.array(series['anomaly'], dtype=bool),
                  failure_flags=np.array(series['failure'], dtype=bool),
-                 labels=episode_labels, title=source.name)
+                 labels=episode_labels, title=source.name,
+                 score_label=STATISTIC_LABELS[pipeline.threshold_rule])
     if baseline is not None:
         with (episode_dir / 'vlm_baseline.csv').open('w', newline='') as handle:
             writer = csv.writer(handle)

@@ -64,7 +64,7 @@ def test_auto_is_onnxruntime_on_the_cpu_and_the_memory_records_it():
 def test_runtimes_that_are_not_interchangeable_are_refused():
     config = build_encoder('random-resnet', runtime='torch').config
     legacy = {k: v for k, v in config.items() if k != 'runtime'}
-    check_compatible(legacy, dict(config, runtime='onnxruntime'))  # older memories: torch
+    check_compatible(legacy, dict(config, runtime='onnxruntime'))  # no runtime recorded: torch
     with pytest.raises(EncoderMismatchError, match="runtime: memory 'openvino'"):
         check_compatible(dict(config, runtime='openvino'), config)
 

@@ -1,5 +1,4 @@
-"""Memory files are validated and checksummed; build-memory checks its destination first
-(issue 14, items 4 and 8)."""
+"""Memory files are validated and checksummed; build-memory checks its destination first."""
 
 import json
 import os

@@ -1,4 +1,4 @@
-"""MCAP chunk CRCs are verified where the bag carries them (issue 14, item 12).
+"""MCAP chunk CRCs are verified where the bag carries them.
 
 ros2 bag record (rosbag2_storage_mcap) writes chunk CRCs; rosbags' writer, which
 fidel sim uses, writes none (CRC 0 means absent in MCAP), so corruption inside such a

@@ -108,7 +108,7 @@ def test_bad_frames_are_skipped_and_counted(tmp_path: Path) -> None:
     episode = open_episode(_write_images(tmp_path / 'bad', images))
     out = list(episode)
     # a size change is not the reader's to judge: the pipeline compares each frame with the
-    # memory's input size, as the node does (issue 14, item 6)
+    # memory's input size, as the node does
     assert [f.index for f in out] == [0, 2, 4]
     assert out[1].rgb.shape == (3, 5, 3)
     reasons = dict(zip(episode.skipped_frames, episode.skip_reasons))

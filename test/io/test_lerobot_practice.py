@@ -1,4 +1,4 @@
-"""LeRobot datasets as users have them (issue 15): the memory remembers its camera and its
+"""LeRobot datasets as users have them: the memory remembers its camera and its
 storage, several datasets at once, episode selection, state key, the dataset's task."""
 
 from __future__ import annotations

@@ -357,8 +357,7 @@ def test_a_joint_state_after_its_frame_is_paired_on_the_first_frame_of_an_episod
         memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
     """The driver sends the joint state 40 ms after its frame, on the first frame of an
     episode, also after the joint stream paused between two episodes: each frame is scored
-    with its own state (issue 22: frames were scored without it when no state had come in the
-    last second)."""
+    with its own state, also when no state has come in the last second."""
     from sensor_msgs.msg import JointState
     from std_srvs.srv import Trigger
     from fidel_ros.sim.toy import JOINT_NAMES

@@ -135,7 +135,7 @@ def test_valid_answer(server, monkeypatch):
     assert req['problems'] == []
     assert req['path'] == '/v1/chat/completions'
     assert req['auth'] == 'Bearer sk-test'
-    # structured output by default (issue 15); test_semantic_structured.py covers fallbacks
+    # structured output by default; test_semantic_structured.py covers fallbacks
     assert req['body']['response_format']['type'] == 'json_schema'
 
 

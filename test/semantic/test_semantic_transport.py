@@ -1,4 +1,4 @@
-"""The openai transport fails closed against hostile servers (issue 14, items 1 and 2).
+"""The openai transport fails closed against hostile servers.
 
 Real HTTP servers on 127.0.0.1: one that drips its answer a byte at a time, one that
 redirects to another host, a proxy that must never see loopback traffic.

@@ -19,7 +19,7 @@ NEW = ('wrong_target', 'passerby', 'shake')
 
 
 def test_old_kinds_and_nominal_frames_unchanged_by_the_new_kinds() -> None:
-    # The new kinds draw from their own stream: the frames of the others are what they were.
+    # Some kinds draw from a stream of their own: the frames of the others do not depend on it.
     nominal = make_episode(4, n_frames=10, size=SIZE)
     for kind in ANOMALIES:
         episode = make_episode(4, n_frames=10, size=SIZE, anomaly=kind)

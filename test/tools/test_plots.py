@@ -10,7 +10,9 @@ import pytest
 from PIL import Image as PILImage
 
 from fidel_ros.io.labels import EpisodeLabels
-from fidel_ros.tools.plots import annotate, overlay_heatmap, plot_episode, write_heatmap_video
+from fidel_ros.core.choices import THRESHOLD_RULES
+from fidel_ros.tools.plots import (annotate, overlay_heatmap, plot_episode, STATISTIC_LABELS,
+                                   write_heatmap_video)
 
 
 def test_overlay_heatmap_colours_hot_patches() -> None:
@@ -45,13 +47,19 @@ def test_plot_episode_writes_png(tmp_path: Path) -> None:
     labels = EpisodeLabels(frames=frames, anomaly=(frames >= 34).astype(np.int8),
                            failure=(frames >= 38).astype(np.int8))
     path = plot_episode(tmp_path / 'ep' / 'plot.png', frames, scores, mean, threshold, flags,
-                        failure, labels=labels, title='episode ep')
+                        failure, labels=labels, title='episode ep',
+                        score_label=STATISTIC_LABELS['cp_fused'])
     image = np.asarray(PILImage.open(path).convert('RGB'))
     assert image.shape[0] > 200 and image.shape[1] > 600
     # some red-shaded failure region and the orange anomaly shading are drawn
     assert len(np.unique(image.reshape(-1, 3), axis=0)) > 50
     with pytest.raises(ValueError, match='differ in length'):
         plot_episode(tmp_path / 'bad.png', frames[:-1], scores)
+
+
+def test_every_rule_names_its_statistic() -> None:
+    assert set(STATISTIC_LABELS) == set(THRESHOLD_RULES)
+    assert STATISTIC_LABELS['cp_fused'] != STATISTIC_LABELS['gaussian'] == 'score $D_A$'
 
 
 def test_heatmap_video_round_trip(tmp_path: Path) -> None:

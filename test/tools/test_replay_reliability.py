@@ -1,5 +1,4 @@
-"""Replay never loses or half-writes results, and judges frames one at a time (issue 14,
-items 3, 5, 6, 9, 11, 13)."""
+"""Replay never loses or half-writes results, and judges frames one at a time."""
 
 import csv
 import json
