@@ -43,7 +43,7 @@ def is_same_camera(topic: str, other: str) -> bool:
     return topic == other or same_camera_topics(topic) == same_camera_topics(other)
 
 
-def _transport_alias(topic: str, topics: dict[str, tuple[str, int]]) -> str | None:
+def _transport_alias(topic: str, topics: dict[str, tuple[str | None, int]]) -> str | None:
     """The other image_transport name of ``topic`` in a bag that lacks ``topic`` itself,
     when the bag holds it with the type that name implies (compressed: CompressedImage)."""
     raw, compressed = same_camera_topics(topic)

@@ -214,9 +214,9 @@ class OutputLock:
                 break
             os.close(fd)
         self._fd = fd
-        holder = {'command': self.command, 'pid': os.getpid(), 'host': socket.gethostname(),
-                  'started': time.strftime('%Y-%m-%dT%H:%M:%S%z')}
-        data = (json.dumps(holder) + '\n').encode()
+        mine = {'command': self.command, 'pid': os.getpid(), 'host': socket.gethostname(),
+                'started': time.strftime('%Y-%m-%dT%H:%M:%S%z')}
+        data = (json.dumps(mine) + '\n').encode()
         os.ftruncate(fd, 0)
         os.pwrite(fd, data, 0)
         os.fsync(fd)
@@ -260,6 +260,7 @@ class OutputLock:
 
     def _drop(self) -> None:
         fd, self._fd = self._fd, None
+        assert fd is not None, 'only a held lock is dropped'
         try:
             self.path.unlink()  # while still held: a waiting opener retries on the new file
         except FileNotFoundError:

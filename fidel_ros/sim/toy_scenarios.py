@@ -73,7 +73,7 @@ def generate_toy_scenarios(out_dir: str | Path, n_demos: int = 12, n_tests: int 
         cycle = TEST_KINDS if kinds is None else (None, *kinds)
         _check_kinds(cycle[1:])
         test_kinds = [cycle[i % len(cycle)] for i in range(n_tests)]
-        listed = list(cycle[1:])
+        listed = [k for k in cycle[1:] if k is not None]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, episodes = [], []

@@ -1,5 +1,5 @@
-"""build-memory checks before it encodes, and writes a file others can read (issue 21,
-item 6): the split alpha needs (its hint builds), frame sizes from first frames (named), an
+"""build-memory checks before it encodes, and writes a file others can read: the
+split alpha needs (its hint builds), frame sizes from first frames (named), an
 existing memory only with --force, the umask's mode."""
 
 import os

@@ -1,5 +1,5 @@
 """Offline, `<memory topic>/compressed` is the memory's camera under image_transport's
-naming (issue 21, item 7): picked by default when a bag holds only it, accepted by
+naming: picked by default when a bag holds only it, accepted by
 --image-topic without --force-camera."""
 
 import csv

@@ -1,4 +1,4 @@
-"""One `fidel replay` writes an OUT at a time (issue 21, item 5): a second run into the same
+"""One `fidel replay` writes an OUT at a time: a second run into the same
 OUT is refused at once, naming the first, and the first's result stays complete; a crashed
 holder leaves no stale lock."""
 
