@@ -98,8 +98,9 @@ def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -
         min_samples=int(meta.get('min_samples', 1)),
     )
     missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
-               if key not in tensors] + [key for key in ('h_fused', 'fused_scales', 'delta',
-                                                         'folds', 'level_floor') if key not in meta]
+               if key not in tensors]
+    missing += [key for key in ('h_fused', 'fused_scales', 'delta', 'folds', 'level_floor')
+                if key not in meta]
     if missing:
         raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
     delta = meta['delta']
