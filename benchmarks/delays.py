@@ -22,7 +22,8 @@ from fidel_ros.core.conformal import EpisodeScores
 from fidel_ros.core.thresholds import Thresholds
 
 # What each channel of the fused rule measures, for reports.
-CHANNEL_TITLES = {'time': 'visual', 'space': 'space', 'joint': 'joint', 'regress': 'regress'}
+CHANNEL_TITLES = {'time': 'visual', 'place': 'place', 'space': 'space', 'joint': 'joint',
+                  'regress': 'regress'}
 
 
 def fused_channels(thresholds: Thresholds, episode: EpisodeScores,

@@ -1,7 +1,8 @@
 """Scenario study: FIDeL (full and tracked) against two baselines on rendered episodes.
 
 For each scene set (Meta-World via ``fidel sim``, and the toy tabletop with its 'put back'
-failure) it builds and calibrates a memory with ``build_memory_from_sources``, encodes
+failure) it builds and cross-fits a memory with ``fidel_ros.tools.build.cross_fit`` (what
+build-memory does), encodes
 every test episode once and scores it with FIDeL full, FIDeL tracked, the PatchCore-style
 and the PaDiM-style baselines (benchmarks.baselines), at demo speed and time-warped:
 
@@ -49,11 +50,10 @@ from sklearn.metrics import confusion_matrix, precision_recall_curve, roc_auc_sc
 from tqdm import tqdm
 
 from fidel_ros.errors import FidelError
-from fidel_ros.tools.build import build_memory_from_sources, encode_episode, EncodedEpisode
+from fidel_ros.tools.build import cross_fit, encode_episode, EncodedEpisode, MIN_DEMONSTRATIONS
 from fidel_ros.core.choices import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE,
                                     DEFAULT_SEARCH, SEARCHES, THRESHOLD_RULES)
-from fidel_ros.core.calibration import calibrate
-from fidel_ros.core.conformal import EpisodeScores, min_calibration_size, required_demonstrations
+from fidel_ros.core.conformal import EpisodeScores, min_calibration_size
 from fidel_ros.core.thresholds import Thresholds
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
@@ -61,10 +61,9 @@ from fidel_ros.core.backbones import build_encoder
 from fidel_ros.core.encoders import Encoder
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.memory_build import align_to_steps
-from fidel_ros.runtime.pipeline import calibrated_search
 from fidel_ros.core.scoring import Scorer, scorer_for
 from fidel_ros.core.memory_file import save_memory
-from fidel_ros.core.threshold_state import thresholds_from_state
+from fidel_ros.core.threshold_state import calibration_to_state
 from benchmarks.baselines import (padim_scores, patch_bank, patchcore_scores,
                                   phase_steps)
 from benchmarks.delays import (CHANNEL_TITLES, detection_delay, first_alarm, format_share,
@@ -170,6 +169,7 @@ class WarpedScores:
     heatmaps: np.ndarray | None  # (n, P)
     joint_scores: np.ndarray | None = None  # (n,) joint deviation at the aligned step
     regress: np.ndarray | None = None       # (n,) steps behind the furthest step so far
+    place: np.ndarray | None = None         # (n,) same-location deviation
 
 
 def _episode_scores(scorer: Scorer, features: torch.Tensor, joints: np.ndarray | None = None,
@@ -179,13 +179,15 @@ def _episode_scores(scorer: Scorer, features: torch.Tensor, joints: np.ndarray |
                         np.array([f.t_min for f in frames], dtype=np.int64),
                         np.stack([f.heatmap for f in frames]),
                         np.array([f.joint_score for f in frames], dtype=np.float64),
-                        np.array([f.regress for f in frames], dtype=np.float64))
+                        np.array([f.regress for f in frames], dtype=np.float64),
+                        np.array([f.place for f in frames], dtype=np.float64))
 
 
 def _as_episode_scores(result: WarpedScores, name: str = '') -> EpisodeScores:
     assert result.steps is not None and result.heatmaps is not None
     return EpisodeScores(result.scores, result.steps, result.heatmaps, name,
-                         joint_scores=result.joint_scores, regress=result.regress)
+                         joint_scores=result.joint_scores, regress=result.regress,
+                         place_scores=result.place)
 
 
 def score_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, float | None]:
@@ -228,12 +230,12 @@ def _read_kinds(scene_dir: Path) -> dict[str, str]:
 
 
 def auto_alpha(n_demos: int) -> float:
-    """0.1 when the demonstrations give enough E_B episodes for it, else 0.2."""
+    """0.1 when the demonstrations calibrate it, else 0.2."""
     for alpha in (0.1, 0.2):
-        if n_demos >= required_demonstrations(alpha):
+        if n_demos >= max(min_calibration_size(alpha), MIN_DEMONSTRATIONS):
             return alpha
     raise StudyError(f'{n_demos} demonstrations are too few even for alpha 0.2; give at '
-                     f'least {required_demonstrations(0.2)}')
+                     f'least {max(min_calibration_size(0.2), MIN_DEMONSTRATIONS)}')
 
 
 class Study:
@@ -281,38 +283,32 @@ class Study:
         started = clock = time.monotonic()
         task = json.loads((self.scene_dir / 'scenarios.json').read_text()).get(
             'task_description', '')
-        memory, summary = build_memory_from_sources(
-            self.demos, self.encoder, steps=None, alpha=self.alpha,
-            patch_fraction=self.patch_fraction, mask_path=None, seed=self.seed, task=task,
-            progress=self.progress)
-        if memory_path is not None:
-            save_memory(memory, memory_path)
+        by_name = {s.name: s for s in self.demos}
+        encoded = [encode_episode(by_name[name], self.encoder, DEFAULT_IMAGE_TOPIC,
+                                  DEFAULT_JOINT_TOPIC, None) for name in sorted(by_name)]
+        # The memory and its out-of-fold scores exactly as build-memory makes them, once per
+        # search (the folds and the memory are the same; the scores are the search's).
+        fitted = {s: cross_fit(encoded, self.encoder.config, self.encoder.grid, steps=None,
+                               seed=self.seed, search=s, progress=self.progress)
+                  for s in self.searches}
+        memory = fitted['filter'].memory
         clock = self._tick('build_memory_s', clock)
         steps = memory.steps
-        split = memory.metadata['split']
-        by_name = {s.name: s for s in self.demos}
-        demos = {name: self._encode(by_name[name], memory)
-                 for name in split['memory'] + split['calib_a'] + split['calib_b']}
-        pace = int(np.median([len(demos[n].features) for n in split['memory']]))
-        bank = patch_bank([demos[n].features for n in split['memory']], self.bank_size,
-                          self.seed)
-        scorers = {s: scorer_for(memory, search=s) for s in self.searches}
-        calibration = {s: {part: [_as_episode_scores(_episode_scores(
-            scorers[s], demos[n].features, demos[n].joints, demos[n].stamps_ns), n)
-            for n in split[part]] for part in ('calib_a', 'calib_b')} for s in self.searches}
-        thresholds = {s: {} for s in self.searches}
-        n_b = len(split['calib_b'])
+        demos = {e.name: memory.reduce(e) for e in encoded}
+        pace = int(np.median([len(e.features) for e in demos.values()]))
+        bank = patch_bank([e.features for e in demos.values()], self.bank_size, self.seed)
+        scorers = {s: scorer_for(fitted[s].memory) for s in self.searches}
+        thresholds: dict[str, dict[float, Thresholds]] = {s: {} for s in self.searches}
         for s in self.searches:
             for alpha in sorted({*SWEEP_ALPHAS, self.alpha}):
-                if min_calibration_size(alpha) <= n_b:
-                    thresholds[s][alpha] = calibrate(
-                        calibration[s]['calib_a'], calibration[s]['calib_b'], steps, alpha,
-                        patch_fraction=self.patch_fraction)
-        stored = thresholds_from_state(memory.calibration, memory.calibration_meta)
-        default = calibrated_search(memory)
-        consistent = bool(np.isclose(stored.h_time, thresholds[default][self.alpha].h_time)
-                          and np.isclose(stored.h_space,
-                                         thresholds[default][self.alpha].h_space))
+                if min_calibration_size(alpha) <= len(demos):
+                    thresholds[s][alpha] = fitted[s].calibrate(
+                        alpha, patch_fraction=self.patch_fraction)[0]
+        if memory_path is not None:
+            memory.calibration, memory.calibration_meta = calibration_to_state(
+                *fitted['filter'].calibrate(self.alpha, patch_fraction=self.patch_fraction))
+            memory.metadata['task'] = task
+            save_memory(memory, memory_path)
         clock = self._tick('calibration_s', clock)
 
         tests = []
@@ -349,14 +345,13 @@ class Study:
             'patch_fraction': self.patch_fraction, 'seed': self.seed,
             'memory': {'steps': steps, 'grid': list(memory.grid),
                        'feature_dim': memory.feature_dim, 'encoder': self.encoder.name,
-                       'split': {k: len(v) for k, v in split.items()}, 'pace_frames': pace,
-                       'bank_patches': int(len(bank)),
-                       'stored_thresholds_match_recalibration': consistent},
+                       'demonstrations': len(demos),
+                       'folds': len(set(fitted['filter'].folds)), 'pace_frames': pace,
+                       'bank_patches': int(len(bank))},
             'episodes': {kind: {'count': sum(t.kind == kind for t in tests),
                                 'mean_frames': float(np.mean([len(t.anomaly) for t in tests
                                                               if t.kind == kind]))}
                          for kind in sorted({t.kind for t in tests})},
-            'build_summary': {k: v for k, v in summary.items() if k != 'thresholds'},
         }
         report['frame_metrics'] = self._frame_metrics(tests, results)
         report['rule_metrics'] = self._rule_metrics(tests, results, thresholds)
@@ -405,7 +400,8 @@ class Study:
                 steps = full.steps[index]
                 out[warp]['fidel_full'] = WarpedScores(
                     full.scores[index], steps, full.heatmaps[index], full.joint_scores[index],
-                    (np.maximum.accumulate(steps) - steps).astype(np.float64))
+                    (np.maximum.accumulate(steps) - steps).astype(np.float64),
+                    None if full.place is None else full.place[index])
         return out
 
     def _groups(self, tests: list[TestEpisode]) -> dict[str, list[TestEpisode]]:
@@ -636,13 +632,13 @@ def _decision_sides(report: dict[str, Any]) -> list[str]:
 def format_report(title: str, report: dict[str, Any]) -> str:
     """Markdown tables of one scene set's report."""
     memory = report['memory']
-    split = memory['split']
     episodes = ', '.join(f"{kind} {e['count']} ({e['mean_frames']:.0f} frames)"
                          for kind, e in report['episodes'].items())
     lines = [f'### {title}', '',
              f"Memory T={memory['steps']} steps, grid {memory['grid'][0]}x{memory['grid'][1]}, "
-             f"F={memory['feature_dim']} ({memory['encoder']}); split memory {split['memory']}"
-             f" / E_A {split['calib_a']} / E_B {split['calib_b']}; alpha {report['alpha']}, "
+             f"F={memory['feature_dim']} ({memory['encoder']}); {memory['demonstrations']} "
+             f"demonstrations, calibration cross-fitted over {memory['folds']} folds; "
+             f"alpha {report['alpha']}, "
              f"patch fraction {report['patch_fraction']}; PatchCore bank "
              f"{memory['bank_patches']} patches; demo pace {memory['pace_frames']} frames.",
              f'Test episodes: {episodes}.',
@@ -806,7 +802,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help='Meta-World test episodes per anomaly kind ('
                              + ', '.join(METAWORLD_ANOMALY_KINDS) + ')')
     parser.add_argument('--size', type=int, default=128, help='image size in pixels')
-    parser.add_argument('--seed', type=int, default=0, help='scenario and split seed')
+    parser.add_argument('--seed', type=int, default=0, help='scenario and fold seed')
     parser.add_argument('--toy-demos', type=int, default=36, help='toy demonstrations')
     parser.add_argument('--toy-tests', type=int, default=32, help='toy test episodes')
     parser.add_argument('--toy-nominal', type=int, default=None,

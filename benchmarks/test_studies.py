@@ -191,7 +191,13 @@ def test_study_on_tiny_toy_scenes(tmp_path):
     report = Study(tmp_path, build_encoder('random-resnet', input_size=32), alpha=0.5,
                    bank_size=200, progress=False).run(tmp_path / 'memory.safetensors')
     assert (tmp_path / 'memory.safetensors').is_file()
-    assert report['memory']['stored_thresholds_match_recalibration']
+    from fidel_ros.core.memory_file import load_memory
+    from fidel_ros.core.threshold_state import calibration_from_state
+    saved = load_memory(tmp_path / 'memory.safetensors')
+    thresholds, _ = calibration_from_state(saved.calibration, saved.calibration_meta)
+    memory = report['memory']
+    assert (thresholds.n_b, thresholds.folds) == (4, 4)
+    assert (memory['demonstrations'], memory['folds']) == (4, 4)
     assert set(report['frame_metrics']) == set(WARPS)
     kinds = set(report['frame_metrics']['1x'])
     assert kinds == {'foreign_object', 'light_change', 'displaced_object', 'put_back', 'all',

@@ -162,17 +162,24 @@ def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thre
     time_mean, time_rho = _step_model(scores[:, None], t_min,
                                       level_floor=settings.level_floor, **model)
     space_mean, space_rho = _step_model(heatmaps, t_min, **model)
+    # The Gaussian baseline: mean + z_(1 - alpha) std per step, the std as measured.
+    g_mean, g_std = _step_model(scores[:, None], t_min, **model)
     z_alpha = NormalDist().inv_cdf(1 - settings.alpha)
     models = Thresholds(
         alpha=settings.alpha, patch_fraction=settings.patch_fraction, steps=settings.steps,
         time_mean=time_mean[:, 0], time_rho=time_rho[:, 0], h_time=math.inf,
         space_mean=space_mean, space_rho=space_rho, mask=settings.mask, h_space=math.inf,
-        gaussian_upper=(time_mean + z_alpha * time_rho)[:, 0],
+        gaussian_upper=(g_mean + z_alpha * g_std)[:, 0],
         global_threshold=float(np.quantile(scores, 1 - settings.alpha)),
         time_stats_b=np.zeros(0), space_stats_b=np.zeros((0, int(settings.mask.sum()))),
         n_a=len(episodes), n_b=0, smooth_steps=settings.smooth_steps,
         rho_floor_rel=settings.rho_floor_rel, min_samples=settings.min_samples,
         level_floor=settings.level_floor)
+    places = [e.place_scores for e in episodes]
+    if all(p is not None for p in places):
+        place_mean, place_rho = _step_model(np.concatenate(places)[:, None], t_min,
+                                            level_floor=settings.level_floor, **model)
+        models = replace(models, place_mean=place_mean[:, 0], place_rho=place_rho[:, 0])
     # The joint deviation gets a per-step model of its own when every frame has joints.
     joints = [e.joint_scores for e in episodes]
     if all(j is not None and np.isfinite(j).all() for j in joints):

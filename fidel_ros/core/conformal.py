@@ -33,7 +33,8 @@ class ScoreError(CoreError, ValueError):
 @dataclass
 class EpisodeScores:
     """Per-frame scorer outputs of one episode: D_A (N,), t_min (N,), heatmaps (N, P) and
-    optionally the joint deviation at t_min (N,; NaN for a frame scored without joints)."""
+    optionally the joint deviation at t_min (N,; NaN for a frame scored without joints),
+    the steps gone back (N,) and the place deviation (N,)."""
 
     scores: np.ndarray
     t_min: np.ndarray
@@ -41,6 +42,7 @@ class EpisodeScores:
     name: str = ''
     joint_scores: np.ndarray | None = None
     regress: np.ndarray | None = None
+    place_scores: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         label = f'episode {self.name!r}' if self.name else 'episode'
@@ -83,6 +85,12 @@ class EpisodeScores:
                 raise ScoreError(f'{label}: regress must have shape {scores.shape}, finite '
                                  'and >= 0 (steps the alignment went back)')
             self.regress = regress
+        if self.place_scores is not None:
+            place = np.asarray(self.place_scores, dtype=np.float64)
+            if place.shape != scores.shape or not np.isfinite(place).all():
+                raise ScoreError(f'{label}: place scores must have shape {scores.shape} and be '
+                                 'finite')
+            self.place_scores = place
         self.scores, self.t_min, self.heatmaps = scores, t_min, heatmaps
 
     def __len__(self) -> int:

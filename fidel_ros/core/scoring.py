@@ -49,6 +49,8 @@ STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'ba
                    'lost_ratio', 'reacquire_interval', 'joint_prior', 'joint_window')
 # Half-width of the phase window of the joint deviation, as a fraction of the memory steps.
 JOINT_WINDOW_REL = 0.12
+# Share of the patches whose same-location costs make the place deviation.
+PLACE_PATCHES_REL = 0.05
 # Longest gap between two scored frames that the filter treats as elapsed time; a longer
 # one (a stalled camera, stamps from another clock) counts as this much.
 MAX_ELAPSED_S = 10.0
@@ -76,6 +78,7 @@ class FrameScore:
     surprise: float = math.nan    # filter: -log predictive likelihood of the frame
     speed: float = math.nan       # filter: posterior mean speed (x the demos' pace)
     regress: float = 0.0          # steps behind the furthest step of the episode so far
+    place: float = math.nan       # mean of the largest same-location patch costs
 
 
 @dataclass
@@ -289,6 +292,7 @@ class Scorer:
         t_min = int(np.nanargmin(result.objective))
         cost_t = self._costs(query, np.array([t_min]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
+        place = place_deviation(cost_t)
         score = float(result.costs[t_min])
         self._update_track(track, t_min, score, mode, result.warm, elapsed)
         return FrameScore(
@@ -296,7 +300,7 @@ class Scorer:
             heatmap=heatmap, step_costs=result.costs,
             joint_score=self.joint_deviation(joints, t_min),
             n_steps_evaluated=int(np.isfinite(result.costs).sum()), mode=mode,
-            epsilon=result.epsilon, n_iter=result.n_iter)
+            epsilon=result.epsilon, n_iter=result.n_iter, place=place)
 
     def _elapsed_seconds(self, elapsed: int, elapsed_s: float | None) -> float:
         if elapsed_s is not None and math.isfinite(elapsed_s) and elapsed_s > 0:
@@ -323,13 +327,14 @@ class Scorer:
         self._filter_warm = {**self._filter_warm, **result.warm}
         cost_t = self._costs(query, np.array([step]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
+        place = place_deviation(cost_t)
         joint_score = self.joint_deviation(joints, step) if use_joints else math.nan
         return FrameScore(
             score=float(result.costs[step]), t_min=step,
             progress=step / max(self.steps - 1, 1), heatmap=heatmap,
             step_costs=result.costs, joint_score=joint_score, n_steps_evaluated=1,
             mode='filter', epsilon=result.epsilon, n_iter=result.n_iter,
-            spread=belief.spread, surprise=belief.surprise, speed=belief.speed)
+            spread=belief.spread, surprise=belief.surprise, speed=belief.speed, place=place)
 
     def _visual_evidence(self, query: torch.Tensor, beam: np.ndarray) -> np.ndarray:
         """Softmin of the transport lower bound over the beam: a cost ``visual_temperature``
@@ -464,6 +469,19 @@ class Scorer:
         cached = np.array(sorted(warm))
         nearest = [int(cached[np.argmin(np.abs(cached - step))]) for step in steps]
         return torch.stack([warm[step] for step in nearest]) / epsilon
+
+
+def place_deviation(cost: torch.Tensor) -> float:
+    """Where things are: the mean of the largest ``PLACE_PATCHES_REL`` of the costs between
+    each query patch and the memory's patch at the same place (the ground cost's diagonal).
+
+    Transport matches any patch with any patch, so an object knocked or carried elsewhere in
+    the image costs little as long as something like it is somewhere; at the same place it
+    is a large deviation twice (where it went, where it should be).
+    """
+    diagonal = torch.diagonal(cost)
+    count = max(1, int(round(PLACE_PATCHES_REL * diagonal.numel())))
+    return float(torch.topk(diagonal, count).values.mean())
 
 
 def default_joint_window(steps: int) -> int:

@@ -31,6 +31,8 @@ def thresholds_to_state(thresholds: Thresholds) -> tuple[dict[str, np.ndarray], 
         'joint.mean': thresholds.joint_mean,
         'joint.rho': thresholds.joint_rho,
         'fused.stats_b': thresholds.fused_stats_b,
+        'place.mean': thresholds.place_mean,
+        'place.rho': thresholds.place_rho,
     }
     tensors = {key: np.ascontiguousarray(value) for key, value in tensors.items()}
     meta = {
@@ -97,8 +99,8 @@ def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -
         rho_floor_rel=float(meta['rho_floor_rel']),
         min_samples=int(meta.get('min_samples', 1)),
     )
-    missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b')
-               if key not in tensors]
+    missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b', 'place.mean',
+                               'place.rho') if key not in tensors]
     missing += [key for key in ('h_fused', 'fused_scales', 'delta', 'folds', 'level_floor')
                 if key not in meta]
     if missing:
@@ -111,6 +113,8 @@ def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -
         fused_scales=_read_scales(meta['fused_scales'], fix),
         joint_mean=np.asarray(tensors['joint.mean'], np.float64),
         joint_rho=np.asarray(tensors['joint.rho'], np.float64),
+        place_mean=np.asarray(tensors['place.mean'], np.float64),
+        place_rho=np.asarray(tensors['place.rho'], np.float64),
         fused_stats_b=np.asarray(tensors['fused.stats_b'], np.float64),
         delta=None if delta is None else float(delta), folds=int(meta['folds']),
         level_floor=float(meta['level_floor']))
@@ -123,6 +127,8 @@ def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -
         and thresholds.space_stats_b.shape == (thresholds.n_b, thresholds.n_watched)
         and thresholds.joint_mean.shape == thresholds.joint_rho.shape
         and thresholds.joint_mean.shape in ((0,), (steps,))
+        and thresholds.place_mean.shape == thresholds.place_rho.shape
+        and thresholds.place_mean.shape in ((0,), (steps,))
         and thresholds.fused_stats_b.shape == (thresholds.n_b,))
     if not shapes_ok:
         raise CalibrationError(f'calibration arrays have inconsistent shapes; {fix}')
@@ -144,7 +150,8 @@ def _check_state_values(t: Thresholds, fix: str) -> None:
     for name, values in (('time.mean', t.time_mean), ('space.mean', t.space_mean)):
         if not np.isfinite(values).all():
             problems.append(f'{name} holds NaN or infinite values')
-    for name, values in (('time.rho', t.time_rho), ('space.rho', t.space_rho)):
+    for name, values in (('time.rho', t.time_rho), ('space.rho', t.space_rho),
+                         ('joint.rho', t.joint_rho), ('place.rho', t.place_rho)):
         if not (np.isfinite(values) & (values > 0)).all():
             problems.append(f'{name} must be finite and > 0')
     for name, values in (('gaussian.upper', t.gaussian_upper),

@@ -18,8 +18,8 @@ from fidel_ros.core.conformal import (band_quantile, check_fraction, EpisodeScor
 # 5 % of the memory steps (at least 2): a robot that pauses makes the alignment wobble
 # back by a step or two (measured on Meta-World, docs/benchmarks.md), a task put back
 # where it started by a third of the task or more.
-FUSED_CHANNELS = ('time', 'joint', 'regress')
-FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'joint': 0.5, 'regress': 2.0}
+FUSED_CHANNELS = ('time', 'place', 'joint', 'regress')
+FUSED_SCALE_FLOORS = {'time': 0.5, 'space': 0.5, 'place': 0.5, 'joint': 0.5, 'regress': 2.0}
 REGRESS_FLOOR_REL = 0.05
 
 
@@ -111,6 +111,9 @@ class Thresholds:
     fused_stats_b: np.ndarray = field(default_factory=lambda: np.zeros(0))
     # None: the bands hold marginally; else training-conditionally at this delta.
     delta: float | None = None
+    # The place deviation's per-step mean and spread (T,) (empty: not calibrated).
+    place_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    place_rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
     # Cross-fitted calibration: the number of folds (0: a split into E_A and E_B).
     folds: int = 0
     # The visual and joint spreads are floored at this fraction of their level.
@@ -151,14 +154,17 @@ class Thresholds:
         return replace(self, patch_fraction=fraction, h_space=h_space)
 
     def decide(self, score: float, t_min: int, heatmap: np.ndarray,
-               joint_score: float = math.nan, regress: float = 0.0) -> FrameDecisions:
+               joint_score: float = math.nan, regress: float = 0.0,
+               place_score: float | None = None) -> FrameDecisions:
         """Decisions of all rules for one frame."""
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
             raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
         frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([t_min]),
                               heatmap[None, :], joint_scores=np.array([joint_score]),
-                              regress=np.array([regress]))
+                              regress=np.array([regress]),
+                              place_scores=None if place_score is None
+                              else np.array([place_score]))
         return self.decide_episode(frame)[0]
 
     def rule_score(self, rule: str, decision: FrameDecisions, score: float,
@@ -215,9 +221,13 @@ class Thresholds:
     def _channels(self, episode: EpisodeScores, time_stat: np.ndarray,
                   space_stat: np.ndarray) -> dict[str, np.ndarray]:
         """The fused rule's evidence per frame: the CP-time and CP-space statistics, the
-        joint deviation at t_min normalised by its per-step model (NaN without joints), and
-        how many steps the alignment went back from the furthest it had reached."""
+        place and joint deviations at t_min normalised by their per-step models (the joint
+        one NaN without joints), and how many steps the alignment went back from the
+        furthest it had reached."""
         channels = {'time': time_stat, 'space': space_stat}
+        if self.place_mean.size and episode.place_scores is not None:
+            t = episode.t_min
+            channels['place'] = (episode.place_scores - self.place_mean[t]) / self.place_rho[t]
         if self.has_joints and episode.joint_scores is not None:
             t = episode.t_min
             channels['joint'] = (episode.joint_scores - self.joint_mean[t]) / self.joint_rho[t]

@@ -38,7 +38,7 @@ BASE_COLUMNS: tuple[str, ...] = (
 EXTRA_COLUMNS: tuple[str, ...] = (
     'anomaly_global_quantile', 'mean', 'joint_score', 'vlm_verdict', 'vlm_explanation',
     'latency_ms', 'anomaly_cp_fused', 'transport_cost', 'rule', 'phase_spread', 'regress',
-    'vlm_difference',
+    'vlm_difference', 'place_score',
 )
 RESULT_COLUMNS: tuple[str, ...] = BASE_COLUMNS + EXTRA_COLUMNS
 RULE_COLUMNS: tuple[str, ...] = (
@@ -409,7 +409,8 @@ def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, A
         transport_cost_mean=float(result.mean), memory_step=int(result.t_min),
         progress=float(result.progress), patch_fraction=float(result.patch_fraction),
         patch_fraction_threshold=float(result.patch_fraction_threshold),
-        joint_score=float(result.joint_score), elapsed_s=float(elapsed_s),
+        joint_score=float(result.joint_score), place_score=float(result.place_score),
+        elapsed_s=float(elapsed_s),
         anomaly=bool(result.anomaly), anomaly_cp_fused=bool(result.anomaly_cp_fused),
         anomaly_cp_time=bool(result.anomaly_cp_time),
         anomaly_cp_space=bool(result.anomaly_cp_space),

@@ -66,6 +66,7 @@ class FrameResult:
     score_s: float
     phase_spread: float = math.nan  # filter: posterior std of the aligned step (steps)
     regress: float = 0.0            # steps the alignment went back from its furthest
+    place_score: float = math.nan   # same-location deviation (largest patch costs)
 
 
 class OnlinePipeline:
@@ -190,7 +191,7 @@ class OnlinePipeline:
                                   elapsed_s=elapsed_s)
         thresholds = self.thresholds_for(joints)
         decision = thresholds.decide(frame.score, frame.t_min, frame.heatmap,
-                                     frame.joint_score, frame.regress)
+                                     frame.joint_score, frame.regress, frame.place)
         raw = decision.flag(self.threshold_rule)
         statistic, threshold = thresholds.rule_score(self.threshold_rule, decision,
                                                      frame.score, frame.t_min)
@@ -203,6 +204,7 @@ class OnlinePipeline:
             patch_fraction=decision.patch_fraction,
             patch_fraction_threshold=self.thresholds.patch_fraction,
             joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
+            place_score=frame.place,
             anomaly=anomaly,
             anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
             anomaly_cp_fused=decision.cp_fused,

@@ -138,7 +138,8 @@ def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode,
                          heatmaps=np.stack([f.heatmap for f in frames]).astype(np.float32),
                          name=episode.name,
                          joint_scores=np.array([f.joint_score for f in frames], np.float64),
-                         regress=np.array([f.regress for f in frames], np.float64))
+                         regress=np.array([f.regress for f in frames], np.float64),
+                         place_scores=np.array([f.place for f in frames], np.float64))
 
 
 def alignment_signals(episodes: list[EncodedEpisode]) -> tuple[list[np.ndarray], str]:

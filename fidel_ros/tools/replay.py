@@ -71,7 +71,7 @@ def _row(episode: str, index: int, decision: Decision) -> dict:
         'mean': result.mean, 'joint_score': result.joint_score,
         'transport_cost': result.transport_cost, 'rule': result.rule,
         'phase_spread': result.phase_spread, 'regress': result.regress,
-        'anomaly_cp_fused': result.anomaly_cp_fused,
+        'place_score': result.place_score, 'anomaly_cp_fused': result.anomaly_cp_fused,
         'vlm_verdict': verdict.verdict if verdict else '',
         'vlm_explanation': verdict.explanation if verdict else '',
         'vlm_difference': verdict.difference if verdict else '',

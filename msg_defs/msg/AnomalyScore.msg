@@ -9,9 +9,9 @@ std_msgs/Header header
 string rule
 # The anomaly score of the active rule and its threshold for this frame: the rule flags the
 # frame when score > threshold (the same `score` as in fidel replay's scores.csv). The
-# conformal rules: cp_fused the largest of its channels (visual deviation, joint deviation,
-# steps gone back), each in units of its calibrated scale; cp_time the normalised transport
-# cost; cp_space the k-th largest normalised patch deviation (k from
+# conformal rules: cp_fused the largest of its channels (visual deviation, place
+# deviation, joint deviation, steps gone back), each in units of its calibrated scale;
+# cp_time the normalised transport cost; cp_space the k-th largest normalised patch deviation (k from
 # patch_fraction_threshold); all against the calibrated band width h. gaussian and
 # global_quantile: transport_cost against its bound (cost units).
 float32 score
@@ -27,9 +27,13 @@ float32 progress
 # and the fraction above which cp_space flags the frame.
 float32 patch_fraction
 float32 patch_fraction_threshold
-# Normalised distance of the joint state to the demonstrations' joint state at the matched
-# step (standard deviations); NaN when the frame had no joint state within joint_slop_s.
+# Normalised distance of the joint state to the demonstrations' joints near the matched
+# step (per joint the smallest over the steps within the memory's joint_window, RMS over
+# joints, in standard deviations); NaN when the frame had no usable joint state.
 float32 joint_score
+# Where things are: the mean of the largest same-location patch costs at the matched step
+# (cost units), the fused rule's place channel before its calibration.
+float32 place_score
 # Seconds of camera time since the previously scored frame (header stamp difference).
 float32 elapsed_s
 # Decision of the active rule, after debouncing.

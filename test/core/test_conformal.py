@@ -133,6 +133,7 @@ def test_calibration_statistics(task_and_calib):
     assert th.global_threshold == pytest.approx(np.quantile(scores, 0.9))
     z = NormalDist().inv_cdf(0.9)
     assert th.gaussian_upper[step] == pytest.approx(th.time_mean[step] + z * th.time_rho[step])
+    # (with level_floor 0 the Gaussian's std is CP-time's rho; with it, the std as measured)
     # Per-step statistics come from E_A only.
     other = calibrate(a, calib[:10] + b[10:], task.steps, 0.1, smooth_steps=0,
                       rho_floor_rel=0.0, level_floor=0.0)
