@@ -257,7 +257,7 @@ def test_study_reports_both_sides_of_the_decision(tmp_path):
             assert r['onset'] is not None and r['period_s'] == pytest.approx(0.1)
             if r['delay_frames'] is not None:
                 assert r['first_alarm_after_onset'] == r['onset'] + r['delay_frames']
-                assert r['channel'] in ('time', 'joint', 'regress', 'space')
+                assert r['channel'] in ('time', 'place', 'joint', 'regress', 'space')
     text = format_report('tiny', report)
     assert 'Nominal episodes alarmed by the default detector' in text
     assert 'Detection delay of the default detector' in text
