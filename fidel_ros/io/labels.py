@@ -3,6 +3,11 @@
 ``episode`` is the episode name (bag directory name or file stem), ``frame`` the 0-based
 index of the image message in the episode, ``anomaly`` and ``failure`` 0 or 1. The
 ``failure`` column may be left out; failure metrics are then not computed.
+
+Two optional per-episode columns, as `fidel sim` and the toy scenes write them: ``kind``
+(the episode's anomaly kind, or a nominal kind such as ``nominal`` or ``slower``) and
+``onset`` (the labelled onset frame, -1 or empty: none). Every row of an episode must give
+the same value.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ class EpisodeLabels:
     frames: np.ndarray            # (n,) int64
     anomaly: np.ndarray           # (n,) int8, 0/1
     failure: np.ndarray | None    # (n,) int8, 0/1; None without a failure column
+    kind: str | None = None       # the kind column's value; None without one (or empty)
+    onset: int | None = None      # the onset column's value if >= 0; else None
 
     def __len__(self) -> int:
         return int(self.frames.size)
@@ -42,6 +49,29 @@ def _binary(value: str, column: str, path: Path, line: int) -> int:
     if text not in ('0', '1'):
         raise LabelsError(f'{path}:{line}: column {column!r} must be 0 or 1, got {value!r}')
     return int(text)
+
+
+def _onset(value: str, path: Path, line: int) -> int | None:
+    text = value.strip()
+    if not text:
+        return None
+    try:
+        onset = int(text)
+    except ValueError:
+        raise LabelsError(f'{path}:{line}: column \'onset\' must be a frame index (-1: '
+                          f'none), got {value!r}') from None
+    return onset if onset >= 0 else None
+
+
+def _episode_value(seen: dict[str, tuple[Any, int]], episode: str, value: Any,
+                   column: str, path: Path, line: int) -> None:
+    """Record an episode's per-episode column value; every row must give the same."""
+    if episode not in seen:
+        seen[episode] = (value, line)
+    elif seen[episode][0] != value:
+        first, first_line = seen[episode]
+        raise LabelsError(f'{path}:{line}: episode {episode!r} has {column} {value!r} here '
+                          f'but {first!r} on line {first_line}; {column} is per episode')
 
 
 def read_labels(path: str | Path) -> dict[str, EpisodeLabels]:
@@ -62,6 +92,9 @@ def read_labels(path: str | Path) -> dict[str, EpisodeLabels]:
                 f'{",".join(header) or "none"}')
         reader.fieldnames = header
         has_failure = 'failure' in header
+        has_kind, has_onset = 'kind' in header, 'onset' in header
+        kinds: dict[str, tuple[Any, int]] = {}
+        onsets: dict[str, tuple[Any, int]] = {}
         seen: dict[tuple[str, int], int] = {}
         for row in reader:
             line = reader.line_num
@@ -82,6 +115,12 @@ def read_labels(path: str | Path) -> dict[str, EpisodeLabels]:
             anomaly = _binary(row.get('anomaly') or '', 'anomaly', path, line)
             failure = _binary(row.get('failure') or '', 'failure', path, line) \
                 if has_failure else 0
+            if has_kind:
+                _episode_value(kinds, episode, (row.get('kind') or '').strip() or None,
+                               'kind', path, line)
+            if has_onset:
+                _episode_value(onsets, episode, _onset(row.get('onset') or '', path, line),
+                               'onset', path, line)
             rows.setdefault(episode, []).append((frame, anomaly, failure))
     if not rows:
         raise LabelsError(f'{path}: no label rows')
@@ -91,7 +130,9 @@ def read_labels(path: str | Path) -> dict[str, EpisodeLabels]:
         array = np.array(items, dtype=np.int64)
         labels[episode] = EpisodeLabels(
             frames=array[:, 0], anomaly=array[:, 1].astype(np.int8),
-            failure=array[:, 2].astype(np.int8) if has_failure else None)
+            failure=array[:, 2].astype(np.int8) if has_failure else None,
+            kind=kinds[episode][0] if episode in kinds else None,
+            onset=onsets[episode][0] if episode in onsets else None)
     return labels
 
 

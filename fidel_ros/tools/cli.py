@@ -277,9 +277,15 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         'evaluate', help="score replay results against labels (the paper's protocol)",
         description='AUROC and F1 at the optimal threshold of the raw score; TPR, TNR, '
                     'balanced and weighted accuracy per threshold rule; the same end to end '
-                    'against failure labels; overall and per episode.')
+                    'against failure labels; overall and per episode. Beside them, per '
+                    'episode kind: detection delays from the labelled onset to the first '
+                    'alarm (median and 90th percentile, frames and seconds; detected, '
+                    'missed, alarmed before onset) and the share of nominal episodes that '
+                    'alarm; the same for the latched failure flag.')
     p.add_argument('results', metavar='OUT', help='output folder of fidel replay (or a CSV)')
-    p.add_argument('--labels', required=True, help='labels CSV: episode,frame,anomaly,failure')
+    p.add_argument('--labels', required=True,
+                   help='labels CSV: episode,frame,anomaly[,failure][,kind][,onset] (kind and '
+                        'onset as fidel sim writes them: per episode)')
     p.add_argument('--json', default=None, metavar='FILE',
                    help='also write the report as JSON (default: OUT/evaluation.json)')
     p.add_argument('--allow-incomplete', action='store_true',

@@ -11,6 +11,26 @@
   compensates for anomalies being rare; this is our reading of the paper's definition.
 - All overall and per episode. A metric that is undefined (one class only, no frames) is
   None with a reason. Label and result rows that do not match are counted and listed.
+- Both sides of the decision, per episode kind (the labels' ``kind`` column; without it
+  one group, ``all``), in ``report['detection']``:
+
+  - ``anomaly``: the active rule's decision (the ``anomaly`` column, debounced) on the
+    anomalous episodes (those with a frame labelled anomaly=1): how many were detected (an
+    alarm at or after the onset), missed (none from the onset on) and alarmed before the
+    onset (a false alarm inside an anomalous episode; its delay is still measured from the
+    onset), and the detection delay from the onset to the first alarm at or after it,
+    median and 90th percentile (linear interpolation) over the detected episodes, in
+    frames and in seconds (``stamp_ns`` of that alarm minus ``stamp_ns`` of the onset
+    frame). The onset is the labels' ``onset`` column where it gives one (>= 0), else the
+    first frame labelled anomaly=1. On the nominal episodes (no frame labelled anomalous:
+    ``nominal`` and the nominal kinds such as ``slower``): the share that alarm at all,
+    with its binomial standard error.
+  - ``failure`` (with a failure column): the same for the latched ``failure`` flag against
+    the failure labels (onset: the first frame labelled failure=1); its other side is the
+    share of episodes without a labelled failure that flag one.
+
+  Alarms are read from every result row of a labelled episode (a row without a label
+  still stopped the robot).
 """
 
 from __future__ import annotations
@@ -30,6 +50,10 @@ from fidel_ros.io.results import (incomplete_episodes, read_manifest, ResultsErr
                                   RULE_COLUMNS, read_results)
 
 MAX_EXAMPLES = 20
+# The group of every episode when the labels have no kind column; of an episode whose kind
+# is empty when they have one.
+ALL_KINDS = 'all'
+NO_KIND = '(no kind)'
 
 
 def _score_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, Any]:
@@ -202,6 +226,145 @@ def _episode_lengths(columns: dict[str, np.ndarray], manifest: dict | None) -> d
     return lengths
 
 
+def _stamp_at(frames: np.ndarray, stamps: np.ndarray, frame: int) -> float | None:
+    """stamp_ns of ``frame``: its row's, else interpolated linearly between the rows around
+    it (a frame without a row); None outside the rows or without stamps."""
+    hit = np.flatnonzero(frames == frame)
+    if hit.size:
+        value = float(stamps[hit[0]])
+        return value if math.isfinite(value) else None
+    known = np.isfinite(stamps)
+    f, t = frames[known], stamps[known]
+    if f.size < 2 or frame < f[0] or frame > f[-1]:
+        return None
+    return float(np.interp(frame, f, t))
+
+
+def _alarm_timing(frames: np.ndarray, stamps: np.ndarray, flags: np.ndarray,
+                  onset: int | None) -> dict[str, Any]:
+    """One episode's alarms (rows sorted by frame) against its onset (None: no onset)."""
+    alarms = np.flatnonzero(flags == 1)
+    first = int(frames[alarms[0]]) if alarms.size else None
+    out: dict[str, Any] = {'onset': onset, 'alarmed': first is not None, 'first_alarm': first,
+                           'first_alarm_after_onset': None, 'alarmed_before_onset': None,
+                           'delay_frames': None, 'delay_s': None}
+    if onset is None:
+        return out
+    after = alarms[frames[alarms] >= onset]
+    out['alarmed_before_onset'] = first is not None and first < onset
+    if after.size:
+        row = int(after[0])
+        out['first_alarm_after_onset'] = int(frames[row])
+        out['delay_frames'] = int(frames[row]) - onset
+        start, stamp = _stamp_at(frames, stamps, onset), float(stamps[row])
+        if start is not None and math.isfinite(stamp):
+            out['delay_s'] = (stamp - start) / 1e9
+    return out
+
+
+def share(hits: int, n: int) -> dict[str, Any]:
+    """hits / n with its binomial standard error sqrt(p (1 - p) / n) (None: n = 0)."""
+    p = hits / n if n else None
+    return {'hits': int(hits), 'n': int(n), 'share': p,
+            'se': math.sqrt(p * (1.0 - p) / n) if p is not None else None}
+
+
+def format_share(s: dict[str, Any]) -> str:
+    """'3/50 = 0.06 ± 0.03'."""
+    if not s['n']:
+        return '–'
+    return f"{s['hits']}/{s['n']} = {s['share']:.2f} ± {s['se']:.2f}"
+
+
+def _delay_summary(timings: list[dict[str, Any]]) -> dict[str, Any]:
+    """Counts and delay percentiles of a group of episodes with an onset."""
+    frames = [t['delay_frames'] for t in timings if t['delay_frames'] is not None]
+    seconds = [t['delay_s'] for t in timings if t['delay_s'] is not None]
+    out: dict[str, Any] = {
+        'episodes': len(timings), 'detected': len(frames), 'missed': len(timings) - len(frames),
+        'alarmed_before_onset': sum(bool(t['alarmed_before_onset']) for t in timings)}
+    for key, q in (('median', 50), ('p90', 90)):
+        out[f'{key}_frames'] = float(np.percentile(frames, q)) if frames else None
+        out[f'{key}_s'] = float(np.percentile(seconds, q)) if seconds else None
+    out['detected_without_seconds'] = len(frames) - len(seconds)
+    return out
+
+
+def _kind_order(kind: str) -> tuple[bool, str]:
+    return kind != 'nominal', kind
+
+
+def _side(timings: dict[str, dict[str, Any]], kinds: dict[str, str],
+          flags: str, labels: str) -> dict[str, Any]:
+    """Per kind and over all: delays of the episodes with an onset, the share of the others
+    that alarm."""
+    with_onset: dict[str, list[dict[str, Any]]] = {}
+    without: dict[str, list[bool]] = {}
+    for name, t in timings.items():
+        if t['onset'] is not None:
+            with_onset.setdefault(kinds[name], []).append(t)
+        else:
+            without.setdefault(kinds[name], []).append(t['alarmed'])
+    everyone = [t for group in with_onset.values() for t in group]
+    alarmed = [a for group in without.values() for a in group]
+    return {
+        'flags': flags, 'labels': labels,
+        'delays': {'kinds': {k: _delay_summary(with_onset[k])
+                             for k in sorted(with_onset, key=_kind_order)},
+                   'all': _delay_summary(everyone)},
+        'false_alarms': {'kinds': {k: share(sum(without[k]), len(without[k]))
+                                   for k in sorted(without, key=_kind_order)},
+                         'all': share(sum(alarmed), len(alarmed))},
+    }
+
+
+def _detection(columns: dict[str, np.ndarray], labels: dict[str, EpisodeLabels]
+               ) -> dict[str, Any]:
+    """Both sides of the decision per kind: detection delays on the episodes with an onset,
+    the share of the others that alarm; for the anomaly and for the failure labels."""
+    names = columns['episode'].astype(str)
+    rows: dict[str, list[int]] = {}
+    for i, name in enumerate(names.tolist()):
+        if name in labels:
+            rows.setdefault(name, []).append(i)
+    has_kind = any(lab.kind is not None for lab in labels.values())
+    has_failure = all(lab.failure is not None for lab in labels.values())
+    stamp_all = np.asarray(columns['stamp_ns'], dtype=np.float64)
+    alarm_all = _as_flags(columns['anomaly'])
+    failure_all = _as_flags(columns['failure'])
+    kinds: dict[str, str] = {}
+    episodes: dict[str, Any] = {}
+    anomaly: dict[str, dict[str, Any]] = {}
+    failure: dict[str, dict[str, Any]] = {}
+    for name in sorted(rows):
+        lab = labels[name]
+        index = np.array(rows[name], dtype=np.int64)
+        index = index[np.argsort(columns['frame'][index], kind='stable')]
+        frames = np.asarray(columns['frame'][index], dtype=np.int64)
+        stamps = stamp_all[index]
+        kinds[name] = (lab.kind or NO_KIND) if has_kind else ALL_KINDS
+        onset = None
+        if lab.anomaly.any():
+            onset = lab.onset if lab.onset is not None else \
+                int(lab.frames[np.flatnonzero(lab.anomaly == 1)[0]])
+        anomaly[name] = _alarm_timing(frames, stamps, alarm_all[index], onset)
+        episodes[name] = {'kind': kinds[name], 'rows': int(index.size),
+                          'anomaly': anomaly[name], 'failure': None}
+        if has_failure:
+            assert lab.failure is not None
+            hits = np.flatnonzero(lab.failure == 1)
+            failure_onset = int(lab.frames[hits[0]]) if hits.size else None
+            failure[name] = _alarm_timing(frames, stamps, failure_all[index], failure_onset)
+            episodes[name]['failure'] = failure[name]
+    return {
+        'grouped_by': 'kind' if has_kind else None,
+        'anomaly': _side(anomaly, kinds, 'anomaly', 'anomaly'),
+        'failure': _side(failure, kinds, 'failure', 'failure') if has_failure else None,
+        'failure_reason': None if has_failure else 'the labels have no failure column',
+        'episodes': episodes,
+    }
+
+
 def evaluate(results: str | Path, labels: str | Path, *,
              allow_incomplete: bool = False) -> dict[str, Any]:
     """Evaluate a replay output folder (or scores.csv) against a labels CSV."""
@@ -233,6 +396,7 @@ def evaluate(results: str | Path, labels: str | Path, *,
         'n_matched': int(index.size),
         'unmatched': unmatched,
         'overall': _section(matched, anomaly, failure),
+        'detection': _detection(columns, label_map),
         'episodes': {},
     }
     names = matched['episode'].astype(str)
@@ -248,6 +412,81 @@ def _fmt(value: float | None) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return '–'
     return f'{value:.3f}'
+
+
+def _text(value: Any) -> str:
+    return '–' if value is None else str(value)
+
+
+def _delay_text(timing: dict[str, Any]) -> str:
+    """An episode's delay: 'N frames (S s)', 'missed', or '–' without an onset."""
+    if timing.get('onset') is None:
+        return '–'
+    if timing['delay_frames'] is None:
+        return 'missed'
+    seconds = '' if timing['delay_s'] is None else f" ({timing['delay_s']:.3f} s)"
+    return f"{timing['delay_frames']}{seconds}"
+
+
+def _frames(value: float | None) -> str:
+    return '–' if value is None else f'{value:.1f}'
+
+
+def _delay_rows(delays: dict[str, Any]) -> list[str]:
+    rows = list(delays['kinds'].items())
+    if len(rows) > 1:
+        rows.append(('all kinds', delays['all']))
+    lines = ['| kind | episodes | detected | missed | alarmed before onset | median frames | '
+             'p90 frames | median s | p90 s |', '|---|---|---|---|---|---|---|---|---|']
+    for kind, d in rows:
+        lines.append(f"| {kind} | {d['episodes']} | {d['detected']} | {d['missed']} | "
+                     f"{d['alarmed_before_onset']} | {_frames(d['median_frames'])} | "
+                     f"{_frames(d['p90_frames'])} | {_fmt(d['median_s'])} | "
+                     f"{_fmt(d['p90_s'])} |")
+    return lines
+
+
+def _share_rows(false_alarms: dict[str, Any], what: str) -> list[str]:
+    rows = list(false_alarms['kinds'].items())
+    if len(rows) > 1:
+        rows.append(('all kinds', false_alarms['all']))
+    lines = [f'| kind | {what} |', '|---|---|']
+    lines += [f'| {kind} | {format_share(s)} |' for kind, s in rows]
+    return lines
+
+
+def _detection_markdown(detection: dict[str, Any] | None) -> list[str]:
+    """Both sides of the decision per kind: delays, then the false-alarm shares."""
+    if not detection:
+        return []
+    by = ", per kind (the labels' `kind` column)" if detection['grouped_by'] else ''
+    sides = [('anomaly', 'alarm', "the `anomaly` column, the active rule's debounced decision",
+              'Detection delay', 'anomalous episodes (a frame labelled anomaly=1)',
+              'False alarms: nominal episodes that alarm',
+              'nominal episodes (no frame labelled anomalous)', 'alarmed')]
+    if detection.get('failure') is not None:
+        sides.append(('failure', 'failure flag', 'the `failure` column, the latched failure',
+                      'Failure detection delay', 'failed episodes (a frame labelled failure=1)',
+                      'False failure flags: episodes without a labelled failure that flag one',
+                      'episodes with no frame labelled failure', 'flagged failure'))
+    lines: list[str] = []
+    for key, event, column, delay_title, which, share_title, negatives, verb in sides:
+        side = detection[key]
+        article = 'an' if event[0] in 'aeiou' else 'a'
+        lines += ['', f'### {delay_title}{by}', '',
+                  f'On {which}; the {event} is {column}. Delay: frames, and seconds from '
+                  f'`stamp_ns`, from the labelled onset to the first {event} at or after it; '
+                  'median and 90th percentile over the detected episodes. Missed: no '
+                  f'{event} from the onset on. Alarmed before onset: also {article} {event} '
+                  'earlier than the onset (a false alarm inside the episode; the delay is still '
+                  'measured from the onset).', '']
+        lines += _delay_rows(side['delays']) if side['delays']['kinds'] else \
+            [f'No {which.split(" (")[0]}.']
+        lines += ['', f'### {share_title}{by}', '',
+                  f'Of the {negatives}: the share that {verb}, ± its standard error.', '']
+        lines += _share_rows(side['false_alarms'], verb) if side['false_alarms']['kinds'] \
+            else [f'No {negatives.split(" (")[0]}.']
+    return lines
 
 
 def format_markdown(report: dict[str, Any]) -> str:
@@ -276,16 +515,24 @@ def format_markdown(report: dict[str, Any]) -> str:
         target = 'failure' if rule == 'failure' else 'anomaly'
         lines.append(f"| {rule} | {target} | {_fmt(m['tpr'])} | {_fmt(m['tnr'])} | "
                      f"{_fmt(m['balanced_accuracy'])} | {_fmt(m['weighted_accuracy'])} |")
-    lines += ['', '| episode | frames | anomalous | AUROC | F1 | anomaly TPR | anomaly TNR | '
-              'failure TPR | failure TNR |', '|---|---|---|---|---|---|---|---|---|']
+    lines += _detection_markdown(report.get('detection'))
+    lines += ['', '| episode | kind | frames | anomalous | AUROC | F1 | anomaly TPR | '
+              'anomaly TNR | failure TPR | failure TNR | onset | first alarm | delay |',
+              '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+    timings = (report.get('detection') or {}).get('episodes', {})
     for name, section in report['episodes'].items():
         rule = section['rules'].get('anomaly', {})
         fail = section['failure'] or {}
+        timing = timings.get(name, {})
+        alarm = timing.get('anomaly') or {}
         lines.append(
-            f"| {name} | {section['n_frames']} | {section['n_anomalous']} | "
+            f"| {name} | {timing.get('kind', '–')} | {section['n_frames']} | "
+            f"{section['n_anomalous']} | "
             f"{_fmt(section['score']['auroc'])} | {_fmt(section['score']['f1'])} | "
             f"{_fmt(rule.get('tpr'))} | {_fmt(rule.get('tnr'))} | "
-            f"{_fmt(fail.get('tpr'))} | {_fmt(fail.get('tnr'))} |")
+            f"{_fmt(fail.get('tpr'))} | {_fmt(fail.get('tnr'))} | "
+            f"{_text(alarm.get('onset'))} | {_text(alarm.get('first_alarm'))} | "
+            f"{_delay_text(alarm)} |")
     un = report['unmatched']
     problems = [
         ('incomplete episodes left out', len(un.get('incomplete_episodes_left_out', {})),

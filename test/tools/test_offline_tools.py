@@ -90,6 +90,19 @@ def test_evaluate_matches_sklearn_on_the_replayed_scores(toy_scenarios, replay_o
     auroc = report['overall']['score']['auroc']
     assert auroc == pytest.approx(roc_auc_score(truth, scores))
     assert auroc > 0.7, 'the toy anomalies must be visible to the default encoder'
+    # per kind of the toy labels: the first alarm at or after the labelled onset
+    detection = report['detection']
+    for name, lab in labels.items():
+        alarms = [int(r['frame']) for r in rows if r['episode'] == name and r['anomaly'] == '1']
+        onset = lab.onset if lab.anomaly.any() else None
+        timing = detection['episodes'][name]
+        assert timing['kind'] == lab.kind and timing['anomaly']['onset'] == onset
+        after = [f for f in alarms if onset is not None and f >= onset]
+        assert timing['anomaly']['first_alarm_after_onset'] == (after[0] if after else None)
+    anomalous = {lab.kind for lab in labels.values() if lab.anomaly.any()}
+    assert set(detection['anomaly']['delays']['kinds']) == anomalous
+    assert set(detection['anomaly']['false_alarms']['kinds']) == {'nominal'}
+    assert '### Detection delay, per kind' in printed
 
 
 def test_build_memory_refuses_too_few_demos_for_alpha(toy_scenarios, tmp_path, capsys):
