@@ -49,8 +49,10 @@ STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'ba
                    'lost_ratio', 'reacquire_interval', 'joint_prior', 'joint_window')
 # Half-width of the phase window of the joint deviation, as a fraction of the memory steps.
 JOINT_WINDOW_REL = 0.12
-# Share of the patches whose same-location costs make the place deviation.
+# Share of the patches whose local costs make the place deviation, and how far (in
+# patches) from its own place a query patch looks for its match.
 PLACE_PATCHES_REL = 0.05
+PLACE_RADIUS = 2
 # Longest gap between two scored frames that the filter treats as elapsed time; a longer
 # one (a stalled camera, stamps from another clock) counts as this much.
 MAX_ELAPSED_S = 10.0
@@ -78,7 +80,7 @@ class FrameScore:
     surprise: float = math.nan    # filter: -log predictive likelihood of the frame
     speed: float = math.nan       # filter: posterior mean speed (x the demos' pace)
     regress: float = 0.0          # steps behind the furthest step of the episode so far
-    place: float = math.nan       # mean of the largest same-location patch costs
+    place: float = math.nan       # place deviation: the largest local patch costs
 
 
 @dataclass
@@ -170,6 +172,9 @@ class Scorer:
         self._furthest = 0
         # Squared costs of the steps a frame looks at, reused from frame to frame.
         self._buffer = torch.empty(self.steps * self.prepared.patches ** 2, device=self.device)
+        # (P, P*) True where memory patch p is within PLACE_RADIUS patches of query patch p*.
+        self._near = place_neighbours(_grid(memory, self.prepared.patches),
+                                      PLACE_RADIUS).to(self.device)
         # Sinkhorn potentials of the previous frame per step, to warm-start the full search.
         self._full_warm: dict[int, torch.Tensor] = {}
 
@@ -292,7 +297,7 @@ class Scorer:
         t_min = int(np.nanargmin(result.objective))
         cost_t = self._costs(query, np.array([t_min]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
-        place = place_deviation(cost_t)
+        place = place_deviation(cost_t, self._near)
         score = float(result.costs[t_min])
         self._update_track(track, t_min, score, mode, result.warm, elapsed)
         return FrameScore(
@@ -327,7 +332,7 @@ class Scorer:
         self._filter_warm = {**self._filter_warm, **result.warm}
         cost_t = self._costs(query, np.array([step]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
-        place = place_deviation(cost_t)
+        place = place_deviation(cost_t, self._near)
         joint_score = self.joint_deviation(joints, step) if use_joints else math.nan
         return FrameScore(
             score=float(result.costs[step]), t_min=step,
@@ -471,17 +476,38 @@ class Scorer:
         return torch.stack([warm[step] for step in nearest]) / epsilon
 
 
-def place_deviation(cost: torch.Tensor) -> float:
-    """Where things are: the mean of the largest ``PLACE_PATCHES_REL`` of the costs between
-    each query patch and the memory's patch at the same place (the ground cost's diagonal).
+def place_deviation(cost: torch.Tensor, near: torch.Tensor) -> float:
+    """Where things are: per query patch, its cost to the nearest-looking memory patch
+    within ``near`` (PLACE_RADIUS patches of the same place); the mean of the largest
+    ``PLACE_PATCHES_REL`` of these.
 
     Transport matches any patch with any patch, so an object knocked or carried elsewhere in
-    the image costs little as long as something like it is somewhere; at the same place it
-    is a large deviation twice (where it went, where it should be).
+    the image costs little as long as something like it is somewhere; near its place it is
+    a large deviation twice (where it went, where it should be). The radius forgives what
+    demonstrations vary by (an object a patch or two from where they had it).
     """
-    diagonal = torch.diagonal(cost)
-    count = max(1, int(round(PLACE_PATCHES_REL * diagonal.numel())))
-    return float(torch.topk(diagonal, count).values.mean())
+    local = cost.masked_fill(~near, math.inf).amin(dim=0)
+    count = max(1, int(round(PLACE_PATCHES_REL * local.numel())))
+    return float(torch.topk(local, count).values.mean())
+
+
+def place_neighbours(grid: tuple[int, int], radius: int) -> torch.Tensor:
+    """(P, P) bool: patches of a row-major ``grid`` within ``radius`` of each other
+    (Chebyshev distance)."""
+    rows, cols = torch.meshgrid(torch.arange(grid[0]), torch.arange(grid[1]), indexing='ij')
+    rows, cols = rows.reshape(-1), cols.reshape(-1)
+    return (((rows[:, None] - rows[None, :]).abs() <= radius)
+            & ((cols[:, None] - cols[None, :]).abs() <= radius))
+
+
+def _grid(memory: Any, patches: int) -> tuple[int, int]:
+    """The memory's patch grid (rows, columns); a memory that does not say is square, or
+    one row when its patch count is not a square."""
+    grid = (getattr(memory, 'metadata', None) or {}).get('grid')
+    if grid and int(grid[0]) * int(grid[1]) == patches:
+        return int(grid[0]), int(grid[1])
+    side = int(round(math.sqrt(patches)))
+    return (side, side) if side * side == patches else (1, patches)
 
 
 def default_joint_window(steps: int) -> int:

@@ -66,7 +66,7 @@ class FrameResult:
     score_s: float
     phase_spread: float = math.nan  # filter: posterior std of the aligned step (steps)
     regress: float = 0.0            # steps the alignment went back from its furthest
-    place_score: float = math.nan   # same-location deviation (largest patch costs)
+    place_score: float = math.nan   # place deviation (largest local patch costs)
 
 
 class OnlinePipeline:

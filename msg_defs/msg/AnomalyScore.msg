@@ -31,8 +31,9 @@ float32 patch_fraction_threshold
 # step (per joint the smallest over the steps within the memory's joint_window, RMS over
 # joints, in standard deviations); NaN when the frame had no usable joint state.
 float32 joint_score
-# Where things are: the mean of the largest same-location patch costs at the matched step
-# (cost units), the fused rule's place channel before its calibration.
+# Where things are: per patch its cost to the best memory patch within 2 patches of the
+# same place at the matched step, the mean of the largest 5 % (cost units): the fused rule's
+# place channel before its calibration.
 float32 place_score
 # Seconds of camera time since the previously scored frame (header stamp difference).
 float32 elapsed_s
