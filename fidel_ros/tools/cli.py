@@ -1,6 +1,6 @@
 """The `fidel` command: offline tools around the monitor.
 
-    fidel build-memory DEMOS... -o MEMORY     encode, split, build statistics, calibrate
+    fidel build-memory DEMOS... -o MEMORY     encode, build statistics, calibrate (cross-fitted)
     fidel replay EPISODES... --memory MEMORY -o OUT
     fidel evaluate OUT --labels LABELS.csv
     fidel bench                               per-stage latency and throughput
@@ -110,10 +110,11 @@ def vlm_config(args: argparse.Namespace) -> dict[str, Any]:
 def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         'build-memory', help='build a memory of demonstrations and calibrate its thresholds',
-        description='Encode demonstration episodes, split them into memory and calibration '
-                    'halves, build the per-step patch statistics and calibrate the conformal '
-                    'thresholds on the held-out half. DEMOS are ROS 2 bags (directory, .mcap '
-                    'or .db3), folders of bags, or LeRobot dataset directories.')
+        description='Encode demonstration episodes, build the per-step patch statistics '
+                    'from all of them and calibrate the conformal thresholds by cross-fitting: '
+                    'each fold of demonstrations is scored by the memory of the others. DEMOS '
+                    'are ROS 2 bags (directory, .mcap or .db3), folders of bags, or LeRobot '
+                    'dataset directories.')
     p.add_argument('demos', nargs='+', metavar='DEMOS', help='demonstration recordings')
     p.add_argument('-o', '--output', required=True, metavar='MEMORY',
                    help='memory file to write (.safetensors); an existing one needs --force')
