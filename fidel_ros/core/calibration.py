@@ -156,9 +156,11 @@ def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thre
     heatmaps = stack('heatmaps').astype(np.float64)
     model = {'steps': settings.steps, 'window': settings.smooth_steps,
              'floor_rel': settings.rho_floor_rel, 'min_samples': settings.min_samples}
-    # The fused channels' spread is at least LEVEL_FLOOR of their level: where every
-    # demonstration is nearly identical (the first steps of a task) the spread is tiny, and
-    # a robot that starts a little differently would otherwise be a many-sigma outlier.
+    # The visual spread is at least LEVEL_FLOOR of its level: where every demonstration is
+    # nearly identical (the first steps of a task) the spread is tiny, and a robot that
+    # starts a little differently would otherwise be a many-sigma outlier. (Floored so
+    # too, the joint and place channels lost power and gained false alarms on Meta-World:
+    # docs/benchmarks.md.)
     time_mean, time_rho = _step_model(scores[:, None], t_min,
                                       level_floor=settings.level_floor, **model)
     space_mean, space_rho = _step_model(heatmaps, t_min, **model)
@@ -177,14 +179,12 @@ def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thre
         level_floor=settings.level_floor)
     places = [e.place_scores for e in episodes]
     if all(p is not None for p in places):
-        place_mean, place_rho = _step_model(np.concatenate(places)[:, None], t_min,
-                                            level_floor=settings.level_floor, **model)
+        place_mean, place_rho = _step_model(np.concatenate(places)[:, None], t_min, **model)
         models = replace(models, place_mean=place_mean[:, 0], place_rho=place_rho[:, 0])
     # The joint deviation gets a per-step model of its own when every frame has joints.
     joints = [e.joint_scores for e in episodes]
     if all(j is not None and np.isfinite(j).all() for j in joints):
-        joint_mean, joint_rho = _step_model(np.concatenate(joints)[:, None], t_min,
-                                            level_floor=settings.level_floor, **model)
+        joint_mean, joint_rho = _step_model(np.concatenate(joints)[:, None], t_min, **model)
         models = replace(models, joint_mean=joint_mean[:, 0], joint_rho=joint_rho[:, 0])
     return models
 
@@ -285,8 +285,8 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
     Meta-World this cut the CP-time+space band width from 17 to 5.3, see
     docs/benchmarks.md), interpolated over steps no frame aligned to, and floored at
     rho_floor_rel times the overall std (for patches: its RMS over patches) and, for the
-    visual and joint channels, at level_floor times their mean there; so are the fused
-    rule's channel scales. The band widths are the calibration quantiles
+    visual channel, at level_floor times its mean there; so are the fused rule's channel
+    scales. The band widths are the calibration quantiles
     (``band_quantile``) of the E_B sup-over-time statistics: for CP-time the normalised
     score, for CP-time+space the k-th largest normalised deviation of the watched patches
     (k from patch_fraction), for cp_fused the largest scaled channel: the statistics the

@@ -116,7 +116,7 @@ class Thresholds:
     place_rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
     # Cross-fitted calibration: the number of folds (0: a split into E_A and E_B).
     folds: int = 0
-    # The visual and joint spreads are floored at this fraction of their level.
+    # The visual spread is floored at this fraction of its level.
     level_floor: float = 0.0
 
     @property
