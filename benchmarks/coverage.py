@@ -181,7 +181,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows = coverage_study(args.alphas, THRESHOLD_RULES, args.trials, args.seed, n_b=args.n_b,
                           folds=args.folds)
     first = rows[0]
-    print(f"{first['n_trials']} trials, |E_A| = 20, |E_B| = {first['n_b']}, "
+    calibration = (f"{first['n_b']} episodes cross-fitted over {args.folds} folds"
+                   if args.folds else f"|E_A| = 20, |E_B| = {first['n_b']}")
+    print(f"{first['n_trials']} trials, {calibration}, "
           f"{first['n_test']} held-out nominal and deviated episodes per trial")
     print(format_table(rows))
 
