@@ -244,8 +244,9 @@ class Study:
     def __init__(self, scene_dir: str | Path, encoder: Encoder, alpha: float | None = None,
                  patch_fraction: float = 0.05, seed: int = 0, bank_size: int = 16384,
                  warps: Sequence[str] = WARPS, progress: bool = True,
-                 searches: Sequence[str] = SEARCHES) -> None:
+                 searches: Sequence[str] = SEARCHES, delta: float | None = None) -> None:
         self.scene_dir = Path(scene_dir)
+        self.delta = delta
         self.encoder = CachingEncoder(encoder)
         self.patch_fraction = patch_fraction
         self.seed = seed
@@ -301,12 +302,13 @@ class Study:
         thresholds: dict[str, dict[float, Thresholds]] = {s: {} for s in self.searches}
         for s in self.searches:
             for alpha in sorted({*SWEEP_ALPHAS, self.alpha}):
-                if min_calibration_size(alpha) <= len(demos):
+                if min_calibration_size(alpha, self.delta) <= len(demos):
                     thresholds[s][alpha] = fitted[s].calibrate(
-                        alpha, patch_fraction=self.patch_fraction)[0]
+                        alpha, patch_fraction=self.patch_fraction, delta=self.delta)[0]
         if memory_path is not None:
             memory.calibration, memory.calibration_meta = calibration_to_state(
-                *fitted['filter'].calibrate(self.alpha, patch_fraction=self.patch_fraction))
+                *fitted['filter'].calibrate(self.alpha, patch_fraction=self.patch_fraction,
+                                            delta=self.delta))
             memory.metadata['task'] = task
             save_memory(memory, memory_path)
         clock = self._tick('calibration_s', clock)
@@ -340,7 +342,7 @@ class Study:
         clock = self._tick('test_scoring_s', clock)
 
         report = {
-            'scene_dir': str(self.scene_dir), 'alpha': self.alpha,
+            'scene_dir': str(self.scene_dir), 'alpha': self.alpha, 'delta': self.delta,
             'searches': list(self.searches), 'methods': list(self.methods),
             'patch_fraction': self.patch_fraction, 'seed': self.seed,
             'memory': {'steps': steps, 'grid': list(memory.grid),
@@ -638,7 +640,8 @@ def format_report(title: str, report: dict[str, Any]) -> str:
              f"Memory T={memory['steps']} steps, grid {memory['grid'][0]}x{memory['grid'][1]}, "
              f"F={memory['feature_dim']} ({memory['encoder']}); {memory['demonstrations']} "
              f"demonstrations, calibration cross-fitted over {memory['folds']} folds; "
-             f"alpha {report['alpha']}, "
+             f"alpha {report['alpha']}"
+             f"{'' if report.get('delta') is None else ', delta ' + str(report['delta'])}, "
              f"patch fraction {report['patch_fraction']}; PatchCore bank "
              f"{memory['bank_patches']} patches; demo pace {memory['pace_frames']} frames.",
              f'Test episodes: {episodes}.',
@@ -708,7 +711,8 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
                   metaworld_counts: dict[str, int] | None = None,
                   toy_counts: dict[str, int] | None = None,
                   metaworld_dir: Path | None = None, toy_dir: Path | None = None,
-                  warps: Sequence[str] = WARPS, alpha: float | None = None) -> dict[str, Any]:
+                  warps: Sequence[str] = WARPS, alpha: float | None = None,
+                  delta: float | None = None) -> dict[str, Any]:
     """Generate (or reuse) the scene sets, run the study on each, write report.md/json.
 
     Test plans cycle nominal and each kind (n_tests, toy_tests), or follow
@@ -743,7 +747,8 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
             scene_dir = Path(metaworld_dir)
             task = _scene_summary(scene_dir).get('task', 'pick-place-v3')
         generate_s = round(time.monotonic() - started, 1)
-        report = Study(scene_dir, encoder, alpha=alpha, seed=seed, bank_size=bank_size,
+        report = Study(scene_dir, encoder, alpha=alpha, delta=delta, seed=seed,
+                       bank_size=bank_size,
                        progress=progress, searches=searches, warps=warps).run(
                            out / 'metaworld_memory.safetensors')
         report['timing']['generate_s'] = generate_s
@@ -763,7 +768,8 @@ def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, 
             scene_dir = Path(toy_dir)
             _scene_summary(scene_dir)
         generate_s = round(time.monotonic() - started, 1)
-        report = Study(scene_dir, encoder, alpha=alpha, seed=seed, bank_size=bank_size,
+        report = Study(scene_dir, encoder, alpha=alpha, delta=delta, seed=seed,
+                       bank_size=bank_size,
                        progress=progress, searches=searches, warps=warps).run(
                            out / 'toy_memory.safetensors')
         report['timing']['generate_s'] = generate_s
@@ -831,6 +837,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--warps', nargs='+', default=list(WARPS), choices=WARPS,
                         help='time warps to score (1x is always needed; each costs about '
                              'one more scoring of every test episode)')
+    parser.add_argument('--delta', type=float, default=None,
+                        help='calibrate training-conditionally at this delta (default: none)')
     parser.add_argument('--alpha', type=float, default=None,
                         help='target false-alarm rate (default: 0.1 where the demonstrations '
                              'allow it, else 0.2)')
@@ -858,7 +866,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                            args.bank_size, progress=not args.no_progress,
                            searches=args.searches, metaworld_counts=metaworld_counts,
                            toy_counts=toy_counts, metaworld_dir=args.metaworld_dir,
-                           toy_dir=args.toy_dir, warps=warps, alpha=args.alpha)
+                           toy_dir=args.toy_dir, warps=warps, alpha=args.alpha,
+                           delta=args.delta)
     print(result['markdown'])
     print(f'written: {args.out / "report.md"}, {args.out / "report.json"}')
     return 0
