@@ -15,7 +15,7 @@ from rosbags.typesys import Stores, get_typestore
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.errors import DataError
 from fidel_ros.io.images import (ImageDecodeError, check_rgb, image_msg_to_rgb,
-                                 rgb_to_image_fields, rgb_to_jpeg)
+                                 message_kind, rgb_to_image_fields, rgb_to_jpeg)
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'
@@ -61,13 +61,20 @@ class EpisodeNotFoundError(DataError, FileNotFoundError):
 
 @dataclass
 class Frame:
-    """One image of an episode with the joint state nearest in time."""
+    """One image of an episode with the joint state nearest in time.
+
+    ``kind`` and ``encoding``: the kind of frame its message held (colour, mono, mono16,
+    depth; fidel_ros.io.images.message_kind) and its encoding as the message named it;
+    None and '' where the source does not say.
+    """
 
     index: int
     stamp_ns: int
     rgb: np.ndarray
     joints: np.ndarray | None
     frame_id: str = ''
+    kind: str | None = None
+    encoding: str = ''
 
 
 def typestore() -> Any:
@@ -181,8 +188,8 @@ class Episode:
         self.skip_reasons = []
         self.skipped_frames = []
         topics = [self.image_topic] + ([self.joint_topic] if self.joint_topic else [])
-        # pending: (index, stamp, rgb, frame_id) waiting for a later joint state
-        pending: deque[tuple[int, int, np.ndarray, str]] = deque()
+        # pending: (index, stamp, rgb, frame_id, kind) waiting for a later joint state
+        pending: deque[tuple[int, int, np.ndarray, str, tuple[str | None, str]]] = deque()
         before: tuple[int, np.ndarray] | None = None
         index = -1
 
@@ -202,8 +209,8 @@ class Episode:
                 except Exception:  # noqa: BLE001 - a bad joint message is just ignored
                     continue
                 while pending and pending[0][1] <= joint[0]:
-                    i, stamp, rgb, frame_id = pending.popleft()
-                    yield Frame(i, stamp, rgb, nearest(stamp, joint), frame_id)
+                    i, stamp, rgb, frame_id, kind = pending.popleft()
+                    yield Frame(i, stamp, rgb, nearest(stamp, joint), frame_id, *kind)
                 before = joint
                 continue
             index += 1
@@ -218,16 +225,17 @@ class Episode:
                 continue
             stamp = _stamp_ns(msg, timestamp)
             frame_id = str(getattr(getattr(msg, 'header', None), 'frame_id', ''))
+            kind = message_kind(msg)
             if self.joint_topic is None:
-                yield Frame(index, stamp, rgb, None, frame_id)
+                yield Frame(index, stamp, rgb, None, frame_id, *kind)
                 continue
-            pending.append((index, stamp, rgb, frame_id))
+            pending.append((index, stamp, rgb, frame_id, kind))
             while len(pending) > _MAX_PENDING:
-                i, stamp, rgb, frame_id = pending.popleft()
-                yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id)
+                i, stamp, rgb, frame_id, kind = pending.popleft()
+                yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id, *kind)
         while pending:
-            i, stamp, rgb, frame_id = pending.popleft()
-            yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id)
+            i, stamp, rgb, frame_id, kind = pending.popleft()
+            yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id, *kind)
 
 
 def iter_raw_messages(path: str | Path, topics: Sequence[str] | None = None

@@ -14,6 +14,7 @@ NaN/inf become 0. Single-channel images are replicated to three channels.
 
 from __future__ import annotations
 
+import io
 from typing import Any
 
 import cv2
@@ -53,6 +54,83 @@ _YUV_CODES = {'yuv422': 'COLOR_YUV2RGB_UYVY', 'uyvy': 'COLOR_YUV2RGB_UYVY',
               'yuv422_yuy2': 'COLOR_YUV2RGB_YUYV', 'yuyv': 'COLOR_YUV2RGB_YUYV'}
 
 SUPPORTED_ENCODINGS: tuple[str, ...] = tuple(_ENCODINGS)
+
+# What a frame shows, whatever its encoding: colour, mono (8-bit intensity), mono16 (16-bit
+# intensity) or depth (16UC1 and 32FC1, REP 118). Every frame reaches the encoder as RGB, so
+# a frame of another kind than the memory's decodes fine but scores as anomalous on every
+# frame (a grey frame scored 56 against a band of 1.83): the node and replay skip it
+# (kind_refusal). rgb8 and bgr8, raw or compressed, are one kind: colour.
+COLOUR, MONO, MONO16, DEPTH = 'colour', 'mono', 'mono16', 'depth'
+FRAME_KINDS = (COLOUR, MONO, MONO16, DEPTH)
+_KIND_OF_ENCODING: dict[str, str] = {
+    **{name: COLOUR for name in ('rgb8', 'bgr8', 'rgba8', 'bgra8', '8UC3', '8UC4', 'yuv422',
+                                 'uyvy', 'yuv422_yuy2', 'yuyv')},
+    **{name: COLOUR for name in _ENCODINGS if name.startswith('bayer_')},
+    'mono8': MONO, '8UC1': MONO, 'mono16': MONO16, '16UC1': DEPTH, '32FC1': DEPTH,
+}
+# Pillow's image modes (a JPEG or PNG payload)
+_KIND_OF_MODE: dict[str, str] = {
+    'L': MONO, 'LA': MONO, '1': MONO, 'I;16': MONO16, 'I;16B': MONO16, 'I;16L': MONO16,
+    'I': DEPTH, 'F': DEPTH,
+}
+
+
+def encoding_kind(encoding: str) -> str | None:
+    """The kind of frame (COLOUR, MONO, MONO16, DEPTH) an Image encoding holds; None when
+    the encoding is unknown (its frames are refused when decoded)."""
+    return _KIND_OF_ENCODING.get(str(encoding).strip())
+
+
+def image_mode_kind(mode: str) -> str:
+    """The kind of frame a Pillow image mode holds (colour for the colour modes)."""
+    return _KIND_OF_MODE.get(str(mode), COLOUR)
+
+
+def compressed_kind(data: bytes, fmt: str = '') -> tuple[str | None, str]:
+    """(kind, label) of a CompressedImage payload: from the encoding image_transport names
+    in ``fmt`` ('mono8; jpeg compressed mono8'), else from the image's header (its mode),
+    without decoding the pixels. (None, label) when neither says."""
+    fmt = str(fmt).strip()
+    if ';' in fmt:
+        kind = encoding_kind(fmt.split(';', 1)[0])
+        if kind is not None:
+            return kind, fmt
+    try:
+        with PILImage.open(io.BytesIO(data)) as img:
+            mode = img.mode
+    except (OSError, ValueError, SyntaxError):
+        return None, fmt or 'compressed'  # corrupt: the decoder says why
+    return image_mode_kind(mode), f'{fmt or img.format or "compressed"} ({mode})'
+
+
+def message_kind(msg: Any) -> tuple[str | None, str]:
+    """(kind, label) of an Image or CompressedImage message: the kind of frame its encoding
+    holds and the encoding as the message names it; (None, label) when it says nothing
+    known (an unknown encoding, a corrupt payload: decoding refuses those)."""
+    if is_compressed(msg):
+        try:
+            data = bytes(_as_bytes(msg.data)[:65536])  # the header is at the start
+        except (AttributeError, TypeError, ValueError):
+            return None, 'compressed'
+        return compressed_kind(data, str(getattr(msg, 'format', '')))
+    encoding = str(getattr(msg, 'encoding', ''))
+    return encoding_kind(encoding), encoding
+
+
+def kind_refusal(memory: tuple[str, str] | None, frame: tuple[str | None, str]) -> str | None:
+    """Why a frame is not scored against a memory of another kind of frames, or None.
+
+    ``memory``: (kind, label) of the memory's frames (fidel_ros.io.storage.memory_frame_kind;
+    None when unknown: nothing is refused); ``frame``: (kind, label) of the frame
+    (``message_kind``; a kind of None is left to the decoder). The one rule of the node and
+    of `fidel replay`.
+    """
+    if memory is None or frame[0] is None or frame[0] == memory[0]:
+        return None
+    return (f'{frame[1]} frames are {frame[0]}, the memory was built from {memory[0]} '
+            f'frames ({memory[1]}): another kind of camera scores as anomalous on every '
+            'frame, so these are not scored; remap image to the camera the demonstrations '
+            'were recorded with')
 
 
 def _as_bytes(data: Any) -> np.ndarray:

@@ -19,6 +19,8 @@ from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC
 
 from fidel_ros.errors import DataError
 from fidel_ros.io.bags import COMPRESSED_TYPE, is_same_camera, iter_raw_messages, typestore
+from fidel_ros.io.images import (COLOUR, encoding_kind, FRAME_KINDS, message_kind, MONO,
+                                 MONO16)
 
 # IJG standard luminance quantisation table (quality 50), natural order
 _IJG_LUMA = np.array([
@@ -56,14 +58,57 @@ def image_bytes_storage(data: bytes) -> dict[str, Any]:
 
 
 def bag_storage(path: Any, image_topic: str) -> dict[str, Any]:
-    """Storage of a bag's image topic: raw sensor_msgs/Image or the compressed format."""
+    """Storage of a bag's image topic: raw sensor_msgs/Image (with its encoding) or the
+    compressed format (with the kind of frame it holds, ``frame_kind``: see
+    fidel_ros.io.images.message_kind)."""
     for _, msgtype, _, raw in iter_raw_messages(path, [image_topic]):
         if msgtype != COMPRESSED_TYPE:
             msg = typestore().deserialize_cdr(raw, msgtype)
             return {'kind': 'raw', 'encoding': str(msg.encoding)}
         msg = typestore().deserialize_cdr(raw, msgtype)
-        return image_bytes_storage(bytes(np.asarray(msg.data, np.uint8)))
+        storage = image_bytes_storage(bytes(np.asarray(msg.data, np.uint8)))
+        kind = message_kind(msg)[0]
+        if kind is not None:
+            storage['frame_kind'] = kind
+        return storage
     return {'kind': 'raw'}
+
+
+def storage_kind(storage: dict[str, Any] | None) -> tuple[str, str] | None:
+    """(kind, label) of the frames a storage record describes (colour, mono, mono16,
+    depth; fidel_ros.io.images), or None when it does not say."""
+    if not storage:
+        return None
+    encoding = storage.get('encoding')
+    if encoding and encoding_kind(encoding) is not None:
+        return str(encoding_kind(encoding)), str(encoding)
+    if storage.get('frame_kind') in FRAME_KINDS:
+        return str(storage['frame_kind']), describe(storage)
+    pix_fmt = str(storage.get('pix_fmt') or '')
+    if storage.get('kind') == 'video' and pix_fmt:
+        if pix_fmt.startswith(('gray', 'ya')):  # ffmpeg's grey formats: gray, gray16le, ya8
+            return (MONO if pix_fmt in ('gray', 'ya8') else MONO16), describe(storage)
+        return COLOUR, describe(storage)
+    return None
+
+
+def memory_frame_kind(memory: Any) -> tuple[str, str] | None:
+    """(kind, label) of the frames a memory was built from: what its source storage says
+    (the demonstrations' encoding), else, for an older memory or storage that does not say,
+    what its reference frames show (grey or colour); None when it holds neither."""
+    known = storage_kind(memory.metadata.get('source_storage'))
+    if known is not None:
+        return known
+    frames = list(getattr(memory, 'reference_frames', None) or [])
+    if not frames:
+        return None
+    picks = sorted({0, len(frames) // 2, len(frames) - 1})
+    grey = True
+    for t in picks:
+        rgb = memory.reference_frame(t).astype(np.int16)
+        spread = rgb.max(axis=2) - rgb.min(axis=2)
+        grey = grey and float(np.mean(spread > 12)) < 0.01  # JPEG chroma noise stays below
+    return (MONO, 'grey reference frames') if grey else (COLOUR, 'colour reference frames')
 
 
 def episode_storage(episode: Any) -> dict[str, Any]:

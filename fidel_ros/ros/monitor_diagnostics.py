@@ -29,6 +29,7 @@ class Counters:
     without_joints: int = 0
     lost_by_stamp: int = 0
     last_error: str = ''
+    last_skip: str = ''  # why the last skipped frame was skipped
     queue_age_s: float = float('nan')
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=500))
 
@@ -82,6 +83,7 @@ class FrameTally:
     scored: int
     dropped: int
     lost: int
+    skipped: int = 0
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,8 @@ class Rates:
     scored_hz: float = math.nan
     dropped: int = 0
     sent: int = 0
+    received: int = 0
+    skipped: int = 0
 
 
 def rates(previous: FrameTally | None, current: FrameTally) -> Rates:
@@ -101,10 +105,10 @@ def rates(previous: FrameTally | None, current: FrameTally) -> Rates:
         return Rates()
     dt = current.time_s - previous.time_s
     lost_now = current.lost - previous.lost
-    return Rates((current.received - previous.received) / dt,
-                 (current.scored - previous.scored) / dt,
-                 current.dropped - previous.dropped + lost_now,
-                 current.received - previous.received + lost_now)
+    received = current.received - previous.received
+    return Rates(received / dt, (current.scored - previous.scored) / dt,
+                 current.dropped - previous.dropped + lost_now, received + lost_now,
+                 received, current.skipped - previous.skipped)
 
 
 def diagnostic_values(counters: Counters, tally: FrameTally, rate: Rates, *, state: str,
@@ -131,7 +135,7 @@ def diagnostic_values(counters: Counters, tally: FrameTally, rate: Rates, *, sta
         'resets': c.resets, 'queue_age_s': f'{c.queue_age_s:.4f}',
         'latency_p50_s': f'{percentile(latencies, 50):.4f}',
         'latency_p95_s': f'{percentile(latencies, 95):.4f}',
-        'last_error': c.last_error,
+        'last_error': c.last_error, 'last_skip_reason': c.last_skip,
         'vlm_backend': vlm_backend,
         'vlm_calls': vlm_stats.calls if vlm_stats else 0,
         'vlm_errors': vlm_stats.errors if vlm_stats else 0,
@@ -142,8 +146,9 @@ def diagnostic_values(counters: Counters, tally: FrameTally, rate: Rates, *, sta
 
 
 def diagnostic_level(values: dict[str, str], rate: Rates) -> tuple[int, str]:
-    """(level, message): ERROR when it cannot score; STALE/WARN when frames do not come
-    or are dropped; a latched task failure is a value, not a fault of the node."""
+    """(level, message): ERROR when it cannot score; STALE/WARN when frames do not come,
+    are dropped or are skipped (while they last: in the window ``rate`` covers); a latched
+    task failure is a value, not a fault of the node."""
     if values['cannot_score']:
         return DiagnosticStatus.ERROR, f'cannot score: {values["cannot_score"]}'
     if values['seconds_since_frame'] == 'never':
@@ -159,5 +164,9 @@ def diagnostic_level(values: dict[str, str], rate: Rates) -> tuple[int, str]:
             f'cannot keep up: scoring {values["scored_hz"]} Hz of {values["input_hz"]} Hz '
             f'received ({dropped} of {received} camera frames dropped or lost before the '
             'node in the last second)')
+    if rate.skipped > 0:
+        return DiagnosticStatus.WARN, (
+            f'skipping frames: {rate.skipped} of {rate.received} received in the last '
+            f'second not scored ({values["skip_reasons"]}); last: {values["last_skip_reason"]}')
     latched = ' (failure latched)' if values['failure_latched'] == 'True' else ''
     return DiagnosticStatus.OK, f'monitoring at {values["scored_hz"]} Hz{latched}'

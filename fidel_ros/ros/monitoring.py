@@ -24,8 +24,9 @@ from std_srvs.srv import Trigger
 
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.settings import RANGES, set_threads
-from fidel_ros.io.images import ImageDecodeError, SUPPORTED_ENCODINGS
-from fidel_ros.io.storage import live_input_notes
+from fidel_ros.io.images import (ImageDecodeError, kind_refusal, message_kind,
+                                 SUPPORTED_ENCODINGS)
+from fidel_ros.io.storage import live_input_notes, memory_frame_kind
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.monitor_diagnostics import (Counters, diagnostic_level, diagnostic_values,
                                                FrameTally, rates, StampGaps)
@@ -131,6 +132,8 @@ class Monitoring:
         self._input_timeout_s = float(p('input_timeout_s'))
         self._joint_slop_ns = int(float(p('joint_slop_s')) * 1e9)
         self._joint_names = self.pipeline.memory.metadata.get('joint_names') or None
+        # colour, mono or depth: frames of another kind are skipped, never scored
+        self._frame_kind = memory_frame_kind(self.pipeline.memory)
         self._rule = str(p('threshold_rule'))
         self._vlm_backend = str(p('vlm.backend'))
         self._vlm_filter = filter_from_config(
@@ -384,7 +387,7 @@ class Monitoring:
         with self._lock:
             self._counters.skipped += 1
             self._counters.skip_reasons[kind] += 1
-            self._counters.last_error = reason
+            self._counters.last_error = self._counters.last_skip = reason
         self.log.warn(f'skipping frame: {reason}', throttle_duration_sec=5.0)
 
     def _elapsed_locked(self, stamp_ns: int) -> tuple[int, float]:
@@ -419,6 +422,10 @@ class Monitoring:
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
         from fidel_ros.runtime.pipeline import PipelineError  # torch: not for --help
         started = time.monotonic()
+        refusal = kind_refusal(self._frame_kind, message_kind(msg))
+        if refusal is not None:  # a remap onto a depth or mono camera is not a task failure
+            self._skip('encoding', refusal)
+            return
         try:
             rgb = conv.image_msg_to_rgb(msg)
         except ImageDecodeError as exc:
@@ -573,7 +580,7 @@ class Monitoring:
             # Frames the camera sent that never reached the callback (seen as stamp gaps or
             # reported lost by DDS) are frames this node could not keep up with, too.
             tally = FrameTally(now, self._mailbox.received, c.scored, self._mailbox.dropped,
-                               c.lost_by_stamp + self._lost_in_transport)
+                               c.lost_by_stamp + self._lost_in_transport, c.skipped)
             previous, self._tally = self._tally, tally
             rate = rates(previous, tally)
             since = self._last_rx_node_ns

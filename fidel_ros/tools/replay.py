@@ -42,7 +42,9 @@ from fidel_ros.io.lerobot import parse_episode_selection
 from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, OutputLock,
                                   RESULT_COLUMNS, ResultWriter, SCORES_FILE, publish_episode,
                                   staging_dir, write_json_atomic)
-from fidel_ros.io.storage import episode_storage, resolve_input, storage_mismatch
+from fidel_ros.io.images import kind_refusal
+from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_input,
+                                  storage_mismatch)
 from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
@@ -89,6 +91,7 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     the episode is complete: an interrupted episode leaves the earlier results untouched.
     """
     episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
+    frame_kind = memory_frame_kind(path.pipeline.memory)  # the node's rule: another kind
     episode_dir = staging_dir(out_dir, source.name)
     if episode_dir.exists():
         shutil.rmtree(episode_dir)
@@ -116,6 +119,11 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
         with ResultWriter(episode_dir / SCORES_FILE) as rows:
             for frame in episode:
                 bar.update(1)
+                refusal = kind_refusal(frame_kind, (frame.kind, frame.encoding))
+                if refusal is not None:  # of camera is skipped, never scored
+                    summary.skipped += 1
+                    summary.skip_reasons.append(f'frame {frame.index}: {refusal}')
+                    continue
                 try:
                     decision = path.step(frame.rgb, frame.joints, frame.stamp_ns)
                 except PipelineError as error:

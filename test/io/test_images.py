@@ -195,3 +195,61 @@ def test_jpeg_refuses_bad_settings() -> None:
         rgb_to_jpeg(RGB, 90, max_side=0)
     with pytest.raises(ImageDecodeError, match='RGB uint8'):
         rgb_to_jpeg(RGB.astype(np.float32))
+
+
+def test_frame_kinds_of_encodings_and_payloads() -> None:
+    """Colour, mono, mono16 and depth: what a frame shows, from its encoding (raw) or its
+    format and header (compressed), without decoding the pixels (issue 21)."""
+    from fidel_ros.io.images import encoding_kind, kind_refusal, message_kind
+    for encoding in ('rgb8', 'bgr8', 'rgba8', 'bgra8', '8UC3', 'yuv422', 'bayer_rggb8'):
+        assert encoding_kind(encoding) == 'colour'
+    assert (encoding_kind('mono8'), encoding_kind('8UC1'), encoding_kind('mono16')) == \
+        ('mono', 'mono', 'mono16')
+    assert encoding_kind('16UC1') == encoding_kind('32FC1') == 'depth'
+    assert encoding_kind('nv21') is None
+    assert message_kind(_msg(**rgb_to_image_fields(RGB, 'bgr8'))) == ('colour', 'bgr8')
+    assert message_kind(_msg(**rgb_to_image_fields(RGB, 'mono8'))) == ('mono', 'mono8')
+    grey = io.BytesIO()
+    PILImage.fromarray(RGB[:, :, 0]).save(grey, format='JPEG')
+    kind, label = message_kind(_msg(format='jpeg', data=grey.getvalue()))
+    assert kind == 'mono' and '(L)' in label
+    assert message_kind(_msg(format='jpeg', data=rgb_to_jpeg(RGB)))[0] == 'colour'
+    # image_transport names the source encoding before the ';'
+    assert message_kind(_msg(format='mono8; jpeg compressed mono8',
+                             data=rgb_to_jpeg(RGB)))[0] == 'mono'
+    assert message_kind(_msg(format='16UC1; compressedDepth png', data=b'x'))[0] == 'depth'
+    assert message_kind(_msg(format='jpeg', data=b'garbage'))[0] is None  # the decoder says
+    memory = ('colour', 'rgb8')
+    assert kind_refusal(memory, ('colour', 'bgr8')) is None
+    assert kind_refusal(memory, (None, 'nv21')) is None and kind_refusal(None, ('depth', 'x'))\
+        is None
+    reason = kind_refusal(memory, ('depth', '32FC1'))
+    assert '32FC1 frames are depth' in reason and 'colour' in reason and 'remap' in reason
+
+
+def test_the_memory_frame_kind_from_its_storage_or_its_reference_frames() -> None:
+    from fidel_ros.io.storage import memory_frame_kind, storage_kind
+
+    class Memory:
+        def __init__(self, storage: dict | None, refs: list[np.ndarray]) -> None:
+            self.metadata = {'source_storage': storage} if storage else {}
+            self.reference_frames = [rgb_to_jpeg(r, 90) for r in refs]
+
+        def reference_frame(self, t: int) -> np.ndarray:
+            from fidel_ros.io.images import compressed_to_rgb
+            return compressed_to_rgb(self.reference_frames[t])
+
+    colour = RNG.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    grey = np.repeat(colour[:, :, :1], 3, axis=2)
+    assert memory_frame_kind(Memory({'kind': 'raw', 'encoding': 'rgb8'}, [grey])) == \
+        ('colour', 'rgb8')
+    assert memory_frame_kind(Memory({'kind': 'raw', 'encoding': 'mono8'}, [])) == \
+        ('mono', 'mono8')
+    assert storage_kind({'kind': 'jpeg', 'quality': 80, 'frame_kind': 'mono'})[0] == 'mono'
+    assert storage_kind({'kind': 'video', 'codec': 'av1', 'pix_fmt': 'yuv420p'})[0] == 'colour'
+    assert storage_kind({'kind': 'video', 'codec': 'h264', 'pix_fmt': 'gray'})[0] == 'mono'
+    # storage that does not say (an older memory, JPEG of unknown mode): the references do
+    assert memory_frame_kind(Memory({'kind': 'jpeg', 'quality': 90}, [colour, grey])) == \
+        ('colour', 'colour reference frames')
+    assert memory_frame_kind(Memory(None, [grey, grey, grey]))[0] == 'mono'
+    assert memory_frame_kind(Memory(None, [])) is None

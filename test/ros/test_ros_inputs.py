@@ -1,0 +1,87 @@
+"""Inputs unlike the memory's (issue 21), into the real node over DDS: frames of another kind
+of camera, missing or unusable joint states, and a camera that changes its rate."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from ros_helpers import NodeProcess, demo_episode, next_domain_id, wait_for  # noqa: E402
+from test_ros_monitor import MODULE, MonitorPeer  # noqa: E402
+
+pytestmark = pytest.mark.ros
+WARN = '1'
+
+
+@pytest.fixture(scope='module')
+def memory_path(small_memory_path: Path) -> Path:
+    return Path(small_memory_path)
+
+
+@pytest.fixture(scope='module')
+def demos_dir(toy_scenarios: Path) -> Path:
+    return Path(toy_scenarios) / 'demos'
+
+
+def _node_args(memory_path: Path, *extra: str) -> list[str]:
+    return ['--ros-args', '-p', f'memory:={memory_path}', '-r', 'image:=/camera/image_raw',
+            '-p', 'heatmap.enabled:=false', *extra]
+
+
+def _other_kinds(rgb: np.ndarray) -> list[dict]:
+    """The frame as a mono, a depth (float and 16-bit) camera would send it."""
+    h, w = rgb.shape[:2]
+    grey = rgb.mean(axis=2).astype(np.uint8)
+    depth = (grey.astype(np.float32) / 255.0)
+    return [dict(encoding='mono8', step=w, data=grey.tobytes()),
+            dict(encoding='32FC1', step=4 * w, data=depth.tobytes()),
+            dict(encoding='16UC1', step=2 * w, data=(depth * 4000).astype('<u2').tobytes())]
+
+
+def test_frames_of_another_kind_of_camera_are_skipped_never_scored(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """A remap onto a mono or depth camera: every such frame is skipped as 'encoding' with
+    the reason, WARN while they come; none is scored, no failure latches. bgr8 is colour
+    like the memory's rgb8 and is scored."""
+    frames = demo_episode(memory_path, demos_dir)[0]
+    domain = next_domain_id()
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, _node_args(memory_path), domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        assert wait_for(lambda: peer.failure and not any(peer.failure), 10)
+        time.sleep(0.5)
+        stamp = 10**9
+        peer.publish(stamp, frames[0])
+        assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
+        # 3 s of frames of other kinds, at 10 Hz
+        for i in range(30):
+            stamp += 10**8
+            peer.publish(stamp, frames[0], **_other_kinds(frames[1 + i % 3])[i % 3])
+            time.sleep(0.1)
+        assert wait_for(lambda: peer.last_diag().get('skipped') == '30', 10), peer.last_diag()
+        diag = peer.last_diag()
+        assert len(peer.scores) == 1 and diag['scored'] == '1', diag
+        assert diag['skip_reasons'] == 'encoding: 30', diag
+        assert 'are depth' in diag['last_skip_reason'] and 'colour' in diag['last_skip_reason']
+        with peer.lock:
+            skipping = [d for d in peer.diagnostics if d['_message'].startswith('skipping')]
+        assert skipping and all(d['_level'] == WARN for d in skipping), peer.diagnostics
+        assert 'encoding' in skipping[-1]['_message']
+        assert not any(peer.failure) and diag['failure_latched'] == 'False'
+        # the colour camera again, as bgr8: scored, and the warning about skips is gone
+        for i in range(15):
+            stamp += 10**8
+            bgr = np.ascontiguousarray(frames[2 + i][:, :, ::-1])
+            peer.publish(stamp, bgr, encoding='bgr8')
+            time.sleep(0.1)
+        assert wait_for(lambda: len(peer.scores) == 16, 30), node.output()
+        assert wait_for(lambda: not peer.last_diag()['_message'].startswith('skipping'), 5)
+        assert not any(s.anomaly for s in peer.scores), [s.score for s in peer.scores]
+        assert not any(peer.failure)
+        assert 'Traceback' not in node.output()
