@@ -158,6 +158,8 @@ class Episode:
                 f'topic {image_topic!r} in bag {self.path} is {self.image_type}, not an image '
                 f'topic; image topics are: {", ".join(images) or "none"}')
         self.joint_topic = joint_topic if joint_topic in topics else None
+        # the bag's joint state topics, for a message when joint_topic is not among them
+        self.joint_topics = sorted(t for t, (kind, _) in topics.items() if kind == JOINT_TYPE)
         if self.joint_topic is not None and topics[self.joint_topic][0] != JOINT_TYPE:
             raise BagError(
                 f'topic {joint_topic!r} in bag {self.path} is {topics[joint_topic][0]}, '

@@ -26,7 +26,9 @@ class Counters:
     anomalies: int = 0
     failures: int = 0
     resets: int = 0
-    without_joints: int = 0
+    without_joints: int = 0  # frames scored without a usable joint state (memory has joints)
+    without_joints_reasons: collections.Counter = field(default_factory=collections.Counter)
+    last_joint_reason: str = ''
     lost_by_stamp: int = 0
     last_error: str = ''
     last_skip: str = ''  # why the last skipped frame was skipped
@@ -84,6 +86,7 @@ class FrameTally:
     dropped: int
     lost: int
     skipped: int = 0
+    without_joints: int = 0
 
 
 @dataclass(frozen=True)
@@ -97,6 +100,8 @@ class Rates:
     sent: int = 0
     received: int = 0
     skipped: int = 0
+    scored: int = 0
+    without_joints: int = 0
 
 
 def rates(previous: FrameTally | None, current: FrameTally) -> Rates:
@@ -105,10 +110,11 @@ def rates(previous: FrameTally | None, current: FrameTally) -> Rates:
         return Rates()
     dt = current.time_s - previous.time_s
     lost_now = current.lost - previous.lost
-    received = current.received - previous.received
-    return Rates(received / dt, (current.scored - previous.scored) / dt,
+    received, scored = current.received - previous.received, current.scored - previous.scored
+    return Rates(received / dt, scored / dt,
                  current.dropped - previous.dropped + lost_now, received + lost_now,
-                 received, current.skipped - previous.skipped)
+                 received, current.skipped - previous.skipped, scored,
+                 current.without_joints - previous.without_joints)
 
 
 def diagnostic_values(counters: Counters, tally: FrameTally, rate: Rates, *, state: str,
@@ -125,6 +131,9 @@ def diagnostic_values(counters: Counters, tally: FrameTally, rate: Rates, *, sta
         'received': tally.received, 'scored': tally.scored, 'dropped': tally.dropped,
         'skipped': c.skipped, 'lost_before_node': lost_before_node,
         'lost_by_stamp': c.lost_by_stamp, 'without_joints': c.without_joints,
+        'without_joints_reasons': ', '.join(f'{k}: {v}' for k, v in
+                                            sorted(c.without_joints_reasons.items())),
+        'last_joint_reason': c.last_joint_reason,
         'input_hz': f'{rate.input_hz:.2f}', 'scored_hz': f'{rate.scored_hz:.2f}',
         'seconds_since_frame': ('never' if seconds_since_frame is None else
                                 f'{seconds_since_frame:.2f}'),
@@ -168,5 +177,9 @@ def diagnostic_level(values: dict[str, str], rate: Rates) -> tuple[int, str]:
         return DiagnosticStatus.WARN, (
             f'skipping frames: {rate.skipped} of {rate.received} received in the last '
             f'second not scored ({values["skip_reasons"]}); last: {values["last_skip_reason"]}')
+    if rate.without_joints > 0:
+        return DiagnosticStatus.WARN, (
+            f'{rate.without_joints} of {rate.scored} frames scored in the last second without '
+            f'a joint state (the memory was built with them): {values["last_joint_reason"]}')
     latched = ' (failure latched)' if values['failure_latched'] == 'True' else ''
     return DiagnosticStatus.OK, f'monitoring at {values["scored_hz"]} Hz{latched}'

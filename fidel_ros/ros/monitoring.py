@@ -39,6 +39,9 @@ from fidel_ros.semantic import VLM_PARAMETERS, VlmWorker, filter_from_config
 
 # History depth of the joint state subscription (see _create_entities).
 JOINT_QUEUE_DEPTH = 100
+# Seconds after configure before a joint topic without a publisher is warned about
+# (discovery of a publisher that exists takes well under a second on a LAN).
+JOINT_GRACE_S = 2.0
 
 
 def skip_kind(msg: Any) -> str:
@@ -194,11 +197,15 @@ class Monitoring:
         self._joints = JointPairing(self._joint_slop_ns / 1e9, self._joint_names,
                                     self.pipeline.memory.joint_dim or 0,
                                     publishers=self._joint_sub.get_publisher_count)
+        # a missing joint state publisher is said once discovery had time to find one
+        self._joint_timer = self.node.create_timer(JOINT_GRACE_S, self._check_joint_publishers,
+                                                   clock=self.steady)
         self._entities = [
             self.node.create_subscription(image_type, self._image_topic, self._on_image,
                                           sensor_qos, event_callbacks=events),
             self._joint_sub,
             self.node.create_service(Trigger, '~/reset', self._on_reset),
+            self._joint_timer,
         ]
         if self.lifecycle:
             self._entities.append(self._diagnostics_timer())
@@ -415,9 +422,27 @@ class Monitoring:
         if paired.positions is None:
             with self._lock:
                 self._counters.without_joints += 1
+                self._counters.without_joints_reasons[paired.kind or 'other'] += 1
+                self._counters.last_joint_reason = paired.reason
             self.log.warn(f'scoring a frame without joint state: {paired.reason}',
                           throttle_duration_sec=10.0)
         return paired.positions
+
+    def _check_joint_publishers(self) -> None:
+        """Once, a grace period after start-up: a memory built with joint states, and
+        nobody publishes them (a missing remap) is said on the log."""
+        timer, self._joint_timer = self._joint_timer, None
+        if timer is not None:
+            timer.cancel()
+        memory = self.pipeline.memory if self.pipeline is not None else None
+        if memory is None or memory.joint_dim is None or \
+                self._joint_sub.get_publisher_count() > 0:
+            return
+        self.log.warn(
+            f'the memory was built with joint states ({memory.joint_dim} joints) but '
+            f'{self._joint_sub.topic_name} has no publisher after {JOINT_GRACE_S:g} s: '
+            'frames are scored without them, by another alignment than the memory was '
+            'calibrated with; remap joint_states to the robot\'s joint state topic')
 
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
         from fidel_ros.runtime.pipeline import PipelineError  # torch: not for --help
@@ -580,7 +605,8 @@ class Monitoring:
             # Frames the camera sent that never reached the callback (seen as stamp gaps or
             # reported lost by DDS) are frames this node could not keep up with, too.
             tally = FrameTally(now, self._mailbox.received, c.scored, self._mailbox.dropped,
-                               c.lost_by_stamp + self._lost_in_transport, c.skipped)
+                               c.lost_by_stamp + self._lost_in_transport, c.skipped,
+                               c.without_joints)
             previous, self._tally = self._tally, tally
             rate = rates(previous, tally)
             since = self._last_rx_node_ns

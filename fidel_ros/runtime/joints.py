@@ -28,10 +28,32 @@ MAX_FUTILE_WAITS = 3
 
 @dataclass(frozen=True)
 class Paired:
-    """The joint state of one frame in the memory's joint order, or None and why not."""
+    """The joint state of one frame in the memory's joint order, or None and why not.
+
+    ``kind`` names the reason for counting: 'none' (no joint state received at all),
+    'slop' (none within joint_slop_s of the frame), 'names' (the state lacks joints of the
+    memory, or its sizes differ) or 'nan' (NaN or infinite positions).
+    """
 
     positions: np.ndarray | None
     reason: str = ''
+    kind: str = ''
+
+
+def finite_joints(positions: np.ndarray | None, names: Sequence[str] | None = None
+                  ) -> Paired:
+    """``positions`` as a usable joint state, or None when they hold NaN or infinite values
+    (a frame with such a state is scored without one, live and in replay alike)."""
+    if positions is None:
+        return Paired(None, 'no joint state', 'none')
+    positions = np.asarray(positions, np.float64).reshape(-1)
+    bad = ~np.isfinite(positions)
+    if not bad.any():
+        return Paired(positions)
+    which = ([str(names[i]) for i in np.flatnonzero(bad)] if names and len(names) ==
+             positions.size else [f'#{i}' for i in np.flatnonzero(bad)])
+    return Paired(None, f'joint state holds NaN or infinite positions (joints '
+                        f'{", ".join(which[:6])}{", ..." if len(which) > 6 else ""})', 'nan')
 
 
 def order_joints(positions: np.ndarray, names: Sequence[str],
@@ -117,23 +139,37 @@ class JointPairing:
                 if self._added == added:
                     self._futile_waits += 1
             nearest = self._nearest(stamp_ns)
+            gap_s = self._gap_s(stamp_ns)
+            received = self._added
         if nearest is None:
+            if not received:
+                none = 'no joint state received'
+                if self._publishers() == 0:
+                    none += ' (the joint state topic has no publisher)'
+                return Paired(None, none, 'none')
             return Paired(None, f'no joint state within joint_slop_s '
-                                f'({self.slop_ns / 1e9:g} s) of the frame')
+                                f'({self.slop_ns / 1e9:g} s) of the frame (nearest '
+                                f'{gap_s:.3g} s away)', 'slop')
         positions, names = nearest
         try:
             ordered = order_joints(positions, names, self.names, self.size)
         except ValueError as exc:
-            return Paired(None, str(exc))
-        if not np.isfinite(ordered).all():
-            return Paired(None, 'joint state holds NaN or infinite positions')
-        return Paired(ordered)
+            return Paired(None, str(exc), 'names')
+        return finite_joints(ordered, self.names)
 
     def _expected(self) -> bool:
         return self._futile_waits < MAX_FUTILE_WAITS and self._publishers() > 0
 
     def _has_state_from(self, stamp_ns: int) -> bool:
         return bool(self._stamps) and self._stamps[-1] >= stamp_ns
+
+    def _gap_s(self, stamp_ns: int) -> float:
+        """Seconds from the frame to the nearest state kept (inf when none is)."""
+        if not self._stamps:
+            return math.inf
+        i = bisect.bisect_left(self._stamps, stamp_ns)
+        return min(abs(self._stamps[j] - stamp_ns) for j in (i - 1, i)
+                   if 0 <= j < len(self._stamps)) / 1e9
 
     def _nearest(self, stamp_ns: int) -> tuple[np.ndarray, tuple[str, ...]] | None:
         i = bisect.bisect_left(self._stamps, stamp_ns)

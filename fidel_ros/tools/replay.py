@@ -46,6 +46,7 @@ from fidel_ros.io.images import kind_refusal
 from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_input,
                                   storage_mismatch)
 from fidel_ros.runtime.decision import Decision, DecisionPath
+from fidel_ros.runtime.joints import finite_joints
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
@@ -92,6 +93,9 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     """
     episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
     frame_kind = memory_frame_kind(path.pipeline.memory)  # the node's rule: another kind
+    memory_joints = path.pipeline.memory.joint_dim is not None
+    joint_names = path.pipeline.memory.metadata.get('joint_names') or None
+    joint_reason = ['']  # why the last frame without a usable joint state had none
     episode_dir = staging_dir(out_dir, source.name)
     if episode_dir.exists():
         shutil.rmtree(episode_dir)
@@ -124,14 +128,21 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                     summary.skipped += 1
                     summary.skip_reasons.append(f'frame {frame.index}: {refusal}')
                     continue
+                joints = frame.joints
+                if memory_joints:  # NaN positions are no joint state, as in the node
+                    paired = finite_joints(joints, joint_names)
+                    joints = paired.positions
                 try:
-                    decision = path.step(frame.rgb, frame.joints, frame.stamp_ns)
+                    decision = path.step(frame.rgb, joints, frame.stamp_ns)
                 except PipelineError as error:
                     summary.skipped += 1
                     summary.skip_reasons.append(f'frame {frame.index}: {error}')
                     continue
                 result = decision.result
                 summary.vlm_calls += decision.verdict is not None
+                if memory_joints and joints is None:
+                    summary.without_joints += 1
+                    joint_reason[0] = paired.reason
                 rows.write(_row(source.name, frame.index, decision))
                 for key, value in (('frame', frame.index), ('score', result.score),
                                    ('threshold', result.threshold),
@@ -173,6 +184,9 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     summary.skipped += episode.skipped
     summary.skip_reasons += list(episode.skip_reasons)
     summary.mean_latency_ms = float(np.mean(latencies) * 1e3) if latencies else math.nan
+    if summary.without_joints:
+        summary.warnings.append(_joint_warning(episode, joint_topic, summary.without_joints,
+                                               summary.frames, joint_reason[0]))
     episode_labels = labels.get(source.name) if labels else None
     plot_episode(episode_dir / 'plot.png', frames=np.array(series['frame']),
                  scores=np.array(series['score']), threshold=np.array(series['threshold']),
@@ -186,6 +200,26 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
             writer.writerows(baseline_rows)
     publish_episode(episode_dir, out_dir / source.name)
     return summary
+
+
+def _joint_warning(episode: Any, joint_topic: str, without: int, scored: int,
+                   reason: str) -> str:
+    """One line: the memory has joint states, frames of this episode were scored without."""
+    consequence = ('scored by the image alone, by another alignment than the memory was '
+                   'calibrated with')
+    if not getattr(episode, 'has_joints', True):
+        state_key = getattr(episode, 'state_key', None)
+        if state_key is not None:  # a LeRobot episode
+            lacks = f'the dataset has no joint state feature {state_key!r} (--state-key)'
+        else:
+            others = getattr(episode, 'joint_topics', [])
+            lacks = f'the bag has no joint state topic {joint_topic!r}' + (
+                f' (its JointState topics: {", ".join(others)}; pass --joint-topic)'
+                if others else ' (nor any JointState topic)')
+        return (f'the memory was built with joint states but {lacks}: its {scored} frames '
+                f'are {consequence}')
+    return (f'{without} of {scored} frames without a usable joint state (last: {reason}): '
+            f'those are {consequence}')
 
 
 def _input_notes(memory: Memory, sources: list[EpisodeSource], image_topic: str,
@@ -438,6 +472,9 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
                     exc, KeyboardInterrupt) else 'failed'}
                 raise
             summaries.append(summary)
+            for warning in summary.warnings:
+                print(f'fidel replay: warning: episode {source.name}: {warning}',
+                      file=sys.stderr)
             entries[source.name] = {k: v for k, v in asdict(summary).items()
                                     if k not in ('name', 'mean_latency_ms')}
             entries[source.name]['skip_reasons'] = summary.skip_reasons[:20]
@@ -470,7 +507,8 @@ def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
         failed = '-' if s.first_failure is None else s.first_failure
         print(f'  {s.name}: {s.frames} frames scored, {s.skipped} skipped, first anomaly '
               f'{flagged}, first failure {failed}, VLM calls {s.vlm_calls}, '
-              f'{s.mean_latency_ms:.1f} ms/frame')
+              f'{s.mean_latency_ms:.1f} ms/frame'
+              f'{f", {s.without_joints} without a joint state" if s.without_joints else ""}')
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')
         episode_labels = labels.get(s.name) if labels else None

@@ -47,6 +47,8 @@ class EpisodeReplay:
     vlm_calls: int = 0
     mean_latency_ms: float = float('nan')
     status: str = 'complete'
+    without_joints: int = 0    # frames scored without a usable joint state (memory has them)
+    warnings: list[str] = field(default_factory=list)  # at most one line
 
 
 # settings, image topic, camera, episode

@@ -85,3 +85,65 @@ def test_frames_of_another_kind_of_camera_are_skipped_never_scored(
         assert not any(s.anomaly for s in peer.scores), [s.score for s in peer.scores]
         assert not any(peer.failure)
         assert 'Traceback' not in node.output()
+
+
+def test_a_memory_with_joints_run_without_usable_joint_states_warns(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """No joint state publisher: a warning at start-up and WARN on /diagnostics naming it;
+    NaN positions count as frames without a joint state, named so; valid states end it."""
+    from sensor_msgs.msg import JointState
+    from fidel_ros.sim.toy import JOINT_NAMES
+    frames, joints = demo_episode(memory_path, demos_dir)
+    domain = next_domain_id()
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, _node_args(memory_path), domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert node.wait_output('has no publisher after', 10), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)
+        stamp = 10**9
+        for i in range(12):
+            stamp += 10**8
+            peer.publish(stamp, frames[i % len(frames)])
+            time.sleep(0.1)
+        assert wait_for(lambda: peer.last_diag().get('without_joints') == '12', 10), \
+            peer.last_diag()
+        with peer.lock:
+            warned = [d for d in peer.diagnostics if 'without a joint state' in d['_message']]
+        assert warned and warned[-1]['_level'] == WARN, peer.diagnostics
+        assert 'no publisher' in warned[-1]['_message'], warned[-1]
+        assert warned[-1]['without_joints_reasons'] == 'none: 12'
+
+        joint_pub = peer.node.create_publisher(JointState, '/joint_states', 10)
+        assert wait_for(lambda: joint_pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)
+
+        def frame(i: int, positions: np.ndarray) -> None:
+            nonlocal stamp
+            stamp += 10**8
+            msg = JointState(name=list(JOINT_NAMES), position=[float(x) for x in positions])
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            joint_pub.publish(msg)
+            time.sleep(0.01)
+            peer.publish(stamp, frames[i % len(frames)])
+            time.sleep(0.1)
+
+        for i in range(12):
+            frame(i, np.full_like(joints[i % len(joints)], np.nan))
+        assert wait_for(lambda: 'nan: 12' in peer.last_diag().get('without_joints_reasons', ''),
+                        10), peer.last_diag()
+        assert peer.last_diag()['without_joints'] == '24'
+        with peer.lock:
+            warned = [d for d in peer.diagnostics if 'NaN' in d['_message']]
+        assert warned and warned[-1]['_level'] == WARN, peer.diagnostics
+        with peer.lock:
+            scored = list(peer.scores)
+        assert len(scored) == 24 and all(np.isnan(s.joint_score) for s in scored)
+        # usable joint states: the warning ends
+        for i in range(15):
+            frame(i, joints[i % len(joints)])
+        assert wait_for(lambda: len(peer.scores) == 39, 20), node.output()
+        assert wait_for(lambda: 'joint state' not in peer.last_diag()['_message'], 5), \
+            peer.last_diag()
+        assert peer.last_diag()['without_joints'] == '24'
+        assert 'Traceback' not in node.output()

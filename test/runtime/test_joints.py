@@ -90,3 +90,23 @@ def test_order_joints() -> None:
         order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'c'], 2)
     with pytest.raises(ValueError, match='3 positions, the memory 2'):
         order_joints(np.array([1.0, 2.0, 3.0]), (), None, 2)
+
+
+def test_why_a_frame_has_no_joint_state_is_named_and_kinded() -> None:
+    """The reasons the node counts and WARNs with (issue 21): none received (no publisher),
+    none within the slop (how far the nearest is), missing names, NaN positions."""
+    from fidel_ros.runtime.joints import finite_joints
+    silent = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)
+    none = silent.pair(1000 * MS)
+    assert (none.positions, none.kind) == (None, 'none') and 'no publisher' in none.reason
+    pairing = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)
+    pairing.add(1000 * MS, np.array([1.0, np.nan]), NAMES)
+    nan = pairing.pair(1000 * MS)
+    assert nan.kind == 'nan' and 'NaN' in nan.reason and 'joints b' in nan.reason
+    far = pairing.pair(1200 * MS)
+    assert far.kind == 'slop' and 'nearest 0.2 s away' in far.reason
+    pairing.add(1300 * MS, np.array([1.0]), ('a',))
+    assert pairing.pair(1300 * MS).kind == 'names'
+    assert finite_joints(np.array([0.5, 1.0])).positions.tolist() == [0.5, 1.0]
+    assert finite_joints(None).kind == 'none'
+    assert finite_joints(np.array([np.inf, 0.0]), ['x', 'y']).reason.endswith('(joints x)')

@@ -3,6 +3,8 @@ camera are skipped by the node's rule, never scored."""
 
 import json
 
+import numpy as np
+
 from fidel_ros.io.bags import write_episode_bag
 from fidel_ros.io.episodes import open_episode
 from fidel_ros.io.results import read_results
@@ -35,3 +37,43 @@ def test_frames_of_another_kind_are_skipped_by_the_nodes_rule(
     assert manifest['episodes']['bgr']['skipped'] == 0  # bgr8 is colour, like rgb8
     rows = read_results(out / 'scores.csv')
     assert set(rows['episode']) == {'bgr'} and len(rows['frame']) == n
+
+
+def test_a_memory_with_joints_replayed_without_them_is_warned_about(
+        toy_scenarios, small_memory_path, tmp_path, capsys):
+    """--joint-topic naming a topic the bag lacks falls back to the image, with one line per
+    episode and the count in the manifest; NaN positions are no joint state, as live."""
+    from fidel_ros.core.memory_file import load_memory
+    from fidel_ros.sim.toy import JOINT_NAMES
+    assert load_memory(small_memory_path).joint_dim is not None
+    sources = sorted((toy_scenarios / 'tests').iterdir())[:2]
+    out = tmp_path / 'out'
+    code = main(['replay', *map(str, sources), '--memory', str(small_memory_path), '-o',
+                 str(out), '--quiet', '--device', 'cpu', '--joint-topic', '/no_such_topic'])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    lines = [line for line in err.splitlines() if "no joint state topic '/no_such_topic'"
+             in line]
+    assert len(lines) == 2, err  # one per episode
+    assert '/joint_states' in lines[0] and '--joint-topic' in lines[0]
+    manifest = json.loads((out / 'manifest.json').read_text())
+    for source in sources:
+        entry = manifest['episodes'][source.name]
+        assert entry['without_joints'] == entry['frames'] > 0
+        assert len(entry['warnings']) == 1 and '/no_such_topic' in entry['warnings'][0]
+    # NaN positions in some joint states
+    frames = [(f.stamp_ns, f.rgb, f.joints) for f in open_episode(sources[0])]
+    nan = [(s, rgb, np.full_like(j, np.nan) if i % 4 == 1 else j)
+           for i, (s, rgb, j) in enumerate(frames)]
+    bag = tmp_path / 'runs' / 'nan_joints'
+    write_episode_bag(bag, nan, joint_names=list(JOINT_NAMES))
+    code = main(['replay', str(bag), '--memory', str(small_memory_path), '-o',
+                 str(tmp_path / 'nan'), '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    n_nan = sum(1 for i in range(len(frames)) if i % 4 == 1)
+    assert code == 0 and f'{n_nan} of {len(frames)} frames without a usable joint state' \
+        in err and 'NaN' in err, err
+    rows = read_results(tmp_path / 'nan' / 'scores.csv')
+    lacking = rows['frame'] % 4 == 1
+    assert np.isnan(rows['joint_score'][lacking]).all()
+    assert np.isfinite(rows['joint_score'][~lacking]).all()
