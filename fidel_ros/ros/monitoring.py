@@ -29,7 +29,7 @@ from fidel_ros.io.images import (ImageDecodeError, kind_refusal, message_kind,
 from fidel_ros.io.storage import live_input_notes, memory_frame_kind
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.monitor_diagnostics import (Counters, diagnostic_level, diagnostic_values,
-                                               FrameTally, rates, StampGaps)
+                                               FrameTally, rates, SequenceGaps, StampGaps)
 from fidel_ros.ros.monitor_settings import (check_files, check_range, check_settings,
                                             compressed_topic, RUNTIME_PARAMETERS)
 from fidel_ros.ros.monitor_threads import Heartbeat, Mailbox
@@ -99,6 +99,7 @@ class Monitoring:
         self._joints: JointPairing | None = None
         self._counters = Counters()
         self._stamps = StampGaps()
+        self._sequence = SequenceGaps()
         self._lost_in_transport = 0
         self._episode = 0
         self._last_frame_node_ns: int | None = None  # the last usable (decoded) frame
@@ -200,9 +201,10 @@ class Monitoring:
         # a missing joint state publisher is said once discovery had time to find one
         self._joint_timer = self.node.create_timer(JOINT_GRACE_S, self._check_joint_publishers,
                                                    clock=self.steady)
+        self._image_sub = self.node.create_subscription(
+            image_type, self._image_topic, self._on_image, sensor_qos, event_callbacks=events)
         self._entities = [
-            self.node.create_subscription(image_type, self._image_topic, self._on_image,
-                                          sensor_qos, event_callbacks=events),
+            self._image_sub,
             self._joint_sub,
             self.node.create_service(Trigger, '~/reset', self._on_reset),
             self._joint_timer,
@@ -349,15 +351,22 @@ class Monitoring:
     def _node_ns(self) -> int:
         return int(self.node.get_clock().now().nanoseconds)
 
-    def _on_image(self, msg: Any) -> None:
+    def _on_image(self, msg: Any, info: Any) -> None:
         if not self._running:
             return
-        missing = self._stamps.add(conv.header_stamp_ns(msg.header))
+        sequence = info.get('publication_sequence_number') if isinstance(info, dict) else None
+        publishers = self._image_sub.get_publisher_count() if sequence is not None else 0
         now = self._node_ns()
         with self._lock:
-            self._counters.lost_by_stamp += missing
+            self._counters.lost_by_stamp += self._stamps.add(conv.header_stamp_ns(msg.header))
+            self._sequence.add(sequence, publishers)
             self._last_rx_node_ns = now
         self._mailbox.put((msg, time.monotonic(), now))
+
+    def _lost_before_node(self) -> int:
+        """Frames the camera sent that never reached the callback: the middleware's count
+        (its message-lost event, the publication sequence numbers; the larger)."""
+        return max(self._lost_in_transport, self._sequence.lost)
 
     def _on_joints(self, msg: Any) -> None:
         joint = conv.joint_positions(msg)
@@ -403,7 +412,7 @@ class Monitoring:
         Frames: from the header stamps against the camera's measured period when both are
         known, else 1 plus the frames dropped, lost or skipped in between.
         """
-        missed = self._mailbox.dropped + self._lost_in_transport + self._counters.skipped
+        missed = self._mailbox.dropped + self._lost_before_node() + self._counters.skipped
         previous, self._missed_at_score = self._missed_at_score, missed
         counted = 1 if previous is None else 1 + max(0, missed - previous)
         last, self._last_scored_stamp = self._last_scored_stamp, stamp_ns
@@ -602,18 +611,19 @@ class Monitoring:
         now = time.monotonic()
         with self._lock:
             c = self._counters
-            # Frames the camera sent that never reached the callback (seen as stamp gaps or
-            # reported lost by DDS) are frames this node could not keep up with, too.
+            # Frames the camera sent that never reached the callback (the middleware says
+            # so) are frames this node could not keep up with, too; gaps in the stamps are
+            # not (a slower or paused camera leaves them as well).
+            lost = self._lost_before_node()
             tally = FrameTally(now, self._mailbox.received, c.scored, self._mailbox.dropped,
-                               c.lost_by_stamp + self._lost_in_transport, c.skipped,
-                               c.without_joints)
+                               lost, c.skipped, c.without_joints)
             previous, self._tally = self._tally, tally
             rate = rates(previous, tally)
             since = self._last_rx_node_ns
             values = diagnostic_values(
                 c, tally, rate, state=self._state,
                 input_topic=getattr(self, '_image_topic', ''),
-                lost_before_node=self._lost_in_transport,
+                lost_before_node=lost, stamps=self._stamps,
                 seconds_since_frame=None if since is None else (self._node_ns() - since) / 1e9,
                 failure_latched=self._latch.failed, stop_reason=self._stop_reason,
                 cannot_score=self._cannot_score, episode=self._episode,

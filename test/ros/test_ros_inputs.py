@@ -147,3 +147,47 @@ def test_a_memory_with_joints_run_without_usable_joint_states_warns(
             peer.last_diag()
         assert peer.last_diag()['without_joints'] == '24'
         assert 'Traceback' not in node.output()
+
+
+def test_a_slower_paused_or_restamped_camera_is_not_frames_lost(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """Real frames at 10 Hz, then 1 Hz, then 10 Hz, a pause, a backwards stamp, and last a
+    real gap of 3 frames in a steady stream: every frame published is received and scored,
+    so the node never says it cannot keep up; only the real gap counts as lost by stamp."""
+    frames, joints = demo_episode(memory_path, demos_dir)
+    domain = next_domain_id()
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, _node_args(memory_path), domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)
+        sent = 0
+
+        def run(start_ns: int, period_ns: int, n: int, wall_s: float) -> int:
+            nonlocal sent
+            for i in range(n):
+                peer.publish(start_ns + i * period_ns, frames[sent % len(frames)])
+                sent += 1
+                time.sleep(wall_s)
+            return start_ns + (n - 1) * period_ns
+
+        last = run(10**9, 10**8, 20, 0.1)                    # 10 Hz
+        last = run(last + 10**9, 10**9, 6, 1.0)              # 1 Hz
+        last = run(last + 10**8, 10**8, 10, 0.1)             # 10 Hz again
+        time.sleep(1.5)                                       # a pause
+        last = run(last + 2 * 10**9, 10**8, 10, 0.1)
+        last = run(10**9, 10**8, 15, 0.1)                    # a new time base
+        run(last + 4 * 10**8, 10**8, 5, 0.1)                 # 3 frames missing
+        assert wait_for(lambda: peer.last_diag().get('scored') == str(sent), 20), \
+            peer.last_diag()
+        time.sleep(1.2)
+        diag = peer.last_diag()
+        assert diag['received'] == str(sent) and diag['dropped'] == '0', diag
+        assert diag['lost_before_node'] == '0', diag
+        with peer.lock:
+            messages = [d['_message'] for d in peer.diagnostics]
+        assert not any(m.startswith('cannot keep up') for m in messages), messages
+        assert diag['lost_by_stamp'] == '3', diag
+        assert diag['camera_new_periods'] == '1' and diag['camera_pauses'] == '1', diag
+        assert diag['camera_new_time_bases'] == '1', diag
+        assert 'Traceback' not in node.output()
