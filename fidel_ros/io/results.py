@@ -38,7 +38,7 @@ BASE_COLUMNS: tuple[str, ...] = (
 EXTRA_COLUMNS: tuple[str, ...] = (
     'anomaly_global_quantile', 'mean', 'joint_score', 'vlm_verdict', 'vlm_explanation',
     'latency_ms', 'anomaly_cp_fused', 'transport_cost', 'rule', 'phase_spread', 'regress',
-    'vlm_difference',
+    'vlm_difference', 'channel',
 )
 RESULT_COLUMNS: tuple[str, ...] = BASE_COLUMNS + EXTRA_COLUMNS
 RULE_COLUMNS: tuple[str, ...] = (
@@ -48,7 +48,7 @@ RULE_COLUMNS: tuple[str, ...] = (
 _INT_COLUMNS = frozenset({'frame', 'stamp_ns', 't_min'})
 _BOOL_COLUMNS = frozenset(RULE_COLUMNS + ('failure',))
 _TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation', 'rule',
-                           'vlm_difference'})
+                           'vlm_difference', 'channel'})
 SCORES_FILE = 'scores.csv'
 MANIFEST_FILE = 'manifest.json'
 MANIFEST_FORMAT = 'fidel-replay'

@@ -1,8 +1,11 @@
-"""Figures and images of results: the score plot, heatmap overlays, heatmap videos."""
+"""Figures and images of results: the per-episode plot (the active rule's statistic, the
+channel that crossed the band at each alarm, the first alarm's frame, heatmap and reference
+frame), heatmap overlays, heatmap videos."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 import threading
 from typing import Any
@@ -11,6 +14,7 @@ import numpy as np
 from PIL import Image as PILImage, ImageDraw, ImageFont
 
 from fidel_ros.io.images import check_rgb
+from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.heatmap import overlay_values as overlay_heatmap  # noqa: F401 (re-exported)
 
 # matplotlib (0.6 s) and PyAV (0.1 s) are imported where they are used: most importers of
@@ -109,53 +113,150 @@ def _spans(x: np.ndarray, flags: np.ndarray, half: float) -> list[tuple[float, f
     return [(float(x[a]) - half, float(x[b]) + half) for a, b in _runs(flags)]
 
 
+# Colours of the channels that cross the band (fidel_ros.runtime.channels)
+CHANNEL_COLOURS = {'visual': 'tab:blue', 'patches': 'tab:cyan', 'joint': 'tab:purple',
+                   'regress': 'tab:brown'}
+
+
+def statistic_name(rule: str | None) -> str:
+    """What the curve of scores.csv's ``score`` is for a rule: the conformal rules'
+    normalised statistic, the baselines' transport cost D_A."""
+    if not rule:
+        return 'anomaly score'
+    if rule.startswith('cp_'):
+        return f'{rule} statistic'
+    return f'transport cost $D_A$ ({rule})'
+
+
+@dataclass(frozen=True)
+class AlarmFrame:
+    """An episode's first alarm: its frame, the heatmap over it and the memory's reference
+    frame at the step it was aligned with (None when the memory holds none)."""
+
+    frame: int
+    step: int
+    channel: str
+    image: np.ndarray
+    overlay: np.ndarray
+    reference: np.ndarray | None
+
+
+def alarm_frame(index: int, rgb: np.ndarray, heatmap: np.ndarray, t_min: int, channel: str,
+                thresholds: Any, memory: Any) -> AlarmFrame:
+    """The first alarm's images: the frame, its calibrated heatmap overlay (the one the node
+    publishes, fidel_ros.core.heatmap) and ``memory.reference_frame(t_min)``."""
+    overlay = calibrated_overlay(rgb, np.asarray(heatmap).reshape(-1), thresholds, int(t_min),
+                                 memory.grid)
+    try:
+        reference = memory.reference_frame(int(t_min))
+    except (ValueError, IndexError):  # a memory without reference frames
+        reference = None
+    return AlarmFrame(int(index), int(t_min), str(channel), check_rgb(rgb), overlay, reference)
+
+
+@dataclass(frozen=True)
+class EpisodePlot:
+    """What the per-episode plot draws (``episode_plot_data``): the statistic over the
+    frames with its band, the flagged spans, the channel at each alarm (the first frame of
+    each flagged-anomalous run) and the images of the first alarm."""
+
+    x: np.ndarray
+    scores: np.ndarray
+    statistic: str
+    mean: np.ndarray | None = None
+    threshold: np.ndarray | None = None
+    anomaly: np.ndarray | None = None
+    failure: np.ndarray | None = None
+    alarms: tuple[tuple[float, str], ...] = ()
+    first_alarm: AlarmFrame | None = None
+
+
+def _optional(values: Any, dtype: Any, shape: tuple[int, ...], what: str) -> np.ndarray | None:
+    if values is None:
+        return None
+    out = np.asarray(values, dtype=dtype)
+    if out.shape != shape:
+        raise ValueError(f'{what} ({out.shape}) and scores ({shape}) differ in length')
+    return out
+
+
+def episode_plot_data(frames: Sequence[float] | np.ndarray, scores: Sequence[float] | np.ndarray,
+                      mean: Sequence[float] | np.ndarray | None = None,
+                      threshold: Sequence[float] | np.ndarray | None = None,
+                      anomaly_flags: Sequence[bool] | np.ndarray | None = None,
+                      failure_flags: Sequence[bool] | np.ndarray | None = None,
+                      rule: str | None = None, channels: Sequence[str] | None = None,
+                      first_alarm: AlarmFrame | None = None) -> EpisodePlot:
+    """The plot's data: ``channels`` (per frame, as scores.csv's ``channel``) give the
+    channel that crossed the band at each alarm, the first frame of each run of
+    ``anomaly_flags``."""
+    x = np.asarray(frames, dtype=np.float64)
+    y = np.asarray(scores, dtype=np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f'frames ({x.shape}) and scores ({y.shape}) differ in length')
+    anomaly = _optional(anomaly_flags, bool, y.shape, 'anomaly flags')
+    names = None if channels is None else [str(c) for c in channels]
+    if names is not None and len(names) != y.size:
+        raise ValueError(f'channels ({len(names)}) and scores ({y.shape}) differ in length')
+    alarms = tuple((float(x[start]), names[start] if names else '')
+                   for start, _ in _runs(anomaly)) if anomaly is not None else ()
+    return EpisodePlot(x, y, statistic_name(rule), _optional(mean, float, y.shape, 'mean'),
+                       _optional(threshold, float, y.shape, 'threshold'), anomaly,
+                       _optional(failure_flags, bool, y.shape, 'failure flags'), alarms,
+                       first_alarm)
+
+
 def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
                  scores: Sequence[float] | np.ndarray,
                  mean: Sequence[float] | np.ndarray | None = None,
                  threshold: Sequence[float] | np.ndarray | None = None,
                  anomaly_flags: Sequence[bool] | np.ndarray | None = None,
                  failure_flags: Sequence[bool] | np.ndarray | None = None,
-                 labels: Any = None, title: str = '', xlabel: str = 'frame') -> Path:
-    """Score over time with the calibrated mean and the threshold, like the paper's figure.
+                 labels: Any = None, title: str = '', xlabel: str = 'frame',
+                 rule: str | None = None, channels: Sequence[str] | None = None,
+                 first_alarm: AlarmFrame | None = None) -> Path:
+    """The active rule's statistic over time with its band, like the paper's figure.
 
     ``frames`` are the x values (frame indices, or times with ``xlabel``); flagged
     anomalous and failure frames are shaded; ``labels`` (an object with ``frames``,
     ``anomaly`` and optional ``failure`` arrays, e.g. labels.EpisodeLabels, frames on the
-    same axis) adds the labelled spans as bars under the curve.
+    same axis) adds the labelled spans as bars under the curve. ``rule`` names the
+    statistic; ``channels`` (per frame) mark the channel that crossed the band at each
+    alarm; ``first_alarm`` (``alarm_frame``) adds its frame, heatmap and the memory's
+    reference frame under the curve. See ``episode_plot_data`` for what is drawn.
     """
-    x = np.asarray(frames, dtype=np.float64)
-    y = np.asarray(scores, dtype=np.float64)
-    if x.shape != y.shape:
-        raise ValueError(f'frames ({x.shape}) and scores ({y.shape}) differ in length')
+    data = episode_plot_data(frames, scores, mean, threshold, anomaly_flags, failure_flags,
+                             rule, channels, first_alarm)
+    x, y = data.x, data.scores
     half = 0.5 * (float(np.median(np.diff(x))) if x.size > 1 else 1.0)
     fig = _figure(11, 3.6, dpi=110)
     ax = fig.add_subplot()
     legend = []
-    if anomaly_flags is not None:
-        for a, b in _spans(x, np.asarray(anomaly_flags, bool), half):
+    if data.anomaly is not None:
+        for a, b in _spans(x, data.anomaly, half):
             ax.axvspan(a, b, color='tab:orange', alpha=0.25, lw=0)
         legend.append(_patch(color='tab:orange', alpha=0.25, label='flagged anomalous'))
-    if failure_flags is not None:
-        for a, b in _spans(x, np.asarray(failure_flags, bool), half):
+    if data.failure is not None:
+        for a, b in _spans(x, data.failure, half):
             ax.axvspan(a, b, color='tab:red', alpha=0.3, lw=0)
         legend.append(_patch(color='tab:red', alpha=0.3, label='failure'))
-    line, = ax.plot(x, y, color='tab:blue', lw=1.4, label='score $D_A$')
+    line, = ax.plot(x, y, color='tab:blue', lw=1.4, label=data.statistic)
     legend.insert(0, line)
-    if mean is not None:
-        line, = ax.plot(x, np.asarray(mean, float), color='tab:green', lw=1.0, ls='--',
+    if data.mean is not None:
+        line, = ax.plot(x, data.mean, color='tab:green', lw=1.0, ls='--',
                         label='calibrated mean')
         legend.insert(1, line)
-    if threshold is not None:
-        line, = ax.plot(x, np.asarray(threshold, float), color='black', lw=1.0,
-                        label='threshold')
-        legend.insert(2 if mean is not None else 1, line)
+    if data.threshold is not None:
+        line, = ax.plot(x, data.threshold, color='black', lw=1.0, label='threshold (band)')
+        legend.insert(2 if data.mean is not None else 1, line)
+    legend += _alarm_marks(ax, data)
     if labels is not None:
         legend += _label_bars(ax, labels, half)
         # room under the curve for the label bars
         low, high = ax.get_ylim()
         ax.set_ylim(low - 0.12 * (high - low), high)
     ax.set_xlabel(xlabel)
-    ax.set_ylabel('anomaly score')
+    ax.set_ylabel(data.statistic)
     if title:
         ax.set_title(title)
     if x.size:
@@ -168,8 +269,62 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
     fig.subplots_adjust(left=0.06, right=0.85, bottom=0.14, top=0.9 if title else 0.95)
     path = Path(path_png)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, pil_kwargs={'compress_level': 1})
+    if data.first_alarm is None:
+        fig.savefig(path, pil_kwargs={'compress_level': 1})
+        return path
+    # The first alarm's images go under the curve as pixels, not as three more axes
+    # (those cost about 100 ms more: docs/benchmarks.md, "The plot that says why").
+    fig.canvas.draw()
+    curve = np.asarray(fig.canvas.buffer_rgba())[:, :, :3]
+    strip = _alarm_strip(data.first_alarm, curve.shape[1])
+    PILImage.fromarray(np.concatenate([curve, strip])).save(path, compress_level=1)
     return path
+
+
+def _alarm_marks(ax: Any, data: EpisodePlot) -> list[Any]:
+    """A marker and the channel's name at each alarm; legend handles per channel."""
+    if not data.alarms:
+        return []
+    index = {float(v): i for i, v in enumerate(data.x)}
+    seen: dict[str, Any] = {}
+    for x, channel in data.alarms:
+        colour = CHANNEL_COLOURS.get(channel, 'black')
+        y = float(data.scores[index[x]])
+        handle = ax.scatter([x], [y], marker='v', s=46, color=colour, zorder=5,
+                            label=f'alarm: {channel or "?"}')
+        ax.annotate(channel or '?', (x, y), xytext=(0, 7), textcoords='offset points',
+                    ha='center', fontsize=8, color=colour)
+        seen.setdefault(channel, handle)
+    low, high = ax.get_ylim()
+    ax.set_ylim(low, high + 0.1 * (high - low))  # room for the names above the markers
+    if data.first_alarm is not None:
+        ax.axvline(data.first_alarm.frame, color='tab:gray', lw=0.8, ls=':')
+    return list(seen.values())
+
+
+def _alarm_strip(alarm: AlarmFrame, width: int, height: int = 300) -> np.ndarray:
+    """The first alarm's frame, its heatmap and the memory's reference frame side by side,
+    each captioned, as one RGB image ``width`` pixels wide."""
+    tile_w = width // 3
+    band = 18
+    scale = min((height - band) / alarm.image.shape[0], (tile_w - 12) / alarm.image.shape[1])
+    size = (max(1, int(alarm.image.shape[1] * scale)), max(1, int(alarm.image.shape[0] * scale)))
+    strip = PILImage.new('RGB', (width, height), (255, 255, 255))
+    draw = ImageDraw.Draw(strip)
+    font = ImageFont.load_default(size=12)
+    panels = [(alarm.image, f'frame {alarm.frame}: first alarm ({alarm.channel or "?"})'),
+              (alarm.overlay, f'heatmap (memory step {alarm.step})'),
+              (alarm.reference, f'memory reference, step {alarm.step}')]
+    for column, (image, caption) in enumerate(panels):
+        left = column * tile_w + (tile_w - size[0]) // 2
+        draw.text((left, 2), caption, fill=(0, 0, 0), font=font)
+        if image is None:
+            draw.text((left, band + size[1] // 2), 'no reference frame', fill=(90, 90, 90),
+                      font=font)
+            continue
+        tile = PILImage.fromarray(check_rgb(image))
+        strip.paste(tile.resize(size, PILImage.Resampling.NEAREST), (left, band))
+    return np.asarray(strip)
 
 
 def _label_bars(ax: Any, labels: Any, half: float) -> list[Any]:

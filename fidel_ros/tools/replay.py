@@ -46,11 +46,13 @@ from fidel_ros.io.images import kind_refusal
 from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_input,
                                   storage_mismatch)
 from fidel_ros.runtime.decision import Decision, DecisionPath
+from fidel_ros.runtime.channels import crossing_channel
 from fidel_ros.runtime.joints import finite_joints
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
-from fidel_ros.tools.plots import annotate, plot_episode, preload, write_heatmap_video
+from fidel_ros.tools.plots import (alarm_frame, AlarmFrame, annotate, plot_episode, preload,
+                                   write_heatmap_video)
 from fidel_ros.tools.replay_ray import RayReplay
 from fidel_ros.tools.replay_settings import EpisodeReplay, ReplaySettings, ReplayTask
 
@@ -61,7 +63,7 @@ def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
     return np.repeat(np.repeat(rgb, factor, axis=0), factor, axis=1) if factor > 1 else rgb
 
 
-def _row(episode: str, index: int, decision: Decision) -> dict:
+def _row(episode: str, index: int, decision: Decision, channel: str) -> dict:
     result, verdict = decision.result, decision.verdict
     return {
         'episode': episode, 'frame': index, 'stamp_ns': result.stamp_ns,
@@ -77,7 +79,7 @@ def _row(episode: str, index: int, decision: Decision) -> dict:
         'vlm_verdict': verdict.verdict if verdict else '',
         'vlm_explanation': verdict.explanation if verdict else '',
         'vlm_difference': verdict.difference if verdict else '',
-        'latency_ms': result.latency_s * 1e3,
+        'latency_ms': result.latency_s * 1e3, 'channel': channel,
     }
 
 
@@ -104,7 +106,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     pipeline = path.pipeline
     summary = EpisodeReplay(source.name)
     series: dict[str, list] = {k: [] for k in ('frame', 'score', 'threshold',
-                                               'anomaly', 'failure')}
+                                               'anomaly', 'failure', 'channel')}
+    first_alarm: list[AlarmFrame] = []  # the plot shows its frame, heatmap and reference
     latencies, baseline_rows = [], []
     if baseline is not None:
         baseline.reset()
@@ -143,14 +146,19 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                 if memory_joints and joints is None:
                     summary.without_joints += 1
                     joint_reason[0] = paired.reason
-                rows.write(_row(source.name, frame.index, decision))
+                channel = crossing_channel(pipeline.thresholds, result)
+                rows.write(_row(source.name, frame.index, decision, channel))
                 for key, value in (('frame', frame.index), ('score', result.score),
                                    ('threshold', result.threshold),
-                                   ('anomaly', result.anomaly), ('failure', decision.failure)):
+                                   ('anomaly', result.anomaly), ('failure', decision.failure),
+                                   ('channel', channel)):
                     series[key].append(value)
                 latencies.append(result.latency_s)
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
+                    first_alarm.append(alarm_frame(frame.index, frame.rgb, result.heatmap,
+                                                   result.t_min, channel, pipeline.thresholds,
+                                                   pipeline.memory))
                 if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
                 overlay = decision.overlay
@@ -192,7 +200,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                  scores=np.array(series['score']), threshold=np.array(series['threshold']),
                  anomaly_flags=np.array(series['anomaly'], dtype=bool),
                  failure_flags=np.array(series['failure'], dtype=bool),
-                 labels=episode_labels, title=source.name)
+                 labels=episode_labels, title=source.name, rule=pipeline.threshold_rule,
+                 channels=series['channel'], first_alarm=first_alarm[0] if first_alarm else None)
     if baseline is not None:
         with (episode_dir / 'vlm_baseline.csv').open('w', newline='') as handle:
             writer = csv.writer(handle)

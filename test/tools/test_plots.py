@@ -73,3 +73,69 @@ def test_annotate_draws_text() -> None:
     out = annotate(rgb, 'D=1.23')
     assert (out[:3] == 0).any() and (out[:12] > 150).sum() > 20
     np.testing.assert_array_equal(out[20:], rgb[20:])
+
+
+def test_the_plot_data_marks_the_channel_at_each_alarm_and_names_the_statistic(
+        tmp_path: Path) -> None:
+    from fidel_ros.tools.plots import AlarmFrame, episode_plot_data
+    n = 50
+    frames = np.arange(n)
+    scores = np.ones(n)
+    flags = np.zeros(n, bool)
+    flags[10:15] = flags[30:34] = True
+    channels = [''] * n
+    for i in range(10, 15):
+        channels[i] = 'joint' if i == 10 else 'visual'
+    for i in range(30, 34):
+        channels[i] = 'regress'
+    image = np.full((20, 30, 3), 90, np.uint8)
+    alarm = AlarmFrame(10, 4, 'joint', image, image // 2, image // 3)
+    data = episode_plot_data(frames, scores, threshold=np.full(n, 2.0), anomaly_flags=flags,
+                             rule='cp_fused', channels=channels, first_alarm=alarm)
+    assert data.statistic == 'cp_fused statistic'
+    assert data.alarms == ((10.0, 'joint'), (30.0, 'regress'))
+    assert episode_plot_data(frames, scores, rule='gaussian').statistic.startswith(
+        'transport cost')
+    with pytest.raises(ValueError, match='differ in length'):
+        episode_plot_data(frames, scores, anomaly_flags=flags, channels=channels[:-1])
+    plain = plot_episode(tmp_path / 'plain.png', frames, scores, anomaly_flags=flags,
+                         rule='cp_fused', channels=channels)
+    full = plot_episode(tmp_path / 'full.png', frames, scores, anomaly_flags=flags,
+                        rule='cp_fused', channels=channels, first_alarm=alarm)
+    # the first alarm's images go under the curve
+    assert PILImage.open(full).height > PILImage.open(plain).height
+
+
+def test_the_channel_that_crossed_the_band(small_memory_path: Path) -> None:
+    """cp_fused's statistic is its largest channel over its scale: a frame far off in the
+    image, in the joints or in how far the alignment went back is named by that channel."""
+    from types import SimpleNamespace
+
+    from fidel_ros.runtime.channels import crossing_channel, frame_channels, leading_channel
+    from fidel_ros.runtime.pipeline import OnlinePipeline
+    pipeline = OnlinePipeline.from_memory_file(str(small_memory_path), device='cpu')
+    thresholds = pipeline.thresholds
+    assert set(thresholds.fused_scales) == {'time', 'joint', 'regress'}
+    t = 5
+    nominal = dict(rule='cp_fused', transport_cost=float(thresholds.time_mean[t]), t_min=t,
+                   heatmap=thresholds.space_mean[t].astype(np.float32),
+                   joint_score=float(thresholds.joint_mean[t]), regress=0.0,
+                   anomaly_cp_fused=True)
+    far = {'visual': dict(transport_cost=float(thresholds.time_mean[t]
+                                               + 50 * thresholds.time_rho[t])),
+           'joint': dict(joint_score=float(thresholds.joint_mean[t]
+                                           + 50 * thresholds.joint_rho[t])),
+           'regress': dict(regress=float(thresholds.steps))}
+    for name, change in far.items():
+        frame = SimpleNamespace(**{**nominal, **change})
+        assert leading_channel(thresholds, 'cp_fused', frame) == name
+        assert crossing_channel(thresholds, frame) == name
+        assert frame_channels(thresholds, frame)[name] > 10
+    # no joint state: the joint channel is left out, as the fused statistic leaves it out
+    lacking = SimpleNamespace(**{**nominal, 'joint_score': float('nan'), 'regress': 3.0})
+    assert leading_channel(thresholds, 'cp_fused', lacking) == 'regress'
+    # a frame the rule does not flag crossed nothing; the other rules watch the image
+    assert crossing_channel(thresholds, SimpleNamespace(**{**nominal,
+                                                           'anomaly_cp_fused': False})) == ''
+    assert leading_channel(thresholds, 'cp_space', lacking) == 'patches'
+    assert leading_channel(thresholds, 'cp_time', lacking) == 'visual'
