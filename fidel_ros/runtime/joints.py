@@ -50,8 +50,9 @@ def finite_joints(positions: np.ndarray | None, names: Sequence[str] | None = No
     bad = ~np.isfinite(positions)
     if not bad.any():
         return Paired(positions)
-    which = ([str(names[i]) for i in np.flatnonzero(bad)] if names and len(names) ==
-             positions.size else [f'#{i}' for i in np.flatnonzero(bad)])
+    indices = [int(i) for i in np.flatnonzero(bad)]
+    which = ([str(names[i]) for i in indices] if names and len(names) == positions.size
+             else [f'#{i}' for i in indices])
     return Paired(None, f'joint state holds NaN or infinite positions (joints '
                         f'{", ".join(which[:6])}{", ..." if len(which) > 6 else ""})', 'nan')
 

@@ -5,7 +5,7 @@ frame), heatmap overlays, heatmap videos."""
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 import threading
 from typing import Any
@@ -16,6 +16,16 @@ from PIL import Image as PILImage, ImageDraw, ImageFont
 from fidel_ros.io.images import check_rgb
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.heatmap import overlay_values as overlay_heatmap  # noqa: F401 (re-exported)
+
+# What each threshold rule compares with its threshold (the result's score; see
+# Thresholds.rule_score): the legend of the per-episode plot names it.
+STATISTIC_LABELS = {
+    'cp_fused': 'CP-fused statistic',
+    'cp_space': 'CP-time+space statistic',
+    'cp_time': 'CP-time statistic',
+    'gaussian': 'score $D_A$',
+    'global_quantile': 'score $D_A$',
+}
 
 # matplotlib (0.6 s) and PyAV (0.1 s) are imported where they are used: most importers of
 # this module (replay, the monitor) need neither before their first frame.
@@ -73,7 +83,7 @@ def write_heatmap_video(path: str | Path, frames: Iterable[np.ndarray], fps: flo
     import av
     with av.open(str(path), 'w', format='mp4') as container:
         stream: Any = None
-        size: tuple[int, int] | None = None
+        size: tuple[int, ...] = ()  # of the first frame
         for rgb in frames:
             rgb = check_rgb(rgb)
             if captions_iter is not None:
@@ -119,13 +129,8 @@ CHANNEL_COLOURS = {'visual': 'tab:blue', 'patches': 'tab:cyan', 'joint': 'tab:pu
 
 
 def statistic_name(rule: str | None) -> str:
-    """What the curve of scores.csv's ``score`` is for a rule: the conformal rules'
-    normalised statistic, the baselines' transport cost D_A."""
-    if not rule:
-        return 'anomaly score'
-    if rule.startswith('cp_'):
-        return f'{rule} statistic'
-    return f'transport cost $D_A$ ({rule})'
+    """What the curve of scores.csv's ``score`` is for a rule (STATISTIC_LABELS)."""
+    return STATISTIC_LABELS.get(rule or '', 'score')
 
 
 @dataclass(frozen=True)
@@ -214,19 +219,22 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
                  failure_flags: Sequence[bool] | np.ndarray | None = None,
                  labels: Any = None, title: str = '', xlabel: str = 'frame',
                  rule: str | None = None, channels: Sequence[str] | None = None,
-                 first_alarm: AlarmFrame | None = None) -> Path:
+                 first_alarm: AlarmFrame | None = None, score_label: str | None = None) -> Path:
     """The active rule's statistic over time with its band, like the paper's figure.
 
     ``frames`` are the x values (frame indices, or times with ``xlabel``); flagged
     anomalous and failure frames are shaded; ``labels`` (an object with ``frames``,
     ``anomaly`` and optional ``failure`` arrays, e.g. labels.EpisodeLabels, frames on the
     same axis) adds the labelled spans as bars under the curve. ``rule`` names the
-    statistic; ``channels`` (per frame) mark the channel that crossed the band at each
-    alarm; ``first_alarm`` (``alarm_frame``) adds its frame, heatmap and the memory's
-    reference frame under the curve. See ``episode_plot_data`` for what is drawn.
+    statistic (STATISTIC_LABELS; ``score_label`` instead, when given); ``channels`` (per
+    frame) mark the channel that crossed the band at each alarm; ``first_alarm``
+    (``alarm_frame``) adds its frame, heatmap and the memory's reference frame under the
+    curve. See ``episode_plot_data`` for what is drawn.
     """
     data = episode_plot_data(frames, scores, mean, threshold, anomaly_flags, failure_flags,
                              rule, channels, first_alarm)
+    if score_label is not None:
+        data = replace(data, statistic=score_label)
     x, y = data.x, data.scores
     half = 0.5 * (float(np.median(np.diff(x))) if x.size > 1 else 1.0)
     fig = _figure(11, 3.6, dpi=110)
@@ -272,8 +280,8 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
     if data.first_alarm is None:
         fig.savefig(path, pil_kwargs={'compress_level': 1})
         return path
-    # The first alarm's images go under the curve as pixels, not as three more axes
-    # (those cost about 100 ms more: docs/benchmarks.md, "The plot that says why").
+    # The first alarm's images go under the curve as pixels: three more axes would cost
+    # about 100 ms more (docs/benchmarks.md, "The plot that says why").
     fig.canvas.draw()
     curve = np.asarray(fig.canvas.buffer_rgba())[:, :, :3]
     strip = _alarm_strip(data.first_alarm, curve.shape[1])

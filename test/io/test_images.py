@@ -199,7 +199,7 @@ def test_jpeg_refuses_bad_settings() -> None:
 
 def test_frame_kinds_of_encodings_and_payloads() -> None:
     """Colour, mono, mono16 and depth: what a frame shows, from its encoding (raw) or its
-    format and header (compressed), without decoding the pixels (issue 21)."""
+    format and header (compressed), without decoding the pixels."""
     from fidel_ros.io.images import encoding_kind, kind_refusal, message_kind
     for encoding in ('rgb8', 'bgr8', 'rgba8', 'bgra8', '8UC3', 'yuv422', 'bayer_rggb8'):
         assert encoding_kind(encoding) == 'colour'

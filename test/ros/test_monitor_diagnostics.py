@@ -1,4 +1,4 @@
-"""The monitor's counting of lost frames, without ROS processes (issue 21): a slower or
+"""The monitor's counting of lost frames, without ROS processes: a slower or
 paused camera and a new time base are not lost frames; only the middleware's losses and
 frames dropped in the node say the node cannot keep up."""
 

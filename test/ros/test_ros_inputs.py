@@ -1,4 +1,4 @@
-"""Inputs unlike the memory's (issue 21), into the real node over DDS: frames of another kind
+"""Inputs unlike the memory's, into the real node over DDS: frames of another kind
 of camera, missing or unusable joint states, and a camera that changes its rate."""
 
 from __future__ import annotations

@@ -93,7 +93,7 @@ def test_order_joints() -> None:
 
 
 def test_why_a_frame_has_no_joint_state_is_named_and_kinded() -> None:
-    """The reasons the node counts and WARNs with (issue 21): none received (no publisher),
+    """The reasons the node counts and WARNs with: none received (no publisher),
     none within the slop (how far the nearest is), missing names, NaN positions."""
     from fidel_ros.runtime.joints import finite_joints
     silent = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)

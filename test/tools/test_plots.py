@@ -10,7 +10,9 @@ import pytest
 from PIL import Image as PILImage
 
 from fidel_ros.io.labels import EpisodeLabels
-from fidel_ros.tools.plots import annotate, overlay_heatmap, plot_episode, write_heatmap_video
+from fidel_ros.core.choices import THRESHOLD_RULES
+from fidel_ros.tools.plots import (annotate, overlay_heatmap, plot_episode, STATISTIC_LABELS,
+                                   write_heatmap_video)
 
 
 def test_overlay_heatmap_colours_hot_patches() -> None:
@@ -45,13 +47,19 @@ def test_plot_episode_writes_png(tmp_path: Path) -> None:
     labels = EpisodeLabels(frames=frames, anomaly=(frames >= 34).astype(np.int8),
                            failure=(frames >= 38).astype(np.int8))
     path = plot_episode(tmp_path / 'ep' / 'plot.png', frames, scores, mean, threshold, flags,
-                        failure, labels=labels, title='episode ep')
+                        failure, labels=labels, title='episode ep',
+                        score_label=STATISTIC_LABELS['cp_fused'])
     image = np.asarray(PILImage.open(path).convert('RGB'))
     assert image.shape[0] > 200 and image.shape[1] > 600
     # some red-shaded failure region and the orange anomaly shading are drawn
     assert len(np.unique(image.reshape(-1, 3), axis=0)) > 50
     with pytest.raises(ValueError, match='differ in length'):
         plot_episode(tmp_path / 'bad.png', frames[:-1], scores)
+
+
+def test_every_rule_names_its_statistic() -> None:
+    assert set(STATISTIC_LABELS) == set(THRESHOLD_RULES)
+    assert STATISTIC_LABELS['cp_fused'] != STATISTIC_LABELS['gaussian'] == 'score $D_A$'
 
 
 def test_heatmap_video_round_trip(tmp_path: Path) -> None:
@@ -92,10 +100,9 @@ def test_the_plot_data_marks_the_channel_at_each_alarm_and_names_the_statistic(
     alarm = AlarmFrame(10, 4, 'joint', image, image // 2, image // 3)
     data = episode_plot_data(frames, scores, threshold=np.full(n, 2.0), anomaly_flags=flags,
                              rule='cp_fused', channels=channels, first_alarm=alarm)
-    assert data.statistic == 'cp_fused statistic'
+    assert data.statistic == STATISTIC_LABELS['cp_fused'] == 'CP-fused statistic'
     assert data.alarms == ((10.0, 'joint'), (30.0, 'regress'))
-    assert episode_plot_data(frames, scores, rule='gaussian').statistic.startswith(
-        'transport cost')
+    assert episode_plot_data(frames, scores, rule='gaussian').statistic == 'score $D_A$'
     with pytest.raises(ValueError, match='differ in length'):
         episode_plot_data(frames, scores, anomaly_flags=flags, channels=channels[:-1])
     plain = plot_episode(tmp_path / 'plain.png', frames, scores, anomaly_flags=flags,

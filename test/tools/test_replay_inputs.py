@@ -1,4 +1,4 @@
-"""`fidel replay` over recordings unlike the memory's (issue 21): frames of another kind of
+"""`fidel replay` over recordings unlike the memory's: frames of another kind of
 camera are skipped by the node's rule, never scored."""
 
 import json

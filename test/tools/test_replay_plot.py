@@ -1,4 +1,4 @@
-"""The per-episode plot of `fidel replay` says why (issue 21, item 8): which channel crossed
+"""The per-episode plot of `fidel replay` says why: which channel crossed
 the band at each alarm (scores.csv's `channel`), and the first alarm's frame and heatmap
 beside the memory's reference frame at the aligned step."""
 
