@@ -58,7 +58,8 @@ SUPPORTED_ENCODINGS: tuple[str, ...] = tuple(_ENCODINGS)
 # What a frame shows, whatever its encoding: colour, mono (8-bit intensity), mono16 (16-bit
 # intensity) or depth (16UC1 and 32FC1, REP 118). Every frame reaches the encoder as RGB, so
 # a frame of another kind than the memory's decodes fine but scores far above the band on
-# every frame: the node and replay skip it (kind_refusal). rgb8 and bgr8, raw or compressed, are one kind: colour.
+# every frame: the node and replay skip it (kind_refusal). rgb8 and bgr8, raw or
+# compressed, are one kind: colour.
 COLOUR, MONO, MONO16, DEPTH = 'colour', 'mono', 'mono16', 'depth'
 FRAME_KINDS = (COLOUR, MONO, MONO16, DEPTH)
 _KIND_OF_ENCODING: dict[str, str] = {
