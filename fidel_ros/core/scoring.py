@@ -46,7 +46,13 @@ from fidel_ros.core.transport import PreparedMemory, relative_epsilon, sinkhorn
 # Scorer settings stored in the memory at build time and used live (the thresholds were
 # calibrated on scores computed with them).
 STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'back_penalty',
-                   'lost_ratio', 'reacquire_interval', 'joint_prior')
+                   'lost_ratio', 'reacquire_interval', 'joint_prior', 'joint_window')
+# Half-width of the phase window of the joint deviation, as a fraction of the memory steps.
+JOINT_WINDOW_REL = 0.12
+# Share of the patches whose local costs make the place deviation, and how far (in
+# patches) from its own place a query patch looks for its match.
+PLACE_PATCHES_REL = 0.05
+PLACE_RADIUS = 2
 # Longest gap between two scored frames that the filter treats as elapsed time; a longer
 # one (a stalled camera, stamps from another clock) counts as this much.
 MAX_ELAPSED_S = 10.0
@@ -74,6 +80,7 @@ class FrameScore:
     surprise: float = math.nan    # filter: -log predictive likelihood of the frame
     speed: float = math.nan       # filter: posterior mean speed (x the demos' pace)
     regress: float = 0.0          # steps behind the furthest step of the episode so far
+    place: float = math.nan       # place deviation: the largest local patch costs
 
 
 @dataclass
@@ -113,7 +120,8 @@ class Scorer:
                  epsilon_rel: float = 0.25, max_iter: int = 30, tol: float = 1e-2,
                  window: int = 6, back_steps: int = 1, back_penalty: float = 0.05,
                  lost_ratio: float = 1.5, reacquire_interval: int = 5,
-                 joint_prior: float = 0.0, warm_start: bool = True, prune: bool = True,
+                 joint_prior: float = 0.0, joint_window: int | None = None,
+                 warm_start: bool = True, prune: bool = True,
                  chunk: int = 8, filter_settings: FilterSettings | None = None,
                  device: str | torch.device = 'cpu') -> None:
         if search not in SEARCHES:
@@ -145,6 +153,13 @@ class Scorer:
         self.lost_ratio = lost_ratio
         self.reacquire_interval = int(reacquire_interval)
         self.joint_prior = joint_prior
+        if joint_window is None:
+            joint_window = default_joint_window(self.steps)
+        if isinstance(joint_window, bool) or not isinstance(joint_window, (int, np.integer)) \
+                or joint_window < 0:
+            raise ScoringError(f'joint_window must be a whole number of steps >= 0; got '
+                               f'{joint_window!r}')
+        self.joint_window = int(joint_window)
         self.warm_start = warm_start
         self.prune = prune
         self.chunk = int(chunk)
@@ -157,6 +172,9 @@ class Scorer:
         self._furthest = 0
         # Squared costs of the steps a frame looks at, reused from frame to frame.
         self._buffer = torch.empty(self.steps * self.prepared.patches ** 2, device=self.device)
+        # (P, P*) True where memory patch p is within PLACE_RADIUS patches of query patch p*.
+        self._near = place_neighbours(_grid(memory, self.prepared.patches),
+                                      PLACE_RADIUS).to(self.device)
         # Sinkhorn potentials of the previous frame per step, to warm-start the full search.
         self._full_warm: dict[int, torch.Tensor] = {}
 
@@ -224,6 +242,25 @@ class Scorer:
         z = (joints[None, :] - self.joint_mean[steps]) / self.joint_std[steps]
         return np.sqrt(np.mean(z * z, axis=1))
 
+    def joint_deviation(self, joints: np.ndarray | None, step: int) -> float:
+        """How far the joint state is from where the demonstrations' joints go near phase
+        ``step``: per joint, the smallest |q - joint_mean| / joint_std over the steps within
+        ``joint_window`` of it, then the RMS over joints (NaN without joints).
+
+        Each joint is judged along its own path, not at the exact phase: a policy slower
+        or faster than the demonstrations shifts when a joint reaches a point (the gripper
+        closes earlier or later along the arm's motion) without leaving the path, while a
+        gripper that closes on nothing or an arm sent elsewhere leaves it at every phase.
+        """
+        if joints is None or self.joint_mean is None:
+            return math.nan
+        self._check_joints(joints)
+        low = max(0, step - self.joint_window)
+        high = min(self.steps, step + self.joint_window + 1)
+        q = np.asarray(joints, np.float64).reshape(-1)
+        z = np.abs(q[None, :] - self.joint_mean[low:high]) / self.joint_std[low:high]
+        return float(np.sqrt(np.mean(z.min(axis=0) ** 2)))
+
     def score(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None = None,
               elapsed: int = 1, elapsed_s: float | None = None) -> FrameScore:
         """Score one frame's patch features (P, F), with its joint positions if known.
@@ -260,14 +297,15 @@ class Scorer:
         t_min = int(np.nanargmin(result.objective))
         cost_t = self._costs(query, np.array([t_min]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
+        place = place_deviation(cost_t, self._near)
         score = float(result.costs[t_min])
         self._update_track(track, t_min, score, mode, result.warm, elapsed)
         return FrameScore(
             score=score, t_min=t_min, progress=t_min / max(self.steps - 1, 1),
             heatmap=heatmap, step_costs=result.costs,
-            joint_score=float(joint_dist[t_min]),
+            joint_score=self.joint_deviation(joints, t_min),
             n_steps_evaluated=int(np.isfinite(result.costs).sum()), mode=mode,
-            epsilon=result.epsilon, n_iter=result.n_iter)
+            epsilon=result.epsilon, n_iter=result.n_iter, place=place)
 
     def _elapsed_seconds(self, elapsed: int, elapsed_s: float | None) -> float:
         if elapsed_s is not None and math.isfinite(elapsed_s) and elapsed_s > 0:
@@ -294,14 +332,14 @@ class Scorer:
         self._filter_warm = {**self._filter_warm, **result.warm}
         cost_t = self._costs(query, np.array([step]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
-        joint_score = float(self.joint_distances(joints, np.array([step]))[0]) \
-            if use_joints else math.nan
+        place = place_deviation(cost_t, self._near)
+        joint_score = self.joint_deviation(joints, step) if use_joints else math.nan
         return FrameScore(
             score=float(result.costs[step]), t_min=step,
             progress=step / max(self.steps - 1, 1), heatmap=heatmap,
             step_costs=result.costs, joint_score=joint_score, n_steps_evaluated=1,
             mode='filter', epsilon=result.epsilon, n_iter=result.n_iter,
-            spread=belief.spread, surprise=belief.surprise, speed=belief.speed)
+            spread=belief.spread, surprise=belief.surprise, speed=belief.speed, place=place)
 
     def _visual_evidence(self, query: torch.Tensor, beam: np.ndarray) -> np.ndarray:
         """Softmin of the transport lower bound over the beam: a cost ``visual_temperature``
@@ -436,6 +474,45 @@ class Scorer:
         cached = np.array(sorted(warm))
         nearest = [int(cached[np.argmin(np.abs(cached - step))]) for step in steps]
         return torch.stack([warm[step] for step in nearest]) / epsilon
+
+
+def place_deviation(cost: torch.Tensor, near: torch.Tensor) -> float:
+    """Where things are: per query patch, its cost to the nearest-looking memory patch
+    within ``near`` (PLACE_RADIUS patches of the same place); the mean of the largest
+    ``PLACE_PATCHES_REL`` of these.
+
+    Transport matches any patch with any patch, so an object knocked or carried elsewhere in
+    the image costs little as long as something like it is somewhere; near its place it is
+    a large deviation twice (where it went, where it should be). The radius forgives what
+    demonstrations vary by (an object a patch or two from where they had it).
+    """
+    local = cost.masked_fill(~near, math.inf).amin(dim=0)
+    count = max(1, int(round(PLACE_PATCHES_REL * local.numel())))
+    return float(torch.topk(local, count).values.mean())
+
+
+def place_neighbours(grid: tuple[int, int], radius: int) -> torch.Tensor:
+    """(P, P) bool: patches of a row-major ``grid`` within ``radius`` of each other
+    (Chebyshev distance)."""
+    rows, cols = torch.meshgrid(torch.arange(grid[0]), torch.arange(grid[1]), indexing='ij')
+    rows, cols = rows.reshape(-1), cols.reshape(-1)
+    return (((rows[:, None] - rows[None, :]).abs() <= radius)
+            & ((cols[:, None] - cols[None, :]).abs() <= radius))
+
+
+def _grid(memory: Any, patches: int) -> tuple[int, int]:
+    """The memory's patch grid (rows, columns); a memory that does not say is square, or
+    one row when its patch count is not a square."""
+    grid = (getattr(memory, 'metadata', None) or {}).get('grid')
+    if grid and int(grid[0]) * int(grid[1]) == patches:
+        return int(grid[0]), int(grid[1])
+    side = int(round(math.sqrt(patches)))
+    return (side, side) if side * side == patches else (1, patches)
+
+
+def default_joint_window(steps: int) -> int:
+    """The joint deviation's phase window for a memory of ``steps`` steps."""
+    return max(1, int(round(JOINT_WINDOW_REL * steps)))
 
 
 def _pace(memory: Any, steps: int) -> tuple[float, float]:

@@ -452,8 +452,8 @@ class Monitoring:
         self.log.warn(
             f'the memory was built with joint states ({memory.joint_dim} joints) but '
             f'{self._joint_sub.topic_name} has no publisher after {JOINT_GRACE_S:g} s: '
-            'frames are scored without them, by another alignment than the memory was '
-            'calibrated with; remap joint_states to the robot\'s joint state topic')
+            'frames are scored on the image alone, which follows the robot less closely; '
+            'remap joint_states to the robot\'s joint state topic')
 
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
         from fidel_ros.runtime.pipeline import PipelineError  # torch: not for --help

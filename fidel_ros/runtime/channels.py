@@ -2,10 +2,10 @@
 
 The fused rule (cp_fused) takes, per frame, the largest of its channels each divided by its
 scale (fidel_ros.core.thresholds: ``Thresholds._channels`` and ``fused_scales``): the visual
-deviation at the aligned step, the joint deviation there and how far the alignment went
-back. When it crosses the band, the channel that was largest is the one that crossed it;
-replay writes it per frame (``channel`` in scores.csv) and the plot marks it at each alarm.
-The other rules look at the image alone.
+deviation at the aligned step, the place deviation (where things are), the joint deviation
+there and how far the alignment went back. When it crosses the band, the channel that was
+largest is the one that crossed it; replay writes it per frame (``channel`` in scores.csv)
+and the plot marks it at each alarm. The other rules look at the image alone.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ import numpy as np
 from fidel_ros.core.conformal import EpisodeScores
 
 # The thresholds' channel names, as a person reads them
-CHANNEL_NAMES = {'time': 'visual', 'space': 'patches', 'joint': 'joint', 'regress': 'regress'}
+CHANNEL_NAMES = {'time': 'visual', 'space': 'patches', 'place': 'place', 'joint': 'joint',
+                 'regress': 'regress'}
 # What each other rule's statistic is made of
 RULE_CHANNELS = {'cp_time': 'visual', 'cp_space': 'patches', 'gaussian': 'visual',
                  'global_quantile': 'visual'}
@@ -26,15 +27,18 @@ RULE_CHANNELS = {'cp_time': 'visual', 'cp_space': 'patches', 'gaussian': 'visual
 
 def frame_channels(thresholds: Any, result: Any) -> dict[str, float]:
     """The fused rule's channels of one frame (a pipeline FrameResult), each in units of
-    its scale, by display name; NaN for a channel the frame lacks (no joint state)."""
+    its scale, by display name; NaN for a channel the frame lacks (no joint state).
+    ``thresholds``: those the frame was decided with (``OnlinePipeline.thresholds_for``)."""
     scales = thresholds.fused_scales
     if not scales:
         return {}
+    place = float(getattr(result, 'place_score', math.nan))
     frame = EpisodeScores(np.array([result.transport_cost], np.float64),
                           np.array([int(result.t_min)]),
                           np.asarray(result.heatmap, np.float32).reshape(1, -1),
                           joint_scores=np.array([result.joint_score], np.float64),
-                          regress=np.array([result.regress], np.float64))
+                          regress=np.array([result.regress], np.float64),
+                          place_scores=np.array([place]) if math.isfinite(place) else None)
     decisions = thresholds.decide_episode(frame)
     channels = thresholds._channels(frame, decisions.time_statistic,
                                     decisions.space_statistic)
@@ -44,7 +48,8 @@ def frame_channels(thresholds: Any, result: Any) -> dict[str, float]:
 
 def leading_channel(thresholds: Any, rule: str, result: Any) -> str:
     """The channel behind ``rule``'s statistic for one frame: for cp_fused the largest of
-    its channels over their scales (visual, joint or regress), else the rule's own."""
+    its channels over their scales (visual, place, joint or regress), else the rule's
+    own."""
     if rule != 'cp_fused':
         return RULE_CHANNELS.get(rule, 'visual')
     values = {name: value for name, value in frame_channels(thresholds, result).items()

@@ -124,8 +124,8 @@ def _spans(x: np.ndarray, flags: np.ndarray, half: float) -> list[tuple[float, f
 
 
 # Colours of the channels that cross the band (fidel_ros.runtime.channels)
-CHANNEL_COLOURS = {'visual': 'tab:blue', 'patches': 'tab:cyan', 'joint': 'tab:purple',
-                   'regress': 'tab:brown'}
+CHANNEL_COLOURS = {'visual': 'tab:blue', 'patches': 'tab:cyan', 'place': 'tab:olive',
+                   'joint': 'tab:purple', 'regress': 'tab:brown'}
 
 
 def statistic_name(rule: str | None) -> str:

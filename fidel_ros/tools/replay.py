@@ -75,7 +75,7 @@ def _row(episode: str, index: int, decision: Decision, channel: str) -> dict:
         'mean': result.mean, 'joint_score': result.joint_score,
         'transport_cost': result.transport_cost, 'rule': result.rule,
         'phase_spread': result.phase_spread, 'regress': result.regress,
-        'anomaly_cp_fused': result.anomaly_cp_fused,
+        'place_score': result.place_score, 'anomaly_cp_fused': result.anomaly_cp_fused,
         'vlm_verdict': verdict.verdict if verdict else '',
         'vlm_explanation': verdict.explanation if verdict else '',
         'vlm_difference': verdict.difference if verdict else '',
@@ -146,7 +146,7 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                 if memory_joints and joints is None:
                     summary.without_joints += 1
                     joint_reason[0] = paired.reason
-                channel = crossing_channel(pipeline.thresholds, result)
+                channel = crossing_channel(pipeline.thresholds_for(joints), result)
                 rows.write(_row(source.name, frame.index, decision, channel))
                 for key, value in (('frame', frame.index), ('score', result.score),
                                    ('threshold', result.threshold),
@@ -214,8 +214,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
 def _joint_warning(episode: Any, joint_topic: str, without: int, scored: int,
                    reason: str) -> str:
     """One line: the memory has joint states, frames of this episode were scored without."""
-    consequence = ('scored by the image alone, by another alignment than the memory was '
-                   'calibrated with')
+    consequence = ('scored on the image alone (the band calibrated for frames without joint '
+                   'states), which follows the robot less closely')
     if not getattr(episode, 'has_joints', True):
         state_key = getattr(episode, 'state_key', None)
         if state_key is not None:  # a LeRobot episode
