@@ -25,11 +25,12 @@ from std_srvs.srv import Trigger
 
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.settings import RANGES, set_threads
-from fidel_ros.io.images import ImageDecodeError, SUPPORTED_ENCODINGS
-from fidel_ros.io.storage import live_input_notes
+from fidel_ros.io.images import (ImageDecodeError, kind_refusal, message_kind,
+                                 SUPPORTED_ENCODINGS)
+from fidel_ros.io.storage import live_input_notes, memory_frame_kind
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.monitor_diagnostics import (Counters, diagnostic_level, diagnostic_values,
-                                               FrameTally, rates, StampGaps)
+                                               FrameTally, rates, SequenceGaps, StampGaps)
 from fidel_ros.ros.monitor_settings import (check_files, check_range, check_settings,
                                             compressed_topic, RUNTIME_PARAMETERS)
 from fidel_ros.ros.monitor_threads import Heartbeat, Mailbox
@@ -39,6 +40,9 @@ from fidel_ros.semantic import VLM_PARAMETERS, VlmWorker, filter_from_config
 
 # History depth of the joint state subscription (see _create_entities).
 JOINT_QUEUE_DEPTH = 100
+# Seconds after configure before a joint topic without a publisher is warned about
+# (discovery of a publisher that exists takes well under a second on a LAN).
+JOINT_GRACE_S = 2.0
 
 
 def skip_kind(msg: Any) -> str:
@@ -96,6 +100,7 @@ class Monitoring:
         self._joints: JointPairing | None = None
         self._counters = Counters()
         self._stamps = StampGaps()
+        self._sequence = SequenceGaps()
         self._lost_in_transport = 0
         self._episode = 0
         self._last_frame_node_ns: int | None = None  # the last usable (decoded) frame
@@ -132,6 +137,8 @@ class Monitoring:
         self._input_timeout_s = float(p('input_timeout_s'))
         self._joint_slop_ns = int(float(p('joint_slop_s')) * 1e9)
         self._joint_names = self.pipeline.memory.metadata.get('joint_names') or None
+        # colour, mono or depth: frames of another kind are skipped, never scored
+        self._frame_kind = memory_frame_kind(self.pipeline.memory)
         self._rule = str(p('threshold_rule'))
         self._vlm_backend = str(p('vlm.backend'))
         self._vlm_filter = filter_from_config(
@@ -192,11 +199,16 @@ class Monitoring:
         self._joints = JointPairing(self._joint_slop_ns / 1e9, self._joint_names,
                                     self.pipeline.memory.joint_dim or 0,
                                     publishers=self._joint_sub.get_publisher_count)
+        # a missing joint state publisher is said once discovery had time to find one
+        self._joint_timer = self.node.create_timer(JOINT_GRACE_S, self._check_joint_publishers,
+                                                   clock=self.steady)
+        self._image_sub = self.node.create_subscription(
+            image_type, self._image_topic, self._on_image, sensor_qos, event_callbacks=events)
         self._entities = [
-            self.node.create_subscription(image_type, self._image_topic, self._on_image,
-                                          sensor_qos, event_callbacks=events),
+            self._image_sub,
             self._joint_sub,
             self.node.create_service(Trigger, '~/reset', self._on_reset),
+            self._joint_timer,
         ]
         if self.lifecycle:
             self._entities.append(self._diagnostics_timer())
@@ -341,15 +353,22 @@ class Monitoring:
     def _node_ns(self) -> int:
         return int(self.node.get_clock().now().nanoseconds)
 
-    def _on_image(self, msg: Any) -> None:
+    def _on_image(self, msg: Any, info: Any) -> None:
         if not self._running:
             return
-        missing = self._stamps.add(conv.header_stamp_ns(msg.header))
+        sequence = info.get('publication_sequence_number') if isinstance(info, dict) else None
+        publishers = self._image_sub.get_publisher_count() if sequence is not None else 0
         now = self._node_ns()
         with self._lock:
-            self._counters.lost_by_stamp += missing
+            self._counters.lost_by_stamp += self._stamps.add(conv.header_stamp_ns(msg.header))
+            self._sequence.add(sequence, publishers)
             self._last_rx_node_ns = now
         self._mailbox.put((msg, time.monotonic(), now))
+
+    def _lost_before_node(self) -> int:
+        """Frames the camera sent that never reached the callback: the middleware's count
+        (its message-lost event, the publication sequence numbers; the larger)."""
+        return max(self._lost_in_transport, self._sequence.lost)
 
     def _on_joints(self, msg: Any) -> None:
         joint = conv.joint_positions(msg)
@@ -386,7 +405,7 @@ class Monitoring:
         with self._lock:
             self._counters.skipped += 1
             self._counters.skip_reasons[kind] += 1
-            self._counters.last_error = reason
+            self._counters.last_error = self._counters.last_skip = reason
         self.log.warn(f'skipping frame: {reason}', throttle_duration_sec=5.0)
 
     def _elapsed_locked(self, stamp_ns: int) -> tuple[int, float]:
@@ -395,7 +414,7 @@ class Monitoring:
         Frames: from the header stamps against the camera's measured period when both are
         known, else 1 plus the frames dropped, lost or skipped in between.
         """
-        missed = self._mailbox.dropped + self._lost_in_transport + self._counters.skipped
+        missed = self._mailbox.dropped + self._lost_before_node() + self._counters.skipped
         previous, self._missed_at_score = self._missed_at_score, missed
         counted = 1 if previous is None else 1 + max(0, missed - previous)
         last, self._last_scored_stamp = self._last_scored_stamp, stamp_ns
@@ -414,13 +433,35 @@ class Monitoring:
         if paired.positions is None:
             with self._lock:
                 self._counters.without_joints += 1
+                self._counters.without_joints_reasons[paired.kind or 'other'] += 1
+                self._counters.last_joint_reason = paired.reason
             self.log.warn(f'scoring a frame without joint state: {paired.reason}',
                           throttle_duration_sec=10.0)
         return paired.positions
 
+    def _check_joint_publishers(self) -> None:
+        """Once, a grace period after start-up: a memory built with joint states, and
+        nobody publishes them (a missing remap) is said on the log."""
+        timer, self._joint_timer = self._joint_timer, None
+        if timer is not None:
+            timer.cancel()
+        memory = self.pipeline.memory if self.pipeline is not None else None
+        if memory is None or memory.joint_dim is None or \
+                self._joint_sub.get_publisher_count() > 0:
+            return
+        self.log.warn(
+            f'the memory was built with joint states ({memory.joint_dim} joints) but '
+            f'{self._joint_sub.topic_name} has no publisher after {JOINT_GRACE_S:g} s: '
+            'frames are scored on the image alone, which follows the robot less closely; '
+            'remap joint_states to the robot\'s joint state topic')
+
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
         from fidel_ros.runtime.pipeline import PipelineError  # torch: not for --help
         started = time.monotonic()
+        refusal = kind_refusal(self._frame_kind, message_kind(msg))
+        if refusal is not None:  # a remap onto a depth or mono camera is not a task failure
+            self._skip('encoding', refusal)
+            return
         try:
             rgb = conv.image_msg_to_rgb(msg)
         except ImageDecodeError as exc:
@@ -572,17 +613,19 @@ class Monitoring:
         now = time.monotonic()
         with self._lock:
             c = self._counters
-            # Frames the camera sent that never reached the callback (seen as stamp gaps or
-            # reported lost by DDS) are frames this node could not keep up with, too.
+            # Frames the camera sent that never reached the callback (the middleware says
+            # so) are frames this node could not keep up with, too; gaps in the stamps are
+            # not (a slower or paused camera leaves them as well).
+            lost = self._lost_before_node()
             tally = FrameTally(now, self._mailbox.received, c.scored, self._mailbox.dropped,
-                               c.lost_by_stamp + self._lost_in_transport)
+                               lost, c.skipped, c.without_joints)
             previous, self._tally = self._tally, tally
             rate = rates(previous, tally)
             since = self._last_rx_node_ns
             values = diagnostic_values(
                 c, tally, rate, state=self._state,
                 input_topic=getattr(self, '_image_topic', ''),
-                lost_before_node=self._lost_in_transport,
+                lost_before_node=lost, stamps=self._stamps,
                 seconds_since_frame=None if since is None else (self._node_ns() - since) / 1e9,
                 failure_latched=self._latch.failed, stop_reason=self._stop_reason,
                 cannot_score=self._cannot_score, episode=self._episode,

@@ -42,12 +42,16 @@ from fidel_ros.io.lerobot import parse_episode_selection
 from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, OutputLock,
                                   RESULT_COLUMNS, ResultWriter, SCORES_FILE, publish_episode,
                                   staging_dir, write_json_atomic)
-from fidel_ros.io.storage import episode_storage, resolve_input, storage_mismatch
+from fidel_ros.io.images import kind_refusal
+from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_input,
+                                  storage_mismatch)
 from fidel_ros.runtime.decision import Decision, DecisionPath
+from fidel_ros.runtime.channels import crossing_channel
+from fidel_ros.runtime.joints import finite_joints
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
-from fidel_ros.tools.plots import (annotate, plot_episode, preload, STATISTIC_LABELS,
+from fidel_ros.tools.plots import (alarm_frame, AlarmFrame, annotate, plot_episode, preload,
                                    write_heatmap_video)
 from fidel_ros.tools.replay_ray import RayReplay
 from fidel_ros.tools.replay_settings import EpisodeReplay, ReplaySettings, ReplayTask
@@ -59,7 +63,7 @@ def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
     return np.repeat(np.repeat(rgb, factor, axis=0), factor, axis=1) if factor > 1 else rgb
 
 
-def _row(episode: str, index: int, decision: Decision) -> dict:
+def _row(episode: str, index: int, decision: Decision, channel: str) -> dict:
     result, verdict = decision.result, decision.verdict
     return {
         'episode': episode, 'frame': index, 'stamp_ns': result.stamp_ns,
@@ -75,7 +79,7 @@ def _row(episode: str, index: int, decision: Decision) -> dict:
         'vlm_verdict': verdict.verdict if verdict else '',
         'vlm_explanation': verdict.explanation if verdict else '',
         'vlm_difference': verdict.difference if verdict else '',
-        'latency_ms': result.latency_s * 1e3,
+        'latency_ms': result.latency_s * 1e3, 'channel': channel,
     }
 
 
@@ -90,6 +94,10 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     the episode is complete: an interrupted episode leaves the earlier results untouched.
     """
     episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
+    frame_kind = memory_frame_kind(path.pipeline.memory)  # the node's rule: another kind
+    memory_joints = path.pipeline.memory.joint_dim is not None
+    joint_names = path.pipeline.memory.metadata.get('joint_names') or None
+    joint_reason = ['']  # why the last frame without a usable joint state had none
     episode_dir = staging_dir(out_dir, source.name)
     if episode_dir.exists():
         shutil.rmtree(episode_dir)
@@ -98,7 +106,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     pipeline = path.pipeline
     summary = EpisodeReplay(source.name)
     series: dict[str, list] = {k: [] for k in ('frame', 'score', 'threshold',
-                                               'anomaly', 'failure')}
+                                               'anomaly', 'failure', 'channel')}
+    first_alarm: list[AlarmFrame] = []  # the plot shows its frame, heatmap and reference
     latencies, baseline_rows = [], []
     if baseline is not None:
         baseline.reset()
@@ -117,22 +126,39 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
         with ResultWriter(episode_dir / SCORES_FILE) as rows:
             for frame in episode:
                 bar.update(1)
+                refusal = kind_refusal(frame_kind, (frame.kind, frame.encoding))
+                if refusal is not None:  # of camera is skipped, never scored
+                    summary.skipped += 1
+                    summary.skip_reasons.append(f'frame {frame.index}: {refusal}')
+                    continue
+                joints = frame.joints
+                if memory_joints:  # NaN positions are no joint state, as in the node
+                    paired = finite_joints(joints, joint_names)
+                    joints = paired.positions
                 try:
-                    decision = path.step(frame.rgb, frame.joints, frame.stamp_ns)
+                    decision = path.step(frame.rgb, joints, frame.stamp_ns)
                 except PipelineError as error:
                     summary.skipped += 1
                     summary.skip_reasons.append(f'frame {frame.index}: {error}')
                     continue
                 result = decision.result
                 summary.vlm_calls += decision.verdict is not None
-                rows.write(_row(source.name, frame.index, decision))
+                if memory_joints and joints is None:
+                    summary.without_joints += 1
+                    joint_reason[0] = paired.reason
+                channel = crossing_channel(pipeline.thresholds_for(joints), result)
+                rows.write(_row(source.name, frame.index, decision, channel))
                 for key, value in (('frame', frame.index), ('score', result.score),
                                    ('threshold', result.threshold),
-                                   ('anomaly', result.anomaly), ('failure', decision.failure)):
+                                   ('anomaly', result.anomaly), ('failure', decision.failure),
+                                   ('channel', channel)):
                     series[key].append(value)
                 latencies.append(result.latency_s)
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
+                    first_alarm.append(alarm_frame(frame.index, frame.rgb, result.heatmap,
+                                                   result.t_min, channel, pipeline.thresholds,
+                                                   pipeline.memory))
                 if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
                 overlay = decision.overlay
@@ -166,13 +192,16 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     summary.skipped += episode.skipped
     summary.skip_reasons += list(episode.skip_reasons)
     summary.mean_latency_ms = float(np.mean(latencies) * 1e3) if latencies else math.nan
+    if summary.without_joints:
+        summary.warnings.append(_joint_warning(episode, joint_topic, summary.without_joints,
+                                               summary.frames, joint_reason[0]))
     episode_labels = labels.get(source.name) if labels else None
     plot_episode(episode_dir / 'plot.png', frames=np.array(series['frame']),
                  scores=np.array(series['score']), threshold=np.array(series['threshold']),
                  anomaly_flags=np.array(series['anomaly'], dtype=bool),
                  failure_flags=np.array(series['failure'], dtype=bool),
-                 labels=episode_labels, title=source.name,
-                 score_label=STATISTIC_LABELS[pipeline.threshold_rule])
+                 labels=episode_labels, title=source.name, rule=pipeline.threshold_rule,
+                 channels=series['channel'], first_alarm=first_alarm[0] if first_alarm else None)
     if baseline is not None:
         with (episode_dir / 'vlm_baseline.csv').open('w', newline='') as handle:
             writer = csv.writer(handle)
@@ -180,6 +209,26 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
             writer.writerows(baseline_rows)
     publish_episode(episode_dir, out_dir / source.name)
     return summary
+
+
+def _joint_warning(episode: Any, joint_topic: str, without: int, scored: int,
+                   reason: str) -> str:
+    """One line: the memory has joint states, frames of this episode were scored without."""
+    consequence = ('scored on the image alone (the band calibrated for frames without joint '
+                   'states), which follows the robot less closely')
+    if not getattr(episode, 'has_joints', True):
+        state_key = getattr(episode, 'state_key', None)
+        if state_key is not None:  # a LeRobot episode
+            lacks = f'the dataset has no joint state feature {state_key!r} (--state-key)'
+        else:
+            others = getattr(episode, 'joint_topics', [])
+            lacks = f'the bag has no joint state topic {joint_topic!r}' + (
+                f' (its JointState topics: {", ".join(others)}; pass --joint-topic)'
+                if others else ' (nor any JointState topic)')
+        return (f'the memory was built with joint states but {lacks}: its {scored} frames '
+                f'are {consequence}')
+    return (f'{without} of {scored} frames without a usable joint state (last: {reason}): '
+            f'those are {consequence}')
 
 
 def _input_notes(memory: Memory, sources: list[EpisodeSource], image_topic: str,
@@ -433,6 +482,9 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
                     exc, KeyboardInterrupt) else 'failed'}
                 raise
             summaries.append(summary)
+            for warning in summary.warnings:
+                print(f'fidel replay: warning: episode {source.name}: {warning}',
+                      file=sys.stderr)
             entries[source.name] = {k: v for k, v in asdict(summary).items()
                                     if k not in ('name', 'mean_latency_ms')}
             entries[source.name]['skip_reasons'] = summary.skip_reasons[:20]
@@ -465,7 +517,8 @@ def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
         failed = '-' if s.first_failure is None else s.first_failure
         print(f'  {s.name}: {s.frames} frames scored, {s.skipped} skipped, first anomaly '
               f'{flagged}, first failure {failed}, VLM calls {s.vlm_calls}, '
-              f'{s.mean_latency_ms:.1f} ms/frame')
+              f'{s.mean_latency_ms:.1f} ms/frame'
+              f'{f", {s.without_joints} without a joint state" if s.without_joints else ""}')
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')
         episode_labels = labels.get(s.name) if labels else None

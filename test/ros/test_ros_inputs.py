@@ -1,0 +1,193 @@
+"""Inputs unlike the memory's, into the real node over DDS: frames of another kind
+of camera, missing or unusable joint states, and a camera that changes its rate."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from ros_helpers import NodeProcess, demo_episode, next_domain_id, wait_for  # noqa: E402
+from test_ros_monitor import MODULE, MonitorPeer  # noqa: E402
+
+pytestmark = pytest.mark.ros
+WARN = '1'
+
+
+@pytest.fixture(scope='module')
+def memory_path(small_memory_path: Path) -> Path:
+    return Path(small_memory_path)
+
+
+@pytest.fixture(scope='module')
+def demos_dir(toy_scenarios: Path) -> Path:
+    return Path(toy_scenarios) / 'demos'
+
+
+def _node_args(memory_path: Path, *extra: str) -> list[str]:
+    return ['--ros-args', '-p', f'memory:={memory_path}', '-r', 'image:=/camera/image_raw',
+            '-p', 'heatmap.enabled:=false', *extra]
+
+
+def _other_kinds(rgb: np.ndarray) -> list[dict]:
+    """The frame as a mono, a depth (float and 16-bit) camera would send it."""
+    h, w = rgb.shape[:2]
+    grey = rgb.mean(axis=2).astype(np.uint8)
+    depth = (grey.astype(np.float32) / 255.0)
+    return [dict(encoding='mono8', step=w, data=grey.tobytes()),
+            dict(encoding='32FC1', step=4 * w, data=depth.tobytes()),
+            dict(encoding='16UC1', step=2 * w, data=(depth * 4000).astype('<u2').tobytes())]
+
+
+def test_frames_of_another_kind_of_camera_are_skipped_never_scored(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """A remap onto a mono or depth camera: every such frame is skipped as 'encoding' with
+    the reason, WARN while they come; none is scored, no failure latches. bgr8 is colour
+    like the memory's rgb8 and is scored."""
+    frames = demo_episode(memory_path, demos_dir)[0]
+    domain = next_domain_id()
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, _node_args(memory_path), domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        assert wait_for(lambda: peer.failure and not any(peer.failure), 10)
+        time.sleep(0.5)
+        stamp = 10**9
+        peer.publish(stamp, frames[0])
+        assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
+        # 3 s of frames of other kinds, at 10 Hz
+        for i in range(30):
+            stamp += 10**8
+            peer.publish(stamp, frames[0], **_other_kinds(frames[1 + i % 3])[i % 3])
+            time.sleep(0.1)
+        assert wait_for(lambda: peer.last_diag().get('skipped') == '30', 10), peer.last_diag()
+        diag = peer.last_diag()
+        assert len(peer.scores) == 1 and diag['scored'] == '1', diag
+        assert diag['skip_reasons'] == 'encoding: 30', diag
+        assert 'are depth' in diag['last_skip_reason'] and 'colour' in diag['last_skip_reason']
+        with peer.lock:
+            skipping = [d for d in peer.diagnostics if d['_message'].startswith('skipping')]
+        assert skipping and all(d['_level'] == WARN for d in skipping), peer.diagnostics
+        assert 'encoding' in skipping[-1]['_message']
+        assert not any(peer.failure) and diag['failure_latched'] == 'False'
+        # the colour camera again, as bgr8: scored, and the warning about skips is gone
+        for i in range(15):
+            stamp += 10**8
+            bgr = np.ascontiguousarray(frames[2 + i][:, :, ::-1])
+            peer.publish(stamp, bgr, encoding='bgr8')
+            time.sleep(0.1)
+        assert wait_for(lambda: len(peer.scores) == 16, 30), node.output()
+        assert wait_for(lambda: not peer.last_diag()['_message'].startswith('skipping'), 5)
+        assert not any(s.anomaly for s in peer.scores), [s.score for s in peer.scores]
+        assert not any(peer.failure)
+        assert 'Traceback' not in node.output()
+
+
+def test_a_memory_with_joints_run_without_usable_joint_states_warns(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """No joint state publisher: a warning at start-up and WARN on /diagnostics naming it;
+    NaN positions count as frames without a joint state, named so; valid states end it."""
+    from sensor_msgs.msg import JointState
+    from fidel_ros.sim.toy import JOINT_NAMES
+    frames, joints = demo_episode(memory_path, demos_dir)
+    domain = next_domain_id()
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, _node_args(memory_path), domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert node.wait_output('has no publisher after', 10), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)
+        stamp = 10**9
+        for i in range(12):
+            stamp += 10**8
+            peer.publish(stamp, frames[i % len(frames)])
+            time.sleep(0.1)
+        assert wait_for(lambda: peer.last_diag().get('without_joints') == '12', 10), \
+            peer.last_diag()
+        with peer.lock:
+            warned = [d for d in peer.diagnostics if 'without a joint state' in d['_message']]
+        assert warned and warned[-1]['_level'] == WARN, peer.diagnostics
+        assert 'no publisher' in warned[-1]['_message'], warned[-1]
+        assert warned[-1]['without_joints_reasons'] == 'none: 12'
+
+        joint_pub = peer.node.create_publisher(JointState, '/joint_states', 10)
+        assert wait_for(lambda: joint_pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)
+
+        def frame(i: int, positions: np.ndarray) -> None:
+            nonlocal stamp
+            stamp += 10**8
+            msg = JointState(name=list(JOINT_NAMES), position=[float(x) for x in positions])
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            joint_pub.publish(msg)
+            time.sleep(0.01)
+            peer.publish(stamp, frames[i % len(frames)])
+            time.sleep(0.1)
+
+        for i in range(12):
+            frame(i, np.full_like(joints[i % len(joints)], np.nan))
+        assert wait_for(lambda: 'nan: 12' in peer.last_diag().get('without_joints_reasons', ''),
+                        10), peer.last_diag()
+        assert peer.last_diag()['without_joints'] == '24'
+        with peer.lock:
+            warned = [d for d in peer.diagnostics if 'NaN' in d['_message']]
+        assert warned and warned[-1]['_level'] == WARN, peer.diagnostics
+        with peer.lock:
+            scored = list(peer.scores)
+        assert len(scored) == 24 and all(np.isnan(s.joint_score) for s in scored)
+        # usable joint states: the warning ends
+        for i in range(15):
+            frame(i, joints[i % len(joints)])
+        assert wait_for(lambda: len(peer.scores) == 39, 20), node.output()
+        assert wait_for(lambda: 'joint state' not in peer.last_diag()['_message'], 5), \
+            peer.last_diag()
+        assert peer.last_diag()['without_joints'] == '24'
+        assert 'Traceback' not in node.output()
+
+
+def test_a_slower_paused_or_restamped_camera_is_not_frames_lost(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """Real frames at 10 Hz, then 1 Hz, then 10 Hz, a pause, a backwards stamp, and last a
+    real gap of 3 frames in a steady stream: every frame published is received and scored,
+    so the node never says it cannot keep up; only the real gap counts as lost by stamp."""
+    frames, joints = demo_episode(memory_path, demos_dir)
+    domain = next_domain_id()
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, _node_args(memory_path), domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        time.sleep(0.5)
+        sent = 0
+
+        def run(start_ns: int, period_ns: int, n: int, wall_s: float) -> int:
+            nonlocal sent
+            for i in range(n):
+                peer.publish(start_ns + i * period_ns, frames[sent % len(frames)])
+                sent += 1
+                time.sleep(wall_s)
+            return start_ns + (n - 1) * period_ns
+
+        last = run(10**9, 10**8, 20, 0.1)                    # 10 Hz
+        last = run(last + 10**9, 10**9, 6, 1.0)              # 1 Hz
+        last = run(last + 10**8, 10**8, 10, 0.1)             # 10 Hz again
+        time.sleep(1.5)                                       # a pause
+        last = run(last + 2 * 10**9, 10**8, 10, 0.1)
+        last = run(10**9, 10**8, 15, 0.1)                    # a new time base
+        run(last + 4 * 10**8, 10**8, 5, 0.1)                 # 3 frames missing
+        assert wait_for(lambda: peer.last_diag().get('scored') == str(sent), 20), \
+            peer.last_diag()
+        time.sleep(1.2)
+        diag = peer.last_diag()
+        assert diag['received'] == str(sent) and diag['dropped'] == '0', diag
+        assert diag['lost_before_node'] == '0', diag
+        with peer.lock:
+            messages = [d['_message'] for d in peer.diagnostics]
+        assert not any(m.startswith('cannot keep up') for m in messages), messages
+        assert diag['lost_by_stamp'] == '3', diag
+        assert diag['camera_new_periods'] == '1' and diag['camera_pauses'] == '1', diag
+        assert diag['camera_new_time_bases'] == '1', diag
+        assert 'Traceback' not in node.output()
