@@ -13,6 +13,8 @@ replay writes an OUT at a time: a second is refused at once, naming the first
 (`fidel_ros.io.results.OutputLock`).
 """
 
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 import csv
 from dataclasses import asdict
 import math
@@ -459,7 +461,9 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     write_json_atomic(out_dir / MANIFEST_FILE, _manifest(settings.memory, 'running', entries))
     summaries: list[EpisodeReplay] = []
     status = 'interrupted'
-    pool = ray_run = None
+    pool: ProcessPoolExecutor | None = None
+    ray_run = None
+    workers: set = set()
     try:
         if ray_address is not None:
             ray_run = RayReplay(ray_address, num_cpus=jobs if jobs > 1 else None)
@@ -467,10 +471,14 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
                                                        for source in sources])
         elif runner is None:
             # Workers are spawned, not forked: a fork of a process whose OpenMP pool is
-            # running can deadlock. Each runs one thread; results come back in order.
-            pool = multiprocessing.get_context('spawn').Pool(jobs)
-            results = pool.imap(_replay_in_worker,
-                                [(settings, image_topic, camera, source) for source in sources])
+            # running can deadlock. Each runs one thread; results come back in order. An
+            # executor, not a Pool: a worker that dies (killed, out of memory) breaks it
+            # with an error, where a Pool would wait for that episode for ever.
+            before = set(multiprocessing.active_children())
+            pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn'))
+            results = pool.map(_replay_in_worker,
+                               [(settings, image_topic, camera, source) for source in sources])
+            workers = set(multiprocessing.active_children()) - before
         else:
             results = (runner.replay(source, progress=not settings.quiet) for source in sources)
         for source in tqdm(sources, desc='replay', unit='episode', disable=settings.quiet):
@@ -480,6 +488,11 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
             except BaseException as exc:
                 entries[source.name] = {'status': 'interrupted' if isinstance(
                     exc, KeyboardInterrupt) else 'failed'}
+                if isinstance(exc, BrokenProcessPool):
+                    raise ToolError(
+                        f'a --jobs worker process died while replaying {source.name} '
+                        '(killed, or out of memory?); rerun it without --jobs to see why'
+                    ) from None
                 raise
             summaries.append(summary)
             for warning in summary.warnings:
@@ -493,11 +506,11 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
         status = 'complete'
     finally:
         if pool is not None:
-            if status == 'complete':
-                pool.close()  # workers finish and exit, closing their semantic filters
-            else:
-                pool.terminate()
-            pool.join()
+            if status != 'complete':
+                for worker in workers:
+                    worker.terminate()
+            # workers finish and exit, closing their semantic filters
+            pool.shutdown(wait=True, cancel_futures=True)
         if ray_run is not None:
             ray_run.close()
         if runner is not None:
