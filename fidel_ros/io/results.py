@@ -85,16 +85,34 @@ class ResultWriter:
     Rows go to ``<path>.partial``; ``close()`` (and leaving the ``with`` block normally)
     renames it to ``path``. Leaving on an exception (an interrupt) flushes and closes the
     partial file but keeps it under its ``.partial`` name.
+
+    The partial file never exists without its header: the header is written, flushed and
+    synced into a hidden temporary file (``.<path>.partial.tmp``) that is then renamed to
+    ``<path>.partial``, and the rows follow through the same handle. A signal that lands
+    while the writer is being made leaves at most that temporary file, never an empty or
+    headerless partial.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.partial_path = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._handle: TextIO | None = self.partial_path.open('w', newline='')
-        self._writer = csv.writer(self._handle)
-        self._writer.writerow(RESULT_COLUMNS)
         self.rows = 0
+        self._handle: TextIO | None = None
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.partial_path.with_name(f'.{self.partial_path.name}.tmp')
+        handle = tmp.open('w', newline='')
+        try:
+            writer = csv.writer(handle)
+            writer.writerow(RESULT_COLUMNS)
+            handle.flush()
+            os.fsync(handle.fileno())
+            os.replace(tmp, self.partial_path)
+        except BaseException:
+            handle.close()
+            tmp.unlink(missing_ok=True)
+            raise
+        self._writer = writer
+        self._handle = handle
 
     def write(self, row: Mapping[str, Any] | Any) -> None:
         if self._handle is None:
