@@ -7,11 +7,14 @@ scene from the onset on.
 
 from __future__ import annotations
 
+import collections
+import fcntl
 import itertools
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -22,11 +25,71 @@ from fidel_ros.core.memory_file import load_memory
 
 REPO = Path(__file__).resolve().parents[1]
 _domains = itertools.count()
+# Domains this process took lately, with the lock that claims each (the oldest first).
+_claims: collections.deque[tuple[int, int]] = collections.deque()
+_KEEP_CLAIMS = 16
+_CLAIM_DIR = Path(tempfile.gettempdir()) / 'fidel_ros_test_domains'
+
+
+def _bound_udp_ports() -> set[int]:
+    """The local UDP ports bound on this host (its network namespace)."""
+    ports = set()
+    for table in ('/proc/net/udp', '/proc/net/udp6'):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            if len(fields) > 1 and ':' in fields[1]:
+                ports.add(int(fields[1].rsplit(':', 1)[1], 16))
+    return ports
+
+
+def _domain_in_use(domain: int, ports: set[int]) -> bool:
+    """A DDS participant of `domain` lives on this host: RTPS gives each domain the 250 UDP
+    ports from 7400 + 250 * domain (discovery and user traffic of each participant)."""
+    base = 7400 + 250 * domain
+    return any(base <= port < base + 250 for port in ports)
+
+
+def _claim(domain: int) -> int | None:
+    """An exclusive lock on the domain's file, held while this process uses the domain (so
+    that two test runs on one host never pick it at once), or None when another holds it."""
+    _CLAIM_DIR.mkdir(exist_ok=True)
+    fd = os.open(_CLAIM_DIR / f'{domain}.lock', os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
 
 
 def next_domain_id() -> int:
-    """A ROS_DOMAIN_ID in 1..100 that differs between tests and, likely, between runs."""
-    return 1 + (os.getpid() * 7 + next(_domains) * 13) % 100
+    """A ROS_DOMAIN_ID in 1..100 that no other DDS participant on this host uses.
+
+    Test runs share a host (CI jobs, a developer's second run): two tests on one domain hear
+    each other's monitors, failures and stop services. So a domain is taken only when no
+    UDP port of its range is bound and no other process holds its claim; this process keeps
+    its last few claims (the domains of the tests just run, whose nodes may still be
+    exiting). Only when every domain is busy does it fall back to a guess.
+    """
+    start = os.getpid() * 7 + next(_domains) * 13
+    ports = _bound_udp_ports()
+    recent = {domain for domain, _ in _claims}
+    for offset in range(100):
+        domain = 1 + (start + offset) % 100
+        if domain in recent or _domain_in_use(domain, ports):
+            continue
+        fd = _claim(domain)
+        if fd is None:
+            continue
+        _claims.append((domain, fd))
+        while len(_claims) > _KEEP_CLAIMS:
+            os.close(_claims.popleft()[1])
+        return domain
+    return 1 + start % 100
 
 
 def ros_env(domain_id: int) -> dict[str, str]:
