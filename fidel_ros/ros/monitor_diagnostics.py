@@ -111,13 +111,16 @@ def diagnostic_values(counters: Counters, tally: FrameTally, rate: Rates, *, sta
                       input_topic: str, lost_before_node: int,
                       seconds_since_frame: float | None, failure_latched: bool,
                       stop_reason: str, cannot_score: str, episode: int, vlm_backend: str,
-                      vlm_stats: Any) -> dict[str, str]:
+                      vlm_stats: Any, input_publishers: int = 0,
+                      joint_publishers: int = 0) -> dict[str, str]:
     """The values published on /diagnostics, as strings (``vlm_stats``: the VLM worker's
-    WorkerStats, None without a worker)."""
+    WorkerStats, None without a worker; ``*_publishers``: the publishers the image and joint
+    subscriptions are matched with)."""
     c = counters
     latencies = list(c.latencies)
     values = {
-        'state': state, 'input_topic': input_topic,
+        'state': state, 'input_topic': input_topic, 'input_publishers': input_publishers,
+        'joint_publishers': joint_publishers,
         'received': tally.received, 'scored': tally.scored, 'dropped': tally.dropped,
         'skipped': c.skipped, 'lost_before_node': lost_before_node,
         'lost_by_stamp': c.lost_by_stamp, 'without_joints': c.without_joints,

@@ -72,6 +72,8 @@ class Monitoring:
         self.pipeline: Any = None
         self.memory_path = str(self._param('memory'))
         self._entities: list[Any] = []
+        self._image_sub: Any = None   # also in _entities, while configured
+        self._joint_sub: Any = None
         self._outputs: dict[str, Any] = {}
         self._vlm: Any = None
         self._vlm_filter: Any = None
@@ -191,9 +193,10 @@ class Monitoring:
         self._joints = JointPairing(self._joint_slop_ns / 1e9, self._joint_names,
                                     self.pipeline.memory.joint_dim or 0,
                                     publishers=self._joint_sub.get_publisher_count)
+        self._image_sub = self.node.create_subscription(
+            image_type, self._image_topic, self._on_image, sensor_qos, event_callbacks=events)
         self._entities = [
-            self.node.create_subscription(image_type, self._image_topic, self._on_image,
-                                          sensor_qos, event_callbacks=events),
+            self._image_sub,
             self._joint_sub,
             self.node.create_service(Trigger, '~/reset', self._on_reset),
         ]
@@ -254,6 +257,7 @@ class Monitoring:
         for publisher in self._outputs.values():
             destroy(publisher)
         self._entities, self._outputs = [], {}
+        self._image_sub = self._joint_sub = None
         self.pipeline = None
         with self._lock:
             self._configured = False
@@ -584,7 +588,9 @@ class Monitoring:
                 seconds_since_frame=None if since is None else (self._node_ns() - since) / 1e9,
                 failure_latched=self._latch.failed, stop_reason=self._stop_reason,
                 cannot_score=self._cannot_score, episode=self._episode,
-                vlm_backend=getattr(self, '_vlm_backend', ''), vlm_stats=stats)
+                vlm_backend=getattr(self, '_vlm_backend', ''), vlm_stats=stats,
+                input_publishers=_publishers(self._image_sub),
+                joint_publishers=_publishers(self._joint_sub))
         level, message = diagnostic_level(values, rate)
         return values, level, message
 
@@ -607,6 +613,16 @@ class Monitoring:
         publisher = self._outputs.get('diagnostics') or self._diagnostics_always
         if publisher is not None:
             publisher.publish(array)
+
+
+def _publishers(subscription: Any) -> int:
+    """How many publishers a subscription is matched with (0 without one, or destroyed)."""
+    if subscription is None:
+        return 0
+    try:
+        return int(subscription.get_publisher_count())
+    except Exception:  # noqa: BLE001 - destroyed by cleanup while diagnostics run
+        return 0
 
 
 def _latch() -> Any:

@@ -110,9 +110,10 @@ class MonitorPeer(RosPeer):
         self.scores: list[Any] = []
         self.heatmaps: list[Any] = []
         self.diagnostics: list[dict[str, str]] = []
-        self.node.create_subscription(Image, '/fidel/heatmap', self.heatmaps.append, 10)
         self.failure: list[bool] = []
-        self.node.create_subscription(AnomalyScore, '/fidel/score', self._on_score, 100)
+        self._outputs = [
+            self.node.create_subscription(Image, '/fidel/heatmap', self.heatmaps.append, 10),
+            self.node.create_subscription(AnomalyScore, '/fidel/score', self._on_score, 100)]
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -135,6 +136,15 @@ class MonitorPeer(RosPeer):
     def last_diag(self) -> dict[str, str]:
         with self.lock:
             return self.diagnostics[-1] if self.diagnostics else {}
+
+    def matched(self, inputs: tuple[str, ...] = ('input',)) -> bool:
+        """Both directions are matched: the monitor's diagnostics say its subscriptions
+        (``inputs``: 'input', 'joint') see a publisher, and our score and heatmap
+        subscriptions see its publishers. A frame sent before the node's subscription has
+        matched us is lost (best effort), as is a score published before ours match it."""
+        diag = self.last_diag()
+        return all(int(diag.get(f'{name}_publishers', '0')) > 0 for name in inputs) and \
+            all(sub.get_publisher_count() > 0 for sub in self._outputs)
 
     def publish(self, stamp_ns: int, rgb: np.ndarray | None = None, **fields: Any) -> None:
         from sensor_msgs.msg import Image
@@ -177,7 +187,7 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
     with MonitorPeer(domain, memory_path) as peer, \
             NodeProcess(MODULE, args, domain, tmp_path) as node:
         assert node.wait_output('monitoring', 90), node.output()
-        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
+        assert wait_for(peer.matched, 30), (peer.last_diag(), node.output())
         assert wait_for(lambda: peer.failure and not any(peer.failure), 10)
         peer.publish(1_000_000_000, good)
         assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
@@ -199,7 +209,10 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
         ]
         for i, fields in enumerate(bad):
             peer.publish(2_000_000_000 + i, **fields)
-            time.sleep(0.4)
+            # one at a time: the node keeps only the newest frame, so a frame sent while it
+            # is still busy with the previous one would be counted dropped, not skipped
+            assert wait_for(lambda: peer.last_diag().get('skipped') == str(i + 1), 20), \
+                peer.last_diag()
         peer.publish(3_000_000_000, good)
         assert wait_for(lambda: len(peer.scores) == 2, 30), node.output()
         assert wait_for(lambda: (peer.last_diag().get('skipped'), peer.last_diag().get('scored'))
@@ -287,8 +300,11 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
     from lifecycle_msgs.srv import ChangeState
     good = demo_episode(memory_path, demos_dir)[0][0]
     domain = next_domain_id()
+    # input_timeout_s: the silence after the one frame that latches the failure, long
+    # enough that the frame is scored and reported well within it
+    timeout_s = 5.0
     args = ['--lifecycle', '--ros-args', '-p', f'memory:={memory_path}',
-            '-r', 'image:=/camera/image_raw', '-p', 'input_timeout_s:=2.0']
+            '-r', 'image:=/camera/image_raw', '-p', f'input_timeout_s:={timeout_s}']
 
     def transition(peer: MonitorPeer, kind: int) -> bool:
         request = ChangeState.Request(transition=Transition(id=kind))
@@ -299,19 +315,19 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
         assert transition(peer, Transition.TRANSITION_CONFIGURE), node.output()
         assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0, 20)
         peer.publish(1_000_000_000, good)
-        time.sleep(1.5)
         # configured, not active: frames are ignored, nothing is published but the latched
         # failure state (the heartbeat)
+        assert wait_for(lambda: bool(peer.failure), 10) and not any(peer.failure)
+        time.sleep(1.5)  # what an active node would have scored by now
         assert peer.scores == [] and peer.diagnostics == []
-        assert peer.failure and not any(peer.failure)
         assert transition(peer, Transition.TRANSITION_ACTIVATE)
+        assert wait_for(peer.matched, 30), (peer.last_diag(), node.output())
         peer.publish(2_000_000_000, good)
         assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
         assert peer.scores[0].header.stamp.sec == 2
-        assert wait_for(lambda: bool(peer.diagnostics), 5)
-        assert not any(peer.failure)
+        assert not any(peer.failure), peer.last_diag()  # neither activating nor the frame
         # the camera goes silent while active: after input_timeout_s the failure latches
-        assert wait_for(lambda: peer.failure[-1] is True, 8), node.output()
+        assert wait_for(lambda: peer.failure[-1] is True, 3 * timeout_s), node.output()
         assert wait_for(lambda: 'no usable frame on /camera/image_raw' in
                         peer.last_diag().get('stop_reason', ''), 5), peer.last_diag()
         assert transition(peer, Transition.TRANSITION_DEACTIVATE)
@@ -332,20 +348,26 @@ def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path
     with MonitorPeer(domain, memory_path) as peer, \
             NodeProcess(MODULE, args, domain, tmp_path) as node:
         jpeg_heatmaps: list[Any] = []
-        peer.node.create_subscription(CompressedImage, '/fidel/heatmap/compressed',
-                                      jpeg_heatmaps.append, 10)
+        jpeg_heatmaps_sub = peer.node.create_subscription(
+            CompressedImage, '/fidel/heatmap/compressed', jpeg_heatmaps.append, 10)
         pub = peer.node.create_publisher(CompressedImage, '/camera/image_raw/compressed', 10)
         assert node.wait_output('monitoring', 90), node.output()
-        assert wait_for(lambda: pub.get_subscription_count() > 0, 20)
-        time.sleep(0.5)  # discovery completes on both sides before the first (best-effort) frame
-        for sec, data in ((1, b'\xff\xd8 not really a jpeg'), (2, rgb_to_jpeg(good, 95))):
+        # discovery completes on both sides before the first (best-effort) frame
+        assert wait_for(lambda: peer.matched() and jpeg_heatmaps_sub.get_publisher_count() > 0,
+                        30), (peer.last_diag(), node.output())
+
+        def send(sec: int, data: bytes) -> None:
             msg = CompressedImage(format='jpeg', data=data)
             msg.header.stamp.sec = sec
             pub.publish(msg)
-            time.sleep(0.5)
+
+        # one frame at a time (the node keeps only the newest)
+        send(1, b'\xff\xd8 not really a jpeg')
+        assert wait_for(lambda: 'corrupt: 1' in peer.last_diag().get('skip_reasons', ''), 20), \
+            peer.last_diag()
+        send(2, rgb_to_jpeg(good, 95))
         assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
         assert peer.scores[0].header.stamp.sec == 2
-        assert wait_for(lambda: 'corrupt: 1' in peer.last_diag().get('skip_reasons', ''), 10)
         # the heatmap as JPEG, with the camera's header, for Foxglove / RViz
         assert wait_for(lambda: len(jpeg_heatmaps) == 1, 10)
         from fidel_ros.io.images import compressed_to_rgb
@@ -364,8 +386,10 @@ def test_a_joint_state_after_its_frame_is_paired_on_the_first_frame_of_an_episod
     from fidel_ros.sim.toy import JOINT_NAMES
     frames, joints = demo_episode(memory_path, demos_dir)
     domain = next_domain_id()
+    # joint_slop_s, the longest wait for the state, far above the 40 ms it comes after its
+    # frame (the frames' stamps are 100 ms apart: the nearest state is still the frame's own)
     args = ['--ros-args', '-p', f'memory:={memory_path}', '-r', 'image:=/camera/image_raw',
-            '-p', 'joint_slop_s:=0.3', '-p', 'heatmap.enabled:=false']
+            '-p', 'joint_slop_s:=1.0', '-p', 'heatmap.enabled:=false']
     with MonitorPeer(domain, memory_path) as peer, \
             NodeProcess(MODULE, args, domain, tmp_path) as node:
         joint_pub = peer.node.create_publisher(JointState, '/joint_states', 10)
@@ -376,8 +400,8 @@ def test_a_joint_state_after_its_frame_is_paired_on_the_first_frame_of_an_episod
             joint_pub.publish(msg)
 
         assert node.wait_output('monitoring', 90), node.output()
-        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0
-                        and joint_pub.get_subscription_count() > 0, 20)
+        assert wait_for(lambda: peer.matched(('input', 'joint')), 30), \
+            (peer.last_diag(), node.output())
         assert wait_for(lambda: peer.failure and not any(peer.failure), 10)
         for episode, start_ns in enumerate((1_000_000_000, 60_000_000_000)):
             if episode:
@@ -388,8 +412,10 @@ def test_a_joint_state_after_its_frame_is_paired_on_the_first_frame_of_an_episod
                 peer.publish(stamp, frames[i])
                 time.sleep(0.04)
                 send_joints(stamp, joints[i])
-                time.sleep(0.3)
-            assert wait_for(lambda: len(peer.scores) == 3 * (episode + 1), 30), node.output()
+                # the next frame once this one is scored (a frame that came while the node
+                # is busy would be dropped: only the newest is kept)
+                n = 3 * episode + i + 1
+                assert wait_for(lambda: len(peer.scores) == n, 30), node.output()
         assert wait_for(lambda: peer.last_diag().get('scored') == '6', 10), peer.last_diag()
         assert peer.last_diag()['without_joints'] == '0', peer.last_diag()
         assert all(np.isfinite(s.joint_score) for s in peer.scores), \
