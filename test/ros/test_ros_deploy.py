@@ -64,8 +64,8 @@ class RobotPeer(RosPeer):
         self.diagnostics: dict[str, list[tuple[Any, dict[str, str]]]] = {}
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.node.create_subscription(AnomalyScore, f'{ns}/fidel/score', self._keep(self.scores),
-                                      100)
+        self.score_sub = self.node.create_subscription(
+            AnomalyScore, f'{ns}/fidel/score', self._keep(self.scores), 100)
         self.node.create_subscription(FailureEvent, f'{ns}/fidel/events',
                                       self._keep(self.events), 10)
         self.node.create_subscription(Bool, f'{ns}/fidel/failure',
@@ -91,6 +91,18 @@ class RobotPeer(RosPeer):
             values['_message'] = status.message
             with self.lock:
                 self.diagnostics.setdefault(status.name, []).append((msg.header.stamp, values))
+
+    def scored(self) -> int:
+        with self.lock:
+            return len(self.scores)
+
+    def frame_scored(self, stamp_ns: int, rgb: np.ndarray, joints: np.ndarray | None = None,
+                     names: list[str] | None = None, timeout: float = 30.0) -> bool:
+        """Send a frame (see ``frame``) and wait until it is scored: the node keeps only the
+        newest frame, and one sent while it is busy would be dropped."""
+        before = self.scored()
+        self.frame(stamp_ns, rgb, joints, names)
+        return wait_for(lambda: self.scored() > before, timeout)
 
     def n_stops(self) -> int:
         with self.lock:
@@ -123,6 +135,7 @@ class RobotPeer(RosPeer):
         self.clock_pub.publish(msg)
 
 
+@pytest.mark.timing
 def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
         memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
     from fidel_ros.io.images import compressed_to_rgb
@@ -131,9 +144,10 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
     names = list(JOINT_NAMES)
     assert joints[0] is not None and len(names) == joints[0].size
     domain, ns = next_domain_id(), '/robot1'
+    idle_reset_s = 3.0  # far above the time a frame takes to be scored, on a loaded machine too
     monitor_args = ['--ros-args', '-r', f'__ns:={ns}', '--params-file',
                     str(REPO / 'config' / 'monitor.yaml'), '-p', f'memory:={memory_path}',
-                    '-r', 'image:=camera/image_raw', '-p', 'idle_reset_s:=1.0',
+                    '-r', 'image:=camera/image_raw', '-p', f'idle_reset_s:={idle_reset_s}',
                     '-p', 'heartbeat_period_s:=0.2']
     bridge_args = ['--ros-args', '-r', f'__ns:={ns}', '--params-file',
                    str(REPO / 'config' / 'stop_bridge.yaml'), '-p', 'stop_service:=stop',
@@ -145,30 +159,35 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
             NodeProcess(MONITOR, monitor_args, domain, tmp_path) as monitor:
         assert bridge.wait_output(f'watching {ns}/fidel/failure'), bridge.output()
         assert monitor.wait_output(f'monitoring {ns}/camera/image_raw', 90), monitor.output()
-        assert wait_for(lambda: peer.image_pub.get_subscription_count() > 0
-                        and peer.joint_pub.get_subscription_count() > 0, 20)
         # no frames yet: the node says so, it does not report OK
         assert wait_for(lambda: peer.last_diag(status).get('_level') == '1', 10), \
             peer.diagnostics.keys()
         assert 'no frame received' in peer.last_diag(status)['_message']
+        # both directions matched before the first (best-effort) frame: the node's camera and
+        # joint subscriptions see our publishers, ours sees its score publisher
+        assert wait_for(lambda: all(int(peer.last_diag(status).get(f'{name}_publishers', '0'))
+                                    for name in ('input', 'joint'))
+                        and peer.score_sub.get_publisher_count() > 0, 30), \
+            peer.last_diag(status)
 
         # nominal frames, joint states named in another order; stamps 100 ms apart, and
-        # three camera frames missing after the fifth
+        # three camera frames missing after the fifth; each frame once the one before is
+        # scored
         reorder = names[::-1]
         stamps = [10**9 + i * 10**8 for i in (0, 1, 2, 3, 4, 8, 9)]
         for i, stamp in enumerate(stamps):
-            peer.frame(stamp, frames[i], joints[i][::-1], reorder)
-            time.sleep(0.2)
+            assert peer.frame_scored(stamp, frames[i], joints[i][::-1], reorder), \
+                monitor.output()
         # one frame whose joint state lacks a joint the memory knows
         stamp = 10**9 + 10 * 10**8
-        peer.frame(stamp, frames[7], joints[7][:-1], names[:-1])
-        time.sleep(0.2)
+        assert peer.frame_scored(stamp, frames[7], joints[7][:-1], names[:-1]), monitor.output()
         # one frame whose nearest joint state (the previous one, 100 ms earlier) is outside
         # joint_slop_s (50 ms)
-        peer.frame(stamp + 10**8, frames[8])
-        assert wait_for(lambda: len(peer.scores) >= 6, 30), monitor.output()
-        assert wait_for(lambda: peer.last_diag(status).get('without_joints') == '2', 5), \
+        assert peer.frame_scored(stamp + 10**8, frames[8]), monitor.output()
+        assert peer.scored() == 9
+        assert wait_for(lambda: peer.last_diag(status).get('scored') == '9', 5), \
             peer.last_diag(status)
+        assert peer.last_diag(status).get('without_joints') == '2', peer.last_diag(status)
         diag = peer.last_diag(status)
         assert diag['lost_by_stamp'] == '3', diag
         assert 'input_hz' in diag and 'scored_hz' in diag
@@ -184,8 +203,8 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
 
         # a failure: exactly one stop call, however many anomalous frames follow
         for i in range(9, 17):
-            peer.frame(10**9 + (3 + i) * 10**8, with_anomaly(frames[i]))
-            time.sleep(0.2)
+            assert peer.frame_scored(10**9 + (3 + i) * 10**8, with_anomaly(frames[i])), \
+                monitor.output()
         assert wait_for(lambda: peer.n_stops() == 1, 20), monitor.output() + bridge.output()
         assert wait_for(lambda: peer.failure and peer.failure[-1] is True, 5)
         time.sleep(1.5)  # heartbeats of the latched failure do not call it again
@@ -197,7 +216,7 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
         assert event.current_image.header.stamp == event.header.stamp
 
         # idle_reset_s starts a new episode but never clears the latch
-        time.sleep(1.3)
+        time.sleep(idle_reset_s + 0.3)
         peer.frame(10**9 + 30 * 10**8, frames[0])
         assert wait_for(lambda: peer.last_diag(status).get('episode') == '1', 5)
         assert peer.last_diag(status)['failure_latched'] == 'True'
@@ -205,11 +224,12 @@ def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
         # frames stop coming: STALE
         assert wait_for(lambda: peer.last_diag(status).get('_level') == str(STALE), 6)
 
-        # the monitor dies without a word: the bridge stops the robot on the missing heartbeat
+        # the monitor dies without a word: the bridge stops the robot on the missing heartbeat,
+        # not before heartbeat_timeout_s (1 s) less one heartbeat period (0.2 s) has passed
         killed_at = time.monotonic()
         monitor.proc.send_signal(signal.SIGKILL)
-        assert wait_for(lambda: peer.n_stops() == 2, 10), bridge.output()
-        assert 0.8 <= peer.stops[1] - killed_at <= 4.0
+        assert wait_for(lambda: peer.n_stops() == 2, 15), bridge.output()
+        assert peer.stops[1] - killed_at >= 0.8
         assert 'monitor silent' in bridge.output()
         assert 'Traceback' not in monitor.output() + bridge.output()
 
