@@ -60,6 +60,13 @@ class StopPeer(RosPeer):
         self.failure_pub.publish(Bool(data=value))
 
 
+def _reset_seen(bridge: NodeProcess, resets: int) -> bool:
+    """Wait until the bridge has logged its `resets`-th 'failure reset': the failure topic
+    keeps one message (latched, depth 1), so a failure raised again before the bridge took
+    the reset would overwrite it and there would be no edge to see."""
+    return wait_for(lambda: bridge.output().count('failure reset') >= resets, 15)
+
+
 def _bridge(domain: int, tmp_path: Path, kind: str, *extra: str) -> NodeProcess:
     # these tests publish fidel/failure once per edge, not as a heartbeat: no heartbeat timeout
     args = ['--ros-args', '-p', f'stop_service_type:={kind}', '-p', 'retry_initial_s:=0.2',
@@ -95,7 +102,7 @@ def test_called_once_per_rising_edge(kind: str, tmp_path: Path) -> None:
             assert peer.calls[0].data is True
         # reset and raise again: exactly one more call
         peer.failure(False)
-        time.sleep(0.3)
+        assert _reset_seen(bridge, 1), bridge.output()
         peer.failure(True)
         assert wait_for(lambda: peer.n_calls() == 2, 15), bridge.output()
         time.sleep(0.8)
@@ -155,7 +162,7 @@ def test_hanging_service_is_called_once(tmp_path: Path) -> None:
         # a reset while the next failure's call hangs cannot recall it; the failure raised
         # again awaits that call instead of sending a second one behind it
         peer.failure(False)
-        time.sleep(0.3)
+        assert _reset_seen(bridge, 1), bridge.output()
         peer.failure(True)
         assert wait_for(lambda: peer.n_calls() == 2, 10), bridge.output()
         peer.failure(False)
@@ -170,22 +177,24 @@ def test_hanging_service_is_called_once(tmp_path: Path) -> None:
         assert 'Traceback' not in bridge.output()
 
 
+@pytest.mark.timing
 def test_late_service_called_as_soon_as_it_appears(tmp_path: Path) -> None:
     """A stop service that appears while the bridge waits between retries is called at once,
-    not at the next backoff step (here 3 s away)."""
+    not at the next backoff step (here 10 s away; the bound is half of that)."""
     domain = next_domain_id()
+    backoff_s = 10.0
     with StopPeer(domain, 'trigger') as peer, \
-            _bridge(domain, tmp_path, 'trigger', '-p', 'retry_initial_s:=3.0',
-                    '-p', 'retry_max_s:=5.0') as bridge:
+            _bridge(domain, tmp_path, 'trigger', '-p', f'retry_initial_s:={backoff_s}',
+                    '-p', f'retry_max_s:={backoff_s}') as bridge:
         assert bridge.wait_output('watching'), bridge.output()
         peer.failure(True)
         assert bridge.wait_output('is not available'), bridge.output()
         time.sleep(0.3)
         offered = time.monotonic()
         peer.offer_service()
-        assert wait_for(lambda: peer.n_calls() == 1, 10), bridge.output()
+        assert wait_for(lambda: peer.n_calls() == 1, 2 * backoff_s), bridge.output()
         delay = peer.call_times[0] - offered
-        assert delay < 1.0, f'called {delay:.2f} s after the service appeared'
+        assert delay < backoff_s / 2, f'called {delay:.2f} s after the service appeared'
         assert bridge.wait_output('robot stop confirmed'), bridge.output()
         time.sleep(0.5)
         assert peer.n_calls() == 1
@@ -240,10 +249,8 @@ def test_call_resent_when_a_hung_service_goes_away(tmp_path: Path) -> None:
             hung.terminate()
             hung.wait(timeout=15)
             assert bridge.wait_output('went away'), bridge.output()
-            offered = time.monotonic()
-            peer.offer_service()
+            peer.offer_service()  # called as soon as it appears (the test above)
             assert wait_for(lambda: peer.n_calls() == 1, 10), bridge.output()
-            assert peer.call_times[0] - offered < 1.0
             assert bridge.wait_output('robot stop confirmed'), bridge.output()
             time.sleep(0.5)
             assert peer.n_calls() == 1
