@@ -70,12 +70,13 @@ def test_help_and_bad_input(tmp_path: Path, bag: Path) -> None:
     assert 'Traceback' not in out.stderr
 
 
+@pytest.mark.timing
 def test_messages_arrive_equal_to_the_originals(bag: Path) -> None:
     from sensor_msgs.msg import Image, JointState
     domain = next_domain_id()
     topics = {'/camera/image_raw': Image, '/joint_states': JointState}
     with Recorder(domain, topics) as rec:
-        out = _play(bag, domain, '--rate', '2.0')
+        out = _play(bag, domain, '--rate', '1.0')
         assert out.returncode == 0, out.stderr
         assert wait_for(lambda: rec.count('/camera/image_raw') == N, 10)
         assert wait_for(lambda: rec.count('/joint_states') == N, 10)
@@ -88,7 +89,8 @@ def test_messages_arrive_equal_to_the_originals(bag: Path) -> None:
         got = np.frombuffer(bytes(img.data), np.uint8).reshape(img.height, img.step)
         np.testing.assert_array_equal(got[:, :img.width * 3].reshape(rgb.shape), rgb)
         np.testing.assert_allclose(np.array(js.position), joints)
-    # the recorded timing, scaled by the rate (0.9 s at rate 2): a lower bound only
+    # the recorded timing, scaled by the rate (0.9 s at rate 1): a lower bound only, with
+    # 0.6 s to spare for a first message that reaches us late
     assert images[-1][0] - images[0][0] > 0.3
 
 

@@ -67,13 +67,18 @@ def test_failure_event_carries_the_difference(small_memory_path: Path, toy_scena
     try:
         with RosPeer(domain, 'listener') as peer:
             from fidel_msgs.msg import FailureEvent
-            peer.node.create_subscription(FailureEvent, '/fidel/events', events.append, 10)
+            events_sub = peer.node.create_subscription(FailureEvent, '/fidel/events',
+                                                       events.append, 10)
             args = ['--ros-args', '-p', f'memory:={memory}', '-r', 'image:=/camera/image_raw',
                     '-p', 'vlm.backend:=openai', '-p', f'vlm.url:={server.url}',
                     '-p', 'vlm.model:=served', '-p', 'vlm.clip_frames:=3',
                     '-p', 'vlm.cooldown:=0.0', '-p', 'vlm.timeout:=20.0']
             with NodeProcess('fidel_ros.ros.monitor', args, domain, tmp_path) as monitor:
                 assert monitor.wait_output('monitoring', 90), monitor.output()
+                # the event is published once (volatile): our subscription sees the monitor's
+                # publisher before anything is played
+                assert wait_for(lambda: events_sub.get_publisher_count() > 0, 30), \
+                    monitor.output()
                 with NodeProcess('fidel_ros.ros.play', [str(bag), '--wait-for-subscribers',
                                                         '1', '--wait-timeout', '30'],
                                  domain, tmp_path, name='play'):
