@@ -24,44 +24,77 @@ def test_nearest_within_the_slop_in_the_memory_order() -> None:
     assert late.positions is None and 'joint_slop_s (0.05 s)' in late.reason
 
 
+class WaitClock:
+    """The pairing's clock: the real one, counting the calls (a pair() that waits reads it,
+    one that does not never does) and saying when the first wait begins."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.waiting = threading.Event()
+
+    def __call__(self) -> float:
+        self.calls += 1
+        self.waiting.set()
+        return time.monotonic()
+
+
+def _add_once_waiting(pairing: JointPairing, clock: WaitClock, stamp_ns: int,
+                      positions: np.ndarray) -> threading.Thread:
+    """Add a state as soon as ``pair`` waits for one: after its frame, however late the
+    thread runs (no sleep to race with)."""
+    def add() -> None:
+        assert clock.waiting.wait(10)
+        pairing.add(stamp_ns, positions, NAMES)
+    thread = threading.Thread(target=add, daemon=True)
+    thread.start()
+    return thread
+
+
 def test_a_state_arriving_after_its_frame_is_waited_for() -> None:
-    """The first frame of an episode, its state sent 30 ms after it: paired, not lost."""
-    pairing = JointPairing(0.2, None, 2)
-    timer = threading.Timer(0.03, pairing.add, (5000 * MS, np.array([1.0, 2.0]), NAMES))
-    timer.start()
+    """The first frame of an episode, its state sent after it: paired, not lost. The slop
+    (10 s) is the longest wait; the state wakes the wait long before it ends."""
+    clock = WaitClock()
+    pairing = JointPairing(10.0, None, 2, clock=clock)
+    adder = _add_once_waiting(pairing, clock, 5000 * MS, np.array([1.0, 2.0]))
     started = time.monotonic()
     paired = pairing.pair(5000 * MS)
     assert paired.positions is not None and paired.positions.tolist() == [1.0, 2.0]
-    assert time.monotonic() - started < 0.2   # woken by the state, not by the deadline
+    assert time.monotonic() - started < 5.0   # woken by the state, not by the deadline
+    adder.join(5)
 
 
 def test_after_a_pause_the_first_frame_still_waits_for_its_state() -> None:
-    pairing = JointPairing(0.2, None, 2)
+    clock = WaitClock()
+    pairing = JointPairing(10.0, None, 2, clock=clock)
     pairing.add(1000 * MS, np.array([0.0, 0.0]))
     assert pairing.pair(1000 * MS).positions is not None
-    # the joint stream stopped for 1.5 s (between two recordings) and resumes with the frame
-    timer = threading.Timer(0.03, pairing.add, (2500 * MS, np.array([5.0, 6.0])))
-    timer.start()
+    assert clock.calls == 0   # its state was there: no wait
+    # the joint stream stopped for 1.5 s (between two recordings) and resumes with the frame:
+    # the frame waits for its own state, not the one of before the pause (within the slop)
+    adder = _add_once_waiting(pairing, clock, 2500 * MS, np.array([5.0, 6.0]))
     assert pairing.pair(2500 * MS).positions.tolist() == [5.0, 6.0]
+    adder.join(5)
 
 
 def test_no_wait_without_publisher_and_no_endless_waits_for_a_silent_one() -> None:
-    silent = JointPairing(0.1, None, 2, publishers=lambda: 0)
-    started = time.monotonic()
+    """Whether pair() waited, by whether it read the clock (not by how long it took)."""
+    clock = WaitClock()
+    silent = JointPairing(0.1, None, 2, publishers=lambda: 0, clock=clock)
     assert silent.pair(1000 * MS).positions is None
-    assert time.monotonic() - started < 0.05
-    quiet = JointPairing(0.05, None, 2)   # a publisher that never publishes
-    waited = []
+    assert clock.calls == 0
+    clock = WaitClock()
+    quiet = JointPairing(0.05, None, 2, clock=clock)   # a publisher that never publishes
+    waits = []
     for i in range(MAX_FUTILE_WAITS + 2):
-        started = time.monotonic()
+        before, started = clock.calls, time.monotonic()
         assert quiet.pair((1000 + 100 * i) * MS).positions is None
-        waited.append(time.monotonic() - started)
-    assert all(w >= 0.04 for w in waited[:MAX_FUTILE_WAITS])
-    assert all(w < 0.03 for w in waited[MAX_FUTILE_WAITS:])
+        waits.append((clock.calls > before, time.monotonic() - started))
+    assert all(waited and took >= 0.04 for waited, took in waits[:MAX_FUTILE_WAITS]), waits
+    assert not any(waited for waited, _ in waits[MAX_FUTILE_WAITS:]), waits
     quiet.new_episode()                    # a new episode waits again
-    started = time.monotonic()
+    before, started = clock.calls, time.monotonic()
     quiet.pair(9000 * MS)
-    assert time.monotonic() - started >= 0.04
+    assert clock.calls > before and time.monotonic() - started >= 0.04
 
 
 def test_a_new_time_base_forgets_the_old_states() -> None:
