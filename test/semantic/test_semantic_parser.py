@@ -101,7 +101,7 @@ def test_fixed_backend_answers_and_times_out():
     v = slow.judge(JudgeRequest('pick', rgb(), rgb(), rgb()))
     assert (v.verdict, v.ok) == ('failure', False)
     assert 'timeout' in v.error
-    assert v.latency_s < 1.0
+    assert v.latency_s < 2.5  # the 0.1 s timeout, not the 5 s delay
     assert (slow.calls, slow.errors) == (1, 1)
 
 

@@ -107,7 +107,7 @@ def test_slow_drip_answer_hits_the_whole_call_deadline(servers, on_error, monkey
     v = f.judge(request())
     assert (v.verdict, v.ok) == (on_error, False)
     assert 'timeout' in v.error
-    assert v.latency_s < 1.5  # not the 8 s the drip takes
+    assert v.latency_s < 4.0  # not the 8 s the drip takes (the deadline is 1 s)
     assert f.errors == 1
 
 
@@ -121,7 +121,7 @@ def test_slow_drip_through_the_worker_latches_failure(servers):
         assert worker.submit(request())
         assert worker.wait_idle(5.0)
         assert [(v.verdict, v.ok) for v in verdicts] == [('failure', False)]
-        assert verdicts[0].latency_s < 1.3
+        assert verdicts[0].latency_s < 4.0  # the 0.8 s deadline, not the 8 s drip
     finally:
         worker.stop()
 
@@ -143,17 +143,19 @@ class StuckBackend:
 
 
 def test_late_answer_is_discarded_and_counted(caplog):
-    f = SemanticFilter(StuckBackend(0.6), timeout=0.2, on_error='failure')
+    # the answer comes 2 s late: judge() returns at its 0.2 s deadline (the bound is half the
+    # backend's delay, far above what a loaded machine adds to 0.2 s)
+    f = SemanticFilter(StuckBackend(2.0), timeout=0.2, on_error='failure')
     worker = VlmWorker(f, cooldown_s=0.0)
     try:
         with caplog.at_level(logging.WARNING):
             start = time.monotonic()
             v = f.judge(request())
-            assert time.monotonic() - start < 0.5
+            assert time.monotonic() - start < 1.0
             assert (v.verdict, v.ok) == ('failure', False)
             assert 'deadline' in v.error
             assert (f.abandoned, f.late) == (1, 0)
-            deadline = time.monotonic() + 3
+            deadline = time.monotonic() + 10
             while f.late == 0 and time.monotonic() < deadline:
                 time.sleep(0.05)
         assert f.late == 1

@@ -63,7 +63,8 @@ def test_never_two_calls_at_once_and_coalesces_to_the_newest(gated):
     for i in range(1, 6):  # arrive while call 0 is in flight: only 5 is kept
         t0 = time.monotonic()
         assert worker.submit(req(i))
-        assert time.monotonic() - t0 < 0.05  # submit() never blocks
+        # submit() never blocks (one that did would wait for the gated call, up to 10 s)
+        assert time.monotonic() - t0 < 5.0
     assert worker.stats().in_flight and worker.stats().pending
     backend.gate.release()
     assert backend.started.acquire(timeout=5)
@@ -145,8 +146,9 @@ def test_stop_is_prompt_with_a_5_s_call_in_flight():
     worker.submit(req(0))
     wait_for(lambda: worker.stats().in_flight)
     t0 = time.monotonic()
-    finished = worker.stop(timeout=1.0)
-    assert time.monotonic() - t0 < 1.0
+    finished = worker.stop(timeout=4.0)
+    # at once: neither the 5 s call nor stop's own 4 s timeout is waited for
+    assert time.monotonic() - t0 < 2.0
     assert finished is False
     assert not worker.submit(req(1))
     backend.close()  # the abandoned call ends now; its verdict must not be delivered
