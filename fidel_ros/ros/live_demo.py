@@ -150,6 +150,12 @@ class LiveDemo:
         while player.poll() is None:
             self.listener.spin_for(0.1)
         self.listener.spin_for(2.0)   # the last frames' scores, the failure latch, the stop
+        # a failure latched at the last frames: its stop call may take longer (a loaded
+        # machine), wait for it rather than report a latched failure with no stop
+        deadline = time.monotonic() + 15.0
+        while (self.listener.failure_at is not None and len(self.stop_calls()) == calls_before
+               and time.monotonic() < deadline):
+            self.listener.spin_for(0.1)
         played = PlayedEpisode(name, frames, list(self.listener.scores),
                                self.listener.failure_at, played_at=started)
         played.stop_calls = self.stop_calls()[calls_before:]
