@@ -162,7 +162,9 @@ class DecisionPath:
             if self.worker is None:
                 self._take_verdict(decision.request, NO_VLM)
             else:
-                self.worker.submit(decision.request)
+                # The verdict thread may latch a failure (or a reset begin a new episode)
+                # since this frame read the latch: such a request is not sent.
+                self.worker.submit(decision.request, wanted=lambda: self._wanted(episode))
             # No VLM or a synchronous worker: answered (and maybe latched) by now.
             answered = self._answered.value
             if answered is not None and answered[0] is decision.request:
@@ -190,6 +192,10 @@ class DecisionPath:
         if self.on_failure is not None:
             self.on_failure(stamp_ns, reason, context)
         return True
+
+    def _wanted(self, episode: int) -> bool:
+        """A request of ``episode`` is still worth asking: that episode runs, unlatched."""
+        return episode == self.episode and not self.latch.failed
 
     def _take_verdict(self, request: JudgeRequest, verdict: Verdict) -> None:
         assert isinstance(request, DecisionRequest)

@@ -82,10 +82,17 @@ class VlmWorker:
             self._thread = threading.Thread(target=self._run, name=name, daemon=True)
             self._thread.start()
 
-    def submit(self, request: JudgeRequest) -> bool:
-        """Hand over an anomalous frame; True if it is now the pending request."""
+    def submit(self, request: JudgeRequest,
+               wanted: Callable[[], bool] | None = None) -> bool:
+        """Hand over an anomalous frame; True if it is now the pending request.
+
+        ``wanted`` (optional) is asked under the lock that ``reset()`` takes: a request whose
+        reason went away after the caller decided to send it (the failure latched, a new
+        episode began, each followed by ``reset()``) is refused instead of outliving that
+        reset as the pending request.
+        """
         with self._cond:
-            if self._stopped.is_set():
+            if self._stopped.is_set() or (wanted is not None and not wanted()):
                 return False
             self._stats.submitted += 1
             self._consecutive += 1

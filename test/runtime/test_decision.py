@@ -109,7 +109,8 @@ def test_min_consecutive_asks_on_the_nth_anomalous_frame_in_a_row(pipeline, epis
 def test_a_threaded_worker_latches_later_and_drops_a_verdict_of_an_earlier_episode(
         pipeline, episode):
     frames, joints, onset = episode
-    semantic = build_filter('fixed', fixed_verdict='failure', fixed_delay_s=0.3)
+    # a 2 s call: long enough to be seen in flight however late this thread looks
+    semantic = build_filter('fixed', fixed_verdict='failure', fixed_delay_s=2.0)
     worker = VlmWorker(semantic, min_consecutive=1, cooldown_s=0.0)
     latched = threading.Event()
     path = DecisionPath(pipeline, worker=worker, on_failure=lambda *_: latched.set())
@@ -117,7 +118,7 @@ def test_a_threaded_worker_latches_later_and_drops_a_verdict_of_an_earlier_episo
         decisions = _run(path, frames[:onset + 3], joints[:onset + 3])
         asked = [d for d in decisions if d.request is not None]
         assert asked and all(d.verdict is None for d in decisions)  # nothing answered inline
-        assert latched.wait(5.0) and path.failed
+        assert latched.wait(10.0) and path.failed
         assert path.latch.onset_stamp_ns == asked[0].request.stamp_ns
 
         # a new episode while a call is in flight: its verdict must not stop the new one
@@ -127,9 +128,41 @@ def test_a_threaded_worker_latches_later_and_drops_a_verdict_of_an_earlier_episo
         assert any(d.request is not None for d in decisions)
         assert wait_for(lambda: worker.stats().in_flight, 5.0)
         path.reset()
-        assert worker.wait_idle(5.0)
+        assert worker.wait_idle(10.0)
         assert not latched.is_set() and not path.failed
         assert worker.stats().stale >= 1
+    finally:
+        worker.stop()
+        semantic.close()
+
+
+class _LatchOnSubmit(VlmWorker):
+    """A worker whose verdict thread latches a failure just as the next frame, decided
+    before the latch, hands over its request (the race, made to happen every time)."""
+
+    path: DecisionPath | None = None
+
+    def submit(self, request, *args, **kwargs) -> bool:
+        if self.path is not None and not self.path.failed:
+            self.path.confirm(int(request.stamp_ns), 'VLM: an earlier frame', episode=0)
+        return super().submit(request, *args, **kwargs)
+
+
+def test_no_vlm_call_after_the_failure_latched(pipeline, episode):
+    """A request decided before the failure latched, handed over after it: refused, not
+    kept past the worker's reset as the pending request (a stray VLM call, 12 s in flight
+    after the stop in a test on a loaded machine)."""
+    frames, joints, onset = episode
+    semantic = build_filter('fixed', fixed_verdict='benign')
+    worker = _LatchOnSubmit(semantic, min_consecutive=1, cooldown_s=0.0)
+    path = DecisionPath(pipeline, worker=worker)
+    worker.path = path
+    try:
+        decisions = _run(path, frames[:onset + 3], joints[:onset + 3])
+        assert sum(d.request is not None for d in decisions) == 1 and path.failed
+        assert worker.wait_idle(5.0)
+        stats = worker.stats()
+        assert (stats.submitted, stats.calls, stats.pending) == (0, 0, False), stats
     finally:
         worker.stop()
         semantic.close()
