@@ -254,10 +254,12 @@ def test_slow_vlm_does_not_delay_scores_and_shutdown_is_clean(memory_path: Path,
             # a new episode, a new anomaly, a call in flight: SIGINT exits without waiting
             # for the call, which started after the reset
             # (the diagnostics say the first call is over, then that the next one runs)
-            assert wait_for(lambda: robot.diag.get('vlm_in_flight') == 'False', 10), robot.diag
+            assert wait_for(lambda: robot.diag.get('vlm_in_flight') == 'False', 10), \
+                {k: v for k, v in robot.diag.items() if k.startswith('vlm_')}
             reset_at = time.monotonic()
             assert robot.reset_monitor().success
-            assert wait_for(lambda: robot.diag.get('vlm_in_flight') == 'True', 30), robot.diag
+            assert wait_for(lambda: robot.diag.get('vlm_in_flight') == 'True', 30), \
+                {k: v for k, v in robot.diag.items() if k.startswith('vlm_')}
             started = time.monotonic()
             assert monitor.stop(timeout=10) == 0
             exited_at = time.monotonic()
