@@ -119,7 +119,7 @@ def memory_coverage_study(alpha: float = 0.1, deltas: Sequence[float | None] = (
             thresholds, _ = fitted.calibrate(alpha, delta=delta)
             alarms = []
             for frames in scored:
-                flags = [thresholds.decide(f.score, f.t_min, f.heatmap, f.joint_score,
+                flags = [thresholds.decide(f.score, f.memory_step, f.heatmap, f.joint_score,
                                            f.regress).cp_fused for f in frames]
                 alarms.append(any(flags))
             rates[delta][trial] = np.mean(alarms[:n_test])

@@ -20,7 +20,7 @@ the phase-indexed baseline are run again on each warped sequence.
 Reported per scene set: frame AUROC and F1 at the optimal threshold per anomaly kind
 (frames of that kind's episodes pooled with those of the nominal test episodes); TPR, TNR
 and balanced accuracy of each threshold rule; episode-level false-alarm rates on nominal
-test episodes against alpha; t_min agreement on nominal frames. For the default detector
+test episodes against alpha; memory_step agreement on nominal frames. For the default detector
 (filter search, cp_fused) also both sides of the decision: per nominal kind (demo pace
 and the executions of another pace: slow, slower, faster, paused) the share of episodes
 alarmed with its standard error, and per anomaly kind the detection delay from the
@@ -165,7 +165,7 @@ class WarpedScores:
     """One method's output on one warped episode."""
 
     scores: np.ndarray          # (n,)
-    steps: np.ndarray | None    # (n,) aligned memory step (t_min or phase), None if timeless
+    steps: np.ndarray | None    # (n,) aligned memory step (memory_step or phase), None if timeless
     heatmaps: np.ndarray | None  # (n, P)
     joint_scores: np.ndarray | None = None  # (n,) joint deviation at the aligned step
     regress: np.ndarray | None = None       # (n,) steps behind the furthest step so far
@@ -176,7 +176,7 @@ def _episode_scores(scorer: Scorer, features: torch.Tensor, joints: np.ndarray |
                     stamps_ns: np.ndarray | None = None) -> WarpedScores:
     frames = scorer.score_episode(features, joints, stamps_ns)
     return WarpedScores(np.array([f.score for f in frames]),
-                        np.array([f.t_min for f in frames], dtype=np.int64),
+                        np.array([f.memory_step for f in frames], dtype=np.int64),
                         np.stack([f.heatmap for f in frames]),
                         np.array([f.joint_score for f in frames], dtype=np.float64),
                         np.array([f.regress for f in frames], dtype=np.float64),

@@ -145,7 +145,7 @@ def test_full_search_results_are_framewise_so_warps_can_reindex_them():
         warped = scorer.score_episode(frames[torch.as_tensor(index)])
         np.testing.assert_allclose([f.score for f in warped], [base[i].score for i in index],
                                    rtol=1e-5)
-        assert [f.t_min for f in warped] == [base[i].t_min for i in index]
+        assert [f.memory_step for f in warped] == [base[i].memory_step for i in index]
 
 
 def test_score_metrics_by_hand():

@@ -59,7 +59,7 @@ def _window_widths(count: np.ndarray, window: int, min_samples: int) -> np.ndarr
         width[short] += 1
 
 
-def _step_model(values: np.ndarray, t_min: np.ndarray, steps: int, window: int,
+def _step_model(values: np.ndarray, memory_step: np.ndarray, steps: int, window: int,
                 floor_rel: float, min_samples: int = 1,
                 level_floor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Windowed mean and floored std per aligned step of values (N, C): two (T, C) arrays.
@@ -68,11 +68,11 @@ def _step_model(values: np.ndarray, t_min: np.ndarray, steps: int, window: int,
     """
     shift = values.mean(axis=0)
     x = values - shift  # centred, so the one-pass variance does not cancel
-    count = np.bincount(t_min, minlength=steps).astype(np.float64)
+    count = np.bincount(memory_step, minlength=steps).astype(np.float64)
     s1 = np.zeros((steps, x.shape[1]))
     s2 = np.zeros((steps, x.shape[1]))
-    np.add.at(s1, t_min, x)
-    np.add.at(s2, t_min, x * x)
+    np.add.at(s1, memory_step, x)
+    np.add.at(s2, memory_step, x * x)
     width = _window_widths(count, window, min_samples)
     lo = np.clip(np.arange(steps) - width, 0, steps)
     hi = np.clip(np.arange(steps) + width + 1, 0, steps)
@@ -152,7 +152,7 @@ def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thre
     def stack(attribute: str) -> np.ndarray:
         return np.concatenate([getattr(e, attribute) for e in episodes])
 
-    scores, t_min = stack('scores'), stack('t_min')
+    scores, memory_step = stack('scores'), stack('memory_step')
     heatmaps = stack('heatmaps').astype(np.float64)
     model = {'steps': settings.steps, 'window': settings.smooth_steps,
              'floor_rel': settings.rho_floor_rel, 'min_samples': settings.min_samples}
@@ -161,11 +161,11 @@ def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thre
     # starts a little differently would otherwise be a many-sigma outlier. (Floored so
     # too, the joint and place channels lost power and gained false alarms on Meta-World:
     # docs/benchmarks.md.)
-    time_mean, time_rho = _step_model(scores[:, None], t_min,
+    time_mean, time_rho = _step_model(scores[:, None], memory_step,
                                       level_floor=settings.level_floor, **model)
-    space_mean, space_rho = _step_model(heatmaps, t_min, **model)
+    space_mean, space_rho = _step_model(heatmaps, memory_step, **model)
     # The Gaussian baseline: mean + z_(1 - alpha) std per step, the std as measured.
-    g_mean, g_std = _step_model(scores[:, None], t_min, **model)
+    g_mean, g_std = _step_model(scores[:, None], memory_step, **model)
     z_alpha = NormalDist().inv_cdf(1 - settings.alpha)
     models = Thresholds(
         alpha=settings.alpha, patch_fraction=settings.patch_fraction, steps=settings.steps,
@@ -179,12 +179,12 @@ def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thre
         level_floor=settings.level_floor)
     places = [e.place_scores for e in episodes]
     if all(p is not None for p in places):
-        place_mean, place_rho = _step_model(np.concatenate(places)[:, None], t_min, **model)
+        place_mean, place_rho = _step_model(np.concatenate(places)[:, None], memory_step, **model)
         models = replace(models, place_mean=place_mean[:, 0], place_rho=place_rho[:, 0])
     # The joint deviation gets a per-step model of its own when every frame has joints.
     joints = [e.joint_scores for e in episodes]
     if all(j is not None and np.isfinite(j).all() for j in joints):
-        joint_mean, joint_rho = _step_model(np.concatenate(joints)[:, None], t_min, **model)
+        joint_mean, joint_rho = _step_model(np.concatenate(joints)[:, None], memory_step, **model)
         models = replace(models, joint_mean=joint_mean[:, 0], joint_rho=joint_rho[:, 0])
     return models
 

@@ -32,12 +32,12 @@ class ScoreError(CoreError, ValueError):
 
 @dataclass
 class EpisodeScores:
-    """Per-frame scorer outputs of one episode: D_A (N,), t_min (N,), heatmaps (N, P) and
-    optionally the joint deviation at t_min (N,; NaN for a frame scored without joints),
+    """Per-frame scorer outputs of one episode: D_A (N,), memory_step (N,), heatmaps (N, P) and
+    optionally the joint deviation at memory_step (N,; NaN for a frame scored without joints),
     the steps gone back (N,) and the place deviation (N,)."""
 
     scores: np.ndarray
-    t_min: np.ndarray
+    memory_step: np.ndarray
     heatmaps: np.ndarray
     name: str = ''
     joint_scores: np.ndarray | None = None
@@ -49,17 +49,17 @@ class EpisodeScores:
         scores = np.asarray(self.scores, dtype=np.float64)
         if scores.ndim != 1:
             raise ScoreError(f'{label}: scores must have shape (N,), got {scores.shape}')
-        t_min = np.asarray(self.t_min)
-        if t_min.shape != scores.shape:
-            raise ScoreError(f'{label}: t_min must have shape {scores.shape} like the scores, '
-                             f'got {t_min.shape}')
-        if not np.issubdtype(t_min.dtype, np.integer):
-            t_float = t_min.astype(np.float64)
+        memory_step = np.asarray(self.memory_step)
+        if memory_step.shape != scores.shape:
+            raise ScoreError(f'{label}: memory_step must have shape {scores.shape} like the scores, '
+                             f'got {memory_step.shape}')
+        if not np.issubdtype(memory_step.dtype, np.integer):
+            t_float = memory_step.astype(np.float64)
             if not np.all(np.isfinite(t_float)) or np.any(t_float != np.round(t_float)):
-                raise ScoreError(f'{label}: t_min must hold integer memory steps')
-        t_min = t_min.astype(np.int64)
-        if np.any(t_min < 0):
-            raise ScoreError(f'{label}: t_min must be >= 0, got {int(t_min.min())}')
+                raise ScoreError(f'{label}: memory_step must hold integer memory steps')
+        memory_step = memory_step.astype(np.int64)
+        if np.any(memory_step < 0):
+            raise ScoreError(f'{label}: memory_step must be >= 0, got {int(memory_step.min())}')
         heatmaps = np.asarray(self.heatmaps, dtype=np.float32)
         if heatmaps.ndim != 2 or heatmaps.shape[0] != scores.shape[0]:
             raise ScoreError(f'{label}: heatmaps must have shape ({scores.shape[0]}, P), '
@@ -91,7 +91,7 @@ class EpisodeScores:
                 raise ScoreError(f'{label}: place scores must have shape {scores.shape} and be '
                                  'finite')
             self.place_scores = place
-        self.scores, self.t_min, self.heatmaps = scores, t_min, heatmaps
+        self.scores, self.memory_step, self.heatmaps = scores, memory_step, heatmaps
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])

@@ -25,13 +25,13 @@ from fidel_ros.core.images import check_rgb
 DEFAULT_Z_MAX = 6.0
 
 
-def deviation(heatmap: np.ndarray, thresholds: Thresholds, t_min: int) -> np.ndarray:
-    """Each patch's calibrated deviation, shape (P,): its cost against its level at ``t_min``."""
+def deviation(heatmap: np.ndarray, thresholds: Thresholds, memory_step: int) -> np.ndarray:
+    """Each patch's calibrated deviation, shape (P,): its cost against its level at ``memory_step``."""
     values = np.asarray(heatmap, dtype=np.float64).reshape(-1)
     if values.size != thresholds.n_patches:
         raise ValueError(f'heatmap has {values.size} patches, the calibration '
                          f'{thresholds.n_patches}')
-    t = int(np.clip(t_min, 0, thresholds.steps - 1))
+    t = int(np.clip(memory_step, 0, thresholds.steps - 1))
     return (values - thresholds.space_mean[t]) / thresholds.space_rho[t]
 
 
@@ -71,9 +71,9 @@ def overlay_values(rgb: np.ndarray, values: np.ndarray, *, vmin: float | None = 
 
 
 def calibrated_overlay(rgb: np.ndarray, heatmap: np.ndarray, thresholds: Thresholds,
-                       t_min: int, grid: tuple[int, int], alpha: float = 0.5) -> np.ndarray:
+                       memory_step: int, grid: tuple[int, int], alpha: float = 0.5) -> np.ndarray:
     """The overlay every consumer uses: deviations on the memory's fixed scale, mask grey."""
-    z = deviation(heatmap, thresholds, t_min)
+    z = deviation(heatmap, thresholds, memory_step)
     return overlay_values(rgb, z, vmin=0.0, vmax=z_max(thresholds), alpha=alpha,
                           mask=thresholds.mask, grid=grid)
 

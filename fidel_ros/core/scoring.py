@@ -1,8 +1,8 @@
 """Per-frame anomaly scores against a memory of demonstrations (DESIGN steps 5-8).
 
 For a query frame's patch features q (P, F): the ground cost C_t to every memory step t, the
-entropic transport cost W_t, the score D_A = W_{t_min} and the heatmap
-H[p*] = min_p C_{t_min}[p, p*]. Three ways to choose t_min:
+entropic transport cost W_t, the score D_A = W_{memory_step} and the heatmap
+H[p*] = min_p C_{memory_step}[p, p*]. Three ways to choose memory_step:
 
 - ``full``: the paper's argmin over all T steps. Steps whose lower bound (``lower_bounds``)
   already exceeds the best cost found cannot be the argmin and are skipped (``prune``), so the
@@ -14,13 +14,13 @@ H[p*] = min_p C_{t_min}[p, p*]. Three ways to choose t_min:
   frame stamps, so dropped frames and another camera rate are the same model.
 - ``tracked``: a temporally consistent alignment by a window ratchet (kept for comparison). After
   a reset the first frame is acquired by a full search; each later frame evaluates only the steps
-  from ``back_steps`` behind the previous t_min to ``window`` ahead of it (further when the
+  from ``back_steps`` behind the previous memory_step to ``window`` ahead of it (further when the
   estimated pace is faster, and as many times further as frames were dropped since the last
   scored one), with a penalty for going back. Progress is therefore bounded and mostly forward,
   which keeps the speed invariance of the min over steps while a frame that looks like an
   *earlier* time of the task (an object put back where it started) no longer matches that earlier
   time. Loss of track: when the tracked cost exceeds ``lost_ratio`` times its running level, the
-  search is widened to every step ahead of the previous t_min (the robot may have moved faster
+  search is widened to every step ahead of the previous memory_step (the robot may have moved faster
   than the window allows) and the better match is kept. It is never widened backwards: a scene
   that returns to an earlier-looking state is exactly what this strategy must report.
 
@@ -67,7 +67,7 @@ class FrameScore:
     """The score of one frame; ``step_costs`` is NaN for steps that were not evaluated."""
 
     score: float
-    t_min: int
+    memory_step: int
     progress: float
     heatmap: np.ndarray
     step_costs: np.ndarray
@@ -277,8 +277,8 @@ class Scorer:
                                          self._elapsed_seconds(elapsed, elapsed_s))
         else:
             frame = self._score_searched(features, joints, int(elapsed))
-        frame.regress = float(max(self._furthest - frame.t_min, 0))
-        self._furthest = max(self._furthest, frame.t_min)
+        frame.regress = float(max(self._furthest - frame.memory_step, 0))
+        self._furthest = max(self._furthest, frame.memory_step)
         return frame
 
     def _score_searched(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
@@ -294,16 +294,16 @@ class Scorer:
             mode = 'full'
         else:
             result, steps, mode = self._tracked(query, track, joint_dist, elapsed)
-        t_min = int(np.nanargmin(result.objective))
-        cost_t = self._costs(query, np.array([t_min]))[0]
+        memory_step = int(np.nanargmin(result.objective))
+        cost_t = self._costs(query, np.array([memory_step]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
         place = place_deviation(cost_t, self._near)
-        score = float(result.costs[t_min])
-        self._update_track(track, t_min, score, mode, result.warm, elapsed)
+        score = float(result.costs[memory_step])
+        self._update_track(track, memory_step, score, mode, result.warm, elapsed)
         return FrameScore(
-            score=score, t_min=t_min, progress=t_min / max(self.steps - 1, 1),
+            score=score, memory_step=memory_step, progress=memory_step / max(self.steps - 1, 1),
             heatmap=heatmap, step_costs=result.costs,
-            joint_score=self.joint_deviation(joints, t_min),
+            joint_score=self.joint_deviation(joints, memory_step),
             n_steps_evaluated=int(np.isfinite(result.costs).sum()), mode=mode,
             epsilon=result.epsilon, n_iter=result.n_iter, place=place)
 
@@ -335,7 +335,7 @@ class Scorer:
         place = place_deviation(cost_t, self._near)
         joint_score = self.joint_deviation(joints, step) if use_joints else math.nan
         return FrameScore(
-            score=float(result.costs[step]), t_min=step,
+            score=float(result.costs[step]), memory_step=step,
             progress=step / max(self.steps - 1, 1), heatmap=heatmap,
             step_costs=result.costs, joint_score=joint_score, n_steps_evaluated=1,
             mode='filter', epsilon=result.epsilon, n_iter=result.n_iter,
@@ -397,20 +397,20 @@ class Scorer:
             return widened, wider, 'reacquired'
         return result, steps, 'lost'
 
-    def _update_track(self, track: _Track | None, t_min: int, score: float, mode: str,
+    def _update_track(self, track: _Track | None, memory_step: int, score: float, mode: str,
                       warm: dict[int, torch.Tensor], elapsed: int) -> None:
         if self.search == 'full':
             self._full_warm = warm
             return
         if track is None:
-            self._track = _Track(t=t_min, level=score, warm=warm)
+            self._track = _Track(t=memory_step, level=score, warm=warm)
             return
         if mode in ('tracked', 'reacquired'):
-            step = min(max(t_min - track.t, 0), 2 * self.window * elapsed) / elapsed
+            step = min(max(memory_step - track.t, 0), 2 * self.window * elapsed) / elapsed
             track.speed = 0.8 * track.speed + 0.2 * step
             track.level = score if mode == 'reacquired' else 0.9 * track.level + 0.1 * score
             track.frames_lost = 0
-        track.t = t_min
+        track.t = memory_step
         track.warm = warm
 
     def _evaluate(self, query: torch.Tensor, steps: np.ndarray, penalty: np.ndarray,

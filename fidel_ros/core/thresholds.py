@@ -32,11 +32,11 @@ class FrameDecisions:
     cp_fused: bool
     gaussian: bool
     global_quantile: bool
-    threshold: float  # CP-time upper bound at t_min
-    mean: float  # calibrated mean of D_A at t_min
+    threshold: float  # CP-time upper bound at memory_step
+    mean: float  # calibrated mean of D_A at memory_step
     patch_fraction: float  # fraction of watched patches above their bound
     space_statistic: float  # k-th largest normalised patch deviation
-    time_statistic: float  # (D_A - mean) / rho at t_min
+    time_statistic: float  # (D_A - mean) / rho at memory_step
     fused_statistic: float  # max of the time statistic and the normalised joint deviation
 
     def flag(self, rule: str) -> bool:
@@ -101,7 +101,7 @@ class Thresholds:
     smooth_steps: int
     rho_floor_rel: float
     min_samples: int = 1
-    # cp_fused: per-step mean and spread (T,) of the joint deviation at t_min (empty when
+    # cp_fused: per-step mean and spread (T,) of the joint deviation at memory_step (empty when
     # the calibration episodes had no joints), the scale of each channel (from E_A), the
     # band width and the E_B statistics.
     joint_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -153,14 +153,14 @@ class Thresholds:
         h_space = band_quantile(self.space_stats_b[:, k - 1], self.alpha, self.delta)
         return replace(self, patch_fraction=fraction, h_space=h_space)
 
-    def decide(self, score: float, t_min: int, heatmap: np.ndarray,
+    def decide(self, score: float, memory_step: int, heatmap: np.ndarray,
                joint_score: float = math.nan, regress: float = 0.0,
                place_score: float | None = None) -> FrameDecisions:
         """Decisions of all rules for one frame."""
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
             raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
-        frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([t_min]),
+        frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([memory_step]),
                               heatmap[None, :], joint_scores=np.array([joint_score]),
                               regress=np.array([regress]),
                               place_scores=None if place_score is None
@@ -168,7 +168,7 @@ class Thresholds:
         return self.decide_episode(frame)[0]
 
     def rule_score(self, rule: str, decision: FrameDecisions, score: float,
-                   t_min: int) -> tuple[float, float]:
+                   memory_step: int) -> tuple[float, float]:
         """(statistic, threshold) that ``rule`` compares for one frame: the frame is flagged
         when the statistic exceeds the threshold. For the conformal rules the statistic is
         a normalised deviation and the threshold the calibrated band width; the Gaussian
@@ -181,13 +181,13 @@ class Thresholds:
         if rule == 'cp_fused':
             return decision.fused_statistic, self.h_fused
         if rule == 'gaussian':
-            return float(score), float(self.gaussian_upper[t_min])
+            return float(score), float(self.gaussian_upper[memory_step])
         return float(score), self.global_threshold
 
     def decide_episode(self, episode: EpisodeScores) -> EpisodeDecisions:
         """Decisions of all rules for every frame of an episode (as in replay)."""
         self._check_episode(episode)
-        t = episode.t_min
+        t = episode.memory_step
         time_stat = self._time_statistic(episode)
         z = self._space_deviations(episode)
         k = self.space_k
@@ -215,21 +215,21 @@ class Thresholds:
         check_episode(episode, self.steps, self.n_patches)
 
     def _time_statistic(self, episode: EpisodeScores) -> np.ndarray:
-        t = episode.t_min
+        t = episode.memory_step
         return (episode.scores - self.time_mean[t]) / self.time_rho[t]
 
     def _channels(self, episode: EpisodeScores, time_stat: np.ndarray,
                   space_stat: np.ndarray) -> dict[str, np.ndarray]:
         """The fused rule's evidence per frame: the CP-time and CP-space statistics, the
-        place and joint deviations at t_min normalised by their per-step models (the joint
+        place and joint deviations at memory_step normalised by their per-step models (the joint
         one NaN without joints), and how many steps the alignment went back from the
         furthest it had reached."""
         channels = {'time': time_stat, 'space': space_stat}
         if self.place_mean.size and episode.place_scores is not None:
-            t = episode.t_min
+            t = episode.memory_step
             channels['place'] = (episode.place_scores - self.place_mean[t]) / self.place_rho[t]
         if self.has_joints and episode.joint_scores is not None:
-            t = episode.t_min
+            t = episode.memory_step
             channels['joint'] = (episode.joint_scores - self.joint_mean[t]) / self.joint_rho[t]
         if episode.regress is not None:
             channels['regress'] = episode.regress
@@ -249,7 +249,7 @@ class Thresholds:
 
     def _space_deviations(self, episode: EpisodeScores) -> np.ndarray:
         """Normalised deviations (N, n_watched) of the watched patches."""
-        t = episode.t_min
+        t = episode.memory_step
         heat = episode.heatmaps[:, self.mask].astype(np.float64)
         return (heat - self.space_mean[t][:, self.mask]) / self.space_rho[t][:, self.mask]
 
@@ -270,6 +270,6 @@ def check_episode(episode: EpisodeScores, steps: int, n_patches: int) -> None:
     if episode.n_patches != n_patches:
         raise ScoreError(f'{label}: heatmaps have {episode.n_patches} patches, the thresholds '
                          f'{n_patches}; use the memory (encoder) the thresholds belong to')
-    if len(episode) and int(episode.t_min.max()) >= steps:
-        raise ScoreError(f'{label}: t_min {int(episode.t_min.max())} is outside the '
+    if len(episode) and int(episode.memory_step.max()) >= steps:
+        raise ScoreError(f'{label}: memory_step {int(episode.memory_step.max())} is outside the '
                          f'{steps} memory steps')

@@ -31,7 +31,7 @@ import numpy as np
 from fidel_ros.errors import DataError
 
 BASE_COLUMNS: tuple[str, ...] = (
-    'episode', 'frame', 'stamp_ns', 'score', 't_min', 'progress', 'threshold',
+    'episode', 'frame', 'stamp_ns', 'score', 'memory_step', 'progress', 'threshold',
     'patch_fraction', 'anomaly_cp_time', 'anomaly_cp_space', 'anomaly_gaussian', 'anomaly',
     'failure',
 )
@@ -45,7 +45,7 @@ RULE_COLUMNS: tuple[str, ...] = (
     'anomaly_cp_time', 'anomaly_cp_space', 'anomaly_cp_fused', 'anomaly_gaussian',
     'anomaly_global_quantile', 'anomaly',
 )
-_INT_COLUMNS = frozenset({'frame', 'stamp_ns', 't_min'})
+_INT_COLUMNS = frozenset({'frame', 'stamp_ns', 'memory_step'})
 _BOOL_COLUMNS = frozenset(RULE_COLUMNS + ('failure',))
 _TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation', 'rule',
                            'vlm_difference', 'channel'})
@@ -424,7 +424,7 @@ def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, A
     return dict(
         rule=str(result.rule), score=float(result.score), threshold=float(result.threshold),
         transport_cost=float(result.transport_cost),
-        transport_cost_mean=float(result.mean), memory_step=int(result.t_min),
+        transport_cost_mean=float(result.mean), memory_step=int(result.memory_step),
         progress=float(result.progress), patch_fraction=float(result.patch_fraction),
         patch_fraction_threshold=float(result.patch_fraction_threshold),
         joint_score=float(result.joint_score), place_score=float(result.place_score),

@@ -516,7 +516,7 @@ class Monitoring:
             overlay = decision.overlay
             if overlay is None:
                 overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
-                                             result.t_min, self.pipeline.memory.grid)
+                                             result.memory_step, self.pipeline.memory.grid)
             if raw_pub.get_subscription_count():
                 raw_pub.publish(conv.rgb_to_image_msg(overlay, header))
             if jpeg_pub.get_subscription_count():
@@ -553,7 +553,7 @@ class Monitoring:
             with self._lock:
                 self._counters.last_error = f'VLM: {verdict.error}'
         self._outputs['events'].publish(conv.event_msg(
-            request.context, verdict.verdict, verdict.ok, request.score or 0.0, request.t_min,
+            request.context, verdict.verdict, verdict.ok, request.score or 0.0, request.memory_step,
             verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
             request.current_rgb, request.reference_rgb, request.heatmap_rgb,
             difference=verdict.difference))

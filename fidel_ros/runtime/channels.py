@@ -34,7 +34,7 @@ def frame_channels(thresholds: Any, result: Any) -> dict[str, float]:
         return {}
     place = float(getattr(result, 'place_score', math.nan))
     frame = EpisodeScores(np.array([result.transport_cost], np.float64),
-                          np.array([int(result.t_min)]),
+                          np.array([int(result.memory_step)]),
                           np.asarray(result.heatmap, np.float32).reshape(1, -1),
                           joint_scores=np.array([result.joint_score], np.float64),
                           regress=np.array([result.regress], np.float64),

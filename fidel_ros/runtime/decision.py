@@ -56,7 +56,7 @@ class DecisionRequest(JudgeRequest):
     """A VLM request, with the episode it belongs to and what its caller attached
     (``context``: the node keeps the frame's ROS header there)."""
 
-    t_min: int = 0
+    memory_step: int = 0
     episode: int = 0
     context: Any = None
 
@@ -150,13 +150,13 @@ class DecisionPath:
         decision = Decision(result, failure=self.failed)
         if result.anomaly and not decision.failure:
             decision.overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
-                                                  result.t_min, self.pipeline.memory.grid)
+                                                  result.memory_step, self.pipeline.memory.grid)
             with self._lock:
                 recent = tuple(self._recent)
             decision.request = DecisionRequest(
-                task=self.task, reference_rgb=self.pipeline.reference_frame(result.t_min),
+                task=self.task, reference_rgb=self.pipeline.reference_frame(result.memory_step),
                 current_rgb=rgb, heatmap_rgb=decision.overlay, stamp_ns=result.stamp_ns,
-                score=result.transport_cost, recent_rgb=recent, t_min=result.t_min,
+                score=result.transport_cost, recent_rgb=recent, memory_step=result.memory_step,
                 episode=episode, context=context)
             self._answered.value = None
             if self.worker is None:

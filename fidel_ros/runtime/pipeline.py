@@ -40,7 +40,7 @@ class FrameResult:
     ``score`` is the anomaly statistic of the active threshold rule (``rule``) and
     ``threshold`` what it is compared with: the frame is anomalous when score > threshold
     (before debouncing). ``transport_cost`` is the paper's D_A, the transport cost to the
-    memory at the aligned step ``t_min``, and ``mean`` its calibrated nominal level there.
+    memory at the aligned step ``memory_step``, and ``mean`` its calibrated nominal level there.
     """
 
     stamp_ns: int
@@ -49,7 +49,7 @@ class FrameResult:
     rule: str
     transport_cost: float
     mean: float
-    t_min: int
+    memory_step: int
     progress: float
     patch_fraction: float
     patch_fraction_threshold: float
@@ -190,17 +190,17 @@ class OnlinePipeline:
         frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
                                   elapsed_s=elapsed_s)
         thresholds = self.thresholds_for(joints)
-        decision = thresholds.decide(frame.score, frame.t_min, frame.heatmap,
+        decision = thresholds.decide(frame.score, frame.memory_step, frame.heatmap,
                                      frame.joint_score, frame.regress, frame.place)
         raw = decision.flag(self.threshold_rule)
         statistic, threshold = thresholds.rule_score(self.threshold_rule, decision,
-                                                     frame.score, frame.t_min)
+                                                     frame.score, frame.memory_step)
         anomaly = self.debouncer.update(raw)
         done = time.perf_counter()
         return FrameResult(
             stamp_ns=int(stamp_ns), score=statistic, threshold=threshold,
             rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean,
-            t_min=frame.t_min, progress=frame.progress,
+            memory_step=frame.memory_step, progress=frame.progress,
             patch_fraction=decision.patch_fraction,
             patch_fraction_threshold=self.thresholds.patch_fraction,
             joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
@@ -229,8 +229,8 @@ class OnlinePipeline:
         self.process(np.zeros((height, width, 3), np.uint8))
         self.reset()
 
-    def reference_frame(self, t_min: int) -> np.ndarray:
-        return self.memory.reference_frame(t_min)
+    def reference_frame(self, memory_step: int) -> np.ndarray:
+        return self.memory.reference_frame(memory_step)
 
 
 def calibrated_search(memory: Memory) -> str:

@@ -3,7 +3,7 @@
 Nominal episodes are random time warps and per-patch noise around one common trajectory of
 patch features, scored against that trajectory (the memory) by an exact per-step nearest
 distance (D_A = min over steps of the mean patch distance, heatmap = the patch distances at
-t_min); a Deviation moves some patches from a given progress on. The tests of the
+memory_step); a Deviation moves some patches from a given progress on. The tests of the
 conformal rules and the coverage study (benchmarks/coverage.py) draw from it.
 """
 
@@ -61,10 +61,10 @@ def score_features(task: SyntheticTask, features: np.ndarray,
           - 2 * np.matmul(features.transpose(1, 0, 2), traj.transpose(1, 2, 0)).transpose(1, 2, 0))
     cost = np.sqrt(np.maximum(sq, 0.0) / features.shape[-1])  # (N, T, P)
     per_step = cost.mean(axis=-1)
-    t_min = np.argmin(per_step, axis=1)
+    memory_step = np.argmin(per_step, axis=1)
     frames = np.arange(features.shape[0])
-    return EpisodeScores(per_step[frames, t_min], t_min,
-                         cost[frames, t_min].astype(np.float32), name)
+    return EpisodeScores(per_step[frames, memory_step], memory_step,
+                         cost[frames, memory_step].astype(np.float32), name)
 
 
 def sample_demonstration(task: SyntheticTask, rng: np.random.Generator,
@@ -120,7 +120,7 @@ def sample_episode(task: SyntheticTask, rng: np.random.Generator,
     scored = score_features(task, features, name)
     # Joint deviation at the aligned step: RMS of 7 standard normals, wider mid-task (the
     # fused rule's second channel).
-    spread = 1.0 + 0.5 * np.sin(np.pi * scored.t_min / max(task.steps - 1, 1))
+    spread = 1.0 + 0.5 * np.sin(np.pi * scored.memory_step / max(task.steps - 1, 1))
     scored.joint_scores = np.sqrt(np.mean(rng.normal(size=(n, 7)) ** 2, axis=1)) * spread
-    scored.regress = (np.maximum.accumulate(scored.t_min) - scored.t_min).astype(np.float64)
+    scored.regress = (np.maximum.accumulate(scored.memory_step) - scored.memory_step).astype(np.float64)
     return scored

@@ -134,7 +134,7 @@ def score_calibration_episode(scorer: Scorer, episode: EncodedEpisode,
     frames = scorer.score_episode(episode.features, episode.joints if joints else None,
                                   episode.stamps_ns)
     return EpisodeScores(scores=np.array([f.score for f in frames], dtype=np.float64),
-                         t_min=np.array([f.t_min for f in frames], dtype=np.int64),
+                         memory_step=np.array([f.memory_step for f in frames], dtype=np.int64),
                          heatmaps=np.stack([f.heatmap for f in frames]).astype(np.float32),
                          name=episode.name,
                          joint_scores=np.array([f.joint_score for f in frames], np.float64),

@@ -69,7 +69,7 @@ def _row(episode: str, index: int, decision: Decision, channel: str) -> dict:
     result, verdict = decision.result, decision.verdict
     return {
         'episode': episode, 'frame': index, 'stamp_ns': result.stamp_ns,
-        'score': result.score, 't_min': result.t_min, 'progress': result.progress,
+        'score': result.score, 'memory_step': result.memory_step, 'progress': result.progress,
         'threshold': result.threshold, 'patch_fraction': result.patch_fraction,
         'anomaly_cp_time': result.anomaly_cp_time, 'anomaly_cp_space': result.anomaly_cp_space,
         'anomaly_gaussian': result.anomaly_gaussian, 'anomaly': result.anomaly,
@@ -159,14 +159,14 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
                     first_alarm.append(alarm_frame(frame.index, frame.rgb, result.heatmap,
-                                                   result.t_min, channel, pipeline.thresholds,
+                                                   result.memory_step, channel, pipeline.thresholds,
                                                    pipeline.memory))
                 if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
                 overlay = decision.overlay
                 if (video or output_bag is not None) and overlay is None:
                     overlay = calibrated_overlay(frame.rgb, result.heatmap, pipeline.thresholds,
-                                                 result.t_min, pipeline.memory.grid)
+                                                 result.memory_step, pipeline.memory.grid)
                 if video:
                     caption = (f'#{frame.index} {result.score:.2f}/{result.threshold:.2f}'
                                f'{" ANOMALY" if result.anomaly else ""}'

@@ -122,12 +122,12 @@ def test_calibration_statistics(task_and_calib):
     a, b = calib[:20], calib[20:]
     th = calibrate(a, b, task.steps, 0.1, smooth_steps=0, rho_floor_rel=0.0, level_floor=0.0)
     scores = np.concatenate([e.scores for e in a])
-    t = np.concatenate([e.t_min for e in a])
+    t = np.concatenate([e.memory_step for e in a])
     step = int(np.bincount(t).argmax())
     assert th.time_mean[step] == pytest.approx(scores[t == step].mean())
     assert th.time_rho[step] == pytest.approx(scores[t == step].std())
     # h is the conformal quantile of the E_B sup-over-time statistics.
-    sup = [np.max((e.scores - th.time_mean[e.t_min]) / th.time_rho[e.t_min]) for e in b]
+    sup = [np.max((e.scores - th.time_mean[e.memory_step]) / th.time_rho[e.memory_step]) for e in b]
     assert th.h_time == conformal_quantile(np.array(sup), 0.1)
     # Baselines use E_A too.
     assert th.global_threshold == pytest.approx(np.quantile(scores, 0.9))
@@ -159,9 +159,9 @@ def test_missing_steps_interpolated_and_rho_floored():
 def test_sparse_steps_pool_neighbours_until_min_samples():
     # Step 2 holds two frames with nearly equal scores; its neighbours hold spread ones.
     scores = np.array([0.0, 2.0, 0.0, 2.0, 1.0, 1.01, 0.0, 2.0, 0.0, 2.0])
-    t_min = np.array([0, 0, 1, 1, 2, 2, 3, 3, 4, 4])
+    memory_step = np.array([0, 0, 1, 1, 2, 2, 3, 3, 4, 4])
     heat = np.ones((10, 2), np.float32)
-    a = [EpisodeScores(scores, t_min, heat)]
+    a = [EpisodeScores(scores, memory_step, heat)]
     b = [EpisodeScores(np.array([1.0]), np.array([0]), heat[:1]) for _ in range(9)]
     narrow = calibrate(a, b, steps=5, alpha=0.1, smooth_steps=0, rho_floor_rel=0.0,
                        min_samples=1, level_floor=0.0)
@@ -186,7 +186,7 @@ def test_decide_matches_decide_episode(task_and_calib):
     episode = sample_episode(task, rng, deviation=Deviation((2,), 0.4))
     batch = th.decide_episode(episode)
     for i in range(len(episode)):
-        assert th.decide(episode.scores[i], episode.t_min[i], episode.heatmaps[i],
+        assert th.decide(episode.scores[i], episode.memory_step[i], episode.heatmaps[i],
                          episode.joint_scores[i]) == batch[i]
 
 
@@ -296,7 +296,7 @@ def test_bad_scores_refused(task_and_calib):
     bad_heat[2, 1] = np.inf
     with pytest.raises(ScoreError, match='heatmap of frame 2'):
         EpisodeScores(np.zeros(3), np.arange(3), bad_heat)
-    with pytest.raises(ScoreError, match='t_min'):
+    with pytest.raises(ScoreError, match='memory_step'):
         EpisodeScores(np.zeros(3), np.array([0.0, 0.5, 1.0]), heat)
     with pytest.raises(ScoreError, match='shape'):
         EpisodeScores(np.zeros(3), np.arange(3), heat[:2])

@@ -41,7 +41,7 @@ def test_frame_score_contract_and_heatmap():
     for search in ('full', 'tracked'):
         result = Scorer(stats, search=search).score(query, np.array([7 / 11, 7 / 11]))
         assert isinstance(result, FrameScore)
-        assert result.t_min == 7 and result.progress == pytest.approx(7 / 11)
+        assert result.memory_step == 7 and result.progress == pytest.approx(7 / 11)
         assert result.heatmap.shape == (9,) and result.heatmap.dtype == np.float32
         expected = cost_matrices(query, stats.mean, stats.std)[7].amin(dim=0).numpy()
         np.testing.assert_allclose(result.heatmap, expected, rtol=1e-5)
@@ -62,7 +62,7 @@ def test_pruned_full_search_equals_exhaustive_search():
         query = stats.mean[t] + 0.5 * torch.randn(16, 8, generator=generator)
         a, b = pruned.score(query), exhaustive.score(query)
         assert b.n_steps_evaluated == 40 > a.n_steps_evaluated
-        assert (a.t_min, a.score) == (b.t_min, pytest.approx(b.score, rel=1e-5))
+        assert (a.memory_step, a.score) == (b.memory_step, pytest.approx(b.score, rel=1e-5))
         evaluated = np.isfinite(a.step_costs)
         np.testing.assert_allclose(a.step_costs[evaluated], b.step_costs[evaluated], rtol=1e-5)
 
@@ -77,7 +77,7 @@ def test_full_search_warm_starts_from_the_previous_frame_until_reset():
     cold.score(frames[0])
     second, second_cold = warm.score(frames[1]), cold.score(frames[1])
     assert second.n_iter < second_cold.n_iter
-    assert second.t_min == second_cold.t_min
+    assert second.memory_step == second_cold.memory_step
     assert second.score == pytest.approx(second_cold.score, rel=1e-3)
     warm.reset()
     assert warm.score(frames[1]).n_iter == second_cold.n_iter
@@ -92,15 +92,15 @@ def test_tracked_moves_forward_in_bounded_steps_and_resets():
                             for t in order])
     scorer = Scorer(stats, search='tracked', back_steps=1)
     results = scorer.score_episode(features)
-    t_min = np.array([r.t_min for r in results])
+    memory_step = np.array([r.memory_step for r in results])
     assert results[0].mode == 'full' and all(r.mode != 'full' for r in results[1:])
-    assert np.all(np.diff(t_min) >= -1)
+    assert np.all(np.diff(memory_step) >= -1)
     assert all(r.n_steps_evaluated <= 1 + scorer.window + 1 for r in results[1:20])
     assert min(r.score for r in results[20:]) > 2 * max(r.score for r in results[:20])
     full = Scorer(stats, search='full').score_episode(features)
-    assert [r.t_min for r in full[20:]] == [0] * 10
+    assert [r.memory_step for r in full[20:]] == [0] * 10
     again = scorer.score_episode(features)
-    assert [r.t_min for r in again] == list(t_min)
+    assert [r.memory_step for r in again] == list(memory_step)
 
 
 def test_tracked_window_reaches_over_dropped_frames():
@@ -115,8 +115,8 @@ def test_tracked_window_reaches_over_dropped_frames():
         scorer.score(frame(t))
     # 15 frames were dropped: the robot moved 16 steps since the last scored frame.
     caught_up = scorer.score(frame(25), elapsed=16)
-    assert (caught_up.mode, caught_up.t_min) == ('tracked', 25)
-    assert scorer.score(frame(26)).t_min == 26
+    assert (caught_up.mode, caught_up.memory_step) == ('tracked', 25)
+    assert scorer.score(frame(26)).memory_step == 26
     with pytest.raises(ScoringError, match='elapsed must be'):
         scorer.score(frame(27), elapsed=0)
 
@@ -179,8 +179,8 @@ def test_time_warped_nominal_runs_score_like_the_original(scene, search):
         scores = _scores(results[search, name])
         assert abs(np.median(scores) - np.median(original)) < 0.05 * np.median(original)
         assert scores.max() < 1.1 * original.max()
-        t_min = [r.t_min for r in results[search, name]]
-        assert spearmanr(np.arange(len(t_min)), t_min)[0] > 0.9
+        memory_step = [r.memory_step for r in results[search, name]]
+        assert spearmanr(np.arange(len(memory_step)), memory_step)[0] > 0.9
 
 
 def test_put_back_is_caught_by_tracked_but_not_by_full(scene):
@@ -194,7 +194,7 @@ def test_put_back_is_caught_by_tracked_but_not_by_full(scene):
         margins[search] = put_back[labels].max() / nominal.max()
     assert margins['tracked'] > 1.15
     assert margins['full'] < 1.05
-    tracked_t = [r.t_min for r in results['tracked', 'put_back']]
+    tracked_t = [r.memory_step for r in results['tracked', 'put_back']]
     assert min(tracked_t[-5:]) > LENGTH // 2, 'tracked must not follow the scene back'
     joints = [r.joint_score for r in results['tracked', 'put_back']]
     nominal_joints = [r.joint_score for r in results['tracked', 'nominal_101']]

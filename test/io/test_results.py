@@ -58,7 +58,7 @@ def test_the_partial_file_has_its_header_whenever_it_exists(tmp_path):
     assert interrupts > 10
     writer = writers[-1]
     assert partial.read_text() == HEADER
-    writer.write({'episode': 'ep', 'frame': 0, 'stamp_ns': 0, 'score': 0.1, 't_min': 0,
+    writer.write({'episode': 'ep', 'frame': 0, 'stamp_ns': 0, 'score': 0.1, 'memory_step': 0,
                   'progress': 0.0, 'threshold': 0.5, 'patch_fraction': 0.0,
                   'anomaly_cp_time': 0, 'anomaly_cp_space': 0, 'anomaly_gaussian': 0,
                   'anomaly': 0, 'failure': 0})

@@ -363,7 +363,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
         np.testing.assert_allclose([getattr(live[s], field) for s in stamps],
                                    offline[column][order], rtol=1e-4, atol=1e-5,
                                    err_msg=column, equal_nan=True)
-    assert [live[s].memory_step for s in stamps] == [int(v) for v in offline['t_min'][order]]
+    assert [live[s].memory_step for s in stamps] == [int(v) for v in offline['memory_step'][order]]
     assert [live[s].anomaly for s in stamps] == [bool(v) for v in offline['anomaly'][order]]
     # the failure: the same frame latches it, live (its event) and offline (its row)
     failed = [s for s, flag in zip(stamps, offline['failure'][order]) if flag]

@@ -256,7 +256,7 @@ def test_conversions_round_trip() -> None:
     np.testing.assert_array_equal(conv.image_msg_to_rgb(msg), rgb)
     result = FrameResult(
         stamp_ns=0, score=3.5, threshold=2.0, rule='cp_space', transport_cost=1.5, mean=1.0,
-        t_min=7, progress=0.5, patch_fraction=0.1, patch_fraction_threshold=0.2,
+        memory_step=7, progress=0.5, patch_fraction=0.1, patch_fraction_threshold=0.2,
         joint_score=float('nan'), anomaly=True, anomaly_cp_time=False, anomaly_cp_space=True,
         anomaly_cp_fused=False, anomaly_gaussian=False, anomaly_global_quantile=False,
         heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0)

@@ -17,7 +17,7 @@ from fidel_ros.tools.evaluate import evaluate, evaluate_command, format_markdown
 
 def _row(episode: str, frame: int, score: float, cp_time: int, failure: int) -> dict:
     return {'episode': episode, 'frame': frame, 'stamp_ns': 1000 * frame, 'score': score,
-            't_min': frame, 'progress': frame / 3, 'threshold': 0.5, 'patch_fraction': 0.0,
+            'memory_step': frame, 'progress': frame / 3, 'threshold': 0.5, 'patch_fraction': 0.0,
             'anomaly_cp_time': cp_time, 'anomaly_cp_space': 0, 'anomaly_gaussian': 1,
             'anomaly': cp_time, 'failure': failure, 'latency_ms': 3.5}
 

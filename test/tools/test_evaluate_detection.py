@@ -62,7 +62,7 @@ def _write_out(tmp_path: Path, with_kind: bool = True) -> tuple[Path, Path]:
                 writer.write({
                     'episode': name, 'frame': frame,
                     'stamp_ns': T0 + frame * PERIOD + offsets.get(frame, 0),
-                    'score': 1.0, 't_min': frame, 'progress': frame / N, 'threshold': 2.0,
+                    'score': 1.0, 'memory_step': frame, 'progress': frame / N, 'threshold': 2.0,
                     'patch_fraction': 0.0, 'anomaly_cp_time': 0, 'anomaly_cp_space': 0,
                     'anomaly_gaussian': 0, 'anomaly': int(frame in alarms),
                     'failure': int(frame in failures)})

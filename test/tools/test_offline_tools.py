@@ -74,7 +74,7 @@ def test_output_bag_matches_scores_csv(toy_scenarios, replay_out):
         assert msg.transport_cost == pytest.approx(float(row['transport_cost']), rel=1e-6)
         assert msg.score == pytest.approx(float(row['score']), rel=1e-6)
         assert msg.rule == row['rule']
-        assert msg.memory_step == int(row['t_min'])
+        assert msg.memory_step == int(row['memory_step'])
         assert msg.threshold == pytest.approx(float(row['threshold']), rel=1e-6)
         assert msg.anomaly == (row['anomaly'] == '1')
 

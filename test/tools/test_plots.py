@@ -125,7 +125,7 @@ def test_the_channel_that_crossed_the_band(small_memory_path: Path) -> None:
     assert {'time', 'joint', 'regress'} <= set(thresholds.fused_scales)
     t = 5
     place = 'place' in thresholds.fused_scales
-    nominal = dict(rule='cp_fused', transport_cost=float(thresholds.time_mean[t]), t_min=t,
+    nominal = dict(rule='cp_fused', transport_cost=float(thresholds.time_mean[t]), memory_step=t,
                    heatmap=thresholds.space_mean[t].astype(np.float32),
                    joint_score=float(thresholds.joint_mean[t]), regress=0.0,
                    place_score=float(thresholds.place_mean[t]) if place else float('nan'),

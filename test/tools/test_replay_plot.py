@@ -47,7 +47,7 @@ def test_the_plot_shows_the_channel_and_the_first_alarm(small_memory_path, toy_s
         assert kwargs['rule'] == 'cp_fused' and list(kwargs['channels']) == list(rows['channel'])
         alarm = kwargs['first_alarm']
         assert (alarm.frame, alarm.step, alarm.channel) == (rows['frame'][first],
-                                                            rows['t_min'][first], name)
+                                                            rows['memory_step'][first], name)
         frame = [f for f in open_episode(runs / name)][alarm.frame]
         np.testing.assert_array_equal(alarm.image, frame.rgb)
         np.testing.assert_array_equal(alarm.reference,
@@ -62,7 +62,7 @@ def test_the_plot_shows_the_channel_and_the_first_alarm(small_memory_path, toy_s
         result = pipeline.process(f.rgb, f.joints, f.stamp_ns)
         if f.index == alarm.frame:
             expected = calibrated_overlay(f.rgb, result.heatmap.reshape(-1),
-                                          pipeline.thresholds, result.t_min,
+                                          pipeline.thresholds, result.memory_step,
                                           pipeline.memory.grid)
             np.testing.assert_array_equal(alarm.overlay, expected)
             break

@@ -172,7 +172,7 @@ def test_labels_with_a_byte_order_mark_and_out_of_range_frames(tmp_path, capsys)
     with ResultWriter(out / 'ep' / 'scores.csv') as writer:
         for i in range(4):
             writer.write({'episode': 'ep', 'frame': i, 'stamp_ns': i, 'score': 0.1 * i,
-                          't_min': i, 'progress': 0.0, 'threshold': 0.5,
+                          'memory_step': i, 'progress': 0.0, 'threshold': 0.5,
                           'patch_fraction': 0.0, 'anomaly_cp_time': i > 1,
                           'anomaly_cp_space': i > 1, 'anomaly_gaussian': 0,
                           'anomaly': i > 1, 'failure': i > 2})
