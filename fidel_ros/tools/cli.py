@@ -220,6 +220,10 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                         'that; another camera is refused without --force-camera)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
+    p.add_argument('--joint-slop-s', type=float, default=0.05, metavar='S',
+                   help='a frame is paired with the joint state nearest in stamp within S '
+                        "seconds, by joint name, as the node's joint_slop_s; without one it "
+                        'is scored without joints and counted (default: %(default)s)')
     p.add_argument('--camera', default=None,
                    help="LeRobot camera key (default: the memory's; another one is refused "
                         'without --force-camera)')
@@ -275,8 +279,9 @@ def _replay_command(args: argparse.Namespace) -> int:
         args.episodes, args.memory, args.output, search=args.search,
         threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
         debounce=args.debounce, device=args.device, encoder_weights=args.encoder_weights,
-        image_topic=args.image_topic, joint_topic=args.joint_topic, camera=args.camera,
-        force_camera=args.force_camera, episode_selection=args.episode_selection,
+        image_topic=args.image_topic, joint_topic=args.joint_topic,
+        joint_slop_s=args.joint_slop_s, camera=args.camera, force_camera=args.force_camera,
+        episode_selection=args.episode_selection,
         state_key=args.state_key, task=args.task, labels=args.labels, video=args.video,
         bag=args.bag, vlm_baseline=args.vlm_baseline, vlm=vlm_config(args), jobs=args.jobs,
         ray_address=args.ray_address, quiet=args.quiet)

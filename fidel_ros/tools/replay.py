@@ -159,8 +159,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
                     first_alarm.append(alarm_frame(frame.index, frame.rgb, result.heatmap,
-                                                   result.memory_step, channel, pipeline.thresholds,
-                                                   pipeline.memory))
+                                                   result.memory_step, channel,
+                                                   pipeline.thresholds, pipeline.memory))
                 if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
                 overlay = decision.overlay
@@ -307,7 +307,8 @@ def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Pat
            search: str | None = None, threshold_rule: str = DEFAULT_RULE,
            patch_fraction: float | None = None, debounce: int = 1, device: str = 'auto',
            encoder_weights: str | None = None, image_topic: str | None = None,
-           joint_topic: str = '/joint_states', camera: str | None = None,
+           joint_topic: str = '/joint_states', joint_slop_s: float = 0.05,
+           camera: str | None = None,
            force_camera: bool = False, episode_selection: str | None = None,
            state_key: str = 'observation.state', task: str | None = None,
            labels: str | None = None, video: bool = False, bag: bool = False,
@@ -327,8 +328,9 @@ def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Pat
         memory=str(memory), output=str(output), search=search, threshold_rule=threshold_rule,
         patch_fraction=patch_fraction, debounce=debounce, device=device,
         encoder_weights=encoder_weights, image_topic=image_topic, joint_topic=joint_topic,
-        camera=camera, force_camera=force_camera, task=task, labels=labels, video=video,
-        bag=bag, vlm_baseline=vlm_baseline, vlm=dict(vlm or {}), quiet=quiet)
+        joint_slop_s=joint_slop_s, camera=camera, force_camera=force_camera, task=task,
+        labels=labels, video=video, bag=bag, vlm_baseline=vlm_baseline, vlm=dict(vlm or {}),
+        quiet=quiet)
     with _StopSignals():
         try:
             return _replay([str(e) for e in episodes], settings, jobs=jobs,

@@ -24,6 +24,7 @@ class ReplaySettings:
     encoder_weights: str | None = None
     image_topic: str | None = None
     joint_topic: str = '/joint_states'
+    joint_slop_s: float = 0.05
     camera: str | None = None
     force_camera: bool = False
     task: str | None = None

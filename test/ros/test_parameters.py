@@ -23,6 +23,7 @@ REPLAY_OPTIONS = {
     'device': 'device', 'threshold_rule': 'threshold_rule', 'search': 'search',
     'debounce': 'debounce', 'patch_fraction': 'patch_fraction',
     'encoder_weights': 'encoder_weights', 'task_description': 'task',
+    'joint_slop_s': 'joint_slop_s',
     'vlm.backend': 'vlm', 'vlm.url': 'vlm_url', 'vlm.model': 'vlm_model',
     'vlm.timeout': 'vlm_timeout', 'vlm.on_error': 'vlm_on_error',
     'vlm.max_new_tokens': 'vlm_max_tokens', 'vlm.device': 'vlm_device',
