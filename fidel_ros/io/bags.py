@@ -51,6 +51,10 @@ def _transport_alias(topic: str, topics: dict[str, tuple[str | None, int]]) -> s
     return other if topics.get(other, ('', 0))[0] == kind else None
 
 
+# a joint state as read from a bag: stamp_ns, positions, joint names
+_JointSample = tuple[int, np.ndarray, tuple[str, ...]]
+
+
 class BagError(DataError, ValueError):
     """A bag cannot be read or written as asked."""
 
@@ -63,9 +67,13 @@ class EpisodeNotFoundError(DataError, FileNotFoundError):
 class Frame:
     """One image of an episode with the joint state nearest in time.
 
-    ``kind`` and ``encoding``: the kind of frame its message held (colour, mono, mono16,
-    depth; fidel_ros.io.images.message_kind) and its encoding as the message named it;
-    None and '' where the source does not say.
+    ``joints`` are that state's positions as recorded; ``joint_stamp_ns`` its stamp (None:
+    the frame's own, as in a dataset that stores one state per frame) and ``joint_names``
+    its joint names (empty where the source names none), so that replay pairs a frame with
+    its state by the node's rule (fidel_ros.runtime.joints.pair_nearest). ``kind`` and
+    ``encoding``: the kind of frame its message held (colour, mono, mono16, depth;
+    fidel_ros.io.images.message_kind) and its encoding as the message named it; None and ''
+    where the source does not say.
     """
 
     index: int
@@ -75,6 +83,8 @@ class Frame:
     frame_id: str = ''
     kind: str | None = None
     encoding: str = ''
+    joint_stamp_ns: int | None = None
+    joint_names: tuple[str, ...] = ()
 
 
 def typestore() -> Any:
@@ -192,27 +202,32 @@ class Episode:
         topics = [self.image_topic] + ([self.joint_topic] if self.joint_topic else [])
         # pending: (index, stamp, rgb, frame_id, kind) waiting for a later joint state
         pending: deque[tuple[int, int, np.ndarray, str, tuple[str | None, str]]] = deque()
-        before: tuple[int, np.ndarray] | None = None
+        before: _JointSample | None = None
         index = -1
 
-        def nearest(stamp: int, after: tuple[int, np.ndarray] | None) -> np.ndarray | None:
+        def frame(i: int, stamp: int, rgb: np.ndarray, frame_id: str,
+                  kind: tuple[str | None, str], after: _JointSample | None) -> Frame:
+            """The frame with the joint state nearest in stamp, of the one before and after."""
             options = [j for j in (before, after) if j is not None]
             if not options:
-                return None
-            return min(options, key=lambda j: abs(j[0] - stamp))[1]
+                return Frame(i, stamp, rgb, None, frame_id, *kind)
+            state_ns, positions, names = min(options, key=lambda j: abs(j[0] - stamp))
+            return Frame(i, stamp, rgb, positions, frame_id, *kind, joint_stamp_ns=state_ns,
+                         joint_names=names)
 
         for topic, msgtype, timestamp, raw in iter_raw_messages(self.path, topics):
             if topic == self.joint_topic:
                 try:
                     msg: Any = _TYPESTORE.deserialize_cdr(raw, msgtype)
-                    joint = (_stamp_ns(msg, timestamp), np.array(msg.position, dtype=np.float64))
-                    if self.joint_names is None and len(msg.name) == len(msg.position):
-                        self.joint_names = [str(name) for name in msg.name] or None
+                    names = tuple(str(name) for name in msg.name)
+                    joint = (_stamp_ns(msg, timestamp), np.array(msg.position, dtype=np.float64),
+                             names)
+                    if self.joint_names is None and len(names) == len(msg.position):
+                        self.joint_names = list(names) or None
                 except Exception:  # noqa: BLE001 - a bad joint message is just ignored
                     continue
                 while pending and pending[0][1] <= joint[0]:
-                    i, stamp, rgb, frame_id, kind = pending.popleft()
-                    yield Frame(i, stamp, rgb, nearest(stamp, joint), frame_id, *kind)
+                    yield frame(*pending.popleft(), joint)
                 before = joint
                 continue
             index += 1
@@ -233,11 +248,9 @@ class Episode:
                 continue
             pending.append((index, stamp, rgb, frame_id, kind))
             while len(pending) > _MAX_PENDING:
-                i, stamp, rgb, frame_id, kind = pending.popleft()
-                yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id, *kind)
+                yield frame(*pending.popleft(), None)
         while pending:
-            i, stamp, rgb, frame_id, kind = pending.popleft()
-            yield Frame(i, stamp, rgb, nearest(stamp, None), frame_id, *kind)
+            yield frame(*pending.popleft(), None)
 
 
 def iter_raw_messages(path: str | Path, topics: Sequence[str] | None = None
@@ -286,13 +299,15 @@ def write_episode_bag(path: str | Path,
                       joint_topic: str = DEFAULT_JOINT_TOPIC,
                       joint_names: Sequence[str] | None = None,
                       frame_id: str = 'camera', encoding: str = 'rgb8',
-                      jpeg_quality: int = 90, version: Literal[8, 9] = 9) -> Path:
+                      jpeg_quality: int = 90, version: Literal[8, 9] = 9,
+                      joint_delay_ns: int = 0) -> Path:
     """Write (stamp_ns, rgb, joint positions or None) tuples as a rosbag2 bag directory.
 
     Images are sensor_msgs/Image (``encoding``: rgb8, bgr8, rgba8, bgra8, mono8) or, with
     ``compressed``, sensor_msgs/CompressedImage JPEG; joint positions, when given, become
-    sensor_msgs/JointState at the same stamp. Header stamps and bag timestamps equal
-    ``stamp_ns``. Returns the bag directory.
+    sensor_msgs/JointState at the same stamp, or ``joint_delay_ns`` later (a joint driver
+    that samples after the camera; less than the frame period). Header stamps and bag
+    timestamps equal ``stamp_ns``. Returns the bag directory.
     """
     path = Path(path)
     plugins = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
@@ -328,7 +343,7 @@ def write_episode_bag(path: str | Path,
             writer.write(image_conn, stamp_ns, _TYPESTORE.serialize_cdr(msg, image_type))
             if joints is None:
                 continue
-            position = np.asarray(joints, dtype=np.float64).reshape(-1)
+            position = np.ascontiguousarray(joints, dtype=np.float64).reshape(-1)
             if joint_conn is None:
                 joint_conn = writer.add_connection(joint_topic, JOINT_TYPE, typestore=_TYPESTORE)
             names = list(joint_names) if joint_names is not None else [
@@ -336,7 +351,9 @@ def write_episode_bag(path: str | Path,
             if len(names) != position.size:
                 raise BagError(f'frame {n}: {position.size} joint positions but '
                                f'{len(names)} joint names')
-            state = JointState(header=Header(stamp=time, frame_id=''), name=names,
+            joint_ns = stamp_ns + int(joint_delay_ns)
+            joint_time = Time(sec=joint_ns // 1_000_000_000, nanosec=joint_ns % 1_000_000_000)
+            state = JointState(header=Header(stamp=joint_time, frame_id=''), name=names,
                                position=position, velocity=empty, effort=empty)
-            writer.write(joint_conn, stamp_ns, _TYPESTORE.serialize_cdr(state, JOINT_TYPE))
+            writer.write(joint_conn, joint_ns, _TYPESTORE.serialize_cdr(state, JOINT_TYPE))
     return path

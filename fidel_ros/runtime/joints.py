@@ -4,14 +4,15 @@ Camera and joint driver publish independently, so a frame's joint state may arri
 before or after it. ``JointPairing`` keeps the recent states by stamp and, for a frame,
 waits at most the slop for a state stamped at or after the frame while one is expected (a
 publisher exists and has not been silent through several waits), then picks the nearest.
-It has no ROS in it: the node feeds it from its subscription callback.
+It has no ROS in it: the node feeds it from its subscription callback. ``pair_nearest``
+is the rule itself, for a frame whose nearest state is known: `fidel replay` applies it to
+the state a recording holds nearest each frame, so bag frames are paired as live ones are.
 """
 
 from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass
-import math
 import threading
 import time
 from typing import Callable, Sequence
@@ -77,6 +78,27 @@ def order_joints(positions: np.ndarray, names: Sequence[str],
     return positions
 
 
+def pair_nearest(stamp_ns: int, nearest: tuple[int, np.ndarray, Sequence[str]] | None,
+                 slop_s: float, names: Sequence[str] | None, size: int) -> Paired:
+    """The joint state of a frame stamped ``stamp_ns`` from the state nearest to it in stamp
+    (``nearest``: stamp_ns, positions, joint names; None when there is none): used when
+    within ``slop_s``, in the memory's joint order (``names``, ``size``), with finite
+    positions; else None and why."""
+    if nearest is None:
+        return Paired(None, 'no joint state received', 'none')
+    state_ns, positions, state_names = nearest
+    gap_s = abs(int(state_ns) - int(stamp_ns)) / 1e9
+    if gap_s > slop_s:
+        return Paired(None, f'no joint state within joint_slop_s ({slop_s:g} s) of the frame '
+                            f'(nearest {gap_s:.3g} s away)', 'slop')
+    try:
+        ordered = order_joints(np.asarray(positions, np.float64).reshape(-1),
+                               list(state_names), names, size)
+    except ValueError as exc:
+        return Paired(None, str(exc), 'names')
+    return finite_joints(ordered, names)
+
+
 class JointPairing:
     """Recent joint states by stamp; ``pair`` gives the one that belongs to a frame.
 
@@ -89,7 +111,7 @@ class JointPairing:
     def __init__(self, slop_s: float, names: Sequence[str] | None, size: int,
                  publishers: Callable[[], int] = lambda: 1,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        self.slop_ns = int(round(slop_s * 1e9))
+        self.slop_s = float(slop_s)
         self.names = list(names) if names else None
         self.size = int(size)
         self._publishers = publishers
@@ -130,7 +152,7 @@ class JointPairing:
         """
         with self._cond:
             if self._expected() and not self._has_state_from(stamp_ns):
-                deadline = self._clock() + self.slop_ns / 1e9
+                deadline = self._clock() + self.slop_s
                 added = self._added
                 while not self._has_state_from(stamp_ns) and running():
                     left = deadline - self._clock()
@@ -140,23 +162,12 @@ class JointPairing:
                 if self._added == added:
                     self._futile_waits += 1
             nearest = self._nearest(stamp_ns)
-            gap_s = self._gap_s(stamp_ns)
-            received = self._added
-        if nearest is None:
-            if not received:
-                none = 'no joint state received'
-                if self._publishers() == 0:
-                    none += ' (the joint state topic has no publisher)'
-                return Paired(None, none, 'none')
-            return Paired(None, f'no joint state within joint_slop_s '
-                                f'({self.slop_ns / 1e9:g} s) of the frame (nearest '
-                                f'{gap_s:.3g} s away)', 'slop')
-        positions, names = nearest
-        try:
-            ordered = order_joints(positions, names, self.names, self.size)
-        except ValueError as exc:
-            return Paired(None, str(exc), 'names')
-        return finite_joints(ordered, self.names)
+        if nearest is None:  # none received: every state received is kept until a newer one
+            none = 'no joint state received'
+            if self._publishers() == 0:
+                none += ' (the joint state topic has no publisher)'
+            return Paired(None, none, 'none')
+        return pair_nearest(stamp_ns, nearest, self.slop_s, self.names, self.size)
 
     def _expected(self) -> bool:
         return self._futile_waits < MAX_FUTILE_WAITS and self._publishers() > 0
@@ -164,22 +175,11 @@ class JointPairing:
     def _has_state_from(self, stamp_ns: int) -> bool:
         return bool(self._stamps) and self._stamps[-1] >= stamp_ns
 
-    def _gap_s(self, stamp_ns: int) -> float:
-        """Seconds from the frame to the nearest state kept (inf when none is)."""
-        if not self._stamps:
-            return math.inf
+    def _nearest(self, stamp_ns: int) -> tuple[int, np.ndarray, tuple[str, ...]] | None:
+        """The state kept nearest in stamp to ``stamp_ns`` (None when none is kept)."""
         i = bisect.bisect_left(self._stamps, stamp_ns)
-        return min(abs(self._stamps[j] - stamp_ns) for j in (i - 1, i)
-                   if 0 <= j < len(self._stamps)) / 1e9
-
-    def _nearest(self, stamp_ns: int) -> tuple[np.ndarray, tuple[str, ...]] | None:
-        i = bisect.bisect_left(self._stamps, stamp_ns)
-        best, best_gap = None, math.inf
-        for j in (i - 1, i):
-            if 0 <= j < len(self._stamps):
-                gap = abs(self._stamps[j] - stamp_ns)
-                if gap < best_gap:
-                    best, best_gap = j, gap
-        if best is None or best_gap > self.slop_ns:
+        near = [j for j in (i - 1, i) if 0 <= j < len(self._stamps)]
+        if not near:
             return None
-        return self._states[best]
+        best = min(near, key=lambda j: abs(self._stamps[j] - stamp_ns))
+        return (self._stamps[best], *self._states[best])

@@ -38,6 +38,7 @@ from fidel_ros.core.memory import Memory
 from fidel_ros.core.settings import set_threads
 from fidel_ros.core.memory_file import load_memory
 from fidel_ros.errors import ToolError
+from fidel_ros.io.bags import Frame
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
@@ -49,7 +50,7 @@ from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_in
                                   storage_mismatch)
 from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.channels import crossing_channel
-from fidel_ros.runtime.joints import finite_joints
+from fidel_ros.runtime.joints import pair_nearest
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
                                 filter_from_config)
@@ -85,8 +86,17 @@ def _row(episode: str, index: int, decision: Decision, channel: str) -> dict:
     }
 
 
+def _nearest_state(frame: Frame) -> tuple[int, np.ndarray, tuple[str, ...]] | None:
+    """The recording's joint state nearest the frame, as `pair_nearest` takes it."""
+    if frame.joints is None:
+        return None
+    stamp = frame.stamp_ns if frame.joint_stamp_ns is None else frame.joint_stamp_ns
+    return stamp, frame.joints, frame.joint_names
+
+
 def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                    image_topic: str, joint_topic: str, camera: str | None,
+                   joint_slop_s: float = 0.05,
                    video: bool = False, baseline: VlmOnlyBaseline | None = None,
                    labels: dict | None = None, bag: bool = False,
                    progress: bool = True) -> EpisodeReplay:
@@ -97,7 +107,7 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     """
     episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
     frame_kind = memory_frame_kind(path.pipeline.memory)  # the node's rule: another kind
-    memory_joints = path.pipeline.memory.joint_dim is not None
+    memory_joints = path.pipeline.memory.joint_dim or 0
     joint_names = path.pipeline.memory.metadata.get('joint_names') or None
     joint_reason = ['']  # why the last frame without a usable joint state had none
     episode_dir = staging_dir(out_dir, source.name)
@@ -133,9 +143,10 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                     summary.skipped += 1
                     summary.skip_reasons.append(f'frame {frame.index}: {refusal}')
                     continue
-                joints = frame.joints
-                if memory_joints:  # NaN positions are no joint state, as in the node
-                    paired = finite_joints(joints, joint_names)
+                joints = None
+                if memory_joints:  # the node's rule: nearest in stamp within the slop, by name
+                    paired = pair_nearest(frame.stamp_ns, _nearest_state(frame), joint_slop_s,
+                                          joint_names, memory_joints)
                     joints = paired.positions
                 try:
                     decision = path.step(frame.rgb, joints, frame.stamp_ns)
@@ -390,7 +401,8 @@ class _Runner:
         assert self.image_topic is not None, 'the input is resolved before any episode'
         return replay_episode(
             self.path, source, Path(s.output), image_topic=self.image_topic,
-            joint_topic=s.joint_topic, camera=self.camera, video=s.video,
+            joint_topic=s.joint_topic, camera=self.camera, joint_slop_s=s.joint_slop_s,
+            video=s.video,
             baseline=self.baseline, labels=self.labels, bag=s.bag, progress=progress)
 
     def close(self) -> None:

@@ -326,7 +326,8 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     from fidel_ros.tools.replay import replay
     bag, frames, onset = episode
     out = tmp_path / 'replay'
-    assert replay([bag], memory_path, out, device='cpu', quiet=True) == 0
+    # the node's joint_slop_s offline too: one pairing rule, one setting
+    assert replay([bag], memory_path, out, device='cpu', quiet=True, joint_slop_s=0.09) == 0
     offline = read_results(out / 'scores.csv')
     domain = next_domain_id()
     recorded = list(open_episode(bag))
