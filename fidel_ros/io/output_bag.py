@@ -64,9 +64,7 @@ class OutputBag:
     def write(self, result: Any, failure: bool, overlay_rgb: np.ndarray | None,
               frame_id: str = 'camera') -> None:
         """One frame's outputs (``result``: a runtime FrameResult), as the live node publishes."""
-        last, self._last_stamp_ns = self._last_stamp_ns, result.stamp_ns
-        elapsed_s = (result.stamp_ns - last) / 1e9 if last and result.stamp_ns > last else 0.0
-        fields = score_fields(result, elapsed_s, result.latency_s)
+        fields = score_fields(result, result.latency_s)
         types, ns = self.store.types, result.stamp_ns
         header = self._header(ns, frame_id)
         score = types['fidel_msgs/msg/AnomalyScore'](header=header, **fields)

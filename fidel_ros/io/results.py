@@ -36,9 +36,9 @@ BASE_COLUMNS: tuple[str, ...] = (
     'failure',
 )
 EXTRA_COLUMNS: tuple[str, ...] = (
-    'anomaly_global_quantile', 'mean', 'joint_score', 'vlm_verdict', 'vlm_explanation',
-    'latency_ms', 'anomaly_cp_fused', 'transport_cost', 'rule', 'phase_spread', 'regress',
-    'vlm_difference', 'place_score', 'channel',
+    'anomaly_global_quantile', 'transport_cost_mean', 'joint_score', 'vlm_verdict',
+    'vlm_explanation', 'latency_ms', 'anomaly_cp_fused', 'transport_cost', 'rule',
+    'phase_spread', 'regress', 'vlm_difference', 'place_score', 'channel',
 )
 RESULT_COLUMNS: tuple[str, ...] = BASE_COLUMNS + EXTRA_COLUMNS
 RULE_COLUMNS: tuple[str, ...] = (
@@ -415,12 +415,39 @@ def read_results(path: str | Path, episodes: Iterable[str] | None = None
     return out
 
 
-def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, Any]:
+def result_row(episode: str, frame: int, result: Any, failure: bool, verdict: Any,
+               channel: str) -> dict[str, Any]:
+    """One row of scores.csv (RESULT_COLUMNS): a FrameResult by the names of the
+    AnomalyScore fields it shares with the message (score_fields), with the episode and
+    frame, the failure latch, the VLM's verdict on this frame (or None) and the crossing
+    channel."""
+    return {
+        'episode': episode, 'frame': frame, 'stamp_ns': result.stamp_ns,
+        'score': result.score, 'memory_step': result.memory_step, 'progress': result.progress,
+        'threshold': result.threshold, 'patch_fraction': result.patch_fraction,
+        'anomaly_cp_time': result.anomaly_cp_time, 'anomaly_cp_space': result.anomaly_cp_space,
+        'anomaly_gaussian': result.anomaly_gaussian, 'anomaly': result.anomaly,
+        'failure': failure, 'anomaly_global_quantile': result.anomaly_global_quantile,
+        'transport_cost_mean': result.mean, 'joint_score': result.joint_score,
+        'transport_cost': result.transport_cost, 'rule': result.rule,
+        'phase_spread': result.phase_spread, 'regress': result.regress,
+        'place_score': result.place_score, 'anomaly_cp_fused': result.anomaly_cp_fused,
+        'vlm_verdict': verdict.verdict if verdict else '',
+        'vlm_explanation': verdict.explanation if verdict else '',
+        'vlm_difference': verdict.difference if verdict else '',
+        'latency_ms': result.latency_s * 1e3, 'channel': channel,
+    }
+
+
+def score_fields(result: Any, latency_s: float) -> dict[str, Any]:
     """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike.
 
     ``result`` is a pipeline FrameResult: its ``score`` and ``threshold`` are what the
-    active rule compares, as in the message and in scores.csv.
+    active rule compares, as in the message and in scores.csv. ``elapsed_s`` is the
+    result's, 0 where it is not a positive number (an episode's first frame, a stamp
+    gone back).
     """
+    elapsed_s = float(result.elapsed_s)
     return dict(
         rule=str(result.rule), score=float(result.score), threshold=float(result.threshold),
         transport_cost=float(result.transport_cost),
@@ -428,7 +455,7 @@ def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, A
         progress=float(result.progress), patch_fraction=float(result.patch_fraction),
         patch_fraction_threshold=float(result.patch_fraction_threshold),
         joint_score=float(result.joint_score), place_score=float(result.place_score),
-        elapsed_s=float(elapsed_s),
+        elapsed_s=elapsed_s if math.isfinite(elapsed_s) and elapsed_s > 0 else 0.0,
         anomaly=bool(result.anomaly), anomaly_cp_fused=bool(result.anomaly_cp_fused),
         anomaly_cp_time=bool(result.anomaly_cp_time),
         anomaly_cp_space=bool(result.anomaly_cp_space),

@@ -6,7 +6,6 @@ on /diagnostics. A plain class that the node composes; the node only decides how
 from __future__ import annotations
 
 import functools
-import math
 import threading
 import time
 from typing import Any, Callable
@@ -23,7 +22,6 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
-from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.settings import RANGES, set_threads
 from fidel_ros.io.images import (ImageDecodeError, kind_refusal, message_kind,
                                  SUPPORTED_ENCODINGS)
@@ -411,8 +409,8 @@ class Monitoring:
             self._counters.last_error = self._counters.last_skip = reason
         self.log.warn(f'skipping frame: {reason}', throttle_duration_sec=5.0)
 
-    def _elapsed_locked(self, stamp_ns: int) -> tuple[int, float]:
-        """Camera frames and seconds since the last scored frame.
+    def _elapsed_locked(self, stamp_ns: int) -> int:
+        """Camera frames since the last scored frame.
 
         Frames: from the header stamps against the camera's measured period when both are
         known, else 1 plus the frames dropped, lost or skipped in between.
@@ -424,8 +422,7 @@ class Monitoring:
         if previous is None:
             last = None  # a new episode
         by_stamp = self._stamps.frames_between(last, stamp_ns)
-        seconds = (stamp_ns - last) / 1e9 if last is not None and stamp_ns > last else math.nan
-        return (by_stamp if by_stamp is not None else counted), seconds
+        return by_stamp if by_stamp is not None else counted
 
     def _joints_at(self, stamp_ns: int) -> np.ndarray | None:
         """The frame's joint state in the memory's joint order, or None (counted, logged)."""
@@ -459,7 +456,7 @@ class Monitoring:
             'remap joint_states to the robot\'s joint state topic')
 
     def _score(self, msg: Any, received_at: float, received_node_ns: int) -> None:
-        from fidel_ros.runtime.pipeline import PipelineError  # torch: not for --help
+        from fidel_ros.runtime.pipeline import FrameSizeError, PipelineError  # torch: here
         started = time.monotonic()
         refusal = kind_refusal(self._frame_kind, message_kind(msg))
         if refusal is not None:  # a remap onto a depth or mono camera is not a task failure
@@ -470,11 +467,13 @@ class Monitoring:
         except ImageDecodeError as exc:
             self._skip(skip_kind(msg), str(exc))
             return
-        expected = self.pipeline.expected_image_size
-        if expected is not None and tuple(rgb.shape[:2]) != tuple(expected):
-            self._skip('size', f'frame is {rgb.shape[1]}x{rgb.shape[0]} but the memory '
-                       f'expects {expected[1]}x{expected[0]} (WxH); use the camera '
-                       'resolution of the demonstrations or rebuild the memory')
+        try:
+            self.pipeline.check_frame(rgb)
+        except FrameSizeError as exc:
+            self._skip('size', str(exc))
+            return
+        except PipelineError as exc:
+            self._skip('invalid', str(exc))
             return
         stamp_ns = conv.header_stamp_ns(msg.header)
         with self._lock:
@@ -486,12 +485,13 @@ class Monitoring:
                 self._new_episode_locked(clear_latch=False)
             self._last_frame_node_ns = received_node_ns
             ops, self._ops = self._ops, []
-            frames, seconds = self._elapsed_locked(stamp_ns)
+            frames = self._elapsed_locked(stamp_ns)
         for op in ops:
             op()
+        path = self._decisions
         try:
-            decision = self._decisions.step(rgb, self._joints_at(stamp_ns), stamp_ns,
-                                            elapsed_frames=frames, context=msg.header)
+            decision = path.step(rgb, self._joints_at(stamp_ns), stamp_ns,
+                                 elapsed_frames=frames, context=msg.header)
         except PipelineError as exc:
             self._skip('invalid', str(exc))
             return
@@ -506,17 +506,14 @@ class Monitoring:
             heatmap_on = self._heatmap_enabled and n_frame % self._heatmap_every == 0
         header = msg.header
         latency = time.monotonic() - received_at
-        fields = conv.score_fields(result, seconds if math.isfinite(seconds) else 0.0, latency)
+        fields = conv.score_fields(result, latency)
         self._outputs['score'].publish(conv.score_msg(header, fields))
         self._outputs['anomaly'].publish(Bool(data=bool(result.anomaly)))
         with self._lock:
             self._counters.latencies.append(latency)
         raw_pub, jpeg_pub = self._outputs['heatmap'], self._outputs['heatmap_jpeg']
         if heatmap_on and (raw_pub.get_subscription_count() or jpeg_pub.get_subscription_count()):
-            overlay = decision.overlay
-            if overlay is None:
-                overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
-                                             result.memory_step, self.pipeline.memory.grid)
+            overlay = path.overlay(decision, rgb)
             if raw_pub.get_subscription_count():
                 raw_pub.publish(conv.rgb_to_image_msg(overlay, header))
             if jpeg_pub.get_subscription_count():

@@ -136,6 +136,15 @@ class DecisionPath:
             self.worker.reset()
         return episode
 
+    def overlay(self, decision: Decision, rgb: np.ndarray) -> np.ndarray:
+        """The calibrated heatmap overlay of the decision's frame, made once per frame (the
+        VLM's request, the node's ~/heatmap, replay's video, bag and plot show the same)."""
+        if decision.overlay is None:
+            result = decision.result
+            decision.overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
+                                                  result.memory_step, self.pipeline.memory.grid)
+        return decision.overlay
+
     def step(self, rgb: np.ndarray, joints: np.ndarray | None = None, stamp_ns: int = 0,
              elapsed_frames: int = 1, context: Any = None) -> Decision:
         """Decide about one frame (see OnlinePipeline.process for the arguments; ``context``
@@ -149,8 +158,7 @@ class DecisionPath:
         result = self.pipeline.process(rgb, joints, stamp_ns, elapsed_frames=elapsed_frames)
         decision = Decision(result, failure=self.failed)
         if result.anomaly and not decision.failure:
-            decision.overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
-                                                  result.memory_step, self.pipeline.memory.grid)
+            self.overlay(decision, rgb)
             with self._lock:
                 recent = tuple(self._recent)
             decision.request = DecisionRequest(

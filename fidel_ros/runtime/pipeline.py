@@ -33,6 +33,10 @@ class PipelineError(DecisionError, ValueError):
     """A setting or a frame the pipeline cannot work with; the message says how to fix it."""
 
 
+class FrameSizeError(PipelineError):
+    """A frame of another size than the demonstrations' (the node counts it as 'size')."""
+
+
 @dataclass
 class FrameResult:
     """Everything the monitor knows about one frame.
@@ -67,6 +71,9 @@ class FrameResult:
     phase_spread: float = math.nan  # filter: posterior std of the aligned step (steps)
     regress: float = 0.0            # steps the alignment went back from its furthest
     place_score: float = math.nan   # place deviation (largest local patch costs)
+    # seconds of camera time since the episode's previous frame (header stamps; NaN for
+    # an episode's first frame or without stamps): what the phase filter advanced by
+    elapsed_s: float = math.nan
 
 
 class OnlinePipeline:
@@ -165,7 +172,7 @@ class OnlinePipeline:
             raise PipelineError(f'expected a uint8 RGB frame, got dtype {rgb.dtype}')
         expected = self.expected_image_size
         if expected is not None and tuple(rgb.shape[:2]) != expected:
-            raise PipelineError(
+            raise FrameSizeError(
                 f'frame is {rgb.shape[1]}x{rgb.shape[0]} but the memory was built from '
                 f'{expected[1]}x{expected[0]} frames; use the same camera resolution as the '
                 'demonstrations or rebuild the memory')
@@ -204,7 +211,7 @@ class OnlinePipeline:
             patch_fraction=decision.patch_fraction,
             patch_fraction_threshold=self.thresholds.patch_fraction,
             joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
-            place_score=frame.place,
+            place_score=frame.place, elapsed_s=math.nan if elapsed_s is None else elapsed_s,
             anomaly=anomaly,
             anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
             anomaly_cp_fused=decision.cp_fused,

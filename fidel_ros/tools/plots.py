@@ -14,7 +14,6 @@ import numpy as np
 from PIL import Image as PILImage, ImageDraw, ImageFont
 
 from fidel_ros.io.images import check_rgb
-from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.heatmap import overlay_values as overlay_heatmap  # noqa: F401 (re-exported)
 
 # What each threshold rule compares with its threshold (the result's score; see
@@ -146,12 +145,10 @@ class AlarmFrame:
     reference: np.ndarray | None
 
 
-def alarm_frame(index: int, rgb: np.ndarray, heatmap: np.ndarray, memory_step: int, channel: str,
-                thresholds: Any, memory: Any) -> AlarmFrame:
+def alarm_frame(index: int, rgb: np.ndarray, overlay: np.ndarray, memory_step: int,
+                channel: str, memory: Any) -> AlarmFrame:
     """The first alarm's images: the frame, its calibrated heatmap overlay (the one the node
-    publishes, fidel_ros.core.heatmap) and ``memory.reference_frame(memory_step)``."""
-    overlay = calibrated_overlay(rgb, np.asarray(heatmap).reshape(-1), thresholds,
-                                 int(memory_step), memory.grid)
+    publishes: DecisionPath.overlay) and ``memory.reference_frame(memory_step)``."""
     try:
         reference = memory.reference_frame(int(memory_step))
     except (ValueError, IndexError):  # a memory without reference frames

@@ -33,7 +33,6 @@ import numpy as np
 from tqdm import tqdm
 
 from fidel_ros.core.choices import DEFAULT_RULE
-from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.settings import set_threads
 from fidel_ros.core.memory_file import load_memory
@@ -43,12 +42,13 @@ from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
 from fidel_ros.io.results import (MANIFEST_FORMAT, MANIFEST_FILE, OutputLock,
-                                  RESULT_COLUMNS, ResultWriter, SCORES_FILE, publish_episode,
+                                  RESULT_COLUMNS, result_row, ResultWriter, SCORES_FILE,
+                                  publish_episode,
                                   staging_dir, write_json_atomic)
 from fidel_ros.io.images import kind_refusal
 from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_input,
                                   storage_mismatch)
-from fidel_ros.runtime.decision import Decision, DecisionPath
+from fidel_ros.runtime.decision import DecisionPath
 from fidel_ros.runtime.channels import crossing_channel
 from fidel_ros.runtime.joints import pair_nearest
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
@@ -64,26 +64,6 @@ def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
     """Small camera frames are enlarged (nearest neighbour) so the caption fits."""
     factor = max(1, math.ceil(min_width / rgb.shape[1]))
     return np.repeat(np.repeat(rgb, factor, axis=0), factor, axis=1) if factor > 1 else rgb
-
-
-def _row(episode: str, index: int, decision: Decision, channel: str) -> dict:
-    result, verdict = decision.result, decision.verdict
-    return {
-        'episode': episode, 'frame': index, 'stamp_ns': result.stamp_ns,
-        'score': result.score, 'memory_step': result.memory_step, 'progress': result.progress,
-        'threshold': result.threshold, 'patch_fraction': result.patch_fraction,
-        'anomaly_cp_time': result.anomaly_cp_time, 'anomaly_cp_space': result.anomaly_cp_space,
-        'anomaly_gaussian': result.anomaly_gaussian, 'anomaly': result.anomaly,
-        'failure': decision.failure, 'anomaly_global_quantile': result.anomaly_global_quantile,
-        'mean': result.mean, 'joint_score': result.joint_score,
-        'transport_cost': result.transport_cost, 'rule': result.rule,
-        'phase_spread': result.phase_spread, 'regress': result.regress,
-        'place_score': result.place_score, 'anomaly_cp_fused': result.anomaly_cp_fused,
-        'vlm_verdict': verdict.verdict if verdict else '',
-        'vlm_explanation': verdict.explanation if verdict else '',
-        'vlm_difference': verdict.difference if verdict else '',
-        'latency_ms': result.latency_s * 1e3, 'channel': channel,
-    }
 
 
 def _nearest_state(frame: Frame) -> tuple[int, np.ndarray, tuple[str, ...]] | None:
@@ -160,7 +140,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                     summary.without_joints += 1
                     joint_reason[0] = paired.reason
                 channel = crossing_channel(pipeline.thresholds_for(joints), result)
-                rows.write(_row(source.name, frame.index, decision, channel))
+                rows.write(result_row(source.name, frame.index, result, decision.failure,
+                                      decision.verdict, channel))
                 for key, value in (('frame', frame.index), ('score', result.score),
                                    ('threshold', result.threshold),
                                    ('anomaly', result.anomaly), ('failure', decision.failure),
@@ -169,15 +150,14 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                 latencies.append(result.latency_s)
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
-                    first_alarm.append(alarm_frame(frame.index, frame.rgb, result.heatmap,
-                                                   result.memory_step, channel,
-                                                   pipeline.thresholds, pipeline.memory))
+                    first_alarm.append(alarm_frame(
+                        frame.index, frame.rgb, path.overlay(decision, frame.rgb),
+                        result.memory_step, channel, pipeline.memory))
                 if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
                 overlay = decision.overlay
-                if (video or output_bag is not None) and overlay is None:
-                    overlay = calibrated_overlay(frame.rgb, result.heatmap, pipeline.thresholds,
-                                                 result.memory_step, pipeline.memory.grid)
+                if video or output_bag is not None:
+                    overlay = path.overlay(decision, frame.rgb)
                 if video:
                     caption = (f'#{frame.index} {result.score:.2f}/{result.threshold:.2f}'
                                f'{" ANOMALY" if result.anomaly else ""}'

@@ -259,8 +259,9 @@ def test_conversions_round_trip() -> None:
         memory_step=7, progress=0.5, patch_fraction=0.1, patch_fraction_threshold=0.2,
         joint_score=float('nan'), anomaly=True, anomaly_cp_time=False, anomaly_cp_space=True,
         anomaly_cp_fused=False, anomaly_gaussian=False, anomaly_global_quantile=False,
-        heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0)
-    score = conv.score_msg(header, conv.score_fields(result, 0.1, 0.25))
+        heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0,
+        elapsed_s=0.1)
+    score = conv.score_msg(header, conv.score_fields(result, 0.25))
     assert (score.transport_cost, score.memory_step, score.anomaly,
             score.anomaly_cp_space) == (1.5, 7, True, True)
     assert (score.rule, score.threshold, score.score) == ('cp_space', 2.0, 3.5)

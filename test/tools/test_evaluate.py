@@ -101,7 +101,8 @@ def test_results_round_trip(tmp_path: Path) -> None:
     assert RESULT_COLUMNS[:len(BASE_COLUMNS)] == BASE_COLUMNS
     assert columns['frame'].dtype == np.int64 and list(columns['failure']) == [0, 1]
     np.testing.assert_allclose(columns['score'], [0.25, 1.5])
-    assert math.isnan(columns['joint_score'][0]) and math.isnan(columns['mean'][1])
+    assert math.isnan(columns['joint_score'][0])
+    assert math.isnan(columns['transport_cost_mean'][1])
     assert columns['vlm_explanation'][0] == 'a hand, "moving", ok'
     with ResultWriter(tmp_path / 'x.csv') as writer:
         with pytest.raises(ResultsError, match="no value for 'stamp_ns'"):

@@ -8,12 +8,14 @@ from fidel_ros.core.memory_file import load_memory
 from fidel_ros.io.bags import write_episode_bag
 from fidel_ros.io.episodes import open_episode
 from fidel_ros.io.storage import live_input_notes, resolve_input
+from fidel_ros.sim.toy import JOINT_NAMES
 from fidel_ros.tools.cli import main
 
 
 def _compressed_copy(source_bag, target, topic):
     frames = [(f.stamp_ns, f.rgb, f.joints) for f in open_episode(source_bag)]
-    write_episode_bag(target, frames, compressed=True, image_topic=topic, jpeg_quality=95)
+    write_episode_bag(target, frames, compressed=True, image_topic=topic, jpeg_quality=95,
+                      joint_names=list(JOINT_NAMES))
     return len(frames)
 
 

@@ -8,12 +8,13 @@ import numpy as np
 from fidel_ros.io.bags import write_episode_bag
 from fidel_ros.io.episodes import open_episode
 from fidel_ros.io.results import read_results
+from fidel_ros.sim.toy import JOINT_NAMES
 from fidel_ros.tools.cli import main
 
 
 def _copy(source_bag, target, **kwargs):
     frames = [(f.stamp_ns, f.rgb, f.joints) for f in open_episode(source_bag)]
-    write_episode_bag(target, frames, **kwargs)
+    write_episode_bag(target, frames, joint_names=list(JOINT_NAMES), **kwargs)
     return len(frames)
 
 

@@ -12,6 +12,7 @@ from fidel_ros.tools.cli import build_parser, main
 from fidel_ros.io.bags import Episode, write_episode_bag
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.results import read_manifest
+from fidel_ros.sim.toy import JOINT_NAMES
 from fidel_ros.semantic import SemanticFilter, VlmWorker, build_filter
 from fidel_ros.core.settings import (RANGES, SettingError, check_setting, default_threads,
                                      set_threads)
@@ -89,7 +90,7 @@ def test_a_wrong_size_first_frame_is_skipped_alone(toy_scenarios, small_memory_p
     frames = _frames(source)
     odd = np.zeros((64, 80, 3), np.uint8)
     bag = write_episode_bag(tmp_path / 'bags' / 'odd_first', [(frames[0][0], odd, frames[0][2])]
-                            + frames[1:])
+                            + frames[1:], joint_names=list(JOINT_NAMES))
     out = tmp_path / 'out'
     assert main(['replay', str(bag), '--memory', str(small_memory_path), '-o', str(out),
                  '--quiet', '--device', 'cpu']) == 0
@@ -105,9 +106,10 @@ def test_an_episode_that_scores_nothing_fails_the_replay(toy_scenarios, small_me
     source = sorted((toy_scenarios / 'tests').iterdir())[0]
     frames = _frames(source)
     small = [(stamp, rgb[:48, :48].copy(), joints) for stamp, rgb, joints in frames]
-    bag = write_episode_bag(tmp_path / 'bags' / 'all_small', small)
+    bag = write_episode_bag(tmp_path / 'bags' / 'all_small', small,
+                            joint_names=list(JOINT_NAMES))
     good = tmp_path / 'bags' / source.name
-    write_episode_bag(good, frames)
+    write_episode_bag(good, frames, joint_names=list(JOINT_NAMES))
     code = main(['replay', str(tmp_path / 'bags'), '--memory', str(small_memory_path), '-o',
                  str(tmp_path / 'out'), '--quiet', '--device', 'cpu'])
     err = capsys.readouterr().err
