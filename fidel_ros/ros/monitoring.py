@@ -481,9 +481,12 @@ class Monitoring:
             last = self._last_frame_node_ns
             if (self._idle_reset_s > 0 and last is not None
                     and received_node_ns - last > self._idle_reset_s * 1e9):
-                self.log.info(
-                    f'no frame for {(received_node_ns - last) / 1e9:.1f} s: new episode')
-                self._new_episode_locked(clear_latch=False)
+                idle_s = (received_node_ns - last) / 1e9
+                self.log.info(f'no frame for {idle_s:.1f} s: new episode')
+                # joint states of the new episode may have come with or just before this
+                # frame; those received in the first half of the silence are the old one's
+                self._new_episode_locked(clear_latch=False,
+                                         joints_received_before=received_at - idle_s / 2)
             self._last_frame_node_ns = received_node_ns
             ops, self._ops = self._ops, []
             frames, seconds = self._elapsed_locked(stamp_ns)
@@ -553,14 +556,20 @@ class Monitoring:
             with self._lock:
                 self._counters.last_error = f'VLM: {verdict.error}'
         self._outputs['events'].publish(conv.event_msg(
-            request.context, verdict.verdict, verdict.ok, request.score or 0.0, request.memory_step,
-            verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
+            request.context, verdict.verdict, verdict.ok, request.score or 0.0,
+            request.memory_step, verdict.explanation, verdict.backend, verdict.error,
+            verdict.latency_s,
             request.current_rgb, request.reference_rgb, request.heatmap_rgb,
             difference=verdict.difference))
 
     # -- reset, heartbeat, diagnostics ------------------------------------------------------
 
-    def _new_episode_locked(self, clear_latch: bool) -> None:
+    def _new_episode_locked(self, clear_latch: bool,
+                            joints_received_before: float | None = None) -> None:
+        """A new episode: alignment, debounce and VLM gate start again, and the joint
+        states received before ``joints_received_before`` (time.monotonic; default: all
+        kept) are forgotten, so that a recording played again, whose stamps repeat the
+        previous episode's, pairs its frames with its own states, as replay does."""
         # the decision path resets the pipeline before it scores the next frame
         if self._decisions is not None:
             self._decisions.reset(clear_latch=clear_latch)
@@ -568,7 +577,7 @@ class Monitoring:
             self._latch.reset()
         self._episode += 1
         if self._joints is not None:
-            self._joints.new_episode()
+            self._joints.new_episode(joints_received_before)
         self._frames_in_episode = 0
         self._missed_at_score = None
         self._counters.resets += 1

@@ -4,7 +4,10 @@ Camera and joint driver publish independently, so a frame's joint state may arri
 before or after it. ``JointPairing`` keeps the recent states by stamp and, for a frame,
 waits at most the slop for a state stamped at or after the frame while one is expected (a
 publisher exists and has not been silent through several waits), then picks the nearest.
-It has no ROS in it: the node feeds it from its subscription callback.
+A new episode forgets the states received before it began: a recording played again after
+``~/reset`` repeats the previous one's stamps, and its frames must not pair with the
+previous episode's states. It has no ROS in it: the node feeds it from its subscription
+callback.
 """
 
 from __future__ import annotations
@@ -97,6 +100,7 @@ class JointPairing:
         self._cond = threading.Condition()
         self._stamps: list[int] = []
         self._states: list[tuple[np.ndarray, tuple[str, ...]]] = []
+        self._arrivals: list[float] = []   # time.monotonic() when each state was added
         self._futile_waits = 0
         self._added = 0
 
@@ -105,21 +109,29 @@ class JointPairing:
         horizon = int(HORIZON_S * 1e9)
         with self._cond:
             if self._stamps and stamp_ns < self._stamps[-1] - horizon:
-                self._stamps, self._states = [], []   # a new time base
+                self._stamps, self._states, self._arrivals = [], [], []   # a new time base
             i = bisect.bisect_right(self._stamps, stamp_ns)
             self._stamps.insert(i, int(stamp_ns))
             self._states.insert(i, (np.asarray(positions, np.float64).reshape(-1),
                                     tuple(str(n) for n in names)))
+            self._arrivals.insert(i, time.monotonic())
             old = bisect.bisect_left(self._stamps, self._stamps[-1] - horizon)
             if old:
-                del self._stamps[:old], self._states[:old]
+                del self._stamps[:old], self._states[:old], self._arrivals[:old]
             self._futile_waits = 0
             self._added += 1
             self._cond.notify_all()
 
-    def new_episode(self) -> None:
-        """A new episode: wait again for the first state even after futile waits."""
+    def new_episode(self, received_before: float | None = None) -> None:
+        """A new episode: forget the states received before ``received_before``
+        (time.monotonic(); default: every state kept), which belong to the previous
+        episode, and wait again for the first state even after futile waits."""
         with self._cond:
+            keep = [] if received_before is None else [
+                i for i, arrived in enumerate(self._arrivals) if arrived >= received_before]
+            self._stamps = [self._stamps[i] for i in keep]
+            self._states = [self._states[i] for i in keep]
+            self._arrivals = [self._arrivals[i] for i in keep]
             self._futile_waits = 0
 
     def pair(self, stamp_ns: int, running: Callable[[], bool] = lambda: True) -> Paired:

@@ -106,6 +106,31 @@ def test_a_new_time_base_forgets_the_old_states() -> None:
     assert pairing.pair(restart).positions.tolist() == [1.0, 1.0]
 
 
+def test_a_new_episode_does_not_pair_with_the_previous_episodes_states() -> None:
+    """A recording played again after a reset repeats the previous episode's stamps: its
+    frames pair with their own states, as replay pairs them, never with the old ones."""
+    clock = WaitClock()
+    pairing = JointPairing(10.0, None, 2, clock=clock)
+    for k in range(10):  # the previous episode: 1 s of states from 1000 ms on
+        pairing.add((1000 + 100 * k) * MS, np.array([9.0, float(k)]))
+    pairing.new_episode()
+    # the new episode's first frame (stamp 1000 ms again) comes before its state: it waits
+    # for that state rather than take the old one of the same stamp
+    adder = _add_once_waiting(pairing, clock, 1000 * MS, np.array([1.0, 0.0]))
+    assert pairing.pair(1000 * MS).positions.tolist() == [1.0, 0.0]
+    adder.join(5)
+
+
+def test_a_new_episode_keeps_the_states_received_after_it_began() -> None:
+    pairing = JointPairing(0.05, None, 2, publishers=lambda: 0)
+    pairing.add(1000 * MS, np.array([9.0, 9.0]))
+    began = time.monotonic()
+    time.sleep(0.01)  # the previous episode's state was received before, the new one after
+    pairing.add(1000 * MS, np.array([1.0, 1.0]))
+    pairing.new_episode(received_before=began)
+    assert pairing.pair(1000 * MS).positions.tolist() == [1.0, 1.0]
+
+
 def test_nan_positions_and_missing_names_are_not_a_joint_state() -> None:
     pairing = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)
     pairing.add(1000 * MS, np.array([np.nan, 1.0]), NAMES)
