@@ -1,9 +1,9 @@
 """The live half of `fidel demo`: real nodes in real processes, talking DDS.
 
 Starts a stand-in robot offering /robot/stop, the stop bridge and the monitor; plays
-episodes into the monitor with `play`; listens to /fidel/score and /fidel/failure; and
-reports when the anomaly was flagged, when the failure latched and when the stop service
-was called.
+episodes into the monitor with `play`; listens to /fidel/score, /fidel/events and
+/fidel/failure; and reports which frames were flagged, which frame latched the failure, when
+it latched and when the stop service was called.
 """
 
 from dataclasses import dataclass, field
@@ -20,7 +20,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
-from fidel_msgs.msg import AnomalyScore
+from fidel_msgs.msg import AnomalyScore, FailureEvent
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 
@@ -44,6 +44,7 @@ class PlayedEpisode:
     frames_played: int
     scores: list[tuple[int, bool, float, float]] = field(default_factory=list)
     failure_at: float | None = None
+    failure_stamp: int | None = None  # the header stamp of the frame that latched it
     stop_calls: list[str] = field(default_factory=list)  # the robot's 'STOP called' lines
     played_at: float = 0.0
 
@@ -56,13 +57,19 @@ class _Listener(Node):
         self.scores: list[tuple[int, bool, float, float]] = []
         self.failure = False
         self.failure_at: float | None = None
+        self.failure_stamps: list[int] = []  # frames whose verdict was a failure
         self.create_subscription(AnomalyScore, '/fidel/score', self._on_score, 100)
+        self.create_subscription(FailureEvent, '/fidel/events', self._on_event, 10)
         self.create_subscription(Bool, '/fidel/failure', self._on_failure, latched)
         self.reset_client = self.create_client(Trigger, '/fidel/reset')
 
     def _on_score(self, msg: AnomalyScore) -> None:
         stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         self.scores.append((stamp, msg.anomaly, msg.score, msg.threshold))
+
+    def _on_event(self, msg: FailureEvent) -> None:
+        if msg.verdict == FailureEvent.VERDICT_FAILURE:
+            self.failure_stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
 
     def _on_failure(self, msg: Bool) -> None:
         if msg.data and not self.failure:
@@ -140,6 +147,7 @@ class LiveDemo:
         if not self.listener.reset_monitor():
             raise RuntimeError('the monitor did not answer ~/reset')
         self.listener.scores.clear()
+        self.listener.failure_stamps.clear()
         self.listener.failure_at = None
         calls_before = len(self.stop_calls())
         started = time.monotonic()
@@ -156,8 +164,10 @@ class LiveDemo:
         while (self.listener.failure_at is not None and len(self.stop_calls()) == calls_before
                and time.monotonic() < deadline):
             self.listener.spin_for(0.1)
+        stamps = self.listener.failure_stamps
         played = PlayedEpisode(name, frames, list(self.listener.scores),
-                               self.listener.failure_at, played_at=started)
+                               self.listener.failure_at, stamps[0] if stamps else None,
+                               played_at=started)
         played.stop_calls = self.stop_calls()[calls_before:]
         return played
 

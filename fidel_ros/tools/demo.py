@@ -5,10 +5,13 @@
 3. start the monitor, the stop bridge and a stand-in robot as real ROS 2 processes, and
    play a nominal and a failure episode into them (no stop, then one stop);
 4. replay every test episode offline through the same decision path and evaluate it;
-5. print a summary; everything lands in one output folder.
+5. print a summary, with the live decision on each live episode beside replay's (the first
+   anomalous frame, the frame that latched the failure); everything lands in one output
+   folder.
 """
 
 import csv
+from dataclasses import dataclass
 import json
 from pathlib import Path
 import time
@@ -71,7 +74,46 @@ def _pick_live_episodes(labels: dict, tests: Path) -> tuple[str | None, str | No
     return nominal, failure
 
 
-def _live(out: Path, memory_path: Path, tests: Path, labels: dict) -> list[str]:
+@dataclass
+class LiveDecision:
+    """What the live monitor decided on one episode, in frame indices (None: never)."""
+
+    episode: str
+    line: str
+    first_anomaly: int | None
+    failure_frame: int | None
+
+
+def _frame(flag: str) -> bool:
+    return flag.strip().lower() in ('1', 'true')
+
+
+def offline_decisions(rows: list[dict]) -> dict[str, tuple[int | None, int | None]]:
+    """Per episode of replay's scores.csv rows: (first anomalous frame, first failed frame)."""
+    firsts: dict[str, tuple[int | None, int | None]] = {}
+    for row in rows:
+        anomaly, failure = firsts.get(row['episode'], (None, None))
+        frame = int(row['frame'])
+        if anomaly is None and _frame(row['anomaly']):
+            anomaly = frame
+        if failure is None and _frame(row['failure']):
+            failure = frame
+        firsts[row['episode']] = (anomaly, failure)
+    return firsts
+
+
+def compare_line(live: LiveDecision, offline: tuple[int | None, int | None]) -> str:
+    """One line: replay's decision on a live episode, and whether it is the live one."""
+    def say_frame(frame: int | None) -> str:
+        return '-' if frame is None else str(frame)
+    same = (live.first_anomaly, live.failure_frame) == offline
+    return (f'{live.episode}: first anomaly at frame {say_frame(offline[0])}, failure latched '
+            f'at frame {say_frame(offline[1])}: '
+            f'{"the same decision as live" if same else "NOT the decision made live"} '
+            f'(live: {say_frame(live.first_anomaly)}, {say_frame(live.failure_frame)})')
+
+
+def _live(out: Path, memory_path: Path, tests: Path, labels: dict) -> list[LiveDecision]:
     from fidel_ros.ros.live_demo import LiveDemo
     nominal, failure = _pick_live_episodes(labels, tests)
     lines = []
@@ -88,20 +130,24 @@ def _live(out: Path, memory_path: Path, tests: Path, labels: dict) -> list[str]:
             flagged = [frame_of_stamp.get(stamp) for stamp, anomaly, _, _ in played.scores
                        if anomaly]
             first = flagged[0] if flagged else None
+            failure_frame = (None if played.failure_stamp is None
+                             else frame_of_stamp.get(played.failure_stamp))
+            latched = ('no' if not played.failure_at else
+                       'yes' if failure_frame is None else f'at frame {failure_frame}')
             lab = labels[name]
             onset = int(np.argmax(lab.anomaly)) if lab.anomaly.any() else None
             line = (f'{name}: {len(played.scores)}/{n_frames} frames scored live '
                     f'({n_frames - len(played.scores)} dropped), first anomaly at frame '
                     f'{first if first is not None else "-"}'
                     f'{f" (labelled onset: frame {onset})" if onset is not None else ""}, '
-                    f'failure latched: {"yes" if played.failure_at else "no"}, '
+                    f'failure latched: {latched}, '
                     f'stop service calls: {len(played.stop_calls)}')
             if played.failure_at and played.stop_calls:
                 called_at = float(played.stop_calls[0].split()[3])
                 line += (f', the robot was stopped {1e3 * (called_at - played.failure_at):.0f} '
                          'ms after the failure latched')
             say(line)
-            lines.append(line)
+            lines.append(LiveDecision(name, line, first, failure_frame))
     return lines
 
 
@@ -140,10 +186,12 @@ def demo(output: str | Path = 'demo_out', *, small: bool = False, scenes: str = 
     print(table)
     load_memory(memory_path)  # the file the node used loads back
     say('summary')
-    for line in live_lines:
-        print(f'  live    {line}')
     with (replay_dir / 'scores.csv').open() as handle:
         rows = list(csv.DictReader(handle))
+    offline = offline_decisions(rows)
+    for live in live_lines:
+        print(f'  live    {live.line}')
+        print(f'  offline {compare_line(live, offline.get(live.episode, (None, None)))}')
     print(f'  replay  {len(rows)} frames of {len({r["episode"] for r in rows})} test episodes '
           f'-> {replay_dir} (scores.csv, plot.png and heatmap.mp4 per episode)')
     print(f'  output  {out}  ({time.monotonic() - started:.0f} s)')
