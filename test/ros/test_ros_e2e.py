@@ -370,3 +370,130 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     assert failed, 'the anomalous episode latches a failure offline'
     assert [_stamp(e) for e in events] == [failed[0]]
     assert events[0].backend == 'none'
+
+
+def _other_demonstration(memory_path: Path, demos_dir: Path, frames: int
+                         ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+    """The first ``frames`` frames and joint states of a demonstration other than the one
+    the anomalous episode is made of (so its joints differ)."""
+    from fidel_ros.core.memory_file import load_memory
+    from fidel_ros.io.episodes import open_episode
+    name = sorted(load_memory(memory_path).metadata['folds'])[1]
+    bag = next(p for p in Path(demos_dir).iterdir() if p.name == name or p.stem == name)
+    recorded = list(open_episode(bag))[:frames]
+    return [f.rgb for f in recorded], [f.joints for f in recorded]
+
+
+def _first(flags: list[bool], stamps: list[int]) -> int | None:
+    return next((s for s, flag in zip(stamps, flags) if flag), None)
+
+
+@pytest.mark.timing
+@pytest.mark.slow
+def test_live_at_the_recorded_rate_beside_a_busy_process_decides_as_replay(
+        memory_path: Path, demos_dir: Path, episode: Any, tmp_path: Path) -> None:
+    """As `make demo` plays: bags at their recorded rate (10 Hz) by `play`, one after the
+    other into one monitor with ~/reset between them, every bag stamped from the same start,
+    while a busy process takes a core. Each episode gets the decision `fidel replay` makes:
+    the same first anomalous frame, the same frame latching the failure (or none), and per
+    frame the same anomaly and aligned step.
+
+    Frames: the node keeps only the newest frame, so at the recorded rate a frame that comes
+    while it is still scoring is dropped, and a frame may be lost before it. Neither is
+    hidden: every frame the bag has is either scored (on ~/score) or counted on /diagnostics
+    as dropped or lost_before_node. Replay is then run on the frames the node scored (all of
+    them when none went unscored, the usual case), so both decide on the same frames.
+    """
+    import subprocess
+    import sys
+    from fidel_ros.io.bags import write_episode_bag
+    from fidel_ros.io.episodes import open_episode
+    from fidel_ros.io.results import read_results
+    from fidel_ros.sim.toy import JOINT_NAMES
+    from fidel_ros.tools.replay import replay
+    from fidel_msgs.msg import FailureEvent
+    anomalous_bag = episode[0]
+    # The first episode is shorter (1.5 s) than the joint states the node keeps (2 s), so
+    # its states' stamps overlap those of the next episode, which must not use them.
+    nominal_frames, nominal_joints = _other_demonstration(memory_path, demos_dir, 15)
+    nominal_bag = write_bag(tmp_path / 'nominal', nominal_frames, PERIOD_NS, START_NS,
+                            joints=nominal_joints, frame_id='cam')
+    bags = {'nominal': nominal_bag, 'anomalous': anomalous_bag}
+    domain = next_domain_id()
+    busy = subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+    played: dict[str, tuple[list[Any], list[Any], dict[str, int]]] = {}
+    keys = ('received', 'scored', 'dropped', 'skipped', 'lost_before_node', 'without_joints')
+    try:
+        with Robot(domain, memory_path) as robot, \
+                _monitor(domain, tmp_path, memory_path, 'vlm.backend:=none', 'device:=cpu',
+                         'heatmap.enabled:=false') as monitor:
+            assert monitor.wait_output('monitoring', 90), monitor.output()
+            assert wait_for(robot.matched, 30), (robot.diag, monitor.output())
+            before = dict.fromkeys(keys, 0)
+            for name, bag in bags.items():
+                assert robot.reset_monitor().success
+                with robot.lock:
+                    start = (len(robot.scores), len(robot.events))
+                player = _play(domain, tmp_path, bag, '--rate', '1')
+                assert player.wait(120) == 0, player.output()
+                last_ns = START_NS + (len(list(open_episode(bag))) - 1) * PERIOD_NS
+
+                def settled() -> bool:
+                    """The last frame scored, and /diagnostics counts every score seen."""
+                    with robot.lock:
+                        seen = len(robot.scores)
+                    return _settled(robot, last_ns) and int(robot.diag['scored']) == seen
+                assert wait_for(settled, 30), (robot.diag, monitor.output())
+                with robot.lock:
+                    scores = [m for _, m in robot.scores[start[0]:]]
+                    events = [m for _, m in robot.events[start[1]:]]
+                    diag = {k: int(robot.diag[k]) for k in keys}
+                played[name] = scores, events, {k: diag[k] - before[k] for k in keys}
+                before = diag
+            assert monitor.stop() == 0
+    finally:
+        busy.kill()
+        busy.wait(10)
+
+    for name, bag in bags.items():
+        scores, events, counts = played[name]
+        recorded = list(open_episode(bag))
+        live = {_stamp(m): m for m in scores}
+        # every frame of the bag is scored or counted; none is skipped, none scored without
+        # its own joint state
+        assert len(live) == len(scores) == counts['scored'], (name, counts)
+        assert len(recorded) - len(live) == counts['dropped'] + counts['lost_before_node'], \
+            (name, counts)
+        assert (counts['skipped'], counts['without_joints']) == (0, 0), (name, counts)
+        if len(live) == len(recorded):
+            replayed = bag
+        else:  # the frames the node scored, at their stamps
+            replayed = write_episode_bag(
+                tmp_path / f'scored_{name}',
+                [(f.stamp_ns, f.rgb, f.joints) for f in recorded if f.stamp_ns in live],
+                storage='mcap', joint_names=list(JOINT_NAMES), frame_id='cam')
+        out = tmp_path / f'replay_{name}'
+        assert replay([replayed], memory_path, out, device='cpu', quiet=True) == 0
+        offline = read_results(out / 'scores.csv')
+        order = np.argsort(offline['stamp_ns'])
+        stamps = [int(offline['stamp_ns'][i]) for i in order]
+        assert stamps == sorted(live), name
+        flags = [bool(v) for v in offline['anomaly'][order]]
+        failed = [bool(v) for v in offline['failure'][order]]
+        live_flags = [bool(live[s].anomaly) for s in stamps]
+        # the decisions: first anomalous frame, the frame that latched the failure (the
+        # failure verdict's event live, the first failed row offline), or none
+        latched = [_stamp(e) for e in events if e.verdict == FailureEvent.VERDICT_FAILURE]
+        assert _first(live_flags, stamps) == _first(flags, stamps), name
+        assert latched[:1] == [s for s, f in zip(stamps, failed) if f][:1], name
+        assert len(latched) <= 1, name  # latched once, until the next reset
+        # and per frame, the same anomaly flag and aligned step
+        assert live_flags == flags, name
+        assert [live[s].memory_step for s in stamps] == \
+            [int(v) for v in offline['memory_step'][order]], name
+        index = {f.stamp_ns: f.index for f in recorded}
+        print(f'{name}: {len(live)}/{len(recorded)} frames scored live at the recorded '
+              f'rate ({counts["dropped"]} dropped, {counts["lost_before_node"]} lost before '
+              f'the node), first anomaly at frame {index.get(_first(flags, stamps))}, '
+              f'failure at frame {index.get(latched[0]) if latched else None}')
+    assert played['anomalous'][1], 'the anomalous episode latches a failure'
