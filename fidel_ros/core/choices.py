@@ -1,4 +1,5 @@
-"""Names of the choices that the core, the CLI and the node all offer, in one place.
+"""Names of the choices that the core, the semantic filter, the CLI and the node offer, in
+one place.
 
 This module imports nothing, so the CLI can build its parser without loading torch.
 """
@@ -15,3 +16,12 @@ DEFAULT_RULE = 'cp_fused'
 # Topics read from recorded bags when none is given (fidel build-memory, replay, sim bags).
 DEFAULT_IMAGE_TOPIC = '/camera/image_raw'
 DEFAULT_JOINT_TOPIC = '/joint_states'
+# The semantic filter (fidel_ros.semantic): its backends, the verdicts a VLM gives, the
+# verdict on an error, the structured output asked of an openai server (auto: the answer's
+# JSON schema, dropped from then on if the server refuses it), the default server and model.
+BACKENDS = ('none', 'openai', 'transformers', 'fixed')
+VERDICTS = ('failure', 'benign')
+ON_ERROR = ('failure', 'benign')
+RESPONSE_FORMATS = ('auto', 'json_schema', 'json_object', 'none')
+DEFAULT_URL = 'http://localhost:8000/v1'
+DEFAULT_MODEL = 'Qwen/Qwen2.5-VL-7B-Instruct'

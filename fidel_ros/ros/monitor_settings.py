@@ -6,11 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
-from fidel_ros.core.choices import SEARCHES, THRESHOLD_RULES
+from fidel_ros.core.choices import BACKENDS, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.device import check_device_name, DeviceError
 from fidel_ros.core.settings import RANGES, SettingError, check_setting
 from fidel_ros.errors import RosError
-from fidel_ros.semantic import BACKENDS, chat_completions_url, check_policy
+from fidel_ros.semantic import chat_completions_url, check_policy
 
 TRANSPORTS = ('raw', 'compressed')
 RUNTIME_PARAMETERS = ('task_description', 'patch_fraction', 'debounce', 'heatmap.enabled',

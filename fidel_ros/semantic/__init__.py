@@ -1,23 +1,21 @@
 """Semantic filtering: a VLM judges whether an anomalous frame is a failure or benign."""
 
-from .backend import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR, Backend, BackendError,
-                      BackendHTTPError, BackendTimeout, NoneBackend, Verdict, VlmConfigError,
-                      VlmSetupError)
+from .backend import (Backend, BackendError, BackendHTTPError, BackendTimeout, NoneBackend,
+                      Verdict, VlmConfigError, VlmSetupError)
 from .baseline import VlmOnlyBaseline
 from .filter import (VLM_PARAMETERS, SemanticFilter, build_filter, check_policy,
                      filter_from_config)
 from .fixed import FixedBackend
-from .openai_client import RESPONSE_FORMATS, OpenAIBackend, chat_completions_url
+from .openai_client import OpenAIBackend, chat_completions_url
 from .prompt import (BASELINE_SCHEMA, BASELINE_SYSTEM_PROMPT, JUDGE_SCHEMA, SYSTEM_PROMPT,
-                     VERDICTS, Answer, InvalidRequestError, JudgeRequest, Prompt,
+                     Answer, InvalidRequestError, JudgeRequest, Prompt,
                      UnparseableAnswerError, build_baseline_prompt, build_judge_prompt,
                      parse_answer, parse_verdict)
 from .transformers_backend import TransformersBackend
 from .worker import VlmWorker, WorkerStats
 
 __all__ = [
-    'BACKENDS', 'BASELINE_SCHEMA', 'BASELINE_SYSTEM_PROMPT', 'DEFAULT_MODEL', 'DEFAULT_URL',
-    'JUDGE_SCHEMA', 'ON_ERROR', 'RESPONSE_FORMATS', 'SYSTEM_PROMPT', 'VERDICTS',
+    'BASELINE_SCHEMA', 'BASELINE_SYSTEM_PROMPT', 'JUDGE_SCHEMA', 'SYSTEM_PROMPT',
     'VLM_PARAMETERS', 'Answer',
     'Backend', 'BackendError', 'BackendHTTPError', 'BackendTimeout',
     'FixedBackend', 'InvalidRequestError', 'JudgeRequest', 'NoneBackend', 'OpenAIBackend',

@@ -10,11 +10,6 @@ from typing import Protocol
 from ..errors import SemanticError
 from .prompt import Prompt
 
-DEFAULT_MODEL = 'Qwen/Qwen2.5-VL-7B-Instruct'
-DEFAULT_URL = 'http://localhost:8000/v1'
-BACKENDS = ('none', 'openai', 'transformers', 'fixed')
-ON_ERROR = ('failure', 'benign')
-
 
 class VlmConfigError(SemanticError, ValueError):
     """A semantic filter setting is wrong (unknown backend, bad URL, bad policy, ...)."""

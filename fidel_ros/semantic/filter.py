@@ -8,8 +8,8 @@ import threading
 import time
 from typing import Any, Mapping
 
-from .backend import (Backend, BACKENDS, BackendError, BackendTimeout, DEFAULT_MODEL,
-                      DEFAULT_URL, NoneBackend, ON_ERROR, Verdict, VlmConfigError)
+from ..core.choices import BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR
+from .backend import Backend, BackendError, BackendTimeout, NoneBackend, Verdict, VlmConfigError
 from .fixed import FixedBackend
 from .openai_client import OpenAIBackend
 from .prompt import build_judge_prompt, JudgeRequest, parse_answer, Prompt, UnparseableAnswerError

@@ -5,8 +5,9 @@ from __future__ import annotations
 import json
 import threading
 
+from ..core.choices import VERDICTS
 from .backend import BackendError, BackendTimeout, VlmConfigError
-from .prompt import Prompt, VERDICTS
+from .prompt import Prompt
 
 
 class FixedBackend:

@@ -12,13 +12,11 @@ import urllib.parse
 
 import httpx
 
+from ..core.choices import DEFAULT_MODEL, DEFAULT_URL, RESPONSE_FORMATS
 from ..io.images import rgb_to_jpeg
-from .backend import (BackendError, BackendHTTPError, BackendTimeout, DEFAULT_MODEL,
-                      DEFAULT_URL, VlmConfigError)
+from .backend import BackendError, BackendHTTPError, BackendTimeout, VlmConfigError
 from .prompt import Prompt
 
-# auto: send the answer's JSON schema, and without it from then on if the server refuses it
-RESPONSE_FORMATS = ('auto', 'json_schema', 'json_object', 'none')
 # What 'auto' tries, in order: OpenAI's json_schema (vLLM, Ollama, llama.cpp's server,
 # OpenAI), {"type": "json_object", "schema": ...} (llama-cpp-python's server), nothing.
 STRUCTURED_LADDER = ('json_schema', 'json_object+schema', 'none')

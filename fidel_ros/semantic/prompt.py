@@ -9,9 +9,8 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from fidel_ros.core.choices import VERDICTS
 from fidel_ros.errors import SemanticError
-
-VERDICTS = ('failure', 'benign')
 
 SYSTEM_PROMPT = (
     'You monitor a robot that executes a manipulation task learned from expert '

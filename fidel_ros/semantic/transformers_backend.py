@@ -13,8 +13,9 @@ from typing import Any
 
 from PIL import Image
 
+from ..core.choices import DEFAULT_MODEL
 from ..core.device import DeviceError, resolve_device
-from .backend import BackendTimeout, DEFAULT_MODEL, VlmConfigError, VlmSetupError
+from .backend import BackendTimeout, VlmConfigError, VlmSetupError
 from .prompt import Prompt
 
 

@@ -22,14 +22,14 @@ import sys
 from typing import Any, Callable
 
 from fidel_ros import __version__
-from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
-                                    DEFAULT_JOINT_TOPIC, DEFAULT_RULE, DEFAULT_SEARCH,
-                                    SEARCHES, THRESHOLD_RULES)
+from fidel_ros.core.choices import (ALIGNMENTS, BACKENDS, DEFAULT_ALIGNMENT,
+                                    DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_MODEL,
+                                    DEFAULT_RULE, DEFAULT_SEARCH, DEFAULT_URL, ON_ERROR,
+                                    RESPONSE_FORMATS, SEARCHES, THRESHOLD_RULES, VERDICTS)
 from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
 from fidel_ros.core.settings import check_setting, RANGES, set_threads, SettingError
 from fidel_ros.errors import FidelError
-from fidel_ros.semantic import (BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR,
-                                RESPONSE_FORMATS, VERDICTS, VLM_PARAMETERS)
+from fidel_ros.semantic import VLM_PARAMETERS
 
 
 def arg_type(name: str) -> Callable[[str], int | float]:
