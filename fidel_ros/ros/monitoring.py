@@ -5,6 +5,7 @@ on /diagnostics. A plain class that the node composes; the node only decides how
 
 from __future__ import annotations
 
+from dataclasses import replace
 import functools
 import math
 import threading
@@ -24,19 +25,18 @@ from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
 from fidel_ros.core.heatmap import calibrated_overlay
-from fidel_ros.core.settings import RANGES, set_threads
+from fidel_ros.core.settings import MonitorSettings, read_settings, set_threads, SETTING
 from fidel_ros.io.images import (ImageDecodeError, kind_refusal, message_kind,
                                  SUPPORTED_ENCODINGS)
 from fidel_ros.io.storage import live_input_notes, memory_frame_kind
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.monitor_diagnostics import (Counters, diagnostic_level, diagnostic_values,
                                                FrameTally, rates, SequenceGaps, StampGaps)
-from fidel_ros.ros.monitor_settings import (check_files, check_range, check_settings,
+from fidel_ros.ros.monitor_settings import (check_files, check_settings, check_value,
                                             compressed_topic, RUNTIME_PARAMETERS)
 from fidel_ros.ros.monitor_threads import Heartbeat, Mailbox
 from fidel_ros.ros.parameters import declare_parameters, MONITOR_PARAMETERS
 from fidel_ros.runtime.joints import JointPairing
-from fidel_ros.semantic import VLM_PARAMETERS, VlmWorker, filter_from_config
 
 # History depth of the joint state subscription (see _create_entities).
 JOINT_QUEUE_DEPTH = 100
@@ -75,7 +75,9 @@ class Monitoring:
         self._running = False
         self._configured = False
         self.pipeline: Any = None
-        self.memory_path = str(self._param('memory'))
+        # the parameters, typed (fidel_ros.core.settings); runtime changes replace it
+        self.settings: MonitorSettings = read_settings(self._param)
+        self.memory_path = self.settings.memory
         self._entities: list[Any] = []
         self._image_sub: Any = None   # also in _entities, while configured
         self._joint_sub: Any = None
@@ -91,8 +93,7 @@ class Monitoring:
         self.failure_pub = self.node.create_publisher(Bool, '~/failure', latched)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diagnostics_always: Any = None  # the plain node's /diagnostics publisher
-        self._heartbeat_thread = Heartbeat(float(self._param('heartbeat_period_s')),
-                                           self._heartbeat)
+        self._heartbeat_thread = Heartbeat(self.settings.heartbeat_period_s, self._heartbeat)
         self._heartbeat_thread.start()
         self.node.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -120,33 +121,33 @@ class Monitoring:
 
     def check_settings(self) -> None:
         """Every setting that can be checked without loading anything (MonitorSetupError)."""
-        self.memory_path = str(self._param('memory'))
-        check_settings(self._param)
+        self.settings = read_settings(self._param)
+        self.memory_path = self.settings.memory
+        check_settings(self.settings)
 
     # -- configure / activate / deactivate / cleanup ---------------------------------------
 
     def configure(self) -> None:
         """Check settings and files, load the memory, create outputs and inputs."""
+        from fidel_ros.runtime.factory import load_pipeline, semantic_filter  # torch
         self.check_settings()
-        check_files(self._param)  # before the (slow) memory load
-        self.pipeline = self._load_pipeline()
+        s = self.settings
+        check_files(s)  # before the (slow) memory load
+        set_threads(s.torch_threads)  # threads, denormals: as fidel replay
+        self.pipeline = load_pipeline(s)
         self.pipeline.warm_up()
-        p = self._param
-        self._task = str(p('task_description')) or self.pipeline.task
-        self._heatmap_enabled = bool(p('heatmap.enabled'))
-        self._heatmap_every = int(p('heatmap.every_n'))
-        self._idle_reset_s = float(p('idle_reset_s'))
-        self._input_timeout_s = float(p('input_timeout_s'))
-        self._joint_slop_ns = int(float(p('joint_slop_s')) * 1e9)
+        self._task = s.task_description or self.pipeline.task
+        self._heatmap_enabled = s.heatmap_enabled
+        self._heatmap_every = s.heatmap_every_n
+        self._idle_reset_s = s.idle_reset_s
+        self._input_timeout_s = s.input_timeout_s
+        self._joint_slop_ns = int(s.joint_slop_s * 1e9)
         self._joint_names = self.pipeline.memory.metadata.get('joint_names') or None
         # colour, mono or depth: frames of another kind are skipped, never scored
         self._frame_kind = memory_frame_kind(self.pipeline.memory)
-        self._rule = str(p('threshold_rule'))
-        self._vlm_backend = str(p('vlm.backend'))
-        self._vlm_filter = filter_from_config(
-            {name: p(f'vlm.{name}') for name, _, _ in VLM_PARAMETERS})
-        self._min_consecutive = int(p('vlm.min_consecutive'))
-        self._cooldown = float(p('vlm.cooldown'))
+        self._rule = s.threshold_rule
+        self._vlm_backend = s.vlm_backend
+        self._vlm_filter = semantic_filter(s)
         self._reset_state()
         self._create_entities()
         with self._lock:
@@ -155,17 +156,16 @@ class Monitoring:
             self._state = 'inactive'
         self._publish_failure()
         self.log.info(
-            f'monitoring {self._image_topic} ({p("image_transport")}) with memory '
+            f'monitoring {self._image_topic} ({s.image_transport}) with memory '
             f'{self.memory_path}, rule {self._rule}, search {self.pipeline.search}, '
             f'VLM {self._vlm_backend}')
         for note in live_input_notes(self.pipeline.memory.metadata, self._image_topic,
-                                     p('image_transport'),
+                                     s.image_transport,
                                      self.pipeline.encoder.config.get('domain')):
             self.log.warn(note)
 
     def _create_entities(self) -> None:
-        p = self._param
-        depth = int(p('qos_depth'))
+        depth = self.settings.qos_depth
         reliable = QoSProfile(depth=max(depth, 10), reliability=ReliabilityPolicy.RELIABLE)
         pub = (self.node.create_lifecycle_publisher if self.lifecycle
                else self.node.create_publisher)
@@ -182,7 +182,7 @@ class Monitoring:
                                 durability=qos_profile_sensor_data.durability,
                                 history=qos_profile_sensor_data.history)
         image = self.node.resolve_topic_name('image')
-        if p('image_transport') == 'compressed':
+        if self.settings.image_transport == 'compressed':
             image_type, self._image_topic = CompressedImage, compressed_topic(image)
         else:
             image_type, self._image_topic = Image, image
@@ -217,14 +217,12 @@ class Monitoring:
 
     def activate(self) -> None:
         """Start the scoring thread and the VLM worker, on replay's decision path."""
-        from fidel_ros.runtime.decision import DecisionPath  # torch: not for --help
-        if self._vlm_backend != 'none':
-            self._vlm = VlmWorker(self._vlm_filter, min_consecutive=self._min_consecutive,
-                                  cooldown_s=self._cooldown,
-                                  clock=lambda: self._node_ns() / 1e9)
-        self._decisions = DecisionPath(self.pipeline, task=self._task, worker=self._vlm,
-                                       on_verdict=self._on_verdict,
-                                       on_failure=self._on_failure, latch=self._latch)
+        from fidel_ros.runtime.factory import decision_path  # torch: not for --help
+        self._decisions = decision_path(
+            self.pipeline, self.settings, self._vlm_filter, threaded=True,
+            clock=lambda: self._node_ns() / 1e9,
+            on_verdict=self._on_verdict, on_failure=self._on_failure, latch=self._latch)
+        self._vlm = self._decisions.worker
         self._mailbox.clear()
         with self._lock:
             self._active_since_node_ns = self._node_ns()
@@ -290,24 +288,6 @@ class Monitoring:
                        'is stopped')
         self._publish_failure()
 
-    def _load_pipeline(self) -> Any:
-        from fidel_ros.runtime.pipeline import OnlinePipeline  # torch: not for --help
-        p = self._param
-        set_threads(int(p('torch_threads')))  # threads, denormals: as fidel replay
-        fraction = float(p('patch_fraction'))
-        kwargs: dict[str, Any] = {}
-        if p('mask'):
-            kwargs['mask'] = str(p('mask'))
-        if p('encoder_weights'):
-            kwargs['encoder_weights'] = str(p('encoder_weights'))
-        pipeline = OnlinePipeline.from_memory_file(
-            self.memory_path, search=str(p('search')) or None, device=str(p('device')),
-            threshold_rule=str(p('threshold_rule')), debounce=int(p('debounce')), **kwargs)
-        self._calibrated_fraction = float(pipeline.patch_fraction)
-        if fraction != -1.0:
-            pipeline.set_patch_fraction(fraction)
-        return pipeline
-
     # -- runtime parameters ---------------------------------------------------------------
 
     def _on_set_parameters(self, params: list[Any]) -> Any:
@@ -320,21 +300,24 @@ class Monitoring:
                     successful=False,
                     reason=f'{param.name} cannot change at runtime; restart the node')
             try:
-                if param.name in RANGES:
-                    check_range(param.name, param.value)
+                check_value(param.name, param.value)
                 if param.name == 'patch_fraction':
                     value = float(param.value)
                     self.pipeline.thresholds.with_patch_fraction(
-                        self._calibrated_fraction if value == -1.0 else value)
+                        self.pipeline.calibrated_patch_fraction if value == -1.0 else value)
             except ValueError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
         if not configured:
             return SetParametersResult(successful=True)
         with self._lock:
             for param in params:
+                if param.name in SETTING:
+                    self.settings = replace(self.settings,
+                                            **{SETTING[param.name].field: param.value})
                 if param.name == 'patch_fraction':
                     value = float(param.value)
-                    fraction = self._calibrated_fraction if value == -1.0 else value
+                    fraction = self.pipeline.calibrated_patch_fraction if value == -1.0 \
+                        else value
                     self._ops.append(functools.partial(self.pipeline.set_patch_fraction,
                                                        fraction))
                 elif param.name == 'debounce':

@@ -100,6 +100,7 @@ class OnlinePipeline:
         # (the filter follows the joints, else the image): each has its own calibration.
         self.thresholds, self.thresholds_without_joints = calibration_from_state(
             memory.calibration, memory.calibration_meta)
+        self.calibrated_patch_fraction = self.thresholds.patch_fraction
         if patch_fraction is not None:
             self.set_patch_fraction(patch_fraction)
         self.scorer = scorer_for(memory, search=search, device=device)

@@ -3,8 +3,7 @@
 from .backend import (Backend, BackendError, BackendHTTPError, BackendTimeout, NoneBackend,
                       Verdict, VlmConfigError, VlmSetupError)
 from .baseline import VlmOnlyBaseline
-from .filter import (VLM_PARAMETERS, SemanticFilter, build_filter, check_policy,
-                     filter_from_config)
+from .filter import SemanticFilter, build_filter, check_policy
 from .fixed import FixedBackend
 from .openai_client import OpenAIBackend, chat_completions_url
 from .prompt import (BASELINE_SCHEMA, BASELINE_SYSTEM_PROMPT, JUDGE_SCHEMA, SYSTEM_PROMPT,
@@ -15,12 +14,11 @@ from .transformers_backend import TransformersBackend
 from .worker import VlmWorker, WorkerStats
 
 __all__ = [
-    'BASELINE_SCHEMA', 'BASELINE_SYSTEM_PROMPT', 'JUDGE_SCHEMA', 'SYSTEM_PROMPT',
-    'VLM_PARAMETERS', 'Answer',
+    'BASELINE_SCHEMA', 'BASELINE_SYSTEM_PROMPT', 'JUDGE_SCHEMA', 'SYSTEM_PROMPT', 'Answer',
     'Backend', 'BackendError', 'BackendHTTPError', 'BackendTimeout',
     'FixedBackend', 'InvalidRequestError', 'JudgeRequest', 'NoneBackend', 'OpenAIBackend',
     'Prompt', 'SemanticFilter', 'TransformersBackend', 'UnparseableAnswerError', 'Verdict',
     'VlmConfigError', 'VlmOnlyBaseline', 'VlmSetupError', 'VlmWorker', 'WorkerStats',
     'build_baseline_prompt', 'build_filter', 'build_judge_prompt', 'chat_completions_url',
-    'check_policy', 'filter_from_config', 'parse_answer', 'parse_verdict',
+    'check_policy', 'parse_answer', 'parse_verdict',
 ]

@@ -1,12 +1,12 @@
 """The SemanticFilter (a backend under a hard deadline and a failure policy) and how it is
-built from settings."""
+built from a backend's name and settings."""
 
 from __future__ import annotations
 
 import logging
 import threading
 import time
-from typing import Any, Mapping
+from typing import Any
 
 from ..core.choices import BACKENDS, DEFAULT_MODEL, DEFAULT_URL, ON_ERROR
 from .backend import Backend, BackendError, BackendTimeout, NoneBackend, Verdict, VlmConfigError
@@ -149,44 +149,3 @@ def build_filter(backend: str = 'none', url: str | None = None, model: str | Non
     else:
         raise VlmConfigError(f'unknown VLM backend {backend!r}: use one of {BACKENDS}')
     return SemanticFilter(impl, timeout=timeout, on_error=on_error, clip_frames=clip_frames)
-
-
-# name, default, description: the node declares vlm.<name>; the CLI has --vlm-<name>.
-VLM_PARAMETERS: tuple[tuple[str, Any, str], ...] = (
-    ('backend', 'none', 'semantic filter: none (every anomaly is a failure), openai, '
-     'transformers, or fixed (a canned answer, for tests)'),
-    ('url', '', f'openai: server base URL, with or without /v1 (default {DEFAULT_URL})'),
-    ('model', '', f'openai: served model name; transformers: local directory or cached hub '
-     f'id (default {DEFAULT_MODEL})'),
-    ('timeout', 10.0, 'seconds one judgement may take, retries included'),
-    ('on_error', 'failure', 'verdict on error, timeout or unparseable answer: failure|benign'),
-    ('max_new_tokens', 128, 'longest answer, in tokens'),
-    ('device', 'cpu', 'transformers: cpu, cuda, cuda:N or auto'),
-    ('api_key_env', 'OPENAI_API_KEY', 'openai: environment variable holding the API key'),
-    ('min_consecutive', 1, 'anomalous frames in a row before the VLM is asked'),
-    ('cooldown', 5.0, 'seconds after a VLM call before the next one'),
-    ('response_format', 'auto', 'openai: structured output; auto (the JSON schema, dropped '
-     'if the server refuses it), json_schema, json_object or none'),
-    ('clip_frames', 1, 'camera frames up to the current one sent as a clip (1: the current '
-     'frame only); dropped if the server refuses several images'),
-    ('fixed_verdict', 'failure', 'fixed: the answer given'),
-    ('fixed_delay', 0.0, 'fixed: seconds before answering'),
-)
-
-
-def filter_from_config(cfg: Mapping[str, Any]) -> SemanticFilter:
-    """Build a filter from VLM_PARAMETERS names (node parameters); '' means the default."""
-    known = {name for name, _, _ in VLM_PARAMETERS}
-    unknown = sorted(set(cfg) - known)
-    if unknown:
-        raise VlmConfigError(f'unknown VLM setting(s) {unknown}: known are {sorted(known)}')
-    values = {name: default for name, default, _ in VLM_PARAMETERS}
-    values.update({k: v for k, v in cfg.items() if v is not None})
-    return build_filter(
-        str(values['backend']), url=values['url'] or None, model=values['model'] or None,
-        timeout=float(values['timeout']), on_error=str(values['on_error']),
-        api_key_env=str(values['api_key_env']), max_new_tokens=int(values['max_new_tokens']),
-        device=str(values['device']), fixed_verdict=str(values['fixed_verdict']),
-        fixed_delay_s=float(values['fixed_delay']),
-        response_format=str(values['response_format']),
-        clip_frames=int(values['clip_frames']))

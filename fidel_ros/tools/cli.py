@@ -19,27 +19,30 @@ import argparse
 import os
 from pathlib import Path
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, TYPE_CHECKING
 
 from fidel_ros import __version__
-from fidel_ros.core.choices import (ALIGNMENTS, BACKENDS, DEFAULT_ALIGNMENT,
-                                    DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_MODEL,
-                                    DEFAULT_RULE, DEFAULT_SEARCH, DEFAULT_URL, ON_ERROR,
-                                    RESPONSE_FORMATS, SEARCHES, THRESHOLD_RULES, VERDICTS)
+from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
+                                    DEFAULT_JOINT_TOPIC, DEFAULT_SEARCH, SEARCHES)
 from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
-from fidel_ros.core.settings import check_setting, RANGES, set_threads, SettingError
+from fidel_ros.core.settings import Setting, SETTING, SETTINGS, set_threads, SettingError
 from fidel_ros.errors import FidelError
-from fidel_ros.semantic import VLM_PARAMETERS
+
+if TYPE_CHECKING:  # the module reads bags: `fidel --help` does without it
+    from fidel_ros.tools.replay_settings import ReplaySettings
 
 
-def arg_type(name: str) -> Callable[[str], int | float]:
-    """An argparse `type=` that applies the setting's range (argparse then prints one line)."""
-    def parse(text: str) -> int | float:
+def arg_type(name: str) -> Callable[[str], Any]:
+    """An argparse `type=` that applies the setting's check, the node's (argparse then prints
+    one line)."""
+    setting = SETTING[name]
+
+    def parse(text: str) -> Any:
         try:
-            return check_setting(name, text)
+            return setting.check(text)
         except SettingError as error:
             raise argparse.ArgumentTypeError(str(error)) from None
-    parse.__name__ = RANGES[name].kind.__name__  # argparse names the type in its message
+    parse.__name__ = setting.kind.__name__  # argparse names the type in its message
     return parse
 
 
@@ -49,62 +52,38 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
                              'else half the cores, at most 8)')
 
 
-def add_vlm_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add --vlm, --vlm-url, --vlm-model, --vlm-timeout, --vlm-on-error, --task and friends."""
-    group = parser.add_argument_group('semantic filter (VLM)')
-    default = {name: value for name, value, _ in VLM_PARAMETERS}  # the node's defaults
-    group.add_argument('--vlm', choices=BACKENDS, default=default['backend'],
-                       help='VLM backend (default none: every anomaly is a failure)')
-    group.add_argument('--vlm-url', default=None,
-                       help=f'OpenAI-compatible server base URL, with or without /v1 '
-                       f'(default {DEFAULT_URL})')
-    group.add_argument('--vlm-model', default=None,
-                       help=f'served model name (openai) or local model directory '
-                       f'(transformers); default {DEFAULT_MODEL}')
-    group.add_argument('--vlm-timeout', type=arg_type('vlm.timeout'), default=default['timeout'],
-                       metavar='SECONDS',
-                       help='longest one VLM judgement may take (default %(default)s)')
-    group.add_argument('--vlm-on-error', choices=ON_ERROR, default=default['on_error'],
-                       help='verdict on error, timeout or unparseable answer '
-                            '(default %(default)s)')
-    group.add_argument('--vlm-max-tokens', type=arg_type('vlm.max_new_tokens'),
-                       default=default['max_new_tokens'],
-                       help='longest VLM answer in tokens (default %(default)s)')
-    group.add_argument('--vlm-device', default=default['device'],
-                       help=f'transformers backend device: {DEVICE_HELP} (default %(default)s)')
-    group.add_argument('--vlm-min-consecutive', type=arg_type('vlm.min_consecutive'),
-                       default=default['min_consecutive'], metavar='N',
-                       help='anomalous frames in a row before the VLM is asked '
-                            '(default %(default)s)')
-    group.add_argument('--vlm-cooldown', type=arg_type('vlm.cooldown'),
-                       default=default['cooldown'], metavar='SECONDS',
-                       help='pause after a VLM call before the next (default %(default)s)')
-    group.add_argument('--vlm-response-format', choices=RESPONSE_FORMATS,
-                       default=default['response_format'],
-                       help='structured output asked of an openai server (default '
-                            "%(default)s: the answer's JSON schema, dropped if the server "
-                            'refuses it)')
-    group.add_argument('--vlm-clip-frames', type=int, default=default['clip_frames'],
-                       metavar='N',
-                       help='send the last N camera frames (the current one included) as a '
-                            'clip (default %(default)s)')
-    group.add_argument('--vlm-fixed-verdict', choices=VERDICTS,
-                       default=default['fixed_verdict'], help=argparse.SUPPRESS)
-    group.add_argument('--vlm-fixed-delay', type=arg_type('vlm.fixed_delay'),
-                       default=default['fixed_delay'], help=argparse.SUPPRESS)
-    group.add_argument('--task', default=None,
-                       help='task description for the VLM (default: the one in the memory)')
+def setting_help(setting: Setting) -> str:
+    """An option's help: the setting's description, and its default unless it says it."""
+    text = setting.description.removesuffix('.')
+    if setting.unset is not None and setting.default == setting.unset[0]:
+        return f'{text} (default: {setting.unset[1]})'
+    if setting.default == '' or setting.required:
+        return text
+    return f'{text} (default: %(default)s)'
 
 
-def vlm_config(args: argparse.Namespace) -> dict[str, Any]:
-    """The flags of add_vlm_arguments as VLM_PARAMETERS names (the node's vlm.* names), for
-    fidel_ros.semantic.filter_from_config."""
-    return {'backend': args.vlm, 'url': args.vlm_url, 'model': args.vlm_model,
-            'timeout': args.vlm_timeout, 'on_error': args.vlm_on_error,
-            'max_new_tokens': args.vlm_max_tokens, 'device': args.vlm_device,
-            'fixed_verdict': args.vlm_fixed_verdict, 'fixed_delay': args.vlm_fixed_delay,
-            'response_format': args.vlm_response_format, 'clip_frames': args.vlm_clip_frames,
-            'min_consecutive': args.vlm_min_consecutive, 'cooldown': args.vlm_cooldown}
+def add_setting_options(parser: argparse.ArgumentParser) -> None:
+    """The options of the settings table's rows that have one (fidel_ros.core.settings):
+    dest its field, default and check the node's; the VLM's in a group of their own."""
+    vlm = parser.add_argument_group('semantic filter (VLM)')
+    for setting in SETTINGS:
+        if not setting.option:
+            continue
+        options: dict[str, Any] = {
+            'dest': setting.field, 'metavar': setting.metavar,
+            'help': argparse.SUPPRESS if setting.hidden else setting_help(setting)}
+        if setting.required:
+            options['required'] = True
+        else:
+            options['default'] = setting.default
+        if setting.choices:
+            options['choices'] = setting.choices
+        else:
+            options['type'] = arg_type(setting.name) if setting.range or setting.unset \
+                else setting.kind
+        group = vlm if setting.name.startswith('vlm.') or setting.name == 'task_description' \
+            else parser
+        group.add_argument(setting.option, **options)
 
 
 def _add_build_memory(sub: argparse._SubParsersAction) -> None:
@@ -212,18 +191,14 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                     'all of them, and on request heatmap videos and a bag of the output '
                     'topics.')
     p.add_argument('episodes', nargs='+', metavar='EPISODES', help='recordings to replay')
-    p.add_argument('--memory', required=True, help='memory file from fidel build-memory')
     p.add_argument('-o', '--output', required=True, metavar='OUT', help='output folder')
+    add_setting_options(p)  # the node's settings that replay offers
     p.add_argument('--image-topic', default=None,
                    help="image topic in the bags (default: the memory's, else "
                         f'{DEFAULT_IMAGE_TOPIC}, or its /compressed twin when a bag holds only '
                         'that; another camera is refused without --force-camera)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
-    p.add_argument('--joint-slop-s', type=float, default=0.05, metavar='S',
-                   help='a frame is paired with the joint state nearest in stamp within S '
-                        "seconds, by joint name, as the node's joint_slop_s; without one it "
-                        'is scored without joints and counted (default: %(default)s)')
     p.add_argument('--camera', default=None,
                    help="LeRobot camera key (default: the memory's; another one is refused "
                         'without --force-camera)')
@@ -231,25 +206,12 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                    help='score a camera key or image topic other than the memory was built '
                         'from (with a warning)')
     _add_lerobot_selection(p)
-    p.add_argument('--search', choices=list(SEARCHES), default=None,
-                   help='temporal alignment (default: the one the memory was calibrated '
-                        'with; another one is refused)')
-    p.add_argument('--threshold-rule', default=DEFAULT_RULE, choices=list(THRESHOLD_RULES),
-                   help='rule behind the anomaly column (default: %(default)s)')
-    p.add_argument('--patch-fraction', type=arg_type('patch_fraction'), default=None,
-                   help='override the calibrated patch fraction, in [0, 1)')
-    p.add_argument('--debounce', type=arg_type('debounce'), default=1,
-                   help='consecutive anomalous frames before the anomaly is raised')
     p.add_argument('--labels', default=None, help='labels CSV, to draw labelled spans')
     p.add_argument('--video', action='store_true', help='write a heatmap video per episode')
     p.add_argument('--bag', action='store_true',
                    help="write a bag of the node's output topics per episode")
     p.add_argument('--vlm-baseline', action='store_true',
                    help='also run the VLM-only baseline (last five frames, no detector)')
-    p.add_argument('--encoder-weights', default=None, metavar='PATH',
-                   help='local directory with the encoder weights (hub encoders only)')
-    p.add_argument('--device', default=DEFAULT_DEVICE,
-                   help=f'{DEVICE_HELP} (default: %(default)s)')
     add_threads_argument(p)
     p.add_argument('--jobs', type=int, default=1, metavar='N',
                    help='score episodes in N processes of one thread each; the results are '
@@ -260,7 +222,6 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                         'ray://HOST:10001) whose nodes read EPISODES and --memory at the same '
                         'paths; needs pip install -r requirements/ray.txt')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
-    add_vlm_arguments(p)
     p.set_defaults(func=_run_replay)
 
 
@@ -275,16 +236,15 @@ def _run_replay(args: argparse.Namespace) -> int:
 def _replay_command(args: argparse.Namespace) -> int:
     _threads(args)
     from fidel_ros.tools.replay import replay
-    return replay(
-        args.episodes, args.memory, args.output, search=args.search,
-        threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
-        debounce=args.debounce, device=args.device, encoder_weights=args.encoder_weights,
-        image_topic=args.image_topic, joint_topic=args.joint_topic,
-        joint_slop_s=args.joint_slop_s, camera=args.camera, force_camera=args.force_camera,
-        episode_selection=args.episode_selection,
-        state_key=args.state_key, task=args.task, labels=args.labels, video=args.video,
-        bag=args.bag, vlm_baseline=args.vlm_baseline, vlm=vlm_config(args), jobs=args.jobs,
-        ray_address=args.ray_address, quiet=args.quiet)
+    return replay(args.episodes, replay_settings(args), jobs=args.jobs,
+                  ray_address=args.ray_address, episode_selection=args.episode_selection,
+                  state_key=args.state_key)
+
+
+def replay_settings(args: argparse.Namespace) -> 'ReplaySettings':
+    """`fidel replay`'s options as its typed settings (each option's dest is its field)."""
+    from fidel_ros.tools.replay_settings import replay_fields, ReplaySettings
+    return ReplaySettings(**{name: getattr(args, name) for name in replay_fields()})
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:

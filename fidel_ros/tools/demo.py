@@ -22,6 +22,7 @@ from fidel_ros.core.backbones import build_encoder
 from fidel_ros.core.memory_file import load_memory, save_memory
 from fidel_ros.tools.evaluate import evaluate, format_markdown
 from fidel_ros.tools.replay import replay
+from fidel_ros.tools.replay_settings import ReplaySettings
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 # Imported where used: Meta-World (an optional extra) and rclpy (the live part, in tools).
@@ -130,8 +131,9 @@ def demo(output: str | Path = 'demo_out', *, small: bool = False, scenes: str = 
 
     say('replaying every test episode offline through the same decision path')
     replay_dir = out / 'replay'
-    code = replay([scenarios / 'tests'], memory_path, replay_dir,
-                  labels=str(scenarios / 'labels.csv'), video=True)
+    code = replay([scenarios / 'tests'], ReplaySettings(
+        memory=str(memory_path), output=str(replay_dir), labels=str(scenarios / 'labels.csv'),
+        video=True))
     if code:
         return code
     report = evaluate(replay_dir, scenarios / 'labels.csv')

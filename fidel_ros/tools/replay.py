@@ -27,12 +27,11 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from fidel_ros.core.choices import DEFAULT_RULE
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.memory import Memory
 from fidel_ros.core.settings import set_threads
@@ -49,10 +48,10 @@ from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_in
                                   storage_mismatch)
 from fidel_ros.runtime.decision import Decision, DecisionPath
 from fidel_ros.runtime.channels import crossing_channel
+from fidel_ros.runtime.factory import decision_path, load_pipeline, semantic_filter
 from fidel_ros.runtime.joints import finite_joints
-from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
-from fidel_ros.semantic import (VLM_PARAMETERS, SemanticFilter, VlmOnlyBaseline, VlmWorker,
-                                filter_from_config)
+from fidel_ros.runtime.pipeline import PipelineError
+from fidel_ros.semantic import SemanticFilter, VlmOnlyBaseline
 from fidel_ros.tools.plots import (alarm_frame, AlarmFrame, annotate, plot_episode, preload,
                                    write_heatmap_video)
 from fidel_ros.tools.replay_ray import RayReplay
@@ -303,34 +302,20 @@ def _manifest(memory: str, status: str, entries: dict[str, dict]) -> dict:
             'episodes': entries}
 
 
-def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Path, *,
-           search: str | None = None, threshold_rule: str = DEFAULT_RULE,
-           patch_fraction: float | None = None, debounce: int = 1, device: str = 'auto',
-           encoder_weights: str | None = None, image_topic: str | None = None,
-           joint_topic: str = '/joint_states', joint_slop_s: float = 0.05,
-           camera: str | None = None,
-           force_camera: bool = False, episode_selection: str | None = None,
-           state_key: str = 'observation.state', task: str | None = None,
-           labels: str | None = None, video: bool = False, bag: bool = False,
-           vlm_baseline: bool = False, vlm: Mapping[str, Any] | None = None, jobs: int = 1,
-           ray_address: str | None = None, quiet: bool = False) -> int:
-    """Replay recordings through the monitor's decision path into OUT; returns the exit
-    status (0, or 1 when an episode scored no frame; 128 + N when signal N stopped it).
+def replay(episodes: Sequence[str | Path], settings: ReplaySettings, *, jobs: int = 1,
+           ray_address: str | None = None, episode_selection: str | None = None,
+           state_key: str = 'observation.state') -> int:
+    """Replay recordings through the monitor's decision path into ``settings.output``;
+    returns the exit status (0, or 1 when an episode scored no frame; 128 + N when signal N
+    stopped it).
 
-    ``vlm`` holds the semantic filter's settings by the node's parameter names without the
-    ``vlm.`` prefix (backend, url, model, timeout, on_error, min_consecutive, cooldown, ...;
-    fidel_ros.semantic.VLM_PARAMETERS), unset ones at their defaults; empty: no VLM, every
-    anomaly is a failure. ``jobs`` > 1 scores episodes in that many one-thread processes.
-    ``ray_address`` scores the episodes as Ray tasks (fidel_ros.tools.replay_ray): 'local'
-    starts an instance of ``jobs`` CPUs (1: all of this machine's), else a cluster's address.
+    ``settings`` are the node's settings (fidel_ros.core.settings.MonitorSettings: vlm_backend
+    none, the default, is no VLM: every anomaly is a failure) and replay's own. ``jobs`` > 1
+    scores episodes in that many one-thread processes. ``ray_address`` scores the episodes
+    as Ray tasks (fidel_ros.tools.replay_ray): 'local' starts an instance of ``jobs`` CPUs
+    (1: all of this machine's), else a cluster's address. ``episode_selection`` and
+    ``state_key`` pick LeRobot episodes and their joint states (fidel_ros.io.episodes).
     """
-    settings = ReplaySettings(
-        memory=str(memory), output=str(output), search=search, threshold_rule=threshold_rule,
-        patch_fraction=patch_fraction, debounce=debounce, device=device,
-        encoder_weights=encoder_weights, image_topic=image_topic, joint_topic=joint_topic,
-        joint_slop_s=joint_slop_s, camera=camera, force_camera=force_camera, task=task,
-        labels=labels, video=video, bag=bag, vlm_baseline=vlm_baseline, vlm=dict(vlm or {}),
-        quiet=quiet)
     with _StopSignals():
         try:
             return _replay([str(e) for e in episodes], settings, jobs=jobs,
@@ -339,20 +324,8 @@ def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Pat
         except Interrupted as stop:
             print(f'fidel replay: stopped by {signal.Signals(stop.signum).name}: complete '
                   f'episodes are kept, the others are marked incomplete in '
-                  f'{Path(output) / MANIFEST_FILE}', file=sys.stderr)
+                  f'{Path(settings.output) / MANIFEST_FILE}', file=sys.stderr)
             return 128 + stop.signum
-
-
-def decision_path(pipeline: OnlinePipeline, semantic_filter: SemanticFilter, *,
-                  task: str | None = None, min_consecutive: int = 1,
-                  cooldown_s: float = 5.0) -> DecisionPath:
-    """Replay's decision path: the node's, with a synchronous VLM worker (none without a
-    VLM: every anomaly is a failure, as in the node)."""
-    worker = None
-    if semantic_filter.name != 'none':
-        worker = VlmWorker(semantic_filter, min_consecutive=min_consecutive,
-                           cooldown_s=cooldown_s, threaded=False)
-    return DecisionPath(pipeline, task=task, worker=worker)
 
 
 class _Runner:
@@ -365,23 +338,17 @@ class _Runner:
         self.settings, self.image_topic, self.camera = settings, image_topic, camera
         preload()  # the plots' matplotlib, while the pipeline loads and the first episode runs
         # a bad VLM setting fails before the encoder loads
-        self.filter: SemanticFilter | None = filter_from_config(dict(settings.vlm))
+        semantic = semantic_filter(settings)
+        self.filter: SemanticFilter | None = semantic
         try:
-            self.pipeline = OnlinePipeline.from_memory_file(
-                settings.memory, search=settings.search, device=settings.device,
-                threshold_rule=settings.threshold_rule,
-                patch_fraction=settings.patch_fraction, debounce=settings.debounce,
-                encoder_weights=settings.encoder_weights)
+            self.pipeline = load_pipeline(settings)
         except BaseException:
-            self.filter.close()
+            semantic.close()
             raise
-        gate = {name: default for name, default, _ in VLM_PARAMETERS}
-        gate.update({k: v for k, v in settings.vlm.items() if v is not None})
-        self.path = decision_path(self.pipeline, self.filter, task=settings.task,
-                                  min_consecutive=int(gate['min_consecutive']),
-                                  cooldown_s=float(gate['cooldown']))
+        # the node's decision path, with a synchronous VLM worker
+        self.path = decision_path(self.pipeline, settings, semantic, threaded=False)
         # The paper's VLM-only baseline asks about the last five frames every fifth frame.
-        self.baseline = VlmOnlyBaseline(self.filter, self.path.task, n_frames=5,
+        self.baseline = VlmOnlyBaseline(semantic, self.path.task, n_frames=5,
                                         query_every=5) if settings.vlm_baseline else None
         self.labels = read_labels(settings.labels) if settings.labels else None
 
@@ -443,8 +410,8 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
         # The workers load the pipeline; this process only checks the settings and plans.
         memory = load_memory(settings.memory)
         labels = read_labels(settings.labels) if settings.labels else None
-        if settings.vlm.get('backend') != 'transformers':  # a model load is not a check
-            filter_from_config(dict(settings.vlm)).close()
+        if settings.vlm_backend != 'transformers':  # a model load is not a check
+            semantic_filter(settings).close()
     try:
         image_topic, camera, notes = resolve_input(memory.metadata, settings.image_topic,
                                                    settings.camera, settings.force_camera)

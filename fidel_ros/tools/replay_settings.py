@@ -3,37 +3,37 @@ the task a worker process or a Ray node replays one episode from."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Mapping
+from dataclasses import dataclass, field, fields
 
-from fidel_ros.core.choices import DEFAULT_RULE
+from fidel_ros.core.choices import DEFAULT_JOINT_TOPIC
+from fidel_ros.core.settings import MonitorSettings, SETTINGS
 from fidel_ros.io.episodes import EpisodeSource
 
 
-@dataclass(frozen=True)
-class ReplaySettings:
-    """What a replay is told, typed (the arguments of `replay`, one to one)."""
+@dataclass(frozen=True, kw_only=True)
+class ReplaySettings(MonitorSettings):
+    """What a replay is told, typed: the monitor's settings (the node's parameters, those
+    `fidel replay` offers set from its options, the node's own ones unused) and where
+    replay reads the episodes and what it writes."""
 
-    memory: str
     output: str
-    search: str | None = None
-    threshold_rule: str = DEFAULT_RULE
-    patch_fraction: float | None = None
-    debounce: int = 1
-    device: str = 'auto'
-    encoder_weights: str | None = None
-    image_topic: str | None = None
-    joint_topic: str = '/joint_states'
-    joint_slop_s: float = 0.05
-    camera: str | None = None
+    image_topic: str | None = None      # the memory's topic, else the default one
+    joint_topic: str = DEFAULT_JOINT_TOPIC
+    camera: str | None = None           # LeRobot: the memory's camera
     force_camera: bool = False
-    task: str | None = None
     labels: str | None = None
     video: bool = False
     bag: bool = False
     vlm_baseline: bool = False
-    vlm: Mapping[str, Any] = field(default_factory=dict)
     quiet: bool = False
+
+
+def replay_fields() -> tuple[str, ...]:
+    """The fields `fidel replay`'s options set: the settings table's rows with an option,
+    and replay's own fields (the CLI names each option's dest after its field)."""
+    monitor = {f.name for f in fields(MonitorSettings)}
+    return (tuple(s.field for s in SETTINGS if s.option)
+            + tuple(f.name for f in fields(ReplaySettings) if f.name not in monitor))
 
 
 @dataclass

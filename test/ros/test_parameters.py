@@ -1,44 +1,32 @@
-"""The nodes' parameter tables (fidel_ros.ros.parameters) against the params files and the CLI.
+"""The settings table (fidel_ros.core.settings) against what is derived from it and what is
+written beside it: the node's parameters, config/monitor.yaml, MonitorSettings,
+ReplaySettings and `fidel replay`'s options.
 
-One table per node declares its parameters; config/*.yaml must carry the table's defaults
-(same names, values and types: a yaml 5 for a double parameter fails at start-up), and the
-`fidel replay` options that stand for a node parameter must default to the same value.
+config/*.yaml must carry the tables' defaults (same names, values and types: a yaml 5 for a
+double parameter fails at start-up); the typed settings must have one field per row with its
+default; every replay option must set a field, checked as the node checks its parameter.
 """
 
 from __future__ import annotations
 
+import argparse
+from dataclasses import fields, MISSING
 from typing import Any, Iterator
 
 import pytest
 import yaml
 
-from fidel_ros.core.settings import RANGES
-from fidel_ros.ros.parameters import defaults, MONITOR_PARAMETERS, STOP_BRIDGE_PARAMETERS
-from fidel_ros.semantic import VLM_PARAMETERS
-from fidel_ros.tools.cli import build_parser
+from fidel_ros.core.settings import (MonitorSettings, read_settings, Range, Setting, SETTING,
+                                     SETTINGS, SettingError)
+from fidel_ros.ros.monitor_settings import check_settings, MonitorSetupError
+from fidel_ros.ros.parameters import (defaults, MONITOR_PARAMETERS, monitor_parameter,
+                                      STOP_BRIDGE_PARAMETERS)
+from fidel_ros.runtime.factory import semantic_filter
+from fidel_ros.tools.cli import build_parser, replay_settings
+from fidel_ros.tools.replay_settings import replay_fields, ReplaySettings
 from ros_helpers import REPO
 
-# node parameter -> the `fidel replay` option's dest, for every setting both have
-REPLAY_OPTIONS = {
-    'device': 'device', 'threshold_rule': 'threshold_rule', 'search': 'search',
-    'debounce': 'debounce', 'patch_fraction': 'patch_fraction',
-    'encoder_weights': 'encoder_weights', 'task_description': 'task',
-    'joint_slop_s': 'joint_slop_s',
-    'vlm.backend': 'vlm', 'vlm.url': 'vlm_url', 'vlm.model': 'vlm_model',
-    'vlm.timeout': 'vlm_timeout', 'vlm.on_error': 'vlm_on_error',
-    'vlm.max_new_tokens': 'vlm_max_tokens', 'vlm.device': 'vlm_device',
-    'vlm.min_consecutive': 'vlm_min_consecutive', 'vlm.cooldown': 'vlm_cooldown',
-    'vlm.response_format': 'vlm_response_format', 'vlm.clip_frames': 'vlm_clip_frames',
-    'vlm.fixed_verdict': 'vlm_fixed_verdict', 'vlm.fixed_delay': 'vlm_fixed_delay',
-}
-# The node says "unset" with '' (the memory's search, the packaged weights, ...) or -1 (the
-# calibrated patch fraction), the CLI with None.
-NODE_UNSET = {'search': '', 'encoder_weights': '', 'task_description': '', 'vlm.url': '',
-              'vlm.model': '', 'patch_fraction': -1.0}
-# vlm.api_key_env has no option (the CLI reads the default variable); torch_threads differs by
-# design: the node takes 1 (it shares a small robot computer with DDS, the camera driver and
-# the policy), the CLI fidel_ros.core.settings.default_threads() for the machine it runs on.
-NOT_IN_REPLAY = {'vlm.api_key_env', 'torch_threads'}
+REPLAY = ['replay', 'episode', '--memory', 'm', '-o', 'out']
 
 
 def _flatten(tree: dict[str, Any], prefix: str = '') -> Iterator[tuple[str, Any]]:
@@ -63,6 +51,16 @@ def test_params_file_carries_the_tables_defaults(name, table):
             f'config/{name}: {key} is {value!r}, the table says {expected[key]!r}'
 
 
+def test_monitor_settings_has_one_field_per_row_with_its_default():
+    """The one hand-written copy of the table: MonitorSettings' fields, in the table's order,
+    each with the row's default and type (a required row has no default)."""
+    got = [(f.name, f.type, f.default) for f in fields(MonitorSettings)]
+    want = [(s.field, s.kind.__name__, MISSING if s.required else s.default) for s in SETTINGS]
+    assert got == want
+    memory = [s for s in SETTINGS if s.required]
+    assert [s.name for s in memory] == ['memory']
+
+
 def test_tables_are_typed_unique_and_ranged():
     for table in (MONITOR_PARAMETERS, STOP_BRIDGE_PARAMETERS):
         names = [p.name for p in table]
@@ -70,27 +68,116 @@ def test_tables_are_typed_unique_and_ranged():
         for parameter in table:
             assert parameter.description.endswith('.'), parameter.name
             assert parameter.descriptor().read_only is not parameter.runtime
-    monitor = {p.name: p for p in MONITOR_PARAMETERS}
-    for name, spec in RANGES.items():  # every shared range is stated on the node's parameter
-        assert monitor[name].constraints.startswith(f'in {spec.text()}'), name
-    assert {f'vlm.{name}' for name, _, _ in VLM_PARAMETERS} <= set(monitor)
+    for setting in SETTINGS:
+        assert setting.kind in (bool, int, float, str), setting.name
+        assert not (setting.range and setting.choices), setting.name
+        assert setting.check(setting.default) == setting.default, setting.name
+    options = [s.option for s in SETTINGS if s.option]
+    assert len(options) == len(set(options))
 
 
-def test_replay_options_default_to_the_monitors_parameters():
-    args = build_parser().parse_args(['replay', 'episode', '--memory', 'm', '-o', 'out'])
-    table = defaults(MONITOR_PARAMETERS)
-    assert set(REPLAY_OPTIONS) | NOT_IN_REPLAY >= {n for n in table if n.startswith('vlm.')}
-    for name, dest in REPLAY_OPTIONS.items():
-        cli = getattr(args, dest)
-        node = table[name]
-        if name in NODE_UNSET:
-            assert (node, cli) == (NODE_UNSET[name], None), name
+def test_node_parameters_state_the_tables_ranges():
+    # closed ranges as ROS ranges (ROS refuses values outside), the others as text that the
+    # node checks at start-up and on each change
+    by_name = {p.name: p for p in MONITOR_PARAMETERS}
+    assert by_name['qos_depth'].int_range == (1, 100)
+    assert by_name['joint_slop_s'].float_range == (0.0, 10.0)
+    assert by_name['patch_fraction'].constraints == 'in [0, 1) or -1 (the calibrated fraction)'
+    assert by_name['vlm.timeout'].constraints == 'in (0, inf)'
+    assert by_name['threshold_rule'].constraints.startswith('one of cp_fused, cp_space')
+    assert by_name['search'].constraints.startswith("one of filter, tracked, full or ''")
+    descriptor = by_name['heatmap.every_n'].descriptor()
+    assert (descriptor.integer_range[0].from_value, descriptor.integer_range[0].to_value) == \
+        (1, 1000)
+    # the table's rows in its order: nothing else declared
+    assert [p.name for p in MONITOR_PARAMETERS] == [s.name for s in SETTINGS]
+    assert monitor_parameter(Setting('x', 1.5, 'X.', range=Range(0.0, None))).constraints == \
+        'in [0, inf)'
+
+
+def test_replay_offers_the_table_rows_with_an_option_at_the_nodes_defaults():
+    args = build_parser().parse_args(REPLAY)
+    settings = replay_settings(args)
+    assert isinstance(settings, ReplaySettings) and isinstance(settings, MonitorSettings)
+    for setting in SETTINGS:
+        value = getattr(settings, setting.field)
+        if setting.required:
+            assert value == 'm'
         else:
-            assert (type(cli), cli) == (type(node), node), \
-                f'fidel replay --{dest.replace("_", "-")} defaults to {cli!r}, the node ' \
-                f'parameter {name} to {node!r}'
+            assert (type(value), value) == (type(setting.default), setting.default), \
+                f'{setting.option or setting.name} defaults to {value!r}, the node ' \
+                f'parameter {setting.name} to {setting.default!r}'
+    # every field that `fidel replay` sets is an option's dest, and nothing else is set
+    own = {f.name for f in fields(ReplaySettings)} - {f.name for f in fields(MonitorSettings)}
+    dests = {action.dest for action in _replay_parser()._actions} - {'help'}
+    assert set(replay_fields()) <= dests
+    assert own <= set(replay_fields())
+    # the node's own settings are not replay options
+    assert not {s.field for s in SETTINGS if not s.option} & dests
 
 
-def test_build_memory_and_the_node_default_to_the_same_device():
-    args = build_parser().parse_args(['build-memory', 'demos', '-o', 'memory'])
-    assert args.device == defaults(MONITOR_PARAMETERS)['device'] == 'auto'
+def _replay_parser() -> argparse.ArgumentParser:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices['replay']
+
+
+def test_replay_options_set_the_settings_the_node_reads():
+    args = build_parser().parse_args(REPLAY + [
+        '--search', 'full', '--patch-fraction', '0.25', '--debounce', '3', '--task', 'wipe',
+        '--joint-slop-s', '0.2', '--vlm', 'fixed', '--vlm-cooldown', '0', '--vlm-max-tokens',
+        '9', '--vlm-fixed-verdict', 'benign', '--encoder-weights', 'w', '--video'])
+    offline = replay_settings(args)
+    parameters = {'memory': 'm', 'search': 'full', 'patch_fraction': 0.25, 'debounce': 3,
+                  'task_description': 'wipe', 'joint_slop_s': 0.2, 'vlm.backend': 'fixed',
+                  'vlm.cooldown': 0.0, 'vlm.max_new_tokens': 9, 'vlm.fixed_verdict': 'benign',
+                  'encoder_weights': 'w'}
+    # as the node reads its parameters: every one, the unset ones at their defaults
+    live = read_settings(lambda name: parameters.get(name, SETTING[name].default))
+    assert MonitorSettings(**{f.name: getattr(offline, f.name)
+                              for f in fields(MonitorSettings)}) == live
+    assert (offline.video, offline.output, offline.image_topic) == (True, 'out', None)
+    # the same settings object makes the same semantic filter live and offline
+    for settings in (offline, live):
+        semantic = semantic_filter(settings)
+        assert (semantic.name, semantic.backend.verdict) == ('fixed', 'benign')
+    # -1 is the calibrated fraction, offline as live
+    calibrated = replay_settings(build_parser().parse_args(REPLAY + ['--patch-fraction', '-1']))
+    assert calibrated.patch_fraction == -1.0
+
+
+def test_cli_flags_and_node_parameters_build_the_same_openai_filter():
+    args = build_parser().parse_args(REPLAY + [
+        '--vlm', 'openai', '--vlm-url', 'http://gpu:9000', '--vlm-model', 'qwen',
+        '--vlm-timeout', '3', '--vlm-on-error', 'benign', '--task', 'wipe the table'])
+    assert replay_settings(args).task_description == 'wipe the table'
+    parameters = {'memory': 'm', 'vlm.backend': 'openai', 'vlm.url': 'http://gpu:9000',
+                  'vlm.model': 'qwen', 'vlm.timeout': 3.0, 'vlm.on_error': 'benign'}
+    live = read_settings(lambda name: parameters.get(name, SETTING[name].default))
+    for settings in (replay_settings(args), live):
+        f = semantic_filter(settings)
+        assert (f.name, f.timeout, f.on_error) == ('openai', 3.0, 'benign')
+        assert (f.backend.endpoint, f.backend.model) == \
+            ('http://gpu:9000/v1/chat/completions', 'qwen')
+    default = semantic_filter(replay_settings(build_parser().parse_args(REPLAY)))
+    assert (default.name, default.on_error) == ('none', 'failure')
+
+
+@pytest.mark.parametrize('name, value, message', [
+    ('threshold_rule', 'median', 'threshold_rule must be one of cp_fused, cp_space'),
+    ('patch_fraction', 1.0, 'patch_fraction must be in [0, 1), got 1.0; use -1 for the '
+                            'calibrated fraction'),
+    ('search', 'fast', "search must be one of filter, tracked, full or ''"),
+    ('image_transport', 'theora', 'image_transport must be one of raw, compressed'),
+    ('vlm.response_format', 'xml', 'vlm.response_format must be one of auto'),
+    ('joint_slop_s', 11.0, 'joint_slop_s must be in [0, 10], got 11.0'),
+    ('torch_threads', 0, 'torch_threads must be in [1, inf), got 0'),
+])
+def test_the_node_refuses_what_the_table_refuses(name, value, message):
+    parameters = {'memory': 'm', name: value}
+    settings = read_settings(lambda key: parameters.get(key, SETTING[key].default))
+    with pytest.raises(MonitorSetupError) as refused:
+        check_settings(settings)
+    assert str(refused.value).startswith(message)
+    with pytest.raises(SettingError) as also:
+        SETTING[name].check(value)
+    assert str(also.value) == str(refused.value)

@@ -324,9 +324,11 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     from fidel_ros.io.episodes import open_episode
     from fidel_ros.io.results import read_results
     from fidel_ros.tools.replay import replay
+    from fidel_ros.tools.replay_settings import ReplaySettings
     bag, frames, onset = episode
     out = tmp_path / 'replay'
-    assert replay([bag], memory_path, out, device='cpu', quiet=True) == 0
+    assert replay([bag], ReplaySettings(memory=str(memory_path), output=str(out), device='cpu',
+                                        quiet=True)) == 0
     offline = read_results(out / 'scores.csv')
     domain = next_domain_id()
     recorded = list(open_episode(bag))

@@ -1,16 +1,12 @@
 """Parser, prompt building, the none/fixed backends, config helpers and the baseline."""
 
-import argparse
-
 import numpy as np
 import pytest
 
 from fidel_ros.semantic import (FixedBackend, InvalidRequestError, JudgeRequest,
                                 UnparseableAnswerError, VlmConfigError, VlmOnlyBaseline,
                                 VlmSetupError, build_filter, build_judge_prompt,
-                                chat_completions_url, filter_from_config, parse_verdict,
-                                SemanticFilter, VLM_PARAMETERS)
-from fidel_ros.tools.cli import add_vlm_arguments, vlm_config
+                                chat_completions_url, parse_verdict, SemanticFilter)
 
 
 def rgb(h=8, w=10, value=0):
@@ -140,27 +136,6 @@ def test_missing_model_directory_is_a_clear_error(tmp_path):
 ])
 def test_chat_completions_url(url, endpoint):
     assert chat_completions_url(url) == endpoint
-
-
-def test_cli_flags_and_node_config_build_the_same_filter():
-    parser = argparse.ArgumentParser()
-    add_vlm_arguments(parser)
-    args = parser.parse_args(['--vlm', 'openai', '--vlm-url', 'http://gpu:9000',
-                              '--vlm-model', 'qwen', '--vlm-timeout', '3',
-                              '--vlm-on-error', 'benign', '--task', 'wipe the table'])
-    assert args.task == 'wipe the table'
-    assert set(vlm_config(args)) <= {name for name, _, _ in VLM_PARAMETERS}
-    a = filter_from_config(vlm_config(args))
-    b = filter_from_config({'backend': 'openai', 'url': 'http://gpu:9000', 'model': 'qwen',
-                            'timeout': 3.0, 'on_error': 'benign'})
-    for f in (a, b):
-        assert (f.name, f.timeout, f.on_error) == ('openai', 3.0, 'benign')
-        assert (f.backend.endpoint, f.backend.model) == \
-            ('http://gpu:9000/v1/chat/completions', 'qwen')
-    default = filter_from_config(vlm_config(parser.parse_args([])))
-    assert (default.name, default.on_error) == ('none', 'failure')
-    with pytest.raises(VlmConfigError, match='unknown VLM setting'):
-        filter_from_config({'backend': 'none', 'urll': 'x'})
 
 
 def test_vlm_only_baseline_asks_with_the_last_five_frames():

@@ -9,6 +9,7 @@ from fidel_ros.io.episodes import open_episode
 from fidel_ros.io.results import read_results
 from fidel_ros.runtime.pipeline import OnlinePipeline
 from fidel_ros.tools import replay as replay_module
+from fidel_ros.tools.replay_settings import ReplaySettings
 from ros_helpers import demo_episode, with_anomaly, write_bag
 
 
@@ -31,7 +32,9 @@ def test_the_plot_shows_the_channel_and_the_first_alarm(small_memory_path, toy_s
 
     monkeypatch.setattr(replay_module, 'plot_episode', spy)
     out = tmp_path / 'out'
-    assert replay_module.replay([runs], small_memory_path, out, device='cpu', quiet=True) == 0
+    settings = ReplaySettings(memory=str(small_memory_path), output=str(out), device='cpu',
+                              quiet=True)
+    assert replay_module.replay([runs], settings) == 0
     pipeline = OnlinePipeline.from_memory_file(str(small_memory_path), device='cpu')
     for name in ('visual', 'joint'):
         assert (out / name / 'plot.png').stat().st_size > 10_000

@@ -13,7 +13,7 @@ from fidel_ros.io.bags import Episode, write_episode_bag
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.results import read_manifest
 from fidel_ros.semantic import SemanticFilter, VlmWorker, build_filter
-from fidel_ros.core.settings import (RANGES, SettingError, check_setting, default_threads,
+from fidel_ros.core.settings import (SETTING, SettingError, check_setting, default_threads,
                                      set_threads)
 from replay_helpers import sigterm_replay
 
@@ -120,7 +120,7 @@ def test_an_episode_that_scores_nothing_fails_the_replay(toy_scenarios, small_me
 @pytest.mark.parametrize('option, value', [
     ('--vlm-cooldown', '-1'), ('--vlm-min-consecutive', '0'), ('--vlm-timeout', '0'),
     ('--patch-fraction', '1.0'), ('--debounce', '0'), ('--threads', '0'),
-    ('--vlm-max-tokens', '0'), ('--vlm-cooldown', 'nan'),
+    ('--vlm-max-tokens', '0'), ('--vlm-cooldown', 'nan'), ('--joint-slop-s', '11'),
 ])
 def test_replay_options_are_validated_like_the_node_parameters(option, value, capsys):
     with pytest.raises(SystemExit) as info:
@@ -128,6 +128,12 @@ def test_replay_options_are_validated_like_the_node_parameters(option, value, ca
     assert info.value.code == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last.startswith(f'fidel replay: error: argument {option}: ') and 'must be' in last
+    # the node's message: the same check
+    name = {'--threads': 'torch_threads', '--vlm-max-tokens': 'vlm.max_new_tokens'}.get(
+        option, option.removeprefix('--').replace('vlm-', 'vlm.').replace('-', '_'))
+    with pytest.raises(SettingError) as refused:
+        check_setting(name, value)
+    assert last.endswith(str(refused.value))
 
 
 def test_one_table_of_ranges():
@@ -138,8 +144,8 @@ def test_one_table_of_ranges():
                         ('vlm.min_consecutive', 0), ('vlm.timeout', 0), ('debounce', True)):
         with pytest.raises(SettingError, match=name.replace('.', r'\.')):
             check_setting(name, value)
-    assert RANGES['patch_fraction'].text() == '[0, 1)'
-    assert RANGES['vlm.timeout'].text() == '(0, inf)'
+    assert SETTING['patch_fraction'].range.text() == '[0, 1)'
+    assert SETTING['vlm.timeout'].range.text() == '(0, inf)'
     # the live worker applies the same table
     semantic_filter = build_filter('none')
     with pytest.raises(SettingError):
