@@ -324,10 +324,12 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     from fidel_ros.io.episodes import open_episode
     from fidel_ros.io.results import read_results
     from fidel_ros.tools.replay import replay
+    from fidel_ros.tools.replay_settings import ReplaySettings
     bag, frames, onset = episode
     out = tmp_path / 'replay'
     # the node's joint_slop_s offline too: one pairing rule, one setting
-    assert replay([bag], memory_path, out, device='cpu', quiet=True, joint_slop_s=0.09) == 0
+    assert replay([bag], ReplaySettings(memory=str(memory_path), output=str(out), device='cpu',
+                                        quiet=True, joint_slop_s=0.09)) == 0
     offline = read_results(out / 'scores.csv')
     domain = next_domain_id()
     recorded = list(open_episode(bag))
@@ -412,6 +414,7 @@ def test_live_at_the_recorded_rate_beside_a_busy_process_decides_as_replay(
     from fidel_ros.io.results import read_results
     from fidel_ros.sim.toy import JOINT_NAMES
     from fidel_ros.tools.replay import replay
+    from fidel_ros.tools.replay_settings import ReplaySettings
     from fidel_msgs.msg import FailureEvent
     anomalous_bag = episode[0]
     # The first episode is shorter (1.5 s) than the joint states the node keeps (2 s), so
@@ -474,7 +477,8 @@ def test_live_at_the_recorded_rate_beside_a_busy_process_decides_as_replay(
                 [(f.stamp_ns, f.rgb, f.joints) for f in recorded if f.stamp_ns in live],
                 storage='mcap', joint_names=list(JOINT_NAMES), frame_id='cam')
         out = tmp_path / f'replay_{name}'
-        assert replay([replayed], memory_path, out, device='cpu', quiet=True) == 0
+        assert replay([replayed], ReplaySettings(memory=str(memory_path), output=str(out),
+                                                 device='cpu', quiet=True)) == 0
         offline = read_results(out / 'scores.csv')
         order = np.argsort(offline['stamp_ns'])
         stamps = [int(offline['stamp_ns'][i]) for i in order]
