@@ -211,7 +211,7 @@ def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
         assert bridge.wait_output('failure reset', 10), bridge.output()
         assert len(robot.stops) == 1
         for proc in (monitor, bridge):
-            assert proc.stop(timeout=10) == 0
+            assert proc.stop(timeout=10) == 0, proc.output()
             assert 'Traceback' not in proc.output()
     # That these scores are `fidel replay`'s: test_live_and_replay_make_the_same_decisions,
     # which controls the inputs (half speed, every joint state paired).
@@ -261,7 +261,7 @@ def test_slow_vlm_does_not_delay_scores_and_shutdown_is_clean(memory_path: Path,
             assert wait_for(lambda: robot.diag.get('vlm_in_flight') == 'True', 30), \
                 {k: v for k, v in robot.diag.items() if k.startswith('vlm_')}
             started = time.monotonic()
-            assert monitor.stop(timeout=10) == 0
+            assert monitor.stop(timeout=10) == 0, monitor.output()
             exited_at = time.monotonic()
             print(f'SIGINT to exit with a VLM call in flight: {exited_at - started:.2f} s')
             assert exited_at < reset_at + delay, (started - reset_at, exited_at - started)
@@ -314,7 +314,7 @@ def test_burst_keeps_up_with_the_newest_frame(memory_path: Path, demos_dir: Path
         print(f'burst: received {received}, scored {scored}, dropped {dropped}, '
               f'p50 {diag["latency_p50_s"]} s, p95 {diag["latency_p95_s"]} s, '
               f'rss {early:.0f} -> {late:.0f} MB (pid {os.getpid()})')
-        assert monitor.stop() == 0
+        assert monitor.stop() == 0, monitor.output()
 
 
 def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any,
@@ -356,7 +356,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
         with robot.lock:
             live = {_stamp(msg): msg for _, msg in robot.scores}
             events = [msg for _, msg in robot.events]
-        assert monitor.stop() == 0
+        assert monitor.stop() == 0, monitor.output()
 
     assert sorted(live) == sorted(int(s) for s in offline['stamp_ns'])
     order = np.argsort(offline['stamp_ns'])
@@ -454,7 +454,7 @@ def test_live_at_the_recorded_rate_beside_a_busy_process_decides_as_replay(
                     diag = {k: int(robot.diag[k]) for k in keys}
                 played[name] = scores, events, {k: diag[k] - before[k] for k in keys}
                 before = diag
-            assert monitor.stop() == 0
+            assert monitor.stop() == 0, monitor.output()
     finally:
         busy.kill()
         busy.wait(10)

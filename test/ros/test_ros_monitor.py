@@ -239,7 +239,7 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
 
         response = peer.call(Trigger, '/fidel/reset', Trigger.Request())
         assert response.success and 'episode 1' in response.message
-        assert node.stop(timeout=10) == 0
+        assert node.stop(timeout=10) == 0, node.output()
         assert 'Traceback' not in node.output()
 
 
@@ -290,7 +290,7 @@ def test_lifecycle_configure_fails_cleanly_without_memory(tmp_path: Path) -> Non
         state = peer.call(GetState, '/fidel/get_state', GetState.Request())
         assert state.current_state.label == 'unconfigured' and node.proc.poll() is None
         assert wait_for(lambda: peer.failure and peer.failure[-1] is True, 10)  # stop held
-        assert node.stop(timeout=10) == 0
+        assert node.stop(timeout=10) == 0, node.output()
         assert 'Traceback' not in node.output()
 
 
@@ -333,7 +333,7 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
                         peer.last_diag().get('stop_reason', ''), 5), peer.last_diag()
         assert transition(peer, Transition.TRANSITION_DEACTIVATE)
         assert transition(peer, Transition.TRANSITION_CLEANUP)
-        assert node.stop(timeout=10) == 0
+        assert node.stop(timeout=10) == 0, node.output()
         assert 'Traceback' not in node.output()
 
 
@@ -420,4 +420,4 @@ def test_a_joint_state_after_its_frame_is_paired_on_the_first_frame_of_an_episod
         assert peer.last_diag()['without_joints'] == '0', peer.last_diag()
         assert all(np.isfinite(s.joint_score) for s in peer.scores), \
             [s.joint_score for s in peer.scores]
-        assert node.stop(timeout=10) == 0
+        assert node.stop(timeout=10) == 0, node.output()

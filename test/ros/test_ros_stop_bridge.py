@@ -108,7 +108,7 @@ def test_called_once_per_rising_edge(kind: str, tmp_path: Path) -> None:
         time.sleep(0.8)
         assert peer.n_calls() == 2
         assert bridge.wait_output('robot stop confirmed')
-        assert bridge.stop() == 0
+        assert bridge.stop() == 0, bridge.output()
         assert 'Traceback' not in bridge.output()
 
 
@@ -173,7 +173,7 @@ def test_hanging_service_is_called_once(tmp_path: Path) -> None:
             bridge.output()
         time.sleep(1.0)
         assert peer.n_calls() == 2, bridge.output()
-        assert bridge.stop() == 0
+        assert bridge.stop() == 0, bridge.output()
         assert 'Traceback' not in bridge.output()
 
 
