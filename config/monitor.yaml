@@ -10,6 +10,10 @@
     # cp_fused (CP on visual and joint deviation), cp_space (CP time+space), cp_time,
     # gaussian or global_quantile
     threshold_rule: cp_fused
+    # also decide the other rules on every frame and set their raw anomaly_<rule> flags on
+    # ~/score, to compare them (false: only the active rule is decided, the other flags
+    # stay false)
+    compare_rules: false
     # (runtime) CP-space: fraction of watched patches above their bound that makes a frame
     # anomalous, in [0, 1); -1 keeps the fraction the memory was calibrated with
     patch_fraction: -1.0

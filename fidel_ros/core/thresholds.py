@@ -45,6 +45,19 @@ class FrameDecisions:
 
 
 @dataclass(frozen=True)
+class RuleDecision:
+    """One rule's decision for one frame (Thresholds.decide_rule), and the quantities the
+    monitor reports beside it whatever the rule."""
+
+    rule: str
+    flag: bool  # statistic > threshold (before debouncing)
+    statistic: float  # what the rule compares (see Thresholds._rule_statistic)
+    threshold: float
+    mean: float  # calibrated mean of D_A at memory_step
+    patch_fraction: float  # fraction of watched patches above their bound
+
+
+@dataclass(frozen=True)
 class EpisodeDecisions:
     """FrameDecisions fields as arrays (N,) over the frames of an episode."""
 
@@ -156,46 +169,46 @@ class Thresholds:
     def decide(self, score: float, memory_step: int, heatmap: np.ndarray,
                joint_score: float = math.nan, regress: float = 0.0,
                place_score: float | None = None) -> FrameDecisions:
-        """Decisions of all rules for one frame."""
+        """Decisions of all rules for one frame (to compare them; the monitor decides one
+        rule with decide_rule)."""
+        return self.decide_episode(self._frame(score, memory_step, heatmap, joint_score,
+                                               regress, place_score))[0]
+
+    def decide_rule(self, rule: str, score: float, memory_step: int, heatmap: np.ndarray,
+                    joint_score: float = math.nan, regress: float = 0.0,
+                    place_score: float | None = None) -> RuleDecision:
+        """The decision of one rule for one frame, computed without the other rules; the
+        same values as decide() gives for that rule (the same code computes them)."""
+        rule = _check_rule(rule)
+        frame = self._frame(score, memory_step, heatmap, joint_score, regress, place_score)
+        self._check_episode(frame)
+        z = self._space_deviations(frame)
+        statistic, threshold = self._rule_statistic(rule, frame, z)
+        return RuleDecision(
+            rule=rule, flag=bool(statistic[0] > threshold[0]),
+            statistic=float(statistic[0]), threshold=float(threshold[0]),
+            mean=float(self.time_mean[frame.memory_step][0]),
+            patch_fraction=float(self._patch_fraction(z)[0]))
+
+    def _frame(self, score: float, memory_step: int, heatmap: np.ndarray,
+               joint_score: float, regress: float, place_score: float | None
+               ) -> EpisodeScores:
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
             raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
-        frame = EpisodeScores(np.array([score], dtype=np.float64), np.array([memory_step]),
-                              heatmap[None, :], joint_scores=np.array([joint_score]),
-                              regress=np.array([regress]),
-                              place_scores=None if place_score is None
-                              else np.array([place_score]))
-        return self.decide_episode(frame)[0]
-
-    def rule_score(self, rule: str, decision: FrameDecisions, score: float,
-                   memory_step: int) -> tuple[float, float]:
-        """(statistic, threshold) that ``rule`` compares for one frame: the frame is flagged
-        when the statistic exceeds the threshold. For the conformal rules the statistic is
-        a normalised deviation and the threshold the calibrated band width; the Gaussian
-        and global-quantile baselines compare D_A itself."""
-        rule = _check_rule(rule)
-        if rule == 'cp_time':
-            return decision.time_statistic, self.h_time
-        if rule == 'cp_space':
-            return decision.space_statistic, self.h_space
-        if rule == 'cp_fused':
-            return decision.fused_statistic, self.h_fused
-        if rule == 'gaussian':
-            return float(score), float(self.gaussian_upper[memory_step])
-        return float(score), self.global_threshold
+        return EpisodeScores(np.array([score], dtype=np.float64), np.array([memory_step]),
+                             heatmap[None, :], joint_scores=np.array([joint_score]),
+                             regress=np.array([regress]),
+                             place_scores=None if place_score is None
+                             else np.array([place_score]))
 
     def decide_episode(self, episode: EpisodeScores) -> EpisodeDecisions:
-        """Decisions of all rules for every frame of an episode (as in replay)."""
+        """Decisions of all rules for every frame of an episode (calibration, the study)."""
         self._check_episode(episode)
         t = episode.memory_step
-        time_stat = self._time_statistic(episode)
         z = self._space_deviations(episode)
-        k = self.space_k
-        if len(episode):
-            space_stat = np.partition(z, z.shape[1] - k, axis=1)[:, z.shape[1] - k]
-        else:
-            space_stat = np.zeros(0)
-        above = np.count_nonzero(z > self.h_space, axis=1)
+        time_stat = self._time_statistic(episode)
+        space_stat = self._space_statistic(z)
         fused_stat = self._fused_statistic(episode, time_stat, space_stat)
         return EpisodeDecisions(
             cp_time=time_stat > self.h_time,
@@ -205,11 +218,41 @@ class Thresholds:
             global_quantile=episode.scores > self.global_threshold,
             threshold=self.time_upper[t],
             mean=self.time_mean[t],
-            patch_fraction=above / self.n_watched,
+            patch_fraction=self._patch_fraction(z),
             space_statistic=space_stat,
             time_statistic=time_stat,
             fused_statistic=fused_stat,
         )
+
+    def _rule_statistic(self, rule: str, episode: EpisodeScores, z: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(statistic, threshold) per frame (N,) that ``rule`` compares: a frame is flagged
+        when the statistic exceeds the threshold. For the conformal rules the statistic is a
+        normalised deviation and the threshold the calibrated band width; the Gaussian and
+        global-quantile baselines compare D_A itself. ``z``: _space_deviations(episode)."""
+        n = len(episode)
+        if rule == 'cp_time':
+            return self._time_statistic(episode), np.full(n, self.h_time)
+        if rule == 'cp_space':
+            return self._space_statistic(z), np.full(n, self.h_space)
+        if rule == 'cp_fused':
+            fused = self._fused_statistic(episode, self._time_statistic(episode),
+                                          self._space_statistic(z))
+            return fused, np.full(n, self.h_fused)
+        if rule == 'gaussian':
+            return episode.scores, self.gaussian_upper[episode.memory_step]
+        return episode.scores, np.full(n, self.global_threshold)
+
+    def _space_statistic(self, z: np.ndarray) -> np.ndarray:
+        """The k-th largest normalised patch deviation of each frame."""
+        k = self.space_k
+        if len(z):
+            return np.partition(z, z.shape[1] - k, axis=1)[:, z.shape[1] - k]
+        return np.zeros(0)
+
+    def _patch_fraction(self, z: np.ndarray) -> np.ndarray:
+        """The fraction of watched patches above their bound, per frame."""
+        return np.count_nonzero(z > self.h_space, axis=1) / self.n_watched
 
     def _check_episode(self, episode: EpisodeScores) -> None:
         check_episode(episode, self.steps, self.n_patches)

@@ -1,7 +1,10 @@
 """Per-frame results of a replay: ``scores.csv`` (one row per scored image frame).
 
 The first columns are the stable interface other tools parse; the extra columns after
-them may grow. Booleans are written 0/1, missing values as an empty field.
+them may grow. Booleans are written 0/1, missing values as an empty field. Of the rule
+columns (``anomaly_<rule>``, raw decisions before debouncing) only the active rule's is
+filled unless the replay compared the rules (``fidel replay --compare-rules``): the
+others are empty, not 0.
 
 Nothing is half-written under a final name: a CSV is written as ``<name>.partial`` and
 renamed when it is complete, and a replay output folder holds ``manifest.json`` saying
@@ -45,6 +48,8 @@ RULE_COLUMNS: tuple[str, ...] = (
     'anomaly_cp_time', 'anomaly_cp_space', 'anomaly_cp_fused', 'anomaly_gaussian',
     'anomaly_global_quantile', 'anomaly',
 )
+# The rules' raw flags: empty for the rules a replay did not decide.
+COMPARED_COLUMNS = frozenset(RULE_COLUMNS) - {'anomaly'}
 _INT_COLUMNS = frozenset({'frame', 'stamp_ns', 'memory_step'})
 _BOOL_COLUMNS = frozenset(RULE_COLUMNS + ('failure',))
 _TEXT_COLUMNS = frozenset({'episode', 'vlm_verdict', 'vlm_explanation', 'rule',
@@ -81,7 +86,8 @@ class ResultWriter:
     """Write result rows to a CSV file; use as a context manager.
 
     ``write(row)`` takes a mapping or an object with the columns as attributes; the base
-    columns are required, extras may be absent (written empty), other keys are ignored.
+    columns are required (but for the rules' raw flags, empty for a rule not decided),
+    extras may be absent (written empty), other keys are ignored.
     Rows go to ``<path>.partial``; ``close()`` (and leaving the ``with`` block normally)
     renames it to ``path``. Leaving on an exception (an interrupt) flushes and closes the
     partial file but keeps it under its ``.partial`` name.
@@ -125,7 +131,7 @@ class ResultWriter:
         values = []
         for column in RESULT_COLUMNS:
             value = get(column)
-            if value is None and column in BASE_COLUMNS:
+            if value is None and column in BASE_COLUMNS and column not in COMPARED_COLUMNS:
                 raise ResultsError(f'result row {self.rows} has no value for {column!r}')
             values.append(_format(column, value))
         self._writer.writerow(values)
@@ -419,7 +425,8 @@ def score_fields(result: Any, elapsed_s: float, latency_s: float) -> dict[str, A
     """Fields of fidel_msgs/AnomalyScore (without the header), for rclpy and rosbags alike.
 
     ``result`` is a pipeline FrameResult: its ``score`` and ``threshold`` are what the
-    active rule compares, as in the message and in scores.csv.
+    active rule compares, as in the message and in scores.csv. A rule it did not decide
+    (without compare_rules: every rule but the active one) has its flag false.
     """
     return dict(
         rule=str(result.rule), score=float(result.score), threshold=float(result.threshold),

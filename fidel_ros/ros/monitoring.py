@@ -302,7 +302,8 @@ class Monitoring:
             kwargs['encoder_weights'] = str(p('encoder_weights'))
         pipeline = OnlinePipeline.from_memory_file(
             self.memory_path, search=str(p('search')) or None, device=str(p('device')),
-            threshold_rule=str(p('threshold_rule')), debounce=int(p('debounce')), **kwargs)
+            threshold_rule=str(p('threshold_rule')), debounce=int(p('debounce')),
+            compare_rules=bool(p('compare_rules')), **kwargs)
         self._calibrated_fraction = float(pipeline.patch_fraction)
         if fraction != -1.0:
             pipeline.set_patch_fraction(fraction)

@@ -73,6 +73,10 @@ MONITOR_PARAMETERS: tuple[Parameter, ...] = (
               'Decision rule: cp_fused (CP on visual and joint deviation), cp_space (CP '
               'time+space), cp_time, gaussian, global_quantile.',
               constraints='one of ' + ', '.join(THRESHOLD_RULES)),
+    Parameter('compare_rules', False,
+              'Also decide the other threshold rules on every frame and set their raw flags '
+              'on ~/score (anomaly_<rule>), to compare them; false: only the active rule is '
+              'decided and the other flags stay false.'),
     Parameter('patch_fraction', -1.0,
               'CP-space: fraction of watched patches above their bound that makes a frame '
               'anomalous; -1 keeps the fraction the memory was calibrated with.',

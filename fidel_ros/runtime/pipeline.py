@@ -41,6 +41,10 @@ class FrameResult:
     ``threshold`` what it is compared with: the frame is anomalous when score > threshold
     (before debouncing). ``transport_cost`` is the paper's D_A, the transport cost to the
     memory at the aligned step ``memory_step``, and ``mean`` its calibrated nominal level there.
+
+    ``anomaly_<rule>`` are the rules' raw decisions (not debounced): the active rule's is
+    always set; the other rules are decided only when the pipeline compares them
+    (``compare_rules``), else they are None.
     """
 
     stamp_ns: int
@@ -55,11 +59,11 @@ class FrameResult:
     patch_fraction_threshold: float
     joint_score: float
     anomaly: bool
-    anomaly_cp_time: bool
-    anomaly_cp_space: bool
-    anomaly_cp_fused: bool
-    anomaly_gaussian: bool
-    anomaly_global_quantile: bool
+    anomaly_cp_time: bool | None
+    anomaly_cp_space: bool | None
+    anomaly_cp_fused: bool | None
+    anomaly_gaussian: bool | None
+    anomaly_global_quantile: bool | None
     heatmap: np.ndarray
     latency_s: float
     encode_s: float
@@ -70,11 +74,15 @@ class FrameResult:
 
 
 class OnlinePipeline:
-    """Scores frames of one episode at a time against a memory of demonstrations."""
+    """Scores frames of one episode at a time against a memory of demonstrations.
+
+    Each frame is decided by the active rule (``threshold_rule``) only; ``compare_rules``
+    also decides every other rule, for comparing them (their flags in FrameResult).
+    """
 
     def __init__(self, memory: Memory, encoder: Encoder, search: str | None = None,
                  threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
-                 debounce: int = 1, device: str = 'cpu') -> None:
+                 debounce: int = 1, device: str = 'cpu', compare_rules: bool = False) -> None:
         calibrated = calibrated_search(memory)
         search = search or calibrated
         if search not in SEARCHES:
@@ -96,6 +104,7 @@ class OnlinePipeline:
         self.encoder = encoder
         self.search = search
         self.threshold_rule = threshold_rule
+        self.compare_rules = bool(compare_rules)
         # Frames with joint states and frames without are scored by different alignments
         # (the filter follows the joints, else the image): each has its own calibration.
         self.thresholds, self.thresholds_without_joints = calibration_from_state(
@@ -110,7 +119,8 @@ class OnlinePipeline:
     def from_memory_file(cls, path: str, search: str | None = None, device: str = 'cpu',
                          threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
                          debounce: int = 1, encoder_weights: str | None = None,
-                         mask: str | None = None) -> 'OnlinePipeline':
+                         mask: str | None = None,
+                         compare_rules: bool = False) -> 'OnlinePipeline':
         """Load a memory and the encoder that built it.
 
         A mask is calibrated into the memory (`fidel build-memory --mask`); `mask` here is
@@ -125,7 +135,8 @@ class OnlinePipeline:
                                       weights=encoder_weights,
                                       reduction_state=memory.reduction)
         return cls(memory, encoder, search=search, threshold_rule=threshold_rule,
-                   patch_fraction=patch_fraction, debounce=debounce, device=device)
+                   patch_fraction=patch_fraction, debounce=debounce, device=device,
+                   compare_rules=compare_rules)
 
     @property
     def task(self) -> str:
@@ -190,15 +201,19 @@ class OnlinePipeline:
         frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
                                   elapsed_s=elapsed_s)
         thresholds = self.thresholds_for(joints)
-        decision = thresholds.decide(frame.score, frame.memory_step, frame.heatmap,
-                                     frame.joint_score, frame.regress, frame.place)
-        raw = decision.flag(self.threshold_rule)
-        statistic, threshold = thresholds.rule_score(self.threshold_rule, decision,
-                                                     frame.score, frame.memory_step)
-        anomaly = self.debouncer.update(raw)
+        decision = thresholds.decide_rule(self.threshold_rule, frame.score, frame.memory_step,
+                                          frame.heatmap, frame.joint_score, frame.regress,
+                                          frame.place)
+        flags: dict[str, bool | None] = {rule: None for rule in THRESHOLD_RULES}
+        if self.compare_rules:
+            every = thresholds.decide(frame.score, frame.memory_step, frame.heatmap,
+                                      frame.joint_score, frame.regress, frame.place)
+            flags = {rule: every.flag(rule) for rule in THRESHOLD_RULES}
+        flags[self.threshold_rule] = decision.flag
+        anomaly = self.debouncer.update(decision.flag)
         done = time.perf_counter()
         return FrameResult(
-            stamp_ns=int(stamp_ns), score=statistic, threshold=threshold,
+            stamp_ns=int(stamp_ns), score=decision.statistic, threshold=decision.threshold,
             rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean,
             memory_step=frame.memory_step, progress=frame.progress,
             patch_fraction=decision.patch_fraction,
@@ -206,10 +221,9 @@ class OnlinePipeline:
             joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
             place_score=frame.place,
             anomaly=anomaly,
-            anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
-            anomaly_cp_fused=decision.cp_fused,
-            anomaly_gaussian=decision.gaussian,
-            anomaly_global_quantile=decision.global_quantile,
+            anomaly_cp_time=flags['cp_time'], anomaly_cp_space=flags['cp_space'],
+            anomaly_cp_fused=flags['cp_fused'], anomaly_gaussian=flags['gaussian'],
+            anomaly_global_quantile=flags['global_quantile'],
             heatmap=frame.heatmap.reshape(self.memory.grid),
             latency_s=done - start, encode_s=encoded - start, score_s=done - encoded)
 

@@ -232,6 +232,10 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                         'with; another one is refused)')
     p.add_argument('--threshold-rule', default=DEFAULT_RULE, choices=list(THRESHOLD_RULES),
                    help='rule behind the anomaly column (default: %(default)s)')
+    p.add_argument('--compare-rules', action='store_true',
+                   help='also decide the other threshold rules on every frame and fill their '
+                        'anomaly_<rule> columns, to compare them (default: only the active '
+                        "rule's column is filled)")
     p.add_argument('--patch-fraction', type=arg_type('patch_fraction'), default=None,
                    help='override the calibrated patch fraction, in [0, 1)')
     p.add_argument('--debounce', type=arg_type('debounce'), default=1,
@@ -273,7 +277,8 @@ def _replay_command(args: argparse.Namespace) -> int:
     from fidel_ros.tools.replay import replay
     return replay(
         args.episodes, args.memory, args.output, search=args.search,
-        threshold_rule=args.threshold_rule, patch_fraction=args.patch_fraction,
+        threshold_rule=args.threshold_rule, compare_rules=args.compare_rules,
+        patch_fraction=args.patch_fraction,
         debounce=args.debounce, device=args.device, encoder_weights=args.encoder_weights,
         image_topic=args.image_topic, joint_topic=args.joint_topic, camera=args.camera,
         force_camera=args.force_camera, episode_selection=args.episode_selection,

@@ -4,7 +4,9 @@
   over the thresholds of the precision-recall curve; frames with ``score >= threshold``
   are positive).
 - Each threshold rule column (anomaly_cp_time, anomaly_cp_space, anomaly_gaussian,
-  anomaly_global_quantile, anomaly) against anomaly labels, and the end-to-end
+  anomaly_global_quantile, anomaly) against anomaly labels (the columns of rules the
+  replay did not decide, empty without ``fidel replay --compare-rules``, are left out),
+  and the end-to-end
   ``failure`` column against failure labels: TPR, TNR, balanced accuracy
   (TPR + TNR) / 2 and weighted accuracy beta * TPR + (1 - beta) * TNR, where beta is the
   share of normal (label 0) frames. Weighting TPR by the share of normal frames
@@ -124,13 +126,19 @@ def _section(rows: dict[str, np.ndarray], anomaly: np.ndarray,
         'failure': None,
     }
     for rule in RULE_COLUMNS:
-        if rule in rows:
+        if rule in rows and _decided(rows[rule]):
             section['rules'][rule] = _rule_metrics(_as_flags(rows[rule]), anomaly)
     if failure is None:
         section['failure_reason'] = 'the labels have no failure column'
     else:
         section['failure'] = _rule_metrics(_as_flags(rows['failure']), failure)
     return section
+
+
+def _decided(values: np.ndarray) -> bool:
+    """Whether a rule column holds a decision on every frame (a rule the replay did not
+    decide is empty: read as NaN)."""
+    return not np.isnan(np.asarray(values, dtype=np.float64)).any()
 
 
 def _as_flags(values: np.ndarray) -> np.ndarray:

@@ -305,7 +305,8 @@ def _manifest(memory: str, status: str, entries: dict[str, dict]) -> dict:
 
 def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Path, *,
            search: str | None = None, threshold_rule: str = DEFAULT_RULE,
-           patch_fraction: float | None = None, debounce: int = 1, device: str = 'auto',
+           compare_rules: bool = False, patch_fraction: float | None = None,
+           debounce: int = 1, device: str = 'auto',
            encoder_weights: str | None = None, image_topic: str | None = None,
            joint_topic: str = '/joint_states', camera: str | None = None,
            force_camera: bool = False, episode_selection: str | None = None,
@@ -322,10 +323,13 @@ def replay(episodes: Sequence[str | Path], memory: str | Path, output: str | Pat
     anomaly is a failure. ``jobs`` > 1 scores episodes in that many one-thread processes.
     ``ray_address`` scores the episodes as Ray tasks (fidel_ros.tools.replay_ray): 'local'
     starts an instance of ``jobs`` CPUs (1: all of this machine's), else a cluster's address.
+    ``compare_rules`` decides every threshold rule on every frame (their scores.csv columns;
+    else only the active rule's is filled).
     """
     settings = ReplaySettings(
         memory=str(memory), output=str(output), search=search, threshold_rule=threshold_rule,
-        patch_fraction=patch_fraction, debounce=debounce, device=device,
+        compare_rules=compare_rules, patch_fraction=patch_fraction, debounce=debounce,
+        device=device,
         encoder_weights=encoder_weights, image_topic=image_topic, joint_topic=joint_topic,
         camera=camera, force_camera=force_camera, task=task, labels=labels, video=video,
         bag=bag, vlm_baseline=vlm_baseline, vlm=dict(vlm or {}), quiet=quiet)
@@ -369,7 +373,8 @@ class _Runner:
                 settings.memory, search=settings.search, device=settings.device,
                 threshold_rule=settings.threshold_rule,
                 patch_fraction=settings.patch_fraction, debounce=settings.debounce,
-                encoder_weights=settings.encoder_weights)
+                encoder_weights=settings.encoder_weights,
+                compare_rules=settings.compare_rules)
         except BaseException:
             self.filter.close()
             raise

@@ -18,6 +18,7 @@ class ReplaySettings:
     output: str
     search: str | None = None
     threshold_rule: str = DEFAULT_RULE
+    compare_rules: bool = False
     patch_fraction: float | None = None
     debounce: int = 1
     device: str = 'auto'

@@ -20,7 +20,8 @@ from ros_helpers import REPO
 
 # node parameter -> the `fidel replay` option's dest, for every setting both have
 REPLAY_OPTIONS = {
-    'device': 'device', 'threshold_rule': 'threshold_rule', 'search': 'search',
+    'device': 'device', 'threshold_rule': 'threshold_rule', 'compare_rules': 'compare_rules',
+    'search': 'search',
     'debounce': 'debounce', 'patch_fraction': 'patch_fraction',
     'encoder_weights': 'encoder_weights', 'task_description': 'task',
     'vlm.backend': 'vlm', 'vlm.url': 'vlm_url', 'vlm.model': 'vlm_model',
