@@ -51,8 +51,9 @@ from tqdm import tqdm
 
 from fidel_ros.errors import FidelError
 from fidel_ros.tools.build import cross_fit, encode_episode, EncodedEpisode, MIN_DEMONSTRATIONS
-from fidel_ros.core.choices import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE,
-                                    DEFAULT_SEARCH, SEARCHES, THRESHOLD_RULES)
+from fidel_ros.core.choices import (COMPARISON_SEARCHES, DEFAULT_IMAGE_TOPIC,
+                                    DEFAULT_JOINT_TOPIC, DEFAULT_RULE, DEFAULT_SEARCH, SEARCHES,
+                                    THRESHOLD_RULES)
 from fidel_ros.core.conformal import EpisodeScores, min_calibration_size
 from fidel_ros.core.thresholds import Thresholds
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
@@ -70,6 +71,8 @@ from benchmarks.delays import (CHANNEL_TITLES, detection_delay, first_alarm, for
                                fused_channels, leading_channel, share, summarize_delays)
 
 WARPS = ('1x', '2x', '0.5x', 'pause')
+# The monitor's search and those the study compares it with.
+STUDY_SEARCHES = SEARCHES + COMPARISON_SEARCHES
 METHODS = ('fidel_fused', 'fidel_filter', 'fidel_tracked', 'fidel_full', 'patchcore',
            'padim_length', 'padim_pace')
 # fidel_fused scores a frame by the cp_fused statistic (the default rule) of the filter; the
@@ -244,7 +247,7 @@ class Study:
     def __init__(self, scene_dir: str | Path, encoder: Encoder, alpha: float | None = None,
                  patch_fraction: float = 0.05, seed: int = 0, bank_size: int = 16384,
                  warps: Sequence[str] = WARPS, progress: bool = True,
-                 searches: Sequence[str] = SEARCHES, delta: float | None = None) -> None:
+                 searches: Sequence[str] = STUDY_SEARCHES, delta: float | None = None) -> None:
         self.scene_dir = Path(scene_dir)
         self.delta = delta
         self.encoder = CachingEncoder(encoder)
@@ -252,10 +255,10 @@ class Study:
         self.seed = seed
         self.bank_size = bank_size
         self.warps = tuple(warps)
-        if 'filter' not in searches or set(searches) - set(SEARCHES):
-            raise StudyError(f'searches must include filter and be among {SEARCHES}; got '
-                             f'{list(searches)}')
-        self.searches = tuple(s for s in SEARCHES if s in searches)
+        if 'filter' not in searches or set(searches) - set(STUDY_SEARCHES):
+            raise StudyError(f'searches must include filter and be among {STUDY_SEARCHES}; '
+                             f'got {list(searches)}')
+        self.searches = tuple(s for s in STUDY_SEARCHES if s in searches)
         self.methods = tuple(m for m in METHODS if not m.startswith('fidel_')
                              or m == 'fidel_fused' or m[len('fidel_'):] in self.searches)
         for warp in self.warps:
@@ -647,7 +650,7 @@ def format_report(title: str, report: dict[str, Any]) -> str:
              f'Test episodes: {episodes}.',
              f"Time: {', '.join(f'{k} {v}' for k, v in report['timing'].items())}.", '']
     method_keys = report.get('methods', METHODS)
-    searches = report.get('searches', SEARCHES)
+    searches = report.get('searches', STUDY_SEARCHES)
     methods = [METHOD_TITLES[m] for m in method_keys]
     for warp, groups in report['frame_metrics'].items():
         lines += [f'Frame AUROC / F1@opt, warp {warp}:', '']
@@ -707,7 +710,7 @@ def plan_counts(nominal: int | None, speed_tests: int | None, per_kind: int | No
 def run_scenarios(out: Path, scenes: Sequence[str], n_demos: int, n_tests: int, size: int,
                   seed: int, toy_demos: int, toy_tests: int, encoder_name: str,
                   bank_size: int, progress: bool = True,
-                  searches: Sequence[str] = SEARCHES, *,
+                  searches: Sequence[str] = STUDY_SEARCHES, *,
                   metaworld_counts: dict[str, int] | None = None,
                   toy_counts: dict[str, int] | None = None,
                   metaworld_dir: Path | None = None, toy_dir: Path | None = None,
@@ -831,7 +834,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--threads', type=int, default=1,
                         help='torch threads (default 1: on a shared, busy CPU two threads '
                              'ran the encoder several times slower than one)')
-    parser.add_argument('--searches', nargs='+', default=list(SEARCHES), choices=SEARCHES,
+    parser.add_argument('--searches', nargs='+', default=list(STUDY_SEARCHES),
+                        choices=STUDY_SEARCHES,
                         help='FIDeL searches to compare (filter is always needed; full costs '
                              'most of the run time)')
     parser.add_argument('--warps', nargs='+', default=list(WARPS), choices=WARPS,

@@ -3,9 +3,15 @@
 This module imports nothing, so the CLI can build its parser without loading torch.
 """
 
-# Temporal alignment of a query frame to the memory steps (fidel_ros.core.scoring).
-SEARCHES = ('filter', 'tracked', 'full')
+# Temporal alignment of a query frame to the memory steps (fidel_ros.core.scoring): the
+# searches a memory is calibrated with by `fidel build-memory` and that replay and the
+# monitor run.
+SEARCHES = ('filter',)
 DEFAULT_SEARCH = 'filter'
+# The searches the filter is compared with, by the study (benchmarks/scenarios.py
+# --searches) and `fidel bench`: the scorer implements them, the monitor refuses a memory
+# calibrated with one.
+COMPARISON_SEARCHES = ('tracked', 'full')
 # How the demonstrations are aligned onto the memory steps (fidel_ros.tools.build).
 ALIGNMENTS = ('dtw', 'progress')
 DEFAULT_ALIGNMENT = 'dtw'

@@ -2,7 +2,9 @@
 
 For a query frame's patch features q (P, F): the ground cost C_t to every memory step t, the
 entropic transport cost W_t, the score D_A = W_{memory_step} and the heatmap
-H[p*] = min_p C_{memory_step}[p, p*]. Three ways to choose memory_step:
+H[p*] = min_p C_{memory_step}[p, p*]. Three ways to choose memory_step: the monitor's
+``filter``, and the ``full`` and ``tracked`` searches it is compared with
+(``COMPARISON_SEARCHES``: the study and `fidel bench` only):
 
 - ``full``: the paper's argmin over all T steps. Steps whose lower bound (``lower_bounds``)
   already exceeds the best cost found cannot be the argmin and are skipped (``prune``), so the
@@ -12,7 +14,7 @@ H[p*] = min_p C_{memory_step}[p, p*]. Three ways to choose memory_step:
   a softmin of the cheap visual lower bound over a beam of likely steps); the frame is
   scored by transport at the filter's most likely step only. Elapsed time comes from the
   frame stamps, so dropped frames and another camera rate are the same model.
-- ``tracked``: a temporally consistent alignment by a window ratchet (kept for comparison). After
+- ``tracked``: a temporally consistent alignment by a window ratchet. After
   a reset the first frame is acquired by a full search; each later frame evaluates only the steps
   from ``back_steps`` behind the previous memory_step to ``window`` ahead of it (further when the
   estimated pace is faster, and as many times further as frames were dropped since the last
@@ -40,7 +42,7 @@ import torch
 
 from fidel_ros.errors import CoreError
 from fidel_ros.core.alignment import FilterSettings, joint_log_likelihood, PhaseFilter
-from fidel_ros.core.choices import DEFAULT_SEARCH, SEARCHES
+from fidel_ros.core.choices import COMPARISON_SEARCHES, DEFAULT_SEARCH, SEARCHES
 from fidel_ros.core.transport import PreparedMemory, relative_epsilon, sinkhorn
 
 # Scorer settings stored in the memory at build time and used live (the thresholds were
@@ -124,8 +126,9 @@ class Scorer:
                  warm_start: bool = True, prune: bool = True,
                  chunk: int = 8, filter_settings: FilterSettings | None = None,
                  device: str | torch.device = 'cpu') -> None:
-        if search not in SEARCHES:
-            raise ScoringError(f'search must be one of {SEARCHES}; got {search!r}')
+        if search not in SEARCHES + COMPARISON_SEARCHES:
+            raise ScoringError(f'search must be one of {SEARCHES + COMPARISON_SEARCHES}; '
+                               f'got {search!r}')
         if epsilon is not None and not epsilon > 0:
             raise ScoringError(f'epsilon must be positive (or None for relative); got {epsilon}')
         for name, value in (('epsilon_rel', epsilon_rel), ('max_iter', max_iter),
@@ -540,8 +543,10 @@ def scorer_for(memory: Any, search: str | None = None,
     so the thresholds apply to exactly the scores they were calibrated on.
     """
     metadata = getattr(memory, 'metadata', None) or {}
-    calibrated = str(metadata.get('search', 'tracked'))
-    search = search or calibrated
+    if not search and 'search' not in metadata:
+        raise ScoringError('the memory does not say which search it was calibrated with; '
+                           'rebuild it with fidel build-memory')
+    search = search or str(metadata['search'])
     stored = dict(metadata.get('scorer') or {})
     unknown = sorted(set(stored) - set(STORED_SETTINGS))
     try:

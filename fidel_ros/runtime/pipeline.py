@@ -19,7 +19,7 @@ from fidel_ros.core.device import resolve_device
 from fidel_ros.core.backbones import encoder_from_config
 from fidel_ros.core.encoders import check_compatible, Encoder
 from fidel_ros.core.memory import Memory
-from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
+from fidel_ros.core.choices import COMPARISON_SEARCHES, DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.scoring import scorer_for
 from fidel_ros.core.memory_file import load_memory
 from fidel_ros.core.threshold_state import calibration_from_state
@@ -91,8 +91,8 @@ class OnlinePipeline:
             raise PipelineError(
                 f'the memory was calibrated with search {calibrated!r}, not {search!r}: scores '
                 'of another search are not exchangeable with the calibration episodes, so the '
-                f'thresholds would not hold; rebuild it with `fidel build-memory --search '
-                f'{search}` or leave the search unset')
+                'thresholds would not hold; rebuild it with `fidel build-memory` or leave the '
+                'search unset')
         if threshold_rule not in THRESHOLD_RULES:
             raise PipelineError(
                 f'unknown threshold rule {threshold_rule!r}: use one of {THRESHOLD_RULES}')
@@ -248,8 +248,17 @@ class OnlinePipeline:
 
 
 def calibrated_search(memory: Memory) -> str:
-    """The alignment the memory's thresholds were calibrated with."""
-    return str(memory.metadata.get('search', 'tracked'))
+    """The alignment the memory's thresholds were calibrated with, one the monitor runs."""
+    search = memory.metadata.get('search')
+    if search is None:
+        raise PipelineError('the memory does not say which search it was calibrated with; '
+                            'rebuild it with `fidel build-memory`')
+    if search in COMPARISON_SEARCHES:
+        raise PipelineError(
+            f'the memory was calibrated with the {search!r} search, which only the study '
+            'compares with the filter (benchmarks/scenarios.py --searches); the monitor '
+            'and replay run the filter: rebuild the memory with `fidel build-memory`')
+    return str(search)
 
 
 def check_mask_matches(memory: Memory, mask_path: str) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from fidel_ros.tools.bench_core import bench_detector, bench_reference_emd, matmul_gflops
-from fidel_ros.core.choices import SEARCHES
+from fidel_ros.core.choices import COMPARISON_SEARCHES, SEARCHES
 from fidel_ros.core.device import resolve_device
 from fidel_ros.core.backbones import (build_encoder, DEFAULT_ENCODER, _dinov2_encoder,
                                       _resnet_encoder)
@@ -71,7 +71,8 @@ def bench_encoder(name: str, device: str, n_frames: int, batch: int = 1,
 
 
 def bench(*, steps: Sequence[int] = (100, 300), patches: Sequence[int] = (196,),
-          features: Sequence[int] = (128,), searches: Sequence[str] = SEARCHES,
+          features: Sequence[int] = (128,),
+          searches: Sequence[str] = SEARCHES + COMPARISON_SEARCHES,
           frames: int = 20, encoders: Sequence[str] = (DEFAULT_ENCODER,),
           runtimes: Sequence[str] = ('auto',), random_weights: bool = False,
           reference: bool = False, device: str = 'cpu',

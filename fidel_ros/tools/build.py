@@ -255,7 +255,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               mask_path: str | None, seed: int, task: str,
                               image_topic: str = DEFAULT_IMAGE_TOPIC,
                               joint_topic: str = DEFAULT_JOINT_TOPIC, camera: str | None = None,
-                              pca_dims: int | None = None, search: str = DEFAULT_SEARCH,
+                              pca_dims: int | None = None,
                               alignment: str = DEFAULT_ALIGNMENT,
                               filter_settings: FilterSettings | None = None,
                               folds: int = DEFAULT_FOLDS, delta: float | None = None,
@@ -292,7 +292,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     memory, summary = calibrated_memory(
         encoded, encoder.config, encoder.grid, steps=steps, alpha=alpha,
         patch_fraction=patch_fraction, mask=mask, seed=seed, pca_dims=pca_dims,
-        search=search, alignment=alignment, filter_settings=filter_settings, folds=folds,
+        alignment=alignment, filter_settings=filter_settings, folds=folds,
         delta=delta, reference_frames=reference_frames, device=str(encoder.device),
         progress=progress)
     memory.metadata.update({
@@ -483,8 +483,8 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                  encoder_weights: str | None = None, steps: int | None = None,
                  alpha: float = 0.1, patch_fraction: float = 0.05, mask: str | None = None,
                  seed: int = 0, task: str | None = None, domain: str | None = None,
-                 search: str = DEFAULT_SEARCH, alignment: str = DEFAULT_ALIGNMENT,
-                 pca: int | None = None, device: str = 'auto', force: bool = False,
+                 alignment: str = DEFAULT_ALIGNMENT, pca: int | None = None,
+                 device: str = 'auto', force: bool = False,
                  folds: int = DEFAULT_FOLDS, delta: float | None = None,
                  progress: bool = True) -> BuildReport:
     """`fidel build-memory`: encode the demonstrations, build and calibrate a memory, and
@@ -521,7 +521,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
     memory, summary = build_memory_from_sources(
         sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
         mask_path=mask, seed=seed, task=task, image_topic=image_topic,
-        joint_topic=joint_topic, camera=camera, pca_dims=pca, search=search,
-        alignment=alignment, folds=folds, delta=delta, progress=progress)
+        joint_topic=joint_topic, camera=camera, pca_dims=pca, alignment=alignment,
+        folds=folds, delta=delta, progress=progress)
     save_memory(memory, output)
     return BuildReport(Path(output), memory, summary)

@@ -22,8 +22,8 @@ import sys
 from typing import Any, Callable
 
 from fidel_ros import __version__
-from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
-                                    DEFAULT_JOINT_TOPIC, DEFAULT_RULE, DEFAULT_SEARCH,
+from fidel_ros.core.choices import (ALIGNMENTS, COMPARISON_SEARCHES, DEFAULT_ALIGNMENT,
+                                    DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE,
                                     SEARCHES, THRESHOLD_RULES)
 from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
 from fidel_ros.core.settings import check_setting, RANGES, set_threads, SettingError
@@ -160,9 +160,6 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         'frame, that brings compressed and raw frames into one domain: '
                         'blur:SIGMA or jpeg:QUALITY (see docs/benchmarks.md, "Compressed '
                         'video against raw frames"; default: none)')
-    p.add_argument('--search', choices=list(SEARCHES), default=DEFAULT_SEARCH,
-                   help='temporal alignment the thresholds are calibrated for (default: '
-                        '%(default)s); the monitor and replay then use it')
     p.add_argument('--alignment', choices=list(ALIGNMENTS), default=DEFAULT_ALIGNMENT,
                    help='how demonstrations are aligned onto the memory steps: dtw to the '
                         'medoid demonstration (on joint states when present) or uniform '
@@ -198,7 +195,7 @@ def _run_build_memory(args: argparse.Namespace) -> int:
         state_key=args.state_key, encoder=args.encoder, encoder_weights=args.encoder_weights,
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
         mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
-        search=args.search, alignment=args.alignment, pca=args.pca, device=args.device,
+        alignment=args.alignment, pca=args.pca, device=args.device,
         force=args.force, folds=args.folds, delta=args.delta, progress=not args.quiet)
     print(report.text())
     return 0
@@ -320,12 +317,15 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         'bench', help='per-stage latency and throughput at given sizes',
         description='Measure encoder, cost and Sinkhorn latency per frame on this machine, '
-                    'for the full and tracked alignments, and the published reference '
-                    '(exact EMD in a Python loop over memory steps).')
+                    'for the filter and the full and tracked searches, and the published '
+                    'reference (exact EMD in a Python loop over memory steps).')
     p.add_argument('--steps', type=int, nargs='+', default=[100, 300], help='memory steps T')
     p.add_argument('--patches', type=int, nargs='+', default=[196], help='patches P')
     p.add_argument('--features', type=int, nargs='+', default=[128], help='feature dims F')
-    p.add_argument('--search', nargs='+', default=list(SEARCHES), choices=list(SEARCHES))
+    p.add_argument('--search', nargs='+', default=list(SEARCHES + COMPARISON_SEARCHES),
+                   choices=list(SEARCHES + COMPARISON_SEARCHES),
+                   help='alignment searches to time: the monitor\'s filter and the searches '
+                        'it is compared with (default: all)')
     p.add_argument('--frames', type=int, default=20, help='frames timed per setting')
     p.add_argument('--encoder', nargs='*', default=['efficientnet-lite0'],
                    help='encoders to time (none: skip)')

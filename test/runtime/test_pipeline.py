@@ -1,6 +1,6 @@
 """The online pipeline decides the active rule only; comparing the rules changes nothing else."""
 
-from dataclasses import fields
+from dataclasses import fields, replace
 import math
 from pathlib import Path
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from fidel_ros.core.choices import THRESHOLD_RULES
-from fidel_ros.runtime.pipeline import FrameResult, OnlinePipeline
+from fidel_ros.runtime.pipeline import FrameResult, OnlinePipeline, PipelineError
+from fidel_ros.tools.cli import build_parser
 from ros_helpers import anomalous_episode
 
 PERIOD_NS = 100_000_000
@@ -92,3 +93,27 @@ def test_the_active_rule_alone_decides_as_all_rules_decided_together(loaded, epi
         assert (result.mean, result.patch_fraction) == (every.mean, every.patch_fraction)
         flags.append(every.flag(rule))
     assert [r.anomaly for r in results] == flags  # debounce 1: the raw decision
+
+
+@pytest.mark.parametrize('search, refusal', [('tracked', 'only the study compares'),
+                                             ('full', 'only the study compares'),
+                                             (None, 'does not say which search')])
+def test_a_memory_calibrated_with_a_comparison_search_or_none_is_refused(
+        loaded, search, refusal):
+    metadata = {k: v for k, v in loaded.memory.metadata.items() if k != 'search'}
+    if search is not None:
+        metadata['search'] = search
+    memory = replace(loaded.memory, metadata=metadata)
+    with pytest.raises(PipelineError, match=refusal):
+        OnlinePipeline(memory, loaded.encoder)
+    assert loaded.memory.metadata['search'] == 'filter'  # what build-memory calibrates
+
+
+@pytest.mark.parametrize('command', [['build-memory', 'demos', '-o', 'm', '--search', 'filter'],
+                                     ['replay', 'e', '--memory', 'm', '-o', 'o', '--search',
+                                      'tracked']])
+def test_the_cli_offers_no_comparison_search_to_build_or_replay_with(command, capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(command)
+    error = capsys.readouterr().err
+    assert 'unrecognized arguments: --search' in error or "invalid choice: 'tracked'" in error
