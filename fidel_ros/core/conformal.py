@@ -51,8 +51,8 @@ class EpisodeScores:
             raise ScoreError(f'{label}: scores must have shape (N,), got {scores.shape}')
         memory_step = np.asarray(self.memory_step)
         if memory_step.shape != scores.shape:
-            raise ScoreError(f'{label}: memory_step must have shape {scores.shape} like the scores, '
-                             f'got {memory_step.shape}')
+            raise ScoreError(f'{label}: memory_step must have shape {scores.shape} like the '
+                             f'scores, got {memory_step.shape}')
         if not np.issubdtype(memory_step.dtype, np.integer):
             t_float = memory_step.astype(np.float64)
             if not np.all(np.isfinite(t_float)) or np.any(t_float != np.round(t_float)):

@@ -26,7 +26,8 @@ DEFAULT_Z_MAX = 6.0
 
 
 def deviation(heatmap: np.ndarray, thresholds: Thresholds, memory_step: int) -> np.ndarray:
-    """Each patch's calibrated deviation, shape (P,): its cost against its level at ``memory_step``."""
+    """Each patch's calibrated deviation, shape (P,): its cost against its level at
+    ``memory_step``."""
     values = np.asarray(heatmap, dtype=np.float64).reshape(-1)
     if values.size != thresholds.n_patches:
         raise ValueError(f'heatmap has {values.size} patches, the calibration '

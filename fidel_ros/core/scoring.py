@@ -22,9 +22,9 @@ H[p*] = min_p C_{memory_step}[p, p*]. Three ways to choose memory_step: the moni
   which keeps the speed invariance of the min over steps while a frame that looks like an
   *earlier* time of the task (an object put back where it started) no longer matches that earlier
   time. Loss of track: when the tracked cost exceeds ``lost_ratio`` times its running level, the
-  search is widened to every step ahead of the previous memory_step (the robot may have moved faster
-  than the window allows) and the better match is kept. It is never widened backwards: a scene
-  that returns to an earlier-looking state is exactly what this strategy must report.
+  search is widened to every step ahead of the previous memory_step (the robot may have moved
+  faster than the window allows) and the better match is kept. It is never widened backwards: a
+  scene that returns to an earlier-looking state is exactly what this strategy must report.
 
 Epsilon: unless an absolute ``epsilon`` is given, each frame uses ``epsilon_rel`` times the
 median nearest-neighbour cost of its best step by lower bound (``relative_epsilon``). All steps

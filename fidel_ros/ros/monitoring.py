@@ -554,7 +554,8 @@ class Monitoring:
             with self._lock:
                 self._counters.last_error = f'VLM: {verdict.error}'
         self._outputs['events'].publish(conv.event_msg(
-            request.context, verdict.verdict, verdict.ok, request.score or 0.0, request.memory_step,
+            request.context, verdict.verdict, verdict.ok, request.score or 0.0,
+            request.memory_step,
             verdict.explanation, verdict.backend, verdict.error, verdict.latency_s,
             request.current_rgb, request.reference_rgb, request.heatmap_rgb,
             difference=verdict.difference))

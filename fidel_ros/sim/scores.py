@@ -122,5 +122,6 @@ def sample_episode(task: SyntheticTask, rng: np.random.Generator,
     # fused rule's second channel).
     spread = 1.0 + 0.5 * np.sin(np.pi * scored.memory_step / max(task.steps - 1, 1))
     scored.joint_scores = np.sqrt(np.mean(rng.normal(size=(n, 7)) ** 2, axis=1)) * spread
-    scored.regress = (np.maximum.accumulate(scored.memory_step) - scored.memory_step).astype(np.float64)
+    furthest = np.maximum.accumulate(scored.memory_step)
+    scored.regress = (furthest - scored.memory_step).astype(np.float64)
     return scored

@@ -150,13 +150,14 @@ def alarm_frame(index: int, rgb: np.ndarray, heatmap: np.ndarray, memory_step: i
                 thresholds: Any, memory: Any) -> AlarmFrame:
     """The first alarm's images: the frame, its calibrated heatmap overlay (the one the node
     publishes, fidel_ros.core.heatmap) and ``memory.reference_frame(memory_step)``."""
-    overlay = calibrated_overlay(rgb, np.asarray(heatmap).reshape(-1), thresholds, int(memory_step),
-                                 memory.grid)
+    overlay = calibrated_overlay(rgb, np.asarray(heatmap).reshape(-1), thresholds,
+                                 int(memory_step), memory.grid)
     try:
         reference = memory.reference_frame(int(memory_step))
     except (ValueError, IndexError):  # a memory without reference frames
         reference = None
-    return AlarmFrame(int(index), int(memory_step), str(channel), check_rgb(rgb), overlay, reference)
+    return AlarmFrame(int(index), int(memory_step), str(channel), check_rgb(rgb), overlay,
+                      reference)
 
 
 @dataclass(frozen=True)

@@ -159,8 +159,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
                     first_alarm.append(alarm_frame(frame.index, frame.rgb, result.heatmap,
-                                                   result.memory_step, channel, pipeline.thresholds,
-                                                   pipeline.memory))
+                                                   result.memory_step, channel,
+                                                   pipeline.thresholds, pipeline.memory))
                 if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
                 overlay = decision.overlay

@@ -127,7 +127,8 @@ def test_calibration_statistics(task_and_calib):
     assert th.time_mean[step] == pytest.approx(scores[t == step].mean())
     assert th.time_rho[step] == pytest.approx(scores[t == step].std())
     # h is the conformal quantile of the E_B sup-over-time statistics.
-    sup = [np.max((e.scores - th.time_mean[e.memory_step]) / th.time_rho[e.memory_step]) for e in b]
+    sup = [np.max((e.scores - th.time_mean[e.memory_step]) / th.time_rho[e.memory_step])
+           for e in b]
     assert th.h_time == conformal_quantile(np.array(sup), 0.1)
     # Baselines use E_A too.
     assert th.global_threshold == pytest.approx(np.quantile(scores, 0.9))
