@@ -14,8 +14,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.errors import DataError
-from fidel_ros.io.images import (ImageDecodeError, check_rgb, image_msg_to_rgb,
-                                 message_kind, rgb_to_image_fields, rgb_to_jpeg)
+from fidel_ros.core.images import check_rgb, ImageDecodeError, rgb_to_jpeg
+from fidel_ros.io.images import image_msg_to_rgb, message_kind, rgb_to_image_fields
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'

@@ -21,10 +21,8 @@ import cv2
 import numpy as np
 from PIL import Image as PILImage
 
-# the frame check, the JPEG/PNG codec and their error are the core's (re-exported)
-from fidel_ros.core.images import (_gray_to_rgb, _scale_to_u8, check_rgb,  # noqa: F401
-                                   compressed_to_rgb, ImageDecodeError, rgb_to_jpeg,
-                                   rgb_to_png)
+from fidel_ros.core.images import (_gray_to_rgb, _scale_to_u8, check_rgb, compressed_to_rgb,
+                                   ImageDecodeError)
 
 
 # encoding -> (channels, numpy dtype of one channel)

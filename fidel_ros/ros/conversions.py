@@ -10,12 +10,11 @@ import numpy as np
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 
-from fidel_ros.io.images import image_msg_to_rgb, rgb_to_image_fields, rgb_to_jpeg
-from fidel_ros.io.results import score_fields  # noqa: F401 (the fields, shared with bags)
+from fidel_ros.core.images import rgb_to_jpeg
+from fidel_ros.io.images import rgb_to_image_fields
 
-__all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'image_msg_to_rgb',
-           'joint_positions', 'score_fields', 'score_msg',
-           'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
+__all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'joint_positions',
+           'score_msg', 'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
 
 # FailureEvent.VERDICT_* values
 VERDICT_CODES = {'failure': 1, 'benign': 2}

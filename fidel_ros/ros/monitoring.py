@@ -25,8 +25,9 @@ from std_srvs.srv import Trigger
 
 from fidel_ros.core.heatmap import calibrated_overlay
 from fidel_ros.core.settings import RANGES, set_threads
-from fidel_ros.io.images import (ImageDecodeError, kind_refusal, message_kind,
-                                 SUPPORTED_ENCODINGS)
+from fidel_ros.core.images import ImageDecodeError
+from fidel_ros.io.images import image_msg_to_rgb, kind_refusal, message_kind, SUPPORTED_ENCODINGS
+from fidel_ros.io.results import score_fields
 from fidel_ros.io.storage import live_input_notes, memory_frame_kind
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.monitor_diagnostics import (Counters, diagnostic_level, diagnostic_values,
@@ -467,7 +468,7 @@ class Monitoring:
             self._skip('encoding', refusal)
             return
         try:
-            rgb = conv.image_msg_to_rgb(msg)
+            rgb = image_msg_to_rgb(msg)
         except ImageDecodeError as exc:
             self._skip(skip_kind(msg), str(exc))
             return
@@ -507,7 +508,7 @@ class Monitoring:
             heatmap_on = self._heatmap_enabled and n_frame % self._heatmap_every == 0
         header = msg.header
         latency = time.monotonic() - received_at
-        fields = conv.score_fields(result, seconds if math.isfinite(seconds) else 0.0, latency)
+        fields = score_fields(result, seconds if math.isfinite(seconds) else 0.0, latency)
         self._outputs['score'].publish(conv.score_msg(header, fields))
         self._outputs['anomaly'].publish(Bool(data=bool(result.anomaly)))
         with self._lock:

@@ -12,7 +12,7 @@ import urllib.parse
 
 import httpx
 
-from ..io.images import rgb_to_jpeg
+from ..core.images import rgb_to_jpeg
 from .backend import (BackendError, BackendHTTPError, BackendTimeout, DEFAULT_MODEL,
                       DEFAULT_URL, VlmConfigError)
 from .prompt import Prompt

@@ -13,9 +13,8 @@ from typing import Any
 import numpy as np
 from PIL import Image as PILImage, ImageDraw, ImageFont
 
-from fidel_ros.io.images import check_rgb
 from fidel_ros.core.heatmap import calibrated_overlay
-from fidel_ros.core.heatmap import overlay_values as overlay_heatmap  # noqa: F401 (re-exported)
+from fidel_ros.core.images import check_rgb
 
 # What each threshold rule compares with its threshold (the result's score; see
 # Thresholds.rule_score): the legend of the per-episode plot names it.

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fidel_ros.core.calibration import calibrate
 from fidel_ros.core.conformal import EpisodeScores
-from fidel_ros.core.heatmap import calibrated_overlay, deviation, z_max
+from fidel_ros.core.heatmap import calibrated_overlay, deviation, overlay_values, z_max
 
 GRID = (3, 4)
 STEPS = 4
@@ -54,3 +55,22 @@ def test_masked_patches_are_grey() -> None:
     out = calibrated_overlay(rgb, hot, th, 1, GRID)
     np.testing.assert_array_equal(out[-2, -2], [50, 50, 50])  # unwatched: grey, not hot
     assert tuple(out[1, 1]) != (50, 50, 50)
+
+
+def test_overlay_values_colours_hot_patches() -> None:
+    rgb = np.full((40, 60, 3), 128, np.uint8)
+    heat = np.zeros((2, 3), np.float32)
+    heat[1, 2] = 5.0
+    out = overlay_values(rgb, heat, alpha=0.5)
+    assert out.shape == rgb.shape and out.dtype == np.uint8
+    cold, hot = out[2, 2].astype(int), out[37, 57].astype(int)
+    assert hot.sum() > cold.sum() + 150  # inferno: black at 0, pale yellow at 1
+    # flat (P,) heatmaps need the grid; fixed bounds clip
+    same = overlay_values(rgb, heat.reshape(-1), grid=(2, 3), alpha=0.5)
+    np.testing.assert_array_equal(same, out)
+    clipped = overlay_values(rgb, heat, vmin=0.0, vmax=1000.0, alpha=0.5)
+    assert np.abs(clipped[37, 57].astype(int) - cold).max() <= 2
+    masked = overlay_values(rgb, heat, mask=np.array([1, 1, 1, 1, 1, 0], bool), alpha=0.5)
+    np.testing.assert_array_equal(masked[37, 57], [64, 64, 64])
+    with pytest.raises(ValueError, match='grid'):
+        overlay_values(rgb, heat.reshape(-1))

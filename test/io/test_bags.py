@@ -13,7 +13,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from fidel_ros.io.bags import (BagError, EpisodeNotFoundError, iter_raw_messages, typestore,
                                write_episode_bag)
 from fidel_ros.io.episodes import find_episodes, open_episode
-from fidel_ros.io.images import compressed_to_rgb, rgb_to_jpeg
+from fidel_ros.core.images import compressed_to_rgb, rgb_to_jpeg
 
 TS = typestore()
 Image = TS.types['sensor_msgs/msg/Image']

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image as PILImage
 
-from fidel_ros.io.images import (ImageDecodeError, image_msg_to_rgb, rgb_to_image_fields,
-                                 rgb_to_jpeg, rgb_to_png)
+from fidel_ros.core.images import ImageDecodeError, rgb_to_jpeg, rgb_to_png
+from fidel_ros.io.images import image_msg_to_rgb, rgb_to_image_fields
 from fidel_ros.io.storage import jpeg_quality
 
 RNG = np.random.default_rng(3)
@@ -236,7 +236,7 @@ def test_the_memory_frame_kind_from_its_storage_or_its_reference_frames() -> Non
             self.reference_frames = [rgb_to_jpeg(r, 90) for r in refs]
 
         def reference_frame(self, t: int) -> np.ndarray:
-            from fidel_ros.io.images import compressed_to_rgb
+            from fidel_ros.core.images import compressed_to_rgb
             return compressed_to_rgb(self.reference_frames[t])
 
     colour = RNG.integers(0, 256, (32, 32, 3), dtype=np.uint8)

@@ -20,7 +20,7 @@ from fidel_ros.io.episodes import dataset_tasks, find_episodes
 from fidel_ros.io.lerobot import LeRobotDataset, LeRobotError, parse_episode_selection
 from fidel_ros.io.storage import (InputMismatchError, image_bytes_storage, live_input_notes,
                                   resolve_input, storage_mismatch)
-from fidel_ros.io.images import rgb_to_jpeg
+from fidel_ros.core.images import rgb_to_jpeg
 from fidel_ros.core.backbones import build_encoder
 from fidel_ros.core.encoder_errors import EncoderError
 from fidel_ros.core.encoders import check_compatible

@@ -138,7 +138,7 @@ class RobotPeer(RosPeer):
 @pytest.mark.timing
 def test_namespaced_monitor_and_bridge_stop_once_then_fail_safe_on_sigkill(
         memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
-    from fidel_ros.io.images import compressed_to_rgb
+    from fidel_ros.core.images import compressed_to_rgb
     from fidel_ros.sim.toy import JOINT_NAMES
     frames, joints = demo_episode(memory_path, demos_dir)
     names = list(JOINT_NAMES)

@@ -203,7 +203,7 @@ def test_anomalous_episode_stops_the_robot_once(memory_path: Path, episode: Any,
         assert len(events) == 1 and events[0].verdict == events[0].VERDICT_FAILURE
         assert _stamp(events[0]) >= onset_ns
         assert events[0].current_image.format == 'jpeg'
-        from fidel_ros.io.images import compressed_to_rgb
+        from fidel_ros.core.images import compressed_to_rgb
         assert compressed_to_rgb(bytes(events[0].current_image.data)).shape == frames[0].shape
 
         assert robot.reset_monitor().success

@@ -246,6 +246,8 @@ def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, de
 def test_conversions_round_trip() -> None:
     from std_msgs.msg import Header
 
+    from fidel_ros.io.images import image_msg_to_rgb
+    from fidel_ros.io.results import score_fields
     from fidel_ros.runtime.pipeline import FrameResult
     from fidel_ros.ros import conversions as conv
     header = Header(frame_id='cam')
@@ -253,25 +255,27 @@ def test_conversions_round_trip() -> None:
     rgb = np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
     msg = conv.rgb_to_image_msg(rgb, header)
     assert conv.header_stamp_ns(msg.header) == 12_000_000_345 and msg.header is not header
-    np.testing.assert_array_equal(conv.image_msg_to_rgb(msg), rgb)
+    np.testing.assert_array_equal(image_msg_to_rgb(msg), rgb)
     result = FrameResult(
         stamp_ns=0, score=3.5, threshold=2.0, rule='cp_space', transport_cost=1.5, mean=1.0,
         memory_step=7, progress=0.5, patch_fraction=0.1, patch_fraction_threshold=0.2,
-        joint_score=float('nan'), anomaly=True, anomaly_cp_time=False, anomaly_cp_space=True,
-        anomaly_cp_fused=False, anomaly_gaussian=False, anomaly_global_quantile=False,
+        joint_score=float('nan'), anomaly=True, anomaly_cp_time=None, anomaly_cp_space=True,
+        anomaly_cp_fused=None, anomaly_gaussian=None, anomaly_global_quantile=None,
         heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0)
-    score = conv.score_msg(header, conv.score_fields(result, 0.1, 0.25))
+    score = conv.score_msg(header, score_fields(result, 0.1, 0.25))
     assert (score.transport_cost, score.memory_step, score.anomaly,
             score.anomaly_cp_space) == (1.5, 7, True, True)
     assert (score.rule, score.threshold, score.score) == ('cp_space', 2.0, 3.5)
-    assert score.elapsed_s == pytest.approx(0.1) and not score.anomaly_cp_fused
+    assert score.elapsed_s == pytest.approx(0.1)
     assert np.isnan(score.joint_score) and score.latency_s == 0.25
-    assert not score.anomaly_global_quantile
+    # rules the pipeline did not decide (no compare_rules) are false on the message
+    assert not (score.anomaly_cp_fused or score.anomaly_cp_time or score.anomaly_gaussian
+                or score.anomaly_global_quantile)
     event = conv.event_msg(header, 'benign', False, 1.5, 7, 'why', 'fixed', 'timeout', 3.0,
                            current_rgb=rgb)
     assert event.verdict == event.VERDICT_BENIGN and event.error == 'timeout'
     assert event.current_image.format == 'jpeg' and len(event.reference_image.data) == 0
-    from fidel_ros.io.images import compressed_to_rgb
+    from fidel_ros.core.images import compressed_to_rgb
     assert compressed_to_rgb(bytes(event.current_image.data)).shape == rgb.shape
 
 
@@ -339,7 +343,7 @@ def test_lifecycle_configure_loads_and_activate_starts_scoring(memory_path: Path
 def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
     from sensor_msgs.msg import CompressedImage
 
-    from fidel_ros.io.images import rgb_to_jpeg
+    from fidel_ros.core.images import rgb_to_jpeg
     good = demo_episode(memory_path, demos_dir)[0][0]
     domain = next_domain_id()
     # image_transport's naming: <image>/compressed
@@ -370,7 +374,7 @@ def test_compressed_transport(memory_path: Path, demos_dir: Path, tmp_path: Path
         assert peer.scores[0].header.stamp.sec == 2
         # the heatmap as JPEG, with the camera's header, for Foxglove / RViz
         assert wait_for(lambda: len(jpeg_heatmaps) == 1, 10)
-        from fidel_ros.io.images import compressed_to_rgb
+        from fidel_ros.core.images import compressed_to_rgb
         assert jpeg_heatmaps[0].format == 'jpeg' and jpeg_heatmaps[0].header.stamp.sec == 2
         assert compressed_to_rgb(bytes(jpeg_heatmaps[0].data)).shape == good.shape
 

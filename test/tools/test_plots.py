@@ -1,4 +1,4 @@
-"""Score plot, heatmap overlay and heatmap video."""
+"""Score plot, alarm frames and heatmap video."""
 
 from __future__ import annotations
 
@@ -11,27 +11,7 @@ from PIL import Image as PILImage
 
 from fidel_ros.io.labels import EpisodeLabels
 from fidel_ros.core.choices import THRESHOLD_RULES
-from fidel_ros.tools.plots import (annotate, overlay_heatmap, plot_episode, STATISTIC_LABELS,
-                                   write_heatmap_video)
-
-
-def test_overlay_heatmap_colours_hot_patches() -> None:
-    rgb = np.full((40, 60, 3), 128, np.uint8)
-    heat = np.zeros((2, 3), np.float32)
-    heat[1, 2] = 5.0
-    out = overlay_heatmap(rgb, heat, alpha=0.5)
-    assert out.shape == rgb.shape and out.dtype == np.uint8
-    cold, hot = out[2, 2].astype(int), out[37, 57].astype(int)
-    assert hot.sum() > cold.sum() + 150  # inferno: black at 0, pale yellow at 1
-    # flat (P,) heatmaps need the grid; fixed bounds clip
-    same = overlay_heatmap(rgb, heat.reshape(-1), grid=(2, 3), alpha=0.5)
-    np.testing.assert_array_equal(same, out)
-    clipped = overlay_heatmap(rgb, heat, vmin=0.0, vmax=1000.0, alpha=0.5)
-    assert np.abs(clipped[37, 57].astype(int) - cold).max() <= 2
-    masked = overlay_heatmap(rgb, heat, mask=np.array([1, 1, 1, 1, 1, 0], bool), alpha=0.5)
-    np.testing.assert_array_equal(masked[37, 57], [64, 64, 64])
-    with pytest.raises(ValueError, match='grid'):
-        overlay_heatmap(rgb, heat.reshape(-1))
+from fidel_ros.tools.plots import annotate, plot_episode, STATISTIC_LABELS, write_heatmap_video
 
 
 def test_plot_episode_writes_png(tmp_path: Path) -> None:
