@@ -73,7 +73,7 @@ def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -
     missing = [key for key in keys if key not in tensors]
     missing += [key for key in ('alpha', 'patch_fraction', 'steps', 'n_a', 'n_b', 'h_time',
                                 'h_space', 'global_threshold', 'smooth_steps',
-                                'rho_floor_rel') if key not in meta]
+                                'rho_floor_rel', 'min_samples') if key not in meta]
     if missing:
         raise CalibrationError(f'calibration lacks {", ".join(missing)}; {fix}')
     arr = {key: np.asarray(tensors[key]) for key in keys}
@@ -97,7 +97,7 @@ def thresholds_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -
         n_b=int(meta['n_b']),
         smooth_steps=int(meta['smooth_steps']),
         rho_floor_rel=float(meta['rho_floor_rel']),
-        min_samples=int(meta.get('min_samples', 1)),
+        min_samples=int(meta['min_samples']),
     )
     missing = [key for key in ('joint.mean', 'joint.rho', 'fused.stats_b', 'place.mean',
                                'place.rho') if key not in tensors]

@@ -9,6 +9,7 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 from fidel_ros.core.calibration import calibrate
+from fidel_ros.core.choices import THRESHOLD_RULES
 from fidel_ros.core.conformal import (band_quantile, calibration_rank, CalibrationError,
                                       check_calibration_size, conformal_quantile, EpisodeScores,
                                       min_calibration_size, patch_count_threshold, ScoreError)
@@ -191,6 +192,35 @@ def test_decide_matches_decide_episode(task_and_calib):
                          episode.joint_scores[i]) == batch[i]
 
 
+def test_one_rule_decides_as_all_rules_together(task_and_calib):
+    task, calib, rng = task_and_calib
+    th = calibrate(calib[:20], calib[20:], task.steps, 0.2, patch_fraction=0.1)
+    episode = sample_episode(task, rng, deviation=Deviation(tuple(range(12)), 3.0))
+    batch = th.decide_episode(episode)
+    compared = {'cp_time': ('time_statistic', th.h_time),
+                'cp_space': ('space_statistic', th.h_space),
+                'cp_fused': ('fused_statistic', th.h_fused)}
+    flagged = set()
+    for i in range(len(episode)):
+        args = (episode.scores[i], episode.memory_step[i], episode.heatmaps[i],
+                episode.joint_scores[i], episode.regress[i])
+        for rule in THRESHOLD_RULES:
+            one = th.decide_rule(rule, *args)
+            if rule in compared:
+                statistic, band = getattr(batch, compared[rule][0])[i], compared[rule][1]
+            elif rule == 'gaussian':
+                statistic, band = episode.scores[i], th.gaussian_upper[episode.memory_step[i]]
+            else:
+                statistic, band = episode.scores[i], th.global_threshold
+            assert (one.rule, one.flag, one.statistic, one.threshold) == \
+                (rule, bool(batch.flags(rule)[i]), statistic, band)
+            assert (one.mean, one.patch_fraction) == (batch.mean[i], batch.patch_fraction[i])
+            flagged |= {rule} if one.flag else set()
+    assert flagged >= {'cp_time', 'cp_space', 'cp_fused'}  # the deviation crosses the bands
+    with pytest.raises(ValueError, match='unknown threshold rule'):
+        th.decide_rule('cp_other', *args)
+
+
 def test_state_round_trip_through_safetensors(task_and_calib, tmp_path):
     task, calib, rng = task_and_calib
     mask = np.ones(task.n_patches, bool)
@@ -208,6 +238,8 @@ def test_state_round_trip_through_safetensors(task_and_calib, tmp_path):
         np.testing.assert_array_equal(getattr(after, name), getattr(before, name))
     with pytest.raises(CalibrationError, match='lacks space.rho'):
         thresholds_from_state({k: v for k, v in tensors.items() if k != 'space.rho'}, meta)
+    with pytest.raises(CalibrationError, match='lacks min_samples'):
+        thresholds_from_state(tensors, {k: v for k, v in meta.items() if k != 'min_samples'})
     with pytest.raises(CalibrationError, match='version'):
         thresholds_from_state(tensors, {**meta, 'version': 99})
 
