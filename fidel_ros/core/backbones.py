@@ -219,8 +219,9 @@ def _resolve_device(device: str) -> str:
         raise EncoderError(str(exc)) from None
 
 
-ENCODER_NAMES = (*_EFFICIENTNET_VARIANTS, 'efficientnet-lite0-random', *HUB_IDS,
-                 'random-resnet', 'random-dinov2')
+# random-resnet and random-dinov2: small encoders with seeded random weights, for tests and
+# the study's tests (fast, no weights to install); no help text offers them.
+ENCODER_NAMES = (*_EFFICIENTNET_VARIANTS, *HUB_IDS, 'random-resnet', 'random-dinov2')
 
 
 def build_encoder(name: str = DEFAULT_ENCODER, device: str = 'cpu', weights: str | None = None,
@@ -255,12 +256,6 @@ def _build_torch_encoder(name: str, device: str, weights: str | None,
 
     if name in _EFFICIENTNET_VARIANTS:
         return _build_efficientnet(name, device, weights, size)
-    if name == 'efficientnet-lite0-random':
-        torch.manual_seed(seed)
-        encoder = _build_efficientnet('efficientnet-lite0', device, None, size, pretrained=False)
-        encoder.name = name
-        encoder._base_config.update(name=name, weights=f'random(seed={seed})', seed=seed)
-        return encoder
 
     # heavy (about 2 s): transformers only for the hub encoders
     from transformers import Dinov2Config, Dinov2Model, ResNetConfig, ResNetModel

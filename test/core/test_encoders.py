@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from fidel_ros.core.backbones import build_encoder, encoder_from_config, ENCODER_NAMES
+from fidel_ros.core.backbones import (_build_efficientnet, build_encoder, encoder_from_config,
+                                      ENCODER_NAMES)
 from fidel_ros.core.encoder_errors import (EncoderError, EncoderMismatchError, EncoderWeightsError,
                                            FrameError, UnknownEncoderError)
 from fidel_ros.core.encoders import check_compatible
@@ -83,7 +84,8 @@ def test_default_encoder_is_pretrained(default_encoder):
     feats = default_encoder.encode_one(frame)
     torch.testing.assert_close(feats[:, -112:], expected, atol=1e-4, rtol=1e-4)
 
-    random = build_encoder('efficientnet-lite0-random', seed=0)
+    torch.manual_seed(0)
+    random = _build_efficientnet('efficientnet-lite0', 'cpu', None, (224, 224), pretrained=False)
     assert random.config['weights_sha256'] != default_encoder.config['weights_sha256']
     rand_feats = random.encode_one(frame)
     assert rand_feats.shape == feats.shape
