@@ -39,7 +39,9 @@ float32 place_score
 float32 elapsed_s
 # Decision of the active rule, after debouncing.
 bool anomaly
-# Raw decisions of every rule, for comparison (not debounced).
+# Raw decisions of the rules (not debounced). The monitor decides only the active rule
+# on each frame: its flag is always set, the others stay false unless the node runs with
+# compare_rules:=true, which decides every rule, to compare them.
 bool anomaly_cp_fused
 bool anomaly_cp_time
 bool anomaly_cp_space
