@@ -20,7 +20,7 @@
     # optional PNG mask (camera size, white = watched); it must be the mask the memory was
     # calibrated with (fidel build-memory --mask), anything else is refused
     mask: ''
-    # filter, tracked or full (fidel build-memory --search); '' = the search the memory
+    # filter (the one search fidel build-memory calibrates); '' = the search the memory
     # was calibrated with (another one is refused)
     search: ''
     # cpu, cuda, cuda:N or auto (auto: CUDA when present, else the CPU; an explicit cuda
