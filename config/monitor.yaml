@@ -10,13 +10,17 @@
     # cp_fused (CP on visual and joint deviation), cp_space (CP time+space), cp_time,
     # gaussian or global_quantile
     threshold_rule: cp_fused
+    # also decide the other rules on every frame and set their raw anomaly_<rule> flags on
+    # ~/score, to compare them (false: only the active rule is decided, the other flags
+    # stay false)
+    compare_rules: false
     # (runtime) CP-space: fraction of watched patches above their bound that makes a frame
     # anomalous, in [0, 1); -1 keeps the fraction the memory was calibrated with
     patch_fraction: -1.0
     # optional PNG mask (camera size, white = watched); it must be the mask the memory was
     # calibrated with (fidel build-memory --mask), anything else is refused
     mask: ''
-    # filter, tracked or full (fidel build-memory --search); '' = the search the memory
+    # filter (the one search fidel build-memory calibrates); '' = the search the memory
     # was calibrated with (another one is refused)
     search: ''
     # cpu, cuda, cuda:N or auto (auto: CUDA when present, else the CPU; an explicit cuda

@@ -153,6 +153,11 @@ SETTINGS: tuple[Setting, ...] = (
             'Decision rule behind the anomaly flag: cp_fused (CP on visual and joint '
             'deviation), cp_space (CP time+space), cp_time, gaussian, global_quantile.',
             choices=THRESHOLD_RULES, option='--threshold-rule'),
+    Setting('compare_rules', False,
+            'Also decide the other threshold rules on every frame and set their raw flags '
+            '(anomaly_<rule> on ~/score, their scores.csv columns), to compare them; false: '
+            'only the active rule is decided, the other flags are false on ~/score and empty '
+            'in scores.csv.', option='--compare-rules'),
     Setting('patch_fraction', -1.0,
             'CP-space: fraction of watched patches above their bound that makes a frame '
             'anomalous.', range=Range(0.0, 1.0, high_inclusive=False),
@@ -261,6 +266,7 @@ class MonitorSettings:
 
     memory: str
     threshold_rule: str = DEFAULT_RULE
+    compare_rules: bool = False
     patch_fraction: float = -1.0
     mask: str = ''
     search: str = ''

@@ -23,14 +23,15 @@ from fidel_ros.semantic import build_filter, SemanticFilter, VlmWorker
 
 
 def load_pipeline(settings: MonitorSettings) -> OnlinePipeline:
-    """The memory file's pipeline with the settings' search, device, rule, patch fraction,
-    debounce, encoder weights and mask ('' and -1: the memory's own)."""
+    """The memory file's pipeline with the settings' search, device, rule (and whether the
+    others are decided too), patch fraction, debounce, encoder weights and mask ('' and -1:
+    the memory's own)."""
     return OnlinePipeline.from_memory_file(
         settings.memory, search=settings.search or None, device=settings.device,
         threshold_rule=settings.threshold_rule,
         patch_fraction=None if settings.patch_fraction == -1 else settings.patch_fraction,
         debounce=settings.debounce, encoder_weights=settings.encoder_weights or None,
-        mask=settings.mask or None)
+        mask=settings.mask or None, compare_rules=settings.compare_rules)
 
 
 def semantic_filter(settings: MonitorSettings) -> SemanticFilter:

@@ -19,7 +19,7 @@ from fidel_ros.core.device import resolve_device
 from fidel_ros.core.backbones import encoder_from_config
 from fidel_ros.core.encoders import check_compatible, Encoder
 from fidel_ros.core.memory import Memory
-from fidel_ros.core.choices import DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
+from fidel_ros.core.choices import COMPARISON_SEARCHES, DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.scoring import scorer_for
 from fidel_ros.core.memory_file import load_memory
 from fidel_ros.core.threshold_state import calibration_from_state
@@ -45,6 +45,10 @@ class FrameResult:
     ``threshold`` what it is compared with: the frame is anomalous when score > threshold
     (before debouncing). ``transport_cost`` is the paper's D_A, the transport cost to the
     memory at the aligned step ``memory_step``, and ``mean`` its calibrated nominal level there.
+
+    ``anomaly_<rule>`` are the rules' raw decisions (not debounced): the active rule's is
+    always set; the other rules are decided only when the pipeline compares them
+    (``compare_rules``), else they are None.
     """
 
     stamp_ns: int
@@ -59,11 +63,11 @@ class FrameResult:
     patch_fraction_threshold: float
     joint_score: float
     anomaly: bool
-    anomaly_cp_time: bool
-    anomaly_cp_space: bool
-    anomaly_cp_fused: bool
-    anomaly_gaussian: bool
-    anomaly_global_quantile: bool
+    anomaly_cp_time: bool | None
+    anomaly_cp_space: bool | None
+    anomaly_cp_fused: bool | None
+    anomaly_gaussian: bool | None
+    anomaly_global_quantile: bool | None
     heatmap: np.ndarray
     latency_s: float
     encode_s: float
@@ -77,11 +81,15 @@ class FrameResult:
 
 
 class OnlinePipeline:
-    """Scores frames of one episode at a time against a memory of demonstrations."""
+    """Scores frames of one episode at a time against a memory of demonstrations.
+
+    Each frame is decided by the active rule (``threshold_rule``) only; ``compare_rules``
+    also decides every other rule, for comparing them (their flags in FrameResult).
+    """
 
     def __init__(self, memory: Memory, encoder: Encoder, search: str | None = None,
                  threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
-                 debounce: int = 1, device: str = 'cpu') -> None:
+                 debounce: int = 1, device: str = 'cpu', compare_rules: bool = False) -> None:
         calibrated = calibrated_search(memory)
         search = search or calibrated
         if search not in SEARCHES:
@@ -90,8 +98,8 @@ class OnlinePipeline:
             raise PipelineError(
                 f'the memory was calibrated with search {calibrated!r}, not {search!r}: scores '
                 'of another search are not exchangeable with the calibration episodes, so the '
-                f'thresholds would not hold; rebuild it with `fidel build-memory --search '
-                f'{search}` or leave the search unset')
+                'thresholds would not hold; rebuild it with `fidel build-memory` or leave the '
+                'search unset')
         if threshold_rule not in THRESHOLD_RULES:
             raise PipelineError(
                 f'unknown threshold rule {threshold_rule!r}: use one of {THRESHOLD_RULES}')
@@ -103,6 +111,7 @@ class OnlinePipeline:
         self.encoder = encoder
         self.search = search
         self.threshold_rule = threshold_rule
+        self.compare_rules = bool(compare_rules)
         # Frames with joint states and frames without are scored by different alignments
         # (the filter follows the joints, else the image): each has its own calibration.
         self.thresholds, self.thresholds_without_joints = calibration_from_state(
@@ -118,7 +127,8 @@ class OnlinePipeline:
     def from_memory_file(cls, path: str, search: str | None = None, device: str = 'cpu',
                          threshold_rule: str = DEFAULT_RULE, patch_fraction: float | None = None,
                          debounce: int = 1, encoder_weights: str | None = None,
-                         mask: str | None = None) -> 'OnlinePipeline':
+                         mask: str | None = None,
+                         compare_rules: bool = False) -> 'OnlinePipeline':
         """Load a memory and the encoder that built it.
 
         A mask is calibrated into the memory (`fidel build-memory --mask`); `mask` here is
@@ -133,7 +143,8 @@ class OnlinePipeline:
                                       weights=encoder_weights,
                                       reduction_state=memory.reduction)
         return cls(memory, encoder, search=search, threshold_rule=threshold_rule,
-                   patch_fraction=patch_fraction, debounce=debounce, device=device)
+                   patch_fraction=patch_fraction, debounce=debounce, device=device,
+                   compare_rules=compare_rules)
 
     @property
     def task(self) -> str:
@@ -198,15 +209,19 @@ class OnlinePipeline:
         frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
                                   elapsed_s=elapsed_s)
         thresholds = self.thresholds_for(joints)
-        decision = thresholds.decide(frame.score, frame.memory_step, frame.heatmap,
-                                     frame.joint_score, frame.regress, frame.place)
-        raw = decision.flag(self.threshold_rule)
-        statistic, threshold = thresholds.rule_score(self.threshold_rule, decision,
-                                                     frame.score, frame.memory_step)
-        anomaly = self.debouncer.update(raw)
+        decision = thresholds.decide_rule(self.threshold_rule, frame.score, frame.memory_step,
+                                          frame.heatmap, frame.joint_score, frame.regress,
+                                          frame.place)
+        flags: dict[str, bool | None] = {rule: None for rule in THRESHOLD_RULES}
+        if self.compare_rules:
+            every = thresholds.decide(frame.score, frame.memory_step, frame.heatmap,
+                                      frame.joint_score, frame.regress, frame.place)
+            flags = {rule: every.flag(rule) for rule in THRESHOLD_RULES}
+        flags[self.threshold_rule] = decision.flag
+        anomaly = self.debouncer.update(decision.flag)
         done = time.perf_counter()
         return FrameResult(
-            stamp_ns=int(stamp_ns), score=statistic, threshold=threshold,
+            stamp_ns=int(stamp_ns), score=decision.statistic, threshold=decision.threshold,
             rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean,
             memory_step=frame.memory_step, progress=frame.progress,
             patch_fraction=decision.patch_fraction,
@@ -214,10 +229,9 @@ class OnlinePipeline:
             joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
             place_score=frame.place, elapsed_s=math.nan if elapsed_s is None else elapsed_s,
             anomaly=anomaly,
-            anomaly_cp_time=decision.cp_time, anomaly_cp_space=decision.cp_space,
-            anomaly_cp_fused=decision.cp_fused,
-            anomaly_gaussian=decision.gaussian,
-            anomaly_global_quantile=decision.global_quantile,
+            anomaly_cp_time=flags['cp_time'], anomaly_cp_space=flags['cp_space'],
+            anomaly_cp_fused=flags['cp_fused'], anomaly_gaussian=flags['gaussian'],
+            anomaly_global_quantile=flags['global_quantile'],
             heatmap=frame.heatmap.reshape(self.memory.grid),
             latency_s=done - start, encode_s=encoded - start, score_s=done - encoded)
 
@@ -242,8 +256,17 @@ class OnlinePipeline:
 
 
 def calibrated_search(memory: Memory) -> str:
-    """The alignment the memory's thresholds were calibrated with."""
-    return str(memory.metadata.get('search', 'tracked'))
+    """The alignment the memory's thresholds were calibrated with, one the monitor runs."""
+    search = memory.metadata.get('search')
+    if search is None:
+        raise PipelineError('the memory does not say which search it was calibrated with; '
+                            'rebuild it with `fidel build-memory`')
+    if search in COMPARISON_SEARCHES:
+        raise PipelineError(
+            f'the memory was calibrated with the {search!r} search, which only the study '
+            'compares with the filter (benchmarks/scenarios.py --searches); the monitor '
+            'and replay run the filter: rebuild the memory with `fidel build-memory`')
+    return str(search)
 
 
 def check_mask_matches(memory: Memory, mask_path: str) -> None:

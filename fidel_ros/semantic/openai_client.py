@@ -13,7 +13,7 @@ import urllib.parse
 import httpx
 
 from ..core.choices import DEFAULT_MODEL, DEFAULT_URL, RESPONSE_FORMATS
-from ..io.images import rgb_to_jpeg
+from ..core.images import rgb_to_jpeg
 from .backend import BackendError, BackendHTTPError, BackendTimeout, VlmConfigError
 from .prompt import Prompt
 

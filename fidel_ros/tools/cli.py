@@ -22,8 +22,8 @@ import sys
 from typing import Any, Callable, TYPE_CHECKING
 
 from fidel_ros import __version__
-from fidel_ros.core.choices import (ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_IMAGE_TOPIC,
-                                    DEFAULT_JOINT_TOPIC, DEFAULT_SEARCH, SEARCHES)
+from fidel_ros.core.choices import (ALIGNMENTS, COMPARISON_SEARCHES, DEFAULT_ALIGNMENT,
+                                    DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, SEARCHES)
 from fidel_ros.core.device import DEFAULT_DEVICE, DEVICE_HELP
 from fidel_ros.core.settings import Setting, SETTING, SETTINGS, set_threads, SettingError
 from fidel_ros.errors import FidelError
@@ -70,8 +70,15 @@ def add_setting_options(parser: argparse.ArgumentParser) -> None:
         if not setting.option:
             continue
         options: dict[str, Any] = {
-            'dest': setting.field, 'metavar': setting.metavar,
+            'dest': setting.field,
             'help': argparse.SUPPRESS if setting.hidden else setting_help(setting)}
+        group = vlm if setting.name.startswith('vlm.') or setting.name == 'task_description' \
+            else parser
+        if setting.kind is bool:  # a flag that turns on what is off by default
+            assert setting.default is False, setting.name
+            group.add_argument(setting.option, action='store_true', **options)
+            continue
+        options['metavar'] = setting.metavar
         if setting.required:
             options['required'] = True
         else:
@@ -81,8 +88,6 @@ def add_setting_options(parser: argparse.ArgumentParser) -> None:
         else:
             options['type'] = arg_type(setting.name) if setting.range or setting.unset \
                 else setting.kind
-        group = vlm if setting.name.startswith('vlm.') or setting.name == 'task_description' \
-            else parser
         group.add_argument(setting.option, **options)
 
 
@@ -139,9 +144,6 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         'frame, that brings compressed and raw frames into one domain: '
                         'blur:SIGMA or jpeg:QUALITY (see docs/benchmarks.md, "Compressed '
                         'video against raw frames"; default: none)')
-    p.add_argument('--search', choices=list(SEARCHES), default=DEFAULT_SEARCH,
-                   help='temporal alignment the thresholds are calibrated for (default: '
-                        '%(default)s); the monitor and replay then use it')
     p.add_argument('--alignment', choices=list(ALIGNMENTS), default=DEFAULT_ALIGNMENT,
                    help='how demonstrations are aligned onto the memory steps: dtw to the '
                         'medoid demonstration (on joint states when present) or uniform '
@@ -177,7 +179,7 @@ def _run_build_memory(args: argparse.Namespace) -> int:
         state_key=args.state_key, encoder=args.encoder, encoder_weights=args.encoder_weights,
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
         mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
-        search=args.search, alignment=args.alignment, pca=args.pca, device=args.device,
+        alignment=args.alignment, pca=args.pca, device=args.device,
         force=args.force, folds=args.folds, delta=args.delta, progress=not args.quiet)
     print(report.text())
     return 0
@@ -280,12 +282,15 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         'bench', help='per-stage latency and throughput at given sizes',
         description='Measure encoder, cost and Sinkhorn latency per frame on this machine, '
-                    'for the full and tracked alignments, and the published reference '
-                    '(exact EMD in a Python loop over memory steps).')
+                    'for the filter and the full and tracked searches, and the published '
+                    'reference (exact EMD in a Python loop over memory steps).')
     p.add_argument('--steps', type=int, nargs='+', default=[100, 300], help='memory steps T')
     p.add_argument('--patches', type=int, nargs='+', default=[196], help='patches P')
     p.add_argument('--features', type=int, nargs='+', default=[128], help='feature dims F')
-    p.add_argument('--search', nargs='+', default=list(SEARCHES), choices=list(SEARCHES))
+    p.add_argument('--search', nargs='+', default=list(SEARCHES + COMPARISON_SEARCHES),
+                   choices=list(SEARCHES + COMPARISON_SEARCHES),
+                   help='alignment searches to time: the monitor\'s filter and the searches '
+                        'it is compared with (default: all)')
     p.add_argument('--frames', type=int, default=20, help='frames timed per setting')
     p.add_argument('--encoder', nargs='*', default=['efficientnet-lite0'],
                    help='encoders to time (none: skip)')

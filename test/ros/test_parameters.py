@@ -85,7 +85,7 @@ def test_node_parameters_state_the_tables_ranges():
     assert by_name['patch_fraction'].constraints == 'in [0, 1) or -1 (the calibrated fraction)'
     assert by_name['vlm.timeout'].constraints == 'in (0, inf)'
     assert by_name['threshold_rule'].constraints.startswith('one of cp_fused, cp_space')
-    assert by_name['search'].constraints.startswith("one of filter, tracked, full or ''")
+    assert by_name['search'].constraints.startswith("one of filter or ''")
     descriptor = by_name['heatmap.every_n'].descriptor()
     assert (descriptor.integer_range[0].from_value, descriptor.integer_range[0].to_value) == \
         (1, 1000)
@@ -123,13 +123,15 @@ def _replay_parser() -> argparse.ArgumentParser:
 
 def test_replay_options_set_the_settings_the_node_reads():
     args = build_parser().parse_args(REPLAY + [
-        '--search', 'full', '--patch-fraction', '0.25', '--debounce', '3', '--task', 'wipe',
-        '--joint-slop-s', '0.2', '--vlm', 'fixed', '--vlm-cooldown', '0', '--vlm-max-tokens',
-        '9', '--vlm-fixed-verdict', 'benign', '--encoder-weights', 'w', '--video'])
+        '--search', 'filter', '--compare-rules', '--patch-fraction', '0.25', '--debounce', '3',
+        '--task', 'wipe', '--joint-slop-s', '0.2', '--vlm', 'fixed', '--vlm-cooldown', '0',
+        '--vlm-max-tokens', '9', '--vlm-fixed-verdict', 'benign', '--encoder-weights', 'w',
+        '--video'])
     offline = replay_settings(args)
-    parameters = {'memory': 'm', 'search': 'full', 'patch_fraction': 0.25, 'debounce': 3,
-                  'task_description': 'wipe', 'joint_slop_s': 0.2, 'vlm.backend': 'fixed',
-                  'vlm.cooldown': 0.0, 'vlm.max_new_tokens': 9, 'vlm.fixed_verdict': 'benign',
+    parameters = {'memory': 'm', 'search': 'filter', 'compare_rules': True,
+                  'patch_fraction': 0.25, 'debounce': 3, 'task_description': 'wipe',
+                  'joint_slop_s': 0.2, 'vlm.backend': 'fixed', 'vlm.cooldown': 0.0,
+                  'vlm.max_new_tokens': 9, 'vlm.fixed_verdict': 'benign',
                   'encoder_weights': 'w'}
     # as the node reads its parameters: every one, the unset ones at their defaults
     live = read_settings(lambda name: parameters.get(name, SETTING[name].default))
@@ -166,7 +168,7 @@ def test_cli_flags_and_node_parameters_build_the_same_openai_filter():
     ('threshold_rule', 'median', 'threshold_rule must be one of cp_fused, cp_space'),
     ('patch_fraction', 1.0, 'patch_fraction must be in [0, 1), got 1.0; use -1 for the '
                             'calibrated fraction'),
-    ('search', 'fast', "search must be one of filter, tracked, full or ''"),
+    ('search', 'full', "search must be one of filter or ''"),
     ('image_transport', 'theora', 'image_transport must be one of raw, compressed'),
     ('vlm.response_format', 'xml', 'vlm.response_format must be one of auto'),
     ('joint_slop_s', 11.0, 'joint_slop_s must be in [0, 10], got 11.0'),
