@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from typing import Sequence
 
+from rclpy.executors import Executor, ExternalShutdownException
+
 
 def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     """Split a command line into (own arguments, ROS arguments).
@@ -32,3 +34,20 @@ def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 def program_args(argv: Sequence[str] | None) -> list[str]:
     """The command line without the program name (``sys.argv[1:]`` when ``argv`` is None)."""
     return list(sys.argv[1:] if argv is None else argv)
+
+
+def spin_until_shutdown(executor: Executor) -> None:
+    """Spin ``executor`` until Ctrl-C or shutdown.
+
+    SIGINT shuts the context down at once (rclpy's signal handler), also under a callback
+    that is publishing at that instant: the error that publish raises then ("context is
+    invalid") is the shutdown, not a failure of the node. An error while the context is
+    valid is raised.
+    """
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if executor.context.ok():
+            raise

@@ -33,11 +33,11 @@ from typing import Any, Sequence
 
 import rclpy
 from rclpy.exceptions import NameValidationException, ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 
-from fidel_ros.ros.common import program_args, split_ros_args
+from fidel_ros.ros.common import program_args, spin_until_shutdown, split_ros_args
 from fidel_ros.ros.monitoring import Monitoring
 
 
@@ -143,8 +143,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin_until_shutdown(executor)
+    except KeyboardInterrupt:  # while the node was being made
         pass
     finally:
         if node is not None:

@@ -9,9 +9,11 @@ import sys
 import time
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_srvs.srv import Empty, SetBool, Trigger
+
+from fidel_ros.ros.common import spin_until_shutdown
 
 SERVICE_TYPES = {'trigger': Trigger, 'empty': Empty, 'setbool': SetBool}
 
@@ -45,10 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     args, ros_args = parser.parse_known_args(argv)
     rclpy.init(args=[sys.argv[0], *ros_args])
     node = RobotStandin(args.service, args.type)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(executor)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

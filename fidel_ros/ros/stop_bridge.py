@@ -32,14 +32,14 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import NameValidationException, ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 from std_srvs.srv import Empty, SetBool, Trigger
 
 from fidel_ros.errors import FidelError, RosError
-from fidel_ros.ros.common import program_args, split_ros_args
+from fidel_ros.ros.common import program_args, spin_until_shutdown, split_ros_args
 from fidel_ros.ros.parameters import declare_parameters, STOP_BRIDGE_PARAMETERS
 
 SERVICE_TYPES = ('trigger', 'empty', 'setbool')
@@ -356,8 +356,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (FidelError, ParameterException, NameValidationException) as exc:
             print(f'stop_bridge: error: {exc}', file=sys.stderr)
             return 2
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin_until_shutdown(executor)
+    except KeyboardInterrupt:  # while the node was being made
         pass
     finally:
         if node is not None:
