@@ -441,13 +441,19 @@ def test_live_at_the_recorded_rate_beside_a_busy_process_decides_as_replay(
                 player = _play(domain, tmp_path, bag, '--rate', '1')
                 assert player.wait(120) == 0, player.output()
                 last_ns = START_NS + (len(list(open_episode(bag))) - 1) * PERIOD_NS
+                played_at = time.monotonic()
 
                 def settled() -> bool:
-                    """The last frame scored, and /diagnostics counts every score seen."""
+                    """Every frame received is accounted for and /diagnostics counts every
+                    score seen; the last frame is scored, or (lost on its way: no later
+                    frame reveals the gap) 3 s passed."""
                     with robot.lock:
                         seen = len(robot.scores)
-                    return _settled(robot, last_ns) and int(robot.diag['scored']) == seen
-                assert wait_for(settled, 30), (robot.diag, monitor.output())
+                        last = _stamp(robot.scores[-1][1]) if robot.scores else None
+                    if not (_accounted(robot) and int(robot.diag['scored']) == seen):
+                        return False
+                    return last == last_ns or time.monotonic() - played_at > 3.0
+                assert wait_for(settled, 30), f'{name}: {dict(robot.diag)}\n{monitor.output()}'
                 with robot.lock:
                     scores = [m for _, m in robot.scores[start[0]:]]
                     events = [m for _, m in robot.events[start[1]:]]
@@ -466,8 +472,17 @@ def test_live_at_the_recorded_rate_beside_a_busy_process_decides_as_replay(
         # every frame of the bag is scored or counted; none is skipped, none scored without
         # its own joint state
         assert len(live) == len(scores) == counts['scored'], (name, counts)
-        assert len(recorded) - len(live) == counts['dropped'] + counts['lost_before_node'], \
-            (name, counts)
+        unscored = [f.stamp_ns for f in recorded if f.stamp_ns not in live]
+        counted = counts['dropped'] + counts['lost_before_node']
+        # a frame lost on its way is counted by the gap it leaves before the next one; only
+        # the bag's last frames have no next one (and then none of those was received)
+        uncounted = len(unscored) - counted
+        assert uncounted >= 0, (name, counts, unscored)
+        tail = [f.stamp_ns for f in recorded][len(recorded) - uncounted:]
+        assert uncounted == 0 or (unscored[-uncounted:] == tail and
+                                  counts['received'] + counts['lost_before_node'] ==
+                                  len(recorded) - uncounted), \
+            (name, counts, unscored)
         assert (counts['skipped'], counts['without_joints']) == (0, 0), (name, counts)
         if len(live) == len(recorded):
             replayed = bag
