@@ -67,13 +67,12 @@ def score_features(task: SyntheticTask, features: np.ndarray,
                          cost[frames, memory_step].astype(np.float32), name)
 
 
-def sample_demonstration(task: SyntheticTask, rng: np.random.Generator,
-                         length: tuple[int, int] = (24, 40), warp: float = 0.5,
-                         deviation: Deviation | None = None, joint_noise: float = 0.05
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Features (N, P, F), joint states (N, J) and 10 Hz stamps (N,) of one episode: a
-    random length and speed profile along the task, noise, an optional deviation. For the
-    memory-level coverage study, which builds memories from such episodes."""
+def _sample_features(task: SyntheticTask, rng: np.random.Generator, length: tuple[int, int],
+                     warp: float, deviation: Deviation | None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Progress (N,), the step below each frame and the fraction to the next (N,), and the
+    features (N, P, F) of one episode: a random length and speed profile along the task,
+    noise, an optional deviation."""
     n = int(rng.integers(length[0], length[1] + 1))
     speed = np.exp(warp * rng.normal(size=n - 1))
     progress = np.concatenate([[0.0], np.cumsum(speed)])
@@ -90,11 +89,22 @@ def sample_demonstration(task: SyntheticTask, rng: np.random.Generator,
         late = progress >= deviation.start
         features[np.ix_(late, patches)] += \
             deviation.magnitude * task.patch_noise[patches, None] * signs
+    return progress, lo, frac, features
+
+
+def sample_demonstration(task: SyntheticTask, rng: np.random.Generator,
+                         length: tuple[int, int] = (24, 40), warp: float = 0.5,
+                         deviation: Deviation | None = None, joint_noise: float = 0.05
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Features (N, P, F), joint states (N, J) and 10 Hz stamps (N,) of one episode (as
+    sample_episode draws them), for the memory-level coverage study, which builds memories
+    from such episodes."""
+    _, lo, frac, features = _sample_features(task, rng, length, warp, deviation)
     assert task.joint_trajectory is not None
     joints = task.joint_trajectory[lo] * (1 - frac[:, None]) \
         + task.joint_trajectory[lo + 1] * frac[:, None]
     joints = joints + rng.normal(0.0, joint_noise, joints.shape)
-    stamps = 1_000_000_000 + np.arange(n, dtype=np.int64) * 100_000_000
+    stamps = 1_000_000_000 + np.arange(len(lo), dtype=np.int64) * 100_000_000
     return features.astype(np.float32), joints, stamps
 
 
@@ -102,21 +112,8 @@ def sample_episode(task: SyntheticTask, rng: np.random.Generator,
                    length: tuple[int, int] = (24, 40), warp: float = 0.5,
                    deviation: Deviation | None = None, name: str = '') -> EpisodeScores:
     """One scored episode: random length and speed profile, noise, optional deviation."""
-    n = int(rng.integers(length[0], length[1] + 1))
-    speed = np.exp(warp * rng.normal(size=n - 1))
-    progress = np.concatenate([[0.0], np.cumsum(speed)])
-    progress = (progress / progress[-1]) ** np.exp(0.3 * rng.normal())
-    position = progress * (task.steps - 1)
-    lo = np.minimum(np.floor(position).astype(int), task.steps - 2)
-    frac = (position - lo)[:, None, None]
-    features = task.trajectory[lo] * (1 - frac) + task.trajectory[lo + 1] * frac
-    features = features + rng.normal(size=features.shape) * task.patch_noise[None, :, None]
-    if deviation is not None:
-        patches = list(deviation.patches)
-        signs = rng.choice([-1.0, 1.0], (len(patches), features.shape[-1]))
-        offset = deviation.magnitude * task.patch_noise[patches, None] * signs
-        late = progress >= deviation.start
-        features[np.ix_(late, patches)] += offset
+    _, _, _, features = _sample_features(task, rng, length, warp, deviation)
+    n = len(features)
     scored = score_features(task, features, name)
     # Joint deviation at the aligned step: RMS of 7 standard normals, wider mid-task (the
     # fused rule's second channel).
