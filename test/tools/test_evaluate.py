@@ -123,6 +123,11 @@ def test_results_round_trip(tmp_path: Path) -> None:
     ('episode,frame,anomaly\na,-1,0\n', ':2: frame must be >= 0'),
     ('episode,frame,anomaly\na,0,0\na,0,1\n', ':3: .*already labelled on line 2'),
     ('episode,frame,anomaly\n', 'no label rows'),
+    # kind and onset are per episode
+    ('episode,frame,anomaly,kind\na,0,0,drop\na,1,1,knock\n',
+     ":3: episode 'a' has kind 'knock' here but 'drop' on line 2"),
+    ('episode,frame,anomaly,onset\na,0,0,1\na,1,1,2\n', ':3: .*onset 2 here but 1'),
+    ('episode,frame,anomaly,onset\na,0,0,x\n', ":2: column 'onset' must be a frame index"),
 ])
 def test_labels_validation(tmp_path: Path, text: str, message: str) -> None:
     path = tmp_path / 'labels.csv'

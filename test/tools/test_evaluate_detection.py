@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from fidel_ros.io.labels import LabelsError, read_labels, write_labels
+from fidel_ros.io.labels import read_labels, write_labels
 from fidel_ros.io.results import MANIFEST_FILE, MANIFEST_FORMAT, ResultWriter, \
     write_json_atomic
 from fidel_ros.tools.evaluate import (evaluate, evaluate_command, format_markdown,
@@ -192,19 +192,6 @@ def test_without_failure_column(tmp_path: Path) -> None:
     assert detection['failure'] is None and 'no failure column' in detection['failure_reason']
     assert detection['anomaly']['delays']['kinds']['all']['median_frames'] == 2.0
     assert 'Failure detection delay' not in format_markdown(report)
-
-
-@pytest.mark.parametrize('text, message', [
-    ('episode,frame,anomaly,kind\na,0,0,drop\na,1,1,knock\n',
-     ":3: episode 'a' has kind 'knock' here but 'drop' on line 2"),
-    ('episode,frame,anomaly,onset\na,0,0,1\na,1,1,2\n', ':3: .*onset 2 here but 1'),
-    ('episode,frame,anomaly,onset\na,0,0,x\n', ":2: column 'onset' must be a frame index"),
-])
-def test_kind_and_onset_are_per_episode(tmp_path: Path, text: str, message: str) -> None:
-    path = tmp_path / 'labels.csv'
-    path.write_text(text)
-    with pytest.raises(LabelsError, match=message):
-        read_labels(path)
 
 
 def test_kind_and_onset_read(tmp_path: Path) -> None:
