@@ -45,7 +45,8 @@ import numpy as np
 import torch
 
 from fidel_ros.core.choices import COMPARISON_SEARCHES, DEFAULT_SEARCH, SEARCHES
-from fidel_ros.core.detection.scoring import FrameScore, place_deviation, Scorer, ScoringError
+from fidel_ros.core.detection.scoring import (CameraScore, CameraTransport, FrameScore,
+                                              place_deviation, Scorer, ScoringError)
 from fidel_ros.core.detection.transport import relative_epsilon, sinkhorn
 from fidel_ros.core.device import resolve_device
 from fidel_ros.runtime.settings import set_threads
@@ -121,7 +122,8 @@ class SearchScorer(Scorer):
     def _score_searched(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
                         elapsed: int) -> FrameScore:
         """The full or tracked search (the min over a set of steps)."""
-        query = self.prepared.query_terms(self._check_features(features))
+        camera = self._one_camera()
+        query = camera.prepared.query_terms(camera.check_features(self.per_camera(features)[0]))
         joint_dist = self.joint_distances(joints, np.arange(self.steps))
         track = self._track
         if self.search == 'full' or track is None:
@@ -132,17 +134,24 @@ class SearchScorer(Scorer):
         else:
             result, steps, mode = self._tracked(query, track, joint_dist, elapsed)
         memory_step = int(np.nanargmin(result.objective))
-        cost_t = self._costs(query, np.array([memory_step]))[0]
+        cost_t = self._costs(camera, query, np.array([memory_step]))[0]
         heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
-        place = place_deviation(cost_t, self._near)
+        place = place_deviation(cost_t, camera.near)
         score = float(result.costs[memory_step])
         self._update_track(track, memory_step, score, mode, result.warm, elapsed)
+        scored = CameraScore(score=score, heatmap=heatmap, step_costs=result.costs, place=place,
+                             epsilon=result.epsilon, n_iter=result.n_iter)
         return FrameScore(
-            score=score, memory_step=memory_step, progress=memory_step / max(self.steps - 1, 1),
-            heatmap=heatmap, step_costs=result.costs,
+            memory_step=memory_step, progress=memory_step / max(self.steps - 1, 1),
             joint_score=self.joint_deviation(joints, memory_step),
-            n_steps_evaluated=int(np.isfinite(result.costs).sum()), mode=mode,
-            epsilon=result.epsilon, n_iter=result.n_iter, place=place)
+            n_steps_evaluated=int(np.isfinite(result.costs).sum()), cameras=(scored,),
+            mode=mode)
+
+    def _one_camera(self) -> CameraTransport:
+        """The searches compared with the filter run on a memory of one camera."""
+        if len(self.cameras) != 1:
+            raise ScoringError('the comparison searches score a memory of one camera')
+        return self.cameras[0]
 
     def _tracked(self, query: torch.Tensor, track: _Track, joint_dist: np.ndarray,
                  elapsed: int) -> tuple[_Search, np.ndarray, str]:
@@ -192,8 +201,9 @@ class SearchScorer(Scorer):
         The objective is cost * penalty (+ joint_prior * joint distance); its lower bound is
         the same expression with the cost's lower bound.
         """
-        squared, bounds = self.prepared.squared_costs(query, torch.as_tensor(steps),
-                                                      out=self._buffer)
+        camera = self._one_camera()
+        squared, bounds = camera.prepared.squared_costs(query, torch.as_tensor(steps),
+                                                        out=camera.buffer)
         bounds = bounds.cpu().numpy().astype(np.float64)
         prior = np.zeros(len(steps))
         if self.joint_prior > 0 and np.isfinite(joint_dist).all():
@@ -203,7 +213,7 @@ class SearchScorer(Scorer):
         if epsilon is None:
             epsilon = self.epsilon
         if epsilon is None:
-            epsilon = relative_epsilon(self._from_squared(squared, order[:1])[0].T,
+            epsilon = relative_epsilon(self._from_squared(camera, squared, order[:1])[0].T,
                                        self.epsilon_rel)
         step_costs = np.full(self.steps, np.nan)
         objective = np.full(self.steps, np.nan)
@@ -218,8 +228,8 @@ class SearchScorer(Scorer):
                     break
             log_v0 = self._warm_start(steps[chunk], warm, epsilon)
             log_u0 = None if log_v0 is None else torch.zeros(
-                len(chunk), self.prepared.patches, device=self.device)
-            result = sinkhorn(self._from_squared(squared, chunk), epsilon,
+                len(chunk), camera.prepared.patches, device=self.device)
+            result = sinkhorn(self._from_squared(camera, squared, chunk), epsilon,
                               max_iter=self.max_iter, tol=self.tol, log_u0=log_u0,
                               log_v0=log_v0)
             n_iter = max(n_iter, result.n_iter)

@@ -45,6 +45,9 @@
     qos_depth: 1
     # pair each frame with the joint state nearest in stamp within this many seconds
     joint_slop_s: 0.05
+    # several cameras: score a frame set when every camera has a frame within this many
+    # seconds of the first camera's frame (the rest counted)
+    frame_slop_s: 0.02
     # start a new episode (temporal alignment) after this many seconds without frames
     # (0: never); it never clears a latched failure, only ~/reset does
     idle_reset_s: 0.0

@@ -1,10 +1,13 @@
 """Per-frame results of a replay: ``scores.csv`` (one row per scored image frame).
 
 The first columns are the stable interface other tools parse; the extra columns after
-them may grow. Booleans are written 0/1, missing values as an empty field. Of the rule
-columns (``anomaly_<rule>``, raw decisions before debouncing) only the active rule's is
-filled unless the replay compared the rules (``fidel replay --compare-rules``): the
-others are empty, not 0.
+them may grow. A memory of several cameras adds each camera's columns at the end
+(``<camera>/transport_cost`` and the others of CAMERA_COLUMNS, in the memory's camera
+order); the single columns of the same names are then the first camera's, and ``channel``
+names a camera's channel with its camera (``wrist/visual``). Booleans are written 0/1,
+missing values as an empty field. Of the rule columns (``anomaly_<rule>``, raw decisions
+before debouncing) only the active rule's is filled unless the replay compared the rules
+(``fidel replay --compare-rules``): the others are empty, not 0.
 
 Nothing is half-written under a final name: a CSV is written as ``<name>.partial`` and
 renamed when it is complete, and a replay output folder holds ``manifest.json`` saying
@@ -44,6 +47,9 @@ EXTRA_COLUMNS: tuple[str, ...] = (
     'phase_spread', 'regress', 'vlm_difference', 'place_score', 'channel',
 )
 RESULT_COLUMNS: tuple[str, ...] = BASE_COLUMNS + EXTRA_COLUMNS
+# Each camera's own columns in a memory of several, as ``<camera>/<column>``.
+CAMERA_COLUMNS: tuple[str, ...] = ('transport_cost', 'transport_cost_mean', 'place_score',
+                                   'patch_fraction')
 RULE_COLUMNS: tuple[str, ...] = (
     'anomaly_cp_time', 'anomaly_cp_space', 'anomaly_cp_fused', 'anomaly_gaussian',
     'anomaly_global_quantile', 'anomaly',
@@ -86,12 +92,22 @@ def _format(column: str, value: Any) -> str:
     return '' if math.isnan(number) else repr(number)
 
 
+def camera_columns(cameras: Iterable[str]) -> tuple[str, ...]:
+    """The columns of each camera of a memory of several (empty for none)."""
+    return tuple(f'{camera}/{column}' for camera in cameras for column in CAMERA_COLUMNS)
+
+
+def _is_camera_column(column: str) -> bool:
+    return '/' in column and column.rsplit('/', 1)[1] in CAMERA_COLUMNS
+
+
 class ResultWriter:
     """Write result rows to a CSV file; use as a context manager.
 
     ``write(row)`` takes a mapping or an object with the columns as attributes; the base
     columns are required (but for the rules' raw flags, empty for a rule not decided),
-    extras may be absent (written empty), other keys are ignored.
+    extras may be absent (written empty), other keys are ignored. ``cameras`` (a memory of
+    several cameras) adds each camera's columns (``camera_columns``).
     Rows go to ``<path>.partial``; ``close()`` (and leaving the ``with`` block normally)
     renames it to ``path``. Leaving on an exception (an interrupt) flushes and closes the
     partial file but keeps it under its ``.partial`` name.
@@ -103,8 +119,9 @@ class ResultWriter:
     headerless partial.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, cameras: Iterable[str] = ()) -> None:
         self.path = Path(path)
+        self.columns = RESULT_COLUMNS + camera_columns(cameras)
         self.partial_path = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
         self.rows = 0
         self._handle: TextIO | None = None
@@ -113,7 +130,7 @@ class ResultWriter:
         handle = tmp.open('w', newline='')
         try:
             writer = csv.writer(handle)
-            writer.writerow(RESULT_COLUMNS)
+            writer.writerow(self.columns)
             handle.flush()
             os.fsync(handle.fileno())
             os.replace(tmp, self.partial_path)
@@ -133,7 +150,7 @@ class ResultWriter:
                 return row.get(column)
             return getattr(row, column, None)
         values = []
-        for column in RESULT_COLUMNS:
+        for column in self.columns:
             value = get(column)
             if value is None and column in BASE_COLUMNS and column not in COMPARED_COLUMNS:
                 raise ResultsError(f'result row {self.rows} has no value for {column!r}')
@@ -441,12 +458,14 @@ def read_results(path: str | Path, episodes: Iterable[str] | None = None
             for row in reader:
                 for name in header:
                     value = row.get(name) or ''
-                    known = name in RESULT_COLUMNS
+                    known = name in RESULT_COLUMNS or _is_camera_column(name)
                     columns[name].append(
                         _parse(name, value, file, reader.line_num) if known else value)
     out: dict[str, np.ndarray] = {}
     for name, values in columns.items():
-        if name in _TEXT_COLUMNS or name not in RESULT_COLUMNS:
+        if _is_camera_column(name):
+            out[name] = np.array(values, dtype=np.float64)
+        elif name in _TEXT_COLUMNS or name not in RESULT_COLUMNS:
             out[name] = np.array(values, dtype=object)
         elif (name in _INT_COLUMNS or name in _BOOL_COLUMNS) and not any(
                 isinstance(v, float) for v in values):
@@ -461,8 +480,15 @@ def result_row(episode: str, frame: int, result: Any, failure: bool, verdict: An
     """One row of scores.csv (RESULT_COLUMNS): a FrameResult by the names of the
     AnomalyScore fields it shares with the message (score_fields), with the episode and
     frame, the failure latch, the VLM's verdict on this frame (or None) and the crossing
-    channel."""
+    channel; with several cameras each camera's columns (``camera_columns``)."""
+    cameras = getattr(result, 'cameras', ())
+    own = {f'{part.camera}/{column}': value for part in cameras if len(cameras) > 1
+           for column, value in (('transport_cost', part.transport_cost),
+                                 ('transport_cost_mean', part.mean),
+                                 ('place_score', part.place_score),
+                                 ('patch_fraction', part.patch_fraction))}
     return {
+        **own,
         'episode': episode, 'frame': frame, 'stamp_ns': result.stamp_ns,
         'score': result.score, 'memory_step': result.memory_step, 'progress': result.progress,
         'threshold': result.threshold, 'patch_fraction': result.patch_fraction,

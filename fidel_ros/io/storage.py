@@ -93,9 +93,11 @@ def storage_kind(storage: dict[str, Any] | None) -> tuple[str, str] | None:
 
 
 def memory_frame_kind(memory: Any) -> tuple[str, str] | None:
-    """(kind, label) of the frames a memory was built from: what its source storage says
-    (the demonstrations' encoding), else, for an older memory or storage that does not say,
+    """(kind, label) of the frames a camera of a memory was built from (``memory``: one
+    camera's part, or a memory: its first camera): what its source storage says (the
+    demonstrations' encoding), else, for an older memory or storage that does not say,
     what its reference frames show (grey or colour); None when it holds neither."""
+    memory = getattr(memory, 'first', memory)
     known = storage_kind(memory.metadata.get('source_storage'))
     if known is not None:
         return known

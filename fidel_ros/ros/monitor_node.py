@@ -107,6 +107,11 @@ class MonitorNode(LifecycleNode):
         check_files(settings)  # before the (slow) memory load
         set_threads(settings.torch_threads)  # threads, denormals: as fidel replay
         self._pipeline = load_pipeline(settings)
+        if len(self._pipeline.cameras) > 1:  # the node subscribes one camera (for now)
+            raise MonitorSetupError(
+                f'memory {settings.memory} has the cameras '
+                f'{", ".join(self._pipeline.cameras)}, but this monitor subscribes one '
+                'camera (image): score it with fidel replay, or build a memory of one camera')
         self._pipeline.warm_up()
         self._vlm_filter = semantic_filter(settings)
         with self.lock:
@@ -122,7 +127,7 @@ class MonitorNode(LifecycleNode):
             f'monitoring {self._image_topic} ({settings.image_transport}) with memory '
             f'{settings.memory}, rule {settings.threshold_rule}, search '
             f'{self._pipeline.search}, VLM {settings.vlm_backend}')
-        for note in live_input_notes(memory.metadata, self._image_topic,
+        for note in live_input_notes(memory.first.metadata, self._image_topic,
                                      settings.image_transport,
                                      self._pipeline.encoder.config.get('domain')):
             self.get_logger().warn(note)

@@ -1,11 +1,15 @@
-"""Which evidence makes a frame's statistic: the channel of the active rule that weighs most.
+"""Which evidence makes a frame set's statistic: the channel of the active rule that weighs
+most.
 
-The fused rule (cp_fused) takes, per frame, the largest of its channels each divided by its
-scale (fidel_ros.core.detection.thresholds: ``Thresholds._channels`` and ``fused_scales``): the
-visual deviation at the aligned step, the place deviation (where things are), the joint deviation
-there and how far the alignment went back. When it crosses the band, the channel that was
-largest is the one that crossed it; replay writes it per frame (``channel`` in scores.csv)
-and the plot marks it at each alarm. The other rules look at the image alone.
+The fused rule (cp_fused) takes, per frame set, the largest of its channels each divided by
+its scale (fidel_ros.core.detection.fusion: ``RobotThresholds.channel_values`` and
+``fused_scales``): each camera's visual deviation at the aligned step and its place
+deviation (where things are), the joint deviation there and how far the alignment went
+back. When it crosses the band, the channel that was largest is the one that crossed it;
+replay writes it per frame set (``channel`` in scores.csv: ``visual``, ``place``, ``joint``,
+``regress``, a camera's prefixed with its name in a memory of several, ``wrist/visual``)
+and the plot marks it at each alarm. The other rules look at the first camera's image
+alone.
 """
 
 from __future__ import annotations
@@ -15,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from fidel_ros.core.detection.conformal import EpisodeScores
+from fidel_ros.core.detection.fusion import base_channel
+from fidel_ros.core.detection.thresholds import frame_scores
 
 # The thresholds' channel names, as a person reads them
 CHANNEL_NAMES = {'time': 'visual', 'space': 'patches', 'place': 'place', 'joint': 'joint',
@@ -25,31 +30,36 @@ RULE_CHANNELS = {'cp_time': 'visual', 'cp_space': 'patches', 'gaussian': 'visual
                  'global_quantile': 'visual'}
 
 
+def display_name(key: str) -> str:
+    """A fused channel's name as a person reads it: 'wrist/time' -> 'wrist/visual'."""
+    base = base_channel(key)
+    prefix = key[:-len(base)]
+    return prefix + CHANNEL_NAMES.get(base, base)
+
+
 def frame_channels(thresholds: Any, result: Any) -> dict[str, float]:
-    """The fused rule's channels of one frame (a pipeline FrameResult), each in units of
-    its scale, by display name; NaN for a channel the frame lacks (no joint state).
-    ``thresholds``: those the frame was decided with (``OnlinePipeline.thresholds_for``)."""
+    """The fused rule's channels of one frame set (a pipeline FrameResult), each in units of
+    its scale, by display name; NaN for a channel the frame set lacks (no joint state).
+    ``thresholds``: the RobotThresholds it was decided with (``OnlinePipeline.thresholds_for``)."""
     scales = thresholds.fused_scales
     if not scales:
         return {}
-    place = float(getattr(result, 'place_score', math.nan))
-    frame = EpisodeScores(np.array([result.transport_cost], np.float64),
-                          np.array([int(result.memory_step)]),
-                          np.asarray(result.heatmap, np.float32).reshape(1, -1),
-                          joint_scores=np.array([result.joint_score], np.float64),
-                          regress=np.array([result.regress], np.float64),
-                          place_scores=np.array([place]) if math.isfinite(place) else None)
-    decisions = thresholds.decide_episode(frame)
-    channels = thresholds._channels(frame, decisions.time_statistic,
-                                    decisions.space_statistic)
-    return {CHANNEL_NAMES.get(name, name): float(values[0]) / float(scales[name])
+    episodes = {}
+    for part in result.cameras:
+        place = float(part.place_score)
+        episodes[part.camera] = frame_scores(
+            float(part.transport_cost), int(result.memory_step),
+            np.asarray(part.heatmap, np.float32).reshape(-1), float(result.joint_score),
+            float(result.regress), place if math.isfinite(place) else None)
+    channels = thresholds.channel_values(episodes)
+    return {display_name(name): float(values[0]) / float(scales[name])
             for name, values in channels.items() if name in scales}
 
 
 def leading_channel(thresholds: Any, rule: str, result: Any) -> str:
-    """The channel behind ``rule``'s statistic for one frame: for cp_fused the largest of
-    its channels over their scales (visual, place, joint or regress), else the rule's
-    own."""
+    """The channel behind ``rule``'s statistic for one frame set: for cp_fused the largest of
+    its channels over their scales (a camera's visual or place, the joint or the regress
+    one), else the rule's own."""
     if rule != 'cp_fused':
         return RULE_CHANNELS.get(rule, 'visual')
     values = {name: value for name, value in frame_channels(thresholds, result).items()
@@ -58,7 +68,7 @@ def leading_channel(thresholds: Any, rule: str, result: Any) -> str:
 
 
 def crossing_channel(thresholds: Any, result: Any) -> str:
-    """The channel that crossed the band on a frame the active rule flags (before
+    """The channel that crossed the band on a frame set the active rule flags (before
     debouncing), '' on the others (so nominal frames cost nothing: about 0.25 ms a flagged
     frame)."""
     if not getattr(result, f'anomaly_{result.rule}', False):

@@ -1,6 +1,7 @@
-"""The decision path: one camera frame in, one decision out, for the node and for replay.
+"""The decision path: one frame set in, one decision out, for the node and for replay.
 
-    frame -> OnlinePipeline: encoder, transport score, conformal thresholds, debounce
+    frame set (each camera's frame of one moment; one array for one camera)
+          -> OnlinePipeline: encoder, transport score, conformal thresholds, debounce
           -> anomaly -> VLM gate (N anomalous frames in a row, a cooldown) -> verdict
           -> FailureLatch (a confirmed failure stays until reset)
 
@@ -15,16 +16,17 @@ replay`` differ only in the worker they inject.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 import threading
 from typing import Any, Callable
 
 import numpy as np
 
 from fidel_ros.core.detection.heatmap import calibrated_overlay
-from fidel_ros.runtime.pipeline import FrameResult, OnlinePipeline
+from fidel_ros.runtime.pipeline import FrameResult, FrameSet, OnlinePipeline
 from fidel_ros.runtime.worker import VlmWorker
-from fidel_ros.semantic import JudgeRequest, Verdict
+from fidel_ros.semantic import CameraImages, JudgeRequest, Verdict
 
 # The verdict on every anomaly when no VLM is configured (the conservative default).
 NO_VLM = Verdict('failure', 'no VLM configured: every anomaly is a failure', 'none')
@@ -64,12 +66,13 @@ class DecisionRequest(JudgeRequest):
 
 @dataclass
 class Decision:
-    """What the decision path made of one frame.
+    """What the decision path made of one frame set.
 
-    ``failure`` is the latch after this frame (with a synchronous worker, this frame's
-    verdict included); ``confirmed`` is True on the frame that latched it. ``request`` is
-    the VLM request submitted for this frame, ``verdict`` its answer when it came at once.
-    ``overlay`` is the calibrated heatmap overlay when one was made for the VLM.
+    ``failure`` is the latch after this frame set (with a synchronous worker, its verdict
+    included); ``confirmed`` is True on the frame set that latched it. ``request`` is the
+    VLM request submitted for it, ``verdict`` its answer when it came at once.
+    ``overlays`` holds each camera's calibrated heatmap overlay once made (for the VLM, or
+    by ``DecisionPath.overlay``); ``overlay`` is the first camera's.
     """
 
     result: FrameResult
@@ -78,7 +81,11 @@ class Decision:
     reason: str = ''
     request: DecisionRequest | None = None
     verdict: Verdict | None = None
-    overlay: np.ndarray | None = None
+    overlays: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def overlay(self) -> np.ndarray | None:
+        return self.overlays.get(self.result.cameras[0].camera)
 
 
 VerdictCallback = Callable[[DecisionRequest, Verdict, bool], None]
@@ -137,36 +144,50 @@ class DecisionPath:
             self.worker.reset()
         return episode
 
-    def overlay(self, decision: Decision, rgb: np.ndarray) -> np.ndarray:
-        """The calibrated heatmap overlay of the decision's frame, made once per frame (the
-        VLM's request, the node's ~/heatmap, replay's video, bag and plot show the same)."""
-        if decision.overlay is None:
-            result = decision.result
-            decision.overlay = calibrated_overlay(rgb, result.heatmap, self.pipeline.thresholds,
-                                                  result.memory_step, self.pipeline.memory.grid)
-        return decision.overlay
+    def overlay(self, decision: Decision, frames: FrameSet,
+                camera: str | None = None) -> np.ndarray:
+        """A camera's calibrated heatmap overlay of the decision's frame set (default: the
+        first camera's), made once per frame set (the VLM's request, the node's heatmap,
+        replay's video, bag and plot show the same). ``frames``: the frame set, or that
+        camera's RGB frame."""
+        name = camera or self.pipeline.cameras[0]
+        if name not in decision.overlays:
+            rgb = frames[name] if isinstance(frames, Mapping) else frames
+            part = decision.result.camera(name)
+            decision.overlays[name] = calibrated_overlay(
+                rgb, part.heatmap, self.pipeline.thresholds.camera(name),
+                decision.result.memory_step, self.pipeline.memory.camera(name).grid)
+        return decision.overlays[name]
 
-    def step(self, rgb: np.ndarray, joints: np.ndarray | None = None, stamp_ns: int = 0,
+    def step(self, frames: FrameSet, joints: np.ndarray | None = None, stamp_ns: int = 0,
              elapsed_frames: int = 1, context: Any = None) -> Decision:
-        """Decide about one frame (see OnlinePipeline.process for the arguments; ``context``
-        travels with a VLM request to the callbacks). Raises PipelineError for a frame that
-        cannot be scored (the caller counts it as skipped)."""
+        """Decide about one frame set (see OnlinePipeline.process for the arguments;
+        ``context`` travels with a VLM request to the callbacks). Raises PipelineError for a
+        frame set that cannot be scored (the caller counts it as skipped)."""
         with self._lock:
             reset, self._reset_pipeline = self._reset_pipeline, False
             episode = self.episode
         if reset:
             self.pipeline.reset()
-        result = self.pipeline.process(rgb, joints, stamp_ns, elapsed_frames=elapsed_frames)
+        result = self.pipeline.process(frames, joints, stamp_ns, elapsed_frames=elapsed_frames)
+        checked = self.pipeline.frame_set(frames)
+        first, rgb = next(iter(checked.items()))
         decision = Decision(result, failure=self.failed)
         if result.anomaly and not decision.failure:
-            self.overlay(decision, rgb)
+            for name in checked:
+                self.overlay(decision, checked, name)
             with self._lock:
                 recent = tuple(self._recent)
+            others = tuple(CameraImages(name, frame, self.pipeline.reference_frame(
+                result.memory_step, name), decision.overlays[name])
+                for name, frame in list(checked.items())[1:])
             decision.request = DecisionRequest(
-                task=self.task, reference_rgb=self.pipeline.reference_frame(result.memory_step),
-                current_rgb=rgb, heatmap_rgb=decision.overlay, stamp_ns=result.stamp_ns,
-                score=result.transport_cost, recent_rgb=recent, memory_step=result.memory_step,
-                episode=episode, context=context)
+                task=self.task,
+                reference_rgb=self.pipeline.reference_frame(result.memory_step, first),
+                current_rgb=rgb, heatmap_rgb=decision.overlays[first], stamp_ns=result.stamp_ns,
+                score=result.transport_cost, recent_rgb=recent, camera=first,
+                other_cameras=others, memory_step=result.memory_step, episode=episode,
+                context=context)
             self._answered.value = None
             if self.worker is None:
                 self._take_verdict(decision.request, NO_VLM)

@@ -1,13 +1,16 @@
-"""The online pipeline: one frame in, one scored and thresholded frame out.
+"""The online pipeline: one frame set in, one scored and thresholded frame set out.
 
-    RGB frame -> encoder -> patch features -> scorer (OT against the memory)
-              -> thresholds (conformal) -> debounced anomaly flag
+    RGB frame of each camera -> encoder (one call for all) -> patch features
+              -> scorer (one phase filter, OT against each camera's memory)
+              -> thresholds (conformal, one fused band for the robot) -> debounced flag
 
-The VLM gate and the failure latch come after it, in fidel_ros.runtime.decision; the live
-node and `fidel replay` both run frames through that one decision path.
+A frame set is the cameras' frames of one moment (fidel_ros.runtime.frame_sets pairs them);
+a memory of one camera takes one RGB array. The VLM gate and the failure latch come after
+it, in fidel_ros.runtime.decision; the live node and `fidel replay` both run frame sets
+through that one decision path.
 """
 
-from dataclasses import dataclass
+from collections.abc import Mapping
 import math
 import time
 
@@ -22,8 +25,9 @@ from fidel_ros.core.memory.memory import Memory
 from fidel_ros.core.choices import COMPARISON_SEARCHES, DEFAULT_RULE, SEARCHES, THRESHOLD_RULES
 from fidel_ros.core.detection.scoring import scorer_for
 from fidel_ros.core.memory.file import load_memory
+from fidel_ros.core.detection.fusion import RobotThresholds
+from fidel_ros.runtime.frame_result import CameraResult, FrameResult
 from fidel_ros.core.detection.threshold_state import calibration_from_state
-from fidel_ros.core.detection.thresholds import Thresholds
 
 # Used for the semantic filter when neither the memory nor the user gives a description.
 GENERIC_TASK = 'the manipulation task that the expert demonstrations show'
@@ -34,57 +38,26 @@ class PipelineError(DecisionError, ValueError):
 
 
 class FrameSizeError(PipelineError):
-    """A frame of another size than the demonstrations' (the node counts it as 'size')."""
+    """A frame of another size than its camera's demonstrations' (the node counts it as
+    'size'); ``camera`` names the camera."""
+
+    def __init__(self, message: str, camera: str = '') -> None:
+        super().__init__(message)
+        self.camera = camera
 
 
-@dataclass
-class FrameResult:
-    """Everything the monitor knows about one frame.
-
-    ``score`` is the anomaly statistic of the active threshold rule (``rule``) and
-    ``threshold`` what it is compared with: the frame is anomalous when score > threshold
-    (before debouncing). ``transport_cost`` is the paper's D_A, the transport cost to the
-    memory at the aligned step ``memory_step``, and ``mean`` its calibrated nominal level there.
-
-    ``anomaly_<rule>`` are the rules' raw decisions (not debounced): the active rule's is
-    always set; the other rules are decided only when the pipeline compares them
-    (``compare_rules``), else they are None.
-    """
-
-    stamp_ns: int
-    score: float
-    threshold: float
-    rule: str
-    transport_cost: float
-    mean: float
-    memory_step: int
-    progress: float
-    patch_fraction: float
-    patch_fraction_threshold: float
-    joint_score: float
-    anomaly: bool
-    anomaly_cp_time: bool | None
-    anomaly_cp_space: bool | None
-    anomaly_cp_fused: bool | None
-    anomaly_gaussian: bool | None
-    anomaly_global_quantile: bool | None
-    heatmap: np.ndarray
-    latency_s: float
-    encode_s: float
-    score_s: float
-    phase_spread: float = math.nan  # filter: posterior std of the aligned step (steps)
-    regress: float = 0.0            # steps the alignment went back from its furthest
-    place_score: float = math.nan   # place deviation (largest local patch costs)
-    # seconds of camera time since the episode's previous frame (header stamps; NaN for
-    # an episode's first frame or without stamps): what the phase filter advanced by
-    elapsed_s: float = math.nan
+# One frame set as the pipeline takes it: each camera's RGB frame by name, or, for a memory
+# of one camera, its one RGB frame.
+FrameSet = np.ndarray | Mapping[str, np.ndarray]
 
 
 class OnlinePipeline:
-    """Scores frames of one episode at a time against a memory of demonstrations.
+    """Scores frame sets of one episode at a time against a memory of demonstrations.
 
-    Each frame is decided by the active rule (``threshold_rule``) only; ``compare_rules``
-    also decides every other rule, for comparing them (their flags in FrameResult).
+    Each frame set is decided by the active rule (``threshold_rule``) only;
+    ``compare_rules`` also decides every other rule, for comparing them (their flags in
+    FrameResult). ``cameras`` names the memory's cameras, in order: a frame set gives each
+    of them one RGB frame.
     """
 
     def __init__(self, memory: Memory, encoder: Encoder, search: str | None = None,
@@ -106,7 +79,8 @@ class OnlinePipeline:
         if not memory.calibration:
             raise PipelineError('the memory holds no calibrated thresholds; rebuild it with '
                                 '`fidel build-memory`, which calibrates on held-out demos')
-        check_compatible(memory.encoder_config, encoder.config)
+        for camera in memory.cameras:  # one encoder encodes every camera
+            check_compatible(camera.encoder_config, encoder.config)
         self.memory = memory
         self.encoder = encoder
         self.search = search
@@ -114,8 +88,10 @@ class OnlinePipeline:
         self.compare_rules = bool(compare_rules)
         # Frames with joint states and frames without are scored by different alignments
         # (the filter follows the joints, else the image): each has its own calibration.
+        self.thresholds: RobotThresholds
+        self.thresholds_without_joints: RobotThresholds | None
         self.thresholds, self.thresholds_without_joints = calibration_from_state(
-            memory.calibration, memory.calibration_meta)
+            memory.calibration, memory.calibration_meta, memory.camera_names)
         self.calibrated_patch_fraction = self.thresholds.patch_fraction
         if patch_fraction is not None:
             self.set_patch_fraction(patch_fraction)
@@ -138,10 +114,11 @@ class OnlinePipeline:
         memory = load_memory(path)
         if mask:
             check_mask_matches(memory, mask)
-        # The same encoder, preprocessing and PCA as the memory was built with, or a refusal.
-        encoder = encoder_from_config(memory.encoder_config, device=device,
+        # The same encoder, preprocessing and PCA as the memory was built with, or a refusal
+        # (every camera of a memory of several is encoded alike, without PCA).
+        encoder = encoder_from_config(memory.first.encoder_config, device=device,
                                       weights=encoder_weights,
-                                      reduction_state=memory.reduction)
+                                      reduction_state=memory.first.reduction)
         return cls(memory, encoder, search=search, threshold_rule=threshold_rule,
                    patch_fraction=patch_fraction, debounce=debounce, device=device,
                    compare_rules=compare_rules)
@@ -152,10 +129,19 @@ class OnlinePipeline:
         return self.memory.task or GENERIC_TASK
 
     @property
+    def cameras(self) -> tuple[str, ...]:
+        """The memory's camera names, in order: the keys of a frame set."""
+        return self.memory.camera_names
+
+    @property
     def expected_image_size(self) -> tuple[int, int] | None:
-        """(H, W) of the demonstration frames, or None if the memory does not say."""
-        size = self.memory.metadata.get('image_size')
-        return (int(size[0]), int(size[1])) if size else None
+        """(H, W) of the first camera's demonstration frames, or None if the memory does not
+        say (``image_size`` gives each camera's)."""
+        return self.memory.first.image_size
+
+    def image_size(self, camera: str) -> tuple[int, int] | None:
+        """(H, W) of one camera's demonstration frames, or None if the memory does not say."""
+        return self.memory.camera(camera).image_size
 
     @property
     def patch_fraction(self) -> float:
@@ -176,31 +162,61 @@ class OnlinePipeline:
         self.debouncer.reset()
         self._last_stamp_ns = 0
 
-    def check_frame(self, rgb: np.ndarray) -> None:
+    def check_frame(self, rgb: np.ndarray, camera: str | None = None) -> None:
+        """PipelineError unless ``rgb`` is an RGB uint8 frame of ``camera``'s size (default:
+        the first camera); FrameSizeError, naming the camera, for another size."""
+        name = camera or self.cameras[0]
+        of = f' of camera {name!r}' if len(self.cameras) > 1 else ''
         if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
             shape = getattr(rgb, 'shape', None)
-            raise PipelineError(f'expected an RGB frame of shape (H, W, 3), got {shape}')
+            raise PipelineError(f'expected an RGB frame{of} of shape (H, W, 3), got {shape}')
         if rgb.dtype != np.uint8:
-            raise PipelineError(f'expected a uint8 RGB frame, got dtype {rgb.dtype}')
-        expected = self.expected_image_size
+            raise PipelineError(f'expected a uint8 RGB frame{of}, got dtype {rgb.dtype}')
+        expected = self.image_size(name)
         if expected is not None and tuple(rgb.shape[:2]) != expected:
             raise FrameSizeError(
-                f'frame is {rgb.shape[1]}x{rgb.shape[0]} but the memory was built from '
+                f'frame{of} is {rgb.shape[1]}x{rgb.shape[0]} but the memory was built from '
                 f'{expected[1]}x{expected[0]} frames; use the same camera resolution as the '
-                'demonstrations or rebuild the memory')
+                'demonstrations or rebuild the memory', camera=name)
 
-    def process(self, rgb: np.ndarray, joints: np.ndarray | None = None,
+    def frame_set(self, frames: FrameSet) -> dict[str, np.ndarray]:
+        """``frames`` as each camera's checked RGB frame, in the memory's camera order (a
+        bare array for a memory of one camera); PipelineError for a camera missing or
+        unknown, FrameSizeError for a frame of another size than its camera's."""
+        if not isinstance(frames, Mapping):
+            if len(self.cameras) > 1:
+                raise PipelineError(f'the memory has the cameras {", ".join(self.cameras)}: '
+                                    'give a frame set (camera name -> RGB frame)')
+            frames = {self.cameras[0]: frames}
+        if set(frames) != set(self.cameras):
+            missing = [c for c in self.cameras if c not in frames]
+            unknown = sorted(set(frames) - set(self.cameras))
+            raise PipelineError(
+                f'a frame set of the cameras {sorted(frames)}: '
+                + (f'missing {", ".join(missing)}' if missing else '')
+                + ('; ' if missing and unknown else '')
+                + (f'unknown {", ".join(unknown)}' if unknown else '')
+                + f' (the memory has {", ".join(self.cameras)})')
+        for name in self.cameras:
+            self.check_frame(frames[name], name)
+        return {name: frames[name] for name in self.cameras}
+
+    def process(self, frames: FrameSet, joints: np.ndarray | None = None,
                 stamp_ns: int = 0, elapsed_frames: int = 1) -> FrameResult:
-        """Encode, score and threshold one frame of the current episode.
+        """Encode, score and threshold one frame set of the current episode (FrameSet).
 
         ``elapsed_frames`` counts the camera frames since the previously processed one
         (1 + those dropped or skipped in between), so the temporal alignment can catch up;
         the phase filter uses the stamp difference to the previous frame instead when both
         stamps are set (the node and replay pass header stamps, calibration did the same).
+        The cameras' frames are encoded in one call.
         """
         start = time.perf_counter()
-        self.check_frame(rgb)
-        features = self.encoder.encode(rgb[None])[0]
+        checked = self.frame_set(frames)
+        if len(checked) == 1:
+            features = self.encoder.encode(next(iter(checked.values()))[None])[0]
+        else:
+            features = self.encoder.encode(list(checked.values()))
         encoded = time.perf_counter()
         elapsed_s = None
         if stamp_ns > 0 and self._last_stamp_ns > 0:
@@ -209,34 +225,38 @@ class OnlinePipeline:
         frame = self.scorer.score(features, joints, elapsed=elapsed_frames,
                                   elapsed_s=elapsed_s)
         thresholds = self.thresholds_for(joints)
-        decision = thresholds.decide_rule(self.threshold_rule, frame.score, frame.memory_step,
-                                          frame.heatmap, frame.joint_score, frame.regress,
-                                          frame.place)
+        decision = thresholds.decide_rule(self.threshold_rule, frame)
         flags: dict[str, bool | None] = {rule: None for rule in THRESHOLD_RULES}
         if self.compare_rules:
-            every = thresholds.decide(frame.score, frame.memory_step, frame.heatmap,
-                                      frame.joint_score, frame.regress, frame.place)
+            every = thresholds.decide(frame)
             flags = {rule: every.flag(rule) for rule in THRESHOLD_RULES}
         flags[self.threshold_rule] = decision.flag
         anomaly = self.debouncer.update(decision.flag)
+        parts = [CameraResult(self.cameras[0], frame.score, decision.mean,
+                              decision.patch_fraction,
+                              frame.heatmap.reshape(self.memory.first.grid), frame.place)]
+        for name, scored in zip(self.cameras[1:], frame.cameras[1:]):
+            own = thresholds.camera(name).decide_rule(
+                'cp_space', scored.score, frame.memory_step, scored.heatmap,
+                frame.joint_score, frame.regress, scored.place)
+            parts.append(CameraResult(name, scored.score, own.mean, own.patch_fraction,
+                                      scored.heatmap.reshape(self.memory.camera(name).grid),
+                                      scored.place))
         done = time.perf_counter()
         return FrameResult(
             stamp_ns=int(stamp_ns), score=decision.statistic, threshold=decision.threshold,
-            rule=self.threshold_rule, transport_cost=frame.score, mean=decision.mean,
-            memory_step=frame.memory_step, progress=frame.progress,
-            patch_fraction=decision.patch_fraction,
+            rule=self.threshold_rule, memory_step=frame.memory_step, progress=frame.progress,
             patch_fraction_threshold=self.thresholds.patch_fraction,
             joint_score=frame.joint_score, phase_spread=frame.spread, regress=frame.regress,
-            place_score=frame.place, elapsed_s=math.nan if elapsed_s is None else elapsed_s,
+            elapsed_s=math.nan if elapsed_s is None else elapsed_s,
             anomaly=anomaly,
             anomaly_cp_time=flags['cp_time'], anomaly_cp_space=flags['cp_space'],
             anomaly_cp_fused=flags['cp_fused'], anomaly_gaussian=flags['gaussian'],
-            anomaly_global_quantile=flags['global_quantile'],
-            heatmap=frame.heatmap.reshape(self.memory.grid),
+            anomaly_global_quantile=flags['global_quantile'], cameras=tuple(parts),
             latency_s=done - start, encode_s=encoded - start, score_s=done - encoded)
 
-    def thresholds_for(self, joints: np.ndarray | None) -> Thresholds:
-        """The thresholds calibrated for a frame with (or without) its joint state."""
+    def thresholds_for(self, joints: np.ndarray | None) -> RobotThresholds:
+        """The thresholds calibrated for a frame set with (or without) its joint state."""
         if joints is None and self.thresholds_without_joints is not None:
             return self.thresholds_without_joints
         return self.thresholds
@@ -247,12 +267,14 @@ class OnlinePipeline:
         The first frame pays for lazy allocations and a full search; doing it at start-up
         keeps it from delaying (and dropping) the first real frames of the first episode.
         """
-        height, width = self.expected_image_size or (224, 224)
-        self.process(np.zeros((height, width, 3), np.uint8))
+        blank = {name: np.zeros((*(self.image_size(name) or (224, 224)), 3), np.uint8)
+                 for name in self.cameras}
+        self.process(blank)
         self.reset()
 
-    def reference_frame(self, memory_step: int) -> np.ndarray:
-        return self.memory.reference_frame(memory_step)
+    def reference_frame(self, memory_step: int, camera: str | None = None) -> np.ndarray:
+        """A camera's reference frame at ``memory_step`` (default: the first camera's)."""
+        return self.memory.camera(camera or self.cameras[0]).reference_frame(memory_step)
 
 
 def calibrated_search(memory: Memory) -> str:
@@ -270,11 +292,15 @@ def calibrated_search(memory: Memory) -> str:
 
 
 def check_mask_matches(memory: Memory, mask_path: str) -> None:
-    """Refuse a patch mask other than the one the memory's thresholds were calibrated with."""
+    """Refuse a patch mask other than the one the memory's thresholds were calibrated with
+    (a memory of one camera: a mask is the camera's)."""
     from fidel_ros.core.detection.masks import load_mask
-    thresholds = calibration_from_state(memory.calibration, memory.calibration_meta)[0]
-    size = memory.metadata.get('image_size')
-    wanted = load_mask(mask_path, memory.grid, tuple(size) if size else None)
+    if len(memory.cameras) > 1:
+        raise PipelineError(f'a patch mask applies to a memory of one camera; this one has '
+                            f'{", ".join(memory.camera_names)}: leave the mask unset')
+    thresholds = calibration_from_state(memory.calibration, memory.calibration_meta,
+                                        memory.camera_names)[0].first
+    wanted = load_mask(mask_path, memory.first.grid, memory.first.image_size)
     if not np.array_equal(wanted, thresholds.mask):
         raise PipelineError(
             f'mask {mask_path} watches {int(wanted.sum())} of {wanted.size} patches but the '

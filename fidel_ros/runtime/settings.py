@@ -235,6 +235,13 @@ class MonitorSettings:
         'A frame is paired with the joint state nearest in stamp within this many seconds, '
         'by joint name; without one it is scored without joints (and counted).',
         range=Range(0.0, 10.0), option='--joint-slop-s', metavar='S')
+    frame_slop_s: float = _setting(
+        0.02,
+        'With a memory of several cameras: a frame set is scored when every camera has a '
+        'frame within this many seconds of the first camera\'s frame (the nearest in '
+        'stamp); frames left out are counted. Keep it below the frame period, so that no '
+        'frame is paired with another camera\'s frame of another moment.',
+        range=Range(0.0, 1.0), option='--frame-slop-s', metavar='S')
     idle_reset_s: float = _setting(
         0.0,
         'Start a new episode (alignment only) after this many seconds without frames; it '

@@ -7,14 +7,14 @@ from .filter import SemanticFilter, build_filter, check_policy
 from .fixed import FixedBackend
 from .openai_client import OpenAIBackend, chat_completions_url
 from .prompt import (BASELINE_SCHEMA, BASELINE_SYSTEM_PROMPT, JUDGE_SCHEMA, SYSTEM_PROMPT,
-                     Answer, InvalidRequestError, JudgeRequest, Prompt,
+                     Answer, CameraImages, InvalidRequestError, JudgeRequest, Prompt,
                      UnparseableAnswerError, build_baseline_prompt, build_judge_prompt,
                      parse_answer, parse_verdict)
 from .transformers_backend import TransformersBackend
 
 __all__ = [
     'BASELINE_SCHEMA', 'BASELINE_SYSTEM_PROMPT', 'JUDGE_SCHEMA', 'SYSTEM_PROMPT', 'Answer',
-    'Backend', 'BackendError', 'BackendHTTPError', 'BackendTimeout',
+    'Backend', 'BackendError', 'BackendHTTPError', 'BackendTimeout', 'CameraImages',
     'FixedBackend', 'InvalidRequestError', 'JudgeRequest', 'NoneBackend', 'OpenAIBackend',
     'Prompt', 'SemanticFilter', 'TransformersBackend', 'UnparseableAnswerError', 'Verdict',
     'VlmConfigError', 'VlmOnlyBaseline', 'VlmSetupError',

@@ -92,11 +92,26 @@ class Prompt:
 
 
 @dataclass
-class JudgeRequest:
-    """What the semantic filter is asked about one anomalous frame.
+class CameraImages:
+    """One camera's images of an anomalous frame set: its current frame, its reference frame
+    at the aligned step and its heatmap overlay."""
 
-    ``recent_rgb``: camera frames just before the current one, oldest first; the filter
-    sends the last of them as a short clip where the server accepts several images.
+    camera: str
+    current_rgb: np.ndarray
+    reference_rgb: np.ndarray | None = None
+    heatmap_rgb: np.ndarray | None = None
+
+
+@dataclass
+class JudgeRequest:
+    """What the semantic filter is asked about one anomalous frame (set).
+
+    ``reference_rgb``, ``current_rgb`` and ``heatmap_rgb`` are the (first) camera's;
+    ``camera`` names it and ``other_cameras`` holds the images of every other camera of the
+    frame set, so one request shows every camera, each image labelled with its camera
+    (docs/method.md, step 14). ``recent_rgb``: the first camera's frames just before the
+    current one, oldest first; the filter sends the last of them as a short clip where the
+    server accepts several images.
     """
 
     task: str
@@ -107,6 +122,8 @@ class JudgeRequest:
     stamp_ns: int | None = None
     score: float | None = None
     recent_rgb: Sequence[np.ndarray] = ()
+    camera: str = ''
+    other_cameras: Sequence[CameraImages] = ()
 
 
 @dataclass
@@ -142,37 +159,64 @@ def _check_task(task: object) -> str:
 
 def build_judge_prompt(req: JudgeRequest, system: str = SYSTEM_PROMPT,
                        clip_frames: int = 1) -> Prompt:
-    """The prompt for one anomalous frame: task, reference, current frame, heatmap overlay.
+    """The prompt for one anomalous frame: task, reference, current frame, heatmap overlay;
+    for a frame set of several cameras, those three of each camera in turn, each labelled
+    with its camera.
 
     ``clip_frames`` > 1 puts up to that many frames (the last of ``req.recent_rgb`` and the
-    current one) as a short clip before the heatmap.
+    current one) as a short clip before the (first camera's) heatmap.
     """
     task = _check_task(req.task)
     current = check_rgb(req.current_rgb, 'current_rgb')
     recent = list(req.recent_rgb)[-(clip_frames - 1):] if clip_frames > 1 else []
+    several = bool(req.other_cameras)
     parts: list[Part] = [f'Task of the robot: {task}\n']
+    if several:
+        names = [req.camera or 'camera 1'] + [c.camera for c in req.other_cameras]
+        parts.append(f'The robot has {len(names)} cameras ({", ".join(names)}); each image '
+                     'below names its camera.\n')
     n = 1
-    if req.reference_rgb is not None:
-        parts += [f'Image {n}, reference: what an expert demonstration looked like at the same '
-                  'stage of the task.\n', check_rgb(req.reference_rgb, 'reference_rgb'), '\n']
-        n += 1
-    for i, frame in enumerate(recent):
-        parts += [f'Image {n}, the robot camera {len(recent) - i} frame(s) before the current '
-                  'one.\n', check_rgb(frame, f'recent_rgb[{i}]'), '\n']
-        n += 1
-    parts += [f'Image {n}, current: the robot camera now.\n', current, '\n']
-    n += 1
-    if req.heatmap_rgb is not None:
-        parts += [f'Image {n}, heatmap overlay: the current frame with the regions where the '
-                  'detector found the largest difference from the demonstrations '
-                  'highlighted (warm colours).\n',
-                  check_rgb(req.heatmap_rgb, 'heatmap_rgb'), '\n']
-    parts.append('First describe what differs between the reference and the current frame '
-                 '(object, where, how), then say whether the robot is failing at the task or '
-                 'the difference is benign. Answer with the JSON object only.')
+    n = _camera_parts(parts, n, req.camera if several else '', req.reference_rgb, current,
+                      req.heatmap_rgb, recent, '')
+    for i, other in enumerate(req.other_cameras):
+        n = _camera_parts(parts, n, other.camera, other.reference_rgb,
+                          check_rgb(other.current_rgb, f'other_cameras[{i}].current_rgb'),
+                          other.heatmap_rgb, [], f'other_cameras[{i}].')
+    what = 'reference and the current frame' + (' of each camera' if several else '')
+    parts.append(f'First describe what differs between the {what} (object, where, how), then '
+                 'say whether the robot is failing at the task or the difference is benign. '
+                 'Answer with the JSON object only.')
     fallback = build_judge_prompt(req, system, clip_frames=1) if recent else None
     return Prompt(system=system, parts=parts, schema=JUDGE_SCHEMA, clip=len(recent),
                   without_clip=fallback)
+
+
+def _camera_parts(parts: list[Part], n: int, camera: str, reference: np.ndarray | None,
+                  current: np.ndarray, heatmap: np.ndarray | None,
+                  recent: Sequence[np.ndarray], field_prefix: str) -> int:
+    """One camera's labelled images appended to ``parts`` (``camera`` '': the one camera,
+    unnamed); returns the next image number. ``field_prefix`` names the request field of
+    the camera's images in a refusal."""
+    of = f' of camera {camera}' if camera else ''
+    label = f'camera {camera}' if camera else 'the robot camera'
+    if reference is not None:
+        parts += [f'Image {n}, reference{of}: what an expert demonstration looked like at the '
+                  'same stage of the task.\n',
+                  check_rgb(reference, f'{field_prefix}reference_rgb'), '\n']
+        n += 1
+    for i, frame in enumerate(recent):
+        parts += [f'Image {n}, {label} {len(recent) - i} frame(s) before the current one.\n',
+                  check_rgb(frame, f'recent_rgb[{i}]'), '\n']
+        n += 1
+    parts += [f'Image {n}, current: {label} now.\n', current, '\n']
+    n += 1
+    if heatmap is not None:
+        parts += [f'Image {n}, heatmap overlay{of}: the current frame with the regions where '
+                  'the detector found the largest difference from the demonstrations '
+                  'highlighted (warm colours).\n',
+                  check_rgb(heatmap, f'{field_prefix}heatmap_rgb'), '\n']
+        n += 1
+    return n
 
 
 def build_baseline_prompt(task: str, frames: Sequence[np.ndarray],

@@ -1,16 +1,18 @@
 """`fidel build-memory`: demonstrations in, a calibrated memory file out.
 
-Steps (docs/method.md, steps 1-4 and 11): check
+Steps (docs/method.md, steps 1-4, 11 and 14): check
 what can be checked before encoding (an existing file at the destination without force,
 too few demonstrations for alpha: core.memory.crossfit's ``demonstrations_problem``, frame
-sizes that differ), encode every frame, then build and calibrate the memory from the
-encoded demonstrations (fidel_ros.core.memory.crossfit: per-step statistics from every
+sizes that differ, cameras the options do not name), read each demonstration as frame sets
+of its cameras (fidel_ros.tools.cameras: the node's pairing rule) and encode every frame,
+then build and calibrate the memory from the encoded demonstrations
+(fidel_ros.core.memory.crossfit: per-step statistics of each camera from every
 demonstration, each fold scored against the memory of the others, the conformal thresholds
 calibrated on those out-of-fold scores), and save it all in one safetensors file.
 """
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 import sys
 import time
@@ -32,69 +34,105 @@ from fidel_ros.core.memory.crossfit import (calibrated_memory, check_demonstrati
                                             EncodedEpisode)
 from fidel_ros.core.memory.memory import Memory
 from fidel_ros.core.memory.file import check_destination, MIN_FREE_BYTES, save_memory
+from fidel_ros.core.cameras import DEFAULT_CAMERA
 from fidel_ros.io.bags import Frame
 from fidel_ros.io.episodes import dataset_tasks, EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import STATE_KEY
 from fidel_ros.io.storage import describe, source_metadata
+from fidel_ros.runtime.frame_sets import FrameSet
 from fidel_ros.runtime.joints import order_joints
+from fidel_ros.runtime.settings import SETTING
+from fidel_ros.tools.cameras import (camera_inputs, camera_label, CameraInput, check_inputs,
+                                     first_camera_frame, FrameSets)
 from fidel_ros.tools.signals import StopSignals
+
+DEFAULT_FRAME_SLOP_S = float(SETTING['frame_slop_s'].default)
 
 
 class BuildError(ToolError, ValueError):
     """The demonstrations cannot make a memory; the message says why and what to do."""
 
 
+def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
+                      progress: tqdm | None = None,
+                      joint_names: Sequence[str] | None = None) -> EncodedEpisode:
+    """Encode every frame set of one demonstration, each camera's frames in batches, with the
+    first camera's stamps, message indices and joint states.
+
+    ``joint_names`` (the memory's joint order, `joint_order`): each joint state is taken in
+    that order, by name, as the node and replay pair them (runtime.joints.order_joints); a
+    state that lacks one of them is refused (BuildError). None: as recorded. A frame set
+    with a frame of another size than that camera's first is skipped (the reader yields any
+    size), one whose cameras could not all be paired is counted (``unpaired``).
+    """
+    source = frame_sets.source
+    cameras = frame_sets.cameras
+    features: dict[str, list[torch.Tensor]] = {name: [] for name in cameras}
+    batches: dict[str, list[np.ndarray]] = {name: [] for name in cameras}
+    joints: list[np.ndarray | None] = []
+    stamps: list[int] = []
+    indices: list[int] = []
+    sizes: dict[str, tuple[int, int]] = {}
+
+    def flush(name: str) -> None:
+        if batches[name]:
+            features[name].append(encoder.encode(np.stack(batches[name])).cpu())
+            batches[name].clear()
+
+    size_skipped: list[str] = []
+    for frame_set in frame_sets:
+        first = first_camera_frame(frame_set)
+        if progress is not None:
+            progress.update(1)
+        wrong = []
+        for name, frame in frame_set.frames.items():
+            size = sizes.setdefault(name, tuple(frame.rgb.shape[:2]))
+            if tuple(frame.rgb.shape[:2]) != size:
+                wrong.append(f'{camera_label(name, frame_sets.several)}frame {frame.index}: '
+                             f'size {frame.rgb.shape[1]}x{frame.rgb.shape[0]} differs from '
+                             f"the episode's {size[1]}x{size[0]}")
+        if wrong:
+            size_skipped += wrong
+            continue
+        for name, frame in frame_set.frames.items():
+            batches[name].append(frame.rgb)
+            if len(batches[name]) == encoder.batch_size:
+                flush(name)
+        joints.append(_ordered_joints(source, first, joint_names))
+        stamps.append(int(first.stamp_ns))
+        indices.append(int(first.index))
+    for name in cameras:
+        flush(name)
+    if not features[cameras[0]]:
+        unpaired = '; '.join(frame_sets.unpaired_reasons())
+        raise BuildError(f'{source.name}: no decodable image frames'
+                         + (f' paired into frame sets ({unpaired}; check --frame-slop-s and '
+                            'the cameras\' stamps)' if unpaired else '')
+                         + f' ({frame_sets.skipped} skipped: {frame_sets.skip_reasons[:3]})')
+    has_joints = all(j is not None for j in joints)
+    joint_array = (np.stack([j for j in joints if j is not None]).astype(np.float64)
+                   if has_joints and joints else None)
+    episode = frame_sets.episode
+    return EncodedEpisode(source.name, {name: torch.cat(features[name]) for name in cameras},
+                          joint_array, np.array(stamps, dtype=np.int64),
+                          np.array(indices, dtype=np.int64), sizes.get(cameras[0]),
+                          frame_sets.skipped + len(size_skipped),
+                          list(joint_names) if joint_names is not None
+                          else getattr(episode, 'joint_names', None),
+                          image_sizes=dict(sizes), unpaired=frame_sets.unpaired)
+
+
 def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
                    joint_topic: str, camera: str | None,
                    progress: tqdm | None = None,
                    joint_names: Sequence[str] | None = None) -> EncodedEpisode:
-    """Encode all frames of one episode in batches, with their stamps and joint states.
-
-    ``joint_names`` (the memory's joint order, `joint_order`): each joint state is taken in
-    that order, by name, as the node and replay pair them (runtime.joints.order_joints); a
-    state that lacks one of them is refused (BuildError). None: as recorded.
-    """
-    episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
-    features: list[torch.Tensor] = []
-    joints: list[np.ndarray | None] = []
-    batch: list[np.ndarray] = []
-    stamps: list[int] = []
-    indices: list[int] = []
-    image_size = None
-
-    def flush() -> None:
-        if batch:
-            features.append(encoder.encode(np.stack(batch)).cpu())
-            batch.clear()
-
-    size_skipped: list[str] = []
-    for frame in episode:
-        image_size = image_size or tuple(frame.rgb.shape[:2])
-        if tuple(frame.rgb.shape[:2]) != image_size:  # the reader yields any size
-            size_skipped.append(f'frame {frame.index}: size {frame.rgb.shape[1]}x'
-                                f'{frame.rgb.shape[0]} differs from the episode\'s '
-                                f'{image_size[1]}x{image_size[0]}')
-            continue
-        batch.append(frame.rgb)
-        joints.append(_ordered_joints(source, frame, joint_names))
-        stamps.append(int(frame.stamp_ns))
-        indices.append(int(frame.index))
-        if len(batch) == encoder.batch_size:
-            flush()
-        if progress is not None:
-            progress.update(1)
-    flush()
-    if not features:
-        raise BuildError(f'{source.name}: no decodable image frames '
-                         f'({episode.skipped} skipped: {episode.skip_reasons[:3]})')
-    has_joints = all(j is not None for j in joints)
-    joint_array = (np.stack([j for j in joints if j is not None]).astype(np.float64)
-                   if has_joints and joints else None)
-    return EncodedEpisode(source.name, torch.cat(features), joint_array,
-                          np.array(stamps, dtype=np.int64), np.array(indices, dtype=np.int64),
-                          image_size, episode.skipped + len(size_skipped),
-                          list(joint_names) if joint_names is not None
-                          else getattr(episode, 'joint_names', None))
+    """Encode all frames of one episode of one camera (a bag's ``image_topic``, a LeRobot
+    ``camera`` key) in batches, with their stamps and joint states (``encode_frame_sets``);
+    the features are one (N, P, F) tensor."""
+    frame_sets = FrameSets(source, [CameraInput(DEFAULT_CAMERA, image_topic, camera)],
+                           joint_topic, 0.0)
+    encoded = encode_frame_sets(frame_sets, encoder, progress, joint_names)
+    return replace(encoded, features=encoded.cameras[DEFAULT_CAMERA], image_sizes=None)
 
 
 def _ordered_joints(source: EpisodeSource, frame: Frame,
@@ -111,19 +149,21 @@ def _ordered_joints(source: EpisodeSource, frame: Frame,
                          f'({", ".join(joint_names)})') from None
 
 
-def read_frames(source: EpisodeSource, indices: np.ndarray, image_topic: str,
-                joint_topic: str, camera: str | None) -> list[np.ndarray]:
-    """The RGB frames with the given image message indices, in the order given."""
+def read_frames(frame_sets: FrameSets, indices: np.ndarray) -> dict[str, list[np.ndarray]]:
+    """Each camera's RGB frames of the frame sets whose first camera's frame has the given
+    image message indices, in the order given."""
     wanted = {int(i) for i in indices}
-    frames: dict[int, np.ndarray] = {}
-    for frame in source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera):
-        if frame.index in wanted:
-            frames[frame.index] = frame.rgb
-    missing = sorted(wanted - set(frames))
+    found: dict[int, dict[str, np.ndarray]] = {}
+    for frame_set in frame_sets:
+        index = first_camera_frame(frame_set).index
+        if index in wanted:
+            found[index] = {name: frame.rgb for name, frame in frame_set.frames.items()}
+    missing = sorted(wanted - set(found))
     if missing:
-        raise BuildError(f'{source.name}: frames {missing[:5]} could not be read again for the '
-                         'reference frames; the recording changed while building')
-    return [frames[int(i)] for i in indices]
+        raise BuildError(f'{frame_sets.source.name}: frames {missing[:5]} could not be read '
+                         'again for the reference frames; the recording changed while '
+                         'building')
+    return {name: [found[int(i)][name] for i in indices] for name in frame_sets.cameras}
 
 
 def check_output(output: str | Path, force: bool) -> None:
@@ -140,51 +180,62 @@ def _some(names: list[str], most: int = 4) -> str:
     return shown + (f' and {len(names) - most} more' if len(names) > most else '')
 
 
-def first_frames(sources: Sequence[EpisodeSource], image_topic: str, joint_topic: str,
-                 camera: str | None) -> dict[str, Frame]:
-    """Each demonstration's first decodable frame, with its joint state, by name: what is
-    checked before any encoding (`check_image_sizes`, `joint_order`)."""
-    firsts: dict[str, Frame] = {}
+def first_frames(sources: Sequence[EpisodeSource], cameras: Sequence[CameraInput],
+                 joint_topic: str, frame_slop_s: float) -> dict[str, FrameSet]:
+    """Each demonstration's first frame set (its cameras' first decodable frames paired, the
+    first camera's with its joint state), by name: what is checked before any encoding
+    (`check_image_sizes`, `joint_order`)."""
+    firsts: dict[str, FrameSet] = {}
     for source in sources:
-        frames = iter(source.open(image_topic=image_topic, joint_topic=joint_topic,
-                                  camera=camera))
+        frame_sets = FrameSets(source, cameras, joint_topic, frame_slop_s)
+        reading = iter(frame_sets)
         try:
-            first = next(frames, None)
+            first = next(reading, None)
         finally:
-            close = getattr(frames, 'close', None)
+            close = getattr(reading, 'close', None)
             if close is not None:
                 close()
         if first is None:
-            where = f'camera {camera}' if camera else image_topic
-            raise BuildError(f'{source.name}: no decodable image frame ({where}); check '
-                             '--image-topic / --camera, or leave it out')
+            where = ', '.join(f'camera {c.key}' if source.kind == 'lerobot' and c.key
+                              else c.topic for c in cameras)
+            paired = ' paired into a frame set (check --frame-slop-s and the cameras\' ' \
+                'stamps)' if len(cameras) > 1 else ''
+            raise BuildError(f'{source.name}: no decodable image frame ({where}){paired}; '
+                             'check --image-topic / --camera, or leave it out')
         firsts[source.name] = first
     return firsts
 
 
-def check_image_sizes(firsts: Mapping[str, Frame]) -> tuple[int, int]:
-    """The frame size (height, width) the demonstrations share, from each one's first
-    frame (`first_frames`); names the demonstrations when sizes differ."""
-    by_size: dict[tuple[int, int], list[str]] = {}
-    for name, first in firsts.items():
-        height, width = first.rgb.shape[:2]
-        by_size.setdefault((int(height), int(width)), []).append(name)
-    if len(by_size) > 1:
-        groups = sorted(by_size.items(), key=lambda item: (-len(item[1]), item[0]))
-        listed = '; '.join(f'{w}x{h}: {_some(names)}' for (h, w), names in groups)
-        raise BuildError(f'the demonstrations differ in frame size (first frames; {listed}): '
-                         'record them all with the same camera resolution, or leave the '
-                         'odd ones out')
-    return next(iter(by_size))
+def check_image_sizes(firsts: Mapping[str, FrameSet]) -> dict[str, tuple[int, int]]:
+    """The frame size (height, width) of each camera, which the demonstrations share, from
+    each one's first frame set (`first_frames`); names the demonstrations when sizes
+    differ."""
+    shared: dict[str, tuple[int, int]] = {}
+    cameras = list(next(iter(firsts.values())).frames) if firsts else []
+    for camera in cameras:
+        by_size: dict[tuple[int, int], list[str]] = {}
+        for name, first in firsts.items():
+            height, width = first.frames[camera].rgb.shape[:2]
+            by_size.setdefault((int(height), int(width)), []).append(name)
+        if len(by_size) > 1:
+            groups = sorted(by_size.items(), key=lambda item: (-len(item[1]), item[0]))
+            listed = '; '.join(f'{w}x{h}: {_some(names)}' for (h, w), names in groups)
+            of = f' of camera {camera}' if len(cameras) > 1 else ''
+            raise BuildError(f'the demonstrations differ in frame size{of} (first frames; '
+                             f'{listed}): record them all with the same camera resolution, '
+                             'or leave the odd ones out')
+        shared[camera] = next(iter(by_size))
+    return shared
 
 
-def joint_order(firsts: Mapping[str, Frame]) -> list[str] | None:
+def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
     """The memory's joint order: the joint names of the first demonstration (by name)
     whose joint states name their joints, None when none does. Every demonstration's
-    joint states are then taken in that order by name (`encode_episode`), as the node and
+    joint states are then taken in that order by name (`encode_frame_sets`), as the node and
     replay pair them; demonstrations whose first states name other joints are refused,
     named with the joints they lack (BuildError)."""
-    named = {name: tuple(frame.joint_names) for name, frame in sorted(firsts.items())
+    frames = {name: first_camera_frame(first) for name, first in firsts.items()}
+    named = {name: tuple(frame.joint_names) for name, frame in sorted(frames.items())
              if frame.joints is not None and frame.joint_names}
     if not named:
         return None
@@ -221,57 +272,83 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               mask_path: str | None, seed: int, task: str,
                               image_topic: str = DEFAULT_IMAGE_TOPIC,
                               joint_topic: str = DEFAULT_JOINT_TOPIC, camera: str | None = None,
+                              cameras: Sequence[CameraInput] | None = None,
+                              frame_slop_s: float = DEFAULT_FRAME_SLOP_S,
                               pca_dims: int | None = None,
                               alignment: str = DEFAULT_ALIGNMENT,
                               filter_settings: FilterSettings | None = None,
                               folds: int = DEFAULT_FOLDS, delta: float | None = None,
                               progress: bool = True,
-                              firsts: Mapping[str, Frame] | None = None
+                              firsts: Mapping[str, FrameSet] | None = None
                               ) -> tuple[Memory, dict]:
     """Encode the demonstrations, then build and calibrate a memory from them
     (``calibrated_memory``, which refuses an alpha or delta the demonstrations cannot
     support; ``build_memory`` checks that before it builds the encoder); returns it with a
-    summary of what was done. Joint states are taken by name in `joint_order` (from
-    ``firsts``, the demonstrations' first frames when already read: `first_frames`)."""
+    summary of what was done. ``cameras`` (default: one, from ``image_topic`` and
+    ``camera``) are read as frame sets within ``frame_slop_s``. Joint states are taken by
+    name in `joint_order` (from ``firsts``, the demonstrations' first frame sets when
+    already read: `first_frames`)."""
     started = time.monotonic()
+    inputs = list(cameras) if cameras else camera_inputs([image_topic],
+                                                         [camera] if camera else [])
+    check_inputs(inputs, sources)
+    if len(inputs) > 1 and (pca_dims is not None or mask_path):
+        raise BuildError('--pca and --mask apply to a memory of one camera; build a memory of '
+                         f'the cameras {", ".join(c.name for c in inputs)} without them')
     names = sorted(s.name for s in sources)
     if len(set(names)) != len(names):
         raise BuildError('two demonstrations have the same name; episode names come from the '
                          'bag directory or file name and must be unique')
     joint_names = joint_order(firsts if firsts is not None else
-                              first_frames(sources, image_topic, joint_topic, camera))
-    by_name = {s.name: s for s in sources}
-    lengths = {name: len(by_name[name].open(image_topic=image_topic, joint_topic=joint_topic,
-                                            camera=camera)) for name in names}
-    bar = tqdm(total=sum(lengths.values()), desc='encoding', unit='frame',
-               disable=not progress)
-    encoded = [encode_episode(by_name[name], encoder, image_topic, joint_topic, camera, bar,
-                              joint_names) for name in names]
+                              first_frames(sources, inputs, joint_topic, frame_slop_s))
+    by_name = {name: FrameSets(source, inputs, joint_topic, frame_slop_s)
+               for name, source in ((s.name, s) for s in sources)}
+    bar = tqdm(total=sum(len(by_name[name]) for name in names), desc='encoding',
+               unit='frame set' if len(inputs) > 1 else 'frame', disable=not progress)
+    encoded = [encode_frame_sets(by_name[name], encoder, bar, joint_names) for name in names]
     bar.close()
-    sizes = {e.image_size for e in encoded if e.image_size is not None}
-    if len(sizes) != 1:
-        raise BuildError(f'demonstrations have different frame sizes {sorted(sizes)}; record '
-                         'them all with the same camera resolution')
-    image_size = sizes.pop()
-    assert image_size is not None
-    mask = load_mask(mask_path, encoder.grid, image_size) if mask_path else None
+    image_sizes = {}
+    for camera_input in inputs:
+        sizes = {e.image_sizes[camera_input.name] for e in encoded if e.image_sizes}
+        if len(sizes) != 1:
+            of = f' of camera {camera_input.name}' if len(inputs) > 1 else ''
+            raise BuildError(f'demonstrations have different frame sizes{of} {sorted(sizes)}; '
+                             'record them all with the same camera resolution')
+        image_sizes[camera_input.name] = sizes.pop()
+    first_size = image_sizes[inputs[0].name]
+    mask = load_mask(mask_path, encoder.grid, first_size) if mask_path else None
+    for note in _unpaired_notes(by_name, encoded):
+        print(f'note: {note}', file=sys.stderr)
 
-    def reference_frames(episode: EncodedEpisode, rows: np.ndarray) -> list[np.ndarray]:
+    def reference_frames(episode: EncodedEpisode, rows: np.ndarray
+                         ) -> dict[str, list[np.ndarray]]:
         assert episode.frame_indices is not None
-        return read_frames(by_name[episode.name], episode.frame_indices[rows], image_topic,
-                           joint_topic, camera)
+        return read_frames(by_name[episode.name], episode.frame_indices[rows])
 
+    camera_metadata = {}
+    for camera_input in inputs:
+        camera_metadata[camera_input.name] = {
+            'image_size': list(image_sizes[camera_input.name]),
+            'image_topic': camera_input.topic,
+            **source_metadata(sources, camera_input.topic, joint_topic, camera_input.key)}
     memory, summary = calibrated_memory(
         encoded, encoder.config, encoder.grid, steps=steps, alpha=alpha,
         patch_fraction=patch_fraction, mask=mask, seed=seed, pca_dims=pca_dims,
         alignment=alignment, filter_settings=filter_settings, folds=folds,
-        delta=delta, reference_frames=reference_frames, device=str(encoder.device),
-        progress=progress)
-    memory.metadata.update({
-        'task': task, 'image_size': list(image_size), 'image_topic': image_topic,
-        'joint_topic': joint_topic, **source_metadata(sources, image_topic, joint_topic, camera)})
-    summary.update({'encoder': encoder.name, 'seconds': round(time.monotonic() - started, 1)})
+        delta=delta, reference_frames=reference_frames, camera_metadata=camera_metadata,
+        device=str(encoder.device), progress=progress)
+    memory.metadata.update({'task': task, 'joint_topic': joint_topic})
+    summary.update({'encoder': encoder.name, 'seconds': round(time.monotonic() - started, 1),
+                    'unpaired_frames': sum(e.unpaired for e in encoded)})
     return memory, summary
+
+
+def _unpaired_notes(frame_sets: Mapping[str, FrameSets],
+                    encoded: Sequence[EncodedEpisode]) -> list[str]:
+    """One line per demonstration with frames in no frame set (said, never dropped
+    silently)."""
+    return [f'{e.name}: ' + '; '.join(frame_sets[e.name].unpaired_reasons())
+            for e in encoded if e.unpaired]
 
 
 @dataclass
@@ -285,11 +362,25 @@ class BuildReport:
     def text(self) -> str:
         """The summary `fidel build-memory` prints."""
         summary, metadata = self.summary, self.memory.metadata
-        domain = self.memory.encoder_config.get('domain')
+        cameras = self.memory.cameras
+        domain = self.memory.first.encoder_config.get('domain')
+        several = len(cameras) > 1
+        frames = 'frame sets' if several else 'frames'
+        unpaired = (f", {summary['unpaired_frames']} frames in no frame set"
+                    if summary.get('unpaired_frames') else '')
+        sources = '; '.join(
+            (f'{camera.name}: ' if several else '')
+            + describe(camera.metadata.get('source_storage'))
+            + (f", camera {camera.metadata['camera']}" if camera.metadata.get('camera') else '')
+            + (f", topic {camera.metadata['image_topic']}"
+               if several and camera.metadata.get('image_topic') else '')
+            for camera in cameras)
         return (
             f"memory written to {self.output}\n"
-            f"  episodes  {summary['episodes']} ({summary['frames']} frames, "
-            f"{summary['skipped_frames']} skipped)\n"
+            f"  episodes  {summary['episodes']} ({summary['frames']} {frames}, "
+            f"{summary['skipped_frames']} skipped{unpaired})\n"
+            + (f"  cameras   {', '.join(self.memory.camera_names)}: one band for the robot\n"
+               if several else '') +
             f"  calibration cross-fitted over {summary['folds']} folds (seed "
             f"{metadata['seed']}): every demonstration in the memory and, out of fold, in "
             f"the calibration\n"
@@ -299,8 +390,7 @@ class BuildReport:
             f"  alpha     {summary['alpha']}"
             f"{'' if summary['delta'] is None else ', delta ' + str(summary['delta'])}"
             f", patch fraction {summary['patch_fraction']}\n"
-            f"  source    {describe(metadata.get('source_storage'))}"
-            f"{', camera ' + metadata['camera'] if metadata.get('camera') else ''}"
+            f"  source    {sources}"
             f"{', domain step ' + domain if domain else ''}"
             f"\n  task      {self.memory.task!r}\n"
             f"  thresholds {summary['thresholds']}\n"
@@ -308,8 +398,10 @@ class BuildReport:
 
 
 def build_memory(demos: Sequence[str | Path], output: str | Path, *,
-                 image_topic: str = DEFAULT_IMAGE_TOPIC, joint_topic: str = DEFAULT_JOINT_TOPIC,
-                 camera: str | None = None, episodes: set[int] | None = None,
+                 image_topic: str | Sequence[str] = (),
+                 joint_topic: str = DEFAULT_JOINT_TOPIC,
+                 camera: str | Sequence[str] | None = None,
+                 frame_slop_s: float = DEFAULT_FRAME_SLOP_S, episodes: set[int] | None = None,
                  state_key: str = STATE_KEY, encoder: str = DEFAULT_ENCODER,
                  encoder_weights: str | None = None, steps: int | None = None,
                  alpha: float = DEFAULT_ALPHA, patch_fraction: float = DEFAULT_PATCH_FRACTION,
@@ -322,12 +414,15 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
     """`fidel build-memory`: encode the demonstrations, build and calibrate a memory, and
     write it to `output`.
 
-    `demos`: bags, folders of bags or LeRobot dataset directories; `episodes` selects
-    LeRobot episode indices and `state_key` their joint-state feature; `task` defaults to
-    the datasets' task text. An existing file at `output` is replaced only with `force`.
-    Calibration is cross-fitted over `folds` folds; `delta` asks for a training-conditional
-    guarantee (docs/guarantee.md). Whatever can be checked before encoding is (the
-    destination, the number of demonstrations alpha and delta need, the frame sizes).
+    `demos`: bags, folders of bags or LeRobot dataset directories; `image_topic` (bags) and
+    `camera` (LeRobot keys): the cameras, each NAME=SOURCE or SOURCE (tools.cameras:
+    camera_inputs; default: one, on the default topic), paired into frame sets within
+    `frame_slop_s`; `episodes` selects LeRobot episode indices and `state_key` their
+    joint-state feature; `task` defaults to the datasets' task text. An existing file at
+    `output` is replaced only with `force`. Calibration is cross-fitted over `folds`
+    folds; `delta` asks for a training-conditional guarantee (docs/guarantee.md).
+    Whatever can be checked before encoding is (the destination, the number of
+    demonstrations alpha and delta need, the cameras, the frame sizes).
     Raises a FidelError (BuildError, CrossFitError, CalibrationError, ...) saying what to
     change. Without `force` a memory another process wrote to `output` meanwhile is never
     replaced (MemoryExistsError); SIGINT and SIGTERM raise tools.signals.Interrupted and
@@ -341,7 +436,14 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                              'directories, .mcap or .db3 files, folders of bags, or LeRobot '
                              'dataset directories')
         check_demonstrations(len(sources), alpha, delta)
-        firsts = first_frames(sources, image_topic, joint_topic, camera)
+        cameras = camera_inputs([image_topic] if isinstance(image_topic, str) else image_topic,
+                                [camera] if isinstance(camera, str) else camera or [])
+        check_inputs(cameras, sources)
+        if len(cameras) > 1 and (pca is not None or mask):
+            raise BuildError('--pca and --mask apply to a memory of one camera; build a '
+                             f'memory of the cameras {", ".join(c.name for c in cameras)} '
+                             'without them')
+        firsts = first_frames(sources, cameras, joint_topic, frame_slop_s)
         check_image_sizes(firsts)
         joint_order(firsts)
         if task is None:
@@ -358,8 +460,8 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                           * patch_encoder.feature_dim + MIN_FREE_BYTES)
         memory, summary = build_memory_from_sources(
             sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
-            mask_path=mask, seed=seed, task=task, image_topic=image_topic,
-            joint_topic=joint_topic, camera=camera, pca_dims=pca, alignment=alignment,
+            mask_path=mask, seed=seed, task=task, joint_topic=joint_topic, cameras=cameras,
+            frame_slop_s=frame_slop_s, pca_dims=pca, alignment=alignment,
             folds=folds, delta=delta, progress=progress, firsts=firsts)
         save_memory(memory, output, replace=force)
         return BuildReport(Path(output), memory, summary)

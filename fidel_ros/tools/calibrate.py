@@ -7,6 +7,10 @@ node's rule) and the bands become the conformal quantiles of the runs' episode s
 (fidel_ros.core.detection.calibration.calibrate_on_runs): the false-alarm guarantee then
 holds for runs of that policy (docs/guarantee.md, "Calibrated on the policy's runs").
 
+Runs have the memory's cameras, read as frame sets by the node's pairing rule
+(fidel_ros.tools.cameras); with several cameras one fused band for the robot is
+recalibrated (``calibrate_cameras_on_runs``).
+
 Refused before anything is encoded: too few runs for alpha (and delta), a run named like
 one of the memory's demonstrations, runs whose labels mark an anomaly or a failure, runs
 of another task (LeRobot datasets say theirs) or of another camera (frame size, kind of
@@ -25,20 +29,20 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE
-from fidel_ros.core.detection.calibration import calibrate_on_runs
+from fidel_ros.core.choices import DEFAULT_JOINT_TOPIC, DEFAULT_RULE
+from fidel_ros.core.detection.calibration import calibrate_cameras_on_runs
 from fidel_ros.core.detection.conformal import (check_alpha, check_calibration_size,
                                                 check_delta, EpisodeScores)
 from fidel_ros.core.detection.scoring import scorer_for
 from fidel_ros.core.detection.threshold_state import calibration_from_state, \
     calibration_to_state
-from fidel_ros.core.detection.thresholds import Thresholds
+from fidel_ros.core.detection.fusion import RobotThresholds
 from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders.backbones import encoder_from_config
 from fidel_ros.core.encoders.encoder import Encoder
 from fidel_ros.core.memory.crossfit import EncodedEpisode, score_calibration_episode
 from fidel_ros.core.memory.file import load_memory, save_memory
-from fidel_ros.core.memory.memory import Memory
+from fidel_ros.core.memory.memory import CameraMemory, Memory
 from fidel_ros.errors import ToolError
 from fidel_ros.io.bags import Frame
 from fidel_ros.io.episodes import dataset_tasks, EpisodeSource, find_episodes
@@ -49,6 +53,7 @@ from fidel_ros.io.storage import memory_frame_kind
 from fidel_ros.runtime.joints import pair_nearest
 from fidel_ros.runtime.settings import SETTING
 from fidel_ros.tools.build import check_output
+from fidel_ros.tools.cameras import CameraInput, first_camera_frame, FrameSets, memory_inputs
 
 # A band this many times the demonstrations' means the policy departs from them: said.
 WIDE_BAND_RATIO = 2.0
@@ -60,13 +65,14 @@ class CalibrateError(ToolError, ValueError):
 
 @dataclass
 class RunScores:
-    """One run scored against the memory: with its joint states (None when the memory has
-    none) and without (the path of frames that come without them)."""
+    """One run scored against the memory, each camera's scores: with its joint states and
+    without (the path of frames that come without them; None when the memory has no
+    joints)."""
 
     name: str
     frames: int
-    with_joints: EpisodeScores
-    without_joints: EpisodeScores | None
+    with_joints: dict[str, EpisodeScores]
+    without_joints: dict[str, EpisodeScores] | None
 
 
 @dataclass
@@ -110,69 +116,89 @@ def _nearest_state(frame: Frame) -> tuple[int, np.ndarray, tuple[str, ...]] | No
 
 
 def encode_run(source: EpisodeSource, encoder: Encoder, memory: Memory, *,
-               image_topic: str, joint_topic: str, camera: str | None,
-               joint_slop_s: float, progress: tqdm | None = None) -> EncodedEpisode:
-    """Encode every frame of one run with the memory's encoder, its joint states paired
-    by the node's rule; CalibrateError for a frame of another camera or a frame without a
-    usable joint state (a memory with joints)."""
-    episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
-    frame_kind = memory_frame_kind(memory)
-    size = memory.metadata.get('image_size')
-    expected = (int(size[0]), int(size[1])) if size else None
+               cameras: Sequence[CameraInput], joint_topic: str, joint_slop_s: float,
+               frame_slop_s: float = float(SETTING['frame_slop_s'].default),
+               progress: tqdm | None = None) -> EncodedEpisode:
+    """Encode every frame set of one run with the memory's encoder, its joint states paired
+    by the node's rule; CalibrateError for a frame of another camera, a frame without a
+    usable joint state (a memory with joints) or frames in no frame set (several cameras:
+    a calibration run must be scored whole, as the node would score it)."""
+    frame_sets = FrameSets(source, cameras, joint_topic, frame_slop_s)
     names = memory.metadata.get('joint_names') or None
     dim = memory.joint_dim or 0
-    features: list[torch.Tensor] = []
-    batch: list[np.ndarray] = []
+    features: dict[str, list[torch.Tensor]] = {c.name: [] for c in cameras}
+    batches: dict[str, list[np.ndarray]] = {c.name: [] for c in cameras}
     joints: list[np.ndarray] = []
     stamps: list[int] = []
     indices: list[int] = []
     unpaired: list[str] = []
 
-    def flush() -> None:
-        if batch:
-            features.append(encoder.encode(np.stack(batch)).cpu())
-            batch.clear()
+    def flush(name: str) -> None:
+        if batches[name]:
+            features[name].append(encoder.encode(np.stack(batches[name])).cpu())
+            batches[name].clear()
 
-    for frame in episode:
-        refusal = kind_refusal(frame_kind, (frame.kind, frame.encoding))
-        if refusal is not None:
-            raise CalibrateError(f'run {source.name}, frame {frame.index}: {refusal}; '
-                                 'calibration runs must come from the memory\'s camera')
-        shape = tuple(frame.rgb.shape[:2])
-        if expected is not None and shape != expected:
-            raise CalibrateError(
-                f'run {source.name}, frame {frame.index}: {shape[1]}x{shape[0]} pixels, the '
-                f'memory was built from {expected[1]}x{expected[0]} frames; calibration runs '
-                'must come from the memory\'s camera at its resolution')
+    for frame_set in frame_sets:
+        first = first_camera_frame(frame_set)
+        for name, frame in frame_set.frames.items():
+            _check_camera_frame(source, memory.camera(name), frame, frame_sets.several)
         if dim:
-            paired = pair_nearest(frame.stamp_ns, _nearest_state(frame), joint_slop_s,
+            paired = pair_nearest(first.stamp_ns, _nearest_state(first), joint_slop_s,
                                   names, dim)
             if paired.positions is None:
-                unpaired.append(f'frame {frame.index}: {paired.reason}')
+                unpaired.append(f'frame {first.index}: {paired.reason}')
             else:
                 joints.append(paired.positions)
-        batch.append(frame.rgb)
-        stamps.append(int(frame.stamp_ns))
-        indices.append(int(frame.index))
-        if len(batch) == encoder.batch_size:
-            flush()
+        for name, frame in frame_set.frames.items():
+            batches[name].append(frame.rgb)
+            if len(batches[name]) == encoder.batch_size:
+                flush(name)
+        stamps.append(int(first.stamp_ns))
+        indices.append(int(first.index))
         if progress is not None:
             progress.update(1)
-    flush()
-    if not features:
-        raise CalibrateError(f'run {source.name}: no decodable image frame ('
-                             f'{episode.skipped} skipped: {episode.skip_reasons[:3]}); check '
-                             '--image-topic / --camera')
+    for name in features:
+        flush(name)
+    first_name = cameras[0].name
+    if not features[first_name]:
+        raise CalibrateError(f'run {source.name}: no decodable image frame'
+                             + (' paired into a frame set' if frame_sets.several else '')
+                             + f' ({frame_sets.skipped} skipped: '
+                             f'{frame_sets.skip_reasons[:3]}); check --image-topic / --camera')
+    if frame_sets.unpaired:
+        raise CalibrateError(
+            f'run {source.name}: {"; ".join(frame_sets.unpaired_reasons())}; a calibration '
+            'run is scored whole: check --frame-slop-s and the cameras\' stamps, or leave '
+            'the run out')
     if unpaired:
         raise CalibrateError(
             f'run {source.name}: {len(unpaired)} of {len(indices)} frames have no usable '
             f'joint state ({unpaired[0]}); the memory was built with joint states, so each '
             'frame of a calibration run needs its own: check --joint-topic and '
             '--joint-slop-s, or leave the run out')
-    return EncodedEpisode(source.name, torch.cat(features),
+    return EncodedEpisode(source.name, {name: torch.cat(f) for name, f in features.items()},
                           np.stack(joints) if dim else None,
                           np.array(stamps, dtype=np.int64), np.array(indices, dtype=np.int64),
-                          expected, episode.skipped, list(names) if names else None)
+                          memory.first.image_size, frame_sets.skipped,
+                          list(names) if names else None)
+
+
+def _check_camera_frame(source: EpisodeSource, camera: CameraMemory, frame: Frame,
+                        several: bool) -> None:
+    """CalibrateError for a frame of another kind of camera or another size than ``camera``'s
+    demonstrations'."""
+    of = f', camera {camera.name}' if several else ''
+    refusal = kind_refusal(memory_frame_kind(camera), (frame.kind, frame.encoding))
+    if refusal is not None:
+        raise CalibrateError(f'run {source.name}{of}, frame {frame.index}: {refusal}; '
+                             'calibration runs must come from the memory\'s camera')
+    shape = tuple(frame.rgb.shape[:2])
+    expected = camera.image_size
+    if expected is not None and shape != expected:
+        raise CalibrateError(
+            f'run {source.name}{of}, frame {frame.index}: {shape[1]}x{shape[0]} pixels, the '
+            f'memory was built from {expected[1]}x{expected[0]} frames; calibration runs '
+            'must come from the memory\'s camera at its resolution')
 
 
 def score_run(memory: Memory, encoded: EncodedEpisode, device: str = 'cpu') -> RunScores:
@@ -224,18 +250,22 @@ def check_runs(sources: Sequence[EpisodeSource], memory: Memory, alpha: float,
 def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
                      output: str | Path, *, alpha: float | None = None,
                      delta: float | None = None, labels: str | Path | None = None,
-                     image_topic: str | None = None, joint_topic: str | None = None,
-                     camera: str | None = None, episodes: set[int] | None = None,
+                     image_topic: str | Sequence[str] | None = None,
+                     joint_topic: str | None = None,
+                     camera: str | Sequence[str] | None = None,
+                     episodes: set[int] | None = None,
                      state_key: str = STATE_KEY,
                      joint_slop_s: float = float(SETTING['joint_slop_s'].default),
+                     frame_slop_s: float = float(SETTING['frame_slop_s'].default),
                      encoder_weights: str | None = None, device: str = 'auto',
                      force: bool = False, progress: bool = True) -> CalibrateReport:
     """`fidel calibrate`: score successful runs of the deployed policy against a memory and
     write the memory with its bands calibrated on them to ``output``.
 
-    ``alpha`` defaults to the memory's; topics and camera to those it was built from.
-    Raises a FidelError (CalibrateError, CalibrationError, MemoryFileError, ...) saying
-    what to change.
+    ``alpha`` defaults to the memory's; the cameras' topics and keys to those it was built
+    from (``image_topic`` and ``camera``: NAME=SOURCE, or SOURCE for a memory of one
+    camera). Raises a FidelError (CalibrateError, CalibrationError, MemoryFileError, ...)
+    saying what to change.
     """
     started = time.monotonic()
     check_output(output, force)
@@ -243,12 +273,14 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
     if not memory.calibration:
         raise CalibrateError(f'{memory_path} holds no calibration; build it with '
                              '`fidel build-memory`')
-    thresholds, without = calibration_from_state(memory.calibration, memory.calibration_meta)
+    thresholds, without = calibration_from_state(memory.calibration, memory.calibration_meta,
+                                                 memory.camera_names)
     alpha = thresholds.alpha if alpha is None else check_alpha(alpha)
     delta = check_delta(delta)
-    image_topic = image_topic or memory.metadata.get('image_topic') or DEFAULT_IMAGE_TOPIC
+    cameras, _ = memory_inputs(
+        memory, [image_topic] if isinstance(image_topic, str) else image_topic or [],
+        [camera] if isinstance(camera, str) else camera or [])
     joint_topic = joint_topic or memory.metadata.get('joint_topic') or DEFAULT_JOINT_TOPIC
-    camera = camera or memory.metadata.get('camera')
     sources = find_episodes(runs, state_key=state_key, episodes=episodes)
     if not sources:
         raise CalibrateError(f'no recordings found in {list(map(str, runs))}: give bag '
@@ -256,25 +288,26 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
                              'dataset directories')
     check_runs(sources, memory, alpha, delta, labels)
     device = resolve_device(device)
-    encoder = encoder_from_config(memory.encoder_config, device=device,
-                                  weights=encoder_weights, reduction_state=memory.reduction)
-    total = sum(len(s.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera))
-                for s in sources)
+    encoder = encoder_from_config(memory.first.encoder_config, device=device,
+                                  weights=encoder_weights,
+                                  reduction_state=memory.first.reduction)
+    total = sum(len(FrameSets(s, cameras, joint_topic, frame_slop_s)) for s in sources)
     bar = tqdm(total=total, desc='encoding runs', unit='frame', disable=not progress)
     scored = []
     for source in sorted(sources, key=lambda s: s.name):
-        encoded = encode_run(source, encoder, memory, image_topic=image_topic,
-                             joint_topic=joint_topic, camera=camera,
-                             joint_slop_s=joint_slop_s, progress=bar)
+        encoded = encode_run(source, encoder, memory, cameras=cameras,
+                             joint_topic=joint_topic, joint_slop_s=joint_slop_s,
+                             frame_slop_s=frame_slop_s, progress=bar)
         scored.append(score_run(memory, encoded, device=device))
     bar.close()
-    recalibrated = calibrate_on_runs(thresholds, [r.with_joints for r in scored], alpha, delta)
+    recalibrated = calibrate_cameras_on_runs(thresholds, [r.with_joints for r in scored],
+                                             alpha, delta)
     bands = {'with joints' if without is not None else 'cp_fused':
              (thresholds.h_fused, recalibrated.h_fused)}
     recalibrated_without = None
     if without is not None:
         runs_without = [r.without_joints for r in scored if r.without_joints is not None]
-        recalibrated_without = calibrate_on_runs(without, runs_without, alpha, delta)
+        recalibrated_without = calibrate_cameras_on_runs(without, runs_without, alpha, delta)
         bands['without joints'] = (without.h_fused, recalibrated_without.h_fused)
     alarmed = sum(_alarms(thresholds, r.with_joints) for r in scored)
     memory.calibration, memory.calibration_meta = calibration_to_state(recalibrated,
@@ -300,6 +333,6 @@ def _marked(flags: np.ndarray | None) -> bool:
     return flags is not None and bool(flags.any())
 
 
-def _alarms(thresholds: Thresholds, run: EpisodeScores) -> bool:
+def _alarms(thresholds: RobotThresholds, run: dict[str, EpisodeScores]) -> bool:
     """Whether the monitor's rule alarms anywhere in the run under these thresholds."""
     return thresholds.decide_episode(run).alarm(DEFAULT_RULE)

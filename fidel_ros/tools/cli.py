@@ -109,13 +109,17 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                    help='memory file to write (.safetensors); an existing one needs --force')
     p.add_argument('--force', action='store_true',
                    help='replace an existing memory file at MEMORY')
-    p.add_argument('--image-topic', default=DEFAULT_IMAGE_TOPIC,
-                   help='image topic in the bags (default: %(default)s)')
+    p.add_argument('--image-topic', action='append', default=[], metavar='[NAME=]TOPIC',
+                   help='image topic of a camera in the bags, repeated for several cameras, '
+                        'each named NAME or after its topic (/wrist/image_raw: wrist); the '
+                        f'first anchors the frame sets (default: one, {DEFAULT_IMAGE_TOPIC})')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
-    p.add_argument('--camera', default=None,
-                   help='LeRobot camera key (default: the first video feature); the memory '
-                        'remembers it')
+    p.add_argument('--camera', action='append', default=[], metavar='[NAME=]KEY',
+                   help='LeRobot camera key, repeated for several cameras, each named NAME '
+                        'or after its key (observation.images.wrist: wrist; default: one, '
+                        'the first video feature); the memory remembers them')
+    _add_frame_slop(p)
     _add_lerobot_selection(p)
     p.add_argument('--encoder', default='efficientnet-lite0',
                    help='patch encoder (default: %(default)s; also resnet18, dinov2-small, '
@@ -162,6 +166,12 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_build_memory)
 
 
+def _add_frame_slop(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--frame-slop-s', type=arg_type('frame_slop_s'),
+                   default=SETTING['frame_slop_s'].default,
+                   help=setting_help(SETTING['frame_slop_s']))
+
+
 def _add_lerobot_selection(p: argparse.ArgumentParser) -> None:
     p.add_argument('--episodes', dest='episode_selection', default=None, metavar='LIST',
                    help='LeRobot episode indices to use, e.g. 0-9,12 (default: all)')
@@ -180,7 +190,8 @@ def _run_build_memory(args: argparse.Namespace) -> int:
     from fidel_ros.tools.build import build_memory
     report = build_memory(
         args.demos, args.output, image_topic=args.image_topic, joint_topic=args.joint_topic,
-        camera=args.camera, episodes=parse_episode_selection(args.episode_selection),
+        camera=args.camera, frame_slop_s=args.frame_slop_s,
+        episodes=parse_episode_selection(args.episode_selection),
         state_key=args.state_key, encoder=args.encoder, encoder_weights=args.encoder_weights,
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
         mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
@@ -212,12 +223,16 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--labels', default=None, metavar='CSV',
                    help='labels of the runs (episode,frame,anomaly,failure): a run with an '
                         'anomalous or failing frame is refused')
-    p.add_argument('--image-topic', default=None,
-                   help="image topic in the bags (default: the memory's)")
+    p.add_argument('--image-topic', action='append', default=[], metavar='[NAME=]TOPIC',
+                   help="image topic of a camera of the memory in the bags, NAME=TOPIC "
+                        "(repeated) or, for a memory of one camera, TOPIC (default: the "
+                        "memory's)")
     p.add_argument('--joint-topic', default=None,
                    help="joint-state topic in the bags (default: the memory's)")
-    p.add_argument('--camera', default=None,
-                   help="LeRobot camera key (default: the memory's)")
+    p.add_argument('--camera', action='append', default=[], metavar='[NAME=]KEY',
+                   help="LeRobot camera key of a camera of the memory, as --image-topic "
+                        "(default: the memory's)")
+    _add_frame_slop(p)
     _add_lerobot_selection(p)
     p.add_argument('--joint-slop-s', type=arg_type('joint_slop_s'),
                    default=SETTING['joint_slop_s'].default,
@@ -240,6 +255,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         labels=args.labels, image_topic=args.image_topic, joint_topic=args.joint_topic,
         camera=args.camera, episodes=parse_episode_selection(args.episode_selection),
         state_key=args.state_key, joint_slop_s=args.joint_slop_s,
+        frame_slop_s=args.frame_slop_s,
         encoder_weights=args.encoder_weights, device=args.device, force=args.force,
         progress=not args.quiet)
     print(report.text())
@@ -256,15 +272,18 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument('episodes', nargs='+', metavar='EPISODES', help='recordings to replay')
     p.add_argument('-o', '--output', required=True, metavar='OUT', help='output folder')
     add_setting_options(p)  # the node's settings that replay offers
-    p.add_argument('--image-topic', default=None,
-                   help="image topic in the bags (default: the memory's, else "
-                        f'{DEFAULT_IMAGE_TOPIC}, or its /compressed twin when a bag holds only '
-                        'that; another camera is refused without --force-camera)')
+    p.add_argument('--image-topic', action='append', default=[], metavar='[NAME=]TOPIC',
+                   help="image topic of a camera of the memory in the bags, NAME=TOPIC "
+                        "(repeated) or, for a memory of one camera, TOPIC (default: the "
+                        f"memory's, else {DEFAULT_IMAGE_TOPIC}, or its /compressed twin when "
+                        'a bag holds only that; another camera is refused without '
+                        '--force-camera)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
                    help='joint-state topic in the bags (default: %(default)s)')
-    p.add_argument('--camera', default=None,
-                   help="LeRobot camera key (default: the memory's; another one is refused "
-                        'without --force-camera)')
+    p.add_argument('--camera', action='append', default=[], metavar='[NAME=]KEY',
+                   help="LeRobot camera key of a camera of the memory, as --image-topic "
+                        "(default: the memory's; another one is refused without "
+                        '--force-camera)')
     p.add_argument('--force-camera', action='store_true',
                    help='score a camera key or image topic other than the memory was built '
                         'from (with a warning)')
@@ -307,7 +326,11 @@ def _replay_command(args: argparse.Namespace) -> int:
 def replay_settings(args: argparse.Namespace) -> 'ReplaySettings':
     """`fidel replay`'s options as its typed settings (each option's dest is its field)."""
     from fidel_ros.tools.replay_settings import replay_fields, ReplaySettings
-    return ReplaySettings(**{name: getattr(args, name) for name in replay_fields()})
+    values: dict[str, Any] = {}
+    for name in replay_fields():
+        value = getattr(args, name)
+        values[name] = tuple(value) if isinstance(value, list) else value
+    return ReplaySettings(**values)
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:

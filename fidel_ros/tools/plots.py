@@ -133,8 +133,9 @@ def statistic_name(rule: str | None) -> str:
 
 @dataclass(frozen=True)
 class AlarmFrame:
-    """An episode's first alarm: its frame, the heatmap over it and the memory's reference
-    frame at the step it was aligned with (None when the memory holds none)."""
+    """An episode's first alarm seen by one camera (``camera``; '' for the one camera of a
+    memory): its frame, the heatmap over it and the memory's reference frame at the step
+    it was aligned with (None when the memory holds none)."""
 
     frame: int
     step: int
@@ -142,18 +143,34 @@ class AlarmFrame:
     image: np.ndarray
     overlay: np.ndarray
     reference: np.ndarray | None
+    camera: str = ''
 
 
 def alarm_frame(index: int, rgb: np.ndarray, overlay: np.ndarray, memory_step: int,
-                channel: str, memory: Any) -> AlarmFrame:
-    """The first alarm's images: the frame, its calibrated heatmap overlay (the one the node
-    publishes: DecisionPath.overlay) and ``memory.reference_frame(memory_step)``."""
+                channel: str, memory: Any, camera: str = '') -> AlarmFrame:
+    """The first alarm's images of one camera: the frame, its calibrated heatmap overlay
+    (the one the node publishes: DecisionPath.overlay) and
+    ``memory.reference_frame(memory_step)`` (``memory``: that camera's, or a memory of one
+    camera)."""
     try:
         reference = memory.reference_frame(int(memory_step))
     except (ValueError, IndexError):  # a memory without reference frames
         reference = None
     return AlarmFrame(int(index), int(memory_step), str(channel), check_rgb(rgb), overlay,
-                      reference)
+                      reference, camera)
+
+
+def side_by_side(images: Sequence[np.ndarray]) -> np.ndarray:
+    """RGB images in one row, each scaled (nearest neighbour) to the first one's height."""
+    height = images[0].shape[0]
+    tiles = []
+    for image in images:
+        if image.shape[0] != height:
+            width = max(1, round(image.shape[1] * height / image.shape[0]))
+            image = np.asarray(PILImage.fromarray(check_rgb(image)).resize(
+                (width, height), PILImage.Resampling.NEAREST))
+        tiles.append(image)
+    return np.concatenate(tiles, axis=1) if len(tiles) > 1 else tiles[0]
 
 
 @dataclass(frozen=True)
@@ -170,7 +187,7 @@ class EpisodePlot:
     anomaly: np.ndarray | None = None
     failure: np.ndarray | None = None
     alarms: tuple[tuple[float, str], ...] = ()
-    first_alarm: AlarmFrame | None = None
+    first_alarm: tuple[AlarmFrame, ...] = ()   # each camera's
 
 
 def _optional(values: Any, dtype: Any, shape: tuple[int, ...], what: str) -> np.ndarray | None:
@@ -188,7 +205,8 @@ def episode_plot_data(frames: Sequence[float] | np.ndarray, scores: Sequence[flo
                       anomaly_flags: Sequence[bool] | np.ndarray | None = None,
                       failure_flags: Sequence[bool] | np.ndarray | None = None,
                       rule: str | None = None, channels: Sequence[str] | None = None,
-                      first_alarm: AlarmFrame | None = None) -> EpisodePlot:
+                      first_alarm: AlarmFrame | Sequence[AlarmFrame] | None = None
+                      ) -> EpisodePlot:
     """The plot's data: ``channels`` (per frame, as scores.csv's ``channel``) give the
     channel that crossed the band at each alarm, the first frame of each run of
     ``anomaly_flags``."""
@@ -205,7 +223,14 @@ def episode_plot_data(frames: Sequence[float] | np.ndarray, scores: Sequence[flo
     return EpisodePlot(x, y, statistic_name(rule), _optional(mean, float, y.shape, 'mean'),
                        _optional(threshold, float, y.shape, 'threshold'), anomaly,
                        _optional(failure_flags, bool, y.shape, 'failure flags'), alarms,
-                       first_alarm)
+                       _alarms_of(first_alarm))
+
+
+def _alarms_of(first_alarm: AlarmFrame | Sequence[AlarmFrame] | None
+               ) -> tuple[AlarmFrame, ...]:
+    if first_alarm is None:
+        return ()
+    return (first_alarm,) if isinstance(first_alarm, AlarmFrame) else tuple(first_alarm)
 
 
 def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
@@ -216,7 +241,8 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
                  failure_flags: Sequence[bool] | np.ndarray | None = None,
                  labels: Any = None, title: str = '', xlabel: str = 'frame',
                  rule: str | None = None, channels: Sequence[str] | None = None,
-                 first_alarm: AlarmFrame | None = None, score_label: str | None = None) -> Path:
+                 first_alarm: AlarmFrame | Sequence[AlarmFrame] | None = None,
+                 score_label: str | None = None) -> Path:
     """The active rule's statistic over time with its band, like the paper's figure.
 
     ``frames`` are the x values (frame indices, or times with ``xlabel``); flagged
@@ -274,15 +300,15 @@ def plot_episode(path_png: str | Path, frames: Sequence[float] | np.ndarray,
     fig.subplots_adjust(left=0.06, right=0.85, bottom=0.14, top=0.9 if title else 0.95)
     path = Path(path_png)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if data.first_alarm is None:
+    if not data.first_alarm:
         fig.savefig(path, pil_kwargs={'compress_level': 1})
         return path
-    # The first alarm's images go under the curve as pixels: three more axes would cost
-    # about 100 ms more (docs/benchmarks.md, "The plot that says why").
+    # The first alarm's images go under the curve as pixels, a row per camera: three more
+    # axes would cost about 100 ms more (docs/benchmarks.md, "The plot that says why").
     fig.canvas.draw()
     curve = np.asarray(fig.canvas.buffer_rgba())[:, :, :3]
-    strip = _alarm_strip(data.first_alarm, curve.shape[1])
-    PILImage.fromarray(np.concatenate([curve, strip])).save(path, compress_level=1)
+    strips = [_alarm_strip(alarm, curve.shape[1]) for alarm in data.first_alarm]
+    PILImage.fromarray(np.concatenate([curve, *strips])).save(path, compress_level=1)
     return path
 
 
@@ -293,7 +319,7 @@ def _alarm_marks(ax: Any, data: EpisodePlot) -> list[Any]:
     index = {float(v): i for i, v in enumerate(data.x)}
     seen: dict[str, Any] = {}
     for x, channel in data.alarms:
-        colour = CHANNEL_COLOURS.get(channel, 'black')
+        colour = CHANNEL_COLOURS.get(channel.rsplit('/', 1)[-1], 'black')
         y = float(data.scores[index[x]])
         handle = ax.scatter([x], [y], marker='v', s=46, color=colour, zorder=5,
                             label=f'alarm: {channel or "?"}')
@@ -302,8 +328,8 @@ def _alarm_marks(ax: Any, data: EpisodePlot) -> list[Any]:
         seen.setdefault(channel, handle)
     low, high = ax.get_ylim()
     ax.set_ylim(low, high + 0.1 * (high - low))  # room for the names above the markers
-    if data.first_alarm is not None:
-        ax.axvline(data.first_alarm.frame, color='tab:gray', lw=0.8, ls=':')
+    if data.first_alarm:
+        ax.axvline(data.first_alarm[0].frame, color='tab:gray', lw=0.8, ls=':')
     return list(seen.values())
 
 
@@ -317,9 +343,11 @@ def _alarm_strip(alarm: AlarmFrame, width: int, height: int = 300) -> np.ndarray
     strip = PILImage.new('RGB', (width, height), (255, 255, 255))
     draw = ImageDraw.Draw(strip)
     font = ImageFont.load_default(size=12)
-    panels = [(alarm.image, f'frame {alarm.frame}: first alarm ({alarm.channel or "?"})'),
-              (alarm.overlay, f'heatmap (memory step {alarm.step})'),
-              (alarm.reference, f'memory reference, step {alarm.step}')]
+    camera = f'{alarm.camera}: ' if alarm.camera else ''
+    panels = [(alarm.image,
+               f'{camera}frame {alarm.frame}: first alarm ({alarm.channel or "?"})'),
+              (alarm.overlay, f'{camera}heatmap (memory step {alarm.step})'),
+              (alarm.reference, f'{camera}memory reference, step {alarm.step}')]
     for column, (image, caption) in enumerate(panels):
         left = column * tile_w + (tile_w - size[0]) // 2
         draw.text((left, 2), caption, fill=(0, 0, 0), font=font)

@@ -43,17 +43,19 @@ from fidel_ros.io.results import (check_episode_names, MANIFEST_FORMAT, MANIFEST
                                   OutputLock, publish_episode, RESULT_COLUMNS, result_row,
                                   ResultWriter, SCORES_FILE, staging_dir, write_json_atomic)
 from fidel_ros.io.images import kind_refusal
-from fidel_ros.io.storage import (episode_storage, memory_frame_kind, resolve_input,
-                                  storage_mismatch)
+from fidel_ros.io.storage import episode_storage, memory_frame_kind, storage_mismatch
 from fidel_ros.runtime.decision import DecisionPath
 from fidel_ros.runtime.channels import crossing_channel
 from fidel_ros.runtime.factory import decision_path, load_pipeline, semantic_filter
 from fidel_ros.runtime.frames import EpisodeStamps
 from fidel_ros.runtime.joints import pair_nearest
 from fidel_ros.runtime.pipeline import PipelineError
+from fidel_ros.runtime.settings import SETTING
 from fidel_ros.semantic import SemanticFilter, VlmOnlyBaseline
+from fidel_ros.tools.cameras import (camera_label, CameraInput, first_camera_frame, FrameSets,
+                                     memory_inputs, open_cameras)
 from fidel_ros.tools.plots import (alarm_frame, AlarmFrame, annotate, plot_episode, preload,
-                                   write_heatmap_video)
+                                   side_by_side, write_heatmap_video)
 from fidel_ros.tools.replay_ray import RayReplay
 from fidel_ros.tools.replay_settings import EpisodeReplay, ReplaySettings, ReplayTask
 from fidel_ros.tools.signals import Interrupted, StopSignals
@@ -74,36 +76,42 @@ def _nearest_state(frame: Frame) -> tuple[int, np.ndarray, tuple[str, ...]] | No
 
 
 def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
-                   image_topic: str, joint_topic: str, camera: str | None,
-                   joint_slop_s: float, video: bool = False,
-                   baseline: VlmOnlyBaseline | None = None, labels: dict | None = None,
-                   bag: bool = False,
+                   cameras: Sequence[CameraInput], joint_topic: str, joint_slop_s: float,
+                   frame_slop_s: float = float(SETTING['frame_slop_s'].default),
+                   video: bool = False, baseline: VlmOnlyBaseline | None = None,
+                   labels: dict | None = None, bag: bool = False,
                    progress: bool = True) -> EpisodeReplay:
     """Replay one episode; writes OUT/<episode>/scores.csv and plot.png (and the video).
 
-    Everything is written to a staging folder first and moved to OUT/<episode>/ only once
-    the episode is complete: an interrupted episode leaves the earlier results untouched.
+    The memory's ``cameras`` are read as frame sets by the node's pairing rule within
+    ``frame_slop_s`` (tools.cameras.FrameSets; frames in no frame set are counted). Everything
+    is written to a staging folder first and moved to OUT/<episode>/ only once the episode
+    is complete: an interrupted episode leaves the earlier results untouched.
     """
-    episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
-    frame_kind = memory_frame_kind(path.pipeline.memory)  # the node's rule: another kind
-    memory_joints = path.pipeline.memory.joint_dim or 0
-    joint_names = path.pipeline.memory.metadata.get('joint_names') or None
+    frame_sets = FrameSets(source, cameras, joint_topic, frame_slop_s)
+    episode = frame_sets.episode
+    pipeline = path.pipeline
+    memory = pipeline.memory
+    several = len(pipeline.cameras) > 1
+    # the node's rule: frames of another kind than the camera's memory are not scored
+    frame_kinds = {c.name: memory_frame_kind(c) for c in memory.cameras}
+    memory_joints = memory.joint_dim or 0
+    joint_names = memory.metadata.get('joint_names') or None
     joint_reason = ['']  # why the last frame without a usable joint state had none
     episode_dir = staging_dir(out_dir, source.name)
     if episode_dir.exists():
         shutil.rmtree(episode_dir)
     episode_dir.mkdir(parents=True)
     path.reset()
-    pipeline = path.pipeline
     summary = EpisodeReplay(source.name)
     series: dict[str, list] = {k: [] for k in ('frame', 'score', 'threshold',
                                                'anomaly', 'failure', 'channel')}
-    first_alarm: list[AlarmFrame] = []  # the plot shows its frame, heatmap and reference
+    first_alarm: list[AlarmFrame] = []  # the plot shows each camera's frame, heatmap, reference
     latencies, baseline_rows = [], []
     stamps = EpisodeStamps()
     if baseline is not None:
         baseline.reset()
-    bar = tqdm(total=len(episode), desc=source.name, unit='frame', disable=not progress,
+    bar = tqdm(total=len(frame_sets), desc=source.name, unit='frame', disable=not progress,
                leave=False)
     output_bag = None
     if bag:
@@ -114,11 +122,16 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
         output_bag = OutputBag(bag_path)
 
     def scored_frames():
-        """Score the episode frame by frame; yields the captioned heatmap overlays."""
-        with ResultWriter(episode_dir / SCORES_FILE) as rows:
-            for frame in episode:
+        """Score the episode frame set by frame set; yields the captioned overlays."""
+        writer = ResultWriter(episode_dir / SCORES_FILE, pipeline.cameras if several else ())
+        with writer as rows:
+            for frame_set in frame_sets:
+                frame = first_camera_frame(frame_set)
                 bar.update(1)
-                refusal = kind_refusal(frame_kind, (frame.kind, frame.encoding))
+                refusal = next((f'{camera_label(name, several)}{reason}'
+                                for name, f in frame_set.frames.items()
+                                if (reason := kind_refusal(frame_kinds[name],
+                                                           (f.kind, f.encoding)))), None)
                 if refusal is not None:  # of camera is skipped, never scored
                     summary.skipped += 1
                     summary.skip_reasons.append(f'frame {frame.index}: {refusal}')
@@ -128,8 +141,9 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                     paired = pair_nearest(frame.stamp_ns, _nearest_state(frame), joint_slop_s,
                                           joint_names, memory_joints)
                     joints = paired.positions
+                rgb = {name: f.rgb for name, f in frame_set.frames.items()}
                 try:
-                    decision = path.step(frame.rgb, joints, frame.stamp_ns)
+                    decision = path.step(rgb, joints, frame.stamp_ns)
                 except PipelineError as error:
                     summary.skipped += 1
                     summary.skip_reasons.append(f'frame {frame.index}: {error}')
@@ -151,21 +165,24 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                 latencies.append(result.latency_s)
                 if summary.first_anomaly is None and result.anomaly:
                     summary.first_anomaly = frame.index
-                    first_alarm.append(alarm_frame(
-                        frame.index, frame.rgb, path.overlay(decision, frame.rgb),
-                        result.memory_step, channel, pipeline.memory))
+                    first_alarm.extend(alarm_frame(
+                        frame.index, rgb[name], path.overlay(decision, rgb, name),
+                        result.memory_step, channel, memory.camera(name),
+                        name if several else '') for name in pipeline.cameras)
                 if summary.first_failure is None and decision.failure:
                     summary.first_failure = frame.index
-                overlay = decision.overlay
                 if video or output_bag is not None:
-                    overlay = path.overlay(decision, frame.rgb)
+                    for name in pipeline.cameras:
+                        path.overlay(decision, rgb, name)
                 if video:
                     caption = (f'#{frame.index} {result.score:.2f}/{result.threshold:.2f}'
                                f'{" ANOMALY" if result.anomaly else ""}'
                                f'{" FAILURE" if decision.failure else ""}')
-                    yield annotate(_video_size(overlay), caption)
+                    tiles = [decision.overlays[name] for name in pipeline.cameras]
+                    yield annotate(_video_size(side_by_side(tiles)), caption)
                 if output_bag is not None:
-                    output_bag.write(result, decision.failure, overlay, frame.frame_id or 'camera')
+                    output_bag.write(result, decision.failure, decision.overlay,
+                                     frame.frame_id or 'camera')
                 if baseline is not None:
                     answer = baseline.push(frame.rgb)
                     if answer is not None:
@@ -173,7 +190,7 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                                               answer.explanation))
 
     # Streamed: the video encoder pulls frames as they are scored, nothing is held.
-    if video and len(episode):
+    if video and len(frame_sets):
         write_heatmap_video(episode_dir / 'heatmap.mp4', scored_frames(), fps=10)
     else:
         for _ in scored_frames():
@@ -182,12 +199,17 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     if output_bag is not None:
         output_bag.close()
     summary.frames = len(series['frame'])
-    summary.frames_total = len(episode)
-    summary.skipped += episode.skipped
-    summary.skip_reasons += list(episode.skip_reasons)
+    summary.frames_total = len(frame_sets)
+    summary.skipped += frame_sets.skipped
+    summary.skip_reasons += frame_sets.skip_reasons
+    summary.unpaired = frame_sets.unpaired
     summary.mean_latency_ms = float(np.mean(latencies) * 1e3) if latencies else math.nan
     summary.stamps_zero, summary.stamps_repeated, summary.stamps_backwards = \
         stamps.zero, stamps.repeated, stamps.backwards
+    if frame_sets.unpaired:
+        summary.warnings.append('frames in no frame set, not scored: '
+                                + '; '.join(frame_sets.unpaired_reasons())
+                                + ' (--frame-slop-s; docs/method.md, step 14)')
     if stamps.zero or stamps.repeated or stamps.backwards:
         summary.warnings.append(_stamp_warning(summary))
     if summary.without_joints:
@@ -199,7 +221,7 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                  anomaly_flags=np.array(series['anomaly'], dtype=bool),
                  failure_flags=np.array(series['failure'], dtype=bool),
                  labels=episode_labels, title=source.name, rule=pipeline.threshold_rule,
-                 channels=series['channel'], first_alarm=first_alarm[0] if first_alarm else None)
+                 channels=series['channel'], first_alarm=first_alarm or None)
     if baseline is not None:
         with (episode_dir / 'vlm_baseline.csv').open('w', newline='') as handle:
             writer = csv.writer(handle)
@@ -239,17 +261,21 @@ def _stamp_warning(summary: EpisodeReplay) -> str:
             'monitor treats them alike (docs/failure-modes.md)')
 
 
-def _input_notes(memory: Memory, sources: list[EpisodeSource], image_topic: str,
-                 joint_topic: str, camera: str | None) -> list[str]:
-    """Warnings about episodes stored unlike the memory's demonstrations (once each)."""
-    memory_storage = memory.metadata.get('source_storage')
-    domain = memory.encoder_config.get('domain')
+def _input_notes(memory: Memory, sources: list[EpisodeSource],
+                 cameras: Sequence[CameraInput], joint_topic: str) -> list[str]:
+    """Warnings about episodes whose cameras are stored unlike the memory's demonstrations
+    (once each)."""
+    domain = memory.first.encoder_config.get('domain')
+    several = len(cameras) > 1
     notes: list[str] = []
     for source in sources:
-        episode = source.open(image_topic=image_topic, joint_topic=joint_topic, camera=camera)
-        note = storage_mismatch(memory_storage, episode_storage(episode), domain)
-        if note is not None and f'warning: {note}' not in notes:
-            notes.append(f'warning: {note}')
+        episodes = open_cameras(source, cameras, joint_topic)
+        for camera in memory.cameras:
+            note = storage_mismatch(camera.metadata.get('source_storage'),
+                                    episode_storage(episodes[camera.name]), domain)
+            line = f'warning: {camera_label(camera.name, several)}{note}'
+            if note is not None and line not in notes:
+                notes.append(line)
     return notes
 
 
@@ -313,9 +339,8 @@ class _Runner:
     decision path, built once; every episode starts from a reset path, so an episode's rows
     are the same whichever process replays it."""
 
-    def __init__(self, settings: ReplaySettings, image_topic: str | None,
-                 camera: str | None) -> None:
-        self.settings, self.image_topic, self.camera = settings, image_topic, camera
+    def __init__(self, settings: ReplaySettings, cameras: list[CameraInput] | None) -> None:
+        self.settings, self.cameras = settings, cameras
         preload()  # the plots' matplotlib, while the pipeline loads and the first episode runs
         # a bad VLM setting fails before the encoder loads
         semantic = semantic_filter(settings)
@@ -334,11 +359,11 @@ class _Runner:
 
     def replay(self, source: EpisodeSource, progress: bool) -> EpisodeReplay:
         s = self.settings
-        assert self.image_topic is not None, 'the input is resolved before any episode'
+        assert self.cameras is not None, 'the input is resolved before any episode'
         return replay_episode(
-            self.path, source, Path(s.output), image_topic=self.image_topic,
-            joint_topic=s.joint_topic, camera=self.camera, joint_slop_s=s.joint_slop_s,
-            video=s.video,
+            self.path, source, Path(s.output), cameras=self.cameras,
+            joint_topic=s.joint_topic, joint_slop_s=s.joint_slop_s,
+            frame_slop_s=s.frame_slop_s, video=s.video,
             baseline=self.baseline, labels=self.labels, bag=s.bag, progress=progress)
 
     def close(self) -> None:
@@ -354,10 +379,10 @@ _WORKER: dict[str, _Runner] = {}
 
 
 def _replay_in_worker(task: ReplayTask) -> EpisodeReplay:
-    settings, image_topic, camera, source = task
+    settings, cameras, source = task
     if not _WORKER:
         set_threads(1)
-        runner = _Runner(settings, image_topic, camera)
+        runner = _Runner(settings, cameras)
         multiprocessing.util.Finalize(None, runner.close, exitpriority=10)
         _WORKER['runner'] = runner
     return _WORKER['runner'].replay(source, progress=False)
@@ -386,7 +411,7 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     jobs = min(jobs, max(len(sources), 1))
     runner = None
     if jobs == 1 and ray_address is None:
-        runner = _Runner(settings, settings.image_topic, settings.camera)
+        runner = _Runner(settings, None)
         memory, labels = runner.pipeline.memory, runner.labels
     else:
         # The workers load the pipeline; this process only checks the settings and plans.
@@ -395,15 +420,15 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
         if settings.vlm_backend != 'transformers':  # a model load is not a check
             semantic_filter(settings).close()
     try:
-        image_topic, camera, notes = resolve_input(memory.metadata, settings.image_topic,
-                                                   settings.camera, settings.force_camera)
-        notes += _input_notes(memory, sources, image_topic, settings.joint_topic, camera)
+        cameras, notes = memory_inputs(memory, settings.image_topic, settings.camera,
+                                       settings.force_camera)
+        notes += _input_notes(memory, sources, cameras, settings.joint_topic)
     except BaseException:
         if runner is not None:
             runner.close()
         raise
     if runner is not None:
-        runner.image_topic, runner.camera = image_topic, camera
+        runner.cameras = cameras
     for note in notes:
         print(note, file=sys.stderr)
     out_dir = Path(settings.output)
@@ -418,7 +443,7 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     try:
         if ray_address is not None:
             ray_run = RayReplay(ray_address, num_cpus=jobs if jobs > 1 else None)
-            results = ray_run.imap(_replay_in_worker, [(settings, image_topic, camera, source)
+            results = ray_run.imap(_replay_in_worker, [(settings, cameras, source)
                                                        for source in sources])
         elif runner is None:
             # Workers are spawned, not forked: a fork of a process whose OpenMP pool is
@@ -428,7 +453,7 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
             before = set(multiprocessing.active_children())
             pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn'))
             results = pool.map(_replay_in_worker,
-                               [(settings, image_topic, camera, source) for source in sources])
+                               [(settings, cameras, source) for source in sources])
             workers = set(multiprocessing.active_children()) - before
         else:
             results = (runner.replay(source, progress=not settings.quiet) for source in sources)
@@ -490,6 +515,7 @@ def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
               f'{flagged}, first failure {failed}, VLM calls {s.vlm_calls}, '
               f'{s.mean_latency_ms:.1f} ms/frame'
               f'{f", {s.without_joints} without a joint state" if s.without_joints else ""}'
+              f'{f", {s.unpaired} frames in no frame set" if s.unpaired else ""}'
               f'{_stamp_counts(s)}')
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')

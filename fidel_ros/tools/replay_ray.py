@@ -78,9 +78,9 @@ def _unpack(archive: bytes, folder: Path) -> None:
 def _replay_on_node(replay_one: Callable[[ReplayTask], EpisodeReplay],
                     task: ReplayTask) -> tuple[EpisodeReplay, bytes]:
     """A Ray task: one episode replayed into this node's scratch folder, sent back whole."""
-    settings, image_topic, camera, source = task
+    settings, cameras, source = task
     scratch = _scratch()
-    summary = replay_one((replace(settings, output=str(scratch)), image_topic, camera, source))
+    summary = replay_one((replace(settings, output=str(scratch)), cameras, source))
     folder = scratch / source.name
     try:
         return summary, _pack(folder)
@@ -148,7 +148,7 @@ class RayReplay:
 
     def _collect(self, tasks: Sequence[ReplayTask]) -> Iterator[EpisodeReplay]:
         for task in tasks:
-            settings, source = task[0], task[3]
+            settings, source = task[0], task[2]
             try:
                 summary, archive = self._get(self._pending[0])
             except self.ray.exceptions.RayError as error:

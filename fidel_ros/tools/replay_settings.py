@@ -8,6 +8,7 @@ from dataclasses import dataclass, field, fields
 from fidel_ros.core.choices import DEFAULT_JOINT_TOPIC
 from fidel_ros.runtime.settings import MonitorSettings, SETTINGS
 from fidel_ros.io.episodes import EpisodeSource
+from fidel_ros.tools.cameras import CameraInput
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -17,9 +18,11 @@ class ReplaySettings(MonitorSettings):
     replay reads the episodes and what it writes."""
 
     output: str
-    image_topic: str | None = None      # the memory's topic, else the default one
+    # each camera's bag topic and LeRobot key, NAME=SOURCE (or SOURCE for a memory of one
+    # camera); unset: the memory's (tools.cameras.memory_inputs)
+    image_topic: tuple[str, ...] = ()
     joint_topic: str = DEFAULT_JOINT_TOPIC
-    camera: str | None = None           # LeRobot: the memory's camera
+    camera: tuple[str, ...] = ()
     force_camera: bool = False
     labels: str | None = None
     video: bool = False
@@ -39,8 +42,8 @@ def replay_fields() -> tuple[str, ...]:
 @dataclass
 class EpisodeReplay:
     name: str
-    frames: int = 0            # frames scored
-    frames_total: int = 0      # image frames in the recording
+    frames: int = 0            # frames (frame sets) scored
+    frames_total: int = 0      # image frames in the recording (of the first camera)
     skipped: int = 0
     skip_reasons: list[str] = field(default_factory=list)
     first_anomaly: int | None = None
@@ -49,6 +52,7 @@ class EpisodeReplay:
     mean_latency_ms: float = float('nan')
     status: str = 'complete'
     without_joints: int = 0    # frames scored without a usable joint state (memory has them)
+    unpaired: int = 0          # frames of any camera in no frame set (several cameras)
     # frames scored on a zero, a repeated or a backward header stamp (runtime.frames)
     stamps_zero: int = 0
     stamps_repeated: int = 0
@@ -56,5 +60,5 @@ class EpisodeReplay:
     warnings: list[str] = field(default_factory=list)  # one line per kind of problem
 
 
-# settings, image topic, camera, episode
-ReplayTask = tuple[ReplaySettings, str, str | None, EpisodeSource]
+# settings, the cameras read, episode
+ReplayTask = tuple[ReplaySettings, list[CameraInput], EpisodeSource]

@@ -126,7 +126,7 @@ def test_calibrate_on_runs_keeps_the_models_and_takes_each_band_from_the_runs(ta
     np.testing.assert_array_equal(recalibrated.demo_fused_stats, thresholds.fused_stats_b)
     assert (recalibrated.band_source, recalibrated.n_b, thresholds.band_source) == \
         ('runs', 12, 'demonstrations')
-    saved = calibration_from_state(*calibration_to_state(recalibrated))[0]
+    saved = calibration_from_state(*calibration_to_state(recalibrated))[0].as_one_camera()
     assert saved.band_source == 'runs' and saved.h_fused == recalibrated.h_fused
     np.testing.assert_array_equal(saved.demo_space_stats, thresholds.space_stats_b)
     assert saved.with_patch_fraction(0.2).h_space == max(

@@ -185,7 +185,7 @@ def test_round_trip_is_exact(tmp_path):
                           'mask': np.array([True, False, True, True]),
                           'counts': np.arange(6, dtype=np.int32).reshape(2, 3)}
     memory.calibration_meta = {'alpha': 0.1, 'rule': 'cp-space', 'n_b': 3}
-    memory.reduction = {'mean': torch.randn(7), 'components': torch.randn(7, 3)}
+    memory.first.reduction = {'mean': torch.randn(7), 'components': torch.randn(7, 3)}
     path = save_memory(memory, tmp_path / 'sub' / 'demo.safetensors')
     assert path.exists() and sorted(p.name for p in path.parent.iterdir()) == [path.name]
 
@@ -261,7 +261,7 @@ def test_other_version_is_refused(tmp_path):
     with pytest.raises(MemoryVersionError) as info:
         load_memory(old)
     message = str(info.value)
-    assert f'version {FORMAT_VERSION + 1}' in message and f'version {FORMAT_VERSION}' in message
+    assert f'version {FORMAT_VERSION + 1}' in message and f'versions 1 and {FORMAT_VERSION}' in message
     assert 'fidel build-memory' in message
 
 
@@ -335,7 +335,7 @@ def test_build_memory_fits_pca_and_reduces_queries(tmp_path):
              for n in (6, 5)]
     config = {'name': 'x', 'feature_dim': 8, 'reduction': None}
     memory = build_memory(feats, None, None, config, (2, 2), 3, pca_dims=3)
-    assert memory.feature_dim == 3 and memory.metadata['feature_dim'] == 3
+    assert memory.feature_dim == 3 and memory.first.metadata['feature_dim'] == 3
     assert memory.encoder_config['reduction'] == {'method': 'pca', 'input_dim': 8,
                                                   'components': 3}
     assert memory.encoder_config['feature_dim'] == 3

@@ -13,6 +13,7 @@ from safetensors.torch import save_file
 import torch
 
 from fidel_ros.tools.cli import main
+from fidel_ros.core.memory.memory import CAMERA_FIELDS
 from fidel_ros.core.memory.file import (check_destination, load_memory, MemoryFileError,
                                         save_memory, tensors_checksum)
 
@@ -183,6 +184,8 @@ def test_a_malformed_header_field_with_a_valid_checksum_is_one_line(
     memory = load_memory(small_memory_path)
     if field.startswith('calibration_meta.'):
         memory.calibration_meta[field.split('.', 1)[1]] = value
+    elif field in CAMERA_FIELDS:  # the camera's, in the one header of one camera's file
+        memory.first.metadata[field] = value
     else:
         memory.metadata[field] = value
     bad = save_memory(memory, tmp_path / 'bad.safetensors')

@@ -10,9 +10,10 @@ thresholds online, computed on episodes that fitted none of what it depends on.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from statistics import NormalDist
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -20,6 +21,8 @@ from fidel_ros.core.choices import DEFAULT_PATCH_FRACTION
 from fidel_ros.core.detection.conformal import (band_quantile, CalibrationError, check_alpha,
                                                 check_calibration_size, check_fraction,
                                                 EpisodeScores, patch_count_threshold)
+from fidel_ros.core.detection.fusion import (base_channel, camera_names_of, merge_channels,
+                                             RobotThresholds)
 from fidel_ros.core.detection.thresholds import (check_episode, FUSED_CHANNELS, FUSED_SCALE_FLOORS,
                                                  REGRESS_FLOOR_REL, Thresholds)
 
@@ -214,9 +217,10 @@ def _channel_sups(models: Thresholds, episode: EpisodeScores) -> dict[str, float
     return {name: float(np.nanmax(values)) for name, values in channels.items()}
 
 
-def _scales(sups: Sequence[dict[str, float]], settings: _Settings) -> dict[str, float]:
+def _scales(sups: Sequence[Mapping[str, float]], settings: _Settings) -> dict[str, float]:
     """Each fused channel's scale: its own conformal band, the calibration quantile
-    (``band_quantile``, the largest sup when they are too few) of its episode sups, floored.
+    (``band_quantile``, the largest sup when they are too few) of its episode sups, floored
+    (a camera's channel of the robot's rule, ``wrist/time``, as its channel ``time``).
 
     So each channel alone would alarm at most alpha of the episodes, and a channel whose
     sups are zero for most episodes and large for a few (the alignment going back in a
@@ -225,13 +229,15 @@ def _scales(sups: Sequence[dict[str, float]], settings: _Settings) -> dict[str, 
     """
     floors = dict(FUSED_SCALE_FLOORS,
                   regress=max(FUSED_SCALE_FLOORS['regress'], REGRESS_FLOOR_REL * settings.steps))
-    names = [name for name in settings.fused_channels
-             if sups and all(name in s for s in sups)]
+    names = [name for name in (sups[0] if sups else {})
+             if base_channel(name) in settings.fused_channels and all(name in s for s in sups)]
+    names.sort(key=lambda name: settings.fused_channels.index(base_channel(name)))
     scales = {}
     for name in names:
         values = np.array([s[name] for s in sups])
         band = band_quantile(values, settings.alpha)
-        scales[name] = max(band if math.isfinite(band) else float(values.max()), floors[name])
+        scales[name] = max(band if math.isfinite(band) else float(values.max()),
+                           floors[base_channel(name)])
     return scales
 
 
@@ -246,17 +252,43 @@ def _fit(episodes: Sequence[EpisodeScores], folds: Sequence[int] | None,
     the sups of the episodes themselves.
     """
     models = _step_models(episodes, settings)
+    return replace(models, fused_scales=_scales(_sups(episodes, folds, settings, models),
+                                                settings))
+
+
+def _sups(episodes: Sequence[EpisodeScores], folds: Sequence[int] | None,
+          settings: _Settings, models: Thresholds) -> list[dict[str, float]]:
+    """Each episode's channel sups (in the episodes' order) for the channel scales: with
+    ``folds`` (at least two labels) normalised by the models of the other folds, else by
+    ``models``, fitted on all of them."""
     labels = sorted(set(folds)) if folds is not None else []
-    if len(labels) < 2:
-        sups = [_channel_sups(models, e) for e in episodes]
-    else:
-        sups = []
-        for label in labels:
-            others = [e for e, f in zip(episodes, folds) if f != label]
-            fold_models = _step_models(others, settings)
-            sups += [_channel_sups(fold_models, e)
-                     for e, f in zip(episodes, folds) if f == label]
-    return replace(models, fused_scales=_scales(sups, settings))
+    if folds is None or len(labels) < 2:
+        return [_channel_sups(models, e) for e in episodes]
+    sups: dict[int, dict[str, float]] = {}
+    for label in labels:
+        others = [e for e, f in zip(episodes, folds) if f != label]
+        fold_models = _step_models(others, settings)
+        sups.update({i: _channel_sups(fold_models, e)
+                     for i, (e, f) in enumerate(zip(episodes, folds)) if f == label})
+    return [sups[i] for i in range(len(episodes))]
+
+
+def _fit_cameras(episodes: Sequence[Mapping[str, EpisodeScores]], folds: Sequence[int],
+                 settings: Mapping[str, _Settings]) -> RobotThresholds:
+    """Each camera's per-step models and channel scales (``_fit``), and the scales of the
+    robot's channels (every camera's with the joint and regress ones: merge_channels) from
+    the same cross-fitted sups; no band yet."""
+    cameras: dict[str, Thresholds] = {}
+    sups: dict[str, list[dict[str, float]]] = {}
+    for name, camera_settings in settings.items():
+        views = [e[name] for e in episodes]
+        models = _step_models(views, camera_settings)
+        sups[name] = _sups(views, folds, camera_settings, models)
+        cameras[name] = replace(models, fused_scales=_scales(sups[name], camera_settings))
+    robot = [merge_channels({name: sups[name][i] for name in settings})
+             for i in range(len(episodes))]
+    scales = _scales(robot, next(iter(settings.values())))
+    return RobotThresholds(cameras, scales, math.inf, np.zeros(0))
 
 
 def _band_statistics(fitted: Thresholds, episode: EpisodeScores
@@ -423,3 +455,109 @@ def calibrate_on_runs(thresholds: Thresholds, runs: Sequence[EpisodeScores],
                    h_fused=max(banded.h_fused, from_demos.h_fused),
                    demo_time_stats=demos[0], demo_space_stats=demos[1],
                    demo_fused_stats=demos[2])
+
+
+def calibrate_cameras_cross_fitted(episodes: Sequence[Mapping[str, EpisodeScores]],
+                                   folds: Sequence[int], steps: int, alpha: float,
+                                   patch_fraction: float = DEFAULT_PATCH_FRACTION,
+                                   masks: Mapping[str, np.ndarray] | None = None,
+                                   delta: float | None = None,
+                                   **options: Any) -> RobotThresholds:
+    """The robot's thresholds over its cameras, on every demonstration scored out of fold
+    (docs/method.md, steps 11 and 14).
+
+    ``episodes``: each demonstration's scores per camera (camera -> EpisodeScores, the same
+    cameras in the same order for all), scored against the memory built without its fold
+    (``folds[i]``). Each camera's thresholds are those calibrate_cross_fitted gives its
+    scores (its per-step models, channel scales and the bands of its own rules); the
+    robot's fused rule takes every camera's channels with the joint and regress ones, each
+    scaled by its own cross-fitted band, and its ONE band is the calibration quantile of the
+    N out-of-fold episode sups of that statistic, each computed with models and scales
+    fitted on the other folds only. ``masks``: a camera's patch mask, by name (default: all
+    patches watched). ``options``: calibrate_cross_fitted's (smooth_steps, rho_floor_rel,
+    min_samples, fused_channels, level_floor, spread_quantile). A memory of one camera gets
+    exactly that camera's thresholds (RobotThresholds.of_one_camera).
+    """
+    alpha = check_alpha(alpha)
+    episodes = list(episodes)
+    names = camera_names_of(episodes)
+    if len(folds) != len(episodes):
+        raise CalibrationError(f'got {len(folds)} fold labels for {len(episodes)} episodes')
+    labels = sorted(set(folds))
+    if len(labels) < 2:
+        raise CalibrationError('cross-fitting needs at least two folds')
+    check_calibration_size(len(episodes), alpha, delta)
+    unknown = sorted(set(masks or {}) - set(names))
+    if unknown:
+        raise CalibrationError(f'masks of cameras {unknown} the episodes do not have')
+    settings = {name: _settings([e[name] for e in episodes], steps, alpha, patch_fraction,
+                                (masks or {}).get(name), **_options(options))
+                for name in names}
+    statistics: dict[int, tuple[dict[str, tuple[float, np.ndarray, float]], float]] = {}
+    for label in labels:
+        inside = [i for i, f in enumerate(folds) if f == label]
+        outside = [i for i, f in enumerate(folds) if f != label]
+        fitted = _fit_cameras([episodes[i] for i in outside], [folds[i] for i in outside],
+                              settings)
+        for i in inside:
+            statistics[i] = ({name: _band_statistics(fitted.cameras[name], episodes[i][name])
+                              for name in names},
+                             float(fitted.fused_statistic(episodes[i]).max()))
+    final = _fit_cameras(episodes, list(folds), settings)
+    cameras = {name: replace(_with_bands(final.cameras[name],
+                                         [statistics[i][0][name] for i in range(len(episodes))],
+                                         delta), folds=len(labels))
+               for name in names}
+    fused = np.array([statistics[i][1] for i in range(len(episodes))])
+    robot = replace(final, cameras=cameras, h_fused=band_quantile(fused, alpha, delta),
+                    fused_stats_b=fused)
+    return robot if robot.several else RobotThresholds.of_one_camera(names[0],
+                                                                     robot.as_one_camera())
+
+
+def _options(options: Mapping[str, Any]) -> dict[str, Any]:
+    """calibrate_cross_fitted's keyword defaults, overridden by ``options``."""
+    known = {'smooth_steps': 2, 'rho_floor_rel': 0.1, 'min_samples': 20,
+             'fused_channels': FUSED_CHANNELS, 'level_floor': LEVEL_FLOOR,
+             'spread_quantile': SPREAD_QUANTILE}
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise CalibrationError(f'unknown calibration options {unknown}')
+    return {**known, **options}
+
+
+def calibrate_cameras_on_runs(thresholds: RobotThresholds,
+                              runs: Sequence[Mapping[str, EpisodeScores]],
+                              alpha: float | None = None,
+                              delta: float | None = None) -> RobotThresholds:
+    """The robot's thresholds with every band recalibrated on successful runs of the
+    deployed policy (calibrate_on_runs, per camera for its own rules and once for the
+    robot's fused rule): each run scored per camera (camera -> EpisodeScores) against the
+    memory as the node scores frame sets; the models and scales stay the demonstrations',
+    the fused band is the calibration quantile of the runs' fused sups, never below the
+    demonstrations' (docs/guarantee.md)."""
+    alpha = thresholds.alpha if alpha is None else check_alpha(alpha)
+    runs = list(runs)
+    check_calibration_size(len(runs), alpha, delta, runs=True)
+    names = camera_names_of(runs)
+    if names != thresholds.names:
+        raise CalibrationError(f'runs of the cameras {list(names)}; the memory has '
+                               f'{", ".join(thresholds.names)}')
+    cameras = {name: calibrate_on_runs(t, [run[name] for run in runs], alpha, delta)
+               for name, t in thresholds.cameras.items()}
+    demos = (thresholds.demo_fused_stats if thresholds.band_source == 'runs'
+             else thresholds.fused_stats_b)
+    fitted = replace(thresholds, cameras=cameras)
+    stats = np.array([float(fitted.fused_statistic(run).max()) for run in runs])
+    from_demos = band_quantile(demos, alpha, delta)
+    if not math.isfinite(from_demos):
+        raise CalibrationError(
+            f'the memory\'s {len(demos)} demonstrations are too few for alpha={alpha:g}'
+            f'{"" if delta is None else f" with delta={delta:g}"}: its band would be '
+            'infinite; use the alpha (and delta) the memory was built with, or rebuild it '
+            'with more demonstrations')
+    robot = replace(fitted, band_source='runs',
+                    h_fused=max(band_quantile(stats, alpha, delta), from_demos),
+                    fused_stats_b=stats, demo_fused_stats=demos)
+    return robot if robot.several else RobotThresholds.of_one_camera(names[0],
+                                                                     robot.as_one_camera())

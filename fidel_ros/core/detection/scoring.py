@@ -15,6 +15,7 @@ median nearest-neighbour cost of its step (``relative_epsilon``), so the choice 
 cost scale of the features without tuning.
 """
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 import math
 from typing import Any
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 
 from fidel_ros.errors import CoreError
+from fidel_ros.core.cameras import DEFAULT_CAMERA
 from fidel_ros.core.choices import DEFAULT_SEARCH, SEARCHES
 from fidel_ros.core.detection.phase import FilterSettings, joint_log_likelihood, PhaseFilter
 from fidel_ros.core.detection.transport import PreparedMemory, relative_epsilon, sinkhorn
@@ -49,24 +51,68 @@ class ScoringError(CoreError, ValueError):
 
 
 @dataclass
-class FrameScore:
-    """The score of one frame; ``step_costs`` is NaN for steps that were not evaluated."""
+class CameraScore:
+    """One camera's frame scored by transport at the aligned step: D_A (``score``), the
+    heatmap (P,), the place deviation, the step costs (NaN for steps not evaluated), epsilon
+    and the Sinkhorn iterations."""
 
     score: float
-    memory_step: int
-    progress: float
     heatmap: np.ndarray
     step_costs: np.ndarray
-    joint_score: float
-    n_steps_evaluated: int
-    mode: str = 'full'
+    place: float = math.nan       # place deviation: the largest local patch costs
     epsilon: float = math.nan
     n_iter: int = 0
+
+
+@dataclass
+class FrameScore:
+    """The score of one frame set: the aligned step and what the robot has once (the joint
+    deviation, the filter's belief, the steps gone back), and each camera's transport score
+    (``cameras``, in the memory's camera order). ``score``, ``heatmap``, ``place``,
+    ``step_costs``, ``epsilon`` and ``n_iter`` are the first camera's (the only one, for a
+    memory of one camera)."""
+
+    memory_step: int
+    progress: float
+    joint_score: float
+    n_steps_evaluated: int
+    cameras: tuple[CameraScore, ...]
+    mode: str = 'full'
     spread: float = math.nan      # filter: posterior std of the step (steps)
     surprise: float = math.nan    # filter: -log predictive likelihood of the frame
     speed: float = math.nan       # filter: posterior mean speed (x the demos' pace)
     regress: float = 0.0          # steps behind the furthest step of the episode so far
-    place: float = math.nan       # place deviation: the largest local patch costs
+
+    @property
+    def score(self) -> float:
+        return self.cameras[0].score
+
+    @property
+    def heatmap(self) -> np.ndarray:
+        return self.cameras[0].heatmap
+
+    @property
+    def place(self) -> float:
+        return self.cameras[0].place
+
+    @property
+    def step_costs(self) -> np.ndarray:
+        return self.cameras[0].step_costs
+
+    @property
+    def epsilon(self) -> float:
+        return self.cameras[0].epsilon
+
+    @property
+    def n_iter(self) -> int:
+        return self.cameras[0].n_iter
+
+
+# One frame set's patch features as the scorer takes them: one camera's (P, F), or one
+# (P, F) per camera (a sequence in the memory's camera order, a (C, P, F) tensor, or a
+# mapping by camera name). An episode's: the same with (N, P, F) per camera.
+FrameFeatures = torch.Tensor | np.ndarray | Sequence[torch.Tensor | np.ndarray] \
+    | Mapping[str, torch.Tensor | np.ndarray]
 
 
 @dataclass
@@ -88,12 +134,50 @@ def _as_tensor(value: Any, name: str) -> torch.Tensor:
     return value
 
 
-class Scorer:
-    """Scores frames against a memory; stateful per episode (call ``reset`` between them).
+class CameraTransport:
+    """One camera's side of scoring (docs/method.md, steps 5-8 and 14): its memory statistics
+    prepared for transport, the squared-cost buffer, its place neighbourhoods, and the
+    episode's warm start and nominal visual level (``reset`` forgets them)."""
 
-    ``memory`` is any object with ``mean`` and ``std`` (T, P, F) and optionally
-    ``joint_mean`` and ``joint_std`` (T, J) (``fidel_ros.core.memory.memory.Memory``).
-    ``searches`` are the searches it runs (a subclass runs more: benchmarks/searches.py).
+    def __init__(self, view: Any, device: torch.device) -> None:
+        self.name = str(getattr(view, 'name', '') or DEFAULT_CAMERA)
+        mean = _as_tensor(getattr(view, 'mean', None), 'memory.mean')
+        std = _as_tensor(getattr(view, 'std', None), 'memory.std')
+        self.prepared = PreparedMemory.from_stats(mean, std, device=device)
+        patches = self.prepared.patches
+        # Squared costs of the steps a frame looks at, reused from frame to frame.
+        self.buffer = torch.empty(self.prepared.steps * patches ** 2, device=device)
+        # (P, P*) True where memory patch p is within PLACE_RADIUS patches of query patch p*.
+        self.near = place_neighbours(_grid(view, patches), PLACE_RADIUS).to(device)
+        self.warm: dict[int, torch.Tensor] = {}
+        self.visual_level = math.nan
+
+    def reset(self) -> None:
+        self.warm = {}
+        self.visual_level = math.nan
+
+    def check_features(self, features: torch.Tensor | np.ndarray) -> torch.Tensor:
+        features = _as_tensor(features, 'features')
+        expected = (self.prepared.patches, self.prepared.feature_dim)
+        if tuple(features.shape) != expected:
+            raise ScoringError(
+                f'features{self._of()} must be {expected} (patches, feature dim) like the '
+                f'memory; got {tuple(features.shape)}: use the encoder that built the memory')
+        return features
+
+    def _of(self) -> str:
+        return '' if self.name == DEFAULT_CAMERA else f' of camera {self.name!r}'
+
+
+class Scorer:
+    """Scores frame sets against a memory; stateful per episode (call ``reset`` between).
+
+    ``memory`` is any object with ``cameras`` (each with ``mean`` and ``std`` (T, P, F), a
+    ``name`` and a ``metadata`` grid: ``fidel_ros.core.memory.memory.Memory``) or, for one
+    camera, with ``mean`` and ``std`` itself; optionally ``joint_mean`` and ``joint_std``
+    (T, J). One phase filter follows the robot; each camera is scored by transport at the
+    filter's step (``CameraTransport``). ``searches`` are the searches it runs (a subclass
+    runs more, on one camera: benchmarks/searches.py).
     """
 
     searches: tuple[str, ...] = SEARCHES
@@ -117,11 +201,14 @@ class Scorer:
         if tol < 0 or back_steps < 0 or back_penalty < 0 or joint_prior < 0:
             raise ScoringError('tol, back_steps, back_penalty and joint_prior must not be '
                                'negative')
-        mean = _as_tensor(getattr(memory, 'mean', None), 'memory.mean')
-        std = _as_tensor(getattr(memory, 'std', None), 'memory.std')
         self.device = torch.device(device)
-        self.prepared = PreparedMemory.from_stats(mean, std, device=self.device)
-        self.steps = self.prepared.steps
+        views = list(getattr(memory, 'cameras', None) or [memory])
+        self.cameras = [CameraTransport(view, self.device) for view in views]
+        self.steps = self.cameras[0].prepared.steps
+        if any(c.prepared.steps != self.steps for c in self.cameras):
+            raise ScoringError(f'the cameras of the memory have '
+                               f'{[c.prepared.steps for c in self.cameras]} steps; one '
+                               'memory has one number of steps')
         self.joint_mean, self.joint_std = self._joint_stats(memory)
         self.search = search
         self.epsilon = epsilon
@@ -145,14 +232,7 @@ class Scorer:
         self.filter_settings = filter_settings or FilterSettings()
         self.steps_per_s, self.frame_rate_hz = _pace(memory, self.steps)
         self.phase = PhaseFilter(self.steps, self.steps_per_s, self.filter_settings)
-        self._filter_warm: dict[int, torch.Tensor] = {}
-        self._visual_level = math.nan
         self._furthest = 0
-        # Squared costs of the steps a frame looks at, reused from frame to frame.
-        self._buffer = torch.empty(self.steps * self.prepared.patches ** 2, device=self.device)
-        # (P, P*) True where memory patch p is within PLACE_RADIUS patches of query patch p*.
-        self._near = place_neighbours(_grid(memory, self.prepared.patches),
-                                      PLACE_RADIUS).to(self.device)
 
     def _joint_stats(self, memory: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
         joint_mean = getattr(memory, 'joint_mean', None)
@@ -172,34 +252,65 @@ class Scorer:
         return {'search': self.search, 'scorer': {n: getattr(self, n) for n in STORED_SETTINGS},
                 'filter': self.filter_settings.to_dict()}
 
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.cameras)
+
     def reset(self) -> None:
         """Start a new episode: the filter starts again from the first step."""
         self.phase.reset()
-        self._filter_warm = {}
-        self._visual_level = math.nan
+        for camera in self.cameras:
+            camera.reset()
         self._furthest = 0
 
-    def score_episode(self, features: torch.Tensor | np.ndarray,
-                      joints: np.ndarray | None = None,
+    def per_camera(self, features: FrameFeatures, what: str = 'features'
+                   ) -> list[torch.Tensor]:
+        """``features`` (FrameFeatures) as one tensor per camera, in the memory's order."""
+        names = self.camera_names
+        if isinstance(features, Mapping):
+            if set(features) != set(names):
+                raise ScoringError(f'got {what} of the cameras {sorted(features)}; the memory '
+                                   f'has {", ".join(names)}')
+            return [_as_tensor(features[name], what) for name in names]
+        if isinstance(features, (torch.Tensor, np.ndarray)):
+            tensor = _as_tensor(features, what)
+            if len(names) == 1:
+                return [tensor]
+            if tensor.ndim == 0 or tensor.shape[0] != len(names):
+                raise ScoringError(f'got one tensor of {what} {tuple(tensor.shape)} for the '
+                                   f'{len(names)} cameras {", ".join(names)}; give one per '
+                                   'camera')
+            return list(tensor)
+        items = [_as_tensor(item, what) for item in features]
+        if len(items) != len(names):
+            raise ScoringError(f'got {what} of {len(items)} cameras; the memory has '
+                               f'{len(names)} ({", ".join(names)})')
+        return items
+
+    def score_episode(self, features: FrameFeatures, joints: np.ndarray | None = None,
                       stamps_ns: np.ndarray | None = None) -> list[FrameScore]:
-        """Score every frame (N, P, F) of one episode in order, after a reset; the elapsed
-        time between frames comes from ``stamps_ns`` (N,) when given, as live."""
-        features = _as_tensor(features, 'features')
-        if features.ndim != 3:
-            raise ScoringError(f'episode features must be (N, P, F); got {tuple(features.shape)}')
-        if joints is not None and len(joints) != len(features):
+        """Score every frame set of one episode in order, after a reset: (N, P, F) per camera
+        (one tensor for one camera); the elapsed time between frames comes from
+        ``stamps_ns`` (N,) when given, as live."""
+        cameras = self.per_camera(features, 'episode features')
+        if any(f.ndim != 3 for f in cameras) or len({len(f) for f in cameras}) != 1:
+            raise ScoringError(f'episode features must be (N, P, F), as many frames for each '
+                               f'camera; got {[tuple(f.shape) for f in cameras]}')
+        n = len(cameras[0])
+        if joints is not None and len(joints) != n:
             raise ScoringError(
-                f'got {len(joints)} joint states for {len(features)} frames; give one per frame')
-        if stamps_ns is not None and len(stamps_ns) != len(features):
+                f'got {len(joints)} joint states for {n} frames; give one per frame')
+        if stamps_ns is not None and len(stamps_ns) != n:
             raise ScoringError(
-                f'got {len(stamps_ns)} stamps for {len(features)} frames; give one per frame')
+                f'got {len(stamps_ns)} stamps for {n} frames; give one per frame')
         self.reset()
         out = []
-        for i in range(len(features)):
+        for i in range(n):
             elapsed_s = None
             if stamps_ns is not None and i > 0:
                 elapsed_s = (int(stamps_ns[i]) - int(stamps_ns[i - 1])) * 1e-9
-            out.append(self.score(features[i], None if joints is None else joints[i],
+            frame = cameras[0][i] if len(cameras) == 1 else [f[i] for f in cameras]
+            out.append(self.score(frame, None if joints is None else joints[i],
                                   elapsed_s=elapsed_s))
         return out
 
@@ -222,9 +333,10 @@ class Scorer:
         z = np.abs(q[None, :] - self.joint_mean[low:high]) / self.joint_std[low:high]
         return float(np.sqrt(np.mean(z.min(axis=0) ** 2)))
 
-    def score(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None = None,
+    def score(self, features: FrameFeatures, joints: np.ndarray | None = None,
               elapsed: int = 1, elapsed_s: float | None = None) -> FrameScore:
-        """Score one frame's patch features (P, F), with its joint positions if known.
+        """Score one frame set's patch features (P, F per camera, FrameFeatures), with its
+        joint positions if known.
 
         ``elapsed`` is the number of camera frames since the previously scored one (more than
         1 when frames were dropped). ``elapsed_s``, the stamp difference in seconds, is what
@@ -238,7 +350,7 @@ class Scorer:
         self._furthest = max(self._furthest, frame.memory_step)
         return frame
 
-    def _score_frame(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+    def _score_frame(self, features: FrameFeatures, joints: np.ndarray | None,
                      elapsed: int, elapsed_s: float | None) -> FrameScore:
         """One frame, aligned by the filter (a subclass aligns by other searches)."""
         return self._score_filtered(features, joints, self._elapsed_seconds(elapsed, elapsed_s))
@@ -248,11 +360,13 @@ class Scorer:
             return min(float(elapsed_s), MAX_ELAPSED_S)
         return min(elapsed / self.frame_rate_hz, MAX_ELAPSED_S)
 
-    def _score_filtered(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+    def _score_filtered(self, features: FrameFeatures, joints: np.ndarray | None,
                         elapsed_s: float) -> FrameScore:
-        """Filter the phase, then score the frame by transport at the most likely step."""
-        features = self._check_features(features)
-        query = self.prepared.query_terms(features)
+        """Filter the phase (on the joints, else on every camera's visual evidence: the sum
+        of their log evidence), then score each camera by transport at the most likely
+        step."""
+        queries = [camera.prepared.query_terms(camera.check_features(f))
+                   for camera, f in zip(self.cameras, self.per_camera(features))]
         prior = self.phase.predict(elapsed_s)
         use_joints = joints is not None and self.joint_mean is not None
         if use_joints:
@@ -260,44 +374,47 @@ class Scorer:
             log_evidence = joint_log_likelihood(joints, self.joint_mean, self.joint_std,
                                                 self.filter_settings.dof)
         else:
-            log_evidence = self._visual_evidence(query, self.phase.beam(prior))
+            beam = self.phase.beam(prior)
+            log_evidence = self._visual_evidence(self.cameras[0], queries[0], beam)
+            for camera, query in zip(self.cameras[1:], queries[1:]):
+                log_evidence = log_evidence + self._visual_evidence(camera, query, beam)
         belief = self.phase.update(prior, log_evidence)
         step = belief.step
-        result = self._evaluate_step(query, step, self._filter_warm)
-        self._filter_warm = {**self._filter_warm, **result.warm}
-        cost_t = self._costs(query, np.array([step]))[0]
-        heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
-        place = place_deviation(cost_t, self._near)
+        scores = tuple(self._camera_score(camera, query, step)
+                       for camera, query in zip(self.cameras, queries))
         joint_score = self.joint_deviation(joints, step) if use_joints else math.nan
         return FrameScore(
-            score=float(result.costs[step]), memory_step=step,
-            progress=step / max(self.steps - 1, 1), heatmap=heatmap,
-            step_costs=result.costs, joint_score=joint_score, n_steps_evaluated=1,
-            mode='filter', epsilon=result.epsilon, n_iter=result.n_iter,
-            spread=belief.spread, surprise=belief.surprise, speed=belief.speed, place=place)
+            memory_step=step, progress=step / max(self.steps - 1, 1),
+            joint_score=joint_score, n_steps_evaluated=1, cameras=scores,
+            mode='filter', spread=belief.spread, surprise=belief.surprise, speed=belief.speed)
 
-    def _visual_evidence(self, query: torch.Tensor, beam: np.ndarray) -> np.ndarray:
-        """Softmin of the transport lower bound over the beam: a cost ``visual_temperature``
-        times the nominal level above the best is e times less likely."""
-        _, bounds = self.prepared.squared_costs(query, torch.as_tensor(beam), out=self._buffer)
+    def _camera_score(self, camera: CameraTransport, query: torch.Tensor,
+                      step: int) -> CameraScore:
+        """One camera at ``step``: transport (warm-started), heatmap and place deviation."""
+        result = self._evaluate_step(camera, query, step, camera.warm)
+        camera.warm = {**camera.warm, **result.warm}
+        cost_t = self._costs(camera, query, np.array([step]))[0]
+        heatmap = cost_t.amin(dim=0).cpu().numpy().astype(np.float32)
+        return CameraScore(score=float(result.costs[step]), heatmap=heatmap,
+                           step_costs=result.costs, place=place_deviation(cost_t, camera.near),
+                           epsilon=result.epsilon, n_iter=result.n_iter)
+
+    def _visual_evidence(self, camera: CameraTransport, query: torch.Tensor,
+                         beam: np.ndarray) -> np.ndarray:
+        """Softmin of one camera's transport lower bound over the beam: a cost
+        ``visual_temperature`` times its nominal level above the best is e times less
+        likely."""
+        _, bounds = camera.prepared.squared_costs(query, torch.as_tensor(beam),
+                                                  out=camera.buffer)
         bounds = bounds.cpu().numpy().astype(np.float64)
         best = float(bounds.min())
-        level = best if not math.isfinite(self._visual_level) else self._visual_level
-        self._visual_level = 0.9 * level + 0.1 * best if math.isfinite(self._visual_level) \
-            else best
-        scale = self.filter_settings.visual_temperature * max(self._visual_level, 1e-9)
+        level = best if not math.isfinite(camera.visual_level) else camera.visual_level
+        camera.visual_level = 0.9 * level + 0.1 * best \
+            if math.isfinite(camera.visual_level) else best
+        scale = self.filter_settings.visual_temperature * max(camera.visual_level, 1e-9)
         log_evidence = np.full(self.steps, -np.inf)
         log_evidence[beam] = -(bounds - best) / scale
         return log_evidence
-
-    def _check_features(self, features: torch.Tensor | np.ndarray) -> torch.Tensor:
-        features = _as_tensor(features, 'features')
-        expected = (self.prepared.patches, self.prepared.feature_dim)
-        if tuple(features.shape) != expected:
-            raise ScoringError(
-                f'features must be {expected} (patches, feature dim) like the memory; got '
-                f'{tuple(features.shape)}: use the encoder that built the memory')
-        return features
 
     def _check_joints(self, joints: np.ndarray) -> None:
         size = np.asarray(joints).reshape(-1).shape[0]
@@ -305,21 +422,22 @@ class Scorer:
             raise ScoringError(f'got {size} joint positions; the memory has '
                                f'{self.joint_mean.shape[1]}')
 
-    def _costs(self, query: torch.Tensor, steps: np.ndarray) -> torch.Tensor:
-        return self.prepared.costs_from_terms(query, torch.as_tensor(steps))
+    def _costs(self, camera: CameraTransport, query: torch.Tensor,
+               steps: np.ndarray) -> torch.Tensor:
+        return camera.prepared.costs_from_terms(query, torch.as_tensor(steps))
 
-    def _evaluate_step(self, query: torch.Tensor, step: int,
+    def _evaluate_step(self, camera: CameraTransport, query: torch.Tensor, step: int,
                        warm: dict[int, torch.Tensor] | None) -> _Evaluation:
-        """Transport cost at ``step``, warm-started from ``warm``; a step whose lower bound is
-        not finite is not evaluated (its cost stays NaN)."""
+        """One camera's transport cost at ``step``, warm-started from ``warm``; a step whose
+        lower bound is not finite is not evaluated (its cost stays NaN)."""
         steps = np.array([step])
-        squared, bounds = self.prepared.squared_costs(query, torch.as_tensor(steps),
-                                                      out=self._buffer)
+        squared, bounds = camera.prepared.squared_costs(query, torch.as_tensor(steps),
+                                                        out=camera.buffer)
         bound = bounds.cpu().numpy().astype(np.float64)[0]
         first = np.zeros(1, dtype=np.int64)
         epsilon = self.epsilon
         if epsilon is None:
-            epsilon = relative_epsilon(self._from_squared(squared, first)[0].T,
+            epsilon = relative_epsilon(self._from_squared(camera, squared, first)[0].T,
                                        self.epsilon_rel)
         step_costs = np.full(self.steps, np.nan)
         new_warm: dict[int, torch.Tensor] = {}
@@ -327,8 +445,8 @@ class Scorer:
         if bound < math.inf:
             log_v0 = self._warm_start(steps, warm, epsilon)
             log_u0 = None if log_v0 is None else torch.zeros(
-                1, self.prepared.patches, device=self.device)
-            result = sinkhorn(self._from_squared(squared, first), epsilon,
+                1, camera.prepared.patches, device=self.device)
+            result = sinkhorn(self._from_squared(camera, squared, first), epsilon,
                               max_iter=self.max_iter, tol=self.tol, log_u0=log_u0,
                               log_v0=log_v0)
             n_iter = result.n_iter
@@ -336,9 +454,10 @@ class Scorer:
             new_warm[int(step)] = result.log_v[0] * epsilon
         return _Evaluation(costs=step_costs, epsilon=epsilon, n_iter=n_iter, warm=new_warm)
 
-    def _from_squared(self, squared: torch.Tensor, positions: np.ndarray) -> torch.Tensor:
+    def _from_squared(self, camera: CameraTransport, squared: torch.Tensor,
+                      positions: np.ndarray) -> torch.Tensor:
         index = torch.as_tensor(positions, device=squared.device)
-        return self.prepared.costs_from_squared(squared.index_select(0, index))
+        return camera.prepared.costs_from_squared(squared.index_select(0, index))
 
     def _warm_start(self, steps: np.ndarray, warm: dict[int, torch.Tensor] | None,
                     epsilon: float) -> torch.Tensor | None:
@@ -375,10 +494,10 @@ def place_neighbours(grid: tuple[int, int], radius: int) -> torch.Tensor:
             & ((cols[:, None] - cols[None, :]).abs() <= radius))
 
 
-def _grid(memory: Any, patches: int) -> tuple[int, int]:
-    """The memory's patch grid (rows, columns); a memory that does not say is square, or
-    one row when its patch count is not a square."""
-    grid = (getattr(memory, 'metadata', None) or {}).get('grid')
+def _grid(view: Any, patches: int) -> tuple[int, int]:
+    """A camera's patch grid (rows, columns), from its metadata; one that does not say is
+    square, or one row when its patch count is not a square."""
+    grid = (getattr(view, 'metadata', None) or {}).get('grid')
     if grid and int(grid[0]) * int(grid[1]) == patches:
         return int(grid[0]), int(grid[1])
     side = int(round(math.sqrt(patches)))

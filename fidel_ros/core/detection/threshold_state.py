@@ -1,16 +1,24 @@
 """Calibrated thresholds as saved in a memory file: arrays and JSON-able metadata, the
-reader checking that what it reads can come from calibrate()."""
+reader checking that what it reads can come from calibrate().
+
+A memory of one camera saves its camera's Thresholds with the robot's fused rule, as every
+memory did before several cameras existed; a memory of several saves each camera's under
+``camera.<name>.`` (its metadata in the ``cameras`` list, in order) and the robot's fused
+rule (``fused.stats_b``, ``h_fused``, ``fused_scales``) once (docs/method.md, step 14).
+"""
 
 from __future__ import annotations
 
 import math
 from dataclasses import replace
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from fidel_ros.core.cameras import DEFAULT_CAMERA
 from fidel_ros.core.choices import THRESHOLD_RULES
 from fidel_ros.core.detection.conformal import CalibrationError
+from fidel_ros.core.detection.fusion import base_channel, RobotThresholds
 from fidel_ros.core.detection.thresholds import BAND_SOURCES, FUSED_SCALE_FLOORS, Thresholds
 
 STATE_FORMAT = 'fidel.conformal'
@@ -185,7 +193,8 @@ def _check_types(meta: Mapping[str, Any], fix: str) -> None:
 
 def _read_scales(scales: Any, fix: str) -> dict[str, float]:
     if not isinstance(scales, Mapping) or any(
-            name not in FUSED_SCALE_FLOORS or not isinstance(value, (int, float))
+            base_channel(str(name)) not in FUSED_SCALE_FLOORS
+            or not isinstance(value, (int, float))
             or not math.isfinite(value) or value <= 0 for name, value in scales.items()):
         raise CalibrationError(f'calibration fused_scales {scales!r} are malformed; {fix}')
     return {str(name): float(value) for name, value in scales.items()}
@@ -222,33 +231,113 @@ def _check_state_values(t: Thresholds, fix: str) -> None:
 
 
 WITHOUT_JOINTS = 'without_joints'
+FIX = 'rebuild the memory with a current fidel build-memory'
 
 
-def calibration_to_state(thresholds: Thresholds, without_joints: Thresholds | None = None
+def robot_to_state(robot: RobotThresholds) -> tuple[dict[str, np.ndarray], dict]:
+    """Arrays and JSON-able metadata of the robot's thresholds (see the module docstring)."""
+    if not robot.several:
+        return thresholds_to_state(robot.as_one_camera())
+    tensors: dict[str, np.ndarray] = {'fused.stats_b': np.ascontiguousarray(robot.fused_stats_b)}
+    if robot.band_source == 'runs':
+        tensors['demonstrations.fused_stats'] = np.ascontiguousarray(robot.demo_fused_stats)
+    cameras = []
+    for name, thresholds in robot.cameras.items():
+        camera_tensors, camera_meta = thresholds_to_state(thresholds)
+        tensors.update({f'camera.{name}.{key}': value for key, value in camera_tensors.items()})
+        cameras.append({'name': name, **camera_meta})
+    meta = {'format': STATE_FORMAT, 'version': STATE_VERSION, 'cameras': cameras,
+            'h_fused': robot.h_fused, 'fused_scales': dict(robot.fused_scales),
+            'band_source': robot.band_source}
+    return tensors, meta
+
+
+def robot_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any],
+                     cameras: Sequence[str] | None = None) -> RobotThresholds:
+    """The robot's thresholds saved with robot_to_state; ``cameras``: the memory's camera
+    names, in order, which the state must be of (None: whichever it is of; a state of one
+    camera then names it DEFAULT_CAMERA)."""
+    listed = meta.get('cameras')
+    if listed is None:
+        if cameras is not None and len(cameras) != 1:
+            raise CalibrationError(f'a calibration of one camera for the {len(cameras)} '
+                                   f'cameras {", ".join(cameras)}; {FIX}')
+        name = cameras[0] if cameras else DEFAULT_CAMERA
+        return RobotThresholds.of_one_camera(name, thresholds_from_state(tensors, meta))
+    if not isinstance(listed, list) or len(listed) < 2 or not all(
+            isinstance(c, Mapping) and isinstance(c.get('name'), str) for c in listed):
+        raise CalibrationError(f'calibration field \'cameras\' must list two or more cameras '
+                               f'(objects with a name); {FIX}')
+    names = [str(c['name']) for c in listed]
+    if cameras is not None and list(cameras) != names:
+        raise CalibrationError(f'a calibration of the cameras {names} for the memory\'s '
+                               f'{list(cameras)}; {FIX}')
+    by_camera = {}
+    for entry in listed:
+        prefix = f'camera.{entry["name"]}.'
+        camera_tensors = {key[len(prefix):]: value for key, value in tensors.items()
+                          if key.startswith(prefix)}
+        by_camera[str(entry['name'])] = thresholds_from_state(
+            camera_tensors, {k: v for k, v in entry.items() if k != 'name'})
+    missing = [key for key in ('h_fused', 'fused_scales') if key not in meta]
+    if 'fused.stats_b' not in tensors:
+        missing.append('fused.stats_b')
+    if missing:
+        raise CalibrationError(f'calibration lacks {", ".join(missing)}; {FIX}')
+    _check_types(meta, FIX)
+    band_source = meta.get('band_source', BAND_SOURCES[0])
+    if band_source not in BAND_SOURCES:
+        raise CalibrationError(f'calibration band_source {band_source!r} is not one of '
+                               f'{", ".join(BAND_SOURCES)}; {FIX}')
+    fused = np.asarray(tensors['fused.stats_b'], np.float64)
+    demos = np.zeros(0)
+    if band_source == 'runs':
+        if 'demonstrations.fused_stats' not in tensors:
+            raise CalibrationError('calibration on runs lacks demonstrations.fused_stats; '
+                                   'recalibrate it with fidel calibrate')
+        demos = np.asarray(tensors['demonstrations.fused_stats'], np.float64)
+    if fused.ndim != 1 or demos.ndim != 1 or np.isnan(fused).any() \
+            or math.isnan(float(meta['h_fused'])):
+        raise CalibrationError(f'calibration fused.stats_b or h_fused is malformed; {FIX}')
+    return RobotThresholds(by_camera, _read_scales(meta['fused_scales'], FIX),
+                           float(meta['h_fused']), fused, str(band_source), demos)
+
+
+def calibration_to_state(thresholds: RobotThresholds | Thresholds,
+                         without_joints: RobotThresholds | Thresholds | None = None
                          ) -> tuple[dict[str, np.ndarray], dict]:
     """The memory's calibration: the thresholds of frames scored with joint states and,
     for a memory with joints, those of frames scored without (the filter then aligns on the
-    image: another statistic, calibrated on its own)."""
-    tensors, meta = thresholds_to_state(thresholds)
+    image: another statistic, calibrated on its own). A Thresholds is a memory of one
+    camera's."""
+    tensors, meta = robot_to_state(_robot(thresholds))
     if without_joints is not None:
-        other, other_meta = thresholds_to_state(without_joints)
+        other, other_meta = robot_to_state(_robot(without_joints))
         tensors.update({f'{WITHOUT_JOINTS}.{key}': value for key, value in other.items()})
         meta[WITHOUT_JOINTS] = other_meta
     return tensors, meta
 
 
-def calibration_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any]
-                           ) -> tuple[Thresholds, Thresholds | None]:
-    """The thresholds with and (if calibrated) without joint states, from calibration_to_state."""
-    thresholds = thresholds_from_state(tensors, meta)
+def _robot(thresholds: RobotThresholds | Thresholds) -> RobotThresholds:
+    if isinstance(thresholds, Thresholds):
+        return RobotThresholds.of_one_camera(DEFAULT_CAMERA, thresholds)
+    return thresholds
+
+
+def calibration_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any],
+                           cameras: Sequence[str] | None = None
+                           ) -> tuple[RobotThresholds, RobotThresholds | None]:
+    """The thresholds with and (if calibrated) without joint states, from calibration_to_state
+    (``cameras``: see robot_from_state)."""
+    thresholds = robot_from_state({key: value for key, value in tensors.items()
+                                   if not key.startswith(f'{WITHOUT_JOINTS}.')}, meta, cameras)
     other_meta = meta.get(WITHOUT_JOINTS)
     if other_meta is None:
         return thresholds, None
     if not isinstance(other_meta, Mapping):
         raise CalibrationError(f'calibration field {WITHOUT_JOINTS!r} must be an object, got '
-                               f'{other_meta!r}; rebuild the memory with a current fidel '
-                               'build-memory')
+                               f'{other_meta!r}; {FIX}')
     prefix = f'{WITHOUT_JOINTS}.'
     other = {key[len(prefix):]: value for key, value in tensors.items()
              if key.startswith(prefix)}
-    return thresholds, thresholds_from_state(other, other_meta)
+    return thresholds, robot_from_state(other, other_meta, cameras)

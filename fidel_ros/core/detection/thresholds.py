@@ -209,11 +209,15 @@ class Thresholds:
         heatmap = np.asarray(heatmap)
         if heatmap.ndim != 1:
             raise ScoreError(f'heatmap must have shape ({self.n_patches},), got {heatmap.shape}')
-        return EpisodeScores(np.array([score], dtype=np.float64), np.array([memory_step]),
-                             heatmap[None, :], joint_scores=np.array([joint_score]),
-                             regress=np.array([regress]),
-                             place_scores=None if place_score is None
-                             else np.array([place_score]))
+        return frame_scores(score, memory_step, heatmap, joint_score, regress, place_score)
+
+    def channel_values(self, episode: EpisodeScores) -> dict[str, np.ndarray]:
+        """The fused rule's channels of every frame of an episode before their scales
+        (``_channels``): what the robot's fused rule (fidel_ros.core.detection.fusion) takes
+        of this camera."""
+        self._check_episode(episode)
+        z = self._space_deviations(episode)
+        return self._channels(episode, self._time_statistic(episode), self._space_statistic(z))
 
     def decide_episode(self, episode: EpisodeScores) -> EpisodeDecisions:
         """Decisions of all rules for every frame of an episode (calibration, the study)."""
@@ -319,6 +323,15 @@ class Thresholds:
             'global_threshold': self.global_threshold, 'delta': self.delta,
             'folds': self.folds, 'band_source': self.band_source,
         }
+
+
+def frame_scores(score: float, memory_step: int, heatmap: np.ndarray, joint_score: float,
+                 regress: float, place_score: float | None) -> EpisodeScores:
+    """One frame's scores as an episode of one frame (heatmap (P,))."""
+    return EpisodeScores(np.array([score], dtype=np.float64), np.array([memory_step]),
+                         np.asarray(heatmap)[None, :], joint_scores=np.array([joint_score]),
+                         regress=np.array([regress]),
+                         place_scores=None if place_score is None else np.array([place_score]))
 
 
 def check_episode(episode: EpisodeScores, steps: int, n_patches: int) -> None:

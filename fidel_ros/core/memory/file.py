@@ -2,6 +2,16 @@
 frames (JPEG bytes), an optional PCA state and the calibration slots, and a JSON header in
 the safetensors metadata with the format name, its version and everything needed to use it;
 a checksum over all of it is checked on reading.
+
+Two layouts, by the number of cameras (docs/method.md, step 14):
+
+- version 1, one camera: the layout of every memory built before several cameras existed,
+  read and written as it was (``mean``, ``std``, ``reference_jpeg``, ``reference_offsets``,
+  ``reduction.*``; the camera's metadata fields in the one header, its name, when given,
+  as ``camera_name``), so such a memory loads and scores exactly as it did;
+- version 2, several cameras: each camera's tensors under ``cameras.<name>.`` and its
+  metadata in the header's ``cameras`` list, in the memory's camera order; the joint
+  statistics and the calibration once, as in version 1.
 """
 
 from __future__ import annotations
@@ -20,12 +30,16 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
+from fidel_ros.core.cameras import camera_name, CameraNameError, check_camera_name, \
+    DEFAULT_CAMERA
 from fidel_ros.core.memory.header import check_metadata
-from fidel_ros.core.memory.memory import FidelMemoryError, Memory
+from fidel_ros.core.memory.memory import CAMERA_FIELDS, CameraMemory, FidelMemoryError, Memory
 from fidel_ros.core.detection.threshold_state import calibration_from_state, STATE_FORMAT
 
 FORMAT_NAME = 'fidel-memory'
-FORMAT_VERSION = 1
+# The layouts this code reads and writes: 1 for a memory of one camera, 2 for several.
+ONE_CAMERA_VERSION = 1
+FORMAT_VERSION = 2
 CHECKSUM_KEY = 'sha256'
 # Room a memory file needs at most, beyond which build-memory refuses before encoding:
 # the mean and std tensors of T=300 steps of float32 are the bulk.
@@ -112,20 +126,21 @@ def save_memory(memory: Memory, path: str | os.PathLike[str], *, replace: bool =
     """
     path = Path(path)
     validate_memory(memory)
-    tensors: dict[str, torch.Tensor] = {
-        'mean': memory.mean.detach().cpu().contiguous(),
-        'std': memory.std.detach().cpu().contiguous(),
-    }
+    tensors: dict[str, torch.Tensor] = {}
     if memory.joint_mean is not None and memory.joint_std is not None:
         tensors['joint_mean'] = memory.joint_mean.detach().cpu().contiguous()
         tensors['joint_std'] = memory.joint_std.detach().cpu().contiguous()
-    blob = b''.join(memory.reference_frames)
-    offsets = np.cumsum([0] + [len(b) for b in memory.reference_frames], dtype=np.int64)
-    tensors['reference_jpeg'] = torch.frombuffer(bytearray(blob), dtype=torch.uint8) \
-        if blob else torch.zeros(0, dtype=torch.uint8)
-    tensors['reference_offsets'] = torch.from_numpy(offsets)
-    for key, value in memory.reduction.items():
-        tensors[f'reduction.{key}'] = value.detach().cpu().contiguous()
+    if len(memory.cameras) == 1:
+        camera = memory.first
+        version = ONE_CAMERA_VERSION
+        tensors.update(_camera_tensors(camera, ''))
+        metadata = {**memory.metadata, **camera.metadata, 'camera_name': camera.name}
+    else:
+        version = FORMAT_VERSION
+        for camera in memory.cameras:
+            tensors.update(_camera_tensors(camera, f'cameras.{camera.name}.'))
+        metadata = {**memory.metadata, 'cameras': [{'name': camera.name, **camera.metadata}
+                                                   for camera in memory.cameras]}
     for key, stored in memory.calibration.items():
         array = np.asarray(stored)
         if array.dtype.kind not in 'biuf':
@@ -135,8 +150,8 @@ def save_memory(memory: Memory, path: str | os.PathLike[str], *, replace: bool =
         tensors[f'calibration.{key}'] = torch.from_numpy(np.ascontiguousarray(array).copy())
     header = {
         'format': FORMAT_NAME,
-        'format_version': FORMAT_VERSION,
-        'metadata': memory.metadata,
+        'format_version': version,
+        'metadata': metadata,
         'calibration_meta': memory.calibration_meta,
     }
     try:
@@ -150,7 +165,7 @@ def save_memory(memory: Memory, path: str | os.PathLike[str], *, replace: bool =
         path.parent.mkdir(parents=True, exist_ok=True)
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600))
         save_file(tensors, str(tmp), metadata={'format': FORMAT_NAME,
-                                               'format_version': str(FORMAT_VERSION),
+                                               'format_version': str(version),
                                                'fidel': text, CHECKSUM_KEY: checksum})
         with open(tmp, 'rb') as handle:  # on disk before the rename makes it final
             os.fsync(handle.fileno())
@@ -178,6 +193,22 @@ def save_memory(memory: Memory, path: str | os.PathLike[str], *, replace: bool =
     finally:
         _remove(tmp)
     return path
+
+
+def _camera_tensors(camera: CameraMemory, prefix: str) -> dict[str, torch.Tensor]:
+    """One camera's tensors under ``prefix``: statistics, reference frames, PCA state."""
+    blob = b''.join(camera.reference_frames)
+    offsets = np.cumsum([0] + [len(b) for b in camera.reference_frames], dtype=np.int64)
+    tensors = {
+        f'{prefix}mean': camera.mean.detach().cpu().contiguous(),
+        f'{prefix}std': camera.std.detach().cpu().contiguous(),
+        f'{prefix}reference_jpeg': torch.frombuffer(bytearray(blob), dtype=torch.uint8)
+        if blob else torch.zeros(0, dtype=torch.uint8),
+        f'{prefix}reference_offsets': torch.from_numpy(offsets),
+    }
+    for key, value in camera.reduction.items():
+        tensors[f'{prefix}reduction.{key}'] = value.detach().cpu().contiguous()
+    return tensors
 
 
 def _remove(path: Path) -> None:
@@ -226,11 +257,11 @@ def load_memory(path: str | os.PathLike[str]) -> Memory:
             f'{path} is a safetensors file but not a fidel memory (no {FORMAT_NAME!r} '
             f'header); build a memory with fidel build-memory')
     version = raw_meta.get('format_version')
-    if version != str(FORMAT_VERSION):
+    if version not in (str(ONE_CAMERA_VERSION), str(FORMAT_VERSION)):
         raise MemoryVersionError(
             f'{path} is a fidel memory of format version {version}, but this fidel_ros '
-            f'reads version {FORMAT_VERSION}; rebuild it from the demonstrations with '
-            f'fidel build-memory')
+            f'reads versions {ONE_CAMERA_VERSION} and {FORMAT_VERSION}; rebuild it from the '
+            f'demonstrations with fidel build-memory')
     stored = raw_meta.get(CHECKSUM_KEY)
     if stored is None:
         raise MemoryFileError(
@@ -247,21 +278,21 @@ def load_memory(path: str | os.PathLike[str]) -> Memory:
     except (ValueError, KeyError, TypeError) as exc:
         raise MemoryFileError(f'{path} has a corrupt JSON header: {exc}') from exc
 
-    offsets = tensors.pop('reference_offsets', None)
-    blob = tensors.pop('reference_jpeg', None)
-    frames = _split_frames(path, blob, offsets)
+    try:
+        if version == str(ONE_CAMERA_VERSION):
+            cameras = [_camera_of_one(path, metadata, tensors)]
+        else:
+            cameras = _cameras_of_several(path, metadata, tensors)
+    except CameraNameError as exc:
+        raise MemoryFileError(f'{path} is not a valid memory: {exc}') from exc
     memory = Memory(
-        mean=_require(path, tensors, 'mean'),
-        std=_require(path, tensors, 'std'),
+        cameras=cameras,
         joint_mean=tensors.get('joint_mean'),
         joint_std=tensors.get('joint_std'),
-        reference_frames=frames,
         metadata=metadata,
         calibration={k[len('calibration.'):]: v.numpy() for k, v in tensors.items()
                      if k.startswith('calibration.')},
         calibration_meta=calibration_meta,
-        reduction={k[len('reduction.'):]: v for k, v in tensors.items()
-                   if k.startswith('reduction.')},
     )
     try:
         check_metadata(memory)  # types and ranges first: validate_memory converts them
@@ -273,23 +304,60 @@ def load_memory(path: str | os.PathLike[str]) -> Memory:
     return memory
 
 
+def _camera_of_one(path: Path, metadata: dict[str, Any],
+                   tensors: dict[str, torch.Tensor]) -> CameraMemory:
+    """The camera of a version-1 file; its metadata fields move out of ``metadata``. A file
+    that does not name its camera (built before several cameras existed) names it after its
+    LeRobot key or bag topic (core.cameras.camera_name)."""
+    fields = {key: metadata.pop(key) for key in CAMERA_FIELDS if key in metadata}
+    name = metadata.pop('camera_name', None)
+    if name is None:
+        name = camera_name(fields.get('camera') or fields.get('image_topic') or DEFAULT_CAMERA)
+    return _camera(path, str(name), fields, tensors, '')
+
+
+def _cameras_of_several(path: Path, metadata: dict[str, Any],
+                        tensors: dict[str, torch.Tensor]) -> list[CameraMemory]:
+    """The cameras of a version-2 file, in the order of its header's ``cameras`` list."""
+    listed = metadata.pop('cameras', None)
+    if not isinstance(listed, list) or len(listed) < 2 or not all(
+            isinstance(c, dict) and isinstance(c.get('name'), str) for c in listed):
+        raise MemoryFileError(f'{path} is not a valid memory: its header lists no cameras (a '
+                              'list of two or more objects with a name); rebuild it with '
+                              'fidel build-memory')
+    cameras = []
+    for entry in listed:
+        fields = {k: v for k, v in entry.items() if k != 'name'}
+        name = check_camera_name(entry['name'])
+        cameras.append(_camera(path, name, fields, tensors, f'cameras.{name}.'))
+    return cameras
+
+
+def _camera(path: Path, name: str, fields: dict[str, Any], tensors: dict[str, torch.Tensor],
+            prefix: str) -> CameraMemory:
+    frames = _split_frames(path, tensors.get(f'{prefix}reference_jpeg'),
+                           tensors.get(f'{prefix}reference_offsets'))
+    reduction = {k[len(f'{prefix}reduction.'):]: v for k, v in tensors.items()
+                 if k.startswith(f'{prefix}reduction.')}
+    return CameraMemory(name, _require(path, tensors, f'{prefix}mean'),
+                        _require(path, tensors, f'{prefix}std'), frames, fields, reduction)
+
+
 def validate_memory(memory: Memory) -> None:
     """Check the memory's shapes, dtypes and values against its metadata (MemoryFileError)."""
-    for key in ('grid', 'steps', 'feature_dim'):
-        if key not in memory.metadata:
-            raise MemoryFileError(f'metadata lacks {key!r}')
+    if not memory.cameras:
+        raise MemoryFileError('the memory has no camera')
+    names = [camera.name for camera in memory.cameras]
+    if len(set(names)) != len(names):
+        raise MemoryFileError(f'two cameras of the memory have one name: {names}')
+    if 'steps' not in memory.metadata:
+        raise MemoryFileError("metadata lacks 'steps'")
     try:
-        grid_h, grid_w = (int(v) for v in memory.metadata['grid'])
         steps = int(memory.metadata['steps'])
-        dim = int(memory.metadata['feature_dim'])
     except (TypeError, ValueError) as exc:
-        raise MemoryFileError(f'metadata grid/steps/feature_dim malformed: {exc}') from exc
-    expected = (steps, grid_h * grid_w, dim)
-    for name in ('mean', 'std'):
-        tensor = getattr(memory, name)
-        _check_tensor(name, tensor, expected)
-    if not bool((memory.std > 0).all()):
-        raise MemoryFileError('std has values <= 0; it must be floored')
+        raise MemoryFileError(f'metadata steps malformed: {exc}') from exc
+    for camera in memory.cameras:
+        _validate_camera(camera, steps, len(memory.cameras) > 1)
     if (memory.joint_mean is None) != (memory.joint_std is None):
         raise MemoryFileError('joint_mean and joint_std must be both present or both absent')
     if memory.joint_mean is not None and memory.joint_std is not None:
@@ -298,16 +366,39 @@ def validate_memory(memory: Memory) -> None:
         _check_tensor('joint_std', memory.joint_std, joint_shape)
         if not bool((memory.joint_std > 0).all()):
             raise MemoryFileError('joint_std has values <= 0; it must be floored')
-    if memory.reference_frames and len(memory.reference_frames) != steps:
+
+
+def _validate_camera(camera: CameraMemory, steps: int, several: bool) -> None:
+    try:
+        check_camera_name(camera.name)
+    except CameraNameError as exc:
+        raise MemoryFileError(str(exc)) from None
+    where = f'camera {camera.name!r}: ' if several else ''
+    for key in ('grid', 'feature_dim'):
+        if key not in camera.metadata:
+            raise MemoryFileError(f'{where}metadata lacks {key!r}')
+    try:
+        grid_h, grid_w = (int(v) for v in camera.metadata['grid'])
+        dim = int(camera.metadata['feature_dim'])
+    except (TypeError, ValueError) as exc:
+        raise MemoryFileError(f'{where}metadata grid/feature_dim malformed: {exc}') from exc
+    expected = (steps, grid_h * grid_w, dim)
+    for name in ('mean', 'std'):
+        _check_tensor(f'{where}{name}', getattr(camera, name), expected)
+    if not bool((camera.std > 0).all()):
+        raise MemoryFileError(f'{where}std has values <= 0; it must be floored')
+    if camera.reference_frames and len(camera.reference_frames) != steps:
         raise MemoryFileError(
-            f'{len(memory.reference_frames)} reference frames for {steps} steps')
-    if memory.reduction:
-        if set(memory.reduction) != {'mean', 'components'}:
+            f'{where}{len(camera.reference_frames)} reference frames for {steps} steps')
+    if camera.reduction:
+        if set(camera.reduction) != {'mean', 'components'}:
             raise MemoryFileError(
-                f'PCA state must hold mean and components, got {sorted(memory.reduction)}')
-        raw = int(memory.reduction['mean'].shape[0])
-        _check_tensor('reduction.mean', memory.reduction['mean'], (raw,))
-        _check_tensor('reduction.components', memory.reduction['components'], (raw, dim))
+                f'{where}PCA state must hold mean and components, got '
+                f'{sorted(camera.reduction)}')
+        raw = int(camera.reduction['mean'].shape[0])
+        _check_tensor(f'{where}reduction.mean', camera.reduction['mean'], (raw,))
+        _check_tensor(f'{where}reduction.components', camera.reduction['components'],
+                      (raw, dim))
 
 
 def _check_tensor(name: str, tensor: Any, shape: tuple[int, ...]) -> None:

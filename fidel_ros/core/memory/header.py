@@ -16,7 +16,7 @@ from typing import Any
 
 from fidel_ros.core.detection.phase import FilterSettings
 from fidel_ros.core.detection.scoring import STORED_SETTINGS
-from fidel_ros.core.memory.memory import FidelMemoryError, Memory
+from fidel_ros.core.memory.memory import CAMERA_FIELDS, FidelMemoryError, Memory
 
 FIX = 'rebuild it with fidel build-memory'
 
@@ -81,7 +81,8 @@ def _is_filter(value: Any) -> bool:
     return True
 
 
-# field: (what it must be, its check); every field may be absent, but for REQUIRED
+# field: (what it must be, its check); every field may be absent, but for REQUIRED. The
+# fields of CAMERA_FIELDS are checked in each camera's metadata, the others in the robot's.
 FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     'grid': ('two whole numbers >= 1 (patch rows, columns)', _is_pair),
     'steps': ('a whole number >= 1', lambda v: _is_whole(v, 1)),
@@ -120,29 +121,38 @@ FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
 REQUIRED = ('grid', 'steps', 'feature_dim')
 
 
-def _fail(field: str, must: str, value: Any) -> MemoryHeaderError:
+def _fail(field: str, must: str, value: Any, camera: str = '') -> MemoryHeaderError:
     shown = repr(value)
     shown = shown if len(shown) <= 80 else shown[:77] + '...'
-    return MemoryHeaderError(f'metadata field {field!r} must be {must}, got {shown} '
+    where = f' of camera {camera!r}' if camera else ''
+    return MemoryHeaderError(f'metadata field {field!r}{where} must be {must}, got {shown} '
                              f'({type(value).__name__}); {FIX}')
 
 
 def check_metadata(memory: Memory) -> None:
-    """Every metadata field the code reads has its type and range, and the joint names
-    agree with the joint statistics (steps, grid and feature_dim against the statistics'
-    shape: file.validate_memory); MemoryHeaderError names the first field that does not."""
-    metadata: Mapping[str, Any] = memory.metadata
-    for field in REQUIRED:
-        if field not in metadata:
-            raise MemoryHeaderError(f'metadata lacks {field!r}; {FIX}')
-    for field, (must, check) in FIELDS.items():
-        if field in metadata and not check(metadata[field]):
-            raise _fail(field, must, metadata[field])
-    grid_h, grid_w = metadata['grid']
-    if 'n_patches' in metadata and metadata['n_patches'] != grid_h * grid_w:
-        raise _fail('n_patches', f'the grid\'s patch count, {grid_h * grid_w}',
-                    metadata['n_patches'])
-    _check_joint_names(metadata.get('joint_names'), memory.joint_dim)
+    """Every metadata field the code reads has its type and range (the robot's fields in
+    ``memory.metadata``, each camera's in its own), and the joint names agree with the joint
+    statistics (steps, grid and feature_dim against the statistics' shape:
+    file.validate_memory); MemoryHeaderError names the first field that does not."""
+    several = len(memory.cameras) > 1
+    parts: list[tuple[str, Mapping[str, Any], bool]] = [('', memory.metadata, False)]
+    parts += [(camera.name if several else '', camera.metadata, True)
+              for camera in memory.cameras]
+    for camera, metadata, of_camera in parts:
+        for field in REQUIRED:
+            if (field in CAMERA_FIELDS) == of_camera and field not in metadata:
+                where = f' of camera {camera!r}' if camera else ''
+                raise MemoryHeaderError(f'metadata{where} lacks {field!r}; {FIX}')
+        for field, (must, check) in FIELDS.items():
+            if (field in CAMERA_FIELDS) == of_camera and field in metadata \
+                    and not check(metadata[field]):
+                raise _fail(field, must, metadata[field], camera)
+        if of_camera:
+            grid_h, grid_w = metadata['grid']
+            if 'n_patches' in metadata and metadata['n_patches'] != grid_h * grid_w:
+                raise _fail('n_patches', f'the grid\'s patch count, {grid_h * grid_w}',
+                            metadata['n_patches'], camera)
+    _check_joint_names(memory.metadata.get('joint_names'), memory.joint_dim)
 
 
 def _check_joint_names(names: Any, joint_dim: int | None) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import platform
+from collections.abc import Mapping
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
@@ -13,7 +14,8 @@ import torch
 from fidel_ros import __version__
 from fidel_ros.core.encoders.errors import EncoderError
 from fidel_ros.core.images import rgb_to_jpeg
-from fidel_ros.core.memory.memory import FidelMemoryError, Memory
+from fidel_ros.core.cameras import CameraNameError, check_camera_name, DEFAULT_CAMERA
+from fidel_ros.core.memory.memory import CAMERA_FIELDS, CameraMemory, FidelMemoryError, Memory
 from fidel_ros.core.encoders.pca import PCAReducer
 
 ABS_STD_FLOOR = 1e-6
@@ -25,6 +27,15 @@ _END = object()
 
 class MemoryBuildError(FidelMemoryError):
     """The inputs to build_memory are inconsistent."""
+
+
+def check_name(name: str) -> str:
+    """A camera name the memory can hold (core.cameras.check_camera_name), else
+    MemoryBuildError."""
+    try:
+        return check_camera_name(name)
+    except CameraNameError as exc:
+        raise MemoryBuildError(str(exc)) from None
 
 
 def align_to_steps(n_frames: int, steps: int) -> np.ndarray:
@@ -84,36 +95,47 @@ def _versions() -> dict[str, str]:
 
 
 ReferenceSource = Sequence[np.ndarray] | np.ndarray | Callable[[int], np.ndarray] | None
+# One episode's patch features: one camera's (N, P, F), or each camera's by name.
+EpisodeFeatures = torch.Tensor | Mapping[str, torch.Tensor]
 
 
-def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray | None] | None,
-                 reference_frames: ReferenceSource, encoder_config: dict[str, Any],
-                 grid: tuple[int, int], steps: int, std_floor_rel: float = 0.1,
-                 pool_steps: int = 1, metadata: dict[str, Any] | None = None,
+def build_memory(features: Iterable[EpisodeFeatures],
+                 joints: Iterable[np.ndarray | None] | None,
+                 reference_frames: ReferenceSource | Mapping[str, ReferenceSource],
+                 encoder_config: dict[str, Any], grid: tuple[int, int], steps: int,
+                 std_floor_rel: float = 0.1, pool_steps: int = 1,
+                 metadata: dict[str, Any] | None = None,
                  reduction_state: dict[str, torch.Tensor] | None = None,
                  joint_std_floor_rel: float | None = None, pca_dims: int | None = None,
                  pca_seed: int = 0, frame_steps: Sequence[np.ndarray] | None = None,
-                 alignment: str = 'normalised progress', typical_floor: bool = True) -> Memory:
-    """Per-step mean and floored std of the memory episodes' patch features.
+                 alignment: str = 'normalised progress', typical_floor: bool = True,
+                 camera: str = DEFAULT_CAMERA,
+                 camera_metadata: Mapping[str, Mapping[str, Any]] | None = None) -> Memory:
+    """Per-step mean and floored std of the memory episodes' patch features, per camera.
 
-    ``features``: one (N_i, P, F) tensor per memory episode (any iterable, e.g. a generator
-    that encodes episode after episode: only running sums are kept). ``joints``: one
-    (N_i, J) array or None per episode (episodes without joints are left out of the joint
-    statistics), or None for no joints at all. ``reference_frames``: T frames (one per
-    step), an episode's N frames (subsampled onto the steps), a callable step -> frame, or
-    None. Frames are aligned to steps by normalised progress; a step that gets no frame of
-    an episode (a short episode) takes its nearest one. The std (population, ddof=0) pools
-    steps t +- pool_steps and is floored at std_floor_rel times each feature's overall std,
-    at an absolute epsilon and, with ``typical_floor``, at its median over the steps
-    (``_at_least_typical``; the joint states' std likewise).
+    ``features``: one item per memory episode (any iterable, e.g. a generator that encodes
+    episode after episode: only running sums are kept), a (N_i, P, F) tensor of one camera
+    (named ``camera``) or a mapping camera name -> (N_i, P, F) tensor, the same cameras in
+    every episode (each row one frame set: the cameras' frames of one moment). ``joints``:
+    one (N_i, J) array or None per episode (episodes without joints are left out of the
+    joint statistics), or None for no joints at all. ``reference_frames``: T frames (one
+    per step), an episode's N frames (subsampled onto the steps), a callable step -> frame,
+    or None; by camera name for several cameras. Frames are aligned to steps by normalised
+    progress; a step that gets no frame of an episode (a short episode) takes its nearest
+    one. The std (population, ddof=0) pools steps t +- pool_steps and is floored at
+    std_floor_rel times each feature's overall std, at an absolute epsilon and, with
+    ``typical_floor``, at its median over the steps (``_at_least_typical``; the joint
+    states' std likewise). Every camera is encoded alike (``encoder_config``, ``grid``);
+    ``camera_metadata`` adds fields of each camera (its frame size, topic, storage).
 
     ``frame_steps`` (one (K_i, 2) array of (frame, step) pairs per episode, e.g. from
     ``fidel_ros.core.memory.alignment.align_episodes``) replaces the alignment by normalised
     progress; ``alignment`` names the method in the metadata.
 
-    ``pca_dims`` fits a PCA on the memory features, stores it in ``memory.reduction`` and
-    records it in the encoder config (the features must then all fit in RAM at once);
-    ``reduction_state`` instead declares that ``features`` are already reduced by it.
+    ``pca_dims`` fits a PCA on the memory features of one camera, stores it in the camera's
+    ``reduction`` and records it in its encoder config (the features must then all fit in
+    RAM at once); ``reduction_state`` instead declares that ``features`` are already reduced
+    by it.
     """
     if pca_dims is not None:
         features, reduction_state, encoder_config = _fit_pca(
@@ -123,34 +145,29 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
     if pool_steps < 0 or std_floor_rel < 0:
         raise MemoryBuildError('pool_steps and std_floor_rel must be >= 0')
     n_patches = int(grid[0]) * int(grid[1])
-    visual = _StepMoments(steps)
+    visual: dict[str, _StepMoments] = {}
     joint = _StepMoments(steps)
     lengths: list[int] = []
     joint_iter = iter(joints) if joints is not None else None
     pairs_iter = iter(frame_steps) if frame_steps is not None else None
-    for i, feats in enumerate(features):
-        if not isinstance(feats, torch.Tensor) or feats.ndim != 3 or len(feats) == 0:
-            raise MemoryBuildError(
-                f'episode {i} features must be a (N>0, P, F) tensor, got '
-                f'{tuple(getattr(feats, "shape", ()))}')
-        if feats.shape[1] != n_patches:
-            raise MemoryBuildError(
-                f'episode {i} has {feats.shape[1]} patches but grid {tuple(grid)} has '
-                f'{n_patches}')
-        if visual.sums is not None and feats.shape[2] != visual.sums.shape[2]:
-            raise MemoryBuildError(
-                f'episode {i} has {feats.shape[2]} features, earlier episodes '
-                f'{visual.sums.shape[2]}')
-        pairs = _next_pairs(pairs_iter, i, len(feats), steps)
-        visual.add(feats.detach().to('cpu', torch.float64), pairs)
-        lengths.append(len(feats))
+    for i, item in enumerate(features):
+        by_camera = _by_camera(item, camera, i)
+        if visual and list(by_camera) != list(visual):
+            raise MemoryBuildError(f'episode {i} has the cameras {list(by_camera)}, earlier '
+                                   f'episodes {list(visual)}')
+        length = _check_episode_features(by_camera, i, n_patches, grid, visual)
+        pairs = _next_pairs(pairs_iter, i, length, steps)
+        for name, feats in by_camera.items():
+            visual.setdefault(name, _StepMoments(steps)).add(
+                feats.detach().to('cpu', torch.float64), pairs)
+        lengths.append(length)
         q = _next_joints(joint_iter, i)
         if q is not None:
             dim = None if joint.sums is None else joint.sums.shape[1]
-            if q.ndim != 2 or len(q) != len(feats) or (dim is not None and q.shape[1] != dim):
+            if q.ndim != 2 or len(q) != length or (dim is not None and q.shape[1] != dim):
                 raise MemoryBuildError(
                     f'joint states of episode {i} have shape {q.shape}, expected '
-                    f'({len(feats)}, {dim or "J"}) (one row per frame, the same joints in '
+                    f'({length}, {dim or "J"}) (one row per frame, the same joints in '
                     f'every episode)')
             if not np.isfinite(q).all():
                 raise MemoryBuildError(f'joint states of episode {i} hold NaN or inf')
@@ -161,12 +178,28 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
         raise MemoryBuildError(
             f'more joint entries than the {len(lengths)} feature episodes; pass None for '
             f'episodes without joint states')
+    if reduction_state and len(visual) > 1:
+        raise MemoryBuildError('a PCA reduces the features of one camera; a memory of several '
+                               'cameras is built without --pca')
 
-    mean, std = visual.moments(pool_steps)
-    floor = torch.clamp(std_floor_rel * visual.overall_std(), min=ABS_STD_FLOOR)
-    std = torch.maximum(std, floor)
-    if typical_floor:
-        std = _at_least_typical(std)
+    references = (reference_frames if isinstance(reference_frames, Mapping)
+                  else {name: reference_frames for name in visual})
+    extra = camera_metadata or {}
+    cameras = []
+    for name, moments in visual.items():
+        mean, std = moments.moments(pool_steps)
+        floor = torch.clamp(std_floor_rel * moments.overall_std(), min=ABS_STD_FLOOR)
+        std = torch.maximum(std, floor)
+        if typical_floor:
+            std = _at_least_typical(std)
+        camera_meta = dict(extra.get(name, {}))
+        camera_meta.update({'encoder': json.loads(json.dumps(encoder_config)),
+                            'grid': [int(grid[0]), int(grid[1])], 'n_patches': n_patches,
+                            'feature_dim': int(mean.shape[2])})
+        cameras.append(CameraMemory(
+            check_name(name), mean.to(torch.float32), std.to(torch.float32),
+            reference_frame_bytes(references.get(name), steps), camera_meta,
+            dict(reduction_state or {})))
     joint_mean = joint_std = None
     if joint.sums is not None:
         rel = std_floor_rel if joint_std_floor_rel is None else joint_std_floor_rel
@@ -177,13 +210,9 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
             joint_std = _at_least_typical(joint_std)
         joint_mean, joint_std = joint_mean.to(torch.float32), joint_std.to(torch.float32)
 
-    meta = dict(metadata or {})
+    meta = {k: v for k, v in (metadata or {}).items() if k not in CAMERA_FIELDS}
     meta.update({
-        'encoder': json.loads(json.dumps(encoder_config)),
-        'grid': [int(grid[0]), int(grid[1])],
         'steps': int(steps),
-        'n_patches': n_patches,
-        'feature_dim': int(mean.shape[2]),
         'std_floor_rel': float(std_floor_rel),
         'std_floor': 'median over steps' if typical_floor else 'none',
         'std_floor_abs': ABS_STD_FLOOR,
@@ -194,10 +223,40 @@ def build_memory(features: Iterable[torch.Tensor], joints: Iterable[np.ndarray |
         'alignment': alignment if frame_steps is not None else 'normalised progress',
         'versions': _versions(),
     })
-    return Memory(mean=mean.to(torch.float32), std=std.to(torch.float32),
-                  joint_mean=joint_mean, joint_std=joint_std,
-                  reference_frames=reference_frame_bytes(reference_frames, steps),
-                  metadata=meta, reduction=dict(reduction_state or {}))
+    return Memory(cameras=cameras, joint_mean=joint_mean, joint_std=joint_std, metadata=meta)
+
+
+def _by_camera(item: EpisodeFeatures, camera: str, i: int) -> dict[str, torch.Tensor]:
+    if isinstance(item, Mapping):
+        if not item:
+            raise MemoryBuildError(f'episode {i} has no camera')
+        return dict(item)
+    return {camera: item}
+
+
+def _check_episode_features(by_camera: Mapping[str, torch.Tensor], i: int, n_patches: int,
+                            grid: tuple[int, int], visual: Mapping[str, '_StepMoments']) -> int:
+    """The episode's frame count; MemoryBuildError for features of the wrong shape."""
+    lengths = set()
+    for name, feats in by_camera.items():
+        where = f'episode {i}' + (f', camera {name}' if len(by_camera) > 1 else '')
+        if not isinstance(feats, torch.Tensor) or feats.ndim != 3 or len(feats) == 0:
+            raise MemoryBuildError(
+                f'{where} features must be a (N>0, P, F) tensor, got '
+                f'{tuple(getattr(feats, "shape", ()))}')
+        if feats.shape[1] != n_patches:
+            raise MemoryBuildError(
+                f'{where} has {feats.shape[1]} patches but grid {tuple(grid)} has '
+                f'{n_patches}')
+        sums = visual[name].sums if name in visual else None
+        if sums is not None and feats.shape[2] != sums.shape[2]:
+            raise MemoryBuildError(
+                f'{where} has {feats.shape[2]} features, earlier episodes {sums.shape[2]}')
+        lengths.add(len(feats))
+    if len(lengths) != 1:
+        raise MemoryBuildError(f'episode {i}: the cameras have {sorted(lengths)} frames; each '
+                               'row is one frame set, so every camera needs one per row')
+    return lengths.pop()
 
 
 def _at_least_typical(std: torch.Tensor) -> torch.Tensor:
@@ -212,13 +271,18 @@ def _at_least_typical(std: torch.Tensor) -> torch.Tensor:
     return torch.maximum(std, std.median(dim=0, keepdim=True).values)
 
 
-def _fit_pca(features: Iterable[torch.Tensor], dims: int, seed: int,
+def _fit_pca(features: Iterable[EpisodeFeatures], dims: int, seed: int,
              reduction_state: dict[str, torch.Tensor] | None, encoder_config: dict[str, Any]
              ) -> tuple[list[torch.Tensor], dict[str, torch.Tensor], dict[str, Any]]:
 
     if reduction_state or encoder_config.get('reduction'):
         raise MemoryBuildError('the features are already reduced: do not also give pca_dims')
-    raw = [f.detach().cpu() for f in features]
+    episodes = list(features)
+    if any(isinstance(f, Mapping) and len(f) > 1 for f in episodes):
+        raise MemoryBuildError('a PCA reduces the features of one camera; a memory of several '
+                               'cameras is built without --pca')
+    raw = [(next(iter(f.values())) if isinstance(f, Mapping) else f).detach().cpu()
+           for f in episodes]
     try:
         reducer = PCAReducer.fit(raw, dims, seed=seed)
     except EncoderError as exc:
