@@ -101,6 +101,13 @@ def generate(study: Path, sets: Sequence[str]) -> None:
         print(f'{name}: {time.monotonic() - started:.0f} s', flush=True)
 
 
+# Meta-World's finger joints (fidel_ros.sim.metaworld_scenes): a missed grasp shows when
+# they close on nothing, several frames after its labelled onset (the moment the policy's
+# perception goes wrong); the study reports the delay from both.
+FINGER_JOINTS = ('r_close', 'l_close')
+FINGER_CLOSING_M = 0.005
+
+
 @dataclass
 class Episode:
     """One encoded episode of a scene set, with what the set says of it."""
@@ -114,6 +121,19 @@ class Episode:
     @property
     def name(self) -> str:
         return self.encoded.name
+
+    @property
+    def grasp(self) -> int | None:
+        """A missed grasp's first frame with the fingers closing (None for other kinds, or
+        without finger joints)."""
+        names = self.encoded.joint_names or []
+        joints = self.encoded.joints
+        if self.kind != 'miss' or joints is None or FINGER_JOINTS[0] not in names:
+            return None
+        finger = joints[:, names.index(FINGER_JOINTS[0])]
+        closing = np.flatnonzero(np.abs(finger[self.onset:] - finger[self.onset])
+                                 > FINGER_CLOSING_M)
+        return self.onset + int(closing[0]) if closing.size else None
 
 
 def load_set(directory: Path) -> tuple[list[Episode], list[Episode], dict, tuple[int, int]]:
@@ -140,7 +160,8 @@ def load_set(directory: Path) -> tuple[list[Episode], list[Episode], dict, tuple
     records = {e['name']: e for e in json.loads(
         (directory / 'scenarios.json').read_text())['episodes']}
     labels = read_labels(directory / 'labels.csv')
-    demos, tests = [], []
+    demos: list[Episode] = []
+    tests: list[Episode] = []
     for name, meta in sorted(index_data['episodes'].items()):
         joints = tensors.get(f'{name}/joints')
         encoded = EncodedEpisode(name, tensors[f'{name}/features'],
@@ -173,7 +194,10 @@ def decide(thresholds: Thresholds, scored: dict[str, EpisodeScores],
         failures.append(test.failure)
         row = kinds.setdefault(test.kind, {'episodes': 0, 'alarmed': 0, 'delays': [],
                                            'missed': 0, 'early': 0, 'failed': 0,
-                                           'failed_flagged': 0})
+                                           'failed_flagged': 0, 'from_grasp': [],
+                                           'first_alarms': {}})
+        hits = np.flatnonzero(flags)
+        row['first_alarms'][test.name] = int(hits[0]) if hits.size else None
         row['episodes'] += 1
         if test.kind in NOMINAL_KINDS:
             row['alarmed'] += int(flags.any())
@@ -182,6 +206,9 @@ def decide(thresholds: Thresholds, scored: dict[str, EpisodeScores],
         after = np.flatnonzero(flags[test.onset:])
         if after.size:
             row['delays'].append(int(after[0]))
+            grasp = test.grasp
+            if grasp is not None:
+                row['from_grasp'].append(int(test.onset + after[0] - grasp))
         else:
             row['missed'] += 1
         if test.failure.any():
@@ -208,6 +235,8 @@ def _mean_over_draws(draws: Sequence[dict[str, Any]]) -> dict[str, Any]:
             medians = [np.median(r['delays']) for r in rows if r['delays']]
             out['median_delay'] = float(np.mean(medians)) if medians else None
             out['early'] = float(np.mean([r['early'] for r in rows]))
+            grasps = [np.median(r['from_grasp']) for r in rows if r['from_grasp']]
+            out['median_from_grasp'] = float(np.mean(grasps)) if grasps else None
         kinds[kind] = out
     return {'band': float(np.mean([d['band'] for d in draws])),
             'band_range': [float(min(d['band'] for d in draws)),
@@ -215,28 +244,29 @@ def _mean_over_draws(draws: Sequence[dict[str, Any]]) -> dict[str, Any]:
             'kinds': kinds}
 
 
-def study_set(directory: Path, draws: int = DRAWS, seed: int = 0) -> dict[str, Any]:
+def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float = ALPHA,
+              n_runs: int = N_RUNS) -> dict[str, Any]:
     """The report of one scene set (see the module docstring)."""
     started = time.monotonic()
     demos, tests, config, grid = load_set(directory)
     fitted = cross_fit([d.encoded for d in demos], config, grid, steps=None, seed=0)
-    thresholds, _ = fitted.calibrate(ALPHA)
+    thresholds, _ = fitted.calibrate(alpha)
     scorer = scorer_for(fitted.memory)
     scored = {t.name: score_calibration_episode(scorer, t.encoded) for t in tests}
     kinds = sorted({t.kind for t in tests})
     report: dict[str, Any] = {
-        'set': directory.name, 'alpha': ALPHA, 'rule': DEFAULT_RULE,
+        'set': directory.name, 'alpha': alpha, 'rule': DEFAULT_RULE,
         'demonstrations': len(demos), 'steps': fitted.memory.steps,
         'episodes': {k: sum(t.kind == k for t in tests) for k in kinds},
         'bands': {'demonstrations': decide(thresholds, scored, tests)}}
     rng = np.random.default_rng(seed)
     for kind in RUN_KINDS:
         pool = sorted((t for t in tests if t.kind == kind), key=lambda t: t.name)
-        if len(pool) <= N_RUNS:
+        if len(pool) <= n_runs:
             continue
         results = []
         for _ in range(draws):
-            chosen = set(rng.choice(len(pool), N_RUNS, replace=False).tolist())
+            chosen = set(rng.choice(len(pool), n_runs, replace=False).tolist())
             runs = [scored[pool[i].name] for i in sorted(chosen)]
             held = [t for t in tests if t.name not in {pool[i].name for i in chosen}]
             results.append(decide(calibrate_on_runs(thresholds, runs), scored, held))
@@ -246,12 +276,17 @@ def study_set(directory: Path, draws: int = DRAWS, seed: int = 0) -> dict[str, A
 
 
 def _delay_text(row: dict[str, Any], draws: bool) -> str:
+    """'median delay (caught/episodes)', and a missed grasp's median from the fingers
+    closing after a slash."""
     if draws:
-        delay = row['median_delay']
-        return (f"{'-' if delay is None else f'{delay:.0f}'} "
+        delay, grasp = row['median_delay'], row.get('median_from_grasp')
+        text = (f"{'-' if delay is None else f'{delay:.0f}'} "
                 f"({row['caught']:.1f}/{row['episodes']})")
-    delay = f"{np.median(row['delays']):.0f}" if row['delays'] else '-'
-    return f"{delay} ({len(row['delays'])}/{row['episodes']})"
+    else:
+        grasp = np.median(row['from_grasp']) if row.get('from_grasp') else None
+        delay = f"{np.median(row['delays']):.0f}" if row['delays'] else '-'
+        text = f"{delay} ({len(row['delays'])}/{row['episodes']})"
+    return text + ('' if grasp is None else f' / {grasp:.0f}')
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -276,7 +311,9 @@ def format_report(report: dict[str, Any]) -> str:
         auroc = bands['demonstrations']
         lines.append(f"| {source} | {band} | " + ' | '.join(cells)
                      + f" | {auroc['auroc']:.3f} | {auroc['failure_auroc']:.3f} |")
-    lines += ['', '| band | ' + ' | '.join(failures) + ' |',
+    lines += ['', 'Median frames from the labelled onset to the first alarm (caught of episodes); '
+              "for a missed grasp also from the fingers' closing, after a slash.", '',
+              '| band | ' + ' | '.join(failures) + ' |',
               '|' + '---|' * (len(failures) + 1)]
     for source, result in bands.items():
         draws = source != 'demonstrations'
