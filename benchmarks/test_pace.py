@@ -1,6 +1,5 @@
 """The pace study's numbers on a small toy set: both bands, both sides of the decision."""
 
-
 from benchmarks.pace import format_report, study_set
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
