@@ -121,7 +121,8 @@ class MonitorNode(LifecycleNode):
         self.get_logger().info(
             f'monitoring {self._image_topic} ({settings.image_transport}) with memory '
             f'{settings.memory}, rule {settings.threshold_rule}, search '
-            f'{self._pipeline.search}, VLM {settings.vlm_backend}')
+            f'{self._pipeline.search}, VLM {settings.vlm_backend}; band calibrated on '
+            f'{self._pipeline.band_source}')
         for note in live_input_notes(memory.metadata, self._image_topic,
                                      settings.image_transport,
                                      self._pipeline.encoder.config.get('domain')):

@@ -158,6 +158,14 @@ class OnlinePipeline:
         return (int(size[0]), int(size[1])) if size else None
 
     @property
+    def band_source(self) -> str:
+        """What the bands were calibrated on, as the node says it at start-up."""
+        runs = self.memory.metadata.get('calibration_runs')
+        if self.thresholds.band_source == 'runs' and runs:
+            return f"{len(runs['runs'])} successful runs of the policy (fidel calibrate)"
+        return 'the demonstrations'
+
+    @property
     def patch_fraction(self) -> float:
         return self.thresholds.patch_fraction
 

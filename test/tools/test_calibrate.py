@@ -70,6 +70,9 @@ def test_the_band_is_the_runs_quantile_and_the_memory_stays_the_demonstrations(
     assert band_quantile(sups, 0.25) > demo_band.h_fused  # the slower policy widens it
     # The node and replay load it and decide with the runs' band.
     pipeline = OnlinePipeline.from_memory_file(str(out))
+    assert pipeline.band_source == '4 successful runs of the policy (fidel calibrate)'
+    assert OnlinePipeline.from_memory_file(str(small_memory_path)).band_source == \
+        'the demonstrations'
     assert pipeline.thresholds.h_fused == band.h_fused
     assert pipeline.thresholds_for(None).h_fused == without.h_fused
 
