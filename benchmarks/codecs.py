@@ -187,7 +187,7 @@ def run_study(out: Path, domains: Sequence[str], n_demos: int = 14, size: int = 
             for query_storage in STORAGES:
                 queries = _sources(out, query_storage, 'tests')
                 row = run_pair(pipeline, queries, labels, kinds)
-                warned = storage_mismatch(memory.metadata.get('source_storage'),
+                warned = storage_mismatch(memory.first.metadata.get('source_storage'),
                                           episode_storage(queries[0].open(camera=CAMERA)))
                 row.update(domain=domain, memory=memory_storage, query=query_storage,
                            warned=warned is not None)

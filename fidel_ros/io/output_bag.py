@@ -6,6 +6,7 @@ fidel_msgs definitions are read from the .msg files (installed share or the sour
 and registered with rosbags; no ROS installation is needed.
 """
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +14,7 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
-from fidel_ros.io.results import score_fields
+from fidel_ros.io.results import camera_score_fields, score_fields
 
 NODE_NAMESPACE = '/fidel'
 
@@ -62,12 +63,19 @@ class OutputBag:
         return types['std_msgs/msg/Header'](stamp=stamp, frame_id=frame_id)
 
     def write(self, result: Any, failure: bool, overlay_rgb: np.ndarray | None,
-              frame_id: str = 'camera') -> None:
-        """One frame's outputs (``result``: a runtime FrameResult), as the live node publishes."""
+              frame_id: str = 'camera', channel: str = '',
+              channels: Mapping[str, float] | None = None) -> None:
+        """One frame set's outputs (``result``: a runtime FrameResult), as the live node
+        publishes: ``channel`` the one that crossed the band ('' on a frame not flagged),
+        ``channels`` the fused rule's over their scales (runtime.channels.frame_channels),
+        each camera's in its CameraScore."""
         fields = score_fields(result, result.latency_s)
         types, ns = self.store.types, result.stamp_ns
         header = self._header(ns, frame_id)
-        score = types['fidel_msgs/msg/AnomalyScore'](header=header, **fields)
+        cameras = [types['fidel_msgs/msg/CameraScore'](**part)
+                   for part in camera_score_fields(result, channels or {})]
+        score = types['fidel_msgs/msg/AnomalyScore'](header=header, channel=str(channel),
+                                                     cameras=cameras, **fields)
         self.writer.write(self.score_conn, ns, self.store.serialize_cdr(
             score, 'fidel_msgs/msg/AnomalyScore'))
         for conn, flag in ((self.anomaly_conn, result.anomaly), (self.failure_conn, failure)):

@@ -530,3 +530,22 @@ def score_fields(result: Any, latency_s: float) -> dict[str, Any]:
         anomaly_gaussian=bool(result.anomaly_gaussian),
         anomaly_global_quantile=bool(result.anomaly_global_quantile),
         latency_s=float(latency_s))
+
+
+def camera_score_fields(result: Any, channels: Mapping[str, float]) -> list[dict[str, Any]]:
+    """Each camera's part of a scored frame set (a pipeline FrameResult) as the fields of
+    fidel_msgs/CameraScore, in the memory's camera order, for rclpy and rosbags alike.
+    ``channels``: the fused rule's channels over their scales by display name
+    (runtime.channels.frame_channels: ``visual`` for a memory of one camera,
+    ``wrist/visual`` for several); a channel it lacks is NaN."""
+    several = len(result.cameras) > 1
+    out = []
+    for part in result.cameras:
+        prefix = f'{part.camera}/' if several else ''
+        out.append(dict(
+            camera=str(part.camera), transport_cost=float(part.transport_cost),
+            transport_cost_mean=float(part.mean), patch_fraction=float(part.patch_fraction),
+            place_score=float(part.place_score),
+            visual=float(channels.get(f'{prefix}visual', math.nan)),
+            place=float(channels.get(f'{prefix}place', math.nan))))
+    return out

@@ -45,9 +45,11 @@ def frame_channels(thresholds: Any, result: Any) -> dict[str, float]:
     if not scales:
         return {}
     episodes = {}
-    for part in result.cameras:
+    # a result of one camera may carry its camera's values itself (transport_cost, ...)
+    parts = getattr(result, 'cameras', None) or (result,)
+    for name, part in zip(thresholds.names, parts):
         place = float(part.place_score)
-        episodes[part.camera] = frame_scores(
+        episodes[name] = frame_scores(
             float(part.transport_cost), int(result.memory_step),
             np.asarray(part.heatmap, np.float32).reshape(-1), float(result.joint_score),
             float(result.regress), place if math.isfinite(place) else None)

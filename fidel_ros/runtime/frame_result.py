@@ -7,11 +7,12 @@ import math
 import numpy as np
 
 
-@dataclass
+@dataclass(eq=False)
 class CameraResult:
     """One camera's part of a scored frame set: D_A (``transport_cost``) at the aligned step
     and its calibrated level there (``mean``), the fraction of its watched patches above
-    their bound, its heatmap (grid) and its place deviation."""
+    their bound, its heatmap (grid) and its place deviation. Two are equal when every value
+    is the same (NaN as NaN, the heatmaps of one dtype and the same values)."""
 
     camera: str
     transport_cost: float
@@ -19,6 +20,21 @@ class CameraResult:
     patch_fraction: float
     heatmap: np.ndarray
     place_score: float = math.nan
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, CameraResult):
+            return NotImplemented
+        return (self.camera == other.camera
+                and all(_same(getattr(self, n), getattr(other, n))
+                        for n in ('transport_cost', 'mean', 'patch_fraction', 'place_score'))
+                and self.heatmap.dtype == other.heatmap.dtype
+                and np.array_equal(self.heatmap, other.heatmap))
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def _same(a: float, b: float) -> bool:
+    return a == b or (math.isnan(a) and math.isnan(b))
 
 
 @dataclass

@@ -208,7 +208,7 @@ def score_run(memory: Memory, encoded: EncodedEpisode, device: str = 'cpu') -> R
     with_joints = score_calibration_episode(scorer, encoded)
     without = (score_calibration_episode(scorer, encoded, joints=False)
                if memory.joint_dim else None)
-    return RunScores(encoded.name, len(encoded.features), with_joints, without)
+    return RunScores(encoded.name, len(encoded), with_joints, without)
 
 
 def check_runs(sources: Sequence[EpisodeSource], memory: Memory, alpha: float,

@@ -45,7 +45,7 @@ from fidel_ros.io.results import (check_episode_names, MANIFEST_FORMAT, MANIFEST
 from fidel_ros.io.images import kind_refusal
 from fidel_ros.io.storage import episode_storage, memory_frame_kind, storage_mismatch
 from fidel_ros.runtime.decision import DecisionPath
-from fidel_ros.runtime.channels import crossing_channel
+from fidel_ros.runtime.channels import crossing_channel, frame_channels
 from fidel_ros.runtime.factory import decision_path, load_pipeline, semantic_filter
 from fidel_ros.runtime.frames import EpisodeStamps
 from fidel_ros.runtime.joints import pair_nearest
@@ -182,7 +182,8 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                     yield annotate(_video_size(side_by_side(tiles)), caption)
                 if output_bag is not None:
                     output_bag.write(result, decision.failure, decision.overlay,
-                                     frame.frame_id or 'camera')
+                                     frame.frame_id or 'camera', channel,
+                                     frame_channels(pipeline.thresholds_for(joints), result))
                 if baseline is not None:
                     answer = baseline.push(frame.rgb)
                     if answer is not None:
@@ -221,7 +222,9 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                  anomaly_flags=np.array(series['anomaly'], dtype=bool),
                  failure_flags=np.array(series['failure'], dtype=bool),
                  labels=episode_labels, title=source.name, rule=pipeline.threshold_rule,
-                 channels=series['channel'], first_alarm=first_alarm or None)
+                 channels=series['channel'],
+                 first_alarm=(first_alarm if several else first_alarm[0]) if first_alarm
+                 else None)
     if baseline is not None:
         with (episode_dir / 'vlm_baseline.csv').open('w', newline='') as handle:
             writer = csv.writer(handle)

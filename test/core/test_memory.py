@@ -261,7 +261,8 @@ def test_other_version_is_refused(tmp_path):
     with pytest.raises(MemoryVersionError) as info:
         load_memory(old)
     message = str(info.value)
-    assert f'version {FORMAT_VERSION + 1}' in message and f'versions 1 and {FORMAT_VERSION}' in message
+    assert f'version {FORMAT_VERSION + 1}' in message
+    assert f'versions 1 and {FORMAT_VERSION}' in message
     assert 'fidel build-memory' in message
 
 

@@ -50,10 +50,12 @@ def lab(tmp_path_factory):
 
 
 def test_memory_remembers_camera_storage_task_and_selection(lab):
-    meta = load_memory(lab['memory']).metadata
-    assert meta['camera'] == WRIST
-    assert meta['image_topic'] is None  # no bag was read
-    assert meta['source_storage'] == {'kind': 'video', 'codec': 'h264', 'pix_fmt': 'yuv420p'}
+    memory = load_memory(lab['memory'])
+    meta, camera = memory.metadata, memory.first.metadata  # the robot's, its camera's
+    assert memory.camera_names == ('wrist',)  # named after its key
+    assert camera['camera'] == WRIST
+    assert camera['image_topic'] is None  # no bag was read
+    assert camera['source_storage'] == {'kind': 'video', 'codec': 'h264', 'pix_fmt': 'yuv420p'}
     assert meta['task'] == 'stack the blocks'  # the dataset's task, --task not given
     names = sorted(meta['folds'])
     wanted = [f'lab_a/episode_{i:06d}' for i in [*range(10), 12, 13, 14, 15]]

@@ -76,7 +76,7 @@ def test_the_active_rule_alone_decides_as_all_rules_decided_together(loaded, epi
     results = _run(lean, frames, joints)
     flags = []
     for result, joint in zip(results, joints):
-        thresholds = lean.thresholds_for(joint)
+        thresholds = lean.thresholds_for(joint).first  # one camera: the robot's rules
         every = thresholds.decide(result.transport_cost, result.memory_step,
                                   result.heatmap.reshape(-1), result.joint_score,
                                   result.regress, result.place_score)

@@ -14,6 +14,7 @@ from fidel_ros.io.episodes import find_episodes
 from fidel_ros.runtime.pipeline import OnlinePipeline
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 from fidel_ros.tools.calibrate import calibrate_memory, CalibrateError, encode_run
+from fidel_ros.tools.cameras import memory_inputs
 from fidel_ros.core.encoders.backbones import encoder_from_config
 from fidel_ros.tools.cli import main
 from ros_helpers import write_bag
@@ -51,14 +52,14 @@ def test_the_band_is_the_runs_quantile_and_the_memory_stays_the_demonstrations(
     band, without = calibration_from_state(after.calibration, after.calibration_meta)
     assert (band.band_source, without.band_source, band.n_b) == ('runs', 'runs', 4)
     assert band.fused_scales == demo_band.fused_scales
-    np.testing.assert_array_equal(band.time_mean, demo_band.time_mean)
+    np.testing.assert_array_equal(band.first.time_mean, demo_band.first.time_mean)
     # Independently: each run scored as build-memory scores demonstrations, the band the
     # conformal quantile of their sups under the demonstrations' models.
     encoder = encoder_from_config(before.encoder_config, reduction_state=before.reduction)
     sups, sups_without = [], []
     for source in find_episodes(_runs(toy_runs)):
-        encoded = encode_run(source, encoder, before, image_topic='/camera/image_raw',
-                             joint_topic='/joint_states', camera=None, joint_slop_s=0.05)
+        encoded = encode_run(source, encoder, before, cameras=memory_inputs(before)[0],
+                             joint_topic='/joint_states', joint_slop_s=0.05)
         scorer = scorer_for(before)
         sups.append(demo_band.decide_episode(
             score_calibration_episode(scorer, encoded)).fused_statistic.max())

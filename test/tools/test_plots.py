@@ -102,22 +102,23 @@ def test_the_channel_that_crossed_the_band(small_memory_path: Path) -> None:
     from fidel_ros.runtime.pipeline import OnlinePipeline
     pipeline = OnlinePipeline.from_memory_file(str(small_memory_path), device='cpu')
     thresholds = pipeline.thresholds
+    models = thresholds.first  # one camera: its per-step models
     assert {'time', 'joint', 'regress'} <= set(thresholds.fused_scales)
     t = 5
     place = 'place' in thresholds.fused_scales
-    nominal = dict(rule='cp_fused', transport_cost=float(thresholds.time_mean[t]), memory_step=t,
-                   heatmap=thresholds.space_mean[t].astype(np.float32),
-                   joint_score=float(thresholds.joint_mean[t]), regress=0.0,
-                   place_score=float(thresholds.place_mean[t]) if place else float('nan'),
+    nominal = dict(rule='cp_fused', transport_cost=float(models.time_mean[t]), memory_step=t,
+                   heatmap=models.space_mean[t].astype(np.float32),
+                   joint_score=float(models.joint_mean[t]), regress=0.0,
+                   place_score=float(models.place_mean[t]) if place else float('nan'),
                    anomaly_cp_fused=True)
-    far = {'visual': dict(transport_cost=float(thresholds.time_mean[t]
-                                               + 50 * thresholds.time_rho[t])),
-           'joint': dict(joint_score=float(thresholds.joint_mean[t]
-                                           + 50 * thresholds.joint_rho[t])),
+    far = {'visual': dict(transport_cost=float(models.time_mean[t]
+                                               + 50 * models.time_rho[t])),
+           'joint': dict(joint_score=float(models.joint_mean[t]
+                                           + 50 * models.joint_rho[t])),
            'regress': dict(regress=float(thresholds.steps))}
     if place:
-        far['place'] = dict(place_score=float(thresholds.place_mean[t]
-                                              + 50 * thresholds.place_rho[t]))
+        far['place'] = dict(place_score=float(models.place_mean[t]
+                                              + 50 * models.place_rho[t]))
     for name, change in far.items():
         frame = SimpleNamespace(**{**nominal, **change})
         assert leading_channel(thresholds, 'cp_fused', frame) == name

@@ -21,7 +21,7 @@ def _compressed_copy(source_bag, target, topic):
 
 def test_the_compressed_topic_of_the_memory_camera_is_that_camera(
         toy_scenarios, small_memory_path, tmp_path, capsys):
-    topic = load_memory(small_memory_path).metadata['image_topic']
+    topic = load_memory(small_memory_path).first.metadata['image_topic']
     assert topic == '/camera/image_raw'
     source = sorted((toy_scenarios / 'tests').iterdir())[0]
     bag = tmp_path / 'runs' / source.name

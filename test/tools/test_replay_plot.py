@@ -65,7 +65,7 @@ def test_the_plot_shows_the_channel_and_the_first_alarm(small_memory_path, toy_s
         result = pipeline.process(f.rgb, f.joints, f.stamp_ns)
         if f.index == alarm.frame:
             expected = calibrated_overlay(f.rgb, result.heatmap.reshape(-1),
-                                          pipeline.thresholds, result.memory_step,
+                                          pipeline.thresholds.first, result.memory_step,
                                           pipeline.memory.grid)
             np.testing.assert_array_equal(alarm.overlay, expected)
             break
