@@ -13,9 +13,10 @@ joint state may pair with two frames.
 
 ``FrameSetPairing`` applies the rule to frames as they come, each camera's in stamp order
 (a bag's topics read side by side, a LeRobot episode's cameras, the node's subscriptions):
-an anchor is decided once every other camera has a frame stamped after the anchor's slop
-(nothing nearer can come) or its stream ended (``finish``); ``max_pending`` bounds what is
-held for a camera that stays silent (its anchors are then decided without it).
+an anchor is decided once every other camera has a frame stamped at or after the anchor
+(its later frames are further from the anchor, so nothing nearer can come) or its stream
+ended (``finish``); ``max_pending`` bounds what is held for a camera that stays silent (its
+anchors are then decided without it).
 ``paired_frame_sets`` pairs whole streams (iterables of frames with a ``stamp_ns``), lazily.
 """
 
@@ -134,9 +135,10 @@ class FrameSetPairing:
         self._streams = {name: _Stream() for name in self.cameras[1:]}
 
     def _ready(self, anchor: _Held) -> bool:
-        """Whether no frame nearer to ``anchor`` than those held can still come."""
-        return all(s.ended or (s.latest_ns is not None and s.latest_ns > anchor.stamp_ns
-                               + self.slop_ns) for s in self._streams.values())
+        """Whether no frame nearer to ``anchor`` than those held can still come: every other
+        camera has one stamped at or after it (a camera's frames come in stamp order)."""
+        return all(s.ended or (s.latest_ns is not None and s.latest_ns >= anchor.stamp_ns)
+                   for s in self._streams.values())
 
     def _decide(self, final: bool) -> list[FrameSet]:
         sets = []

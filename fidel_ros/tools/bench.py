@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from fidel_ros.tools.bench_core import bench_detector, bench_reference_emd, matmul_gflops
+from fidel_ros.tools.bench_core import (bench_detector, bench_frame_set, bench_reference_emd,
+                                        matmul_gflops)
 from fidel_ros.core.choices import DEFAULT_SEARCH
 from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders.backbones import (build_encoder, DEFAULT_ENCODER, _dinov2_encoder,
@@ -75,10 +76,13 @@ def bench(*, steps: Sequence[int] = (100, 300), patches: Sequence[int] = (196,),
           features: Sequence[int] = (128,), frames: int = 20,
           encoders: Sequence[str] = (DEFAULT_ENCODER,),
           runtimes: Sequence[str] = ('auto',), random_weights: bool = False,
-          reference: bool = False, device: str = 'cpu',
+          reference: bool = False, device: str = 'cpu', cameras: Sequence[int] = (),
           json_path: str | Path | None = None) -> list[dict]:
     """`fidel bench`: time the encoders and the detector (the filter) at every size given,
     print the tables and return the rows (also written to `json_path` as JSON when given).
+    ``cameras``: also time a frame set of that many cameras end to end (the first encoder
+    and runtime, one encoder call for the set, the filter and one transport per camera) at
+    every memory size of ``steps``: p50 and p95 milliseconds per frame set.
 
     Threads and denormal flushing are the caller's (fidel_ros.runtime.settings.set_threads).
     """
@@ -117,6 +121,25 @@ def bench(*, steps: Sequence[int] = (100, 300), patches: Sequence[int] = (196,),
                     results.append(row)
                     print(f"| published (ot.emd2 loop) | {memory_steps} | {patch_count} | "
                           f"{feature_dim} | | | {row['total_ms']:.1f} | {memory_steps} |")
+    if cameras:
+        encoder = None
+        if encoders:
+            if random_weights and encoders[0] in _HUB_CONFIGS:
+                encoder = _random_hub_encoder(encoders[0], device)
+                encoder.use_runtime(runtimes[0])
+            else:
+                encoder = build_encoder(encoders[0], device=device, runtime=runtimes[0])
+        print('| cameras | T | encoder | encode ms p50 | score ms p50 | frame set ms p50 | '
+              'frame set ms p95 |')
+        print('|---|---|---|---|---|---|---|')
+        for count in cameras:
+            for memory_steps in steps:
+                row = bench_frame_set(count, memory_steps, encoder, frames, device)
+                results.append(row)
+                print(f"| {count} | {memory_steps} | {row['encoder'] or '-'} "
+                      f"({row['runtime'] or '-'}) | {row['encode_ms_p50']:.1f} | "
+                      f"{row['score_ms_p50']:.1f} | {row['ms_per_frame_set_p50']:.1f} | "
+                      f"{row['ms_per_frame_set_p95']:.1f} |")
     if json_path:
         with open(json_path, 'w') as handle:
             json.dump({'matmul_gflops': gflops, 'results': results}, handle, indent=1)

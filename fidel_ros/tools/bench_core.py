@@ -21,7 +21,9 @@ from fidel_ros.core.detection.transport import PreparedMemory, relative_epsilon,
 
 
 class _RandomMemory:
-    def __init__(self, steps: int, patches: int, dim: int, device: str, seed: int = 0):
+    def __init__(self, steps: int, patches: int, dim: int, device: str, seed: int = 0,
+                 name: str = 'camera'):
+        self.name = name
         generator = torch.Generator().manual_seed(seed)
         base = torch.randn(patches, dim, generator=generator)
         walk = torch.cumsum(0.05 * torch.randn(steps, patches, dim, generator=generator), 0)
@@ -31,6 +33,18 @@ class _RandomMemory:
         self.joint_mean = torch.cumsum(0.05 * torch.randn(steps, 7, generator=generator), 0)
         self.joint_std = torch.full((steps, 7), 0.02)
         self.metadata = {'episode_lengths': [steps]}
+
+
+class _RandomCameras:
+    """A random memory of several cameras (one _RandomMemory each, the joints the first's),
+    as the scorer reads one: ``cameras``, ``joint_mean``, ``joint_std``, ``metadata``."""
+
+    def __init__(self, cameras: int, steps: int, patches: int, dim: int, device: str):
+        self.cameras = [_RandomMemory(steps, patches, dim, device, seed=i, name=f'camera{i}')
+                        for i in range(cameras)]
+        first = self.cameras[0]
+        self.joint_mean, self.joint_std, self.metadata = \
+            first.joint_mean, first.joint_std, first.metadata
 
 
 def _queries(memory: _RandomMemory, n_frames: int, seed: int = 1) -> list[torch.Tensor]:
@@ -141,3 +155,50 @@ def bench_reference_emd(T: int, P: int, F: int, n_frames: int = 2) -> dict[str, 
     return {'T': T, 'P': P, 'F': F, 'search': 'reference-emd', 'device': 'cpu',
             'threads': torch.get_num_threads(), 'n_frames': n_frames,
             'total_ms': 1000 * total}
+
+
+def bench_frame_set(cameras: int, T: int, encoder: Any, n_frames: int = 20,
+                    device: str = 'cpu',
+                    image_size: tuple[int, int] = (224, 224)) -> dict[str, Any]:
+    """Per-frame-set milliseconds (p50 and p95) of a frame set of ``cameras`` cameras as the
+    pipeline scores it: the cameras' frames encoded in one call (``encoder``: an Encoder;
+    None: not timed), then one filter step and one transport per camera against a random
+    memory of T steps per camera (tol=0, as ``bench_detector``). The scored features walk
+    through the memory at demo pace, so the filter follows them as a nominal episode."""
+    if cameras < 1:
+        raise ValueError(f'a frame set has at least one camera; got {cameras}')
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, size=(*image_size, 3), dtype=np.uint8)
+              for _ in range(cameras)]
+    if encoder is not None:
+        P, F = int(encoder.grid[0] * encoder.grid[1]), int(encoder.feature_dim)
+        encoder.encode(frames)  # warm-up
+    else:
+        P, F = 196, 128
+    memory = _RandomCameras(cameras, T, P, F, device)
+    queries = [_queries(camera, n_frames + 1) for camera in memory.cameras]
+    joints = [memory.joint_mean[i % T].numpy() for i in range(n_frames + 1)]
+    scorer = Scorer(memory, search=DEFAULT_SEARCH, device=device, tol=0.0)
+    scorer.score([q[0] for q in queries], joints[0])  # the first frame: acquisition
+    encode_ms, score_ms = [], []
+    for i in range(1, n_frames + 1):
+        start = time.perf_counter()
+        if encoder is not None:
+            encoder.encode(frames)
+        _sync(device)
+        encoded = time.perf_counter()
+        scorer.score([q[i] for q in queries], joints[i])
+        _sync(device)
+        done = time.perf_counter()
+        encode_ms.append(1000 * (encoded - start))
+        score_ms.append(1000 * (done - encoded))
+    total = np.add(encode_ms, score_ms)
+    return {
+        'stage': 'frame_set', 'cameras': cameras, 'T': T, 'P': P, 'F': F,
+        'encoder': getattr(encoder, 'name', None), 'runtime': getattr(encoder, 'runtime', None),
+        'device': str(device), 'threads': torch.get_num_threads(), 'n_frames': n_frames,
+        'encode_ms_p50': float(np.median(encode_ms)),
+        'score_ms_p50': float(np.median(score_ms)),
+        'ms_per_frame_set_p50': float(np.median(total)),
+        'ms_per_frame_set_p95': float(np.percentile(total, 95)),
+    }

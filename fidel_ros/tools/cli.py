@@ -51,6 +51,17 @@ def arg_type(name: str) -> Callable[[str], Any]:
     return parse
 
 
+def _camera_count(text: str) -> int:
+    """`fidel bench --cameras`: a whole number of cameras, 1 to 8."""
+    try:
+        count = int(text)
+    except ValueError:
+        count = 0
+    if not 1 <= count <= 8:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number of cameras from 1 to 8')
+    return count
+
+
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--threads', type=arg_type('torch_threads'), default=None, metavar='N',
                         help='torch CPU threads (default: 1 on machines with <= 4 cores, '
@@ -382,6 +393,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                         'configs (for machines without their weights)')
     p.add_argument('--reference', action='store_true',
                    help='also time the published way (ot.emd2 in a loop over t)')
+    p.add_argument('--cameras', type=_camera_count, nargs='+', default=[], metavar='N',
+                   help='also time a frame set of N cameras end to end (the first encoder, '
+                        'one call for the set, then the filter and a transport per camera), '
+                        'p50 and p95 ms per frame set, e.g. --cameras 1 2')
     add_threads_argument(p)
     p.add_argument('--device', default='cpu', help=f'{DEVICE_HELP} (default: %(default)s)')
     p.add_argument('--json', default=None, metavar='FILE', help='write results as JSON')
@@ -394,7 +409,8 @@ def _run_bench(args: argparse.Namespace) -> int:
     bench(steps=args.steps, patches=args.patches, features=args.features,
           frames=args.frames, encoders=args.encoder or (),
           runtimes=args.runtime, random_weights=args.random_weights,
-          reference=args.reference, device=args.device, json_path=args.json)
+          reference=args.reference, device=args.device, cameras=args.cameras,
+          json_path=args.json)
     return 0
 
 

@@ -62,9 +62,9 @@ def test_frames_as_they_come_are_decided_once_nothing_nearer_can_come():
     pairing = FrameSetPairing(['fixed', 'wrist'], SLOP_S)
     assert pairing.add('fixed', 100 * MS, 'f0') == []        # the wrist may still come
     assert pairing.add('wrist', 95 * MS, 'w0') == []         # a nearer one may still come
-    assert pairing.add('wrist', 101 * MS, 'w1') == []
-    [made] = pairing.add('wrist', 130 * MS, 'w2')            # after the slop: decided
+    [made] = pairing.add('wrist', 101 * MS, 'w1')            # at or after it: decided
     assert made.frames == {'fixed': 'f0', 'wrist': 'w1'}
+    assert pairing.add('wrist', 130 * MS, 'w2') == []
     assert pairing.add('fixed', 133 * MS, 'f1') == []
     [made] = pairing.finish()                                # the stream ended
     assert made.frames == {'fixed': 'f1', 'wrist': 'w2'}
