@@ -18,15 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from fidel_ros.core.detection.conformal import EpisodeScores
 from fidel_ros.core.detection.thresholds import Thresholds
+from fidel_ros.core.detection.fusion import CameraEpisodes, RobotThresholds
 
 # What each channel of the fused rule measures, for reports.
 CHANNEL_TITLES = {'time': 'visual', 'place': 'place', 'space': 'space', 'joint': 'joint',
                   'regress': 'regress'}
 
 
-def fused_channels(thresholds: Thresholds, episode: EpisodeScores,
+def fused_channels(thresholds: Thresholds | RobotThresholds, episode: CameraEpisodes,
                    scaled: bool = True) -> dict[str, np.ndarray]:
     """Per-frame values (N,) of every channel the fused rule uses, by name ('time' the visual
     deviation, 'joint', 'regress', 'space' where calibrated), divided by its scale unless
@@ -34,13 +34,13 @@ def fused_channels(thresholds: Thresholds, episode: EpisodeScores,
     without joints has NaN in 'joint'). Thresholds without fused scales (a memory of an
     older format) fuse nothing: the statistic is the visual one, returned alone.
 
-    Computed by the thresholds' own code (decide_episode, Thresholds._channels), so it
-    follows whatever calibration made them."""
-    decisions = thresholds.decide_episode(episode)
+    Computed by the thresholds' own code (``channel_values``: a camera's Thresholds, or the
+    robot's over its cameras, whose channels of a camera are named 'wrist/time' with
+    several), so it follows whatever calibration made them."""
     if not thresholds.fused_scales:
+        decisions = thresholds.decide_episode(episode)
         return {'time': np.asarray(decisions.time_statistic, dtype=np.float64)}
-    channels = thresholds._channels(episode, decisions.time_statistic,
-                                    decisions.space_statistic)
+    channels = thresholds.channel_values(episode)
     return {name: np.asarray(values, dtype=np.float64)
             / (thresholds.fused_scales[name] if scaled else 1.0)
             for name, values in channels.items() if name in thresholds.fused_scales}

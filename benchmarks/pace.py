@@ -17,7 +17,8 @@ the decision of the monitor's rule (cp_fused, alpha 0.1), with two bands:
   alarm; frame AUROC (anomalous frames against every frame of the nominal kinds) and
   failure-label AUROC; per failure kind the delay from the labelled onset to the first alarm
   (median, frames), how many were caught; episodes that alarmed before their onset.
-- ``runs:<kind>`` (`fidel calibrate`: fidel_ros.core.detection.calibration.calibrate_on_runs):
+- ``runs:<kind>`` (`fidel calibrate`: fidel_ros.core.detection.calibration's
+  calibrate_cameras_on_runs):
   the band from ``N_RUNS`` successful runs of the slower or the faster policy, over
   ``DRAWS`` random draws of those runs from the kind's episodes; each draw decides the
   kind's other episodes (the guarantee's target: at most alpha on average over draws), the
@@ -45,10 +46,9 @@ from safetensors.torch import load_file, save_file
 from sklearn.metrics import roc_auc_score
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE
-from fidel_ros.core.detection.calibration import calibrate_on_runs
-from fidel_ros.core.detection.conformal import EpisodeScores
+from fidel_ros.core.detection.calibration import calibrate_cameras_on_runs
 from fidel_ros.core.detection.scoring import scorer_for
-from fidel_ros.core.detection.thresholds import Thresholds
+from fidel_ros.core.detection.fusion import CameraEpisodes, RobotThresholds
 from fidel_ros.core.encoders.backbones import build_encoder
 from fidel_ros.core.memory.crossfit import cross_fit, EncodedEpisode, score_calibration_episode
 from fidel_ros.io.episodes import find_episodes
@@ -181,7 +181,7 @@ def load_set(directory: Path) -> tuple[list[Episode], list[Episode], dict, tuple
     return demos, tests, index_data['config'], tuple(index_data['grid'])
 
 
-def decide(thresholds: Thresholds, scored: dict[str, EpisodeScores],
+def decide(thresholds: RobotThresholds, scored: dict[str, CameraEpisodes],
            tests: Sequence[Episode]) -> dict[str, Any]:
     """Both sides of the decision of the monitor's rule on ``tests``."""
     kinds: dict[str, dict[str, Any]] = {}
@@ -269,7 +269,7 @@ def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float =
             chosen = set(rng.choice(len(pool), n_runs, replace=False).tolist())
             runs = [scored[pool[i].name] for i in sorted(chosen)]
             held = [t for t in tests if t.name not in {pool[i].name for i in chosen}]
-            results.append(decide(calibrate_on_runs(thresholds, runs), scored, held))
+            results.append(decide(calibrate_cameras_on_runs(thresholds, runs), scored, held))
         report['bands'][f'runs:{kind}'] = _mean_over_draws(results)
     report['seconds'] = round(time.monotonic() - started, 1)
     return report

@@ -157,6 +157,11 @@ def bench_reference_emd(T: int, P: int, F: int, n_frames: int = 2) -> dict[str, 
             'total_ms': 1000 * total}
 
 
+# Frame sets scored before the timed ones: the first pays for the acquisition, the next few
+# for lazy allocations (measured: up to 0.3 s each on a busy 2-core machine).
+FRAME_SET_WARM_UP = 5
+
+
 def bench_frame_set(cameras: int, T: int, encoder: Any, n_frames: int = 20,
                     device: str = 'cpu',
                     image_size: tuple[int, int] = (224, 224)) -> dict[str, Any]:
@@ -176,12 +181,13 @@ def bench_frame_set(cameras: int, T: int, encoder: Any, n_frames: int = 20,
     else:
         P, F = 196, 128
     memory = _RandomCameras(cameras, T, P, F, device)
-    queries = [_queries(camera, n_frames + 1) for camera in memory.cameras]
-    joints = [memory.joint_mean[i % T].numpy() for i in range(n_frames + 1)]
+    queries = [_queries(camera, n_frames + FRAME_SET_WARM_UP) for camera in memory.cameras]
+    joints = [memory.joint_mean[i % T].numpy() for i in range(n_frames + FRAME_SET_WARM_UP)]
     scorer = Scorer(memory, search=DEFAULT_SEARCH, device=device, tol=0.0)
-    scorer.score([q[0] for q in queries], joints[0])  # the first frame: acquisition
+    for i in range(FRAME_SET_WARM_UP):  # acquisition and lazy allocations, not timed
+        scorer.score([q[i] for q in queries], joints[i])
     encode_ms, score_ms = [], []
-    for i in range(1, n_frames + 1):
+    for i in range(FRAME_SET_WARM_UP, n_frames + FRAME_SET_WARM_UP):
         start = time.perf_counter()
         if encoder is not None:
             encoder.encode(frames)

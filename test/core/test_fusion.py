@@ -149,3 +149,12 @@ def test_runs_recalibrate_the_one_band_never_below_the_demonstrations(robot):
         broken = _episode(rng, 'broken')
         broken['wrist'].memory_step[3] += 1
         calibrate_cameras_on_runs(robot, [broken] + calm[:11], ALPHA)
+
+
+def test_one_cameras_scores_are_refused_by_a_robot_of_two(robot):
+    episode = _episodes(1, 7)[0]
+    with pytest.raises(ScoreError, match="scores of one camera; the thresholds are of fixed, "
+                                         "wrist: give each camera's, by name"):
+        robot.decide_episode(episode['fixed'])
+    with pytest.raises(ScoreError, match=r"scores of the cameras \['wrist', 'fixed'\]"):
+        robot.decide_episode({'wrist': episode['wrist'], 'fixed': episode['fixed']})

@@ -277,3 +277,25 @@ def test_image_dataset_storage(tmp_path, fmt, storage):
     episode = find_episodes([root])[0].open()
     assert len(list(episode)) == 3 and episode.storage == storage
     assert episode.has_joints is False
+
+
+def test_a_memory_of_two_camera_keys_remembers_both(lab, tmp_path):
+    """Several cameras of a LeRobot dataset: `--camera` once per key; replay reads the keys
+    the memory remembers, and scores each camera."""
+    from fidel_ros.io.results import read_results
+    memory_path = tmp_path / 'two.safetensors'
+    assert main(['build-memory', str(lab['a']), '-o', str(memory_path), '--camera', CAMERAS[0],
+                 '--camera', WRIST, '--episodes', '0-9,12-15', '--encoder', 'random-resnet',
+                 '--alpha', '0.2', '--quiet']) == 0
+    memory = load_memory(memory_path)
+    assert memory.camera_names == ('top', 'wrist')
+    assert [c.metadata['camera'] for c in memory.cameras] == list(CAMERAS)
+    assert [c.image_size for c in memory.cameras] == [(H, W), (H, W)]
+    out = tmp_path / 'out'
+    assert main(['replay', str(lab['a']), '--episodes', '10,11', '--memory', str(memory_path),
+                 '-o', str(out), '--quiet']) == 0
+    rows = read_results(out / 'scores.csv')
+    assert len(rows['frame']) == 10
+    top, wrist = rows['top/transport_cost'], rows['wrist/transport_cost']
+    np.testing.assert_array_equal(top, rows['transport_cost'])  # the first camera's
+    assert not np.array_equal(top, wrist)

@@ -36,6 +36,9 @@ from fidel_ros.core.detection.thresholds import (BAND_SOURCES, EpisodeDecisions,
 SHARED_CHANNELS = ('joint', 'regress')
 
 _Value = TypeVar('_Value')
+# An episode's scores as the robot's thresholds take them: each camera's by name, or, for a
+# memory of one camera, its one EpisodeScores.
+CameraEpisodes = EpisodeScores | Mapping[str, EpisodeScores]
 
 
 def channel_key(camera: str, channel: str, several: bool) -> str:
@@ -164,29 +167,41 @@ class RobotThresholds:
         return replace(self, cameras={name: t.with_patch_fraction(fraction)
                                       for name, t in self.cameras.items()})
 
-    def channel_values(self, episodes: Mapping[str, EpisodeScores]) -> dict[str, np.ndarray]:
+    def by_camera(self, episodes: CameraEpisodes) -> Mapping[str, EpisodeScores]:
+        """An episode's scores by camera, checked to be of this robot's cameras in order and
+        of the same moments (a bare EpisodeScores: the one camera's)."""
+        if isinstance(episodes, EpisodeScores):
+            if self.several:
+                raise ScoreError(f'scores of one camera; the thresholds are of '
+                                 f'{", ".join(self.names)}: give each camera\'s, by name')
+            episodes = {self.names[0]: episodes}
+        self._check(episodes)
+        return episodes
+
+    def channel_values(self, episodes: CameraEpisodes) -> dict[str, np.ndarray]:
         """The robot's channels of every frame set of an episode (camera -> its scores),
         before their scales."""
-        self._check(episodes)
+        episodes = self.by_camera(episodes)
         return merge_channels({name: t.channel_values(episodes[name])
                                for name, t in self.cameras.items()})
 
-    def fused_statistic(self, episodes: Mapping[str, EpisodeScores]) -> np.ndarray:
+    def fused_statistic(self, episodes: CameraEpisodes) -> np.ndarray:
         """The largest channel over its scale, per frame set (channels missing, or NaN for a
         frame scored without joints, are left out; with no scales: the first camera's
         visual statistic)."""
         channels = self.channel_values(episodes)
         if not self.fused_scales:
             return channels[channel_key(self.names[0], 'time', self.several)]
-        fused = np.full(len(next(iter(episodes.values()))), -np.inf)
+        fused = np.full(len(next(iter(self.by_camera(episodes).values()))), -np.inf)
         for name, values in channels.items():
             if name in self.fused_scales:
                 fused = np.fmax(fused, values / self.fused_scales[name])
         return fused
 
-    def decide_episode(self, episodes: Mapping[str, EpisodeScores]) -> EpisodeDecisions:
+    def decide_episode(self, episodes: CameraEpisodes) -> EpisodeDecisions:
         """Every rule's decision on every frame set of an episode: cp_fused the robot's, the
         others the first camera's."""
+        episodes = self.by_camera(episodes)
         decided = self.first.decide_episode(episodes[self.names[0]])
         fused = self.fused_statistic(episodes)
         return replace(decided, cp_fused=fused > self.h_fused, fused_statistic=fused)
