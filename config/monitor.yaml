@@ -38,10 +38,14 @@
       # (runtime) publish ~/heatmap, every n-th scored frame
       enabled: true
       every_n: 1
+    # several cameras: one image topic per camera of the memory, comma-separated, each
+    # TOPIC or NAME=TOPIC, e.g. "fixed=/camera/image_raw,wrist=/wrist/image_raw/compressed"
+    # ('': one camera on image, as remapped)
+    image_topics: ''
     # raw (sensor_msgs/Image on image) or compressed (sensor_msgs/CompressedImage on
     # <image>/compressed, image_transport's naming)
     image_transport: raw
-    # history depth of the camera subscription (only the newest frame is scored)
+    # history depth of each camera subscription (only the newest frame (set) is scored)
     qos_depth: 1
     # pair each frame with the joint state nearest in stamp within this many seconds
     joint_slop_s: 0.05

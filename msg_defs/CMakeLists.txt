@@ -8,6 +8,7 @@ find_package(sensor_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/AnomalyScore.msg"
+  "msg/CameraScore.msg"
   "msg/FailureEvent.msg"
   DEPENDENCIES std_msgs sensor_msgs
 )

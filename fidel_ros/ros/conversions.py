@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import array
+from collections.abc import Mapping, Sequence
 from typing import Any
 
-from fidel_msgs.msg import AnomalyScore, FailureEvent
+from fidel_msgs.msg import AnomalyScore, CameraScore, FailureEvent
 import numpy as np
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
@@ -14,7 +15,7 @@ from fidel_ros.core.images import rgb_to_jpeg
 from fidel_ros.io.images import rgb_to_image_fields
 
 __all__ = ['header_stamp_ns', 'copy_header', 'rgb_to_image_msg', 'joint_positions',
-           'score_msg', 'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
+           'score_msg', 'camera_scores', 'compressed_image_msg', 'event_msg', 'VERDICT_CODES']
 
 # FailureEvent.VERDICT_* values
 VERDICT_CODES = {'failure': 1, 'benign': 2}
@@ -49,9 +50,18 @@ def joint_positions(msg: Any) -> tuple[np.ndarray, tuple[str, ...]] | None:
     return (position, tuple(str(n) for n in msg.name)) if position.size else None
 
 
-def score_msg(header: Any, fields: dict[str, Any]) -> Any:
-    """fidel_msgs/AnomalyScore with a copy of the frame's header."""
-    return AnomalyScore(header=copy_header(header), **fields)
+def score_msg(header: Any, fields: dict[str, Any], channel: str = '',
+              cameras: Sequence[Any] = ()) -> Any:
+    """fidel_msgs/AnomalyScore with a copy of the frame's header, the crossing ``channel``
+    and each camera's part (``cameras``: fidel_msgs/CameraScore, camera_scores)."""
+    return AnomalyScore(header=copy_header(header), channel=str(channel),
+                        cameras=list(cameras), **fields)
+
+
+def camera_scores(fields: Sequence[Mapping[str, Any]]) -> list[Any]:
+    """Each camera's part of a scored frame set as fidel_msgs/CameraScore, from
+    fidel_ros.io.results.camera_score_fields (the fields fidel replay --bag writes too)."""
+    return [CameraScore(**part) for part in fields]
 
 
 def compressed_image_msg(rgb: np.ndarray, header: Any, quality: int = 85) -> Any:

@@ -5,7 +5,10 @@
 Starts `monitor` as a real process, plays BAG into it with `play` at R times its recorded
 rate, and reports the `latency_s` field of ~/score (frame arrival to publication, p50/p95),
 scored frames per second, and the node's own received / scored / dropped counters from
-/diagnostics.
+/diagnostics. With a memory of several cameras the monitor subscribes the topics the memory
+was built from (``--image-topics`` to give others), BAG holds every camera, the latency is
+frame set to score (from the frame that completed the frame set), the counts are of frame
+sets, and each camera's received / paired / unpaired / missing counts are reported too.
 """
 
 import argparse
@@ -27,18 +30,32 @@ from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC
 from fidel_ros.ros.live_demo import _executable
 
 
-def run(memory: Path, bag: Path, rate: float, log_dir: Path) -> dict:
+def memory_topics(memory: Path) -> str:
+    """``image_topics`` for a memory of several cameras (NAME=TOPIC, the topics it was built
+    from), '' for a memory of one camera."""
+    from fidel_ros.core.memory.file import load_memory
+    cameras = load_memory(str(memory)).cameras
+    if len(cameras) < 2:
+        return ''
+    return ','.join(f'{c.name}={c.metadata.get("image_topic") or DEFAULT_IMAGE_TOPIC}'
+                    for c in cameras)
+
+
+def run(memory: Path, bag: Path, rate: float, log_dir: Path, image_topics: str = '') -> dict:
     env = dict(os.environ, PYTHONUNBUFFERED='1')
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     log_dir.mkdir(parents=True, exist_ok=True)
+    cameras = ['-p', f'image_topics:={image_topics}'] if image_topics else \
+        ['-r', f'image:={DEFAULT_IMAGE_TOPIC}']
     monitor = subprocess.Popen(
-        _executable('monitor') + ['--ros-args', '-p', f'memory:={memory}',
-                                  '-r', f'image:={DEFAULT_IMAGE_TOPIC}',
+        _executable('monitor') + ['--ros-args', '-p', f'memory:={memory}', *cameras,
                                   '-p', 'heatmap.enabled:=false'],
         env=env, stdout=(log_dir / 'monitor.log').open('w'), stderr=subprocess.STDOUT)
     rclpy.init()
     node = Node('fidel_live_bench')
-    latencies, arrivals, counters = [], [], {}
+    latencies, arrivals = [], []
+    counters: dict[str, str] = {}
+    per_camera: dict[str, dict[str, str]] = {}
 
     def on_score(msg: AnomalyScore) -> None:
         latencies.append(msg.latency_s)
@@ -46,8 +63,13 @@ def run(memory: Path, bag: Path, rate: float, log_dir: Path) -> dict:
 
     def on_diagnostics(msg: DiagnosticArray) -> None:
         for status in msg.status:
-            if status.hardware_id == str(memory):
-                counters.update({kv.key: kv.value for kv in status.values})
+            if status.hardware_id != str(memory):
+                continue
+            values = {kv.key: kv.value for kv in status.values}
+            if status.name.endswith(': monitor'):
+                counters.update(values)
+            elif ': camera ' in status.name:
+                per_camera[status.name.rsplit(': camera ', 1)[1]] = values
 
     node.create_subscription(AnomalyScore, '/fidel/score', on_score, 1000)
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
@@ -80,6 +102,9 @@ def run(memory: Path, bag: Path, rate: float, log_dir: Path) -> dict:
         'received': int(counters.get('received', 0)), 'scored': int(counters.get('scored', 0)),
         'dropped': int(counters.get('dropped', 0)), 'skipped': int(counters.get('skipped', 0)),
         'lost_before_node': int(counters.get('lost_before_node', 0)),
+        **({'cameras': {name: {key: int(values.get(key, 0)) for key in (
+            'received', 'paired', 'unpaired', 'missing', 'skipped', 'lost_before_node')}
+            for name, values in sorted(per_camera.items())}} if per_camera else {}),
     }
 
 
@@ -88,10 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--memory', type=Path, required=True, help='memory file')
     parser.add_argument('--bag', type=Path, required=True, help='bag to play into the node')
     parser.add_argument('--rate', type=float, default=1.0, help='play rate (default 1)')
+    parser.add_argument('--image-topics', default=None, metavar='TOPICS',
+                        help="the monitor's image_topics (default: a memory of several "
+                             "cameras, the topics it was built from; one camera, image "
+                             f'remapped to {DEFAULT_IMAGE_TOPIC})')
     parser.add_argument('--json', type=Path, default=None, help='also write JSON here')
     args = parser.parse_args(argv)
-    result = run(args.memory.resolve(), args.bag, args.rate,
-                 Path(tempfile.mkdtemp(prefix='fidel_live_bench_')))
+    memory = args.memory.resolve()
+    topics = memory_topics(memory) if args.image_topics is None else args.image_topics
+    result = run(memory, args.bag, args.rate,
+                 Path(tempfile.mkdtemp(prefix='fidel_live_bench_')), topics)
     print(json.dumps(result, indent=1))
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))

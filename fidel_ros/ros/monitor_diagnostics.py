@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import math
 from typing import Any, Sequence
 
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 import numpy as np
 
 from fidel_ros.runtime.frames import FrameReport, Rates
@@ -115,3 +115,78 @@ def diagnostic_level(values: dict[str, str], rate: Rates) -> tuple[int, str]:
             f'a joint state (the memory was built with them): {values["last_joint_reason"]}')
     latched = ' (failure latched)' if values['failure_latched'] == 'True' else ''
     return DiagnosticStatus.OK, f'monitoring at {values["scored_hz"]} Hz{latched}'
+
+
+def camera_values(camera: str, topic: str, publishers: int, report: Any) -> dict[str, str]:
+    """One camera's values on /diagnostics, with several cameras (``report``: its
+    fidel_ros.ros.monitor_cameras.CameraReport)."""
+    frames, pairing = report.frames, report.pairing
+    counts, tally, rate = frames.counts, frames.tally, frames.rate
+    since = frames.seconds_since_frame
+    values = {
+        'camera': camera, 'input_topic': topic, 'input_publishers': publishers,
+        'received': tally.received, 'paired': pairing.paired, 'unpaired': pairing.unpaired,
+        'missing': pairing.missing, 'last_unpaired_reason': pairing.last_reason,
+        'skipped': counts.skipped, 'skip_reasons': _by_kind(counts.skip_reasons),
+        'last_skip_reason': counts.last_skip, 'lost_before_node': tally.lost,
+        'lost_by_stamp': counts.lost_by_stamp,
+        'camera_period_s': ('unknown' if frames.camera_period_ns is None else
+                            f'{frames.camera_period_ns / 1e9:.4f}'),
+        'camera_pauses': frames.camera_pauses, 'camera_new_periods': frames.camera_new_periods,
+        'camera_new_time_bases': frames.camera_new_time_bases,
+        'stamps_zero': frames.stamps_zero, 'stamps_repeated': frames.stamps_repeated,
+        'stamps_backwards': frames.stamps_backwards,
+        'input_hz': f'{rate.input_hz:.2f}',
+        'seconds_since_frame': 'never' if since is None else f'{since:.2f}',
+    }
+    return {k: str(v) for k, v in values.items()}
+
+
+def camera_level(values: dict[str, str], report: Any) -> tuple[int, str]:
+    """(level, message) of one camera: WARN when it never sent a frame, STALE when it
+    stopped (2 s), WARN while its frames are skipped or left out of frame sets (in the
+    last period), OK otherwise."""
+    topic = values['input_topic']
+    if values['seconds_since_frame'] == 'never':
+        return DiagnosticStatus.WARN, (
+            f'no frame received on {topic}: check the topic name, its type (image_transport) '
+            'and QoS')
+    if float(values['seconds_since_frame']) > 2.0:
+        return DiagnosticStatus.STALE, (
+            f'no frame on {topic} for {values["seconds_since_frame"]} s')
+    rate = report.frames.rate
+    if rate.skipped > 0:
+        return DiagnosticStatus.WARN, (
+            f'skipping frames: {rate.skipped} of {rate.received} received in the last '
+            f'second not scored ({values["skip_reasons"]}); last: {values["last_skip_reason"]}')
+    if report.unpaired_now > 0 or report.missing_now > 0:
+        return DiagnosticStatus.WARN, (
+            f'frames not in frame sets in the last second: {report.unpaired_now} of its own, '
+            f'{report.missing_now} of the first camera\'s without one of its; last: '
+            f'{values["last_unpaired_reason"] or "none"}')
+    return DiagnosticStatus.OK, f'{values["input_hz"]} Hz'
+
+
+def camera_status(name: str, hardware_id: str, camera: str, topic: str, publishers: int,
+                  report: Any) -> DiagnosticStatus:
+    """One camera's DiagnosticStatus (named ``name``, e.g. '/fidel: camera wrist')."""
+    values = camera_values(camera, topic, publishers, report)
+    level, message = camera_level(values, report)
+    return DiagnosticStatus(name=name, hardware_id=hardware_id, level=level, message=message,
+                            values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+
+def with_cameras(level: Any, message: str, cameras: Sequence[DiagnosticStatus]
+                 ) -> tuple[Any, str]:
+    """The monitor's (level, message) with its cameras' faults said: STALE when a camera is
+    stale, else the worse of its own level and theirs (its own ERROR or STALE stays); each
+    camera's fault appended to the message."""
+    faults = [c for c in cameras if c.level != DiagnosticStatus.OK]
+    if not faults:
+        return level, message
+    said = '; '.join(f'{c.name.rsplit(": ", 1)[-1]}: {c.message}' for c in faults)
+    if level not in (DiagnosticStatus.ERROR, DiagnosticStatus.STALE):
+        levels = [c.level for c in faults]
+        level = DiagnosticStatus.STALE if DiagnosticStatus.STALE in levels \
+            else max([level, *levels])
+    return level, f'{message}; {said}'

@@ -1,9 +1,11 @@
 """What the monitor's on_configure creates and its on_cleanup destroys, held by handle.
 
 ``create_entities`` makes the outputs (lifecycle publishers: they publish while the node is
-active), the camera and joint-state subscriptions, the ~/reset service and the joint-state
-check timer; ``destroy_entities`` destroys exactly those. ``~/failure`` and /diagnostics are
-not among them: they exist in every state (fidel_ros.ros.monitor_node).
+active; a heatmap per camera, ``~/heatmap`` for one camera, ``~/<camera>/heatmap`` for
+several), one subscription per camera (fidel_ros.ros.monitor_cameras), the joint-state
+subscription, the ~/reset service and the joint-state check timer; ``destroy_entities``
+destroys exactly those. ``~/failure`` and /diagnostics are not among them: they exist in
+every state (fidel_ros.ros.monitor_node).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
+from fidel_ros.ros.monitor_cameras import ImageInput
 from fidel_ros.ros.monitor_settings import compressed_topic
 from fidel_ros.runtime.settings import MonitorSettings
 
@@ -35,76 +38,117 @@ _SENSOR = dict(reliability=qos_profile_sensor_data.reliability,
 
 
 @dataclass(frozen=True)
+class Heatmap:
+    """One camera's heatmap publishers: the overlay raw and as JPEG."""
+
+    raw: Any
+    jpeg: Any
+
+
+@dataclass(frozen=True)
 class Outputs:
-    """The publishers the scoring thread publishes on."""
+    """The publishers the scoring thread publishes on (``heatmaps`` by camera name)."""
 
     score: Any
     anomaly: Any
-    heatmap: Any
-    heatmap_jpeg: Any
+    heatmaps: dict[str, Heatmap]
+
+    @property
+    def publishers(self) -> list[Any]:
+        return [self.score, self.anomaly,
+                *(p for h in self.heatmaps.values() for p in (h.raw, h.jpeg))]
+
+
+@dataclass(frozen=True)
+class CameraSubscription:
+    """One camera's subscription: the camera's name in the memory and the topic subscribed
+    (resolved; the compressed stream's for a compressed camera)."""
+
+    name: str
+    topic: str
+    subscription: Any
 
 
 @dataclass(frozen=True)
 class Callbacks:
     """The node's callbacks of the entities."""
 
-    image: Callable[..., None]      # (message, its message info)
+    image: Callable[..., Any]       # (camera name) -> its callback (message, message info)
+    message_lost: Callable[[str], Any]  # (camera name) -> its message-lost callback
     joints: Callable[[Any], None]
-    message_lost: Callable[[Any], None]
     reset: Callable[[Any, Any], Any]
     joint_check: Callable[[], None]
 
 
 @dataclass(frozen=True)
 class Entities:
-    """Every handle on_configure creates (``image_topic``: the camera topic subscribed)."""
+    """Every handle on_configure creates (``cameras``: the camera subscriptions, in the
+    memory's camera order)."""
 
     outputs: Outputs
     events: Any
-    image_sub: Any
+    cameras: tuple[CameraSubscription, ...]
     joint_sub: Any
     reset: Any
     joint_check: Any
-    image_topic: str
+
+    @property
+    def image_topic(self) -> str:
+        """The camera topics subscribed, comma-separated."""
+        return ', '.join(c.topic for c in self.cameras)
+
+    def input_publishers(self) -> int:
+        """The publishers the camera subscriptions are matched with (with several cameras,
+        the fewest of any camera's)."""
+        return min(c.subscription.get_publisher_count() for c in self.cameras)
 
 
-def create_entities(node: LifecycleNode, settings: MonitorSettings, callbacks: Callbacks,
-                    clock: Any) -> Entities:
+def create_entities(node: LifecycleNode, settings: MonitorSettings,
+                    cameras: list[ImageInput], callbacks: Callbacks, clock: Any) -> Entities:
     """The publishers, subscriptions, service and timer of a configured monitor
-    (``clock``: the joint check timer's, the steady clock)."""
+    (``cameras``: the memory's cameras, each its input, matched by match_cameras; ``clock``:
+    the joint check timer's, the steady clock)."""
     reliable = QoSProfile(depth=max(settings.qos_depth, 10),
                           reliability=ReliabilityPolicy.RELIABLE)
     publisher = node.create_lifecycle_publisher
-    outputs = Outputs(
-        score=publisher(AnomalyScore, '~/score', reliable),
-        anomaly=publisher(Bool, '~/anomaly', reliable),
-        heatmap=publisher(Image, '~/heatmap', QoSProfile(depth=2)),
-        heatmap_jpeg=publisher(CompressedImage, '~/heatmap/compressed', QoSProfile(depth=2)))
-    image = node.resolve_topic_name('image')
-    image_type = CompressedImage if settings.image_transport == 'compressed' else Image
-    image_topic = compressed_topic(image) if image_type is CompressedImage else image
+    several = len(cameras) > 1
+    heatmaps = {}
+    for camera in cameras:
+        base = f'~/{camera.name}/heatmap' if several else '~/heatmap'
+        heatmaps[camera.name] = Heatmap(
+            raw=publisher(Image, base, QoSProfile(depth=2)),
+            jpeg=publisher(CompressedImage, f'{base}/compressed', QoSProfile(depth=2)))
+    outputs = Outputs(score=publisher(AnomalyScore, '~/score', reliable),
+                      anomaly=publisher(Bool, '~/anomaly', reliable), heatmaps=heatmaps)
+    subscriptions = []
+    for camera in cameras:
+        image = node.resolve_topic_name(camera.topic)
+        image_type = CompressedImage if camera.compressed else Image
+        topic = compressed_topic(image) if camera.compressed else image
+        # Frames the middleware dropped before the callback saw them (its queue of
+        # qos_depth was full) are reported by the message-lost event and counted too.
+        subscriptions.append(CameraSubscription(camera.name, topic, node.create_subscription(
+            image_type, topic, callbacks.image(camera.name),
+            QoSProfile(depth=settings.qos_depth, **_SENSOR),
+            event_callbacks=SubscriptionEventCallbacks(
+                message_lost=callbacks.message_lost(camera.name)))))
     return Entities(
         outputs=outputs,
         events=publisher(FailureEvent, '~/events', reliable),
-        # Frames the middleware dropped before the callback saw them (its queue of
-        # qos_depth was full) are reported by the message-lost event and counted too.
-        image_sub=node.create_subscription(
-            image_type, image_topic, callbacks.image,
-            QoSProfile(depth=settings.qos_depth, **_SENSOR),
-            event_callbacks=SubscriptionEventCallbacks(message_lost=callbacks.message_lost)),
+        cameras=tuple(subscriptions),
         joint_sub=node.create_subscription(JointState, 'joint_states', callbacks.joints,
                                            QoSProfile(depth=JOINT_QUEUE_DEPTH, **_SENSOR)),
         reset=node.create_service(Trigger, '~/reset', callbacks.reset),
         # a missing joint state publisher is said once discovery had time to find one
-        joint_check=node.create_timer(JOINT_GRACE_S, callbacks.joint_check, clock=clock),
-        image_topic=image_topic)
+        joint_check=node.create_timer(JOINT_GRACE_S, callbacks.joint_check, clock=clock))
 
 
 def destroy_entities(node: LifecycleNode, entities: Entities) -> None:
     """Destroy what create_entities created."""
-    for publisher in (*vars(entities.outputs).values(), entities.events):
+    for publisher in (*entities.outputs.publishers, entities.events):
         node.destroy_lifecycle_publisher(publisher)
-    node.destroy_subscription(entities.image_sub)
+    for camera in entities.cameras:
+        node.destroy_subscription(camera.subscription)
     node.destroy_subscription(entities.joint_sub)
     node.destroy_service(entities.reset)
     node.destroy_timer(entities.joint_check)

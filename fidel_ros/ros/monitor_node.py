@@ -21,7 +21,9 @@ from std_msgs.msg import Bool
 from fidel_ros.io.stamps import message_time
 from fidel_ros.io.storage import live_input_notes, memory_frame_kind
 from fidel_ros.ros import conversions as conv
-from fidel_ros.ros.monitor_diagnostics import Counters, diagnostic_level, diagnostic_values
+from fidel_ros.ros.monitor_cameras import CameraFrames, image_inputs, ImageInput, match_cameras
+from fidel_ros.ros.monitor_diagnostics import (camera_status, Counters, diagnostic_level,
+                                               diagnostic_values, with_cameras)
 from fidel_ros.ros.monitor_entities import (Callbacks, create_entities, destroy_entities,
                                             Entities, JOINT_GRACE_S)
 from fidel_ros.ros.monitor_settings import (changed_settings, check_files, check_settings,
@@ -61,6 +63,8 @@ class MonitorNode(LifecycleNode):
         self._episode = 0
         self._next_settings: MonitorSettings | None = None  # a runtime change, to apply
         self._image_topic = ''
+        self._inputs: list[ImageInput] = []
+        self._cameras: CameraFrames | None = None  # several cameras: their frame sets
         # what on_configure makes and on_cleanup undoes
         self._pipeline: Any = None
         self._vlm_filter: Any = None
@@ -106,38 +110,50 @@ class MonitorNode(LifecycleNode):
         check_settings(settings)
         check_files(settings)  # before the (slow) memory load
         set_threads(settings.torch_threads)  # threads, denormals: as fidel replay
+        inputs = image_inputs(settings)  # a malformed list before the memory loads
         self._pipeline = load_pipeline(settings)
-        if len(self._pipeline.cameras) > 1:  # the node subscribes one camera (for now)
-            raise MonitorSetupError(
-                f'memory {settings.memory} has the cameras '
-                f'{", ".join(self._pipeline.cameras)}, but this monitor subscribes one '
-                'camera (image): score it with fidel replay, or build a memory of one camera')
+        memory = self._pipeline.memory
+        cameras = self._pipeline.cameras
+        self._inputs = match_cameras(
+            inputs, cameras, {c.name: c.metadata.get('image_topic') for c in memory.cameras},
+            settings.memory)
         self._pipeline.warm_up()
         self._vlm_filter = semantic_filter(settings)
         with self.lock:
             self.settings, self._next_settings = settings, None
             self.counters, self._episode = Counters(), 0
-            self.frames = FrameAccounting(settings.idle_reset_s)
+            if len(cameras) > 1:
+                self._cameras = CameraFrames(cameras, settings.frame_slop_s,
+                                             settings.idle_reset_s)
+                self.frames = self._cameras.sets
+            else:
+                self._cameras = None
+                self.frames = FrameAccounting(settings.idle_reset_s)
         self._create_entities(settings)
         with self.lock:
             self._cannot_score, self._state = '', 'inactive'
         self._say_failure()
-        memory = self._pipeline.memory
+        assert self._entities is not None
+        several = self._cameras is not None
+        watched = ', '.join(f'{c.name} on {c.topic}' for c in self._entities.cameras) \
+            if several else f'{self._image_topic} ({settings.image_transport})'
         self.get_logger().info(
-            f'monitoring {self._image_topic} ({settings.image_transport}) with memory '
-            f'{settings.memory}, rule {settings.threshold_rule}, search '
-            f'{self._pipeline.search}, VLM {settings.vlm_backend}; band calibrated on '
-            f'{self._pipeline.band_source}')
-        for note in live_input_notes(memory.first.metadata, self._image_topic,
-                                     settings.image_transport,
-                                     self._pipeline.encoder.config.get('domain')):
-            self.get_logger().warn(note)
+            f'monitoring {watched} with memory {settings.memory}, rule '
+            f'{settings.threshold_rule}, search {self._pipeline.search}, VLM '
+            f'{settings.vlm_backend}; band calibrated on {self._pipeline.band_source}'
+            + (f'; frame sets within {settings.frame_slop_s:g} s' if several else ''))
+        for camera, subscribed in zip(memory.cameras, self._entities.cameras):
+            transport = 'compressed' if subscribed.topic.endswith('/compressed') else 'raw'
+            for note in live_input_notes(camera.metadata, subscribed.topic, transport,
+                                         self._pipeline.encoder.config.get('domain')):
+                self.get_logger().warn(f'camera {camera.name}: {note}' if several else note)
 
     def _create_entities(self, settings: MonitorSettings) -> None:
-        callbacks = Callbacks(image=self._on_image, joints=self._on_joints,
-                              message_lost=self._on_message_lost, reset=self._on_reset,
+        callbacks = Callbacks(image=self._image_callback, joints=self._on_joints,
+                              message_lost=self._message_lost_callback, reset=self._on_reset,
                               joint_check=self._check_joint_publishers)
-        self._entities = entities = create_entities(self, settings, callbacks, self.steady)
+        self._entities = entities = create_entities(self, settings, self._inputs, callbacks,
+                                                    self.steady)
         self._image_topic = entities.image_topic
         memory = self._pipeline.memory
         self._joints = JointPairing(settings.joint_slop_s,
@@ -155,9 +171,14 @@ class MonitorNode(LifecycleNode):
             self._pipeline, self.settings, self._vlm_filter, threaded=True,
             clock=lambda: self._now_ns() / 1e9, on_verdict=self._on_verdict,
             on_failure=self._on_failure, latch=self._latch)
-        self.frames.activate(self._now_ns())
+        if self._cameras is not None:
+            self._cameras.activate(self._now_ns())
+        else:
+            self.frames.activate(self._now_ns())
+        memory = self._pipeline.memory
         scoring = ScoringThread(self, path, self._entities.outputs, self.frames, self._joints,
-                                memory_frame_kind(self._pipeline.memory))
+                                {c.name: memory_frame_kind(c) for c in memory.cameras},
+                                self._cameras)
         with self.lock:
             self._scoring, self._state = scoring, 'active'
         scoring.start()
@@ -196,6 +217,7 @@ class MonitorNode(LifecycleNode):
         if self._entities is not None:
             destroy_entities(self, self._entities)
         self._entities = self._vlm_filter = self._pipeline = self._joints = None
+        self._cameras = None
         with self.lock:
             self._state = 'unconfigured'
 
@@ -235,15 +257,33 @@ class MonitorNode(LifecycleNode):
 
     # -- callbacks: store only -----------------------------------------------------------------
 
-    def _on_image(self, msg: Any, info: Any) -> None:
+    def _image_callback(self, camera: str) -> Any:
+        """The callback of ``camera``'s subscription."""
+        def on_image(msg: Any, info: Any) -> None:
+            self._on_image(camera, msg, info)
+        return on_image
+
+    def _message_lost_callback(self, camera: str) -> Any:
+        def on_message_lost(status: Any) -> None:
+            self._on_message_lost(camera, status)
+        return on_message_lost
+
+    def _on_image(self, camera: str, msg: Any, info: Any) -> None:
         if self._scoring is None:
             return
         entities = self._entities
         sequence = info.get('publication_sequence_number') if isinstance(info, dict) else None
-        publishers = entities.image_sub.get_publisher_count() if sequence is not None and \
-            entities is not None else 0
-        self.frames.receive(msg, conv.header_stamp_ns(msg.header), self._now_ns(), sequence,
-                            publishers)
+        publishers = 0
+        if sequence is not None and entities is not None:
+            publishers = next(c.subscription.get_publisher_count() for c in entities.cameras
+                              if c.name == camera)
+        cameras = self._cameras
+        if cameras is not None:
+            cameras.receive(camera, msg, conv.header_stamp_ns(msg.header), self._now_ns(),
+                            sequence, publishers)
+        else:
+            self.frames.receive(msg, conv.header_stamp_ns(msg.header), self._now_ns(),
+                                sequence, publishers)
 
     def _on_joints(self, msg: Any) -> None:
         joint, pairing = conv.joint_positions(msg), self._joints
@@ -251,8 +291,10 @@ class MonitorNode(LifecycleNode):
             stamp, _ = message_time(conv.header_stamp_ns(msg.header), self._now_ns())
             pairing.add(stamp, *joint)
 
-    def _on_message_lost(self, status: Any) -> None:
-        self.frames.message_lost(int(status.total_count_change))
+    def _on_message_lost(self, camera: str, status: Any) -> None:
+        cameras = self._cameras
+        accounting = cameras.camera[camera] if cameras is not None else self.frames
+        accounting.message_lost(int(status.total_count_change))
 
     def _check_joint_publishers(self) -> None:
         """Once, a grace period after configure: a memory built with joint states, and
@@ -287,7 +329,10 @@ class MonitorNode(LifecycleNode):
             self._episode += 1
             if self._joints is not None:
                 self._joints.new_episode(joints_received_before)
-            self.frames.new_episode()
+            if self._cameras is not None:  # a reset: a recording played again pairs anew
+                self._cameras.new_episode(restart_pairing=clear_latch)
+            else:
+                self.frames.new_episode()
             self.counters.resets += 1
             if clear_latch:
                 self._stop_reason = ''
@@ -295,7 +340,8 @@ class MonitorNode(LifecycleNode):
 
     def _on_reset(self, request: Any, response: Any) -> Any:
         episode = self.new_episode(clear_latch=True)
-        self.frames.restart_silence(self._now_ns())
+        cameras = self._cameras
+        (cameras if cameras is not None else self.frames).restart_silence(self._now_ns())
         self._say_failure()
         self.get_logger().info(f'reset: episode {episode} starts, failure latch cleared')
         response.success, response.message = True, f'episode {episode} started'
@@ -338,6 +384,9 @@ class MonitorNode(LifecycleNode):
     def _beat(self) -> None:
         """The heartbeat (its own thread): the input timeout, then ~/failure once said."""
         try:
+            cameras = self._cameras
+            if cameras is not None:  # anchors that waited too long for a silent camera
+                cameras.decide_stale()
             self._check_input_timeout()
             if self._said:
                 self._publish_failure()
@@ -351,11 +400,32 @@ class MonitorNode(LifecycleNode):
             scoring = self._scoring
             if scoring is None or timeout_s <= 0 or self._latch.failed:
                 return
-        silent_s = self.frames.silent_s(self._now_ns())
+        now_ns = self._now_ns()
+        silent_s = self.frames.silent_s(now_ns)
         if silent_s is not None and silent_s > timeout_s:
             # calls _on_failure on the rising edge
-            scoring.path.confirm(self._now_ns(), f'no usable frame on {self._image_topic} '
-                                 f'for {silent_s:.1f} s (input_timeout_s {timeout_s})')
+            scoring.path.confirm(now_ns, self._silence_reason(silent_s, timeout_s, now_ns))
+
+    def _silence_reason(self, silent_s: float, timeout_s: float, now_ns: int) -> str:
+        """Why the input timed out: the camera, or with several the cameras that fell
+        silent (or whose frames made no frame set)."""
+        cameras, entities = self._cameras, self._entities
+        if cameras is None or entities is None:
+            return (f'no usable frame on {self._image_topic} for {silent_s:.1f} s '
+                    f'(input_timeout_s {timeout_s})')
+        topics = {c.name: c.topic for c in entities.cameras}
+        since = cameras.seconds_since_frame(now_ns)
+        why = []
+        for name in cameras.cameras:
+            seconds = since[name]
+            if seconds is None or seconds > timeout_s:
+                heard = 'no frame yet' if seconds is None else f'no frame for {seconds:.1f} s'
+                why.append(f'camera {name} ({topics[name]}): {heard}')
+        if not why:  # every camera sends, but their frames make no frame set
+            why = [f'camera {name}: {reason}'
+                   for name, reason in cameras.last_unpaired().items() if reason]
+        return (f'no usable frame set for {silent_s:.1f} s (input_timeout_s {timeout_s}): '
+                + ('; '.join(why) or 'frames received but none scored'))
 
     # -- diagnostics ------------------------------------------------------------------------------
 
@@ -363,23 +433,32 @@ class MonitorNode(LifecycleNode):
         scoring = self._scoring
         worker = scoring.path.worker if scoring is not None else None
         stats = worker.stats() if worker is not None else None
-        report = self.frames.report(self._now_ns())
-        entities = self._entities
+        now_ns = self._now_ns()
+        report = self.frames.report(now_ns)
+        entities, cameras = self._entities, self._cameras
         with self.lock:
             values = diagnostic_values(
                 report, self.counters, state=self._state, input_topic=self._image_topic,
                 failure_latched=self._latch.failed, stop_reason=self._stop_reason,
                 cannot_score=self._cannot_score, episode=self._episode,
                 vlm_backend=self.settings.vlm_backend, vlm_stats=stats,
-                input_publishers=0 if entities is None else
-                entities.image_sub.get_publisher_count(),
+                input_publishers=0 if entities is None else entities.input_publishers(),
                 joint_publishers=0 if entities is None else
                 entities.joint_sub.get_publisher_count())
         level, message = diagnostic_level(values, report.rate)
-        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: monitor',
-                                  hardware_id=self.settings.memory, level=level,
+        name, memory = self.get_fully_qualified_name(), self.settings.memory
+        statuses = []
+        if cameras is not None and entities is not None:  # each camera's own status
+            values['cameras'] = ', '.join(cameras.cameras)
+            for subscribed, (camera, part) in zip(entities.cameras,
+                                                  cameras.report(now_ns).items()):
+                statuses.append(camera_status(
+                    f'{name}: camera {camera}', memory, camera, subscribed.topic,
+                    subscribed.subscription.get_publisher_count(), part))
+            level, message = with_cameras(level, message, statuses)
+        status = DiagnosticStatus(name=f'{name}: monitor', hardware_id=memory, level=level,
                                   message=message,
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        array = DiagnosticArray(status=[status])
+        array = DiagnosticArray(status=[status, *statuses])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(array)

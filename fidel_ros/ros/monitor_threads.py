@@ -1,10 +1,12 @@
 """The monitor's threads besides the executor: the scoring thread and the heartbeat.
 
-The scoring thread takes the newest frame from the camera's frame accounting, skips it
-when it cannot be scored (another kind of camera, undecodable, not the memory's size:
-counted, with the reason), starts a new episode after an idle pause, pairs it with its
-joint state, runs it through the decision path (pipeline, VLM gate, failure latch) and
-publishes its score, its anomaly flag and its heatmap. Between two frames it applies a
+The scoring thread takes the newest frame from the camera's frame accounting (with several
+cameras, the newest frame set: fidel_ros.ros.monitor_cameras), skips it when it cannot be
+scored (another kind of camera, undecodable, not the memory's size: counted, with the
+reason, and with several cameras on the camera it came from), starts a new episode after an
+idle pause, pairs it with its joint state, runs it through the decision path (pipeline, VLM
+gate, failure latch) and publishes its score (each camera's part and the crossing channel),
+its anomaly flag and each camera's heatmap. Between two frames it applies a
 runtime parameter change, the node's new settings (``MonitorNode.take_settings``): the one
 place they take effect. The heartbeat calls the node's beat on the monotonic clock whatever
 the executor is doing (loading a memory, say): ~/failure is re-published on it.
@@ -22,10 +24,12 @@ from std_msgs.msg import Bool
 
 from fidel_ros.core.images import ImageDecodeError
 from fidel_ros.io.images import image_msg_to_rgb, kind_refusal, message_kind, SUPPORTED_ENCODINGS
-from fidel_ros.io.results import score_fields
+from fidel_ros.io.results import camera_score_fields, score_fields
 from fidel_ros.ros import conversions as conv
+from fidel_ros.ros.monitor_cameras import CameraFrames
 from fidel_ros.ros.monitor_diagnostics import Counters
 from fidel_ros.ros.monitor_entities import Outputs
+from fidel_ros.runtime.channels import crossing_channel, frame_channels
 from fidel_ros.runtime.decision import DecisionPath
 from fidel_ros.runtime.frames import FrameAccounting, Received, STAMP_PROBLEMS
 from fidel_ros.runtime.joints import JointPairing
@@ -63,16 +67,21 @@ def skip_kind(msg: Any) -> str:
 
 
 class ScoringThread:
-    """Scores the frames of one camera on a thread of its own, from start() to stop().
+    """Scores the frames of one camera, or the frame sets of several, on a thread of its
+    own, from start() to stop().
 
-    ``frame_kind``: the memory's kind of frame (colour, mono, depth); frames of another
-    kind are skipped, never scored."""
+    ``frames``: the accounting it takes frames (frame sets) from; ``cameras``: with several
+    cameras, their frames and accounting (CameraFrames), None for one. ``frame_kinds``: each
+    camera's kind of frame in the memory (colour, mono, depth), by camera name; frames of
+    another kind are skipped, never scored."""
 
     def __init__(self, node: Node, path: DecisionPath, outputs: Outputs,
                  frames: FrameAccounting, joints: JointPairing | None,
-                 frame_kind: tuple[str, str] | None) -> None:
+                 frame_kinds: dict[str, tuple[str, str] | None],
+                 cameras: CameraFrames | None = None) -> None:
         self.node, self.path, self.outputs = node, path, outputs
-        self.frames, self.joints, self.frame_kind = frames, joints, frame_kind
+        self.frames, self.joints, self.frame_kinds = frames, joints, frame_kinds
+        self.cameras = cameras
         self.log = node.get_logger()
         self._running = False
         self._counted = False  # the frame being scored is counted (scored or skipped)
@@ -125,8 +134,13 @@ class ScoringThread:
             pipeline.set_debounce(new.debounce)
         self.path.task = new.task_description or pipeline.task
 
-    def _skip(self, kind: str, reason: str) -> None:
+    def _skip(self, kind: str, reason: str, camera: str | None = None) -> None:
+        """A frame (set) not scored; ``camera``: with several cameras, the camera whose
+        frame it was for (counted on that camera too)."""
         self._counted = True
+        if camera is not None and self.cameras is not None:
+            self.cameras.camera[camera].skip(kind, reason)
+            reason = f'camera {camera}: {reason}'
         self.frames.skip(kind, reason)
         with self.node.lock:
             self.node.counters.last_error = reason
@@ -143,63 +157,101 @@ class ScoringThread:
                           throttle_duration_sec=10.0)
         return paired.positions
 
-    def _score(self, frame: Received) -> None:
+    def _frames_of(self, frame: Received) -> dict[str, Received]:
+        """Each camera's frame of what was taken: a frame set's, or the one camera's."""
+        if self.cameras is None:
+            return {next(iter(self.frame_kinds)): frame}
+        return dict(frame.msg.frames)
+
+    def _decode(self, frames: dict[str, Received]) -> dict[str, np.ndarray] | None:
+        """Each camera's frame as RGB, checked against the memory; None when one cannot be
+        scored (skipped and counted, on its camera with several)."""
         from fidel_ros.runtime.pipeline import FrameSizeError, PipelineError  # torch: here
+        several = self.cameras is not None
+        rgbs = {}
+        for name, received in frames.items():
+            camera = name if several else None
+            msg = received.msg
+            # a remap onto a depth or mono camera is not a task failure
+            refusal = kind_refusal(self.frame_kinds[name], message_kind(msg))
+            if refusal is not None:
+                self._skip('encoding', refusal, camera)
+                return None
+            try:
+                rgb = image_msg_to_rgb(msg)
+            except ImageDecodeError as exc:
+                self._skip(skip_kind(msg), str(exc), camera)
+                return None
+            try:
+                self.path.pipeline.check_frame(rgb, name)
+            except FrameSizeError as exc:
+                self._skip('size', str(exc), camera)
+                return None
+            except PipelineError as exc:
+                self._skip('invalid', str(exc), camera)
+                return None
+            rgbs[name] = rgb
+        return rgbs
+
+    def _score(self, frame: Received) -> None:
+        from fidel_ros.runtime.pipeline import PipelineError  # torch: here
         started = time.monotonic()
-        msg = frame.msg
-        refusal = kind_refusal(self.frame_kind, message_kind(msg))
-        if refusal is not None:  # a remap onto a depth or mono camera is not a task failure
-            self._skip('encoding', refusal)
-            return
-        try:
-            rgb = image_msg_to_rgb(msg)
-        except ImageDecodeError as exc:
-            self._skip(skip_kind(msg), str(exc))
-            return
-        try:
-            self.path.pipeline.check_frame(rgb)
-        except FrameSizeError as exc:
-            self._skip('size', str(exc))
-            return
-        except PipelineError as exc:
-            self._skip('invalid', str(exc))
+        frames = self._frames_of(frame)
+        rgbs = self._decode(frames)
+        if rgbs is None:
             return
         idle_s = self.frames.usable(frame)
+        if self.cameras is not None:
+            self.cameras.usable(frame.msg)
         if idle_s is not None:
             self.log.info(f'no frame for {idle_s:.1f} s: new episode')
             # joint states of the new episode may have come with or just before this frame;
             # those received in the first half of the silence are the old one's
             self.node.new_episode(clear_latch=False,
                                   joints_received_before=frame.received_at - idle_s / 2)
-        frames = self.frames.elapsed(frame.stamp_ns)
+        elapsed = self.frames.elapsed(frame.stamp_ns)
+        header = next(iter(frames.values())).msg.header  # the first camera's: the set's
+        joints = self._joints_at(frame.stamp_ns)
+        frame_set = next(iter(rgbs.values())) if self.cameras is None else rgbs
         try:
-            decision = self.path.step(rgb, self._joints_at(frame.stamp_ns), frame.stamp_ns,
-                                      elapsed_frames=frames, context=msg.header)
+            decision = self.path.step(frame_set, joints, frame.stamp_ns,
+                                      elapsed_frames=elapsed, context=header)
         except PipelineError as exc:
             self._skip('invalid', str(exc))
             return
         n_frame, stamp_problem = self.frames.scored(frame.stamp_ns, frame.unstamped)
+        if self.cameras is not None:
+            self.cameras.scored(frame.msg)
         self._counted = True
         if stamp_problem:  # the first of its kind in this episode; /diagnostics counts all
             self.log.warn(f'scoring a frame with {STAMP_PROBLEMS[stamp_problem]} (counted '
                           f'on /diagnostics as stamps_{stamp_problem})')
         result = decision.result
+        thresholds = self.path.pipeline.thresholds_for(joints)
+        channel = crossing_channel(thresholds, result)
+        parts = conv.camera_scores(camera_score_fields(result,
+                                                       frame_channels(thresholds, result)))
         latency = time.monotonic() - frame.received_at
         with self.node.lock:
             self.node.counters.anomalies += bool(result.anomaly)
             self.node.counters.queue_age_s = started - frame.received_at
             self.node.counters.latencies.append(latency)
-        header, outputs, settings = msg.header, self.outputs, self.node.settings
-        outputs.score.publish(conv.score_msg(header, score_fields(result, latency)))
+        outputs, settings = self.outputs, self.node.settings
+        outputs.score.publish(conv.score_msg(header, score_fields(result, latency), channel,
+                                             parts))
         outputs.anomaly.publish(Bool(data=bool(result.anomaly)))
-        raw, jpeg = outputs.heatmap, outputs.heatmap_jpeg
-        if settings.heatmap_enabled and n_frame % settings.heatmap_every_n == 0 and \
-                (raw.get_subscription_count() or jpeg.get_subscription_count()):
-            overlay = self.path.overlay(decision, rgb)
+        if not settings.heatmap_enabled or n_frame % settings.heatmap_every_n:
+            return
+        for name, heatmap in outputs.heatmaps.items():
+            raw, jpeg = heatmap.raw, heatmap.jpeg
+            if not (raw.get_subscription_count() or jpeg.get_subscription_count()):
+                continue
+            overlay = self.path.overlay(decision, rgbs, name)
+            own = frames[name].msg.header  # each camera's heatmap has its frame's header
             if raw.get_subscription_count():
-                raw.publish(conv.rgb_to_image_msg(overlay, header))
+                raw.publish(conv.rgb_to_image_msg(overlay, own))
             if jpeg.get_subscription_count():
-                jpeg.publish(conv.compressed_image_msg(overlay, header))
+                jpeg.publish(conv.compressed_image_msg(overlay, own))
 
 
 class Heartbeat:

@@ -224,11 +224,20 @@ class MonitorSettings:
     heatmap_every_n: int = _setting(
         1, 'Publish the heatmap of every n-th scored frame.', range=Range(1, 1000),
         runtime=True)
+    image_topics: str = _setting(
+        '',
+        'Several cameras: their image topics, comma-separated, one per camera of the memory, '
+        'each TOPIC or NAME=TOPIC (NAME: the camera\'s name in the memory; by default the '
+        'topic\'s, /wrist/image_raw -> wrist); a topic ending in /compressed is subscribed '
+        'as sensor_msgs/CompressedImage, the others as image_transport says. Their frames '
+        'are paired into frame sets within frame_slop_s. Empty: one camera, on image (remap '
+        'it).')
     image_transport: str = _setting(
         'raw',
-        'raw: sensor_msgs/Image on image; compressed: sensor_msgs/CompressedImage on '
-        "<image>/compressed (image_transport's naming).", choices=('raw', 'compressed'))
-    qos_depth: int = _setting(1, 'History depth of the camera subscription.',
+        'raw: sensor_msgs/Image on image (each of image_topics); compressed: '
+        "sensor_msgs/CompressedImage on <image>/compressed (image_transport's naming).",
+        choices=('raw', 'compressed'))
+    qos_depth: int = _setting(1, 'History depth of each camera subscription.',
                               range=Range(1, 100))
     joint_slop_s: float = _setting(
         0.05,

@@ -1,8 +1,10 @@
-# The monitor's verdict on one camera frame, published on ~/score for every scored frame.
+# The monitor's verdict on one frame set (one frame of each camera of the memory: one camera
+# frame for a memory of one camera), published on ~/score for every scored frame set.
 # Units: "cost units" are those of the transport cost D_A (a normalised Euclidean distance
 # per patch, unitless).
 
-# Stamp and frame_id of the camera frame that was scored (copied from the image message).
+# Stamp and frame_id of the camera frame that was scored (copied from the image message; of
+# the first camera's frame, which anchors the frame set, with several cameras).
 std_msgs/Header header
 
 # Name of the active threshold rule: cp_fused, cp_space, cp_time, gaussian or global_quantile.
@@ -17,7 +19,9 @@ string rule
 float32 score
 float32 threshold
 # D_A: optimal-transport cost between the frame's patch features and the matched memory
-# step (cost units), and the calibrated mean of nominal demonstrations there.
+# step (cost units), and the calibrated mean of nominal demonstrations there. With several
+# cameras this and patch_fraction and place_score are the first camera's (every camera's
+# are in `cameras`).
 float32 transport_cost
 float32 transport_cost_mean
 # Index of the matched memory step (0 .. T-1) and the task progress it stands for, in [0, 1].
@@ -47,5 +51,14 @@ bool anomaly_cp_time
 bool anomaly_cp_space
 bool anomaly_gaussian
 bool anomaly_global_quantile
-# Seconds from the frame's arrival at the node to the publication of this message.
+# Seconds from the frame's arrival at the node to the publication of this message (with
+# several cameras: from the arrival of the frame that completed the frame set).
 float32 latency_s
+# The channel that crossed the band on a frame set the active rule flags (before
+# debouncing), '' on the others: cp_fused visual, place, joint or regress, a camera's own
+# prefixed with the camera's name in a memory of several (wrist/visual); the other rules
+# their own (visual, patches). As `channel` in fidel replay's scores.csv.
+string channel
+# Each camera's part of the frame set, in the memory's camera order (one entry for a memory
+# of one camera).
+CameraScore[] cameras

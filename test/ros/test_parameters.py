@@ -165,7 +165,7 @@ def test_replay_options_set_the_settings_the_node_reads():
     live = read_settings(lambda name: parameters.get(name, SETTING[name].default))
     assert MonitorSettings(**{f.name: getattr(offline, f.name)
                               for f in fields(MonitorSettings)}) == live
-    assert (offline.video, offline.output, offline.image_topic) == (True, 'out', None)
+    assert (offline.video, offline.output, offline.image_topic) == (True, 'out', ())
     # the same settings object makes the same semantic filter live and offline
     for settings in (offline, live):
         semantic = semantic_filter(settings)

@@ -263,8 +263,8 @@ def test_conversions_round_trip() -> None:
     from std_msgs.msg import Header
 
     from fidel_ros.io.images import image_msg_to_rgb
-    from fidel_ros.io.results import score_fields
-    from fidel_ros.runtime.pipeline import FrameResult
+    from fidel_ros.io.results import camera_score_fields, score_fields
+    from fidel_ros.runtime.frame_result import CameraResult, FrameResult
     from fidel_ros.ros import conversions as conv
     header = Header(frame_id='cam')
     header.stamp.sec, header.stamp.nanosec = 12, 345
@@ -272,14 +272,22 @@ def test_conversions_round_trip() -> None:
     msg = conv.rgb_to_image_msg(rgb, header)
     assert conv.header_stamp_ns(msg.header) == 12_000_000_345 and msg.header is not header
     np.testing.assert_array_equal(image_msg_to_rgb(msg), rgb)
+    cameras = (CameraResult('camera', 1.5, 1.0, 0.1, np.zeros((2, 2), np.float32), 0.5),
+               CameraResult('wrist', 2.5, 2.0, 0.3, np.zeros((2, 2), np.float32), 0.7))
     result = FrameResult(
-        stamp_ns=0, score=3.5, threshold=2.0, rule='cp_space', transport_cost=1.5, mean=1.0,
-        memory_step=7, progress=0.5, patch_fraction=0.1, patch_fraction_threshold=0.2,
-        joint_score=float('nan'), anomaly=True, anomaly_cp_time=None, anomaly_cp_space=True,
-        anomaly_cp_fused=None, anomaly_gaussian=None, anomaly_global_quantile=None,
-        heatmap=np.zeros((2, 2), np.float32), latency_s=0.01, encode_s=0.0, score_s=0.0,
-        elapsed_s=0.1)
-    score = conv.score_msg(header, score_fields(result, 0.25))
+        stamp_ns=0, score=3.5, threshold=2.0, rule='cp_space', memory_step=7, progress=0.5,
+        patch_fraction_threshold=0.2, joint_score=float('nan'), anomaly=True,
+        anomaly_cp_time=None, anomaly_cp_space=True, anomaly_cp_fused=None,
+        anomaly_gaussian=None, anomaly_global_quantile=None, cameras=cameras, latency_s=0.01,
+        encode_s=0.0, score_s=0.0, elapsed_s=0.1)
+    parts = conv.camera_scores(camera_score_fields(result, {'wrist/visual': 1.25}))
+    score = conv.score_msg(header, score_fields(result, 0.25), 'wrist/visual', parts)
+    # each camera's part, in the memory's order; the message's own fields the first camera's
+    assert [(c.camera, c.transport_cost, c.transport_cost_mean, c.patch_fraction)
+            for c in score.cameras] == [('camera', 1.5, 1.0, pytest.approx(0.1)),
+                                        ('wrist', 2.5, 2.0, pytest.approx(0.3))]
+    assert score.channel == 'wrist/visual' and score.cameras[1].visual == 1.25
+    assert np.isnan(score.cameras[0].visual) and np.isnan(score.cameras[1].place)
     assert (score.transport_cost, score.memory_step, score.anomaly,
             score.anomaly_cp_space) == (1.5, 7, True, True)
     assert (score.rule, score.threshold, score.score) == ('cp_space', 2.0, 3.5)
