@@ -306,6 +306,7 @@ def test_two_cameras_played_at_their_rate_decide_as_replay(
           f'crossing {crossed[0]} at frame {stamps.index(failed[0])} (onset {onset})')
 
 
+@pytest.mark.timing
 def test_a_silent_camera_fails_closed_and_is_reported_on_its_own(
         two_camera_memory: Path, two_camera_scenes: Path, tmp_path: Path) -> None:
     """The wrist stops while the fixed camera goes on: no frame set is scored, and after
@@ -434,3 +435,39 @@ def test_a_size_change_and_skewed_stamps_are_counted_on_their_camera(
     assert 'no frame of camera wrist within frame_slop_s (0.02 s)' in \
         camera['last_unpaired_reason'], camera
     assert int(diag['scored']) == 9 and int(diag['received']) == 12, diag
+
+
+def test_a_camera_dropping_a_frame_is_counted_on_that_camera(
+        two_camera_memory: Path, two_camera_scenes: Path, tmp_path: Path) -> None:
+    """The wrist's frame of one moment never comes: that moment's frame set is not made
+    (the fixed camera's frame counted without one, the wrist's gap in its stamps counted on
+    the wrist), every other moment is scored."""
+    demo = _demo(two_camera_memory, two_camera_scenes / 'demos')
+    domain = next_domain_id()
+    with Robot(domain, two_camera_memory) as robot, \
+            _monitor(domain, tmp_path, two_camera_memory, IMAGE_TOPICS,
+                     'heatmap.enabled:=false') as monitor:
+        _started(robot, monitor)
+        for i in range(14):
+            stamp = START_NS + i * PERIOD_NS
+            cameras = ('camera',) if i == 8 else ('camera', 'wrist')
+            robot.send(stamp, {c: demo['rgb'][c][i] for c in cameras}, demo['joints'][i])
+            if i == 8:  # decided once the wrist's next frame shows nothing nearer comes
+                time.sleep(0.3)  # a camera's period apart, as a camera sends
+                continue
+            assert wait_for(lambda: robot.count() == i + (0 if i > 8 else 1), 30), \
+                (i, robot.status, monitor.output())
+
+        def counted() -> bool:
+            return robot.diag('camera wrist').get('received') == '13' and \
+                robot.diag('camera camera').get('received') == '14'
+        assert wait_for(counted, 10), robot.status
+        with robot.lock:
+            stamps = [_stamp(m) for m in robot.scores]
+        camera, wrist = robot.diag('camera camera'), robot.diag('camera wrist')
+        assert monitor.stop() == 0, monitor.output()
+    assert stamps == [START_NS + i * PERIOD_NS for i in range(14) if i != 8]
+    assert (camera['unpaired'], camera['missing'], camera['lost_by_stamp']) == ('1', '0', '0')
+    assert (wrist['unpaired'], wrist['missing'], wrist['lost_by_stamp']) == ('0', '1', '1'), \
+        wrist
+    assert wrist['camera_period_s'] == '0.1000', wrist
