@@ -80,7 +80,7 @@ class Robot(RosPeer):
     the wrist's heatmap and the monitor's /diagnostics statuses (the monitor's, each
     camera's)."""
 
-    def __init__(self, domain: int, memory: Path) -> None:
+    def __init__(self, domain: int, memory: Path, compressed: tuple[str, ...] = ()) -> None:
         super().__init__(domain, 'robot')
         from diagnostic_msgs.msg import DiagnosticArray
         from fidel_msgs.msg import AnomalyScore, FailureEvent
@@ -106,7 +106,11 @@ class Robot(RosPeer):
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
         self.node.create_subscription(Image, '/fidel/wrist/heatmap',
                                       self._keep(self.heatmaps), 10)
-        self.images = {c: self.node.create_publisher(Image, t, 10) for c, t in CAMERAS.items()}
+        from sensor_msgs.msg import CompressedImage
+        self.compressed = compressed  # cameras sent as JPEG on <topic>/compressed
+        self.images = {c: self.node.create_publisher(CompressedImage, f'{t}/compressed', 10)
+                       if c in compressed else self.node.create_publisher(Image, t, 10)
+                       for c, t in CAMERAS.items()}
         self.joint_pub = self.node.create_publisher(JointState, '/joint_states', 10)
 
     def _keep(self, store: list) -> Any:
@@ -138,15 +142,18 @@ class Robot(RosPeer):
     def send(self, stamp_ns: int, images: dict[str, np.ndarray], joints: Any = None,
              stamps: dict[str, int] | None = None) -> None:
         """The joint state, then each camera's frame (``stamps``: a camera's own stamp)."""
-        from sensor_msgs.msg import Image, JointState
+        from sensor_msgs.msg import CompressedImage, Image, JointState
+        from fidel_ros.core.images import rgb_to_jpeg
         from fidel_ros.sim.toy import JOINT_NAMES
         if joints is not None:
             state = JointState(name=list(JOINT_NAMES), position=[float(v) for v in joints])
             state.header.stamp.sec, state.header.stamp.nanosec = divmod(stamp_ns, 10**9)
             self.joint_pub.publish(state)
         for camera, rgb in images.items():
-            msg = Image(encoding='rgb8', height=rgb.shape[0], width=rgb.shape[1],
-                        step=rgb.shape[1] * 3, data=rgb.tobytes())
+            msg: Any = CompressedImage(format='jpeg', data=rgb_to_jpeg(rgb, 95)) \
+                if camera in self.compressed else \
+                Image(encoding='rgb8', height=rgb.shape[0], width=rgb.shape[1],
+                      step=rgb.shape[1] * 3, data=rgb.tobytes())
             msg.header.frame_id = camera
             own = (stamps or {}).get(camera, stamp_ns)
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(own, 10**9)
@@ -441,13 +448,17 @@ def test_a_camera_dropping_a_frame_is_counted_on_that_camera(
         two_camera_memory: Path, two_camera_scenes: Path, tmp_path: Path) -> None:
     """The wrist's frame of one moment never comes: that moment's frame set is not made
     (the fixed camera's frame counted without one, the wrist's gap in its stamps counted on
-    the wrist), every other moment is scored."""
+    the wrist), every other moment is scored. The wrist is compressed here, the fixed camera
+    raw: each camera's transport is its own."""
     demo = _demo(two_camera_memory, two_camera_scenes / 'demos')
     domain = next_domain_id()
-    with Robot(domain, two_camera_memory) as robot, \
-            _monitor(domain, tmp_path, two_camera_memory, IMAGE_TOPICS,
+    with Robot(domain, two_camera_memory, compressed=('wrist',)) as robot, \
+            _monitor(domain, tmp_path, two_camera_memory,
+                     'image_topics:=/camera/image_raw,/wrist/image_raw/compressed',
                      'heatmap.enabled:=false') as monitor:
         _started(robot, monitor)
+        assert robot.diag('camera wrist')['input_topic'] == '/wrist/image_raw/compressed'
+        assert robot.diag('camera camera')['input_topic'] == '/camera/image_raw'
         for i in range(14):
             stamp = START_NS + i * PERIOD_NS
             cameras = ('camera',) if i == 8 else ('camera', 'wrist')
