@@ -7,6 +7,10 @@ Two studies:
   trajectory by an exact per-step nearest distance. Each trial draws fresh calibration and
   held-out episodes (a split into E_A and E_B, or cross-fitted), so the held-out
   false-alarm rate estimates the guarantee's left-hand side.
+- ``cameras_coverage_study`` (several cameras, docs/method.md step 14): each camera of a
+  nominal episode has its own independent noise around per-step levels, the robot's joint
+  deviation is shared; the robot's one band (``calibrate_cameras_cross_fitted``) against one
+  monitor per camera with its own band (either alarms), with 1, 2 and 3 cameras.
 - ``memory_coverage_study`` (the whole build): each trial draws N synthetic demonstrations
   (features, joint states, stamps), builds and cross-fits a memory exactly as
   build-memory does (``fidel_ros.core.memory.crossfit.cross_fit``: fold memories, the
@@ -15,7 +19,7 @@ Two studies:
   which the calibration statistics never came from, keeps the false-alarm rate at alpha,
   and how often one calibration draw's rate exceeds alpha, with and without ``delta``.
 
-Run: python -m benchmarks.coverage [--trials N] [--seed S] [--memory]
+Run: python -m benchmarks.coverage [--trials N] [--seed S] [--memory | --cameras 1 2 3]
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ import numpy as np
 import torch
 
 from fidel_ros.core.choices import THRESHOLD_RULES
-from fidel_ros.core.detection.calibration import calibrate, calibrate_cross_fitted
+from fidel_ros.core.detection.calibration import (calibrate, calibrate_cameras_cross_fitted,
+                                                  calibrate_cross_fitted)
+from fidel_ros.core.detection.conformal import EpisodeScores
 from fidel_ros.core.detection.scoring import scorer_for
 from fidel_ros.sim.scores import Deviation, make_task, sample_demonstration, sample_episode
 from fidel_ros.core.memory.crossfit import cross_fit, EncodedEpisode
@@ -84,6 +90,70 @@ def coverage_study(alphas: Sequence[float] = (0.05, 0.1, 0.2),
     return rows
 
 
+def camera_episode(rng: np.random.Generator, cameras: Sequence[str], steps: int = 12,
+                   frames: int = 30, patches: int = 16, name: str = '',
+                   shift: float = 0.0) -> dict[str, EpisodeScores]:
+    """One synthetic nominal episode seen by each camera: the aligned steps and the joint
+    deviation (RMS of 7 standard normals) the robot's, each camera's visual, patch and place
+    deviations of its own noise around per-step levels; ``shift`` raises the first camera's
+    visual deviation (a failure only it sees)."""
+    memory_step = np.minimum(np.arange(frames) * steps // frames, steps - 1)
+    joints = np.sqrt(np.mean(rng.normal(size=(frames, 7)) ** 2, axis=1))
+    level = 1.0 + 0.3 * np.sin(memory_step / 3.0)
+    out = {}
+    for i, camera in enumerate(cameras):
+        scores = level + 0.1 * rng.standard_normal(frames) + (shift if i == 0 else 0.0)
+        heatmaps = (1.0 + 0.2 * rng.standard_normal((frames, patches))).astype(np.float32)
+        place = 2.0 + 0.2 * rng.standard_normal(frames)
+        out[camera] = EpisodeScores(scores, memory_step, heatmaps, name, joint_scores=joints,
+                                    regress=np.zeros(frames), place_scores=place)
+    return out
+
+
+def cameras_coverage_study(alpha: float = 0.1, cameras: Sequence[int] = (1, 2, 3),
+                           n_trials: int = 100, seed: int = 0, n_demos: int = 30,
+                           n_test: int = 30, folds: int = 10, steps: int = 12) -> list[dict]:
+    """Per number of cameras: held-out nominal episodes with any cp_fused alarm under the
+    robot's one band, and under one band per camera (a monitor per camera, either alarms).
+
+    Returns rows with cameras, false_alarm_rate and its stderr (the robot's), per_camera_rate
+    and its stderr, n_trials, n_demos, n_test."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for count in cameras:
+        names = [f'camera{i}' for i in range(count)]
+        robot_rates, either_rates = np.zeros(n_trials), np.zeros(n_trials)
+        for trial in range(n_trials):
+            demos = [camera_episode(rng, names, steps) for _ in range(n_demos)]
+            robot = calibrate_cameras_cross_fitted(demos, [i % folds for i in range(n_demos)],
+                                                   steps, alpha)
+            tests = [camera_episode(rng, names, steps) for _ in range(n_test)]
+            robot_rates[trial] = np.mean([robot.decide_episode(e).alarm('cp_fused')
+                                          for e in tests])
+            either_rates[trial] = np.mean([
+                any(robot.camera(n).decide_episode(e[n]).alarm('cp_fused') for n in names)
+                for e in tests])
+        stderr = np.sqrt(n_trials) if n_trials > 1 else float('nan')
+        rows.append({'alpha': alpha, 'cameras': count,
+                     'false_alarm_rate': float(robot_rates.mean()),
+                     'false_alarm_stderr': float(robot_rates.std(ddof=1) / stderr),
+                     'per_camera_rate': float(either_rates.mean()),
+                     'per_camera_stderr': float(either_rates.std(ddof=1) / stderr),
+                     'n_trials': n_trials, 'n_demos': n_demos, 'n_test': n_test})
+    return rows
+
+
+def format_cameras_table(rows: list[dict]) -> str:
+    """Markdown table of cameras_coverage_study rows."""
+    lines = ['| alpha | cameras | false alarms, one band for the robot | ± s.e. | '
+             'a monitor per camera, either alarms | ± s.e. |', '|---|---|---|---|---|---|']
+    for row in rows:
+        lines.append(f"| {row['alpha']:g} | {row['cameras']} | {row['false_alarm_rate']:.3f} | "
+                     f"{row['false_alarm_stderr']:.3f} | {row['per_camera_rate']:.3f} | "
+                     f"{row['per_camera_stderr']:.3f} |")
+    return '\n'.join(lines)
+
+
 def _encoded(task, rng, name: str, deviation: Deviation | None = None) -> EncodedEpisode:
     features, joints, stamps = sample_demonstration(task, rng, deviation=deviation)
     return EncodedEpisode(name, torch.from_numpy(features), joints, stamps)
@@ -119,8 +189,7 @@ def memory_coverage_study(alpha: float = 0.1, deltas: Sequence[float | None] = (
             thresholds, _ = fitted.calibrate(alpha, delta=delta)
             alarms = []
             for frames in scored:
-                flags = [thresholds.decide(f.score, f.memory_step, f.heatmap, f.joint_score,
-                                           f.regress).cp_fused for f in frames]
+                flags = [thresholds.decide(f).cp_fused for f in frames]
                 alarms.append(any(flags))
             rates[delta][trial] = np.mean(alarms[:n_test])
             detected[delta][trial] = np.mean(alarms[n_test:])
@@ -169,7 +238,18 @@ def main(argv: Sequence[str] | None = None) -> None:
                              '(default 0: a split)')
     parser.add_argument('--memory', action='store_true',
                         help='the memory-level study: build and cross-fit memories')
+    parser.add_argument('--cameras', type=int, nargs='+', default=None, metavar='N',
+                        help='the several-camera study with N cameras each (e.g. 1 2 3): '
+                             'one band for the robot against a band per camera')
     args = parser.parse_args(argv)
+    if args.cameras:
+        rows = cameras_coverage_study(alpha=args.alphas[0], cameras=args.cameras,
+                                      n_trials=args.trials, seed=args.seed)
+        first = rows[0]
+        print(f"{first['n_trials']} trials, {first['n_demos']} demonstrations cross-fitted, "
+              f"{first['n_test']} held-out nominal episodes per trial")
+        print(format_cameras_table(rows))
+        return
     if args.memory:
         rows = memory_coverage_study(alpha=args.alphas[0], n_trials=args.trials,
                                      seed=args.seed)

@@ -39,3 +39,18 @@ def test_format_table_lists_every_row(study):
     table = format_table(list(study.values()))
     assert table.count('\n') == len(study) + 1
     assert '| 0.2 | cp_space |' in table
+
+
+def test_one_band_for_the_robot_over_several_cameras():
+    """The robot's one band against a monitor per camera (either alarms), with independent
+    noise per camera: one camera is one camera either way; with three, the monitors per
+    camera alarm far more often, the robot's band within the cross-fitted bound (2 alpha at
+    worst: docs/guarantee.md)."""
+    from benchmarks.coverage import cameras_coverage_study, format_cameras_table
+    rows = {r['cameras']: r for r in cameras_coverage_study(0.1, (1, 3), n_trials=20, seed=2)}
+    one, three = rows[1], rows[3]
+    assert one['false_alarm_rate'] == one['per_camera_rate']
+    assert one['false_alarm_rate'] <= 0.1 + 3 * one['false_alarm_stderr']
+    assert three['false_alarm_rate'] <= 0.2
+    assert three['per_camera_rate'] > three['false_alarm_rate'] + 0.05
+    assert format_cameras_table(list(rows.values())).count('\n') == 3
