@@ -144,6 +144,25 @@ def test_replay_with_two_topics_decides_as_the_pipeline_fed_the_same_frame_sets(
     assert height == Image.open(curve).size[1] + 2 * 300
 
 
+def test_two_cameras_replay_alike_in_processes_and_on_video(scenes: Path,
+                                                            memory_path: Path, tmp_path):
+    """--jobs 2 gives a serial run's rows; --video shows the cameras side by side."""
+    from fidel_ros.io.results import read_results
+    episodes = [str(p) for p in sorted((scenes / 'tests').iterdir())[:2]]
+    serial, parallel = tmp_path / 'serial', tmp_path / 'parallel'
+    assert main(['replay', *episodes, '--memory', str(memory_path), '-o', str(serial),
+                 '--quiet', '--device', 'cpu', '--video']) == 0
+    assert main(['replay', *episodes, '--memory', str(memory_path), '-o', str(parallel),
+                 '--quiet', '--device', 'cpu', '--jobs', '2']) == 0
+    one, two = read_results(serial / 'scores.csv'), read_results(parallel / 'scores.csv')
+    for column in ('score', 'threshold', 'anomaly', 'wrist/transport_cost', 'channel'):
+        np.testing.assert_array_equal(one[column], two[column])
+    import av
+    with av.open(str(serial / Path(episodes[0]).name / 'heatmap.mp4')) as container:
+        stream = container.streams.video[0]
+        assert stream.width == 2 * stream.height  # the two 48x48 views side by side
+
+
 def test_the_vlm_request_shows_every_camera_labelled(memory_path: Path, scenes: Path):
     pipeline = OnlinePipeline.from_memory_file(str(memory_path), device='cpu')
     path = DecisionPath(pipeline)
