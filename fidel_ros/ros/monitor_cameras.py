@@ -1,12 +1,9 @@
 """The monitor's cameras: which topics it subscribes, and, with several, how their frames
 become frame sets. No ROS here (the node resolves and subscribes the topics).
 
-``image_inputs`` reads the ``image_topics`` and ``image_transport`` settings: one camera on
-``image`` by default (remapped, exactly as a monitor of one camera always did), or one topic
-per camera, each ``TOPIC`` or ``NAME=TOPIC`` (named from the topic by
-fidel_ros.core.cameras, /wrist/image_raw -> wrist), a topic ending in ``/compressed``
-subscribed as sensor_msgs/CompressedImage. ``match_cameras`` puts them in the memory's
-camera order, or refuses names that are not the memory's, naming both.
+``match_cameras`` puts the camera inputs the settings name
+(fidel_ros.ros.monitor_settings.image_inputs) in the memory's camera order, or refuses
+names that are not the memory's, naming both.
 
 ``CameraFrames`` is where several cameras' frames meet: each camera's subscription hands it
 its frames (``receive``), counted by that camera's own FrameAccounting (received, lost,
@@ -26,76 +23,15 @@ import threading
 import time
 from typing import Any
 
-from fidel_ros.core.cameras import camera_name, CameraNameError, check_camera_name
-from fidel_ros.ros.monitor_settings import MonitorSetupError
+from fidel_ros.ros.monitor_settings import DEFAULT_IMAGE, describe_inputs, ImageInput, \
+    MonitorSetupError
 from fidel_ros.runtime.frame_sets import CameraCounts, FrameSet, FrameSetPairing
 from fidel_ros.runtime.frames import FrameAccounting, Received
-from fidel_ros.runtime.settings import MonitorSettings
 
-# The default camera input (one camera, remapped), as a monitor of one camera subscribes it.
-DEFAULT_IMAGE = 'image'
 # An anchor frame waiting this long (seconds, monotonic clock) for another camera's frame is
 # decided with what has come (a silent camera's frames counted as missing), at least; with
 # a larger frame_slop_s, three times the slop.
 STALE_ANCHOR_S = 0.25
-_COMPRESSED = '/compressed'
-
-
-@dataclass(frozen=True)
-class ImageInput:
-    """One camera subscription: the camera's ``name`` ('' for the default, unnamed camera),
-    its base ``topic`` as given (relative names resolve in the node's namespace) and whether
-    it is subscribed ``compressed`` (sensor_msgs/CompressedImage on ``topic``/compressed)."""
-
-    name: str
-    topic: str
-    compressed: bool
-
-
-def image_inputs(settings: MonitorSettings) -> list[ImageInput]:
-    """The camera subscriptions the settings ask for, in the order given;
-    MonitorSetupError for a malformed list (a bad name, a camera or topic given twice)."""
-    compressed = settings.image_transport == 'compressed'
-    text = settings.image_topics.strip()
-    if not text:
-        return [ImageInput('', DEFAULT_IMAGE, compressed)]
-    items = [item.strip() for item in text.split(',')]
-    if any(not item for item in items):
-        raise MonitorSetupError(
-            f'image_topics {settings.image_topics!r} has an empty entry: give the topics '
-            'comma-separated, e.g. fixed=/camera/image_raw,wrist=/wrist/image_raw')
-    sources: dict[str, str] = {}
-    for item in items:
-        name, sep, topic = (part.strip() for part in item.partition('='))
-        if not sep:
-            name, topic = camera_name(item), item
-        try:
-            check_camera_name(name)
-        except CameraNameError as exc:
-            raise MonitorSetupError(f'image_topics: {exc}') from None
-        if topic in sources.values():
-            raise MonitorSetupError(f'image_topics: {topic} is given twice')
-        if name in sources:
-            raise MonitorSetupError(
-                f"image_topics: two cameras are named {name!r} ({sources[name]} and {topic}); "
-                f'name each as the memory does, e.g. image_topics:=fixed={sources[name]},'
-                f'wrist={topic}')
-        sources[name] = topic
-    inputs = []
-    for name, topic in sources.items():
-        base, own = topic.rstrip('/'), compressed
-        if base.endswith(_COMPRESSED):
-            base, own = base[:-len(_COMPRESSED)], True
-        if not base:
-            raise MonitorSetupError(f'image_topics: {topic!r} names no topic')
-        inputs.append(ImageInput(name, base, own))
-    return inputs
-
-
-def describe_inputs(inputs: Sequence[ImageInput]) -> str:
-    """``name=topic`` of each input, for a message."""
-    return ', '.join(f'{i.name}={i.topic}{_COMPRESSED if i.compressed else ""}'
-                     if i.name else f'{i.topic} (image)' for i in inputs)
 
 
 def match_cameras(inputs: Sequence[ImageInput], cameras: Sequence[str],

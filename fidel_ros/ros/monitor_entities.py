@@ -21,8 +21,7 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
-from fidel_ros.ros.monitor_cameras import ImageInput
-from fidel_ros.ros.monitor_settings import compressed_topic
+from fidel_ros.ros.monitor_settings import compressed_topic, ImageInput
 from fidel_ros.runtime.settings import MonitorSettings
 
 # History depth of the joint state subscription: joint states are small and may come at

@@ -21,13 +21,13 @@ from std_msgs.msg import Bool
 from fidel_ros.io.stamps import message_time
 from fidel_ros.io.storage import live_input_notes, memory_frame_kind
 from fidel_ros.ros import conversions as conv
-from fidel_ros.ros.monitor_cameras import CameraFrames, image_inputs, ImageInput, match_cameras
+from fidel_ros.ros.monitor_cameras import CameraFrames, match_cameras
 from fidel_ros.ros.monitor_diagnostics import (camera_status, Counters, diagnostic_level,
                                                diagnostic_values, with_cameras)
 from fidel_ros.ros.monitor_entities import (Callbacks, create_entities, destroy_entities,
                                             Entities, JOINT_GRACE_S)
 from fidel_ros.ros.monitor_settings import (changed_settings, check_files, check_settings,
-                                            MonitorSetupError)
+                                            image_inputs, ImageInput, MonitorSetupError)
 from fidel_ros.ros.monitor_threads import Heartbeat, ScoringThread
 from fidel_ros.ros.parameters import declare_parameters, MONITOR_PARAMETERS
 from fidel_ros.runtime.frames import FrameAccounting

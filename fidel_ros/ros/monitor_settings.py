@@ -1,12 +1,18 @@
 """The monitor's settings checks: everything that can be checked without loading anything,
-the files the settings name, and a change of the runtime parameters."""
+the files the settings name, and a change of the runtime parameters; and the camera topics
+the settings name (``image_inputs``: one camera on ``image`` by default, remapped, or one
+topic per camera of ``image_topics``, each ``TOPIC`` or ``NAME=TOPIC``, named from the
+topic by fidel_ros.core.cameras, /wrist/image_raw -> wrist; a topic ending in
+``/compressed`` subscribed as sensor_msgs/CompressedImage)."""
 
 from __future__ import annotations
 
-from dataclasses import replace
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from fidel_ros.core.cameras import camera_name, CameraNameError, check_camera_name
 from fidel_ros.core.device import check_device_name, DeviceError
 from fidel_ros.runtime.settings import MonitorSettings, SETTING, SETTINGS, SettingError
 from fidel_ros.errors import RosError
@@ -35,6 +41,7 @@ def check_settings(settings: MonitorSettings) -> None:
             '`fidel build-memory`, e.g. --ros-args -p memory:=/path/to/memory')
     for setting in SETTINGS:
         check_value(setting.name, getattr(settings, setting.field))
+    image_inputs(settings)
     try:
         check_device_name(settings.device)
         check_policy(settings.vlm_timeout, settings.vlm_on_error)
@@ -73,3 +80,65 @@ def check_files(settings: MonitorSettings) -> None:
 def compressed_topic(resolved_image: str) -> str:
     """image_transport's name for the compressed stream of ``resolved_image``."""
     return resolved_image.rstrip('/') + '/compressed'
+
+
+# The default camera input (one camera, remapped), as a monitor of one camera subscribes it.
+DEFAULT_IMAGE = 'image'
+_COMPRESSED = '/compressed'
+
+
+@dataclass(frozen=True)
+class ImageInput:
+    """One camera subscription: the camera's ``name`` ('' for the default, unnamed camera),
+    its base ``topic`` as given (relative names resolve in the node's namespace) and whether
+    it is subscribed ``compressed`` (sensor_msgs/CompressedImage on ``topic``/compressed)."""
+
+    name: str
+    topic: str
+    compressed: bool
+
+
+def image_inputs(settings: MonitorSettings) -> list[ImageInput]:
+    """The camera subscriptions the settings ask for, in the order given;
+    MonitorSetupError for a malformed list (a bad name, a camera or topic given twice)."""
+    compressed = settings.image_transport == 'compressed'
+    text = settings.image_topics.strip()
+    if not text:
+        return [ImageInput('', DEFAULT_IMAGE, compressed)]
+    items = [item.strip() for item in text.split(',')]
+    if any(not item for item in items):
+        raise MonitorSetupError(
+            f'image_topics {settings.image_topics!r} has an empty entry: give the topics '
+            'comma-separated, e.g. fixed=/camera/image_raw,wrist=/wrist/image_raw')
+    sources: dict[str, str] = {}
+    for item in items:
+        name, sep, topic = (part.strip() for part in item.partition('='))
+        if not sep:
+            name, topic = camera_name(item), item
+        try:
+            check_camera_name(name)
+        except CameraNameError as exc:
+            raise MonitorSetupError(f'image_topics: {exc}') from None
+        if topic in sources.values():
+            raise MonitorSetupError(f'image_topics: {topic} is given twice')
+        if name in sources:
+            raise MonitorSetupError(
+                f"image_topics: two cameras are named {name!r} ({sources[name]} and {topic}); "
+                f'name each as the memory does, e.g. image_topics:=fixed={sources[name]},'
+                f'wrist={topic}')
+        sources[name] = topic
+    inputs = []
+    for name, topic in sources.items():
+        base, own = topic.rstrip('/'), compressed
+        if base.endswith(_COMPRESSED):
+            base, own = base[:-len(_COMPRESSED)], True
+        if not base:
+            raise MonitorSetupError(f'image_topics: {topic!r} names no topic')
+        inputs.append(ImageInput(name, base, own))
+    return inputs
+
+
+def describe_inputs(inputs: Sequence[ImageInput]) -> str:
+    """``name=topic`` of each input, for a message."""
+    return ', '.join(f'{i.name}={i.topic}{_COMPRESSED if i.compressed else ""}'
+                     if i.name else f'{i.topic} (image)' for i in inputs)

@@ -11,9 +11,8 @@ import time
 
 import pytest
 
-from fidel_ros.ros.monitor_cameras import (CameraFrames, image_inputs, ImageInput, LivePairing,
-                                           match_cameras)
-from fidel_ros.ros.monitor_settings import MonitorSetupError
+from fidel_ros.ros.monitor_cameras import CameraFrames, LivePairing, match_cameras
+from fidel_ros.ros.monitor_settings import image_inputs, ImageInput, MonitorSetupError
 from fidel_ros.runtime.frame_sets import FrameSetPairing, paired_frame_sets
 from fidel_ros.runtime.frames import Received
 from fidel_ros.runtime.settings import MonitorSettings
@@ -172,3 +171,11 @@ def test_a_camera_stamped_back_starts_the_pairing_again() -> None:
     frames.receive('camera', 'c', 0, 10**9)
     frames.receive('wrist', 'w', 0, 10**9)
     assert frames.sets.mailbox.received == 3
+
+
+def test_a_malformed_camera_list_is_a_bad_setting() -> None:
+    """Refused with the other settings, before anything loads (the monitor exits 2)."""
+    from fidel_ros.ros.monitor_settings import check_settings
+    check_settings(_settings(image_topics='/camera/image_raw,/wrist/image_raw'))
+    with pytest.raises(MonitorSetupError, match='/wrist/image_raw is given twice'):
+        check_settings(_settings(image_topics='/wrist/image_raw,hand=/wrist/image_raw'))

@@ -17,8 +17,8 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from ros_helpers import (NodeProcess, RosPeer, next_domain_id, wait_for,  # noqa: E402
-                         with_anomaly)
+from ros_helpers import (NodeProcess, RosPeer, next_domain_id, run_module,  # noqa: E402
+                         wait_for, with_anomaly)
 
 pytestmark = pytest.mark.ros
 PERIOD_NS = 100_000_000  # 10 Hz
@@ -185,6 +185,15 @@ def _monitor(domain: int, tmp_path: Path, memory: Path, *params: str) -> NodePro
 def _started(robot: Robot, monitor: NodeProcess) -> None:
     assert monitor.wait_output('monitoring', 120), monitor.output()
     assert wait_for(robot.matched, 30), (robot.status, monitor.output())
+
+
+def test_a_malformed_camera_list_exits_before_anything_loads(tmp_path: Path) -> None:
+    out = run_module('fidel_ros.ros.monitor', [
+        '--ros-args', '-p', f'memory:={tmp_path / "m.safetensors"}', '-p',
+        'image_topics:=/camera/image_raw,,/wrist/image_raw'], next_domain_id())
+    assert out.returncode == 2, out.stderr
+    assert "monitor: cannot start: image_topics '/camera/image_raw,,/wrist/image_raw' has an " \
+        'empty entry' in out.stderr and 'Traceback' not in out.stderr, out.stderr
 
 
 def test_a_memory_of_two_cameras_refuses_one_topic_naming_both(
