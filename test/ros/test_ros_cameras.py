@@ -491,3 +491,51 @@ def test_a_camera_dropping_a_frame_is_counted_on_that_camera(
     assert (wrist['unpaired'], wrist['missing'], wrist['lost_by_stamp']) == ('0', '1', '1'), \
         wrist
     assert wrist['camera_period_s'] == '0.1000', wrist
+
+
+def test_the_managed_monitor_makes_and_destroys_every_cameras_entities(
+        two_camera_memory: Path, two_camera_scenes: Path, tmp_path: Path) -> None:
+    """`monitor --lifecycle` with two cameras: configure subscribes both and makes both
+    heatmaps, cleanup destroys them all, a configure again makes them afresh, and frame sets
+    are scored after each activation."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    demo = _demo(two_camera_memory, two_camera_scenes / 'demos')
+    domain = next_domain_id()
+    args = ['--lifecycle', '--ros-args', '-p', f'memory:={two_camera_memory}', '-p',
+            'device:=cpu', '-p', IMAGE_TOPICS]
+
+    def transition(robot: Robot, kind: int) -> bool:
+        client = robot.node.create_client(ChangeState, '/fidel/change_state')
+        assert client.wait_for_service(timeout_sec=60)
+        future = client.call_async(ChangeState.Request(transition=Transition(id=kind)))
+        assert wait_for(future.done, 120)
+        robot.node.destroy_client(client)
+        return bool(future.result().success)
+
+    def subscribed() -> list[int]:
+        return [robot.images[c].get_subscription_count() for c in CAMERAS]
+
+    with Robot(domain, two_camera_memory) as robot, \
+            NodeProcess('fidel_ros.ros.monitor', args, domain, tmp_path) as node:
+        for round_ in range(2):
+            assert transition(robot, Transition.TRANSITION_CONFIGURE), node.output()
+            assert wait_for(lambda: subscribed() == [1, 1], 20), subscribed()
+            assert [robot.node.count_publishers(f'/fidel/{c}/heatmap') for c in CAMERAS] == \
+                [1, 1]
+            assert transition(robot, Transition.TRANSITION_ACTIVATE), node.output()
+            assert wait_for(lambda: robot.node.count_publishers('/fidel/score') == 1 and
+                            robot.images['wrist'].get_subscription_count() == 1, 20)
+            time.sleep(0.5)  # the score subscription matched on both sides
+            stamp = START_NS + round_ * PERIOD_NS
+            robot.send(stamp, {c: demo['rgb'][c][round_] for c in CAMERAS},
+                       demo['joints'][round_])
+            assert wait_for(lambda: robot.count() == round_ + 1, 30), node.output()
+            assert _stamp(robot.scores[-1]) == stamp
+            assert transition(robot, Transition.TRANSITION_DEACTIVATE)
+            assert transition(robot, Transition.TRANSITION_CLEANUP)
+            assert wait_for(lambda: subscribed() == [0, 0], 20), subscribed()
+            assert wait_for(lambda: robot.node.count_publishers('/fidel/wrist/heatmap') == 0,
+                            20)
+        assert node.stop(timeout=10) == 0, node.output()
+        assert 'Traceback' not in node.output(), node.output()
