@@ -7,10 +7,6 @@ Two studies:
   trajectory by an exact per-step nearest distance. Each trial draws fresh calibration and
   held-out episodes (a split into E_A and E_B, or cross-fitted), so the held-out
   false-alarm rate estimates the guarantee's left-hand side.
-- ``cameras_coverage_study`` (several cameras, docs/method.md step 14): each camera of a
-  nominal episode has its own independent noise around per-step levels, the robot's joint
-  deviation is shared; the robot's one band (``calibrate_cameras_cross_fitted``) against one
-  monitor per camera with its own band (either alarms), with 1, 2 and 3 cameras.
 - ``memory_coverage_study`` (the whole build): each trial draws N synthetic demonstrations
   (features, joint states, stamps), builds and cross-fits a memory exactly as
   build-memory does (``fidel_ros.core.memory.crossfit.cross_fit``: fold memories, the
@@ -19,12 +15,21 @@ Two studies:
   which the calibration statistics never came from, keeps the false-alarm rate at alpha,
   and how often one calibration draw's rate exceeds alpha, with and without ``delta``.
 
+- ``camera_coverage_study`` (several cameras, one band): each episode is seen by 1, 2 or 3
+  cameras, each its own view of one motion (fidel_ros.sim.scores.sample_camera_episode),
+  calibrated cross-fitted as build-memory does for several cameras
+  (``calibrate_cameras_cross_fitted``: every camera's channels in one fused statistic, one
+  band for the robot) and, beside it, one monitor per camera with its own band, the robot
+  stopped when any of them alarms. The fused rule should keep alpha per nominal episode for
+  the robot; the monitors side by side add up their false alarms.
+
 Run: python -m benchmarks.coverage [--trials N] [--seed S] [--memory | --cameras 1 2 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Sequence
 
 import numpy as np
@@ -34,9 +39,9 @@ import torch
 from fidel_ros.core.choices import THRESHOLD_RULES
 from fidel_ros.core.detection.calibration import (calibrate, calibrate_cameras_cross_fitted,
                                                   calibrate_cross_fitted)
-from fidel_ros.core.detection.conformal import EpisodeScores
 from fidel_ros.core.detection.scoring import scorer_for
-from fidel_ros.sim.scores import Deviation, make_task, sample_demonstration, sample_episode
+from fidel_ros.sim.scores import (camera_tasks, Deviation, make_task, sample_camera_episode,
+                                  sample_demonstration, sample_episode)
 from fidel_ros.core.memory.crossfit import cross_fit, EncodedEpisode
 
 
@@ -88,70 +93,6 @@ def coverage_study(alphas: Sequence[float] = (0.05, 0.1, 0.2),
                 'n_test': n_test,
             })
     return rows
-
-
-def camera_episode(rng: np.random.Generator, cameras: Sequence[str], steps: int = 12,
-                   frames: int = 30, patches: int = 16, name: str = '',
-                   shift: float = 0.0) -> dict[str, EpisodeScores]:
-    """One synthetic nominal episode seen by each camera: the aligned steps and the joint
-    deviation (RMS of 7 standard normals) the robot's, each camera's visual, patch and place
-    deviations of its own noise around per-step levels; ``shift`` raises the first camera's
-    visual deviation (a failure only it sees)."""
-    memory_step = np.minimum(np.arange(frames) * steps // frames, steps - 1)
-    joints = np.sqrt(np.mean(rng.normal(size=(frames, 7)) ** 2, axis=1))
-    level = 1.0 + 0.3 * np.sin(memory_step / 3.0)
-    out = {}
-    for i, camera in enumerate(cameras):
-        scores = level + 0.1 * rng.standard_normal(frames) + (shift if i == 0 else 0.0)
-        heatmaps = (1.0 + 0.2 * rng.standard_normal((frames, patches))).astype(np.float32)
-        place = 2.0 + 0.2 * rng.standard_normal(frames)
-        out[camera] = EpisodeScores(scores, memory_step, heatmaps, name, joint_scores=joints,
-                                    regress=np.zeros(frames), place_scores=place)
-    return out
-
-
-def cameras_coverage_study(alpha: float = 0.1, cameras: Sequence[int] = (1, 2, 3),
-                           n_trials: int = 100, seed: int = 0, n_demos: int = 30,
-                           n_test: int = 30, folds: int = 10, steps: int = 12) -> list[dict]:
-    """Per number of cameras: held-out nominal episodes with any cp_fused alarm under the
-    robot's one band, and under one band per camera (a monitor per camera, either alarms).
-
-    Returns rows with cameras, false_alarm_rate and its stderr (the robot's), per_camera_rate
-    and its stderr, n_trials, n_demos, n_test."""
-    rng = np.random.default_rng(seed)
-    rows = []
-    for count in cameras:
-        names = [f'camera{i}' for i in range(count)]
-        robot_rates, either_rates = np.zeros(n_trials), np.zeros(n_trials)
-        for trial in range(n_trials):
-            demos = [camera_episode(rng, names, steps) for _ in range(n_demos)]
-            robot = calibrate_cameras_cross_fitted(demos, [i % folds for i in range(n_demos)],
-                                                   steps, alpha)
-            tests = [camera_episode(rng, names, steps) for _ in range(n_test)]
-            robot_rates[trial] = np.mean([robot.decide_episode(e).alarm('cp_fused')
-                                          for e in tests])
-            either_rates[trial] = np.mean([
-                any(robot.camera(n).decide_episode(e[n]).alarm('cp_fused') for n in names)
-                for e in tests])
-        stderr = np.sqrt(n_trials) if n_trials > 1 else float('nan')
-        rows.append({'alpha': alpha, 'cameras': count,
-                     'false_alarm_rate': float(robot_rates.mean()),
-                     'false_alarm_stderr': float(robot_rates.std(ddof=1) / stderr),
-                     'per_camera_rate': float(either_rates.mean()),
-                     'per_camera_stderr': float(either_rates.std(ddof=1) / stderr),
-                     'n_trials': n_trials, 'n_demos': n_demos, 'n_test': n_test})
-    return rows
-
-
-def format_cameras_table(rows: list[dict]) -> str:
-    """Markdown table of cameras_coverage_study rows."""
-    lines = ['| alpha | cameras | false alarms, one band for the robot | ± s.e. | '
-             'a monitor per camera, either alarms | ± s.e. |', '|---|---|---|---|---|---|']
-    for row in rows:
-        lines.append(f"| {row['alpha']:g} | {row['cameras']} | {row['false_alarm_rate']:.3f} | "
-                     f"{row['false_alarm_stderr']:.3f} | {row['per_camera_rate']:.3f} | "
-                     f"{row['per_camera_stderr']:.3f} |")
-    return '\n'.join(lines)
 
 
 def _encoded(task, rng, name: str, deviation: Deviation | None = None) -> EncodedEpisode:
@@ -217,6 +158,90 @@ def format_memory_table(rows: list[dict]) -> str:
     return '\n'.join(lines)
 
 
+def camera_coverage_study(cameras: Sequence[int] = (1, 2, 3), alpha: float = 0.1,
+                          n_trials: int = 100, seed: int = 0, n_calib: int = 40,
+                          folds: int = 10, n_test: int = 20,
+                          deviation: Deviation = Deviation((7, 8), 1.5)) -> list[dict]:
+    """Per number of cameras: held-out nominal episodes with any alarm of the fused rule
+    (one band for the robot) and of one monitor per camera side by side (any alarms), and
+    the share of episodes deviated in one camera's view (drawn at random) each flags.
+
+    The third way: one monitor per camera at alpha / N each (the union bound's one
+    guarantee). Returns rows with cameras, alpha, {fused,separate,bonferroni}_false_alarm_rate
+    and _stderr (over trials), {fused,separate,bonferroni}_detection_rate, n_trials, n_calib,
+    n_test.
+    """
+    rows = []
+    for n_cameras in cameras:
+        tasks = camera_tasks(seed, n_cameras)
+        names = list(tasks)
+        steps = next(iter(tasks.values())).steps
+        rng = np.random.default_rng(seed + 7 * n_cameras)
+        fold_of = [i % folds for i in range(n_calib)]
+        rates = {key: np.zeros(n_trials) for key in (
+            'fused', 'separate', 'bonferroni', 'fused_detect', 'separate_detect',
+            'bonferroni_detect')}
+        for trial in range(n_trials):
+            calib = [sample_camera_episode(tasks, rng) for _ in range(n_calib)]
+            nominal = [sample_camera_episode(tasks, rng) for _ in range(n_test)]
+            deviated = [sample_camera_episode(tasks, rng, deviation=deviation,
+                                              deviated=names[int(rng.integers(n_cameras))])
+                        for _ in range(n_test)]
+            robot = calibrate_cameras_cross_fitted(calib, fold_of, steps, alpha)
+            alone = {c: calibrate_cross_fitted([e[c] for e in calib], fold_of, steps, alpha)
+                     for c in names}
+            # The union bound's way to one guarantee: each camera's monitor at alpha / N.
+            shared = {c: calibrate_cross_fitted([e[c] for e in calib], fold_of, steps,
+                                                alpha / n_cameras) for c in names}
+
+            def fused(episode: dict) -> bool:
+                return bool(robot.decide_episode(episode).alarm('cp_fused'))
+
+            def either(monitors: dict, episode: dict) -> bool:
+                return any(monitors[c].decide_episode(episode[c]).alarm('cp_fused')
+                           for c in names)
+
+            rates['fused'][trial] = np.mean([fused(e) for e in nominal])
+            rates['separate'][trial] = np.mean([either(alone, e) for e in nominal])
+            rates['bonferroni'][trial] = np.mean([either(shared, e) for e in nominal])
+            rates['fused_detect'][trial] = np.mean([fused(e) for e in deviated])
+            rates['separate_detect'][trial] = np.mean([either(alone, e) for e in deviated])
+            rates['bonferroni_detect'][trial] = np.mean([either(shared, e) for e in deviated])
+
+        def stderr(values: np.ndarray) -> float:
+            return float(values.std(ddof=1) / np.sqrt(n_trials)) if n_trials > 1 else math.nan
+
+        rows.append({
+            'cameras': n_cameras, 'alpha': alpha,
+            'fused_false_alarm_rate': float(rates['fused'].mean()),
+            'fused_false_alarm_stderr': stderr(rates['fused']),
+            'separate_false_alarm_rate': float(rates['separate'].mean()),
+            'separate_false_alarm_stderr': stderr(rates['separate']),
+            'bonferroni_false_alarm_rate': float(rates['bonferroni'].mean()),
+            'bonferroni_false_alarm_stderr': stderr(rates['bonferroni']),
+            'fused_detection_rate': float(rates['fused_detect'].mean()),
+            'separate_detection_rate': float(rates['separate_detect'].mean()),
+            'bonferroni_detection_rate': float(rates['bonferroni_detect'].mean()),
+            'n_trials': n_trials, 'n_calib': n_calib, 'n_test': n_test,
+        })
+    return rows
+
+
+def format_camera_table(rows: list[dict]) -> str:
+    """Markdown table of camera_coverage_study rows: false alarms per nominal episode (+-
+    s.e. over trials) and detection of a deviation in one camera's view."""
+    ways = (('fused', 'one band for the robot'), ('separate', 'a monitor per camera at alpha'),
+            ('bonferroni', 'a monitor per camera at alpha / N'))
+    lines = ['| cameras | ' + ' | '.join(f'false alarms, {w}' for _, w in ways) + ' | '
+             + ' | '.join(f'detection, {w}' for _, w in ways) + ' |',
+             '|---|' + '---|' * 2 * len(ways)]
+    for row in rows:
+        cells = [f"{row[k + '_false_alarm_rate']:.3f} +- {row[k + '_false_alarm_stderr']:.3f}"
+                 for k, _ in ways] + [f"{row[k + '_detection_rate']:.3f}" for k, _ in ways]
+        lines.append(f"| {row['cameras']} | " + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
 def format_table(rows: list[dict]) -> str:
     """Markdown table of coverage_study rows."""
     lines = ['| alpha | rule | false alarms (episodes) | ± s.e. | detection (local dev.) |',
@@ -239,16 +264,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument('--memory', action='store_true',
                         help='the memory-level study: build and cross-fit memories')
     parser.add_argument('--cameras', type=int, nargs='+', default=None, metavar='N',
-                        help='the several-camera study with N cameras each (e.g. 1 2 3): '
-                             'one band for the robot against a band per camera')
+                        help='the several-camera study with these numbers of cameras '
+                             '(alpha: the first of --alphas)')
     args = parser.parse_args(argv)
     if args.cameras:
-        rows = cameras_coverage_study(alpha=args.alphas[0], cameras=args.cameras,
-                                      n_trials=args.trials, seed=args.seed)
+        rows = camera_coverage_study(args.cameras, alpha=args.alphas[0],
+                                     n_trials=args.trials, seed=args.seed)
         first = rows[0]
-        print(f"{first['n_trials']} trials, {first['n_demos']} demonstrations cross-fitted, "
-              f"{first['n_test']} held-out nominal episodes per trial")
-        print(format_cameras_table(rows))
+        print(f"{first['n_trials']} trials, {first['n_calib']} demonstrations cross-fitted "
+              f"over 10 folds, {first['n_test']} held-out nominal and deviated episodes per "
+              f"trial, alpha {first['alpha']:g}")
+        print(format_camera_table(rows))
         return
     if args.memory:
         rows = memory_coverage_study(alpha=args.alphas[0], n_trials=args.trials,

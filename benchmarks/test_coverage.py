@@ -42,15 +42,18 @@ def test_format_table_lists_every_row(study):
 
 
 def test_one_band_for_the_robot_over_several_cameras():
-    """The robot's one band against a monitor per camera (either alarms), with independent
-    noise per camera: one camera is one camera either way; with three, the monitors per
-    camera alarm far more often, the robot's band within the cross-fitted bound (2 alpha at
-    worst: docs/guarantee.md)."""
-    from benchmarks.coverage import cameras_coverage_study, format_cameras_table
-    rows = {r['cameras']: r for r in cameras_coverage_study(0.1, (1, 3), n_trials=20, seed=2)}
+    """The robot's one band against a monitor per camera, episodes of one pace seen by each
+    camera with its own view and noise: one camera is one camera either way; with three,
+    monitors per camera at alpha alarm far more often, and the robot's band stays near
+    alpha where the union bound (alpha / 3 each) detects less."""
+    from benchmarks.coverage import camera_coverage_study, format_camera_table
+    rows = {r['cameras']: r
+            for r in camera_coverage_study((1, 3), alpha=0.1, n_trials=15, seed=2,
+                                           n_calib=30, n_test=20)}
     one, three = rows[1], rows[3]
-    assert one['false_alarm_rate'] == one['per_camera_rate']
-    assert one['false_alarm_rate'] <= 0.1 + 3 * one['false_alarm_stderr']
-    assert three['false_alarm_rate'] <= 0.2
-    assert three['per_camera_rate'] > three['false_alarm_rate'] + 0.05
-    assert format_cameras_table(list(rows.values())).count('\n') == 3
+    assert one['fused_false_alarm_rate'] == one['separate_false_alarm_rate']
+    assert one['fused_false_alarm_rate'] <= 0.1 + 3 * one['fused_false_alarm_stderr']
+    assert three['fused_false_alarm_rate'] <= 0.1 + 3 * three['fused_false_alarm_stderr']
+    assert three['separate_false_alarm_rate'] > three['fused_false_alarm_rate'] + 0.04
+    assert three['fused_detection_rate'] > three['bonferroni_detection_rate']
+    assert format_camera_table(list(rows.values())).count('\n') == 3

@@ -41,10 +41,31 @@ def test_each_statistic_comes_from_models_fitted_without_its_fold(task):
             np.testing.assert_allclose(thresholds.space_stats_b[i], space_sups)
     assert thresholds.h_fused == band_quantile(thresholds.fused_stats_b, 0.1)
     assert (thresholds.n_a, thresholds.n_b, thresholds.folds) == (30, 30, 5)
-    # What ships is fitted on all of them.
-    every = calibration._fit(episodes, folds, settings)
+    # What ships is fitted on all of them, its scales as far out as the folds' (2nd largest).
+    every = calibration._fit(episodes, folds, replace(settings, scale_from_top=2))
     np.testing.assert_allclose(thresholds.time_mean, every.time_mean)
     assert thresholds.fused_scales == every.fused_scales
+
+
+def test_the_memory_scales_lie_as_far_out_as_the_folds_scales(task):
+    """Each fold's channel scales are the calibration rank of its other folds' sups (26 of
+    27 at alpha 0.1: the 2nd largest); the memory's are the 2nd largest of all 30 sups, not
+    their calibration rank (28 of 30, the 3rd largest): smaller scales than the folds'
+    would make the memory's statistic on a new episode larger than the out-of-fold ones its
+    band is the quantile of, and alarm more often than alpha."""
+    episodes = _episodes(task, 30, 3)
+    folds = [i % 10 for i in range(30)]
+    assert calibration.scale_from_top(folds, 0.1) == 2
+    assert calibration.scale_from_top([i % 10 for i in range(40)], 0.1) == 3  # 36 others
+    assert calibration.scale_from_top([i % 2 for i in range(6)], 0.1) is None  # too few
+    settings = calibration._settings(episodes, task.steps, 0.1, 0.05, None, 2, 0.1, 20,
+                                     calibration.FUSED_CHANNELS)
+    sups = calibration._sups(episodes, folds, settings,
+                             calibration._step_models(episodes, settings))
+    values = np.sort([s['time'] for s in sups])
+    shipped = calibrate_cross_fitted(episodes, folds, task.steps, 0.1)
+    assert shipped.fused_scales['time'] == max(values[-2], calibration.FUSED_SCALE_FLOORS['time'])
+    assert band_quantile(values[:27], 0.1) == values[25]  # a fold's: the 2nd largest of 27
 
 
 def test_scales_are_not_fitted_on_the_episodes_of_the_per_step_models(task):

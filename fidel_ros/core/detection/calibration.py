@@ -18,7 +18,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from fidel_ros.core.choices import DEFAULT_PATCH_FRACTION
-from fidel_ros.core.detection.conformal import (band_quantile, CalibrationError, check_alpha,
+from fidel_ros.core.detection.conformal import (band_quantile, calibration_rank,
+                                                CalibrationError, check_alpha,
                                                 check_calibration_size, check_fraction,
                                                 EpisodeScores, patch_count_threshold)
 from fidel_ros.core.detection.fusion import (base_channel, camera_names_of, merge_channels,
@@ -163,6 +164,9 @@ class _Settings:
     fused_channels: tuple[str, ...]
     level_floor: float
     spread_quantile: float | None = SPREAD_QUANTILE
+    # The memory's channel scales of a cross-fitted calibration: the k-th largest sup, k
+    # the folds' (scale_from_top). None: the calibration rank of the sups given.
+    scale_from_top: int | None = None
 
 
 def _step_models(episodes: Sequence[EpisodeScores], settings: _Settings) -> Thresholds:
@@ -235,10 +239,35 @@ def _scales(sups: Sequence[Mapping[str, float]], settings: _Settings) -> dict[st
     scales = {}
     for name in names:
         values = np.array([s[name] for s in sups])
-        band = band_quantile(values, settings.alpha)
+        if settings.scale_from_top is not None:
+            band = float(np.sort(values)[-min(settings.scale_from_top, len(values))])
+        else:
+            band = band_quantile(values, settings.alpha)
         scales[name] = max(band if math.isfinite(band) else float(values.max()),
                            floors[base_channel(name)])
     return scales
+
+
+def scale_from_top(folds: Sequence[int], alpha: float) -> int | None:
+    """The k with which the memory's channel scales are the k-th largest of the N episodes'
+    sups: the folds' own, the largest k at which a fold's scale is its calibration rank
+    among the sups of the other folds (the 2nd largest of 27 at alpha 0.1, 30 episodes in
+    10 folds). None when a fold has too few others for the rank.
+
+    The band is the quantile of out-of-fold statistics, each taken with its fold's scales;
+    the memory's scales must be at least as far out among their sups, else they are smaller
+    than the folds', the memory's statistic on a new episode larger than the out-of-fold
+    ones, and the band too low (false alarms 0.117-0.132 at alpha 0.1 with the calibration
+    rank of all 30, 1 to 3 cameras: benchmarks.md, "Several cameras").
+    """
+    ks = []
+    for label in set(folds):
+        others = sum(1 for f in folds if f != label)
+        rank = calibration_rank(others, alpha)
+        if rank is None:
+            return None
+        ks.append(others - rank + 1)
+    return max(ks) if ks else None
 
 
 def _fit(episodes: Sequence[EpisodeScores], folds: Sequence[int] | None,
@@ -409,7 +438,8 @@ def calibrate_cross_fitted(episodes: Sequence[EpisodeScores], folds: Sequence[in
         fitted = _fit([episodes[i] for i in outside], [folds[i] for i in outside], settings)
         for i in inside:
             statistics[i] = _band_statistics(fitted, episodes[i])
-    final = _fit(episodes, list(folds), settings)
+    final = _fit(episodes, list(folds),
+                 replace(settings, scale_from_top=scale_from_top(folds, alpha)))
     final = _with_bands(final, [statistics[i] for i in range(len(episodes))], delta)
     return replace(final, folds=len(labels))
 
@@ -503,7 +533,10 @@ def calibrate_cameras_cross_fitted(episodes: Sequence[Mapping[str, EpisodeScores
             statistics[i] = ({name: _band_statistics(fitted.cameras[name], episodes[i][name])
                               for name in names},
                              float(fitted.fused_statistic(episodes[i]).max()))
-    final = _fit_cameras(episodes, list(folds), settings)
+    from_top = scale_from_top(folds, alpha)
+    final = _fit_cameras(episodes, list(folds),
+                         {name: replace(camera, scale_from_top=from_top)
+                          for name, camera in settings.items()})
     cameras = {name: replace(_with_bands(final.cameras[name],
                                          [statistics[i][0][name] for i in range(len(episodes))],
                                          delta), folds=len(labels))
