@@ -71,6 +71,14 @@ def compressed_image_msg(rgb: np.ndarray, header: Any, quality: int = 85) -> Any
     return msg
 
 
+def verdict_event(request: Any, verdict: Any) -> Any:
+    """fidel_msgs/FailureEvent of one VLM verdict on its request (runtime.decision)."""
+    return event_msg(request.context, verdict.verdict, verdict.ok, request.score or 0.0,
+                     request.memory_step, verdict.explanation, verdict.backend, verdict.error,
+                     verdict.latency_s, request.current_rgb, request.reference_rgb,
+                     request.heatmap_rgb, difference=verdict.difference)
+
+
 def event_msg(header: Any, verdict: str, ok: bool, score: float, memory_step: int,
               explanation: str, backend: str, error: str | None, vlm_latency_s: float,
               current_rgb: np.ndarray | None = None, reference_rgb: np.ndarray | None = None,

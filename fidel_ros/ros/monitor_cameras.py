@@ -206,3 +206,37 @@ class CameraFrames:
             reports[name] = CameraReport(self.camera[name].report(now_ns), c,
                                          c.unpaired - unpaired, c.missing - missing)
         return reports
+
+    def silence_reason(self, topics: Mapping[str, str], silent_s: float, timeout_s: float,
+                       now_ns: int) -> str:
+        """Why no frame set was usable for ``silent_s`` seconds: the cameras that fell
+        silent (``topics``: each camera's topic), or, when every camera sends, why their
+        frames made no frame set."""
+        since = self.seconds_since_frame(now_ns)
+        why = []
+        for name in self.cameras:
+            seconds = since[name]
+            if seconds is None or seconds > timeout_s:
+                heard = 'no frame yet' if seconds is None else f'no frame for {seconds:.1f} s'
+                why.append(f'camera {name} ({topics[name]}): {heard}')
+        if not why:
+            why = [f'camera {name}: {reason}'
+                   for name, reason in self.last_unpaired().items() if reason]
+        return (f'no usable frame set for {silent_s:.1f} s (input_timeout_s {timeout_s}): '
+                + ('; '.join(why) or 'frames received but none scored'))
+
+
+def input_silence(frames: FrameAccounting, cameras: CameraFrames | None, entities: Any,
+                  image_topic: str, timeout_s: float, now_ns: int) -> str | None:
+    """Why the input timed out (no usable frame, or frame set, for more than ``timeout_s``
+    seconds: ``frames``, the node's frame accounting), naming the camera, or with several
+    (``cameras``; ``entities``, the node's subscriptions) the cameras that fell silent;
+    None while it has not."""
+    silent_s = frames.silent_s(now_ns)
+    if silent_s is None or not silent_s > timeout_s:
+        return None
+    if cameras is None or entities is None:
+        return (f'no usable frame on {image_topic} for {silent_s:.1f} s '
+                f'(input_timeout_s {timeout_s})')
+    return cameras.silence_reason({c.name: c.topic for c in entities.cameras}, silent_s,
+                                  timeout_s, now_ns)

@@ -7,9 +7,9 @@ from __future__ import annotations
 import collections
 from dataclasses import dataclass, field
 import math
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 
 from fidel_ros.runtime.frames import FrameReport, Rates
@@ -176,6 +176,16 @@ def camera_status(name: str, hardware_id: str, camera: str, topic: str, publishe
                             values=[KeyValue(key=k, value=v) for k, v in values.items()])
 
 
+def camera_statuses(node: str, hardware_id: str, subscribed: Sequence[Any],
+                    reports: Mapping[str, Any]) -> list[DiagnosticStatus]:
+    """Each camera's status, ``<node>: camera <name>``: ``subscribed``, the node's camera
+    subscriptions (name, topic, subscription) in the order of ``reports`` (camera ->
+    CameraReport)."""
+    return [camera_status(f'{node}: camera {camera}', hardware_id, camera, entry.topic,
+                          entry.subscription.get_publisher_count(), report)
+            for entry, (camera, report) in zip(subscribed, reports.items())]
+
+
 def with_cameras(level: Any, message: str, cameras: Sequence[DiagnosticStatus]
                  ) -> tuple[Any, str]:
     """The monitor's (level, message) with its cameras' faults said: STALE when a camera is
@@ -190,3 +200,20 @@ def with_cameras(level: Any, message: str, cameras: Sequence[DiagnosticStatus]
         level = DiagnosticStatus.STALE if DiagnosticStatus.STALE in levels \
             else max([level, *levels])
     return level, f'{message}; {said}'
+
+
+def monitor_diagnostics(node: str, hardware_id: str, values: dict[str, str], rate: Rates,
+                        entities: Any, cameras: Any, now_ns: int) -> DiagnosticArray:
+    """The monitor's /diagnostics array (unstamped): its status ``<node>: monitor`` from
+    ``values`` (diagnostic_values) and, with several cameras (``cameras``, the node's
+    CameraFrames), each camera's status, whose faults its own says too."""
+    level, message = diagnostic_level(values, rate)
+    statuses = []
+    if cameras is not None and entities is not None:
+        values['cameras'] = ', '.join(cameras.cameras)
+        statuses = camera_statuses(node, hardware_id, entities.cameras, cameras.report(now_ns))
+        level, message = with_cameras(level, message, statuses)
+    status = DiagnosticStatus(name=f'{node}: monitor', hardware_id=hardware_id, level=level,
+                              message=message,
+                              values=[KeyValue(key=k, value=v) for k, v in values.items()])
+    return DiagnosticArray(status=[status, *statuses])

@@ -10,6 +10,8 @@ every state (fidel_ros.ros.monitor_node).
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -21,6 +23,7 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
+from fidel_ros.io.storage import live_input_notes
 from fidel_ros.ros.monitor_settings import compressed_topic, ImageInput
 from fidel_ros.runtime.settings import MonitorSettings
 
@@ -72,8 +75,8 @@ class CameraSubscription:
 class Callbacks:
     """The node's callbacks of the entities."""
 
-    image: Callable[..., Any]       # (camera name) -> its callback (message, message info)
-    message_lost: Callable[[str], Any]  # (camera name) -> its message-lost callback
+    image: Callable[[str, Any, Any], None]   # (camera name, message, message info)
+    message_lost: Callable[[str, Any], None]  # (camera name, QoS message-lost status)
     joints: Callable[[Any], None]
     reset: Callable[[Any, Any], Any]
     joint_check: Callable[[], None]
@@ -101,6 +104,39 @@ class Entities:
         the fewest of any camera's)."""
         return min(c.subscription.get_publisher_count() for c in self.cameras)
 
+    def publishers_of(self, camera: str) -> int:
+        """The publishers one camera's subscription is matched with."""
+        return next(c.subscription.get_publisher_count() for c in self.cameras
+                    if c.name == camera)
+
+    def missing_joints_warning(self, joint_dim: int | None) -> str | None:
+        """What to say when a memory built with joint states finds no publisher of them
+        after JOINT_GRACE_S (a missing remap); None when there is one or none is needed."""
+        if joint_dim is None or self.joint_sub.get_publisher_count() > 0:
+            return None
+        return (f'the memory was built with joint states ({joint_dim} joints) but '
+                f'{self.joint_sub.topic_name} has no publisher after {JOINT_GRACE_S:g} s: '
+                'frames are scored on the image alone, which follows the robot less '
+                'closely; remap joint_states to the robot\'s joint state topic')
+
+    def start_notes(self, settings: MonitorSettings, pipeline: Any) -> tuple[str, list[str]]:
+        """The start-up log: what the monitor watches with what (info), and each camera's
+        notes on its input against the memory's recording (warnings)."""
+        several = len(self.cameras) > 1
+        watched = (', '.join(f'{c.name} on {c.topic}' for c in self.cameras) if several
+                   else f'{self.image_topic} ({settings.image_transport})')
+        info = (f'monitoring {watched} with memory {settings.memory}, rule '
+                f'{settings.threshold_rule}, search {pipeline.search}, VLM '
+                f'{settings.vlm_backend}; band calibrated on {pipeline.band_source}'
+                + (f'; frame sets within {settings.frame_slop_s:g} s' if several else ''))
+        warnings = []
+        for camera, subscribed in zip(pipeline.memory.cameras, self.cameras):
+            transport = 'compressed' if subscribed.topic.endswith('/compressed') else 'raw'
+            for note in live_input_notes(camera.metadata, subscribed.topic, transport,
+                                         pipeline.encoder.config.get('domain')):
+                warnings.append(f'camera {camera.name}: {note}' if several else note)
+        return info, warnings
+
 
 def create_entities(node: LifecycleNode, settings: MonitorSettings,
                     cameras: list[ImageInput], callbacks: Callbacks, clock: Any) -> Entities:
@@ -127,10 +163,10 @@ def create_entities(node: LifecycleNode, settings: MonitorSettings,
         # Frames the middleware dropped before the callback saw them (its queue of
         # qos_depth was full) are reported by the message-lost event and counted too.
         subscriptions.append(CameraSubscription(camera.name, topic, node.create_subscription(
-            image_type, topic, callbacks.image(camera.name),
+            image_type, topic, functools.partial(callbacks.image, camera.name),
             QoSProfile(depth=settings.qos_depth, **_SENSOR),
             event_callbacks=SubscriptionEventCallbacks(
-                message_lost=callbacks.message_lost(camera.name)))))
+                message_lost=functools.partial(callbacks.message_lost, camera.name)))))
     return Entities(
         outputs=outputs,
         events=publisher(FailureEvent, '~/events', reliable),

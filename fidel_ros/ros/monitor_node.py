@@ -11,7 +11,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -19,13 +19,13 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 
 from fidel_ros.io.stamps import message_time
-from fidel_ros.io.storage import live_input_notes, memory_frame_kind
+from fidel_ros.io.storage import memory_frame_kind
 from fidel_ros.ros import conversions as conv
-from fidel_ros.ros.monitor_cameras import CameraFrames, match_cameras
-from fidel_ros.ros.monitor_diagnostics import (camera_status, Counters, diagnostic_level,
-                                               diagnostic_values, with_cameras)
+from fidel_ros.ros.monitor_cameras import CameraFrames, input_silence, match_cameras
+from fidel_ros.ros.monitor_diagnostics import (Counters, diagnostic_values,
+                                               monitor_diagnostics)
 from fidel_ros.ros.monitor_entities import (Callbacks, create_entities, destroy_entities,
-                                            Entities, JOINT_GRACE_S)
+                                            Entities)
 from fidel_ros.ros.monitor_settings import (changed_settings, check_files, check_settings,
                                             image_inputs, ImageInput, MonitorSetupError)
 from fidel_ros.ros.monitor_threads import Heartbeat, ScoringThread
@@ -134,23 +134,14 @@ class MonitorNode(LifecycleNode):
             self._cannot_score, self._state = '', 'inactive'
         self._say_failure()
         assert self._entities is not None
-        several = self._cameras is not None
-        watched = ', '.join(f'{c.name} on {c.topic}' for c in self._entities.cameras) \
-            if several else f'{self._image_topic} ({settings.image_transport})'
-        self.get_logger().info(
-            f'monitoring {watched} with memory {settings.memory}, rule '
-            f'{settings.threshold_rule}, search {self._pipeline.search}, VLM '
-            f'{settings.vlm_backend}; band calibrated on {self._pipeline.band_source}'
-            + (f'; frame sets within {settings.frame_slop_s:g} s' if several else ''))
-        for camera, subscribed in zip(memory.cameras, self._entities.cameras):
-            transport = 'compressed' if subscribed.topic.endswith('/compressed') else 'raw'
-            for note in live_input_notes(camera.metadata, subscribed.topic, transport,
-                                         self._pipeline.encoder.config.get('domain')):
-                self.get_logger().warn(f'camera {camera.name}: {note}' if several else note)
+        info, warnings = self._entities.start_notes(settings, self._pipeline)
+        self.get_logger().info(info)
+        for warning in warnings:
+            self.get_logger().warn(warning)
 
     def _create_entities(self, settings: MonitorSettings) -> None:
-        callbacks = Callbacks(image=self._image_callback, joints=self._on_joints,
-                              message_lost=self._message_lost_callback, reset=self._on_reset,
+        callbacks = Callbacks(image=self._on_image, joints=self._on_joints,
+                              message_lost=self._on_message_lost, reset=self._on_reset,
                               joint_check=self._check_joint_publishers)
         self._entities = entities = create_entities(self, settings, self._inputs, callbacks,
                                                     self.steady)
@@ -257,17 +248,6 @@ class MonitorNode(LifecycleNode):
 
     # -- callbacks: store only -----------------------------------------------------------------
 
-    def _image_callback(self, camera: str) -> Any:
-        """The callback of ``camera``'s subscription."""
-        def on_image(msg: Any, info: Any) -> None:
-            self._on_image(camera, msg, info)
-        return on_image
-
-    def _message_lost_callback(self, camera: str) -> Any:
-        def on_message_lost(status: Any) -> None:
-            self._on_message_lost(camera, status)
-        return on_message_lost
-
     def _on_image(self, camera: str, msg: Any, info: Any) -> None:
         if self._scoring is None:
             return
@@ -275,8 +255,7 @@ class MonitorNode(LifecycleNode):
         sequence = info.get('publication_sequence_number') if isinstance(info, dict) else None
         publishers = 0
         if sequence is not None and entities is not None:
-            publishers = next(c.subscription.get_publisher_count() for c in entities.cameras
-                              if c.name == camera)
+            publishers = entities.publishers_of(camera)
         cameras = self._cameras
         if cameras is not None:
             cameras.receive(camera, msg, conv.header_stamp_ns(msg.header), self._now_ns(),
@@ -303,14 +282,9 @@ class MonitorNode(LifecycleNode):
         if entities is None:
             return
         entities.joint_check.cancel()
-        joint_dim = self._pipeline.memory.joint_dim
-        if joint_dim is None or entities.joint_sub.get_publisher_count() > 0:
-            return
-        self.get_logger().warn(
-            f'the memory was built with joint states ({joint_dim} joints) but '
-            f'{entities.joint_sub.topic_name} has no publisher after {JOINT_GRACE_S:g} s: '
-            'frames are scored on the image alone, which follows the robot less closely; '
-            'remap joint_states to the robot\'s joint state topic')
+        warning = entities.missing_joints_warning(self._pipeline.memory.joint_dim)
+        if warning:
+            self.get_logger().warn(warning)
 
     # -- episodes, failures, heartbeat -----------------------------------------------------------
 
@@ -365,11 +339,7 @@ class MonitorNode(LifecycleNode):
         if not verdict.ok:
             with self.lock:
                 self.counters.last_error = f'VLM: {verdict.error}'
-        entities.events.publish(conv.event_msg(
-            request.context, verdict.verdict, verdict.ok, request.score or 0.0,
-            request.memory_step, verdict.explanation, verdict.backend, verdict.error,
-            verdict.latency_s, request.current_rgb, request.reference_rgb,
-            request.heatmap_rgb, difference=verdict.difference))
+        entities.events.publish(conv.verdict_event(request, verdict))
 
     def _say_failure(self) -> None:
         """Publish ~/failure now (and, from the first time, on every beat)."""
@@ -401,31 +371,10 @@ class MonitorNode(LifecycleNode):
             if scoring is None or timeout_s <= 0 or self._latch.failed:
                 return
         now_ns = self._now_ns()
-        silent_s = self.frames.silent_s(now_ns)
-        if silent_s is not None and silent_s > timeout_s:
-            # calls _on_failure on the rising edge
-            scoring.path.confirm(now_ns, self._silence_reason(silent_s, timeout_s, now_ns))
-
-    def _silence_reason(self, silent_s: float, timeout_s: float, now_ns: int) -> str:
-        """Why the input timed out: the camera, or with several the cameras that fell
-        silent (or whose frames made no frame set)."""
-        cameras, entities = self._cameras, self._entities
-        if cameras is None or entities is None:
-            return (f'no usable frame on {self._image_topic} for {silent_s:.1f} s '
-                    f'(input_timeout_s {timeout_s})')
-        topics = {c.name: c.topic for c in entities.cameras}
-        since = cameras.seconds_since_frame(now_ns)
-        why = []
-        for name in cameras.cameras:
-            seconds = since[name]
-            if seconds is None or seconds > timeout_s:
-                heard = 'no frame yet' if seconds is None else f'no frame for {seconds:.1f} s'
-                why.append(f'camera {name} ({topics[name]}): {heard}')
-        if not why:  # every camera sends, but their frames make no frame set
-            why = [f'camera {name}: {reason}'
-                   for name, reason in cameras.last_unpaired().items() if reason]
-        return (f'no usable frame set for {silent_s:.1f} s (input_timeout_s {timeout_s}): '
-                + ('; '.join(why) or 'frames received but none scored'))
+        reason = input_silence(self.frames, self._cameras, self._entities, self._image_topic,
+                               timeout_s, now_ns)
+        if reason:
+            scoring.path.confirm(now_ns, reason)  # calls _on_failure on the rising edge
 
     # -- diagnostics ------------------------------------------------------------------------------
 
@@ -445,20 +394,7 @@ class MonitorNode(LifecycleNode):
                 input_publishers=0 if entities is None else entities.input_publishers(),
                 joint_publishers=0 if entities is None else
                 entities.joint_sub.get_publisher_count())
-        level, message = diagnostic_level(values, report.rate)
-        name, memory = self.get_fully_qualified_name(), self.settings.memory
-        statuses = []
-        if cameras is not None and entities is not None:  # each camera's own status
-            values['cameras'] = ', '.join(cameras.cameras)
-            for subscribed, (camera, part) in zip(entities.cameras,
-                                                  cameras.report(now_ns).items()):
-                statuses.append(camera_status(
-                    f'{name}: camera {camera}', memory, camera, subscribed.topic,
-                    subscribed.subscription.get_publisher_count(), part))
-            level, message = with_cameras(level, message, statuses)
-        status = DiagnosticStatus(name=f'{name}: monitor', hardware_id=memory, level=level,
-                                  message=message,
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        array = DiagnosticArray(status=[status, *statuses])
+        array = monitor_diagnostics(self.get_fully_qualified_name(), self.settings.memory,
+                                    values, report.rate, entities, cameras, now_ns)
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(array)
