@@ -103,7 +103,9 @@ def test_failure_is_true_from_the_first_message_of_a_monitor_that_cannot_load_it
         if lifecycle:
             change = ChangeState.Request(
                 transition=Transition(id=Transition.TRANSITION_CONFIGURE))
-            assert not peer.call(ChangeState, '/fidel/change_state', change, timeout=60).success
+            # A failed configure leaves the node unconfigured: configuring again is harmless.
+            assert not peer.call(ChangeState, '/fidel/change_state', change, timeout=60,
+                                 resend_s=5).success
         assert node.wait_output('cannot score', 60), node.output()
         assert wait_for(lambda: len(peer.failure) >= 3, 10), (peer.failure, node.output())
         assert peer.failure[0] is True and all(peer.failure), peer.failure
@@ -175,11 +177,20 @@ class MonitorPeer(RosPeer):
             setattr(msg, name, value)
         self.image_pub.publish(msg)
 
-    def call(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0) -> Any:
+    def call(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0,
+             resend_s: float | None = None) -> Any:
+        """The service's answer to ``request``. ``resend_s``: send it again after that many
+        seconds without an answer, for a request that may run twice: a server that has not
+        yet discovered the client's response reader when it answers drops the response
+        (rmw_fastrtps waits 100 ms for it; ros2/rmw_fastrtps#390, ros2/rmw_cyclonedds#74),
+        which a busy machine makes likely, and the client would wait forever."""
         client = self.node.create_client(srv_type, name)
         assert client.wait_for_service(timeout_sec=timeout), f'no service {name}'
+        deadline = time.monotonic() + timeout
         future = client.call_async(request)
-        assert wait_for(future.done, timeout), f'{name} did not answer'
+        while not wait_for(future.done, min(resend_s or timeout, deadline - time.monotonic())):
+            assert resend_s and time.monotonic() < deadline, f'{name} did not answer'
+            future = client.call_async(request)
         self.node.destroy_client(client)
         return future.result()
 
