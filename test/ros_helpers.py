@@ -194,6 +194,23 @@ class RosPeer:
         self.node.destroy_node()
         self.context.try_shutdown()
 
+    def call(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0,
+             resend_s: float | None = None) -> Any:
+        """The service's answer to ``request``. ``resend_s``: send it again after that many
+        seconds without an answer, for a request that may run twice: a server that has not
+        yet discovered the client's response reader when it answers drops the response
+        (rmw_fastrtps waits 100 ms for it; ros2/rmw_fastrtps#390, ros2/rmw_cyclonedds#74),
+        which a busy machine makes likely, and the client would wait forever."""
+        client = self.node.create_client(srv_type, name)
+        assert client.wait_for_service(timeout_sec=timeout), f'no service {name}'
+        deadline = time.monotonic() + timeout
+        future = client.call_async(request)
+        while not wait_for(future.done, min(resend_s or timeout, deadline - time.monotonic())):
+            assert resend_s and time.monotonic() < deadline, f'{name} did not answer'
+            future = client.call_async(request)
+        self.node.destroy_client(client)
+        return future.result()
+
     def __enter__(self) -> 'RosPeer':
         return self
 

@@ -42,6 +42,19 @@ def _by_kind(counter: collections.Counter) -> str:
     return ', '.join(f'{k}: {v}' for k, v in sorted(counter.items()))
 
 
+def _stream_values(frames: FrameReport) -> dict[str, Any]:
+    """What a camera's stamps say of its stream: its period, pauses, new periods and time
+    bases, and the stamps that were zero, repeated or went back."""
+    return {
+        'camera_period_s': ('unknown' if frames.camera_period_ns is None else
+                            f'{frames.camera_period_ns / 1e9:.4f}'),
+        'camera_pauses': frames.camera_pauses, 'camera_new_periods': frames.camera_new_periods,
+        'camera_new_time_bases': frames.camera_new_time_bases,
+        'stamps_zero': frames.stamps_zero, 'stamps_repeated': frames.stamps_repeated,
+        'stamps_backwards': frames.stamps_backwards,
+    }
+
+
 def diagnostic_values(frames: FrameReport, counters: Counters, *, state: str,
                       input_topic: str, failure_latched: bool, stop_reason: str,
                       cannot_score: str, episode: int, vlm_backend: str, vlm_stats: Any,
@@ -58,12 +71,7 @@ def diagnostic_values(frames: FrameReport, counters: Counters, *, state: str,
         'received': tally.received, 'scored': tally.scored, 'dropped': tally.dropped,
         'skipped': counts.skipped, 'lost_before_node': tally.lost,
         'lost_by_stamp': counts.lost_by_stamp,
-        'camera_period_s': ('unknown' if frames.camera_period_ns is None else
-                            f'{frames.camera_period_ns / 1e9:.4f}'),
-        'camera_pauses': frames.camera_pauses, 'camera_new_periods': frames.camera_new_periods,
-        'camera_new_time_bases': frames.camera_new_time_bases,
-        'stamps_zero': frames.stamps_zero, 'stamps_repeated': frames.stamps_repeated,
-        'stamps_backwards': frames.stamps_backwards,
+        **_stream_values(frames),
         'without_joints': counts.without_joints,
         'without_joints_reasons': _by_kind(counts.without_joints_reasons),
         'last_joint_reason': counts.last_joint_reason,
@@ -130,12 +138,7 @@ def camera_values(camera: str, topic: str, publishers: int, report: Any) -> dict
         'skipped': counts.skipped, 'skip_reasons': _by_kind(counts.skip_reasons),
         'last_skip_reason': counts.last_skip, 'lost_before_node': tally.lost,
         'lost_by_stamp': counts.lost_by_stamp,
-        'camera_period_s': ('unknown' if frames.camera_period_ns is None else
-                            f'{frames.camera_period_ns / 1e9:.4f}'),
-        'camera_pauses': frames.camera_pauses, 'camera_new_periods': frames.camera_new_periods,
-        'camera_new_time_bases': frames.camera_new_time_bases,
-        'stamps_zero': frames.stamps_zero, 'stamps_repeated': frames.stamps_repeated,
-        'stamps_backwards': frames.stamps_backwards,
+        **_stream_values(frames),
         'input_hz': f'{rate.input_hz:.2f}',
         'seconds_since_frame': 'never' if since is None else f'{since:.2f}',
     }

@@ -133,18 +133,17 @@ def sample_episode(task: SyntheticTask, rng: np.random.Generator,
     """One scored episode: random length and speed profile, noise, optional deviation."""
     _, _, _, features = _sample_features(task, rng, length, warp, deviation)
     scored = score_features(task, features, name)
-    _robot_channels(scored, task.steps, rng)
+    scored.joint_scores, scored.regress = _robot_channels(scored.memory_step, task.steps, rng)
     return scored
 
 
-def _robot_channels(scored: EpisodeScores, steps: int, rng: np.random.Generator) -> None:
-    """The joint deviation and regress of sample_episode, set on ``scored``."""
-    n = len(scored.memory_step)
+def _robot_channels(memory_step: np.ndarray, steps: int, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The joint deviation and regress of an episode aligned at ``memory_step``."""
     # Joint deviation at the aligned step: RMS of 7 standard normals, wider mid-task.
-    spread = 1.0 + 0.5 * np.sin(np.pi * scored.memory_step / max(steps - 1, 1))
-    scored.joint_scores = np.sqrt(np.mean(rng.normal(size=(n, 7)) ** 2, axis=1)) * spread
-    steps_seen = scored.memory_step
-    scored.regress = (np.maximum.accumulate(steps_seen) - steps_seen).astype(np.float64)
+    spread = 1.0 + 0.5 * np.sin(np.pi * memory_step / max(steps - 1, 1))
+    joint = np.sqrt(np.mean(rng.normal(size=(len(memory_step), 7)) ** 2, axis=1)) * spread
+    return joint, (np.maximum.accumulate(memory_step) - memory_step).astype(np.float64)
 
 
 def camera_tasks(seed: int, cameras: int) -> dict[str, SyntheticTask]:
@@ -172,13 +171,11 @@ def sample_camera_episode(tasks: dict[str, SyntheticTask], rng: np.random.Genera
              for camera, task in tasks.items()}
     memory_step = np.argmin(sum(c.mean(axis=-1) for c in costs.values()), axis=1)
     frames = np.arange(len(memory_step))
-    robot = EpisodeScores(np.zeros(len(frames)), memory_step, np.zeros((len(frames), 1)), name)
-    _robot_channels(robot, first.steps, rng)
+    joint, regress = _robot_channels(memory_step, first.steps, rng)
     episode = {}
     for camera, cost in costs.items():
         at_step = cost[frames, memory_step]
-        scored = EpisodeScores(at_step.mean(axis=-1), memory_step, at_step.astype(np.float32),
-                               name)
-        scored.joint_scores, scored.regress = robot.joint_scores, robot.regress
-        episode[camera] = scored
+        episode[camera] = EpisodeScores(at_step.mean(axis=-1), memory_step,
+                                        at_step.astype(np.float32), name, joint_scores=joint,
+                                        regress=regress)
     return episode

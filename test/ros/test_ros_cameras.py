@@ -161,11 +161,7 @@ class Robot(RosPeer):
 
     def reset_monitor(self) -> Any:
         from std_srvs.srv import Trigger
-        client = self.node.create_client(Trigger, '/fidel/reset')
-        assert client.wait_for_service(timeout_sec=10)
-        future = client.call_async(Trigger.Request())
-        assert wait_for(future.done, 10)
-        return future.result()
+        return self.call(Trigger, '/fidel/reset', Trigger.Request())
 
     def count(self) -> int:
         with self.lock:
@@ -506,12 +502,8 @@ def test_the_managed_monitor_makes_and_destroys_every_cameras_entities(
             'device:=cpu', '-p', IMAGE_TOPICS]
 
     def transition(robot: Robot, kind: int) -> bool:
-        client = robot.node.create_client(ChangeState, '/fidel/change_state')
-        assert client.wait_for_service(timeout_sec=60)
-        future = client.call_async(ChangeState.Request(transition=Transition(id=kind)))
-        assert wait_for(future.done, 120)
-        robot.node.destroy_client(client)
-        return bool(future.result().success)
+        request = ChangeState.Request(transition=Transition(id=kind))
+        return bool(robot.call(ChangeState, '/fidel/change_state', request, timeout=120).success)
 
     def subscribed() -> list[int]:
         return [robot.images[c].get_subscription_count() for c in CAMERAS]

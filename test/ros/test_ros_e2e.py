@@ -121,11 +121,7 @@ class Robot(RosPeer):
 
     def reset_monitor(self) -> Any:
         from std_srvs.srv import Trigger
-        client = self.node.create_client(Trigger, '/fidel/reset')
-        assert client.wait_for_service(timeout_sec=10)
-        future = client.call_async(Trigger.Request())
-        assert wait_for(future.done, 10)
-        return future.result()
+        return self.call(Trigger, '/fidel/reset', Trigger.Request())
 
 
 def _monitor(domain: int, tmp_path: Path, memory: Path, *params: str) -> NodeProcess:

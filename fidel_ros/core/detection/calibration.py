@@ -402,6 +402,25 @@ def calibrate(episodes_a: Sequence[EpisodeScores], episodes_b: Sequence[EpisodeS
     return _with_bands(fitted, [_band_statistics(fitted, e) for e in episodes_b], delta)
 
 
+def _fold_labels(folds: Sequence[int], n_episodes: int, alpha: float,
+                 delta: float | None) -> list[int]:
+    """The fold labels of a cross-fitted calibration of ``n_episodes``, sorted, or
+    CalibrationError: one label per episode, at least two folds, enough episodes."""
+    if len(folds) != n_episodes:
+        raise CalibrationError(f'got {len(folds)} fold labels for {n_episodes} episodes')
+    labels = sorted(set(folds))
+    if len(labels) < 2:
+        raise CalibrationError('cross-fitting needs at least two folds')
+    check_calibration_size(n_episodes, alpha, delta)
+    return labels
+
+
+def _split(folds: Sequence[int], label: int) -> tuple[list[int], list[int]]:
+    """The episodes of fold ``label`` and those of the other folds (indices)."""
+    return ([i for i, f in enumerate(folds) if f == label],
+            [i for i, f in enumerate(folds) if f != label])
+
+
 def calibrate_cross_fitted(episodes: Sequence[EpisodeScores], folds: Sequence[int],
                            steps: int, alpha: float,
                            patch_fraction: float = DEFAULT_PATCH_FRACTION,
@@ -422,19 +441,13 @@ def calibrate_cross_fitted(episodes: Sequence[EpisodeScores], folds: Sequence[in
     """
     alpha = check_alpha(alpha)
     episodes = list(episodes)
-    if len(folds) != len(episodes):
-        raise CalibrationError(f'got {len(folds)} fold labels for {len(episodes)} episodes')
-    labels = sorted(set(folds))
-    if len(labels) < 2:
-        raise CalibrationError('cross-fitting needs at least two folds')
-    check_calibration_size(len(episodes), alpha, delta)
+    labels = _fold_labels(folds, len(episodes), alpha, delta)
     settings = _settings(episodes, steps, alpha, patch_fraction, mask, smooth_steps,
                          rho_floor_rel, min_samples, fused_channels, level_floor,
                          spread_quantile)
     statistics: dict[int, tuple[float, np.ndarray, float]] = {}
     for label in labels:
-        inside = [i for i, f in enumerate(folds) if f == label]
-        outside = [i for i, f in enumerate(folds) if f != label]
+        inside, outside = _split(folds, label)
         fitted = _fit([episodes[i] for i in outside], [folds[i] for i in outside], settings)
         for i in inside:
             statistics[i] = _band_statistics(fitted, episodes[i])
@@ -511,12 +524,7 @@ def calibrate_cameras_cross_fitted(episodes: Sequence[Mapping[str, EpisodeScores
     alpha = check_alpha(alpha)
     episodes = list(episodes)
     names = camera_names_of(episodes)
-    if len(folds) != len(episodes):
-        raise CalibrationError(f'got {len(folds)} fold labels for {len(episodes)} episodes')
-    labels = sorted(set(folds))
-    if len(labels) < 2:
-        raise CalibrationError('cross-fitting needs at least two folds')
-    check_calibration_size(len(episodes), alpha, delta)
+    labels = _fold_labels(folds, len(episodes), alpha, delta)
     unknown = sorted(set(masks or {}) - set(names))
     if unknown:
         raise CalibrationError(f'masks of cameras {unknown} the episodes do not have')
@@ -525,8 +533,7 @@ def calibrate_cameras_cross_fitted(episodes: Sequence[Mapping[str, EpisodeScores
                 for name in names}
     statistics: dict[int, tuple[dict[str, tuple[float, np.ndarray, float]], float]] = {}
     for label in labels:
-        inside = [i for i, f in enumerate(folds) if f == label]
-        outside = [i for i, f in enumerate(folds) if f != label]
+        inside, outside = _split(folds, label)
         fitted = _fit_cameras([episodes[i] for i in outside], [folds[i] for i in outside],
                               settings)
         for i in inside:
