@@ -16,7 +16,9 @@ Reported per monitor, from scores.csv against the scene's labels.csv (the `anoma
 the detector's debounced flag, what stops the robot once the semantic filter confirms it):
 
 - frame AUROC of score / band against the anomaly labels, failure-label AUROC against the
-  failure labels (benign anomalies as negatives);
+  failure labels (benign anomalies as negatives), both also at the demonstrations' pace
+  (the episodes of a policy at another pace, OTHER_PACE_KINDS, left out: a camera that
+  alarms on every slower run ranks their frames above the anomalies);
 - per nominal kind (the demonstrations' pace, slower, faster) the share of episodes with any
   alarm;
 - per anomalous kind the episodes caught (an alarm at or after the onset), the median delay
@@ -46,6 +48,7 @@ from fidel_ros.io.results import read_results
 
 DEFAULT_CAMERAS = ('fixed=/camera/image_raw', 'wrist=/wrist/image_raw')
 NOMINAL_KINDS = ('nominal', 'slower', 'faster', 'paused', 'slow')
+OTHER_PACE_KINDS = ('slower', 'faster', 'paused', 'slow')
 
 
 def _fidel(*args: str) -> None:
@@ -90,7 +93,7 @@ def either(a: Mapping[tuple[str, int], tuple[float, bool]],
 def metrics(frames: Mapping[tuple[str, int], tuple[float, bool]],
             labels: Mapping[str, EpisodeLabels]) -> dict[str, Any]:
     """Both sides of one monitor's decisions on the labelled frames it scored."""
-    ratios, anomaly, failure = [], [], []
+    ratios, anomaly, failure, demo_pace = [], [], [], []
     kinds: dict[str, dict[str, Any]] = {}
     failed_flagged = failed = 0
     for episode, label in sorted(labels.items()):
@@ -108,6 +111,7 @@ def metrics(frames: Mapping[tuple[str, int], tuple[float, bool]],
             ratios.append(ratio)
             anomaly.append(values[f])
             failure.append(fails.get(f, 0))
+            demo_pace.append(kind not in OTHER_PACE_KINDS)
         row = kinds.setdefault(kind, {'episodes': 0, 'alarmed': 0, 'caught': 0, 'early': 0,
                                       'delays': []})
         row['episodes'] += 1
@@ -127,18 +131,26 @@ def metrics(frames: Mapping[tuple[str, int], tuple[float, bool]],
     y = np.array(anomaly)
     z = np.array(failure)
     x = np.array(ratios)
+    pace = np.array(demo_pace, dtype=bool)
     for row in kinds.values():
         row['median_delay'] = float(np.median(row['delays'])) if row['delays'] else None
     anomalous_kinds = [r for k, r in kinds.items() if k not in NOMINAL_KINDS]
     return {
         'frames': int(x.size),
-        'auroc': float(roc_auc_score(y, x)) if 0 < y.sum() < y.size else None,
-        'failure_auroc': float(roc_auc_score(z, x)) if 0 < z.sum() < z.size else None,
+        'auroc': _auroc_of(y, x),
+        'failure_auroc': _auroc_of(z, x),
+        'auroc_demo_pace': _auroc_of(y[pace], x[pace]),
+        'failure_auroc_demo_pace': _auroc_of(z[pace], x[pace]),
         'anomalies_caught': sum(r['caught'] for r in anomalous_kinds),
         'anomalies': sum(r['episodes'] for r in anomalous_kinds),
         'failed_flagged': failed_flagged, 'failed': failed,
         'kinds': kinds,
     }
+
+
+def _auroc_of(labels: np.ndarray, values: np.ndarray) -> float | None:
+    """ROC AUC of ``values`` against 0/1 ``labels``; None without both classes."""
+    return float(roc_auc_score(labels, values)) if 0 < labels.sum() < labels.size else None
 
 
 def study(scene: Path, out: Path, cameras: Sequence[str]) -> dict[str, Any]:
@@ -168,13 +180,16 @@ def format_report(report: Mapping[str, Any]) -> str:
                    key=lambda k: (NOMINAL_KINDS.index(k) if k in NOMINAL_KINDS else 99, k))
     nominal = [k for k in kinds if k in NOMINAL_KINDS]
     anomalous = [k for k in kinds if k not in NOMINAL_KINDS]
-    lines = ['| monitor | frame AUROC | failure AUROC | anomalies caught | failed tasks flagged | '
+    lines = ['| monitor | frame AUROC | failure AUROC | at the demonstrations\' pace: frame / '
+             'failure AUROC | anomalies caught | failed tasks flagged | '
              + ' | '.join(f'{k} alarmed' for k in nominal) + ' |',
-             '|---|---|---|---|---|' + '---|' * len(nominal)]
+             '|---|---|---|---|---|---|' + '---|' * len(nominal)]
     for name, r in report.items():
         cells = [f"{r['kinds'][k]['alarmed']}/{r['kinds'][k]['episodes']}"
                  if k in r['kinds'] else '-' for k in nominal]
         lines.append(f"| {name} | {_auroc(r['auroc'])} | {_auroc(r['failure_auroc'])} | "
+                     f"{_auroc(r['auroc_demo_pace'])} / "
+                     f"{_auroc(r['failure_auroc_demo_pace'])} | "
                      f"{r['anomalies_caught']}/{r['anomalies']} | "
                      f"{r['failed_flagged']}/{r['failed']} | " + ' | '.join(cells) + ' |')
     lines += ['', '| monitor | ' + ' | '.join(anomalous) + ' |',

@@ -46,3 +46,18 @@ def test_two_monitors_side_by_side_alarm_where_either_does():
     labels = {'e': _labels([0, 0, 0], 'nominal')}
     text = format_report({'a': metrics(a, labels), 'a or b': metrics(joined, labels)})
     assert '| a | ' in text and '| a or b | ' in text and '1/1' in text
+
+
+def test_the_demonstrations_pace_auroc_leaves_out_the_runs_of_another_pace():
+    """A camera that alarms on every slower run ranks the slower frames above the drop's:
+    its frame AUROC falls, the one at the demonstrations' pace does not."""
+    labels = {'a_nominal': _labels([0, 0, 0, 0], 'nominal'),
+              'b_slower': _labels([0, 0, 0, 0], 'slower'),
+              'c_drop': _labels([0, 0, 1, 1], 'drop', onset=2)}
+    frames = {**_frames('a_nominal', [0.1, 0.2, 0.3, 0.2], [0, 0, 0, 0]),
+              **_frames('b_slower', [2.0, 2.5, 3.0, 2.0], [1, 1, 1, 1]),
+              **_frames('c_drop', [0.2, 0.1, 1.5, 1.6], [0, 0, 1, 1])}
+    report = metrics(frames, labels)
+    assert report['auroc'] == 0.6  # each drop frame above 6 of 10 negatives
+    assert report['auroc_demo_pace'] == 1.0 and report['failure_auroc_demo_pace'] == 1.0
+    assert '1.000 / 1.000' in format_report({'m': report})

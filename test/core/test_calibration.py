@@ -240,3 +240,25 @@ def test_a_few_identical_outliers_of_one_channel_do_not_blind_the_others(task):
         * clean.time_rho[deviated.memory_step[10]]
     assert clean.decide_episode(deviated).alarm('cp_fused')
     assert resting.decide_episode(deviated).alarm('cp_fused')
+
+
+def test_a_few_retrying_demonstrations_do_not_set_the_band(task):
+    """Three of 30 demonstrations retry (the alignment goes back 23, 23 and 11 steps), one
+    fold holding a 23 and the 11. Scaled by the calibration rank, that fold's regress scale
+    is a small step back and its out-of-fold statistics many times 1: the band of every
+    channel (issue 26, peg-insert-side: 23 / 6 and 11 / 6, a band of 1.83). Regress takes
+    its largest sup, the other fold's retry, so the band stays the other channels'."""
+    def demos(retries):
+        episodes = _episodes(task, 30, 14)
+        for e, steps_back in zip(episodes, retries):
+            e.regress = np.zeros(len(e.scores))
+            e.regress[len(e.scores) // 2] = steps_back
+        return episodes
+
+    folds = [0, 1, 0] + [i % 10 for i in range(27)]
+    clean = calibrate_cross_fitted(demos([0.0, 0.0, 0.0]), folds, task.steps, 0.1)
+    retrying = calibrate_cross_fitted(demos([23.0, 23.0, 11.0]), folds, task.steps, 0.1)
+    assert retrying.fused_scales['regress'] == 23.0
+    assert retrying.h_fused <= 1.05 * clean.h_fused
+    assert np.sort(retrying.fused_stats_b)[-3:] == pytest.approx(
+        np.sort(clean.fused_stats_b)[-3:], rel=0.05)

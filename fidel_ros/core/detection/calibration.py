@@ -32,6 +32,10 @@ LEVEL_FLOOR = 0.2
 # A per-step spread is at least this quantile over the steps of the spreads measured (how
 # much the calibration episodes differ elsewhere in the task): see _step_model.
 SPREAD_QUANTILE = 0.9
+# Channels scaled by their largest episode sup, not their calibration rank: the steps the
+# alignment went back are zero for most demonstrations and large for the few that retry, so
+# the k-th largest sup depends on which fold holds the retries (see _scales).
+LARGEST_SUP_CHANNELS = ('regress',)
 
 
 def _fill_missing(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -227,9 +231,16 @@ def _scales(sups: Sequence[Mapping[str, float]], settings: _Settings) -> dict[st
     (a camera's channel of the robot's rule, ``wrist/time``, as its channel ``time``).
 
     So each channel alone would alarm at most alpha of the episodes, and a channel whose
-    sups are zero for most episodes and large for a few (the alignment going back in a
-    task some demonstrations retry, a gripper resting at its limit) takes those few as its
-    scale: their statistic cannot set the fused band far above the other channels'.
+    sups are zero for most episodes and large for a few (a gripper resting at its limit)
+    takes those few as its scale: their statistic cannot set the fused band far above the
+    other channels'.
+
+    The channels of LARGEST_SUP_CHANNELS (regress) take their largest sup, in the folds
+    and in the memory alike: with three retrying demonstrations among 30 (23, 23 and 11
+    steps back on peg-insert-side) a fold holding two of them had the other retry's
+    neighbour, 6 steps, as its 2nd largest, its out-of-fold statistics were 23 / 6 and
+    11 / 6, and that 1.83 was the band of every channel; with the largest sup a fold's
+    retry is above 1 only when the fold holds every retry as large.
     """
     floors = dict(FUSED_SCALE_FLOORS,
                   regress=max(FUSED_SCALE_FLOORS['regress'], REGRESS_FLOOR_REL * settings.steps))
@@ -239,7 +250,9 @@ def _scales(sups: Sequence[Mapping[str, float]], settings: _Settings) -> dict[st
     scales = {}
     for name in names:
         values = np.array([s[name] for s in sups])
-        if settings.scale_from_top is not None:
+        if base_channel(name) in LARGEST_SUP_CHANNELS:
+            band = float(values.max())
+        elif settings.scale_from_top is not None:
             band = float(np.sort(values)[-min(settings.scale_from_top, len(values))])
         else:
             band = band_quantile(values, settings.alpha)
