@@ -127,13 +127,19 @@ def image_inputs(settings: MonitorSettings) -> list[ImageInput]:
                 f'name each as the memory does, e.g. image_topics:=fixed={sources[name]},'
                 f'wrist={topic}')
         sources[name] = topic
-    inputs = []
+    inputs: list[ImageInput] = []
     for name, topic in sources.items():
         base, own = topic.rstrip('/'), compressed
         if base.endswith(_COMPRESSED):
             base, own = base[:-len(_COMPRESSED)], True
         if not base:
             raise MonitorSetupError(f'image_topics: {topic!r} names no topic')
+        # /a/ and /a, or /a and /a/compressed: one camera's stream under two names
+        twin = next((i for i in inputs if i.topic == base), None)
+        if twin is not None:
+            raise MonitorSetupError(
+                f'image_topics: {twin.name}={sources[twin.name]} and {name}={topic} are one '
+                f'camera\'s stream ({base}); give each camera of the memory its own topic')
         inputs.append(ImageInput(name, base, own))
     return inputs
 

@@ -198,8 +198,9 @@ def first_frames(sources: Sequence[EpisodeSource], cameras: Sequence[CameraInput
         if first is None:
             where = ', '.join(f'camera {c.key}' if source.kind == 'lerobot' and c.key
                               else c.topic for c in cameras)
-            paired = ' paired into a frame set (check --frame-slop-s and the cameras\' ' \
-                'stamps)' if len(cameras) > 1 else ''
+            why = '; '.join(frame_sets.unpaired_reasons()) or 'check --frame-slop-s and ' \
+                'the cameras\' stamps'
+            paired = f' paired into a frame set ({why})' if len(cameras) > 1 else ''
             raise BuildError(f'{source.name}: no decodable image frame ({where}){paired}; '
                              'check --image-topic / --camera, or leave it out')
         firsts[source.name] = first

@@ -41,7 +41,8 @@ from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders.backbones import encoder_from_config
 from fidel_ros.core.encoders.encoder import Encoder
 from fidel_ros.core.memory.crossfit import EncodedEpisode, score_calibration_episode
-from fidel_ros.core.memory.file import load_memory, save_memory
+from fidel_ros.core.memory.file import check_destination, load_memory, MIN_FREE_BYTES, \
+    save_memory
 from fidel_ros.core.memory.memory import CameraMemory, Memory
 from fidel_ros.errors import ToolError
 from fidel_ros.io.bags import Frame
@@ -54,6 +55,7 @@ from fidel_ros.runtime.joints import pair_nearest
 from fidel_ros.runtime.settings import SETTING
 from fidel_ros.tools.build import check_output
 from fidel_ros.tools.cameras import CameraInput, first_camera_frame, FrameSets, memory_inputs
+from fidel_ros.tools.signals import StopSignals
 
 # A band this many times the demonstrations' means the policy departs from them: said.
 WIDE_BAND_RATIO = 2.0
@@ -161,10 +163,11 @@ def encode_run(source: EpisodeSource, encoder: Encoder, memory: Memory, *,
         flush(name)
     first_name = cameras[0].name
     if not features[first_name]:
+        why = '; '.join(frame_sets.skip_reasons[:3] + frame_sets.unpaired_reasons())
         raise CalibrateError(f'run {source.name}: no decodable image frame'
                              + (' paired into a frame set' if frame_sets.several else '')
-                             + f' ({frame_sets.skipped} skipped: '
-                             f'{frame_sets.skip_reasons[:3]}); check --image-topic / --camera')
+                             + f' ({frame_sets.skipped} skipped{": " + why if why else ""}); '
+                             'check --image-topic / --camera, or leave the run out')
     if frame_sets.unpaired:
         raise CalibrateError(
             f'run {source.name}: {"; ".join(frame_sets.unpaired_reasons())}; a calibration '
@@ -258,75 +261,83 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
                      joint_slop_s: float = float(SETTING['joint_slop_s'].default),
                      frame_slop_s: float = float(SETTING['frame_slop_s'].default),
                      encoder_weights: str | None = None, device: str = 'auto',
-                     force: bool = False, progress: bool = True) -> CalibrateReport:
+                     force: bool = False, force_camera: bool = False,
+                     progress: bool = True) -> CalibrateReport:
     """`fidel calibrate`: score successful runs of the deployed policy against a memory and
     write the memory with its bands calibrated on them to ``output``.
 
     ``alpha`` defaults to the memory's; the cameras' topics and keys to those it was built
     from (``image_topic`` and ``camera``: NAME=SOURCE, or SOURCE for a memory of one
-    camera). Raises a FidelError (CalibrateError, CalibrationError, MemoryFileError, ...)
-    saying what to change.
+    camera); another topic or key than the memory's is refused unless ``force_camera``
+    (the same camera recorded under another name: the frames' size and kind are still
+    checked). Raises a FidelError (CalibrateError, CalibrationError, MemoryFileError, ...)
+    saying what to change. Without ``force`` a file another process wrote to ``output``
+    meanwhile is never replaced (MemoryExistsError); SIGINT and SIGTERM raise
+    tools.signals.Interrupted and leave no temporary file.
     """
     started = time.monotonic()
-    check_output(output, force)
-    memory = load_memory(memory_path)
-    if not memory.calibration:
-        raise CalibrateError(f'{memory_path} holds no calibration; build it with '
-                             '`fidel build-memory`')
-    thresholds, without = calibration_from_state(memory.calibration, memory.calibration_meta,
-                                                 memory.camera_names)
-    alpha = thresholds.alpha if alpha is None else check_alpha(alpha)
-    delta = check_delta(delta)
-    cameras, _ = memory_inputs(
-        memory, [image_topic] if isinstance(image_topic, str) else image_topic or [],
-        [camera] if isinstance(camera, str) else camera or [])
-    joint_topic = joint_topic or memory.metadata.get('joint_topic') or DEFAULT_JOINT_TOPIC
-    sources = find_episodes(runs, state_key=state_key, episodes=episodes)
-    if not sources:
-        raise CalibrateError(f'no recordings found in {list(map(str, runs))}: give bag '
-                             'directories, .mcap or .db3 files, folders of bags, or LeRobot '
-                             'dataset directories')
-    check_runs(sources, memory, alpha, delta, labels)
-    device = resolve_device(device)
-    encoder = encoder_from_config(memory.first.encoder_config, device=device,
-                                  weights=encoder_weights,
-                                  reduction_state=memory.first.reduction)
-    total = sum(len(FrameSets(s, cameras, joint_topic, frame_slop_s)) for s in sources)
-    bar = tqdm(total=total, desc='encoding runs', unit='frame', disable=not progress)
-    scored = []
-    for source in sorted(sources, key=lambda s: s.name):
-        encoded = encode_run(source, encoder, memory, cameras=cameras,
-                             joint_topic=joint_topic, joint_slop_s=joint_slop_s,
-                             frame_slop_s=frame_slop_s, progress=bar)
-        scored.append(score_run(memory, encoded, device=device))
-    bar.close()
-    recalibrated = calibrate_cameras_on_runs(thresholds, [r.with_joints for r in scored],
-                                             alpha, delta)
-    bands = {'with joints' if without is not None else 'cp_fused':
-             (thresholds.h_fused, recalibrated.h_fused)}
-    recalibrated_without = None
-    if without is not None:
-        runs_without = [r.without_joints for r in scored if r.without_joints is not None]
-        recalibrated_without = calibrate_cameras_on_runs(without, runs_without, alpha, delta)
-        bands['without joints'] = (without.h_fused, recalibrated_without.h_fused)
-    alarmed = sum(_alarms(thresholds, r.with_joints) for r in scored)
-    memory.calibration, memory.calibration_meta = calibration_to_state(recalibrated,
-                                                                       recalibrated_without)
-    memory.metadata['calibration_runs'] = {
-        'runs': [r.name for r in scored], 'frames': sum(r.frames for r in scored),
-        'alpha': alpha, 'delta': delta,
-        'demonstration_bands': {path: before for path, (before, _) in bands.items()}}
-    save_memory(memory, output)
-    warnings = []
-    for path, (before, after) in bands.items():
-        if math.isfinite(before) and before > 0 and after > WIDE_BAND_RATIO * before:
-            warnings.append(
-                f'the runs\' band ({path}) is {after / before:.1f} times the demonstrations\': '
-                'the policy departs from the demonstrations, and a failure must depart '
-                'further to be seen; demonstrations recorded at the policy\'s pace would '
-                'keep more of the detection')
-    return CalibrateReport(Path(output), memory, [r.name for r in scored], alpha, delta, bands,
-                           alarmed, time.monotonic() - started, warnings)
+    with StopSignals():
+        check_output(output, force)
+        memory = load_memory(memory_path)
+        # before the runs are encoded: the output is about the memory's size
+        check_destination(output, Path(memory_path).stat().st_size + MIN_FREE_BYTES)
+        if not memory.calibration:
+            raise CalibrateError(f'{memory_path} holds no calibration; build it with '
+                                 '`fidel build-memory`')
+        thresholds, without = calibration_from_state(memory.calibration, memory.calibration_meta,
+                                                     memory.camera_names)
+        alpha = thresholds.alpha if alpha is None else check_alpha(alpha)
+        delta = check_delta(delta)
+        cameras, camera_notes = memory_inputs(
+            memory, [image_topic] if isinstance(image_topic, str) else image_topic or [],
+            [camera] if isinstance(camera, str) else camera or [], force_camera)
+        joint_topic = joint_topic or memory.metadata.get('joint_topic') or DEFAULT_JOINT_TOPIC
+        sources = find_episodes(runs, state_key=state_key, episodes=episodes)
+        if not sources:
+            raise CalibrateError(f'no recordings found in {list(map(str, runs))}: give bag '
+                                 'directories, .mcap or .db3 files, folders of bags, or LeRobot '
+                                 'dataset directories')
+        check_runs(sources, memory, alpha, delta, labels)
+        device = resolve_device(device)
+        encoder = encoder_from_config(memory.first.encoder_config, device=device,
+                                      weights=encoder_weights,
+                                      reduction_state=memory.first.reduction)
+        total = sum(len(FrameSets(s, cameras, joint_topic, frame_slop_s)) for s in sources)
+        bar = tqdm(total=total, desc='encoding runs', unit='frame', disable=not progress)
+        scored = []
+        for source in sorted(sources, key=lambda s: s.name):
+            encoded = encode_run(source, encoder, memory, cameras=cameras,
+                                 joint_topic=joint_topic, joint_slop_s=joint_slop_s,
+                                 frame_slop_s=frame_slop_s, progress=bar)
+            scored.append(score_run(memory, encoded, device=device))
+        bar.close()
+        recalibrated = calibrate_cameras_on_runs(thresholds, [r.with_joints for r in scored],
+                                                 alpha, delta)
+        bands = {'with joints' if without is not None else 'cp_fused':
+                 (thresholds.h_fused, recalibrated.h_fused)}
+        recalibrated_without = None
+        if without is not None:
+            runs_without = [r.without_joints for r in scored if r.without_joints is not None]
+            recalibrated_without = calibrate_cameras_on_runs(without, runs_without, alpha, delta)
+            bands['without joints'] = (without.h_fused, recalibrated_without.h_fused)
+        alarmed = sum(_alarms(thresholds, r.with_joints) for r in scored)
+        memory.calibration, memory.calibration_meta = calibration_to_state(recalibrated,
+                                                                           recalibrated_without)
+        memory.metadata['calibration_runs'] = {
+            'runs': [r.name for r in scored], 'frames': sum(r.frames for r in scored),
+            'alpha': alpha, 'delta': delta,
+            'demonstration_bands': {path: before for path, (before, _) in bands.items()}}
+        save_memory(memory, output, replace=force)
+        warnings = [note.removeprefix('warning: ') for note in camera_notes]
+        for path, (before, after) in bands.items():
+            if math.isfinite(before) and before > 0 and after > WIDE_BAND_RATIO * before:
+                warnings.append(
+                    f'the runs\' band ({path}) is {after / before:.1f} times the '
+                    'demonstrations\': the policy departs from the demonstrations, and a '
+                    'failure must depart further to be seen; demonstrations recorded at the '
+                    'policy\'s pace would keep more of the detection')
+        return CalibrateReport(Path(output), memory, [r.name for r in scored], alpha, delta, bands,
+                               alarmed, time.monotonic() - started, warnings)
 
 
 def _marked(flags: np.ndarray | None) -> bool:

@@ -174,12 +174,21 @@ class FrameSets:
         return reasons
 
     def unpaired_reasons(self) -> list[str]:
-        """One line per camera with frames in no frame set: how many, and why the last."""
+        """One line per camera with frames in no frame set: how many, and why the last;
+        first one per camera without a single decodable frame (the cause of the others)."""
         if not self.several:
             return []
-        return [f'camera {name}: {c.unpaired} of {c.received} frames in no frame set '
-                f'(last: {c.last_reason})'
-                for name, c in self.pairing.counts.items() if c.unpaired]
+        silent = [f'camera {c.name}: no decodable frame in the recording '
+                  f'({self._where(c)})'
+                  for c in self.inputs if not self.pairing.counts[c.name].received]
+        return silent + [f'camera {name}: {c.unpaired} of {c.received} frames in no frame '
+                         f'set (last: {c.last_reason})'
+                         for name, c in self.pairing.counts.items() if c.unpaired]
+
+    def _where(self, camera: CameraInput) -> str:
+        if self.source.kind == 'lerobot':
+            return f'camera key {camera.key}' if camera.key else 'its first video feature'
+        return f'topic {camera.topic}'
 
 
 def first_camera_frame(frame_set: FrameSet) -> Frame:

@@ -237,12 +237,17 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--image-topic', action='append', default=[], metavar='[NAME=]TOPIC',
                    help="image topic of a camera of the memory in the bags, NAME=TOPIC "
                         "(repeated) or, for a memory of one camera, TOPIC (default: the "
-                        "memory's)")
+                        "memory's; another one is refused without --force-camera)")
     p.add_argument('--joint-topic', default=None,
                    help="joint-state topic in the bags (default: the memory's)")
     p.add_argument('--camera', action='append', default=[], metavar='[NAME=]KEY',
                    help="LeRobot camera key of a camera of the memory, as --image-topic "
-                        "(default: the memory's)")
+                        "(default: the memory's; another one is refused without "
+                        '--force-camera)')
+    p.add_argument('--force-camera', action='store_true',
+                   help='read a camera key or image topic other than the memory was built '
+                        'from: the same camera recorded under another name (with a warning; '
+                        'its frames must still have the size and kind of the memory\'s)')
     _add_frame_slop(p)
     _add_lerobot_selection(p)
     p.add_argument('--joint-slop-s', type=arg_type('joint_slop_s'),
@@ -268,7 +273,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         state_key=args.state_key, joint_slop_s=args.joint_slop_s,
         frame_slop_s=args.frame_slop_s,
         encoder_weights=args.encoder_weights, device=args.device, force=args.force,
-        progress=not args.quiet)
+        force_camera=args.force_camera, progress=not args.quiet)
     print(report.text())
     return 0
 

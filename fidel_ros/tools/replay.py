@@ -60,6 +60,9 @@ from fidel_ros.tools.replay_ray import RayReplay
 from fidel_ros.tools.replay_settings import EpisodeReplay, ReplaySettings, ReplayTask
 from fidel_ros.tools.signals import Interrupted, StopSignals
 
+# How an episode's warning about frames in no frame set (several cameras) begins.
+UNPAIRED_WARNING = 'frames in no frame set, not scored'
+
 
 def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
     """Small camera frames are enlarged (nearest neighbour) so the caption fits."""
@@ -208,7 +211,7 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
     summary.stamps_zero, summary.stamps_repeated, summary.stamps_backwards = \
         stamps.zero, stamps.repeated, stamps.backwards
     if frame_sets.unpaired:
-        summary.warnings.append('frames in no frame set, not scored: '
+        summary.warnings.append(f'{UNPAIRED_WARNING}: '
                                 + '; '.join(frame_sets.unpaired_reasons())
                                 + ' (--frame-slop-s; docs/method.md, step 14)')
     if stamps.zero or stamps.repeated or stamps.backwards:
@@ -530,7 +533,10 @@ def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
                   '(0-based)', file=sys.stderr)
     empty = [s for s in summaries if s.frames == 0]
     for s in empty:
-        reasons = '; '.join(s.skip_reasons[:3]) or 'the recording holds no image frame'
+        # frames no frame set took are not skipped frames: their warning says why
+        unpaired = [w for w in s.warnings if w.startswith(UNPAIRED_WARNING)]
+        reasons = '; '.join(s.skip_reasons[:3] + unpaired) or \
+            'the recording holds no image frame'
         print(f'fidel replay: error: episode {s.name} scored no frame '
               f'({s.frames_total} in the recording, {s.skipped} skipped): {reasons}',
               file=sys.stderr)

@@ -45,6 +45,16 @@ def test_one_camera_on_image_by_default_and_topics_name_their_cameras() -> None:
             image_inputs(_settings(image_topics=bad))
 
 
+def test_one_stream_under_two_camera_names_is_refused() -> None:
+    """'/a/' and '/a', or a topic and its /compressed twin, once gave two cameras of the
+    memory the same frames."""
+    for topics in ('fixed=/a/image_raw/,wrist=/a/image_raw',
+                   'fixed=/a/image_raw,wrist=/a/image_raw/compressed'):
+        with pytest.raises(MonitorSetupError, match=r"fixed=/a/image_raw/? and wrist=/a/"
+                                                    r".* are one camera's stream"):
+            image_inputs(_settings(image_topics=topics))
+
+
 def test_cameras_match_the_memorys_or_the_error_names_both() -> None:
     memory_topics = {'camera': '/camera/image_raw', 'wrist': '/wrist/image_raw'}
     # one camera: the remap decides, whatever the topic's name (as always)

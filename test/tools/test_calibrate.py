@@ -1,6 +1,12 @@
 """`fidel calibrate`: a memory's bands from successful runs of the policy, scored as the node
 scores frames; what it refuses before encoding, in one line and exit status 2."""
 
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 import torch
@@ -9,10 +15,12 @@ from fidel_ros.core.detection.conformal import band_quantile
 from fidel_ros.core.detection.scoring import scorer_for
 from fidel_ros.core.detection.threshold_state import calibration_from_state
 from fidel_ros.core.memory.crossfit import score_calibration_episode
-from fidel_ros.core.memory.file import load_memory
+from fidel_ros.core.memory.file import load_memory, MemoryFileError
 from fidel_ros.io.episodes import find_episodes
 from fidel_ros.runtime.pipeline import OnlinePipeline
+from fidel_ros.sim.toy import JOINT_NAMES
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
+import fidel_ros.tools.calibrate as calibrate
 from fidel_ros.tools.calibrate import calibrate_memory, CalibrateError, encode_run
 from fidel_ros.tools.cameras import memory_inputs
 from fidel_ros.core.encoders.backbones import encoder_from_config
@@ -121,3 +129,63 @@ def test_runs_of_another_camera_or_without_joint_states_are_refused(small_memory
         calibrate_memory(small_memory_path, blind, tmp_path / 'b.safetensors', device='cpu',
                          progress=False)
     assert not (tmp_path / 'a.safetensors').exists()
+
+
+def test_an_output_folder_is_refused_before_any_run_is_encoded(small_memory_path, toy_runs,
+                                                               tmp_path, monkeypatch):
+    """A folder as OUT was once refused by the final write, after every run was encoded."""
+    def no_encoding(*args, **kwargs):
+        raise AssertionError('a run was encoded')
+    monkeypatch.setattr(calibrate, 'encode_run', no_encoding)
+    with pytest.raises(MemoryFileError, match='is a folder; give a file name'):
+        calibrate_memory(small_memory_path, _runs(toy_runs), tmp_path, device='cpu',
+                         progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_runs_of_the_memorys_camera_on_another_topic_need_force_camera(
+        small_memory_path, tmp_path, capsys):
+    """The error once told to pass --force-camera, which fidel calibrate did not have."""
+    rng = np.random.default_rng(1)
+    runs = [write_bag(tmp_path / f'robot1_{i}',
+                      [rng.integers(0, 255, (96, 96, 3), np.uint8) for _ in range(3)],
+                      joints=[rng.normal(size=len(JOINT_NAMES)) for _ in range(3)],
+                      image_topic='/robot1/camera/image_raw') for i in range(3)]
+    out = tmp_path / 'out.safetensors'
+    err = _refused(capsys, small_memory_path, *runs, '-o', out, '--image-topic',
+                   '/robot1/camera/image_raw')
+    assert "not '/robot1/camera/image_raw'" in err and '--force-camera' in err
+    assert main(['calibrate', str(small_memory_path), *map(str, runs), '-o', str(out),
+                 '--image-topic', '/robot1/camera/image_raw', '--force-camera', '--quiet',
+                 '--device', 'cpu']) == 0
+    printed = capsys.readouterr().out
+    assert "warning: the memory was built from image topic '/camera/image_raw', not " \
+        "'/robot1/camera/image_raw'" in printed and '(--force-camera given)' in printed
+    assert load_memory(out).metadata['calibration_runs']['runs'] == [r.name for r in runs]
+
+
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_while_the_memory_is_written_leaves_neither_out_nor_a_temporary_file(
+        small_memory_path, toy_runs, tmp_path, signum):
+    """SIGTERM while OUT was written once killed fidel calibrate at once: its hidden
+    temporary file stayed beside OUT. The signal here arrives once the temporary file is
+    written, before it is renamed to OUT."""
+    out = tmp_path / 'out' / 'runs.safetensors'
+    script = textwrap.dedent(f"""
+        import os, sys
+        import fidel_ros.core.memory.file as file
+        from fidel_ros.tools.cli import main
+        written = file.save_file
+        def save_then_signal(*args, **kwargs):
+            written(*args, **kwargs)
+            os.kill(os.getpid(), {int(signum)})
+        file.save_file = save_then_signal
+        sys.exit(main(['calibrate', {str(small_memory_path)!r},
+                       *{[str(r) for r in _runs(toy_runs)]!r}, '-o', {str(out)!r},
+                       '--quiet', '--device', 'cpu', '--threads', '1']))
+        """)
+    done = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, 'OMP_NUM_THREADS': '1'})
+    assert done.returncode == 128 + signum, done.stderr
+    assert done.stderr.strip() == f'fidel calibrate: stopped by {signal.Signals(signum).name}'
+    assert os.listdir(out.parent) == []

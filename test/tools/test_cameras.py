@@ -213,3 +213,38 @@ def test_calibrate_recalibrates_the_one_band_on_two_camera_runs(scenes: Path,
     pipeline = OnlinePipeline.from_memory_file(str(out), device='cpu')
     assert pipeline.thresholds.h_fused == band.h_fused
     assert pipeline.band_source == '4 successful runs of the policy (fidel calibrate)'
+
+
+def _without_frames_of(bag: Path, topic: str, out: Path) -> Path:
+    """A copy of ``bag`` whose ``topic`` is recorded but holds no message (a camera that
+    published nothing)."""
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+    from fidel_ros.io.bags import typestore
+    with Reader(bag) as reader, Writer(out, version=9,
+                                       storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=typestore())
+                       for c in reader.connections}
+        for connection, stamp_ns, raw in reader.messages():
+            if connection.topic != topic:
+                writer.write(connections[connection.id], stamp_ns, raw)
+    return out
+
+
+def test_a_camera_without_a_frame_is_named_in_the_error(scenes: Path, memory_path: Path,
+                                                        tmp_path, capsys):
+    """replay once said 'the recording holds no image frame' of a bag with frames of the
+    first camera and none of the second; calibrate said '0 skipped: []'."""
+    runs = _tests(scenes, 'slower')
+    silent = _without_frames_of(runs[0], '/wrist/image_raw', tmp_path / 'silent_wrist')
+    says = 'camera wrist: no decodable frame in the recording (topic /wrist/image_raw)'
+    assert main(['replay', str(silent), '--memory', str(memory_path), '-o',
+                 str(tmp_path / 'out'), '--quiet', '--device', 'cpu']) == 1
+    err = capsys.readouterr().err
+    error = [line for line in err.splitlines() if 'error:' in line]
+    assert len(error) == 1 and 'episode silent_wrist scored no frame' in error[0], err
+    assert says in error[0] and 'holds no image frame' not in err
+    assert main(['calibrate', str(memory_path), *map(str, runs[1:]), str(silent), '-o',
+                 str(tmp_path / 'runs.safetensors'), '--quiet', '--device', 'cpu']) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'run silent_wrist' in err and says in err, err
+    assert not (tmp_path / 'runs.safetensors').exists()
