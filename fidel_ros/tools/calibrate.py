@@ -31,8 +31,9 @@ from tqdm import tqdm
 
 from fidel_ros.core.choices import DEFAULT_JOINT_TOPIC, DEFAULT_RULE
 from fidel_ros.core.detection.calibration import calibrate_cameras_on_runs
-from fidel_ros.core.detection.conformal import (check_alpha, check_calibration_size,
-                                                check_delta, EpisodeScores)
+from fidel_ros.core.detection.conformal import (calibration_rank, check_alpha,
+                                                check_calibration_size, check_delta,
+                                                EpisodeScores)
 from fidel_ros.core.detection.scoring import scorer_for
 from fidel_ros.core.detection.threshold_state import calibration_from_state, \
     calibration_to_state
@@ -91,6 +92,21 @@ class CalibrateReport:
     seconds: float
     warnings: list[str] = field(default_factory=list)
 
+    def band_source(self) -> str:
+        """Which statistic is the band (of the first path): the k-th largest of the runs'
+        or the demonstrations' band, and, when one run sets it, how many runs would not."""
+        before, after = next(iter(self.bands.values()))
+        if after <= before:
+            return 'the demonstrations\' band (the runs\' is not above it)'
+        n = len(self.runs)
+        k = runs_band_from_top(n, self.alpha, self.delta)
+        if k != 1:
+            return f'the {_ordinal(k)} largest of the {n} runs\' statistics'
+        more = next(m for m in range(n + 1, 100 * n + 1000)
+                    if runs_band_from_top(m, self.alpha, self.delta) >= 2)
+        return (f'the largest of the {n} runs\' statistics: one unusual run sets it; with '
+                f'{more} runs it is the 2nd largest')
+
     def text(self) -> str:
         """The summary `fidel calibrate` prints."""
         guarantee = (f'alpha {self.alpha:g}' + (f', delta {self.delta:g} (training-'
@@ -101,6 +117,7 @@ class CalibrateReport:
         for path, (before, after) in self.bands.items():
             lines.append(f'  band {path:14s} {before:.3f} (demonstrations) -> {after:.3f} '
                          '(runs)')
+        lines.append(f'  band set by  {self.band_source()}')
         lines.append(f'  runs the demonstrations\' band alarms: {self.alarmed_before} of '
                      f'{len(self.runs)}')
         lines.append(f'  guarantee  a new run of this policy, exchangeable with these, alarms '
@@ -108,6 +125,17 @@ class CalibrateReport:
         lines.append(f'  time      {self.seconds:.1f} s')
         lines += [f'warning: {w}' for w in self.warnings]
         return '\n'.join(lines)
+
+
+def runs_band_from_top(n: int, alpha: float, delta: float | None) -> int:
+    """k such that the band of n runs is the k-th largest of their statistics (0: too
+    few runs for a finite band)."""
+    rank = calibration_rank(n, alpha, delta)
+    return 0 if rank is None else n - rank + 1
+
+
+def _ordinal(k: int) -> str:
+    return f'{k}{"th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")}'
 
 
 def _nearest_state(frame: Frame) -> tuple[int, np.ndarray, tuple[str, ...]] | None:

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +22,8 @@ from fidel_ros.runtime.pipeline import OnlinePipeline
 from fidel_ros.sim.toy import JOINT_NAMES
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 import fidel_ros.tools.calibrate as calibrate
-from fidel_ros.tools.calibrate import calibrate_memory, CalibrateError, encode_run
+from fidel_ros.tools.calibrate import (calibrate_memory, CalibrateError, CalibrateReport,
+                                       encode_run, runs_band_from_top)
 from fidel_ros.tools.cameras import memory_inputs
 from fidel_ros.core.encoders.backbones import encoder_from_config
 from fidel_ros.tools.cli import main
@@ -189,3 +191,22 @@ def test_a_signal_while_the_memory_is_written_leaves_neither_out_nor_a_temporary
     assert done.returncode == 128 + signum, done.stderr
     assert done.stderr.strip() == f'fidel calibrate: stopped by {signal.Signals(signum).name}'
     assert os.listdir(out.parent) == []
+
+
+def test_the_report_says_which_statistic_is_the_band():
+    """Ten runs at alpha 0.1: the band is the largest run's statistic, and the report says
+    one unusual run sets it and how many runs would not (19: the 2nd largest); twenty:
+    the 2nd largest; a runs' band not above the demonstrations': theirs."""
+    def report(n, bands, delta=None):
+        return CalibrateReport(Path('out.safetensors'), None, [f'run{i}' for i in range(n)],
+                               0.1, delta, {'with joints': bands}, 0, 1.0)
+
+    ten = report(10, (1.0, 2.5)).text()
+    assert 'band set by  the largest of the 10 runs\' statistics: one unusual run sets it; ' \
+        'with 19 runs it is the 2nd largest' in ten
+    assert 'the 2nd largest of the 20 runs\' statistics' in report(20, (1.0, 1.4)).text()
+    assert 'the demonstrations\' band' in report(20, (1.0, 1.0)).band_source()
+    assert runs_band_from_top(10, 0.1, None) == 1 and runs_band_from_top(40, 0.1, None) == 4
+    # training-conditional: delta 0.1 needs 22 runs for a finite band at alpha 0.1
+    assert runs_band_from_top(22, 0.1, 0.1) == 1
+    assert 'the largest of the 22 runs' in report(22, (1.0, 2.0), delta=0.1).text()
