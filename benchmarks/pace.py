@@ -330,6 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--sets', nargs='+', default=list(SCENE_SETS), choices=SCENE_SETS)
     parser.add_argument('--out', type=Path, default=None, help='report JSON (run)')
     parser.add_argument('--draws', type=int, default=DRAWS)
+    parser.add_argument('--runs', type=int, default=N_RUNS,
+                        help='successful runs of a policy per calibration draw')
     parser.add_argument('--threads', type=int, default=1)
     args = parser.parse_args(argv)
     set_threads(args.threads)
@@ -338,7 +340,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     reports = []
     for name in args.sets:
-        report = study_set(args.study / name, draws=args.draws)
+        report = study_set(args.study / name, draws=args.draws, n_runs=args.runs)
         reports.append(report)
         print(format_report(report), '\n', flush=True)
     if args.out is not None:
