@@ -4,9 +4,10 @@
         namespace:=robot1 image:=camera/image_raw stop_service:=/robot1/stop
 
 Both nodes start in ``namespace``, so the bridge's relative ``fidel/failure`` meets the
-monitor's ``~/failure`` with no remapping. One monitor per camera: launch this file once
-per camera, each with its own namespace and memory. ``lifecycle:=true`` starts the managed
-monitor (configure and activate it with a lifecycle manager or ``ros2 lifecycle set``).
+monitor's ``~/failure`` with no remapping. Several cameras: one monitor, with
+``image_topics`` in the params file (docs/deployment.md, "Several cameras").
+``lifecycle:=true`` starts the managed monitor (configure and activate it with a lifecycle
+manager or ``ros2 lifecycle set``).
 """
 
 import os

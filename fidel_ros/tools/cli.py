@@ -389,7 +389,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--features', type=int, nargs='+', default=[128], help='feature dims F')
     p.add_argument('--frames', type=int, default=20, help='frames timed per setting')
     p.add_argument('--encoder', nargs='*', default=['efficientnet-lite0'],
-                   help='encoders to time (none: skip)')
+                   help='encoders to time (--encoder with no name: skip them)')
     p.add_argument('--runtime', nargs='+', default=['auto'],
                    choices=['auto', 'torch', 'onnxruntime'],
                    help='encoder runtimes to time (default: %(default)s)')
