@@ -52,6 +52,7 @@ from fidel_ros.io.images import kind_refusal
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import STATE_KEY
 from fidel_ros.io.storage import memory_frame_kind
+from fidel_ros.runtime.channels import display_name
 from fidel_ros.runtime.joints import pair_nearest
 from fidel_ros.runtime.settings import SETTING
 from fidel_ros.tools.build import check_output
@@ -91,6 +92,9 @@ class CalibrateReport:
     alarmed_before: int  # runs the demonstrations' band would have alarmed
     seconds: float
     warnings: list[str] = field(default_factory=list)
+    # The run whose statistic is the runs' band, its frame and the channel largest there
+    # (None when the band is the demonstrations').
+    band_run: tuple[str, int, str] | None = None
 
     def band_source(self) -> str:
         """Which statistic is the band (of the first path): the k-th largest of the runs'
@@ -100,12 +104,15 @@ class CalibrateReport:
             return 'the demonstrations\' band (the runs\' is not above it)'
         n = len(self.runs)
         k = runs_band_from_top(n, self.alpha, self.delta)
+        where = ('' if self.band_run is None else
+                 f' (run {self.band_run[0]}, frame {self.band_run[1]}, channel '
+                 f'{self.band_run[2]})')
         if k != 1:
-            return f'the {_ordinal(k)} largest of the {n} runs\' statistics'
+            return f'the {_ordinal(k)} largest of the {n} runs\' statistics{where}'
         more = next(m for m in range(n + 1, 100 * n + 1000)
                     if runs_band_from_top(m, self.alpha, self.delta) >= 2)
-        return (f'the largest of the {n} runs\' statistics: one unusual run sets it; with '
-                f'{more} runs it is the 2nd largest')
+        return (f'the largest of the {n} runs\' statistics{where}: one unusual run sets it; '
+                f'with {more} runs it is the 2nd largest')
 
     def text(self) -> str:
         """The summary `fidel calibrate` prints."""
@@ -125,6 +132,26 @@ class CalibrateReport:
         lines.append(f'  time      {self.seconds:.1f} s')
         lines += [f'warning: {w}' for w in self.warnings]
         return '\n'.join(lines)
+
+
+def band_run(thresholds: RobotThresholds, scored: Sequence[RunScores]
+             ) -> tuple[str, int, str] | None:
+    """(run, frame, channel) of the run whose fused statistic is the band of the runs'
+    ``thresholds``, at its largest frame and the channel largest over its scale there; None
+    when no run's statistic is the band (the demonstrations' is higher)."""
+    if thresholds.band_source != 'runs':
+        return None
+    for run in scored:
+        fused = thresholds.fused_statistic(run.with_joints)
+        frame = int(np.nanargmax(fused))
+        if fused[frame] != thresholds.h_fused:
+            continue
+        channels = thresholds.channel_values(run.with_joints)
+        scaled = {name: float(values[frame]) / thresholds.fused_scales[name]
+                  for name, values in channels.items()
+                  if name in thresholds.fused_scales and math.isfinite(values[frame])}
+        return run.name, frame, display_name(max(scaled, key=lambda name: scaled[name]))
+    return None
 
 
 def runs_band_from_top(n: int, alpha: float, delta: float | None) -> int:
@@ -365,7 +392,8 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
                     'failure must depart further to be seen; demonstrations recorded at the '
                     'policy\'s pace would keep more of the detection')
         return CalibrateReport(Path(output), memory, [r.name for r in scored], alpha, delta, bands,
-                               alarmed, time.monotonic() - started, warnings)
+                               alarmed, time.monotonic() - started, warnings,
+                               band_run(recalibrated, scored))
 
 
 def _marked(flags: np.ndarray | None) -> bool:

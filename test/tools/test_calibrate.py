@@ -66,8 +66,9 @@ def test_the_band_is_the_runs_quantile_and_the_memory_stays_the_demonstrations(
     # Independently: each run scored as build-memory scores demonstrations, the band the
     # conformal quantile of their sups under the demonstrations' models.
     encoder = encoder_from_config(before.encoder_config, reduction_state=before.reduction)
-    sups, sups_without = [], []
+    sups, sups_without, names = [], [], []
     for source in find_episodes(_runs(toy_runs)):
+        names.append(source.name)
         encoded = encode_run(source, encoder, before, cameras=memory_inputs(before)[0],
                              joint_topic='/joint_states', joint_slop_s=0.05)
         scorer = scorer_for(before)
@@ -79,6 +80,12 @@ def test_the_band_is_the_runs_quantile_and_the_memory_stays_the_demonstrations(
     assert without.h_fused == pytest.approx(max(band_quantile(sups_without, 0.25),
                                                 demo_without.h_fused))
     assert band_quantile(sups, 0.25) > demo_band.h_fused  # the slower policy widens it
+    # 4 runs at alpha 0.25: the band is the largest run's statistic, and the report names it
+    largest = names[int(np.argmax(sups))]
+    assert (f"band set by  the largest of the 4 runs' statistics (run {largest}, frame "
+            in printed), printed
+    channel = printed.split(f'(run {largest}, frame ')[1].split('channel ')[1].split(')')[0]
+    assert channel in ('visual', 'place', 'joint', 'regress'), printed
     # The node and replay load it and decide with the runs' band.
     pipeline = OnlinePipeline.from_memory_file(str(out))
     assert pipeline.band_source == '4 successful runs of the policy (fidel calibrate)'
