@@ -31,9 +31,8 @@ from tqdm import tqdm
 
 from fidel_ros.core.choices import DEFAULT_JOINT_TOPIC, DEFAULT_RULE
 from fidel_ros.core.detection.calibration import calibrate_cameras_on_runs
-from fidel_ros.core.detection.conformal import (calibration_rank, check_alpha,
-                                                check_calibration_size, check_delta,
-                                                EpisodeScores)
+from fidel_ros.core.detection.conformal import (check_alpha, check_calibration_size,
+                                                check_delta, EpisodeScores, rank_from_top)
 from fidel_ros.core.detection.scoring import scorer_for
 from fidel_ros.core.detection.threshold_state import calibration_from_state, \
     calibration_to_state
@@ -103,14 +102,14 @@ class CalibrateReport:
         if after <= before:
             return 'the demonstrations\' band (the runs\' is not above it)'
         n = len(self.runs)
-        k = runs_band_from_top(n, self.alpha, self.delta)
+        k = rank_from_top(n, self.alpha, self.delta) or 0  # runs too few are refused before
         where = ('' if self.band_run is None else
                  f' (run {self.band_run[0]}, frame {self.band_run[1]}, channel '
                  f'{self.band_run[2]})')
         if k != 1:
             return f'the {_ordinal(k)} largest of the {n} runs\' statistics{where}'
         more = next(m for m in range(n + 1, 100 * n + 1000)
-                    if runs_band_from_top(m, self.alpha, self.delta) >= 2)
+                    if (rank_from_top(m, self.alpha, self.delta) or 0) >= 2)
         return (f'the largest of the {n} runs\' statistics{where}: one unusual run sets it; '
                 f'with {more} runs it is the 2nd largest')
 
@@ -141,24 +140,17 @@ def band_run(thresholds: RobotThresholds, scored: Sequence[RunScores]
     when no run's statistic is the band (the demonstrations' is higher)."""
     if thresholds.band_source != 'runs':
         return None
-    for run in scored:
-        fused = thresholds.fused_statistic(run.with_joints)
-        frame = int(np.nanargmax(fused))
-        if fused[frame] != thresholds.h_fused:
-            continue
-        channels = thresholds.channel_values(run.with_joints)
-        scaled = {name: float(values[frame]) / thresholds.fused_scales[name]
-                  for name, values in channels.items()
-                  if name in thresholds.fused_scales and math.isfinite(values[frame])}
-        return run.name, frame, display_name(max(scaled, key=lambda name: scaled[name]))
-    return None
-
-
-def runs_band_from_top(n: int, alpha: float, delta: float | None) -> int:
-    """k such that the band of n runs is the k-th largest of their statistics (0: too
-    few runs for a finite band)."""
-    rank = calibration_rank(n, alpha, delta)
-    return 0 if rank is None else n - rank + 1
+    # the runs' sups, in the order calibrate_cameras_on_runs was given them
+    matches = np.flatnonzero(thresholds.fused_stats_b == thresholds.h_fused)
+    if not matches.size:
+        return None
+    run = scored[int(matches[0])]
+    frame = int(np.nanargmax(thresholds.fused_statistic(run.with_joints)))
+    channels = thresholds.channel_values(run.with_joints)
+    scaled = {name: float(values[frame]) / thresholds.fused_scales[name]
+              for name, values in channels.items()
+              if name in thresholds.fused_scales and math.isfinite(values[frame])}
+    return run.name, frame, display_name(max(scaled, key=lambda name: scaled[name]))
 
 
 def _ordinal(k: int) -> str:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from fidel_ros.core.detection.conformal import band_quantile
+from fidel_ros.core.detection.conformal import band_quantile, rank_from_top
 from fidel_ros.core.detection.scoring import scorer_for
 from fidel_ros.core.detection.threshold_state import calibration_from_state
 from fidel_ros.core.memory.crossfit import score_calibration_episode
@@ -23,7 +23,7 @@ from fidel_ros.sim.toy import JOINT_NAMES
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 import fidel_ros.tools.calibrate as calibrate
 from fidel_ros.tools.calibrate import (calibrate_memory, CalibrateError, CalibrateReport,
-                                       encode_run, runs_band_from_top)
+                                       encode_run)
 from fidel_ros.tools.cameras import memory_inputs
 from fidel_ros.core.encoders.backbones import encoder_from_config
 from fidel_ros.tools.cli import main
@@ -213,7 +213,7 @@ def test_the_report_says_which_statistic_is_the_band():
         'with 19 runs it is the 2nd largest' in ten
     assert 'the 2nd largest of the 20 runs\' statistics' in report(20, (1.0, 1.4)).text()
     assert 'the demonstrations\' band' in report(20, (1.0, 1.0)).band_source()
-    assert runs_band_from_top(10, 0.1, None) == 1 and runs_band_from_top(40, 0.1, None) == 4
+    assert rank_from_top(10, 0.1, None) == 1 and rank_from_top(40, 0.1, None) == 4
     # training-conditional: delta 0.1 needs 22 runs for a finite band at alpha 0.1
-    assert runs_band_from_top(22, 0.1, 0.1) == 1
+    assert rank_from_top(22, 0.1, 0.1) == 1
     assert 'the largest of the 22 runs' in report(22, (1.0, 2.0), delta=0.1).text()

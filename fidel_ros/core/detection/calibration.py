@@ -18,10 +18,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from fidel_ros.core.choices import DEFAULT_PATCH_FRACTION
-from fidel_ros.core.detection.conformal import (band_quantile, calibration_rank,
-                                                CalibrationError, check_alpha,
+from fidel_ros.core.detection.conformal import (band_quantile, CalibrationError, check_alpha,
                                                 check_calibration_size, check_fraction,
-                                                EpisodeScores, patch_count_threshold)
+                                                EpisodeScores, patch_count_threshold,
+                                                rank_from_top)
 from fidel_ros.core.detection.fusion import (base_channel, camera_names_of, merge_channels,
                                              RobotThresholds)
 from fidel_ros.core.detection.thresholds import (check_episode, FUSED_CHANNELS, FUSED_SCALE_FLOORS,
@@ -237,9 +237,9 @@ def _scales(sups: Sequence[Mapping[str, float]], settings: _Settings) -> dict[st
 
     The channels of LARGEST_SUP_CHANNELS (regress) take their largest sup, in the folds
     and in the memory alike: with three retrying demonstrations among 30 (23, 23 and 11
-    steps back on peg-insert-side) a fold holding two of them had the other retry's
-    neighbour, 6 steps, as its 2nd largest, its out-of-fold statistics were 23 / 6 and
-    11 / 6, and that 1.83 was the band of every channel; with the largest sup a fold's
+    steps back on peg-insert-side) the fold holding a 23 and the 11 had, among its others'
+    sups, one retry and then 6 steps as its 2nd largest, its out-of-fold statistics were
+    23 / 6 and 11 / 6, and that 1.83 was the band of every channel; with the largest sup a fold's
     retry is above 1 only when the fold holds every retry as large.
     """
     floors = dict(FUSED_SCALE_FLOORS,
@@ -273,14 +273,10 @@ def scale_from_top(folds: Sequence[int], alpha: float) -> int | None:
     ones, and the band too low (false alarms 0.117-0.132 at alpha 0.1 with the calibration
     rank of all 30, 1 to 3 cameras: benchmarks.md, "Several cameras").
     """
-    ks = []
-    for label in set(folds):
-        others = sum(1 for f in folds if f != label)
-        rank = calibration_rank(others, alpha)
-        if rank is None:
-            return None
-        ks.append(others - rank + 1)
-    return max(ks) if ks else None
+    ks = [rank_from_top(sum(1 for f in folds if f != label), alpha) for label in set(folds)]
+    if not ks or None in ks:
+        return None
+    return max(k for k in ks if k is not None)
 
 
 def _fit(episodes: Sequence[EpisodeScores], folds: Sequence[int] | None,

@@ -211,6 +211,13 @@ def check_calibration_size(n: int, alpha: float, delta: float | None = None,
                            f'{hint}')
 
 
+def rank_from_top(n: int, alpha: float, delta: float | None = None) -> int | None:
+    """k such that the band of n calibration statistics is their k-th largest; None when
+    n statistics are too few."""
+    rank = calibration_rank(n, alpha, delta)
+    return None if rank is None else n - rank + 1
+
+
 def band_quantile(values: np.ndarray, alpha: float, delta: float | None = None) -> float:
     """The calibration_rank-th smallest value; inf when the values are too few."""
     values = np.sort(np.asarray(values, dtype=np.float64).ravel())
