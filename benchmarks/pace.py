@@ -28,6 +28,12 @@ The frame features are encoded once per set and kept in ``<set>/pace_features.sa
 
     python -m benchmarks.pace generate --study DIR [--sets ...]     # the scene sets
     python -m benchmarks.pace run --study DIR [--sets ...] --out REPORT.json
+    python -m benchmarks.pace grasp --study DIR [--sets ...]        # how each pace holds it
+
+``grasp`` re-runs the physics (no rendering) of a Meta-World set's demonstrations and of its
+slower and faster runs, from the seeds and speeds scenarios.json records, and reports where
+the carried object sits below the hand (``carry_offset``): a policy at another pace can grasp
+another way, which no demonstration at one pace shows.
 """
 
 from __future__ import annotations
@@ -134,6 +140,48 @@ class Episode:
         closing = np.flatnonzero(np.abs(finger[self.onset:] - finger[self.onset])
                                  > FINGER_CLOSING_M)
         return self.onset + int(closing[0]) if closing.size else None
+
+
+# An object counts as carried once it is this far above where it started, fingers closed.
+LIFTED_M = 0.02
+
+
+def carry_offset(obj_pos: np.ndarray, hand_pos: np.ndarray, grab: np.ndarray) -> float | None:
+    """The median height of the object below the hand (m, negative: below) over the frames it
+    is carried (the expert's gripper command closed, the object LIFTED_M above its start);
+    None if it never is."""
+    carried = (np.nan_to_num(grab) > 0) & (obj_pos[:, 2] > obj_pos[0, 2] + LIFTED_M)
+    if not carried.any():
+        return None
+    return float(np.median(obj_pos[carried, 2] - hand_pos[carried, 2]))
+
+
+def grasp_offsets(directory: Path, per_kind: int = 20) -> dict[str, list[float]]:
+    """``carry_offset`` of up to ``per_kind`` demonstrations and slower and faster runs of a
+    Meta-World set, re-simulated without rendering from what scenarios.json records."""
+    from fidel_ros.sim.anomalies import make_anomaly
+    from fidel_ros.sim.metaworld_scenes import MetaWorldScene
+    from fidel_ros.sim.rollout import rollout
+    scenarios = json.loads((directory / 'scenarios.json').read_text())
+    scene = MetaWorldScene(scenarios['task'], 32, 32)
+    steps_per_frame = int(scenarios.get('steps_per_frame', 1))
+    offsets: dict[str, list[float]] = {'demonstrations': [], 'slower': [], 'faster': []}
+    for record in scenarios['episodes']:
+        kind = 'demonstrations' if record['split'] == 'demos' else record['kind']
+        if kind not in offsets or len(offsets[kind]) >= per_kind:
+            continue
+        anomaly = None
+        if kind != 'demonstrations':
+            # the recorded speed from the first frame, as the generator planned it
+            anomaly = make_anomaly(kind, np.random.default_rng(0))
+            anomaly.speed, anomaly.onset = float(record['variant']['arm_speed']), 0
+        trace = rollout(scene, int(record['env_seed']), anomaly, render=False,
+                        max_frames=int(record['length']), tail=int(scenarios['tail']),
+                        steps_per_frame=steps_per_frame)
+        offset = carry_offset(trace.obj_pos, trace.hand_pos, trace.grab)
+        if offset is not None:
+            offsets[kind].append(offset)
+    return offsets
 
 
 def load_set(directory: Path) -> tuple[list[Episode], list[Episode], dict, tuple[int, int]]:
@@ -325,7 +373,7 @@ def format_report(report: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='python -m benchmarks.pace', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('command', choices=('generate', 'run'))
+    parser.add_argument('command', choices=('generate', 'run', 'grasp'))
     parser.add_argument('--study', type=Path, required=True, help='folder of the scene sets')
     parser.add_argument('--sets', nargs='+', default=list(SCENE_SETS), choices=SCENE_SETS)
     parser.add_argument('--out', type=Path, default=None, help='report JSON (run)')
@@ -337,6 +385,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_threads(args.threads)
     if args.command == 'generate':
         generate(args.study, args.sets)
+        return 0
+    if args.command == 'grasp':
+        for name in args.sets:
+            if SCENE_SETS[name][0] == 'toy':
+                continue
+            for kind, values in grasp_offsets(args.study / name).items():
+                if values:
+                    print(f'{name} {kind}: the object {1000 * np.mean(values):.1f} mm below the '
+                          f'hand (sd {1000 * np.std(values):.1f}, range '
+                          f'{1000 * min(values):.1f} to {1000 * max(values):.1f}, '
+                          f'{len(values)} episodes)', flush=True)
         return 0
     reports = []
     for name in args.sets:

@@ -1,6 +1,12 @@
-"""The pace study's numbers on a small toy set: both bands, both sides of the decision."""
+"""The pace study's numbers on a small toy set (both bands, both sides of the decision) and
+its grasp measurement."""
 
-from benchmarks.pace import format_report, study_set
+import os
+
+import numpy as np
+import pytest
+
+from benchmarks.pace import carry_offset, format_report, grasp_offsets, study_set
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 
@@ -20,3 +26,29 @@ def test_the_pace_study_reports_both_bands_and_both_sides(tmp_path):
     text = format_report(report)
     assert '| demonstrations |' in text and '| runs:slower |' in text
     assert (tmp_path / 'toy' / 'pace_features.safetensors').is_file()  # encoded once
+
+
+def test_the_carried_object_is_measured_below_the_hand_only_while_carried():
+    n = 10
+    hand = np.zeros((n, 3))
+    hand[:, 2] = np.linspace(0.20, 0.30, n)
+    obj = np.zeros((n, 3))
+    obj[:5, 2] = 0.02                        # on the table
+    obj[5:, 2] = hand[5:, 2] - 0.045         # lifted, 45 mm below the hand
+    grab = np.array([np.nan, -1, -1, 1, 1, 1, 1, 1, 1, 1])
+    assert carry_offset(obj, hand, grab) == pytest.approx(-0.045)
+    assert carry_offset(obj, hand, -np.ones(n)) is None          # fingers never closed
+    assert carry_offset(np.full((n, 3), 0.02), hand, grab) is None  # never lifted
+
+
+def test_the_grasp_of_each_pace_is_re_simulated_from_the_recorded_seeds(tmp_path):
+    pytest.importorskip('metaworld', reason='the grasp command needs the simulator (.[sim])')
+    os.environ.setdefault('MUJOCO_GL', 'egl')
+    from fidel_ros.sim.generate import generate_scenarios
+    generate_scenarios(tmp_path / 'pp', task='pick-place-v3', n_demos=1, seed=3, size=32,
+                       counts='slower=1', max_steps=120, progress=False)
+    offsets = grasp_offsets(tmp_path / 'pp')
+    assert len(offsets['demonstrations']) == 1 and len(offsets['slower']) == 1
+    assert offsets['faster'] == []
+    # held below the hand, by at most the fingers' length
+    assert all(-0.1 < value < 0.0 for values in offsets.values() for value in values)
