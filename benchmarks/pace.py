@@ -389,6 +389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == 'grasp':
         for name in args.sets:
             if SCENE_SETS[name][0] == 'toy':
+                print(f'{name}: the toy tabletop has no grasp physics to re-run; skipped')
                 continue
             for kind, values in grasp_offsets(args.study / name).items():
                 if values:
