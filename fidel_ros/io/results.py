@@ -352,6 +352,29 @@ def check_episode_names(sources: Mapping[str, Any]) -> None:
                                'nothing was replayed')
 
 
+def check_output_overlap(out_dir: str | Path, sources: Mapping[str, Any],
+                         inputs: Iterable[str | Path | None] = ()) -> None:
+    """Refuse, before any work, an OUT whose episode folder OUT/<name> is, or holds, one of
+    the recordings (or another input file: the memory, the labels): publishing the
+    episode replaces that folder whole, which would delete the input (`-o` the folder of
+    the bags replayed).
+
+    ``sources`` maps each episode name to its recording's path.
+    """
+    out = Path(os.path.realpath(out_dir))
+    named = [(f'recording of episode {name!r}', path) for name, path in sources.items()]
+    named += [('input', path) for path in inputs if path]
+    for name in sources:
+        final = out / name
+        for what, path in named:
+            real = Path(os.path.realpath(path))
+            if real == final or final in real.parents:
+                raise ResultsError(
+                    f'output {final} of episode {name!r} would replace the {what} {path}; '
+                    'give -o a folder of its own (not the one holding the recordings); '
+                    'nothing was replayed')
+
+
 def staging_dir(out_dir: Path, name: str) -> Path:
     """Where an episode is written until it is complete: a hidden sibling of its final
     folder (names of LeRobot episodes hold their dataset: OUT/<dataset>/.<episode>.partial)."""

@@ -39,9 +39,10 @@ from fidel_ros.io.bags import Frame
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
-from fidel_ros.io.results import (check_episode_names, MANIFEST_FORMAT, MANIFEST_FILE,
-                                  OutputLock, publish_episode, RESULT_COLUMNS, result_row,
-                                  ResultWriter, SCORES_FILE, staging_dir, write_json_atomic)
+from fidel_ros.io.results import (check_episode_names, check_output_overlap,
+                                  MANIFEST_FORMAT, MANIFEST_FILE, OutputLock, publish_episode,
+                                  RESULT_COLUMNS, result_row, ResultWriter, SCORES_FILE,
+                                  staging_dir, write_json_atomic)
 from fidel_ros.io.images import kind_refusal
 from fidel_ros.io.storage import episode_storage, memory_frame_kind, storage_mismatch
 from fidel_ros.runtime.decision import DecisionPath
@@ -412,6 +413,8 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     sources = find_episodes(episodes, state_key=state_key,
                             episodes=parse_episode_selection(episode_selection))
     check_episode_names({source.name: source.path for source in sources})
+    check_output_overlap(settings.output, {source.name: source.path for source in sources},
+                         (settings.memory, settings.labels))
     if jobs < 1:
         raise ToolError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))

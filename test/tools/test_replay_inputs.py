@@ -101,6 +101,32 @@ def test_an_episode_named_like_an_output_file_is_refused_before_any_work(
     assert not out.exists()  # nothing scored, nothing written, not even the lock
 
 
+def test_an_output_folder_that_would_replace_a_recording_is_refused(
+        toy_scenarios, small_memory_path, tmp_path, capsys):
+    """-o the folder holding the bags: OUT/<episode>/ is the bag directory itself, and
+    publishing the episode's results replaced it whole, deleting the recording."""
+    runs = tmp_path / 'runs'
+    source = sorted((toy_scenarios / 'tests').iterdir())[0]
+    _copy(source, runs / 'run_a')
+    before = sorted(p.name for p in (runs / 'run_a').iterdir())
+    code = main(['replay', str(runs / 'run_a'), '--memory', str(small_memory_path),
+                 '-o', str(runs), '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count('\n') == 1 and 'would replace the recording' in err, err
+    assert sorted(p.name for p in (runs / 'run_a').iterdir()) == before  # bag intact
+    assert not (runs / 'manifest.json').exists()
+    # a memory file inside the folder an episode's results would take is kept too
+    memory = tmp_path / 'out' / 'run_a' / 'memory.safetensors'
+    memory.parent.mkdir(parents=True)
+    memory.write_bytes(small_memory_path.read_bytes())
+    code = main(['replay', str(runs / 'run_a'), '--memory', str(memory),
+                 '-o', str(tmp_path / 'out'), '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and 'would replace the input' in err, err
+    assert memory.is_file()
+
+
 def test_irregular_header_stamps_are_counted_and_a_zero_one_is_the_bag_time(
         toy_scenarios, small_memory_path, tmp_path, capsys):
     """The node's stamp rule offline (fidel_ros.io.stamps, runtime.frames.EpisodeStamps): a
