@@ -233,6 +233,9 @@ class OutputLock:
         return self
 
     def _take(self) -> None:
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise ResultsError(f'output {self.out_dir} is a file, not a folder: give -o a '
+                               'folder (new or a previous replay\'s)')
         self._created_dir = not self.out_dir.exists()
         self.out_dir.mkdir(parents=True, exist_ok=True)
         while True:

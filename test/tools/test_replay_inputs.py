@@ -127,6 +127,20 @@ def test_an_output_folder_that_would_replace_a_recording_is_refused(
     assert memory.is_file()
 
 
+def test_an_output_that_is_a_file_is_refused_in_one_line(
+        toy_scenarios, small_memory_path, tmp_path, capsys):
+    """-o an existing file printed only '[Errno 17] File exists'."""
+    target = tmp_path / 'results.txt'
+    target.write_text('keep me')
+    source = sorted((toy_scenarios / 'tests').iterdir())[0]
+    code = main(['replay', str(source), '--memory', str(small_memory_path),
+                 '-o', str(target), '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert 'is a file, not a folder' in err and str(target) in err, err
+    assert target.read_text() == 'keep me'
+
+
 def test_irregular_header_stamps_are_counted_and_a_zero_one_is_the_bag_time(
         toy_scenarios, small_memory_path, tmp_path, capsys):
     """The node's stamp rule offline (fidel_ros.io.stamps, runtime.frames.EpisodeStamps): a
