@@ -482,6 +482,13 @@ def read_results(path: str | Path, episodes: Iterable[str] | None = None
             for name in header:
                 columns.setdefault(name, [])
             for row in reader:
+                if None in row or None in row.values():
+                    count = len(header) + len(row.get(None) or ()) - sum(
+                        v is None for v in row.values())
+                    raise ResultsError(
+                        f'{file}:{reader.line_num}: {count} fields where the header has '
+                        f'{len(header)}: the file is cut short or malformed; rerun fidel '
+                        'replay')
                 for name in header:
                     value = row.get(name) or ''
                     known = name in RESULT_COLUMNS or _is_camera_column(name)

@@ -115,6 +115,19 @@ def test_results_round_trip(tmp_path: Path) -> None:
         read_results(tmp_path / 'empty')
 
 
+def test_a_scores_file_cut_mid_row_is_refused(tmp_path: Path, capsys) -> None:
+    """A scores.csv cut short (a copy, a full disk) was evaluated: the fields missing from
+    its last row read as empty, a frame without a score or a decision."""
+    out, labels = _write_case(tmp_path)
+    path = out / 'b' / 'scores.csv'
+    text = path.read_text()
+    path.write_text(text[:text.rindex('\n', 0, len(text) - 1) + 12])  # last row cut
+    with pytest.raises(ResultsError, match=r'scores.csv:6: 4 fields where the header has \d+'):
+        read_results(path)
+    with pytest.raises(ResultsError, match='cut short'):
+        evaluate(out, labels)
+
+
 @pytest.mark.parametrize('text, message', [
     ('episode,frame\na,0\n', 'missing column.*anomaly'),
     ('episode,frame,anomaly,failure\na,0,0,0\na,1,2,0\n', ':3: column .anomaly. must be 0 or 1'),
