@@ -221,6 +221,22 @@ def check_complete(results: str | Path, allow_incomplete: bool = False
     return (complete if incomplete else None), incomplete, manifest
 
 
+def _check_row_counts(results: str | Path, columns: dict[str, np.ndarray], manifest: dict,
+                      incomplete: dict[str, str]) -> None:
+    """Refuse results that hold another number of rows for a complete episode than its
+    manifest entry scored (a scores.csv cut at a line, rows deleted or added)."""
+    names, counts = np.unique(columns['episode'].astype(str), return_counts=True)
+    rows = dict(zip(names.tolist(), counts.tolist()))
+    for name, entry in manifest['episodes'].items():
+        scored = entry.get('frames')
+        if name in incomplete or not isinstance(scored, int) or rows.get(name, 0) == scored:
+            continue
+        raise IncompleteResultsError(
+            f'{results}: the results hold {rows.get(name, 0)} row(s) of episode {name!r}, '
+            f'its manifest entry says {scored} scored frame(s): the scores file is cut '
+            'short or edited; rerun fidel replay into it')
+
+
 def _episode_lengths(columns: dict[str, np.ndarray], manifest: dict | None) -> dict[str, int]:
     """Frames per replayed episode: from the manifest, else one past the last result row."""
     lengths: dict[str, int] = {}
@@ -378,6 +394,8 @@ def evaluate(results: str | Path, labels: str | Path, *,
     """Evaluate a replay output folder (or scores.csv) against a labels CSV."""
     episodes, incomplete, manifest = check_complete(results, allow_incomplete)
     columns = read_results(results, episodes)
+    if manifest is not None:
+        _check_row_counts(results, columns, manifest, incomplete)
     label_map = read_labels(labels)
     if incomplete:
         label_map = {k: v for k, v in label_map.items() if k not in incomplete}

@@ -128,6 +128,23 @@ def test_a_scores_file_cut_mid_row_is_refused(tmp_path: Path, capsys) -> None:
         evaluate(out, labels)
 
 
+def test_results_with_fewer_rows_than_the_manifest_scored_are_refused(tmp_path: Path) -> None:
+    """OUT/scores.csv cut at a line boundary (rows of a complete episode lost) was evaluated
+    as if whole, the lost frames only listed as labelled frames without a result row."""
+    from fidel_ros.io.results import MANIFEST_FILE, MANIFEST_FORMAT, write_json_atomic
+    out, labels = _write_case(tmp_path)
+    entries = {'a': {'status': 'complete', 'frames': 4, 'frames_total': 4},
+               'b': {'status': 'complete', 'frames': 5, 'frames_total': 5}}
+    write_json_atomic(out / MANIFEST_FILE, {'format': MANIFEST_FORMAT, 'version': 1,
+                                            'status': 'complete', 'episodes': entries})
+    evaluate(out, labels)  # whole: fine
+    path = out / 'b' / 'scores.csv'
+    path.write_text(''.join(path.read_text().splitlines(True)[:-2]))  # two rows lost
+    with pytest.raises(ResultsError, match="3 row.s. of episode 'b', its manifest entry "
+                                           "says 5 scored"):
+        evaluate(out, labels)
+
+
 @pytest.mark.parametrize('text, message', [
     ('episode,frame\na,0\n', 'missing column.*anomaly'),
     ('episode,frame,anomaly,failure\na,0,0,0\na,1,2,0\n', ':3: column .anomaly. must be 0 or 1'),
