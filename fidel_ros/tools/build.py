@@ -240,6 +240,15 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
              if frame.joints is not None and frame.joint_names}
     if not named:
         return None
+    without = sorted(name for name, frame in frames.items() if frame.joints is None)
+    if without:
+        # the joint channel is calibrated only when every frame has joints: these would
+        # drop it from the memory, silently, for every demonstration
+        raise BuildError(f'{_some(without)} {"has" if len(without) == 1 else "have"} no joint '
+                         f'state (first frame; no joint state topic?) where {_some(list(named))} '
+                         f'{"has" if len(named) == 1 else "have"}: the memory would lose its '
+                         'joint channel; record joint states in every demonstration, or leave '
+                         'those out')
     for name, joints in named.items():
         twice = sorted({j for j in joints if joints.count(j) > 1})
         if twice:

@@ -170,6 +170,23 @@ def test_a_demonstration_lacking_a_joint_is_refused_before_encoding(
     assert not (tmp_path / 'm.safetensors').exists()
 
 
+def test_a_demonstration_without_joint_states_is_refused_before_encoding(
+        toy_scenarios, tmp_path, capsys, no_encoder):
+    """One demonstration recorded without /joint_states among others with them built a
+    memory without a joint channel in its fused statistic, and said nothing."""
+    demos = list(_demos(toy_scenarios, 5))
+    frames = list(open_episode(demos[2]))
+    bare = tmp_path / demos[2].name
+    write_episode_bag(bare, [(f.stamp_ns, f.rgb, None) for f in frames])
+    demos[2] = bare
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert 'demo_002 has no joint state' in err and 'joint channel' in err, err
+    assert not (tmp_path / 'm.safetensors').exists()
+
+
 class _Build:
     """A `fidel build-memory` process; its stderr is read as it comes (progress included)."""
 
