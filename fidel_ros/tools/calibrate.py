@@ -349,7 +349,11 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
         encoder = encoder_from_config(memory.first.encoder_config, device=device,
                                       weights=encoder_weights,
                                       reduction_state=memory.first.reduction)
-        total = sum(len(FrameSets(s, cameras, joint_topic, frame_slop_s)) for s in sources)
+        lengths = {s.name: len(FrameSets(s, cameras, joint_topic, frame_slop_s))
+                   for s in sources}
+        if labels is not None:
+            _check_labels_cover(lengths, read_labels(labels), labels)
+        total = sum(lengths.values())
         bar = tqdm(total=total, desc='encoding runs', unit='frame', disable=not progress)
         scored = []
         for source in sorted(sources, key=lambda s: s.name):
@@ -386,6 +390,20 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
         return CalibrateReport(Path(output), memory, [r.name for r in scored], alpha, delta, bands,
                                alarmed, time.monotonic() - started, warnings,
                                band_run(recalibrated, scored))
+
+
+def _check_labels_cover(lengths: dict[str, int], by_name: dict, labels: str | Path) -> None:
+    """Refuse runs whose labels miss some of their frames or name frames they lack: an
+    unlabelled frame may be a failure, and labels of another length another recording."""
+    for name, n in sorted(lengths.items()):
+        frames = set(by_name[name].frames.tolist())
+        if frames != set(range(n)):
+            lacking = n - len(frames & set(range(n)))
+            beyond = len(frames - set(range(n)))
+            raise CalibrateError(
+                f'{name}: {labels} labels {len(frames)} frame(s) of its {n} ({lacking} '
+                f'unlabelled, {beyond} past its end): label every frame of each run (frames '
+                '0 to its last), or leave --labels out')
 
 
 def _marked(flags: np.ndarray | None) -> bool:

@@ -124,6 +124,25 @@ def test_what_cannot_calibrate_is_refused_in_one_line(small_memory_path, toy_run
     assert not list(tmp_path.glob('*.tmp*'))
 
 
+def test_labels_that_miss_frames_of_a_run_are_refused(small_memory_path, toy_runs,
+                                                      tmp_path, capsys, monkeypatch):
+    """Labels of only a run's first frames passed as labels of a successful run: its
+    unlabelled frames, which may be a failure, widened the band."""
+    runs = _runs(toy_runs)[:3]
+    rows = [line for line in (toy_runs / 'labels.csv').read_text().splitlines()[1:]
+            if line.split(',')[0] in {r.name for r in runs}]
+    header = (toy_runs / 'labels.csv').read_text().splitlines()[0]
+    short = [row for row in rows if not (row.split(',')[0] == runs[1].name
+                                         and int(row.split(',')[1]) >= 10)]
+    labels = tmp_path / 'short.csv'
+    labels.write_text('\n'.join([header, *short]) + '\n')
+    monkeypatch.setattr(calibrate, 'encode_run', lambda *a, **k: pytest.fail('encoded'))
+    err = _refused(capsys, small_memory_path, *runs, '-o', tmp_path / 'out.safetensors',
+                   '--labels', labels)
+    assert f'{runs[1].name}: ' in err and 'labels 10 frame(s) of its' in err, err
+    assert 'label every frame' in err and not (tmp_path / 'out.safetensors').exists()
+
+
 def test_runs_of_another_camera_or_without_joint_states_are_refused(small_memory_path,
                                                                     tmp_path):
     rng = np.random.default_rng(0)
