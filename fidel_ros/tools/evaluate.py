@@ -609,6 +609,7 @@ def evaluate_command(results: str | Path, labels: str | Path, *,
     target = Path(json_path) if json_path else (
         results / EVALUATION_FILE if results.is_dir() else
         results.with_name(EVALUATION_FILE))
+    target.parent.mkdir(parents=True, exist_ok=True)  # as build-memory and replay do
     target.write_text(json.dumps(report, indent=2) + '\n')
     print(f'report written to {target}')
     return report

@@ -83,6 +83,15 @@ def test_evaluate_command_writes_json(tmp_path: Path, capsys) -> None:
     assert '| raw score |' in capsys.readouterr().out
 
 
+def test_json_into_a_new_folder_is_written(tmp_path: Path, capsys) -> None:
+    """--json reports/new/e.json printed the whole report, then failed on the missing
+    folder with [Errno 2] and exit status 2, the JSON unwritten."""
+    out, labels = _write_case(tmp_path)
+    target = tmp_path / 'reports' / 'new' / 'e.json'
+    report = evaluate_command(out, labels, json_path=target)
+    assert json.loads(target.read_text()) == json.loads(json.dumps(report))
+
+
 def test_no_matching_rows_is_an_error(tmp_path: Path) -> None:
     out, _ = _write_case(tmp_path)
     labels = write_labels(tmp_path / 'other.csv', [('zzz', 0, 0, 0)])
