@@ -99,6 +99,10 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
             if len(batches[name]) == encoder.batch_size:
                 flush(name)
         joints.append(_ordered_joints(source, first, joint_names))
+        if joints[-1] is not None and not np.isfinite(joints[-1]).all():
+            raise BuildError(f'{source.name}: frame {first.index}: its joint state holds NaN '
+                             'or infinite positions; a memory needs finite joint states in '
+                             'every frame: fix the recording or leave it out')
         stamps.append(int(first.stamp_ns))
         indices.append(int(first.index))
     for name in cameras:

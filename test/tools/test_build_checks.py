@@ -187,6 +187,24 @@ def test_a_demonstration_without_joint_states_is_refused_before_encoding(
     assert not (tmp_path / 'm.safetensors').exists()
 
 
+def test_a_demonstration_with_nan_joint_positions_is_named(toy_scenarios, tmp_path, capsys):
+    """NaN positions in two joint states of one demonstration failed the build after
+    encoding with 'episode signals hold NaN or infinite values', naming nothing."""
+    demos = list(_demos(toy_scenarios, 5))
+    frames = list(open_episode(demos[3]))
+    odd = tmp_path / demos[3].name
+    write_episode_bag(odd, [(f.stamp_ns, f.rgb, np.full_like(f.joints, np.nan)
+                             if i in (5, 6) else f.joints) for i, f in enumerate(frames)],
+                      joint_names=list(frames[0].joint_names))
+    demos[3] = odd
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert 'demo_003: frame 5: its joint state holds NaN' in err, err
+    assert not (tmp_path / 'm.safetensors').exists()
+
+
 class _Build:
     """A `fidel build-memory` process; its stderr is read as it comes (progress included)."""
 
