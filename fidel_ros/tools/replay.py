@@ -529,6 +529,10 @@ def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')
         episode_labels = labels.get(s.name) if labels else None
+        if labels and episode_labels is None:
+            print(f'fidel replay: warning: the labels name no frame of episode {s.name!r}: '
+                  'its plot shows no labelled span; check the episode names in --labels',
+                  file=sys.stderr)
         if episode_labels is not None and len(episode_labels) and \
                 int(episode_labels.frames.max()) >= s.frames_total:
             print(f'fidel replay: warning: labels give episode {s.name!r} frame '

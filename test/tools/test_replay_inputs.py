@@ -141,6 +141,19 @@ def test_an_output_that_is_a_file_is_refused_in_one_line(
     assert target.read_text() == 'keep me'
 
 
+def test_labels_that_name_no_episode_replayed_are_warned_about(
+        toy_scenarios, small_memory_path, tmp_path, capsys):
+    """--labels whose episode names match no episode replayed were silently unused."""
+    source = sorted((toy_scenarios / 'tests').iterdir())[0]
+    labels = tmp_path / 'labels.csv'
+    labels.write_text('episode,frame,anomaly,failure\nother_name,0,0,0\n')
+    code = main(['replay', str(source), '--memory', str(small_memory_path), '-o',
+                 str(tmp_path / 'out'), '--quiet', '--device', 'cpu', '--labels', str(labels)])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f'the labels name no frame of episode {source.name!r}' in err, err
+
+
 def test_irregular_header_stamps_are_counted_and_a_zero_one_is_the_bag_time(
         toy_scenarios, small_memory_path, tmp_path, capsys):
     """The node's stamp rule offline (fidel_ros.io.stamps, runtime.frames.EpisodeStamps): a
