@@ -441,17 +441,26 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     for note in notes:
         print(note, file=sys.stderr)
     out_dir = Path(settings.output)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
-    write_json_atomic(out_dir / MANIFEST_FILE, _manifest(settings.memory, 'running', entries))
+    ray_run = None
+    try:
+        # Ray unreachable is refused before OUT's manifest and scores.csv are replaced
+        if ray_address is not None:
+            ray_run = RayReplay(ray_address, num_cpus=jobs if jobs > 1 else None)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
+        write_json_atomic(out_dir / MANIFEST_FILE,
+                          _manifest(settings.memory, 'running', entries))
+    except BaseException:
+        for opened in (ray_run, runner):
+            if opened is not None:
+                opened.close()
+        raise
     summaries: list[EpisodeReplay] = []
     status = 'interrupted'
     pool: ProcessPoolExecutor | None = None
-    ray_run = None
     workers: set = set()
     try:
-        if ray_address is not None:
-            ray_run = RayReplay(ray_address, num_cpus=jobs if jobs > 1 else None)
+        if ray_run is not None:
             results = ray_run.imap(_replay_in_worker, [(settings, cameras, source)
                                                        for source in sources])
         elif runner is None:

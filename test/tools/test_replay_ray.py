@@ -63,6 +63,23 @@ def test_ray_replay_without_ray_is_one_line(toy_scenarios, small_memory_path, tm
     assert 'pip install -r requirements/ray.txt' in err
 
 
+def test_a_ray_that_cannot_start_leaves_the_previous_result_alone(
+        toy_scenarios, small_memory_path, tmp_path, capsys, monkeypatch):
+    """--ray refused (no ray package, nothing at the address) had already replaced OUT's
+    manifest (every episode 'pending') and emptied OUT/scores.csv of the previous run."""
+    out = tmp_path / 'out'
+    source = sorted((toy_scenarios / 'tests').iterdir())[0]
+    assert main(['replay', str(source), '--memory', str(small_memory_path), '-o', str(out),
+                 '--quiet', '--device', 'cpu']) == 0
+    before = {name: (out / name).read_bytes() for name in ('manifest.json', 'scores.csv')}
+    monkeypatch.setitem(sys.modules, 'ray', None)  # `import ray` raises ImportError
+    capsys.readouterr()
+    code = main(['replay', str(source), '--memory', str(small_memory_path), '-o', str(out),
+                 '--quiet', '--device', 'cpu', '--ray', 'local'])
+    assert code == 2 and '--ray needs the ray package' in capsys.readouterr().err
+    assert {name: (out / name).read_bytes() for name in before} == before
+
+
 def test_ray_replay_at_an_address_nothing_answers_is_one_line(toy_scenarios, small_memory_path,
                                                               tmp_path, capsys):
     for address in ('127.0.0.1:1', 'ray://127.0.0.1:1'):
