@@ -407,6 +407,15 @@ def generate_scenarios(out_dir: str | Path, task: str = DEFAULT_TASK,
         'versions': _versions(),
     }
     plan = episode_plan(n_demos, n_tests, kinds, counts)
+    # A folder fidel sim did not write (no .episodes: recordings of a robot, the toy
+    # generator's) would have the episodes named like the plan's replaced and its labels.csv
+    # overwritten: refused.
+    ours = [out / split / name for split, _, _, name in plan] + [out / 'labels.csv']
+    clash = [p for p in ours if p.exists()]
+    if clash and not (out / '.episodes').is_dir():
+        raise SimError(f'{out} holds {", ".join(str(p.relative_to(out)) for p in clash[:3])}'
+                       f'{" and more" if len(clash) > 3 else ""}, not written by fidel sim '
+                       '(no .episodes folder): they would be replaced; give -o a new folder')
     out.mkdir(parents=True, exist_ok=True)
     (out / '.episodes').mkdir(exist_ok=True)
     shutil.rmtree(out / '.partial', ignore_errors=True)

@@ -161,6 +161,19 @@ def test_resume(scenario: tuple[Path, dict], tmp_path: Path) -> None:
         generate_scenarios(out, n_demos=2, n_tests=3, **{**SETTINGS, 'size': 48})
 
 
+def test_a_folder_fidel_sim_did_not_write_is_refused(tmp_path: Path) -> None:
+    """-o a folder of recordings named like the plan's (demos/demo_000, the toy generator's
+    set) deleted them and overwrote labels.csv."""
+    out = tmp_path / 'robot_data'
+    (out / 'demos' / 'demo_000').mkdir(parents=True)
+    (out / 'demos' / 'demo_000' / 'metadata.yaml').write_text('mine')
+    (out / 'labels.csv').write_text('mine')
+    with pytest.raises(SimError, match=r'demos/demo_000, labels.csv, not written by fidel sim'):
+        generate_scenarios(out, n_demos=2, n_tests=0, **SETTINGS)
+    assert (out / 'demos' / 'demo_000' / 'metadata.yaml').read_text() == 'mine'
+    assert (out / 'labels.csv').read_text() == 'mine' and not (out / '.episodes').exists()
+
+
 def test_anomaly_starts_at_onset(scene: MetaWorldScene) -> None:
     nominal = rollout(scene, 11, render=True, max_frames=120)
     assert nominal.succeeded
