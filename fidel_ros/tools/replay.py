@@ -196,7 +196,13 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
 
     # Streamed: the video encoder pulls frames as they are scored, nothing is held.
     if video and len(frame_sets):
-        write_heatmap_video(episode_dir / 'heatmap.mp4', scored_frames(), fps=10)
+        try:
+            write_heatmap_video(episode_dir / 'heatmap.mp4', scored_frames(), fps=10)
+        except ValueError:
+            if series['frame']:
+                raise
+            # every frame skipped: no video, and the episode says why (it scored no frame)
+            (episode_dir / 'heatmap.mp4').unlink(missing_ok=True)
     else:
         for _ in scored_frames():
             pass

@@ -102,8 +102,11 @@ def test_a_wrong_size_first_frame_is_skipped_alone(toy_scenarios, small_memory_p
     assert '80x64' in entry['skip_reasons'][0]
 
 
+@pytest.mark.parametrize('extra', [[], ['--video']])
 def test_an_episode_that_scores_nothing_fails_the_replay(toy_scenarios, small_memory_path,
-                                                         tmp_path, capsys):
+                                                         tmp_path, capsys, extra):
+    """With --video such an episode stopped the whole run with a traceback (ValueError:
+    no frames to write), the episodes after it never replayed."""
     source = sorted((toy_scenarios / 'tests').iterdir())[0]
     frames = _frames(source)
     small = [(stamp, rgb[:48, :48].copy(), joints) for stamp, rgb, joints in frames]
@@ -112,12 +115,13 @@ def test_an_episode_that_scores_nothing_fails_the_replay(toy_scenarios, small_me
     good = tmp_path / 'bags' / source.name
     write_episode_bag(good, frames, joint_names=list(JOINT_NAMES))
     code = main(['replay', str(tmp_path / 'bags'), '--memory', str(small_memory_path), '-o',
-                 str(tmp_path / 'out'), '--quiet', '--device', 'cpu'])
+                 str(tmp_path / 'out'), '--quiet', '--device', 'cpu', *extra])
     err = capsys.readouterr().err
-    assert code == 1
+    assert code == 1 and 'Traceback' not in err, err
     assert 'episode all_small scored no frame' in err and '48x48' in err
     assert source.name not in err
-    assert bag.name in read_manifest(tmp_path / 'out')['episodes']
+    episodes = read_manifest(tmp_path / 'out')['episodes']
+    assert episodes[bag.name]['status'] == episodes[source.name]['status'] == 'complete'
 
 
 @pytest.mark.parametrize('option, value', [
