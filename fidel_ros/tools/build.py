@@ -331,7 +331,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
         image_sizes[camera_input.name] = sizes.pop()
     first_size = image_sizes[inputs[0].name]
     mask = load_mask(mask_path, encoder.grid, first_size) if mask_path else None
-    for note in _unpaired_notes(by_name, encoded):
+    for note in _unpaired_notes(by_name, encoded) + _stamp_notes(encoded):
         print(f'note: {note}', file=sys.stderr)
 
     def reference_frames(episode: EncodedEpisode, rows: np.ndarray
@@ -355,6 +355,21 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     summary.update({'encoder': encoder.name, 'seconds': round(time.monotonic() - started, 1),
                     'unpaired_frames': sum(e.unpaired for e in encoded)})
     return memory, summary
+
+
+def _stamp_notes(encoded: Sequence[EncodedEpisode]) -> list[str]:
+    """A line per demonstration whose header stamps repeat or go backwards: its frames
+    and joint states are paired by stamp, so they may be paired wrongly."""
+    notes = []
+    for e in encoded:
+        steps = np.diff(e.stamps_ns) if e.stamps_ns is not None else np.zeros(0)
+        repeated, backwards = int((steps == 0).sum()), int((steps < 0).sum())
+        if (repeated or backwards) and e.joints is not None:
+            notes.append(f'{e.name}: {repeated} frame(s) stamped as the previous one, '
+                         f'{backwards} before it: its joint states are paired with frames by '
+                         'stamp and may belong to other frames; check the camera driver\'s '
+                         'stamps, or leave it out')
+    return notes
 
 
 def _unpaired_notes(frame_sets: Mapping[str, FrameSets],

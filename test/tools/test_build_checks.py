@@ -205,6 +205,24 @@ def test_a_demonstration_with_nan_joint_positions_is_named(toy_scenarios, tmp_pa
     assert not (tmp_path / 'm.safetensors').exists()
 
 
+def test_a_demonstration_with_repeated_stamps_is_noted(toy_scenarios, tmp_path, capsys):
+    """Header stamps that repeat (a driver stamping every frame alike) paired each frame
+    with the first joint state, silently: replay counts such stamps, the build said nothing."""
+    demos = list(_demos(toy_scenarios, 5))
+    frames = list(open_episode(demos[1]))
+    odd = tmp_path / demos[1].name
+    write_episode_bag(odd, [(f.stamp_ns, f.rgb, f.joints) for f in frames],
+                      joint_names=list(frames[0].joint_names),
+                      header_stamps_ns=[frames[0].stamp_ns] * len(frames))
+    demos[1] = odd
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f'note: demo_001: {len(frames) - 1} frame(s) stamped as the previous one' in err, err
+    assert 'demo_000' not in err
+
+
 class _Build:
     """A `fidel build-memory` process; its stderr is read as it comes (progress included)."""
 
