@@ -233,6 +233,9 @@ class OutputLock:
         return self
 
     def _take(self) -> None:
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise ResultsError(f'output {self.out_dir} is a file, not a folder: give -o a '
+                               'folder (new or a previous replay\'s)')
         self._created_dir = not self.out_dir.exists()
         self.out_dir.mkdir(parents=True, exist_ok=True)
         while True:
@@ -352,6 +355,29 @@ def check_episode_names(sources: Mapping[str, Any]) -> None:
                                'nothing was replayed')
 
 
+def check_output_overlap(out_dir: str | Path, sources: Mapping[str, Any],
+                         inputs: Iterable[str | Path | None] = ()) -> None:
+    """Refuse, before any work, an OUT whose episode folder OUT/<name> is, or holds, one of
+    the recordings (or another input file: the memory, the labels): publishing the
+    episode replaces that folder whole, which would delete the input (`-o` the folder of
+    the bags replayed).
+
+    ``sources`` maps each episode name to its recording's path.
+    """
+    out = Path(os.path.realpath(out_dir))
+    named = [(f'recording of episode {name!r}', path) for name, path in sources.items()]
+    named += [('input', path) for path in inputs if path]
+    for name in sources:
+        final = out / name
+        for what, path in named:
+            real = Path(os.path.realpath(path))
+            if real == final or final in real.parents:
+                raise ResultsError(
+                    f'output {final} of episode {name!r} would replace the {what} {path}; '
+                    'give -o a folder of its own (not the one holding the recordings); '
+                    'nothing was replayed')
+
+
 def staging_dir(out_dir: Path, name: str) -> Path:
     """Where an episode is written until it is complete: a hidden sibling of its final
     folder (names of LeRobot episodes hold their dataset: OUT/<dataset>/.<episode>.partial)."""
@@ -456,6 +482,13 @@ def read_results(path: str | Path, episodes: Iterable[str] | None = None
             for name in header:
                 columns.setdefault(name, [])
             for row in reader:
+                if None in row or None in row.values():
+                    count = len(header) + len(row.get(None) or ()) - sum(
+                        v is None for v in row.values())
+                    raise ResultsError(
+                        f'{file}:{reader.line_num}: {count} fields where the header has '
+                        f'{len(header)}: the file is cut short or malformed; rerun fidel '
+                        'replay')
                 for name in header:
                     value = row.get(name) or ''
                     known = name in RESULT_COLUMNS or _is_camera_column(name)

@@ -99,6 +99,10 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
             if len(batches[name]) == encoder.batch_size:
                 flush(name)
         joints.append(_ordered_joints(source, first, joint_names))
+        if joints[-1] is not None and not np.isfinite(joints[-1]).all():
+            raise BuildError(f'{source.name}: frame {first.index}: its joint state holds NaN '
+                             'or infinite positions; a memory needs finite joint states in '
+                             'every frame: fix the recording or leave it out')
         stamps.append(int(first.stamp_ns))
         indices.append(int(first.index))
     for name in cameras:
@@ -240,6 +244,15 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
              if frame.joints is not None and frame.joint_names}
     if not named:
         return None
+    without = sorted(name for name, frame in frames.items() if frame.joints is None)
+    if without:
+        # the joint channel is calibrated only when every frame has joints: these would
+        # drop it from the memory, silently, for every demonstration
+        raise BuildError(f'{_some(without)} {"has" if len(without) == 1 else "have"} no joint '
+                         f'state (first frame; no joint state topic?) where {_some(list(named))} '
+                         f'{"has" if len(named) == 1 else "have"}: the memory would lose its '
+                         'joint channel; record joint states in every demonstration, or leave '
+                         'those out')
     for name, joints in named.items():
         twice = sorted({j for j in joints if joints.count(j) > 1})
         if twice:
@@ -318,7 +331,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
         image_sizes[camera_input.name] = sizes.pop()
     first_size = image_sizes[inputs[0].name]
     mask = load_mask(mask_path, encoder.grid, first_size) if mask_path else None
-    for note in _unpaired_notes(by_name, encoded):
+    for note in _unpaired_notes(by_name, encoded) + _stamp_notes(encoded):
         print(f'note: {note}', file=sys.stderr)
 
     def reference_frames(episode: EncodedEpisode, rows: np.ndarray
@@ -342,6 +355,21 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     summary.update({'encoder': encoder.name, 'seconds': round(time.monotonic() - started, 1),
                     'unpaired_frames': sum(e.unpaired for e in encoded)})
     return memory, summary
+
+
+def _stamp_notes(encoded: Sequence[EncodedEpisode]) -> list[str]:
+    """A line per demonstration whose header stamps repeat or go backwards: its frames
+    and joint states are paired by stamp, so they may be paired wrongly."""
+    notes = []
+    for e in encoded:
+        steps = np.diff(e.stamps_ns) if e.stamps_ns is not None else np.zeros(0)
+        repeated, backwards = int((steps == 0).sum()), int((steps < 0).sum())
+        if (repeated or backwards) and e.joints is not None:
+            notes.append(f'{e.name}: {repeated} frame(s) stamped as the previous one, '
+                         f'{backwards} before it: its joint states are paired with frames by '
+                         'stamp and may belong to other frames; check the camera driver\'s '
+                         'stamps, or leave it out')
+    return notes
 
 
 def _unpaired_notes(frame_sets: Mapping[str, FrameSets],

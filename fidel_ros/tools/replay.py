@@ -39,9 +39,10 @@ from fidel_ros.io.bags import Frame
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
-from fidel_ros.io.results import (check_episode_names, MANIFEST_FORMAT, MANIFEST_FILE,
-                                  OutputLock, publish_episode, RESULT_COLUMNS, result_row,
-                                  ResultWriter, SCORES_FILE, staging_dir, write_json_atomic)
+from fidel_ros.io.results import (check_episode_names, check_output_overlap,
+                                  MANIFEST_FORMAT, MANIFEST_FILE, OutputLock, publish_episode,
+                                  RESULT_COLUMNS, result_row, ResultWriter, SCORES_FILE,
+                                  staging_dir, write_json_atomic)
 from fidel_ros.io.images import kind_refusal
 from fidel_ros.io.storage import episode_storage, memory_frame_kind, storage_mismatch
 from fidel_ros.runtime.decision import DecisionPath
@@ -195,7 +196,13 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
 
     # Streamed: the video encoder pulls frames as they are scored, nothing is held.
     if video and len(frame_sets):
-        write_heatmap_video(episode_dir / 'heatmap.mp4', scored_frames(), fps=10)
+        try:
+            write_heatmap_video(episode_dir / 'heatmap.mp4', scored_frames(), fps=10)
+        except ValueError:
+            if series['frame']:
+                raise
+            # every frame skipped: no video, and the episode says why (it scored no frame)
+            (episode_dir / 'heatmap.mp4').unlink(missing_ok=True)
     else:
         for _ in scored_frames():
             pass
@@ -412,6 +419,8 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     sources = find_episodes(episodes, state_key=state_key,
                             episodes=parse_episode_selection(episode_selection))
     check_episode_names({source.name: source.path for source in sources})
+    check_output_overlap(settings.output, {source.name: source.path for source in sources},
+                         (settings.memory, settings.labels))
     if jobs < 1:
         raise ToolError(f'--jobs must be at least 1; got {jobs}')
     jobs = min(jobs, max(len(sources), 1))
@@ -438,17 +447,26 @@ def _replay_locked(episodes: list[str], settings: ReplaySettings, *, jobs: int,
     for note in notes:
         print(note, file=sys.stderr)
     out_dir = Path(settings.output)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
-    write_json_atomic(out_dir / MANIFEST_FILE, _manifest(settings.memory, 'running', entries))
+    ray_run = None
+    try:
+        # Ray unreachable is refused before OUT's manifest and scores.csv are replaced
+        if ray_address is not None:
+            ray_run = RayReplay(ray_address, num_cpus=jobs if jobs > 1 else None)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        entries: dict[str, dict] = {s.name: {'status': 'pending'} for s in sources}
+        write_json_atomic(out_dir / MANIFEST_FILE,
+                          _manifest(settings.memory, 'running', entries))
+    except BaseException:
+        for opened in (ray_run, runner):
+            if opened is not None:
+                opened.close()
+        raise
     summaries: list[EpisodeReplay] = []
     status = 'interrupted'
     pool: ProcessPoolExecutor | None = None
-    ray_run = None
     workers: set = set()
     try:
-        if ray_address is not None:
-            ray_run = RayReplay(ray_address, num_cpus=jobs if jobs > 1 else None)
+        if ray_run is not None:
             results = ray_run.imap(_replay_in_worker, [(settings, cameras, source)
                                                        for source in sources])
         elif runner is None:
@@ -526,6 +544,10 @@ def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
         for reason in s.skip_reasons[:3]:
             print(f'    skipped {reason}')
         episode_labels = labels.get(s.name) if labels else None
+        if labels and episode_labels is None:
+            print(f'fidel replay: warning: the labels name no frame of episode {s.name!r}: '
+                  'its plot shows no labelled span; check the episode names in --labels',
+                  file=sys.stderr)
         if episode_labels is not None and len(episode_labels) and \
                 int(episode_labels.frames.max()) >= s.frames_total:
             print(f'fidel replay: warning: labels give episode {s.name!r} frame '

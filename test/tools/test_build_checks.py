@@ -170,6 +170,59 @@ def test_a_demonstration_lacking_a_joint_is_refused_before_encoding(
     assert not (tmp_path / 'm.safetensors').exists()
 
 
+def test_a_demonstration_without_joint_states_is_refused_before_encoding(
+        toy_scenarios, tmp_path, capsys, no_encoder):
+    """One demonstration recorded without /joint_states among others with them built a
+    memory without a joint channel in its fused statistic, and said nothing."""
+    demos = list(_demos(toy_scenarios, 5))
+    frames = list(open_episode(demos[2]))
+    bare = tmp_path / demos[2].name
+    write_episode_bag(bare, [(f.stamp_ns, f.rgb, None) for f in frames])
+    demos[2] = bare
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert 'demo_002 has no joint state' in err and 'joint channel' in err, err
+    assert not (tmp_path / 'm.safetensors').exists()
+
+
+def test_a_demonstration_with_nan_joint_positions_is_named(toy_scenarios, tmp_path, capsys):
+    """NaN positions in two joint states of one demonstration failed the build after
+    encoding with 'episode signals hold NaN or infinite values', naming nothing."""
+    demos = list(_demos(toy_scenarios, 5))
+    frames = list(open_episode(demos[3]))
+    odd = tmp_path / demos[3].name
+    write_episode_bag(odd, [(f.stamp_ns, f.rgb, np.full_like(f.joints, np.nan)
+                             if i in (5, 6) else f.joints) for i, f in enumerate(frames)],
+                      joint_names=list(frames[0].joint_names))
+    demos[3] = odd
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert 'demo_003: frame 5: its joint state holds NaN' in err, err
+    assert not (tmp_path / 'm.safetensors').exists()
+
+
+def test_a_demonstration_with_repeated_stamps_is_noted(toy_scenarios, tmp_path, capsys):
+    """Header stamps that repeat (a driver stamping every frame alike) paired each frame
+    with the first joint state, silently: replay counts such stamps, the build said nothing."""
+    demos = list(_demos(toy_scenarios, 5))
+    frames = list(open_episode(demos[1]))
+    odd = tmp_path / demos[1].name
+    write_episode_bag(odd, [(f.stamp_ns, f.rgb, f.joints) for f in frames],
+                      joint_names=list(frames[0].joint_names),
+                      header_stamps_ns=[frames[0].stamp_ns] * len(frames))
+    demos[1] = odd
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f'note: demo_001: {len(frames) - 1} frame(s) stamped as the previous one' in err, err
+    assert 'demo_000' not in err
+
+
 class _Build:
     """A `fidel build-memory` process; its stderr is read as it comes (progress included)."""
 

@@ -83,6 +83,15 @@ def test_evaluate_command_writes_json(tmp_path: Path, capsys) -> None:
     assert '| raw score |' in capsys.readouterr().out
 
 
+def test_json_into_a_new_folder_is_written(tmp_path: Path, capsys) -> None:
+    """--json reports/new/e.json printed the whole report, then failed on the missing
+    folder with [Errno 2] and exit status 2, the JSON unwritten."""
+    out, labels = _write_case(tmp_path)
+    target = tmp_path / 'reports' / 'new' / 'e.json'
+    report = evaluate_command(out, labels, json_path=target)
+    assert json.loads(target.read_text()) == json.loads(json.dumps(report))
+
+
 def test_no_matching_rows_is_an_error(tmp_path: Path) -> None:
     out, _ = _write_case(tmp_path)
     labels = write_labels(tmp_path / 'other.csv', [('zzz', 0, 0, 0)])
@@ -113,6 +122,36 @@ def test_results_round_trip(tmp_path: Path) -> None:
     (tmp_path / 'empty').mkdir()
     with pytest.raises(FileNotFoundError, match='no scores.csv'):
         read_results(tmp_path / 'empty')
+
+
+def test_a_scores_file_cut_mid_row_is_refused(tmp_path: Path, capsys) -> None:
+    """A scores.csv cut short (a copy, a full disk) was evaluated: the fields missing from
+    its last row read as empty, a frame without a score or a decision."""
+    out, labels = _write_case(tmp_path)
+    path = out / 'b' / 'scores.csv'
+    text = path.read_text()
+    path.write_text(text[:text.rindex('\n', 0, len(text) - 1) + 12])  # last row cut
+    with pytest.raises(ResultsError, match=r'scores.csv:6: 4 fields where the header has \d+'):
+        read_results(path)
+    with pytest.raises(ResultsError, match='cut short'):
+        evaluate(out, labels)
+
+
+def test_results_with_fewer_rows_than_the_manifest_scored_are_refused(tmp_path: Path) -> None:
+    """OUT/scores.csv cut at a line boundary (rows of a complete episode lost) was evaluated
+    as if whole, the lost frames only listed as labelled frames without a result row."""
+    from fidel_ros.io.results import MANIFEST_FILE, MANIFEST_FORMAT, write_json_atomic
+    out, labels = _write_case(tmp_path)
+    entries = {'a': {'status': 'complete', 'frames': 4, 'frames_total': 4},
+               'b': {'status': 'complete', 'frames': 5, 'frames_total': 5}}
+    write_json_atomic(out / MANIFEST_FILE, {'format': MANIFEST_FORMAT, 'version': 1,
+                                            'status': 'complete', 'episodes': entries})
+    evaluate(out, labels)  # whole: fine
+    path = out / 'b' / 'scores.csv'
+    path.write_text(''.join(path.read_text().splitlines(True)[:-2]))  # two rows lost
+    with pytest.raises(ResultsError, match="3 row.s. of episode 'b', its manifest entry "
+                                           "says 5 scored"):
+        evaluate(out, labels)
 
 
 @pytest.mark.parametrize('text, message', [
