@@ -60,6 +60,10 @@ from fidel_ros.tools.signals import StopSignals
 
 # A band this many times the demonstrations' means the policy departs from them: said.
 WIDE_BAND_RATIO = 2.0
+# A band this many times theirs sees almost no failure: refused unless accepted. Runs of a
+# policy at another pace measured 2.9-3.4 times (docs/benchmarks.md, "Pace"); runs of
+# another scene (mirrored frames) 15.8 times.
+REFUSED_BAND_RATIO = 5.0
 
 
 class CalibrateError(ToolError, ValueError):
@@ -309,7 +313,8 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
                      frame_slop_s: float = float(SETTING['frame_slop_s'].default),
                      encoder_weights: str | None = None, device: str = 'auto',
                      force: bool = False, force_camera: bool = False,
-                     progress: bool = True) -> CalibrateReport:
+                     accept_wide_band: bool = False, progress: bool = True
+                     ) -> CalibrateReport:
     """`fidel calibrate`: score successful runs of the deployed policy against a memory and
     write the memory with its bands calibrated on them to ``output``.
 
@@ -317,10 +322,13 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
     from (``image_topic`` and ``camera``: NAME=SOURCE, or SOURCE for a memory of one
     camera); another topic or key than the memory's is refused unless ``force_camera``
     (the same camera recorded under another name: the frames' size and kind are still
-    checked). Raises a FidelError (CalibrateError, CalibrationError, MemoryFileError, ...)
-    saying what to change. Without ``force`` a file another process wrote to ``output``
-    meanwhile is never replaced (MemoryExistsError); SIGINT and SIGTERM raise
-    tools.signals.Interrupted and leave no temporary file.
+    checked). A band more than REFUSED_BAND_RATIO times the demonstrations' is refused
+    (nothing written) unless ``accept_wide_band``: runs that unlike the demonstrations are
+    of another task, scene or camera, or not successes, and would leave a monitor that sees
+    almost no failure. Raises a FidelError (CalibrateError, CalibrationError,
+    MemoryFileError, ...) saying what to change. Without ``force`` a file another process
+    wrote to ``output`` meanwhile is never replaced (MemoryExistsError); SIGINT and SIGTERM
+    raise tools.signals.Interrupted and leave no temporary file.
     """
     started = time.monotonic()
     with StopSignals():
@@ -371,6 +379,7 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
             runs_without = [r.without_joints for r in scored if r.without_joints is not None]
             recalibrated_without = calibrate_cameras_on_runs(without, runs_without, alpha, delta)
             bands['without joints'] = (without.h_fused, recalibrated_without.h_fused)
+        check_band_ratios(bands, accept_wide_band)
         alarmed = sum(_alarms(thresholds, r.with_joints) for r in scored)
         memory.calibration, memory.calibration_meta = calibration_to_state(recalibrated,
                                                                            recalibrated_without)
@@ -404,6 +413,21 @@ def _check_labels_cover(lengths: dict[str, int], by_name: dict, labels: str | Pa
                 f'{name}: {labels} labels {len(frames)} frame(s) of its {n} ({lacking} '
                 f'unlabelled, {beyond} past its end): label every frame of each run (frames '
                 '0 to its last), or leave --labels out')
+
+
+def check_band_ratios(bands: dict[str, tuple[float, float]], accept_wide_band: bool) -> None:
+    """Refuse (CalibrateError) a runs' band more than REFUSED_BAND_RATIO times the
+    demonstrations' (``bands``: path -> (demonstrations', runs')) unless accepted."""
+    if accept_wide_band:
+        return
+    for path, (before, after) in bands.items():
+        if math.isfinite(before) and before > 0 and after > REFUSED_BAND_RATIO * before:
+            raise CalibrateError(
+                f'the runs\' band ({path}) would be {after / before:.1f} times the '
+                f'demonstrations\' ({before:.3g} -> {after:.3g}): runs this unlike the '
+                'demonstrations are of another task, scene or camera, or not successes, and '
+                'a monitor with that band sees almost no failure; check the runs, or pass '
+                '--accept-wide-band if they are right; nothing was written')
 
 
 def _marked(flags: np.ndarray | None) -> bool:

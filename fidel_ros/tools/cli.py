@@ -248,6 +248,10 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
                    help='read a camera key or image topic other than the memory was built '
                         'from: the same camera recorded under another name (with a warning; '
                         'its frames must still have the size and kind of the memory\'s)')
+    p.add_argument('--accept-wide-band', action='store_true',
+                   help="write the memory even when the runs' band is more than 5 times the "
+                        "demonstrations' (refused by default: runs of another task, scene or "
+                        'camera, or failed ones, give a monitor that sees almost no failure)')
     _add_frame_slop(p)
     _add_lerobot_selection(p)
     p.add_argument('--joint-slop-s', type=arg_type('joint_slop_s'),
@@ -273,7 +277,8 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         state_key=args.state_key, joint_slop_s=args.joint_slop_s,
         frame_slop_s=args.frame_slop_s,
         encoder_weights=args.encoder_weights, device=args.device, force=args.force,
-        force_camera=args.force_camera, progress=not args.quiet)
+        force_camera=args.force_camera, accept_wide_band=args.accept_wide_band,
+        progress=not args.quiet)
     print(report.text())
     return 0
 

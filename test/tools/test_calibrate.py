@@ -183,9 +183,10 @@ def test_runs_of_the_memorys_camera_on_another_topic_need_force_camera(
     err = _refused(capsys, small_memory_path, *runs, '-o', out, '--image-topic',
                    '/robot1/camera/image_raw')
     assert "not '/robot1/camera/image_raw'" in err and '--force-camera' in err
+    # (random frames: a band far wider than the demonstrations', accepted here)
     assert main(['calibrate', str(small_memory_path), *map(str, runs), '-o', str(out),
                  '--image-topic', '/robot1/camera/image_raw', '--force-camera', '--quiet',
-                 '--device', 'cpu']) == 0
+                 '--device', 'cpu', '--accept-wide-band']) == 0
     printed = capsys.readouterr().out
     assert "warning: the memory was built from image topic '/camera/image_raw', not " \
         "'/robot1/camera/image_raw'" in printed and '(--force-camera given)' in printed
@@ -236,3 +237,31 @@ def test_the_report_says_which_statistic_is_the_band():
     # training-conditional: delta 0.1 needs 22 runs for a finite band at alpha 0.1
     assert rank_from_top(22, 0.1, 0.1) == 1
     assert 'the largest of the 22 runs' in report(22, (1.0, 2.0), delta=0.1).text()
+
+
+def test_runs_that_would_blind_the_monitor_are_refused_unless_accepted(
+        small_memory_path, toy_runs, tmp_path, capsys):
+    """Runs of another scene (the policy's runs, mirrored) widen the band so far that the
+    monitor would see almost no failure: refused, nothing written; --accept-wide-band
+    writes it, with the warning."""
+    from fidel_ros.io.bags import Episode
+    mirrored = []
+    for run in _runs(toy_runs):
+        frames = list(Episode(run))
+        mirrored.append(write_bag(tmp_path / 'mirrored' / run.name,
+                                  [np.ascontiguousarray(f.rgb[:, ::-1]) for f in frames],
+                                  joints=[f.joints for f in frames]))
+    out = tmp_path / 'wide.safetensors'
+    err = _refused(capsys, small_memory_path, *mirrored, '-o', out)
+    ratio = float(err.split(' times the ')[0].rsplit(' ', 1)[1])
+    assert ratio > calibrate.REFUSED_BAND_RATIO, err
+    assert 'nothing was written' in err and '--accept-wide-band' in err, err
+    assert not out.exists()
+    code = main(['calibrate', str(small_memory_path), *map(str, mirrored), '-o', str(out),
+                 '--quiet', '--device', 'cpu', '--accept-wide-band'])
+    assert code == 0 and out.is_file()
+    assert f'is {ratio:.1f} times the demonstrations' in capsys.readouterr().out
+    # the option's help states the ratio the code refuses at
+    help_text = subprocess.run([sys.executable, '-m', 'fidel_ros.tools.cli', 'calibrate', '-h'],
+                               capture_output=True, text=True, check=True).stdout
+    assert f'more than {calibrate.REFUSED_BAND_RATIO:g} times' in ' '.join(help_text.split())
