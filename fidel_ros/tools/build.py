@@ -47,6 +47,7 @@ from fidel_ros.tools.cameras import (camera_inputs, camera_label, CameraInput, c
 from fidel_ros.tools.signals import StopSignals
 
 DEFAULT_FRAME_SLOP_S = float(SETTING['frame_slop_s'].default)
+DEFAULT_JOINT_SLOP_S = float(SETTING['joint_slop_s'].default)
 
 
 class BuildError(ToolError, ValueError):
@@ -55,13 +56,16 @@ class BuildError(ToolError, ValueError):
 
 def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
                       progress: tqdm | None = None,
-                      joint_names: Sequence[str] | None = None) -> EncodedEpisode:
+                      joint_names: Sequence[str] | None = None,
+                      joint_slop_s: float | None = None) -> EncodedEpisode:
     """Encode every frame set of one demonstration, each camera's frames in batches, with the
     first camera's stamps, message indices and joint states.
 
     ``joint_names`` (the memory's joint order, `joint_order`): each joint state is taken in
     that order, by name, as the node and replay pair them (runtime.joints.order_joints); a
-    state that lacks one of them is refused (BuildError). None: as recorded. A frame set
+    state that lacks one of them is refused (BuildError). None: as recorded. A frame whose
+    nearest joint state is more than ``joint_slop_s`` away (the node's pairing rule: it
+    would score that frame without joints) is refused (BuildError; None: no limit). A frame set
     with a frame of another size than that camera's first is skipped (the reader yields any
     size), one whose cameras could not all be paired is counted (``unpaired``).
     """
@@ -98,6 +102,7 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
             batches[name].append(frame.rgb)
             if len(batches[name]) == encoder.batch_size:
                 flush(name)
+        _check_joint_gap(source, first, joint_slop_s)
         joints.append(_ordered_joints(source, first, joint_names))
         if joints[-1] is not None and not np.isfinite(joints[-1]).all():
             raise BuildError(f'{source.name}: frame {first.index}: its joint state holds NaN '
@@ -137,6 +142,20 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
                            joint_topic, 0.0)
     encoded = encode_frame_sets(frame_sets, encoder, progress, joint_names)
     return replace(encoded, features=encoded.cameras[DEFAULT_CAMERA], image_sizes=None)
+
+
+def _check_joint_gap(source: EpisodeSource, frame: Frame, joint_slop_s: float | None) -> None:
+    """BuildError when the frame's joint state is further from it in stamp than the node
+    pairs (``joint_slop_s``; None: no limit)."""
+    if joint_slop_s is None or frame.joints is None or frame.joint_stamp_ns is None:
+        return
+    gap_s = abs(int(frame.joint_stamp_ns) - int(frame.stamp_ns)) / 1e9
+    if gap_s > joint_slop_s:
+        raise BuildError(f'{source.name}: frame {frame.index}: its nearest joint state is '
+                         f'{gap_s:.3g} s away, more than --joint-slop-s ({joint_slop_s:g} s, '
+                         "the node's joint_slop_s, which would score that frame without "
+                         'joints); fix the recording, leave it out, or give a larger '
+                         '--joint-slop-s (and the node the same joint_slop_s)')
 
 
 def _ordered_joints(source: EpisodeSource, frame: Frame,
@@ -288,6 +307,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               joint_topic: str = DEFAULT_JOINT_TOPIC, camera: str | None = None,
                               cameras: Sequence[CameraInput] | None = None,
                               frame_slop_s: float = DEFAULT_FRAME_SLOP_S,
+                              joint_slop_s: float | None = DEFAULT_JOINT_SLOP_S,
                               pca_dims: int | None = None,
                               alignment: str = DEFAULT_ALIGNMENT,
                               filter_settings: FilterSettings | None = None,
@@ -301,7 +321,8 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     summary of what was done. ``cameras`` (default: one, from ``image_topic`` and
     ``camera``) are read as frame sets within ``frame_slop_s``. Joint states are taken by
     name in `joint_order` (from ``firsts``, the demonstrations' first frame sets when
-    already read: `first_frames`)."""
+    already read: `first_frames`), each within ``joint_slop_s`` of its frame (None: no
+    limit)."""
     started = time.monotonic()
     inputs = list(cameras) if cameras else camera_inputs([image_topic],
                                                          [camera] if camera else [])
@@ -319,7 +340,8 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                for name, source in ((s.name, s) for s in sources)}
     bar = tqdm(total=sum(len(by_name[name]) for name in names), desc='encoding',
                unit='frame set' if len(inputs) > 1 else 'frame', disable=not progress)
-    encoded = [encode_frame_sets(by_name[name], encoder, bar, joint_names) for name in names]
+    encoded = [encode_frame_sets(by_name[name], encoder, bar, joint_names, joint_slop_s)
+               for name in names]
     bar.close()
     image_sizes = {}
     for camera_input in inputs:
@@ -431,6 +453,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                  joint_topic: str = DEFAULT_JOINT_TOPIC,
                  camera: str | Sequence[str] | None = None,
                  frame_slop_s: float = DEFAULT_FRAME_SLOP_S, episodes: set[int] | None = None,
+                 joint_slop_s: float = DEFAULT_JOINT_SLOP_S,
                  state_key: str = STATE_KEY, encoder: str = DEFAULT_ENCODER,
                  encoder_weights: str | None = None, steps: int | None = None,
                  alpha: float = DEFAULT_ALPHA, patch_fraction: float = DEFAULT_PATCH_FRACTION,
@@ -446,7 +469,8 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
     `demos`: bags, folders of bags or LeRobot dataset directories; `image_topic` (bags) and
     `camera` (LeRobot keys): the cameras, each NAME=SOURCE or SOURCE (tools.cameras:
     camera_inputs; default: one, on the default topic), paired into frame sets within
-    `frame_slop_s`; `episodes` selects LeRobot episode indices and `state_key` their
+    `frame_slop_s`, each frame's joint state within `joint_slop_s` (the node's rule; a frame
+    without one is refused); `episodes` selects LeRobot episode indices and `state_key` their
     joint-state feature; `task` defaults to the datasets' task text. An existing file at
     `output` is replaced only with `force`. Calibration is cross-fitted over `folds`
     folds; `delta` asks for a training-conditional guarantee (docs/guarantee.md).
@@ -490,7 +514,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
         memory, summary = build_memory_from_sources(
             sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
             mask_path=mask, seed=seed, task=task, joint_topic=joint_topic, cameras=cameras,
-            frame_slop_s=frame_slop_s, pca_dims=pca, alignment=alignment,
-            folds=folds, delta=delta, progress=progress, firsts=firsts)
+            frame_slop_s=frame_slop_s, joint_slop_s=joint_slop_s, pca_dims=pca,
+            alignment=alignment, folds=folds, delta=delta, progress=progress, firsts=firsts)
         save_memory(memory, output, replace=force)
         return BuildReport(Path(output), memory, summary)

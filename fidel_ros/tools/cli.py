@@ -173,6 +173,12 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--device', default=DEFAULT_DEVICE,
                    help=f'{DEVICE_HELP} (default: %(default)s)')
     add_threads_argument(p)
+    p.add_argument('--joint-slop-s', type=arg_type('joint_slop_s'),
+                   default=SETTING['joint_slop_s'].default,
+                   help="each frame's joint state must be within this many seconds of it, "
+                        "as the node pairs them (its joint_slop_s); a demonstration with a "
+                        'frame further from every joint state is refused (default: '
+                        '%(default)s)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=_run_build_memory)
 
@@ -201,7 +207,7 @@ def _run_build_memory(args: argparse.Namespace) -> int:
     from fidel_ros.tools.build import build_memory
     report = build_memory(
         args.demos, args.output, image_topic=args.image_topic, joint_topic=args.joint_topic,
-        camera=args.camera, frame_slop_s=args.frame_slop_s,
+        camera=args.camera, frame_slop_s=args.frame_slop_s, joint_slop_s=args.joint_slop_s,
         episodes=parse_episode_selection(args.episode_selection),
         state_key=args.state_key, encoder=args.encoder, encoder_weights=args.encoder_weights,
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,

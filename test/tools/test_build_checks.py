@@ -205,6 +205,33 @@ def test_a_demonstration_with_nan_joint_positions_is_named(toy_scenarios, tmp_pa
     assert not (tmp_path / 'm.safetensors').exists()
 
 
+def test_a_frame_further_from_every_joint_state_than_the_node_pairs_is_refused(
+        toy_scenarios, tmp_path, capsys):
+    """A demonstration whose joint states stop after frame 3: its later frames were paired
+    with that stale state, however old, where the node pairs within joint_slop_s."""
+    demos = list(_demos(toy_scenarios, 5))
+    frames = list(open_episode(demos[3]))
+    odd = tmp_path / 'odd' / demos[3].name
+    write_episode_bag(odd, [(f.stamp_ns, f.rgb, f.joints if i <= 3 else None)
+                            for i, f in enumerate(frames)],
+                      joint_names=list(frames[0].joint_names))
+    demos[3] = odd
+    gap_s = (frames[4].stamp_ns - frames[3].stamp_ns) / 1e9
+    assert gap_s > 0.05  # the toy scene's frame period
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert (f'demo_003: frame 4: its nearest joint state is {gap_s:.3g} s away, more than '
+            '--joint-slop-s (0.05 s' in err), err
+    assert not (tmp_path / 'm.safetensors').exists()
+    # a slop as wide as the gaps pairs them, as a node given that joint_slop_s would
+    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
+                 '--alpha', '0.25', '--quiet', '--device', 'cpu', '--joint-slop-s', '10'])
+    assert code == 0, capsys.readouterr().err
+    assert (tmp_path / 'm.safetensors').is_file()
+
+
 def test_a_demonstration_with_repeated_stamps_is_noted(toy_scenarios, tmp_path, capsys):
     """Header stamps that repeat (a driver stamping every frame alike) paired each frame
     with the first joint state, silently: replay counts such stamps, the build said nothing."""
