@@ -102,7 +102,7 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
             batches[name].append(frame.rgb)
             if len(batches[name]) == encoder.batch_size:
                 flush(name)
-        _check_joint_gap(source, first, joint_slop_s)
+        _check_joint_gap(source, first, joint_slop_s, stamps[-1] if stamps else None)
         joints.append(_ordered_joints(source, first, joint_names))
         if joints[-1] is not None and not np.isfinite(joints[-1]).all():
             raise BuildError(f'{source.name}: frame {first.index}: its joint state holds NaN '
@@ -144,17 +144,22 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
     return replace(encoded, features=encoded.cameras[DEFAULT_CAMERA], image_sizes=None)
 
 
-def _check_joint_gap(source: EpisodeSource, frame: Frame, joint_slop_s: float | None) -> None:
+def _check_joint_gap(source: EpisodeSource, frame: Frame, joint_slop_s: float | None,
+                     previous_stamp_ns: int | None) -> None:
     """BuildError when the frame's joint state is further from it in stamp than the node
-    pairs (``joint_slop_s``; None: no limit)."""
+    pairs (``joint_slop_s``; None: no limit); the message says when the frame's stamp is
+    not after the previous frame's (``previous_stamp_ns``), the likelier cause."""
     if joint_slop_s is None or frame.joints is None or frame.joint_stamp_ns is None:
         return
     gap_s = abs(int(frame.joint_stamp_ns) - int(frame.stamp_ns)) / 1e9
     if gap_s > joint_slop_s:
+        stamped = ('; its header stamp is not after the previous frame\'s: check the camera '
+                   'driver\'s stamps' if previous_stamp_ns is not None
+                   and frame.stamp_ns <= previous_stamp_ns else '')
         raise BuildError(f'{source.name}: frame {frame.index}: its nearest joint state is '
                          f'{gap_s:.3g} s away, more than --joint-slop-s ({joint_slop_s:g} s, '
                          "the node's joint_slop_s, which would score that frame without "
-                         'joints); fix the recording, leave it out, or give a larger '
+                         f'joints){stamped}; fix the recording, leave it out, or give a larger '
                          '--joint-slop-s (and the node the same joint_slop_s)')
 
 

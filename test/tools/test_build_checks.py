@@ -233,21 +233,35 @@ def test_a_frame_further_from_every_joint_state_than_the_node_pairs_is_refused(
 
 
 def test_a_demonstration_with_repeated_stamps_is_noted(toy_scenarios, tmp_path, capsys):
-    """Header stamps that repeat (a driver stamping every frame alike) paired each frame
-    with the first joint state, silently: replay counts such stamps, the build said nothing."""
+    """Header stamps that repeat paired frames with joint states by a wrong stamp, silently:
+    replay counts such stamps, the build said nothing. One repeated stamp (its joint state
+    still within joint_slop_s) is noted; a driver stamping every frame alike leaves frames
+    further from their joint states than the node pairs, and is refused saying why."""
     demos = list(_demos(toy_scenarios, 5))
     frames = list(open_episode(demos[1]))
-    odd = tmp_path / demos[1].name
+    odd = tmp_path / 'one' / demos[1].name
+    stamps = [f.stamp_ns for f in frames]
+    stamps[5] = stamps[4]
     write_episode_bag(odd, [(f.stamp_ns, f.rgb, f.joints) for f in frames],
-                      joint_names=list(frames[0].joint_names),
-                      header_stamps_ns=[frames[0].stamp_ns] * len(frames))
-    demos[1] = odd
-    code = main(['build-memory', *map(str, demos), '-o', str(tmp_path / 'm.safetensors'),
-                 '--alpha', '0.25', '--quiet', '--device', 'cpu'])
+                      joint_names=list(frames[0].joint_names), header_stamps_ns=stamps)
+    code = main(['build-memory', *map(str, [*demos[:1], odd, *demos[2:]]), '-o',
+                 str(tmp_path / 'm.safetensors'), '--alpha', '0.25', '--quiet', '--device',
+                 'cpu'])
     err = capsys.readouterr().err
     assert code == 0, err
-    assert f'note: demo_001: {len(frames) - 1} frame(s) stamped as the previous one' in err, err
+    assert 'note: demo_001: 1 frame(s) stamped as the previous one' in err, err
     assert 'demo_000' not in err
+    alike = tmp_path / 'alike' / demos[1].name
+    write_episode_bag(alike, [(f.stamp_ns, f.rgb, f.joints) for f in frames],
+                      joint_names=list(frames[0].joint_names),
+                      header_stamps_ns=[frames[0].stamp_ns] * len(frames))
+    code = main(['build-memory', *map(str, [*demos[:1], alike, *demos[2:]]), '-o',
+                 str(tmp_path / 'm2.safetensors'), '--alpha', '0.25', '--quiet', '--device',
+                 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert 'demo_001: frame ' in err and "header stamp is not after the previous frame's" \
+        in err, err
 
 
 class _Build:
