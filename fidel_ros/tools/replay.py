@@ -16,6 +16,7 @@ replay writes an OUT at a time: a second is refused at once, naming the first
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 import csv
+import itertools
 from dataclasses import asdict
 import math
 import multiprocessing
@@ -196,13 +197,12 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
 
     # Streamed: the video encoder pulls frames as they are scored, nothing is held.
     if video and len(frame_sets):
-        try:
-            write_heatmap_video(episode_dir / 'heatmap.mp4', scored_frames(), fps=10)
-        except ValueError:
-            if series['frame']:
-                raise
-            # every frame skipped: no video, and the episode says why (it scored no frame)
-            (episode_dir / 'heatmap.mp4').unlink(missing_ok=True)
+        frames = scored_frames()
+        first = next(frames, None)
+        # every frame skipped: no video, and the episode says why (it scored no frame)
+        if first is not None:
+            write_heatmap_video(episode_dir / 'heatmap.mp4', itertools.chain([first], frames),
+                                fps=10)
     else:
         for _ in scored_frames():
             pass
