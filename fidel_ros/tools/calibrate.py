@@ -389,13 +389,12 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
             'demonstration_bands': {path: before for path, (before, _) in bands.items()}}
         save_memory(memory, output, replace=force)
         warnings = [note.removeprefix('warning: ') for note in camera_notes]
-        for path, (before, after) in bands.items():
-            if math.isfinite(before) and before > 0 and after > WIDE_BAND_RATIO * before:
-                warnings.append(
-                    f'the runs\' band ({path}) is {after / before:.1f} times the '
-                    'demonstrations\': the policy departs from the demonstrations, and a '
-                    'failure must depart further to be seen; demonstrations recorded at the '
-                    'policy\'s pace would keep more of the detection')
+        for path, before, after in _widened(bands, WIDE_BAND_RATIO):
+            warnings.append(
+                f'the runs\' band ({path}) is {after / before:.1f} times the '
+                'demonstrations\': the policy departs from the demonstrations, and a '
+                'failure must depart further to be seen; demonstrations recorded at the '
+                'policy\'s pace would keep more of the detection')
         return CalibrateReport(Path(output), memory, [r.name for r in scored], alpha, delta, bands,
                                alarmed, time.monotonic() - started, warnings,
                                band_run(recalibrated, scored))
@@ -415,19 +414,26 @@ def _check_labels_cover(lengths: dict[str, int], by_name: dict, labels: str | Pa
                 '0 to its last), or leave --labels out')
 
 
+def _widened(bands: dict[str, tuple[float, float]], ratio: float
+             ) -> list[tuple[str, float, float]]:
+    """(path, demonstrations' band, runs' band) of each band the runs made more than
+    ``ratio`` times the demonstrations'."""
+    return [(path, before, after) for path, (before, after) in bands.items()
+            if math.isfinite(before) and before > 0 and after > ratio * before]
+
+
 def check_band_ratios(bands: dict[str, tuple[float, float]], accept_wide_band: bool) -> None:
     """Refuse (CalibrateError) a runs' band more than REFUSED_BAND_RATIO times the
     demonstrations' (``bands``: path -> (demonstrations', runs')) unless accepted."""
-    if accept_wide_band:
-        return
-    for path, (before, after) in bands.items():
-        if math.isfinite(before) and before > 0 and after > REFUSED_BAND_RATIO * before:
-            raise CalibrateError(
-                f'the runs\' band ({path}) would be {after / before:.1f} times the '
-                f'demonstrations\' ({before:.3g} -> {after:.3g}): runs this unlike the '
-                'demonstrations are of another task, scene or camera, or not successes, and '
-                'a monitor with that band sees almost no failure; check the runs, or pass '
-                '--accept-wide-band if they are right; nothing was written')
+    widened = _widened(bands, REFUSED_BAND_RATIO)
+    if widened and not accept_wide_band:
+        path, before, after = widened[0]
+        raise CalibrateError(
+            f'the runs\' band ({path}) would be {after / before:.1f} times the '
+            f'demonstrations\' ({before:.3g} -> {after:.3g}): runs this unlike the '
+            'demonstrations are of another task, scene or camera, or not successes, and '
+            'a monitor with that band sees almost no failure; check the runs, or pass '
+            '--accept-wide-band if they are right; nothing was written')
 
 
 def _marked(flags: np.ndarray | None) -> bool:
