@@ -90,6 +90,15 @@ class Frame:
     joint_names: tuple[str, ...] = ()
     unstamped: bool = False
 
+    def joint_state(self) -> tuple[int, np.ndarray, tuple[str, ...]] | None:
+        """The recorded joint state nearest the frame as the node's pairing takes it
+        (stamp_ns, positions, joint names; fidel_ros.runtime.joints.pair_nearest), None
+        without one."""
+        if self.joints is None:
+            return None
+        stamp = self.stamp_ns if self.joint_stamp_ns is None else self.joint_stamp_ns
+        return stamp, self.joints, self.joint_names
+
 
 def typestore() -> Any:
     """The ROS 2 Jazzy typestore used for all (de)serialisation here."""

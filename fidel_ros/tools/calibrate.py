@@ -161,13 +161,6 @@ def _ordinal(k: int) -> str:
     return f'{k}{"th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")}'
 
 
-def _nearest_state(frame: Frame) -> tuple[int, np.ndarray, tuple[str, ...]] | None:
-    if frame.joints is None:
-        return None
-    stamp = frame.stamp_ns if frame.joint_stamp_ns is None else frame.joint_stamp_ns
-    return stamp, frame.joints, frame.joint_names
-
-
 def encode_run(source: EpisodeSource, encoder: Encoder, memory: Memory, *,
                cameras: Sequence[CameraInput], joint_topic: str, joint_slop_s: float,
                frame_slop_s: float = float(SETTING['frame_slop_s'].default),
@@ -196,7 +189,7 @@ def encode_run(source: EpisodeSource, encoder: Encoder, memory: Memory, *,
         for name, frame in frame_set.frames.items():
             _check_camera_frame(source, memory.camera(name), frame, frame_sets.several)
         if dim:
-            paired = pair_nearest(first.stamp_ns, _nearest_state(first), joint_slop_s,
+            paired = pair_nearest(first.stamp_ns, first.joint_state(), joint_slop_s,
                                   names, dim)
             if paired.positions is None:
                 unpaired.append(f'frame {first.index}: {paired.reason}')

@@ -36,7 +36,6 @@ from fidel_ros.core.memory.memory import Memory
 from fidel_ros.runtime.settings import set_threads
 from fidel_ros.core.memory.file import load_memory
 from fidel_ros.errors import ToolError
-from fidel_ros.io.bags import Frame
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.io.lerobot import parse_episode_selection
@@ -70,14 +69,6 @@ def _video_size(rgb: np.ndarray, min_width: int = 320) -> np.ndarray:
     """Small camera frames are enlarged (nearest neighbour) so the caption fits."""
     factor = max(1, math.ceil(min_width / rgb.shape[1]))
     return np.repeat(np.repeat(rgb, factor, axis=0), factor, axis=1) if factor > 1 else rgb
-
-
-def _nearest_state(frame: Frame) -> tuple[int, np.ndarray, tuple[str, ...]] | None:
-    """The recording's joint state nearest the frame, as `pair_nearest` takes it."""
-    if frame.joints is None:
-        return None
-    stamp = frame.stamp_ns if frame.joint_stamp_ns is None else frame.joint_stamp_ns
-    return stamp, frame.joints, frame.joint_names
 
 
 def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
@@ -143,7 +134,7 @@ def replay_episode(path: DecisionPath, source: EpisodeSource, out_dir: Path, *,
                     continue
                 joints = None
                 if memory_joints:  # the node's rule: nearest in stamp within the slop, by name
-                    paired = pair_nearest(frame.stamp_ns, _nearest_state(frame), joint_slop_s,
+                    paired = pair_nearest(frame.stamp_ns, frame.joint_state(), joint_slop_s,
                                           joint_names, memory_joints)
                     joints = paired.positions
                 rgb = {name: f.rgb for name, f in frame_set.frames.items()}
