@@ -12,6 +12,7 @@ from safetensors.torch import save_file
 
 from fidel_ros.core.memory.memory import Memory
 from fidel_ros.core.memory.statistics import (align_to_steps, build_memory, default_steps,
+                                              JOINT_STD_FLOOR_REL,
                                               MemoryBuildError, step_to_frame)
 from fidel_ros.core.memory.file import (FORMAT_VERSION, load_memory, MemoryFileError,
                                         MemoryNotFoundError, MemoryVersionError, save_memory,
@@ -95,9 +96,9 @@ def test_no_step_is_surer_than_a_typical_step_of_the_task():
         f[:2] = 1.0   # the first frames identical in every demonstration
         q[:2] = 0.5
     memory = build_memory(feats, joints, None, {'name': 'x'}, (2, 2), 4, std_floor_rel=0.0,
-                          pool_steps=0)
+                          joint_std_floor_rel=0.0, pool_steps=0)
     raw = build_memory(feats, joints, None, {'name': 'x'}, (2, 2), 4, std_floor_rel=0.0,
-                       pool_steps=0, typical_floor=False)
+                       joint_std_floor_rel=0.0, pool_steps=0, typical_floor=False)
     assert float(raw.std[0].max()) < 1e-5 and float(raw.joint_std[0].max()) <= 1e-4
     torch.testing.assert_close(memory.std[0], raw.std.median(dim=0).values)
     torch.testing.assert_close(memory.joint_std[0], raw.joint_std.median(dim=0).values)
@@ -124,6 +125,34 @@ def test_std_floor_relative_to_each_feature():
     assert float(unfloored.std[:, 2, :].max()) == pytest.approx(1e-6)  # absolute epsilon
 
 
+def test_a_joint_every_demonstration_holds_alike_is_floored_at_a_fifth_of_its_motion():
+    """A joint that every demonstration holds within a hair through the task (a shoulder
+    the arm barely moves) gets at least a fifth of its spread over the task as its std, so
+    a run that holds it a little otherwise is a few sigma out, not dozens; a joint that
+    moves keeps its measured spread where that is larger."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 1.0, 20)
+    joints = []
+    for _ in range(6):
+        held = -0.49 + 0.1 * t + rng.normal(0.0, 1e-4, t.size)   # alike in every run
+        moving = np.sin(3 * t) + rng.normal(0.0, 0.2, t.size)     # differs between runs
+        joints.append(np.stack([held, moving], axis=1))
+    feats = [torch.zeros(20, 1, 2) for _ in joints]
+    memory = build_memory(feats, joints, None, {'name': 'x'}, (1, 1), 20, pool_steps=0)
+    raw = build_memory(feats, joints, None, {'name': 'x'}, (1, 1), 20, pool_steps=0,
+                       joint_std_floor_rel=0.0, typical_floor=False)
+    overall = np.concatenate(joints).std(0)
+    assert JOINT_STD_FLOOR_REL == 0.2 and memory.metadata['joint_std_floor_rel'] == 0.2
+    np.testing.assert_allclose(memory.joint_std[:, 0].numpy(), 0.2 * overall[0], rtol=1e-4)
+    assert float(raw.joint_std[:, 0].max()) < 0.2 * overall[0] / 5
+    # a run 0.025 rad off the held joint: within a few of its sigmas, not dozens
+    assert 0.025 / float(memory.joint_std[:, 0].min()) < 5
+    assert (memory.joint_std[:, 1] >= raw.joint_std[:, 1]).all()
+    assert float(memory.joint_std[:, 1].max()) > 0.2 * overall[1]
+    with pytest.raises(MemoryBuildError, match='joint_std_floor_rel'):
+        build_memory(feats, joints, None, {'name': 'x'}, (1, 1), 10, joint_std_floor_rel=-1)
+
+
 def test_joint_statistics():
     rng = np.random.default_rng(1)
     gen = torch.Generator().manual_seed(1)
@@ -131,7 +160,8 @@ def test_joint_statistics():
     feats = [torch.randn(n, 1, 2, generator=gen) for n in lengths]
     joints = [rng.normal(size=(5, 3)), None, rng.normal(size=(6, 3))]
     memory = build_memory(feats, joints, None, {'name': 'x'}, (1, 1), steps,
-                          std_floor_rel=0.0, pool_steps=0, typical_floor=False)
+                          std_floor_rel=0.0, joint_std_floor_rel=0.0, pool_steps=0,
+                          typical_floor=False)
     assert memory.joint_mean.shape == (steps, 3) and memory.joint_dim == 3
     assert memory.metadata['n_joint_episodes'] == 2
     for t in range(steps):

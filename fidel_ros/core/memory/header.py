@@ -111,6 +111,7 @@ FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     'alignment': ('text', _is_text),
     'reference_episode': ('text', _is_text),
     'std_floor_rel': ('a number >= 0', lambda v: _is_number(v) and v >= 0),
+    'joint_std_floor_rel': ('a number >= 0', lambda v: _is_number(v) and v >= 0),
     'std_floor_abs': ('a number >= 0', lambda v: _is_number(v) and v >= 0),
     'pool_steps': ('a whole number >= 0', _is_whole),
     'n_memory_episodes': ('a whole number >= 0', _is_whole),

@@ -20,6 +20,9 @@ from fidel_ros.core.encoders.pca import PCAReducer
 
 ABS_STD_FLOOR = 1e-6
 JOINT_ABS_STD_FLOOR = 1e-4
+# Each joint's std at least this fraction of its std over the whole task (docs/method.md,
+# step 4): the fraction the visual channel's spread is floored at of its level.
+JOINT_STD_FLOOR_REL = 0.2
 REFERENCE_MAX_SIDE = 320
 REFERENCE_JPEG_QUALITY = 85
 _END = object()
@@ -106,7 +109,8 @@ def build_memory(features: Iterable[EpisodeFeatures],
                  std_floor_rel: float = 0.1, pool_steps: int = 1,
                  metadata: dict[str, Any] | None = None,
                  reduction_state: dict[str, torch.Tensor] | None = None,
-                 joint_std_floor_rel: float | None = None, pca_dims: int | None = None,
+                 joint_std_floor_rel: float = JOINT_STD_FLOOR_REL,
+                 pca_dims: int | None = None,
                  pca_seed: int = 0, frame_steps: Sequence[np.ndarray] | None = None,
                  alignment: str = 'normalised progress', typical_floor: bool = True,
                  camera: str = DEFAULT_CAMERA,
@@ -124,8 +128,10 @@ def build_memory(features: Iterable[EpisodeFeatures],
     progress; a step that gets no frame of an episode (a short episode) takes its nearest
     one. The std (population, ddof=0) pools steps t +- pool_steps and is floored at
     std_floor_rel times each feature's overall std, at an absolute epsilon and, with
-    ``typical_floor``, at its median over the steps (``_at_least_typical``; the joint
-    states' std likewise). Every camera is encoded alike (``encoder_config``, ``grid``);
+    ``typical_floor``, at its median over the steps (``_at_least_typical``); the joint
+    states' std likewise, but at ``joint_std_floor_rel`` times each joint's overall std
+    (demonstrations that hold a joint alike at every step do not make a run that holds it
+    a little otherwise a failure). Every camera is encoded alike (``encoder_config``, ``grid``);
     ``camera_metadata`` adds fields of each camera (its frame size, topic, storage).
 
     ``frame_steps`` (one (K_i, 2) array of (frame, step) pairs per episode, e.g. from
@@ -142,8 +148,8 @@ def build_memory(features: Iterable[EpisodeFeatures],
             features, pca_dims, pca_seed, reduction_state, encoder_config)
     if steps < 1:
         raise MemoryBuildError(f'steps must be >= 1, got {steps}')
-    if pool_steps < 0 or std_floor_rel < 0:
-        raise MemoryBuildError('pool_steps and std_floor_rel must be >= 0')
+    if pool_steps < 0 or std_floor_rel < 0 or joint_std_floor_rel < 0:
+        raise MemoryBuildError('pool_steps, std_floor_rel and joint_std_floor_rel must be >= 0')
     n_patches = int(grid[0]) * int(grid[1])
     visual: dict[str, _StepMoments] = {}
     joint = _StepMoments(steps)
@@ -202,10 +208,9 @@ def build_memory(features: Iterable[EpisodeFeatures],
             dict(reduction_state or {})))
     joint_mean = joint_std = None
     if joint.sums is not None:
-        rel = std_floor_rel if joint_std_floor_rel is None else joint_std_floor_rel
         joint_mean, joint_std = joint.moments(pool_steps)
-        joint_std = torch.maximum(
-            joint_std, torch.clamp(rel * joint.overall_std(), min=JOINT_ABS_STD_FLOOR))
+        joint_std = torch.maximum(joint_std, torch.clamp(
+            joint_std_floor_rel * joint.overall_std(), min=JOINT_ABS_STD_FLOOR))
         if typical_floor:
             joint_std = _at_least_typical(joint_std)
         joint_mean, joint_std = joint_mean.to(torch.float32), joint_std.to(torch.float32)
@@ -214,6 +219,7 @@ def build_memory(features: Iterable[EpisodeFeatures],
     meta.update({
         'steps': int(steps),
         'std_floor_rel': float(std_floor_rel),
+        'joint_std_floor_rel': float(joint_std_floor_rel),
         'std_floor': 'median over steps' if typical_floor else 'none',
         'std_floor_abs': ABS_STD_FLOOR,
         'pool_steps': int(pool_steps),
