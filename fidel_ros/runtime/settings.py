@@ -307,7 +307,7 @@ class MonitorSettings:
     vlm_clip_frames: int = _setting(
         1,
         'Camera frames up to the current one sent as a clip (1: the current frame only); '
-        'dropped if the server refuses several images.',
+        'dropped if the server refuses several images.', range=Range(1, None),
         option='--vlm-clip-frames', metavar='N')
     vlm_fixed_verdict: str = _setting(
         'failure', "The fixed backend's answer.", choices=VERDICTS,

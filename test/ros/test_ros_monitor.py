@@ -34,6 +34,7 @@ def test_help() -> None:
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.on_error:=panic'], 'on_error'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.cooldown:=-1.0'], 'vlm.cooldown'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.min_consecutive:=0'], 'vlm.min_consecutive'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.clip_frames:=0'], 'vlm.clip_frames must be'),
     (['-p', 'memory:=/nonexistent', '-p', 'device:=gpu'], 'cpu, cuda, cuda:N or auto'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.backend:=openai',
       '-p', 'vlm.url:=ftp://gpu-box/v1'], 'not an http(s) URL'),
