@@ -313,9 +313,14 @@ class FrameAccounting:
                 self._last_usable_ns = None
 
     def silent_s(self, now_ns: int) -> float | None:
-        """Seconds since the last usable frame (or since scoring started), None before."""
+        """Seconds since the last usable frame (or since scoring started), None before.
+        On the node clock: one that had not started (sim time before the first /clock
+        reads 0) or that went back (a simulator reset) counts the silence from now."""
         with self._lock:
             since = self._last_usable_ns or self._active_since_ns
+            if since is not None and (since == 0 or since > now_ns):
+                since = self._active_since_ns = now_ns
+                self._last_usable_ns = None
         return None if since is None else (now_ns - since) / 1e9
 
     # -- reports -----------------------------------------------------------------------------

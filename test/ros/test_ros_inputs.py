@@ -238,3 +238,46 @@ def test_stamps_that_repeat_go_backwards_or_are_zero_are_counted_per_episode(
         assert wait_for(lambda: peer.last_diag().get('scored') == '8', 10), peer.last_diag()
         assert [peer.last_diag()[k] for k in keys] == ['1', '0', '0'], peer.last_diag()
         assert 'Traceback' not in node.output()
+
+
+def test_sim_time_that_starts_late_or_goes_back_is_no_input_silence(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """use_sim_time with the monitor started before /clock (its clock reads 0, then a bag
+    played with --clock jumps it to the recording's time): frames flowing are no silence,
+    no failure latches; when the clock goes back (a simulator reset) and the camera stops,
+    input_timeout_s still latches, counted from the reset."""
+    from rosgraph_msgs.msg import Clock
+    frames = demo_episode(memory_path, demos_dir)[0]
+    domain = next_domain_id()
+    args = _node_args(memory_path, '-p', 'use_sim_time:=true', '-p', 'input_timeout_s:=2.0')
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        clock = peer.node.create_publisher(Clock, '/clock', 10)
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(peer.matched, 30), (peer.last_diag(), node.output())
+        assert wait_for(lambda: clock.get_subscription_count() > 0, 20)
+        now = 1000 * 10**9
+
+        def run(n: int, camera: bool = True) -> None:
+            nonlocal now
+            for i in range(n):
+                now += 10**8
+                tick = Clock()
+                tick.clock.sec, tick.clock.nanosec = divmod(now, 10**9)
+                clock.publish(tick)
+                if camera:
+                    peer.publish(now, frames[i % len(frames)])
+                time.sleep(0.1)
+
+        run(10, camera=False)  # the clock runs a second before the camera's first frame
+        run(15)
+        assert wait_for(lambda: int(peer.last_diag().get('scored', '0')) >= 10, 20), \
+            peer.last_diag()
+        assert not any(peer.failure), (peer.last_diag(), node.output())
+        now = 10 * 10**9  # the clock goes back, and the camera stops with it
+        run(40, camera=False)  # 4 s of sim time without a frame
+        assert wait_for(lambda: peer.last_diag().get('failure_latched') == 'True', 10), \
+            peer.last_diag()
+        reason = peer.last_diag()['stop_reason']
+        assert 'no usable frame' in reason and 'for 1000' not in reason, reason
+        assert 'Traceback' not in node.output()

@@ -171,3 +171,18 @@ def test_idle_reset_rule_and_per_episode_stamp_counts() -> None:
     frames.new_episode()
     assert frames.report(14 * S).stamps_zero == 0
     assert frames.scored(6 * S, False) == (1, '')
+
+
+def test_the_silence_counts_from_when_the_node_clock_starts_or_goes_back() -> None:
+    """input_timeout_s runs on the node clock: under use_sim_time it reads 0 until the first
+    /clock (a bag played with --clock then jumps to its recording's time), and a simulator
+    reset sends it back. Neither is silence: it counts from when the clock runs again."""
+    frames = FrameAccounting()
+    frames.activate(0)  # activated before the first /clock
+    assert frames.silent_s(0) == 0.0
+    assert frames.silent_s(1000 * S) == 0.0  # the first /clock: no 1000 s of silence
+    assert frames.silent_s(1003 * S) == 3.0  # and from then on the camera is silent
+    assert frames.usable(_received(frames, 1003 * S, 1003 * S)) is None
+    assert frames.silent_s(1004 * S) == 1.0
+    assert frames.silent_s(10 * S) == 0.0  # the clock went back (a simulator reset)
+    assert frames.silent_s(12 * S) == 2.0  # a camera silent since is still caught
