@@ -106,6 +106,7 @@ class VlmWorker:
                 self._cond.notify()
                 return True
             now = (request.stamp_ns or 0) * 1e-9
+            self._ready_at = min(self._ready_at, now + self.cooldown_s)  # stamps went back
             if now < self._ready_at:
                 self._stats.coalesced += 1  # a later frame is asked once the cooldown ends
                 return False
@@ -177,7 +178,10 @@ class VlmWorker:
     def _take(self) -> tuple[JudgeRequest, int] | None:
         with self._cond:
             while not self._stopped.is_set():
-                wait = self._ready_at - self._clock()
+                now = self._clock()
+                # a clock that went back (sim time, a simulator reset) cannot stretch it
+                self._ready_at = min(self._ready_at, now + self.cooldown_s)
+                wait = self._ready_at - now
                 if self._pending is not None and wait <= 0:
                     request, self._pending = self._pending, None
                     self._stats.in_flight = True

@@ -193,3 +193,42 @@ def test_bad_request_content_applies_the_policy_and_the_worker_goes_on():
         assert (verdicts[1].verdict, verdicts[1].ok) == ('benign', True)
     finally:
         worker.stop()
+
+
+def test_a_clock_that_goes_back_does_not_stretch_the_cooldown():
+    """The node's clock (sim time) going back after a call, by a simulator reset, leaves
+    at most cooldown_s before the next call: the anomaly is still judged."""
+    now = [1000.0]
+    calls = []
+    worker = VlmWorker(SemanticFilter(FixedBackend('benign')), cooldown_s=5.0,
+                       on_verdict=lambda r, v: calls.append(r.frame_index),
+                       clock=lambda: now[0])
+    try:
+        worker.submit(req(0))
+        wait_for(lambda: len(calls) == 1)
+        now[0] = 10.0  # the clock went back 990 s
+        worker.submit(req(1))
+        time.sleep(0.3)
+        assert calls == [0]  # the cooldown still holds, from the jump
+        now[0] = 15.0
+        wait_for(lambda: calls == [0, 1])
+    finally:
+        worker.stop()
+
+
+def test_stamps_that_go_back_do_not_stretch_the_synchronous_cooldown():
+    """Replay's worker runs the cooldown on the stamps: a recording whose stamps go back
+    (a new time base) leaves at most cooldown_s before the next call, as live."""
+    calls = []
+    worker = VlmWorker(SemanticFilter(FixedBackend('benign')), cooldown_s=5.0,
+                       on_verdict=lambda r, v: calls.append(r.frame_index), threaded=False)
+
+    def at(i: int, stamp_s: float) -> JudgeRequest:
+        request = req(i)
+        request.stamp_ns = int(stamp_s * 1e9)
+        return request
+
+    assert worker.submit(at(0, 1000.0))
+    assert not worker.submit(at(1, 10.0))  # back 990 s: the cooldown holds from there
+    assert worker.submit(at(2, 15.0))
+    assert calls == [0, 2]
