@@ -100,13 +100,16 @@ def diagnostic_level(values: dict[str, str], rate: Rates) -> tuple[int, str]:
     task failure is a value, not a fault of the node."""
     if values['cannot_score']:
         return DiagnosticStatus.ERROR, f'cannot score: {values["cannot_score"]}'
+    several = bool(values.get('cameras'))  # the counts are of frame sets, not of frames
     if values['seconds_since_frame'] == 'never':
         return DiagnosticStatus.WARN, (
+            f'no frame set made yet from {values["input_topic"]}' if several else
             f'no frame received on {values["input_topic"]}: check the topic name, its '
             'type (image_transport) and QoS')
     if float(values['seconds_since_frame']) > 2.0:
         return DiagnosticStatus.STALE, (
-            f'no frame on {values["input_topic"]} for {values["seconds_since_frame"]} s')
+            f'no {"frame set from" if several else "frame on"} {values["input_topic"]} '
+            f'for {values["seconds_since_frame"]} s')
     dropped, received = rate.dropped, rate.sent
     if received and dropped / received > MAX_DROPPED_FRACTION:
         return DiagnosticStatus.WARN, (
@@ -210,10 +213,11 @@ def monitor_diagnostics(node: str, hardware_id: str, values: dict[str, str], rat
     """The monitor's /diagnostics array (unstamped): its status ``<node>: monitor`` from
     ``values`` (diagnostic_values) and, with several cameras (``cameras``, the node's
     CameraFrames), each camera's status, whose faults its own says too."""
-    level, message = diagnostic_level(values, rate)
     statuses = []
-    if cameras is not None and entities is not None:
+    if cameras is not None:
         values['cameras'] = ', '.join(cameras.cameras)
+    level, message = diagnostic_level(values, rate)
+    if cameras is not None and entities is not None:
         statuses = camera_statuses(node, hardware_id, entities.cameras, cameras.report(now_ns))
         level, message = with_cameras(level, message, statuses)
     status = DiagnosticStatus(name=f'{node}: monitor', hardware_id=hardware_id, level=level,

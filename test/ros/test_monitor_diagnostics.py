@@ -40,3 +40,18 @@ def test_cannot_keep_up_only_when_received_frames_go_unscored_or_the_middleware_
 
 def test_latency_percentiles() -> None:
     assert math.isnan(percentile([], 50)) and percentile([1.0, 2.0, 3.0], 50) == 2.0
+
+
+def test_several_cameras_without_frame_sets_say_frame_sets_not_frames() -> None:
+    """With several cameras the monitor's counts are of frame sets: a fixed camera that
+    sends while the wrist is silent is not said to send nothing (its own status says it
+    sends; the wrist's that it is silent)."""
+    several = _values(input_topic='/camera/image_raw, /wrist/image_raw',
+                      cameras='camera, wrist', seconds_since_frame='5.82')
+    level, message = diagnostic_level(several, Rates())
+    assert level == DiagnosticStatus.STALE
+    assert message == 'no frame set from /camera/image_raw, /wrist/image_raw for 5.82 s'
+    level, message = diagnostic_level(dict(several, seconds_since_frame='never'), Rates())
+    assert level == DiagnosticStatus.WARN and message.startswith('no frame set made yet')
+    assert diagnostic_level(_values(seconds_since_frame='5.82'), Rates())[1] == \
+        'no frame on /cam for 5.82 s'
