@@ -146,6 +146,29 @@ def test_loading_a_memory_imports_no_backbone(small_memory_path):
     assert run.stdout.strip() == '[]'
 
 
+def test_a_memory_overwritten_in_place_after_loading_stays_usable(small_memory_path,
+                                                                  tmp_path):
+    """The monitor loads its memory once; a file copied over it meanwhile (cp, not
+    build-memory's rename) must not reach the loaded one: safetensors maps the file, and
+    tensors backed by the mapping die with SIGBUS once it is truncated."""
+    path = tmp_path / 'memory.safetensors'
+    path.write_bytes(small_memory_path.read_bytes())
+    script = textwrap.dedent(f'''
+        from pathlib import Path
+        import torch
+        from fidel_ros.core.memory.file import load_memory
+        memory = load_memory({str(path)!r})
+        Path({str(path)!r}).write_bytes(b'garbage')  # truncated in place
+        tensors = [v for c in memory.cameras for v in vars(c).values()
+                   if isinstance(v, torch.Tensor)]
+        print(len(tensors), float(sum(t.double().sum() for t in tensors)))
+    ''')
+    run = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, (run.returncode, run.stderr)
+    assert int(run.stdout.split()[0]) > 0, run.stdout
+
+
 @pytest.mark.parametrize('field, value, reason', [
     ('joint_names', 7, "'joint_names' must be a list of 4 distinct joint names"),
     ('joint_names', ['shoulder', 'elbow'], "'joint_names' must be a list of 4"),

@@ -480,3 +480,30 @@ def test_a_runtime_parameter_change_takes_effect_from_the_next_frame(
         assert calibrated != pytest.approx(0.5)
         assert node.stop(timeout=10) == 0, node.output()
         assert 'Traceback' not in node.output()
+
+
+def test_a_memory_file_overwritten_under_the_running_monitor_is_not_read_again(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """The memory is read whole at configure: copying another file over it in place (cp)
+    while the monitor runs leaves the loaded memory scoring (it died of SIGBUS when the
+    tensors stayed mapped from the file)."""
+    frames = demo_episode(memory_path, demos_dir)[0]
+    memory = tmp_path / 'memory.safetensors'
+    memory.write_bytes(memory_path.read_bytes())
+    domain = next_domain_id()
+    args = ['--ros-args', '-p', f'memory:={memory}', '-r', 'image:=/camera/image_raw',
+            '-p', 'heatmap.enabled:=false']
+    with MonitorPeer(domain, memory) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(peer.matched, 30), (peer.last_diag(), node.output())
+        peer.publish(10**9, frames[0])
+        assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
+        memory.write_bytes(b'not a memory any more')  # truncated and rewritten in place
+        for i in range(1, 4):
+            peer.publish((i + 1) * 10**9, frames[i])
+            assert wait_for(lambda: len(peer.scores) == i + 1, 30), \
+                (node.proc.poll(), node.output())
+        assert node.proc.poll() is None and not any(peer.failure)
+        assert node.stop(timeout=10) == 0, node.output()
+        assert 'Traceback' not in node.output()

@@ -247,7 +247,9 @@ def load_memory(path: str | os.PathLike[str]) -> Memory:
     try:
         with safe_open(str(path), framework='pt') as handle:
             raw_meta = handle.metadata() or {}
-            tensors = {k: handle.get_tensor(k) for k in handle.keys()}
+            # copied out of safetensors' mapping of the file: a file copied over it later
+            # (in place, as cp does) would kill the process with SIGBUS at the next read
+            tensors = {k: handle.get_tensor(k).clone() for k in handle.keys()}
     except Exception as exc:  # safetensors raises its own error types for bad files
         raise MemoryFileError(
             f'{path} is truncated or not a fidel memory file (cannot read it as '
