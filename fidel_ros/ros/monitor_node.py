@@ -48,7 +48,7 @@ class MonitorNode(LifecycleNode):
 
     def __init__(self) -> None:
         super().__init__('fidel')
-        declare_parameters(self, MONITOR_PARAMETERS)
+        declare_parameters(self, MONITOR_PARAMETERS, refuse_unknown=True)
         from fidel_ros.runtime.decision import FailureLatch  # torch: not for --help
         self.settings: MonitorSettings = read_settings(self._parameter)
         self.lock = threading.Lock()

@@ -12,11 +12,18 @@ change.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import difflib
 from typing import Any, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
+from fidel_ros.errors import RosError
 from fidel_ros.runtime.settings import Setting, SETTINGS
+
+
+class UnknownParameterError(RosError, ValueError):
+    """A parameter given to a node (-p, a params file) that it does not have."""
+
 
 _KINDS = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
@@ -48,10 +55,30 @@ class Parameter:
         return desc
 
 
-def declare_parameters(node: Any, table: Sequence[Parameter]) -> None:
-    """Declare every parameter of ``table`` on ``node`` with its default and descriptor."""
+def declare_parameters(node: Any, table: Sequence[Parameter], refuse_unknown: bool = False
+                       ) -> None:
+    """Declare every parameter of ``table`` on ``node`` with its default and descriptor.
+
+    ``refuse_unknown``: UnknownParameterError for a parameter given to the node that is
+    neither declared nor one of the other fidel node's (one params file may hold both under
+    /**), naming the nearest it has: rclpy ignores such a name without a word, so a typo
+    (``input_timeout`` for ``input_timeout_s``) would leave its setting at the default."""
     for parameter in table:
         node.declare_parameter(parameter.name, parameter.default, parameter.descriptor())
+    if not refuse_unknown:
+        return
+    others = {p.name for p in (*MONITOR_PARAMETERS, *STOP_BRIDGE_PARAMETERS)}
+    given = getattr(node, '_parameter_overrides', {})  # rclpy has no public accessor
+    unknown = sorted(name for name in given if not node.has_parameter(name)
+                     and name not in others and not name.startswith('qos_overrides.'))
+    if unknown:
+        names = [p.name for p in table]
+        said = ', '.join(name + ''.join(f' (did you mean {near}?)' for near in
+                                        difflib.get_close_matches(name, names, 1))
+                         for name in unknown)
+        raise UnknownParameterError(
+            f'{node.get_name()} has no parameter {said}: rclpy would ignore such a name and '
+            'keep the default; fix its name (`monitor --help`, README "Parameters")')
 
 
 def defaults(table: Sequence[Parameter]) -> dict[str, Any]:

@@ -35,6 +35,12 @@ def test_help() -> None:
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.cooldown:=-1.0'], 'vlm.cooldown'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.min_consecutive:=0'], 'vlm.min_consecutive'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.clip_frames:=0'], 'vlm.clip_frames must be'),
+    # a misspelt name, which rclpy ignores: the setting would stay at its default (off)
+    (['-p', 'memory:=/nonexistent', '-p', 'input_timeout:=1.0'],
+     'no parameter input_timeout (did you mean input_timeout_s?)'),
+    (['-p', 'memory:=/nonexistent', '--params-file',
+      str(REPO / 'test' / 'data' / 'misspelt_params.yaml')],
+     'no parameter vlm.timout (did you mean vlm.timeout?)'),
     (['-p', 'memory:=/nonexistent', '-p', 'device:=gpu'], 'cpu, cuda, cuda:N or auto'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.backend:=openai',
       '-p', 'vlm.url:=ftp://gpu-box/v1'], 'not an http(s) URL'),
