@@ -185,6 +185,8 @@ class CameraFrames:
     def seconds_since_frame(self, now_ns: int) -> dict[str, float | None]:
         """Each camera's seconds since its last frame arrived (None: none yet)."""
         with self._lock:
+            for name, at in self._last_rx_ns.items():  # a clock that went back: from now
+                self._last_rx_ns[name] = min(at, now_ns)
             last = dict(self._last_rx_ns)
         return {name: None if name not in last else (now_ns - last[name]) / 1e9
                 for name in self.cameras}

@@ -343,6 +343,8 @@ class FrameAccounting:
                                self.mailbox.dropped, self._lost_before_node(),
                                counts.skipped, counts.without_joints)
             previous, self._tally = self._tally, tally
+            if self._last_rx_ns is not None and self._last_rx_ns > now_ns:
+                self._last_rx_ns = now_ns  # the clock went back: count from now
             since = self._last_rx_ns
             gaps, stamps = self._gaps, self._stamps
             return FrameReport(

@@ -189,3 +189,15 @@ def test_a_malformed_camera_list_is_a_bad_setting() -> None:
     check_settings(_settings(image_topics='/camera/image_raw,/wrist/image_raw'))
     with pytest.raises(MonitorSetupError, match='/wrist/image_raw is given twice'):
         check_settings(_settings(image_topics='/wrist/image_raw,hand=/wrist/image_raw'))
+
+
+def test_a_camera_silent_since_the_clock_went_back_is_named_in_the_silence() -> None:
+    """The silence reason names the cameras with no frame for input_timeout_s by the node
+    clock; one that went back (a simulator reset) counts from the reset."""
+    cameras = CameraFrames(['camera', 'wrist'], 0.02)
+    cameras.receive('camera', object(), 1000 * 10**9, 1000 * 10**9)
+    cameras.receive('wrist', object(), 1000 * 10**9, 1000 * 10**9)
+    assert cameras.seconds_since_frame(10 * 10**9) == {'camera': 0.0, 'wrist': 0.0}
+    cameras.receive('camera', object(), 12 * 10**9, 12 * 10**9)
+    reason = cameras.silence_reason({'camera': '/c', 'wrist': '/w'}, 3.0, 2.5, 13 * 10**9)
+    assert 'camera wrist (/w): no frame for 3.0 s' in reason and 'camera camera' not in reason

@@ -280,4 +280,7 @@ def test_sim_time_that_starts_late_or_goes_back_is_no_input_silence(
             peer.last_diag()
         reason = peer.last_diag()['stop_reason']
         assert 'no usable frame' in reason and 'for 1000' not in reason, reason
+        # and /diagnostics says the camera is stale, counted from the reset too
+        assert wait_for(lambda: peer.last_diag().get('_level') == '3', 10), peer.last_diag()
+        assert 0 < float(peer.last_diag()['seconds_since_frame']) < 100, peer.last_diag()
         assert 'Traceback' not in node.output()

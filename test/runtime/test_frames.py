@@ -186,3 +186,15 @@ def test_the_silence_counts_from_when_the_node_clock_starts_or_goes_back() -> No
     assert frames.silent_s(1004 * S) == 1.0
     assert frames.silent_s(10 * S) == 0.0  # the clock went back (a simulator reset)
     assert frames.silent_s(12 * S) == 2.0  # a camera silent since is still caught
+
+
+def test_seconds_since_frame_counts_from_a_clock_that_went_back() -> None:
+    """/diagnostics goes STALE on seconds_since_frame (node clock): after the clock went
+    back (a simulator reset) with the camera dead, it counts from the reset, so the camera
+    shows stale 2 s later, not once the clock passed its old time."""
+    frames = FrameAccounting()
+    frames.activate(900 * S)
+    frames.receive(object(), 1000 * S, 1000 * S)
+    assert frames.report(1001 * S).seconds_since_frame == 1.0
+    assert frames.report(10 * S).seconds_since_frame == 0.0  # the clock went back
+    assert frames.report(13 * S).seconds_since_frame == 3.0
