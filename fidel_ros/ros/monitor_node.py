@@ -290,8 +290,8 @@ class MonitorNode(LifecycleNode):
 
     def new_episode(self, clear_latch: bool, joints_received_before: float | None = None
                     ) -> int:
-        """A new episode: alignment, debounce and VLM gate start again (the decision path
-        resets the pipeline before the next frame), and the joint states received before
+        """A new episode: alignment and debounce start again, with ``clear_latch`` the VLM
+        gate too (DecisionPath.reset), and the joint states received before
         ``joints_received_before`` (time.monotonic; default: all kept) are forgotten, so
         that a recording played again, whose stamps repeat the previous episode's, pairs its
         frames with its own states, as replay does. Returns the episode's number."""
@@ -330,7 +330,7 @@ class MonitorNode(LifecycleNode):
         self.get_logger().warn(f'FAILURE latched ({reason}) at stamp {stamp_ns} ns')
 
     def _on_verdict(self, request: Any, verdict: Any, confirmed: bool) -> None:
-        """Every verdict of the current episode: an event on ~/events."""
+        """Every verdict since the last reset: an event on ~/events."""
         entities = self._entities
         if self._scoring is None or entities is None:
             return

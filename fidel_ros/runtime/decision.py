@@ -97,7 +97,7 @@ class DecisionPath:
 
     ``step`` runs on one thread (the node's scoring thread, replay's loop); ``reset``,
     ``confirm`` and the worker's verdicts may come from others. ``on_verdict(request,
-    verdict, confirmed)`` is called for every verdict of the current episode and
+    verdict, confirmed)`` is called for every verdict since the last ~/reset and
     ``on_failure(stamp_ns, reason, context)`` on the rising edge of the latch; both run on
     the thread that decided (the worker's, for a threaded worker).
     """
@@ -115,6 +115,7 @@ class DecisionPath:
         self.latch = latch if latch is not None else FailureLatch()
         self.reason = ''          # why the latch is set
         self.episode = 0
+        self._judged_from = 0     # the first episode whose VLM verdicts still count
         self._lock = threading.Lock()
         self._recent: deque[np.ndarray] = deque(maxlen=RECENT_FRAMES)
         self._reset_pipeline = True  # a new path starts a new episode
@@ -130,8 +131,10 @@ class DecisionPath:
             return self.latch.failed
 
     def reset(self, clear_latch: bool = True) -> int:
-        """A new episode: the alignment, debounce, VLM gate and clip start again (the
-        pipeline on the next step, on the stepping thread); returns the episode number."""
+        """A new episode: the alignment, debounce and clip start again (the pipeline on the
+        next step, on the stepping thread); returns the episode number. ``clear_latch``
+        (~/reset) also clears the latch and the VLM gate, dropping a call in flight; without
+        it (an idle reset) a VLM judgement of the episode before still latches."""
         with self._lock:
             self.episode += 1
             self._recent.clear()
@@ -139,8 +142,9 @@ class DecisionPath:
             if clear_latch:
                 self.latch.reset()
                 self.reason = ''
+                self._judged_from = self.episode
             episode = self.episode
-        if self.worker is not None:
+        if self.worker is not None and clear_latch:
             self.worker.reset()
         return episode
 
@@ -209,10 +213,10 @@ class DecisionPath:
 
     def confirm(self, stamp_ns: int, reason: str, context: Any = None,
                 episode: int | None = None) -> bool:
-        """Latch a failure (of ``episode``, when given: a late one of an earlier episode is
-        ignored); True on the rising edge, which calls on_failure."""
+        """Latch a failure (of ``episode``, when given: a late one of an episode before the
+        last ~/reset is ignored); True on the rising edge, which calls on_failure."""
         with self._lock:
-            if episode is not None and episode != self.episode:
+            if episode is not None and episode < self._judged_from:
                 return False
             if not self.latch.confirm(stamp_ns):
                 return False
@@ -224,13 +228,13 @@ class DecisionPath:
         return True
 
     def _wanted(self, episode: int) -> bool:
-        """A request of ``episode`` is still worth asking: that episode runs, unlatched."""
-        return episode == self.episode and not self.latch.failed
+        """A request of ``episode`` is still worth asking: no ~/reset since, unlatched."""
+        return episode >= self._judged_from and not self.latch.failed
 
     def _take_verdict(self, request: JudgeRequest, verdict: Verdict) -> None:
         assert isinstance(request, DecisionRequest)
         with self._lock:
-            current = request.episode == self.episode and not self.latch.failed
+            current = request.episode >= self._judged_from and not self.latch.failed
         if not current:
             return  # a verdict of an earlier episode, or after the failure latched
         confirmed = False

@@ -137,6 +137,28 @@ def test_a_threaded_worker_latches_later_and_drops_a_verdict_of_an_earlier_episo
         semantic.close()
 
 
+def test_an_idle_reset_keeps_the_vlm_judgement_in_flight(pipeline, episode):
+    """idle_reset_s starts a new episode of the alignment only: a VLM call on an anomaly
+    of the episode before it, in flight when the camera paused, still latches its failure
+    (a ~/reset drops it, the test above)."""
+    frames, joints, onset = episode
+    semantic = build_filter('fixed', fixed_verdict='failure', fixed_delay_s=2.0)
+    worker = VlmWorker(semantic, min_consecutive=1, cooldown_s=0.0)
+    latched = threading.Event()
+    path = DecisionPath(pipeline, worker=worker, on_failure=lambda *_: latched.set())
+    try:
+        decisions = _run(path, frames[:onset + 3], joints[:onset + 3])
+        assert any(d.request is not None for d in decisions)
+        assert wait_for(lambda: worker.stats().in_flight, 5.0)
+        assert path.reset(clear_latch=False) == 1  # the camera paused: an idle reset
+        path.step(frames[0], joints[0], START_NS)  # the camera is back
+        assert latched.wait(10.0) and path.failed
+        assert path.reason.startswith('VLM: ')
+    finally:
+        worker.stop()
+        semantic.close()
+
+
 class _LatchOnSubmit(VlmWorker):
     """A worker whose verdict thread latches a failure just as the next frame, decided
     before the latch, hands over its request (the race, made to happen every time)."""
