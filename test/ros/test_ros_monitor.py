@@ -34,6 +34,13 @@ def test_help() -> None:
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.on_error:=panic'], 'on_error'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.cooldown:=-1.0'], 'vlm.cooldown'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.min_consecutive:=0'], 'vlm.min_consecutive'),
+    (['-p', 'memory:=/nonexistent', '-p', 'vlm.clip_frames:=0'], 'vlm.clip_frames must be'),
+    # a misspelt name, which rclpy ignores: the setting would stay at its default (off)
+    (['-p', 'memory:=/nonexistent', '-p', 'input_timeout:=1.0'],
+     'no parameter input_timeout (did you mean input_timeout_s?)'),
+    (['-p', 'memory:=/nonexistent', '--params-file',
+      str(REPO / 'test' / 'data' / 'misspelt_params.yaml')],
+     'no parameter vlm.timout (did you mean vlm.timeout?)'),
     (['-p', 'memory:=/nonexistent', '-p', 'device:=gpu'], 'cpu, cuda, cuda:N or auto'),
     (['-p', 'memory:=/nonexistent', '-p', 'vlm.backend:=openai',
       '-p', 'vlm.url:=ftp://gpu-box/v1'], 'not an http(s) URL'),
@@ -477,5 +484,32 @@ def test_a_runtime_parameter_change_takes_effect_from_the_next_frame(
         assert _set_params(peer, patch_fraction=-1.0)[0].successful
         assert score(3).patch_fraction_threshold == pytest.approx(calibrated)
         assert calibrated != pytest.approx(0.5)
+        assert node.stop(timeout=10) == 0, node.output()
+        assert 'Traceback' not in node.output()
+
+
+def test_a_memory_file_overwritten_under_the_running_monitor_is_not_read_again(
+        memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
+    """The memory is read whole at configure: copying another file over it in place (cp)
+    while the monitor runs leaves the loaded memory scoring (it died of SIGBUS when the
+    tensors stayed mapped from the file)."""
+    frames = demo_episode(memory_path, demos_dir)[0]
+    memory = tmp_path / 'memory.safetensors'
+    memory.write_bytes(memory_path.read_bytes())
+    domain = next_domain_id()
+    args = ['--ros-args', '-p', f'memory:={memory}', '-r', 'image:=/camera/image_raw',
+            '-p', 'heatmap.enabled:=false']
+    with MonitorPeer(domain, memory) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        assert node.wait_output('monitoring', 90), node.output()
+        assert wait_for(peer.matched, 30), (peer.last_diag(), node.output())
+        peer.publish(10**9, frames[0])
+        assert wait_for(lambda: len(peer.scores) == 1, 30), node.output()
+        memory.write_bytes(b'not a memory any more')  # truncated and rewritten in place
+        for i in range(1, 4):
+            peer.publish((i + 1) * 10**9, frames[i])
+            assert wait_for(lambda: len(peer.scores) == i + 1, 30), \
+                (node.proc.poll(), node.output())
+        assert node.proc.poll() is None and not any(peer.failure)
         assert node.stop(timeout=10) == 0, node.output()
         assert 'Traceback' not in node.output()
