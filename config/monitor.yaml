@@ -55,8 +55,9 @@
     # start a new episode (temporal alignment) after this many seconds without frames
     # (0: never); it never clears a latched failure, only ~/reset does
     idle_reset_s: 0.0
-    # while active, no frame for this many seconds latches a failure (the robot is stopped
-    # until ~/reset); 0: off. Set it above the longest pause of the camera.
+    # while active, no frame scored for this many seconds (none came, or each was bad or
+    # failed to score) latches a failure (the robot is stopped until ~/reset); 0: off. Set
+    # it above the longest pause of the camera.
     input_timeout_s: 0.0
     # ~/failure is re-published this often (steady clock): the stop bridge's heartbeat
     heartbeat_period_s: 0.5

@@ -206,6 +206,7 @@ class FrameAccounting:
         self._lost_in_transport = 0
         self._last_rx_ns: int | None = None       # node clock: the last frame received
         self._last_usable_ns: int | None = None   # the last frame that decoded
+        self._last_scored_rx_ns: int | None = None  # node clock: the last frame scored
         self._active_since_ns: int | None = None
         self._last_scored_ns: int | None = None   # stamp of the episode's last scored frame
         self._missed_at_score: int | None = None  # None: no frame scored in this episode
@@ -271,10 +272,12 @@ class FrameAccounting:
         return by_stamp if by_stamp is not None else counted
 
     def scored(self, stamp_ns: int, unstamped: bool) -> tuple[int, str]:
-        """A frame was scored: returns its number in the episode (1 for the first) and what
-        was wrong with its stamp (EpisodeStamps.add) when it is the episode's first stamp
-        wrong so ('' otherwise: the node says each kind once per episode)."""
+        """The frame last found ``usable`` was scored, and the silence of ``silent_s``
+        restarts at its arrival. Returns its number in the episode (1 for the first) and
+        what was wrong with its stamp (EpisodeStamps.add) when it is the episode's first
+        stamp wrong so ('' otherwise: the node says each kind once per episode)."""
         with self._lock:
+            self._last_scored_rx_ns = self._last_usable_ns
             self._counts.scored += 1
             self._in_episode += 1
             kind = self._stamps.add(stamp_ns, unstamped)
@@ -303,19 +306,20 @@ class FrameAccounting:
         self.mailbox.clear()
         with self._lock:
             self._active_since_ns = now_ns
-            self._last_usable_ns = None
+            self._last_usable_ns = self._last_scored_rx_ns = None
 
     def restart_silence(self, now_ns: int) -> None:
         """Count the silence from ``now_ns`` (a reset while active)."""
         with self._lock:
             if self._active_since_ns is not None:
                 self._active_since_ns = now_ns
-                self._last_usable_ns = None
+                self._last_usable_ns = self._last_scored_rx_ns = None
 
     def silent_s(self, now_ns: int) -> float | None:
-        """Seconds since the last usable frame (or since scoring started), None before."""
+        """Seconds since the last frame scored (or since scoring started), None before: a
+        frame that decodes but fails in the decision path is no usable frame."""
         with self._lock:
-            since = self._last_usable_ns or self._active_since_ns
+            since = self._last_scored_rx_ns or self._active_since_ns
         return None if since is None else (now_ns - since) / 1e9
 
     # -- reports -----------------------------------------------------------------------------

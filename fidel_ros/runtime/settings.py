@@ -257,8 +257,9 @@ class MonitorSettings:
         'never clears a latched failure (0: never).', range=Range(0.0, 86400.0))
     input_timeout_s: float = _setting(
         0.0,
-        'While active, no frame for this many seconds latches a failure (the robot is '
-        'stopped until ~/reset); 0: off.', range=Range(0.0, 3600.0))
+        'While active, no frame scored for this many seconds (none came, or each was bad '
+        'or failed to score) latches a failure (the robot is stopped until ~/reset); 0: off.',
+        range=Range(0.0, 3600.0))
     heartbeat_period_s: float = _setting(
         0.5,
         'Period of the heartbeat: ~/failure is re-published this often (steady clock); the '
