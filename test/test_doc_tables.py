@@ -2,8 +2,9 @@
 bridge parameters (fidel_ros.ros.parameters.STOP_BRIDGE_PARAMETERS), the launch file's
 arguments in docs/ros-interface.md (launch/fidel.launch.py, read as text: launch_ros need
 not be installed) and the /diagnostics keys (the README's for the monitor,
-docs/ros-interface.md's for each camera, docs/deployment.md's for the stop bridge). The
-monitor's parameter table is generated and checked by test/ros/test_parameters.py."""
+docs/ros-interface.md's for each camera, docs/deployment.md's for the stop bridge) and the
+fields of ~/score (msg_defs/msg/AnomalyScore.msg, CameraScore.msg) in docs/ros-interface.md.
+The monitor's parameter table is generated and checked by test/ros/test_parameters.py."""
 
 from __future__ import annotations
 
@@ -129,3 +130,20 @@ def test_every_diagnostics_key_is_documented():
         text = _section(page, heading)
         missing = sorted(key for key in keys if f'`{key}`' not in text)
         assert not missing, f'{page} ({heading}) does not name the keys {missing}'
+
+
+def _msg_fields(name: str) -> list[str]:
+    """The field names of message NAME of msg_defs (constants and comments left out)."""
+    fields = []
+    for line in (ROOT / 'msg_defs' / 'msg' / f'{name}.msg').read_text().splitlines():
+        line = line.split('#', 1)[0].strip()
+        if line and '=' not in line:
+            fields.append(line.split()[1])
+    return fields
+
+
+def test_ros_interface_names_every_field_of_the_score_message():
+    text = _section('docs/ros-interface.md', '### `~/score` (`fidel_msgs/AnomalyScore`)')
+    fields = [f for f in _msg_fields('AnomalyScore') if f != 'header']
+    missing = sorted(f for f in fields + _msg_fields('CameraScore') if f'`{f}`' not in text)
+    assert fields and not missing, f'docs/ros-interface.md (~/score) does not name {missing}'
