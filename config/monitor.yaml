@@ -2,7 +2,8 @@
 #   monitor --ros-args --params-file config/monitor.yaml -p memory:=/path/to/memory \
 #     -r image:=/camera/image_raw -r joint_states:=/joint_states
 # Parameters marked (runtime) can be changed while the node runs (ros2 param set fidel ...).
-# `/**` applies the file to the node under any namespace and name (one monitor per camera).
+# `/**` applies the file to the node under any namespace and name (a monitor per robot,
+# each in its namespace; several cameras are one monitor, with image_topics).
 /**:
   ros__parameters:
     # Memory file built by `fidel build-memory` (required; no default).
