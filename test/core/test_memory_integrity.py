@@ -202,3 +202,50 @@ def test_a_malformed_header_field_with_a_valid_checksum_is_one_line(
                  str(tmp_path / 'out'), '--quiet', '--device', 'cpu'])
     err = capsys.readouterr().err
     assert code == 2 and err.count('\n') == 1 and reason in err, err
+
+
+def _with_header(src, dst, change):
+    """Copy a memory file with `change(header)` applied to its JSON header, rehashed: as if
+    the project's save code had written the changed header."""
+    with safe_open(str(src), framework='pt') as handle:
+        meta = dict(handle.metadata())
+        tensors = {k: handle.get_tensor(k) for k in handle.keys()}
+    header = json.loads(meta['fidel'])
+    change(header)
+    meta['fidel'] = json.dumps(header)  # allows NaN, as a hand edit or another writer would
+    meta['sha256'] = tensors_checksum(tensors, meta['fidel'])
+    save_file(tensors, str(dst), metadata=meta)
+    return dst
+
+
+@pytest.mark.parametrize('where, value', [
+    ('calibration_meta', float('nan')), ('calibration_meta', float('inf')),
+    ('without_joints', float('nan'))])
+def test_a_fused_band_that_is_not_finite_is_refused_on_load(small_memory_path, toy_scenarios,
+                                                           tmp_path, capsys, where, value):
+    """h_fused is the band of cp_fused, the default rule: a NaN band never alarmed (every
+    score > NaN is false) and replay exited 0, the memory loaded as sound."""
+    def change(header):
+        calibration = header['calibration_meta']
+        (calibration if where == 'calibration_meta' else calibration[where])['h_fused'] = value
+    bad = _with_header(small_memory_path, tmp_path / 'bad.safetensors', change)
+    with pytest.raises(MemoryFileError) as info:
+        load_memory(bad)
+    assert 'h_fused is' in str(info.value) and str(bad) in str(info.value)
+    code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(bad), '-o',
+                 str(tmp_path / 'out'), '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1 and 'h_fused' in err, err
+
+
+@pytest.mark.parametrize('key, reason', [
+    ('calibration.fused.stats_b', 'fused.stats_b holds NaN'),
+    ('calibration.place.mean', 'place.mean holds NaN'),
+    ('calibration.joint.mean', 'joint.mean holds NaN'),
+])
+def test_crafted_nan_fused_channels_are_refused_on_load(small_memory_path, tmp_path, key,
+                                                        reason):
+    bad = craft(small_memory_path, tmp_path / 'bad.safetensors',
+                set_value(key, 0, float('nan')))
+    with pytest.raises(MemoryFileError, match=reason):
+        load_memory(bad)

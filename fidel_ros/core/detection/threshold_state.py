@@ -203,7 +203,8 @@ def _read_scales(scales: Any, fix: str) -> dict[str, float]:
 def _check_state_values(t: Thresholds, fix: str) -> None:
     """Refuse loaded thresholds whose values cannot come from calibrate() (NaN, rho <= 0, ...)."""
     problems = []
-    for name, values in (('time.mean', t.time_mean), ('space.mean', t.space_mean)):
+    for name, values in (('time.mean', t.time_mean), ('space.mean', t.space_mean),
+                         ('joint.mean', t.joint_mean), ('place.mean', t.place_mean)):
         if not np.isfinite(values).all():
             problems.append(f'{name} holds NaN or infinite values')
     for name, values in (('time.rho', t.time_rho), ('space.rho', t.space_rho),
@@ -211,11 +212,14 @@ def _check_state_values(t: Thresholds, fix: str) -> None:
         if not (np.isfinite(values) & (values > 0)).all():
             problems.append(f'{name} must be finite and > 0')
     for name, values in (('gaussian.upper', t.gaussian_upper),
-                         ('time.stats_b', t.time_stats_b), ('space.stats_b', t.space_stats_b)):
+                         ('time.stats_b', t.time_stats_b), ('space.stats_b', t.space_stats_b),
+                         ('fused.stats_b', t.fused_stats_b)):
         if np.isnan(values).any():
             problems.append(f'{name} holds NaN')
-    for name, value in (('h_time', t.h_time), ('h_space', t.h_space),
-                        ('global_threshold', t.global_threshold)):
+    # h_fused is the cp_fused rule's band, the default rule's: NaN would never alarm
+    for name, value in (('h_time', t.h_time), ('h_space', t.h_space), ('h_fused', t.h_fused),
+                        ('global_threshold', t.global_threshold),
+                        ('level_floor', t.level_floor), ('rho_floor_rel', t.rho_floor_rel)):
         if not math.isfinite(value):
             problems.append(f'{name} is {value}')
     if not 0 < t.alpha < 1:
@@ -297,7 +301,7 @@ def robot_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any],
                                    'recalibrate it with fidel calibrate')
         demos = np.asarray(tensors['demonstrations.fused_stats'], np.float64)
     if fused.ndim != 1 or demos.ndim != 1 or np.isnan(fused).any() \
-            or math.isnan(float(meta['h_fused'])):
+            or not math.isfinite(float(meta['h_fused'])):
         raise CalibrationError(f'calibration fused.stats_b or h_fused is malformed; {FIX}')
     return RobotThresholds(by_camera, _read_scales(meta['fused_scales'], FIX),
                            float(meta['h_fused']), fused, str(band_source), demos)
