@@ -249,3 +249,28 @@ def test_crafted_nan_fused_channels_are_refused_on_load(small_memory_path, tmp_p
                 set_value(key, 0, float('nan')))
     with pytest.raises(MemoryFileError, match=reason):
         load_memory(bad)
+
+
+def test_a_reference_frame_that_does_not_decode_is_refused_on_load(small_memory_path,
+                                                                  toy_scenarios, tmp_path,
+                                                                  capsys):
+    """The decision path decodes the reference frame at the aligned step for every anomaly
+    (the VLM's request): such a memory loaded, then replay stopped at the first anomaly
+    blaming 'cannot decode compressed image', and the node skipped every anomalous frame
+    as a scoring error, so that no failure ever latched."""
+    def garble(tensors):
+        blob = tensors['reference_jpeg'].clone()
+        start, end = tensors['reference_offsets'][5:7].tolist()
+        blob[start:end] = 7
+        tensors['reference_jpeg'] = blob
+    bad = craft(small_memory_path, tmp_path / 'bad.safetensors', garble)
+    with pytest.raises(MemoryFileError) as info:
+        load_memory(bad)
+    message = str(info.value)
+    assert str(bad) in message and 'reference frame at step 5' in message, message
+    assert 'rebuild' in message
+    code = main(['replay', str(toy_scenarios / 'tests'), '--memory', str(bad), '-o',
+                 str(tmp_path / 'out'), '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1 and 'reference frame' in err, err
+    assert not (tmp_path / 'out').exists()

@@ -32,6 +32,7 @@ from safetensors.torch import save_file
 
 from fidel_ros.core.cameras import camera_name, CameraNameError, check_camera_name, \
     DEFAULT_CAMERA
+from fidel_ros.core.images import compressed_to_rgb, ImageDecodeError
 from fidel_ros.core.memory.header import check_metadata
 from fidel_ros.core.memory.memory import CAMERA_FIELDS, CameraMemory, FidelMemoryError, Memory
 from fidel_ros.core.detection.threshold_state import calibration_from_state, STATE_FORMAT
@@ -337,10 +338,25 @@ def _camera(path: Path, name: str, fields: dict[str, Any], tensors: dict[str, to
             prefix: str) -> CameraMemory:
     frames = _split_frames(path, tensors.get(f'{prefix}reference_jpeg'),
                            tensors.get(f'{prefix}reference_offsets'))
+    _check_frames_decode(path, name if prefix else '', frames)
     reduction = {k[len(f'{prefix}reduction.'):]: v for k, v in tensors.items()
                  if k.startswith(f'{prefix}reduction.')}
     return CameraMemory(name, _require(path, tensors, f'{prefix}mean'),
                         _require(path, tensors, f'{prefix}std'), frames, fields, reduction)
+
+
+def _check_frames_decode(path: Path, camera: str, frames: list[bytes]) -> None:
+    """Every reference frame decodes: the node shows one to the VLM at each anomaly, and
+    one that does not decode would fail that frame's scoring (never latching the failure).
+    About 0.5 ms a frame (320 px JPEG), once per load."""
+    for step, data in enumerate(frames):
+        try:
+            compressed_to_rgb(data, 'jpeg')
+        except ImageDecodeError as exc:
+            where = f' of camera {camera!r}' if camera else ''
+            raise MemoryFileError(
+                f'{path} is not a valid memory: its reference frame{where} at step {step} '
+                f'does not decode ({exc}); rebuild it with fidel build-memory') from None
 
 
 def validate_memory(memory: Memory) -> None:
