@@ -87,6 +87,46 @@ def test_a_mismatched_camera_part_is_refused_naming_the_camera(memory_path: Path
         load_memory(bad)
 
 
+def _without(src: Path, dst: Path, drop=lambda key: False, header=lambda h: None) -> Path:
+    """A copy of a memory file without the tensors ``drop`` picks, its header changed by
+    ``header``, rehashed (as if the project's save code had written it)."""
+    import json
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+    from fidel_ros.core.memory.file import tensors_checksum
+    with safe_open(str(src), framework='pt') as handle:
+        meta = dict(handle.metadata())
+        tensors = {k: handle.get_tensor(k) for k in handle.keys() if not drop(k)}
+    parsed = json.loads(meta['fidel'])
+    header(parsed)
+    meta['fidel'] = json.dumps(parsed)
+    meta['sha256'] = tensors_checksum(tensors, meta['fidel'])
+    save_file(tensors, str(dst), metadata=meta)
+    return dst
+
+
+@pytest.mark.parametrize('drop, header, reason', [
+    (lambda k: k.startswith('cameras.wrist.'), lambda h: None,
+     "lacks the 'cameras.wrist.reference_jpeg' and 'cameras.wrist.reference_offsets' tensors"),
+    (lambda k: k.startswith('calibration.camera.wrist.'), lambda h: None,
+     "camera 'wrist': calibration lacks time.mean"),
+    (lambda k: False, lambda h: h['calibration_meta'].pop('cameras'),
+     'a calibration of one camera for the 2 cameras fixed, wrist'),
+    (lambda k: False, lambda h: h['metadata']['cameras'].reverse(),
+     "a calibration of the cameras ['fixed', 'wrist'] for the memory's ['wrist', 'fixed']"),
+], ids=['tensors', 'calibration', 'calibration of one camera', 'cameras reordered'])
+def test_a_memory_missing_a_cameras_part_is_refused_naming_the_camera(
+        memory_path: Path, tmp_path, drop, header, reason):
+    """Once 'lacks the reference frame tensors' (which camera's?), a long list of calibration
+    keys without the camera, or, for a calibration of other cameras, an error from the
+    pipeline naming no file."""
+    bad = _without(memory_path, tmp_path / 'bad.safetensors', drop, header)
+    with pytest.raises(MemoryFileError) as info:
+        load_memory(bad)
+    message = str(info.value)
+    assert reason in message and str(bad) in message and 'rebuild' in message, message
+
+
 def test_a_frame_of_the_wrong_size_names_its_camera(memory_path: Path):
     pipeline = OnlinePipeline.from_memory_file(str(memory_path), device='cpu')
     assert pipeline.cameras == CAMERAS and pipeline.image_size('wrist') == (48, 48)

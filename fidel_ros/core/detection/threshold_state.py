@@ -281,8 +281,11 @@ def robot_from_state(tensors: Mapping[str, Any], meta: Mapping[str, Any],
         prefix = f'camera.{entry["name"]}.'
         camera_tensors = {key[len(prefix):]: value for key, value in tensors.items()
                           if key.startswith(prefix)}
-        by_camera[str(entry['name'])] = thresholds_from_state(
-            camera_tensors, {k: v for k, v in entry.items() if k != 'name'})
+        try:
+            by_camera[str(entry['name'])] = thresholds_from_state(
+                camera_tensors, {k: v for k, v in entry.items() if k != 'name'})
+        except CalibrationError as exc:
+            raise CalibrationError(f'camera {entry["name"]!r}: {exc}') from None
     missing = [key for key in ('h_fused', 'fused_scales') if key not in meta]
     if 'fused.stats_b' not in tensors:
         missing.append('fused.stats_b')

@@ -299,7 +299,8 @@ def load_memory(path: str | os.PathLike[str]) -> Memory:
         check_metadata(memory)  # types and ranges first: validate_memory converts them
         validate_memory(memory)
         if memory.calibration_meta.get('format') == STATE_FORMAT:
-            calibration_from_state(memory.calibration, memory.calibration_meta)
+            calibration_from_state(memory.calibration, memory.calibration_meta,
+                                   memory.camera_names)
     except (MemoryFileError, ValueError) as exc:
         raise MemoryFileError(f'{path} is not a valid memory: {exc}') from exc
     return memory
@@ -336,8 +337,7 @@ def _cameras_of_several(path: Path, metadata: dict[str, Any],
 
 def _camera(path: Path, name: str, fields: dict[str, Any], tensors: dict[str, torch.Tensor],
             prefix: str) -> CameraMemory:
-    frames = _split_frames(path, tensors.get(f'{prefix}reference_jpeg'),
-                           tensors.get(f'{prefix}reference_offsets'))
+    frames = _split_frames(path, tensors, prefix)
     _check_frames_decode(path, name if prefix else '', frames)
     reduction = {k[len(f'{prefix}reduction.'):]: v for k, v in tensors.items()
                  if k.startswith(f'{prefix}reduction.')}
@@ -432,19 +432,31 @@ def _check_tensor(name: str, tensor: Any, shape: tuple[int, ...]) -> None:
 
 def _require(path: Path, tensors: dict[str, torch.Tensor], key: str) -> torch.Tensor:
     if key not in tensors:
-        raise MemoryFileError(f'{path} lacks the {key!r} tensor; it is not a complete memory')
+        raise MemoryFileError(f'{path} lacks the {key!r} tensor; it is not a complete memory: '
+                              f'{_FIX}')
     return tensors[key]
 
 
-def _split_frames(path: Path, blob: torch.Tensor | None,
-                  offsets: torch.Tensor | None) -> list[bytes]:
-    if blob is None or offsets is None:
-        raise MemoryFileError(f'{path} lacks the reference frame tensors')
+_FIX = 'rebuild it with fidel build-memory'
+
+
+def _split_frames(path: Path, tensors: dict[str, torch.Tensor], prefix: str) -> list[bytes]:
+    """The reference frames stored under ``prefix`` (a camera's tensors; '' in version 1)."""
+    keys = (f'{prefix}reference_jpeg', f'{prefix}reference_offsets')
+    missing = [key for key in keys if key not in tensors]
+    if missing:
+        raise MemoryFileError(f'{path} lacks the {" and ".join(map(repr, missing))} tensor'
+                              f'{"s" if len(missing) > 1 else ""}; it is not a complete '
+                              f'memory: {_FIX}')
+    blob, offsets = (tensors[key] for key in keys)
     if blob.dtype != torch.uint8 or offsets.dtype != torch.int64 or offsets.ndim != 1:
-        raise MemoryFileError(f'{path} has malformed reference frame tensors')
+        raise MemoryFileError(f'{path} has malformed reference frame tensors ({keys[0]!r} '
+                              f'{blob.dtype}, must be uint8; {keys[1]!r} {offsets.dtype} of '
+                              f'{offsets.ndim} dimensions, must be int64 of 1): {_FIX}')
     ends = offsets.tolist()
     if not ends or ends[0] != 0 or ends[-1] != blob.numel() \
             or any(b < a for a, b in zip(ends, ends[1:])):
-        raise MemoryFileError(f'{path} has inconsistent reference frame offsets')
+        raise MemoryFileError(f'{path} has inconsistent reference frame offsets '
+                              f'({keys[1]!r}): {_FIX}')
     data = blob.numpy().tobytes()
     return [data[a:b] for a, b in zip(ends, ends[1:])]
