@@ -119,6 +119,13 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
                             'the cameras\' stamps)' if unpaired else '')
                          + f' ({frame_sets.skipped} skipped: {frame_sets.skip_reasons[:3]})')
     has_joints = all(j is not None for j in joints)
+    if not has_joints and any(j is not None for j in joints):
+        lacking = [int(i) for i, j in zip(indices, joints) if j is None]
+        raise BuildError(f'{source.name}: frame{"s" if len(lacking) > 1 else ""} '
+                         f'{", ".join(map(str, lacking[:5]))}{" ..." if len(lacking) > 5 else ""}'
+                         f' of {len(joints)} {"have" if len(lacking) > 1 else "has"} no joint '
+                         'state (a null state value?) where the others have: the memory would '
+                         'lose its joint channel; fix the recording or leave it out')
     joint_array = (np.stack([j for j in joints if j is not None]).astype(np.float64)
                    if has_joints and joints else None)
     episode = frame_sets.episode
@@ -264,19 +271,21 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
     replay pair them; demonstrations whose first states name other joints are refused,
     named with the joints they lack (BuildError)."""
     frames = {name: first_camera_frame(first) for name, first in firsts.items()}
-    named = {name: tuple(frame.joint_names) for name, frame in sorted(frames.items())
-             if frame.joints is not None and frame.joint_names}
+    with_joints = sorted(name for name, frame in frames.items() if frame.joints is not None)
+    without = sorted(name for name, frame in frames.items() if frame.joints is None)
+    if with_joints and without:
+        # the joint channel is calibrated only when every frame has joints: these would
+        # drop it from the memory, silently, for every demonstration (LeRobot states name
+        # no joints, so this cannot wait for the names)
+        raise BuildError(f'{_some(without)} {"has" if len(without) == 1 else "have"} no joint '
+                         'state (first frame; no joint state topic, or no --state-key value?) '
+                         f'where {_some(with_joints)} {"has" if len(with_joints) == 1 else "have"}'
+                         ': the memory would lose its joint channel; record joint states in '
+                         'every demonstration, or leave those out')
+    named = {name: tuple(frames[name].joint_names) for name in with_joints
+             if frames[name].joint_names}
     if not named:
         return None
-    without = sorted(name for name, frame in frames.items() if frame.joints is None)
-    if without:
-        # the joint channel is calibrated only when every frame has joints: these would
-        # drop it from the memory, silently, for every demonstration
-        raise BuildError(f'{_some(without)} {"has" if len(without) == 1 else "have"} no joint '
-                         f'state (first frame; no joint state topic?) where {_some(list(named))} '
-                         f'{"has" if len(named) == 1 else "have"}: the memory would lose its '
-                         'joint channel; record joint states in every demonstration, or leave '
-                         'those out')
     for name, joints in named.items():
         twice = sorted({j for j in joints if joints.count(j) > 1})
         if twice:

@@ -312,3 +312,34 @@ def test_bad_v3_episode_rows_are_one_line(tmp_path, capsys):
     pq.write_table(pa.Table.from_pylist(rows), file)
     _build_refuses(root, tmp_path, capsys, f'videos/{CAMERAS[0]}/from_timestamp must be a '
                                            'number of seconds >= 0, got -1.0', 'row 0')
+
+
+def _set_states(root: Path, episode: int, states: list) -> None:
+    """Replace one v2 episode's observation.state column (a None row: a null state)."""
+    path = root / 'data' / 'chunk-000' / f'episode_{episode:06d}.parquet'
+    table = pq.read_table(path)
+    column = table.schema.get_field_index('observation.state')
+    pq.write_table(table.set_column(column, 'observation.state',
+                                    pa.array(states, pa.list_(pa.float64()))), path)
+
+
+@pytest.mark.parametrize('states, expected', [
+    ([None, [2.0, 1.0], [2.0, 2.0], [2.0, 3.0]],
+     'ds/episode_000002 has no joint state (first frame'),
+    ([[2.0, 0.0], [2.0, 1.0], None, [2.0, 3.0]],
+     'ds/episode_000002: frame 2 of 4 has no joint state'),
+])
+def test_a_demonstration_with_a_null_state_is_refused(tmp_path, capsys, states, expected):
+    """A LeRobot state names no joints, so the check for a demonstration without joint
+    states among others (made on the joint names) never ran: a null state in one episode
+    silently built a memory whose fused statistic had lost its joint channel."""
+    from fidel_ros.tools.cli import main
+    root = write_v2(tmp_path / 'ds', [4, 4, 4, 4])
+    _set_states(root, 2, states)
+    target = tmp_path / 'memory.safetensors'
+    code = main(['build-memory', str(root), '-o', str(target), '--alpha', '0.25',
+                 '--encoder', 'random-resnet', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert expected in err and 'lose its joint channel' in err, err
+    assert not target.exists()
