@@ -104,6 +104,13 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
                 flush(name)
         _check_joint_gap(source, first, joint_slop_s, stamps[-1] if stamps else None)
         joints.append(_ordered_joints(source, first, joint_names))
+        state = joints[-1]
+        first_state = next((j for j in joints if j is not None), None)
+        if state is not None and first_state is not None and state.size != first_state.size:
+            raise BuildError(f'{source.name}: frame {first.index}: its joint state has '
+                             f'{state.size} positions, the demonstration\'s first '
+                             f'{first_state.size}; a memory needs the same joints in every '
+                             'frame: fix the recording or leave it out')
         if joints[-1] is not None and not np.isfinite(joints[-1]).all():
             raise BuildError(f'{source.name}: frame {first.index}: its joint state holds NaN '
                              'or infinite positions; a memory needs finite joint states in '
@@ -284,7 +291,16 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
                          'every demonstration, or leave those out')
     named = {name: tuple(frames[name].joint_names) for name in with_joints
              if frames[name].joint_names}
-    if not named:
+    if not named:  # states without names (LeRobot's): only their sizes can be compared
+        sizes: dict[int, list[str]] = {}
+        for name in with_joints:
+            sizes.setdefault(np.asarray(frames[name].joints).size, []).append(name)
+        if len(sizes) > 1:
+            listed = '; '.join(f'{_some(names)}: {size}' for size, names in sorted(sizes.items()))
+            raise BuildError(f'the demonstrations\' joint states have different numbers of '
+                             f'positions (first states; {listed}): a memory needs the same '
+                             'joints in every demonstration; record them alike, or leave the '
+                             'odd ones out')
         return None
     for name, joints in named.items():
         twice = sorted({j for j in joints if joints.count(j) > 1})

@@ -343,3 +343,28 @@ def test_a_demonstration_with_a_null_state_is_refused(tmp_path, capsys, states, 
     assert code == 2 and err.count('\n') == 1, err
     assert expected in err and 'lose its joint channel' in err, err
     assert not target.exists()
+
+
+@pytest.mark.parametrize('states, expected', [
+    ([[2.0, 0.0, 9.0], [2.0, 1.0, 9.0], [2.0, 2.0, 9.0], [2.0, 3.0, 9.0]],
+     'different numbers of positions (first states; ds/episode_000000, ds/episode_000001, '
+     'ds/episode_000003: 2; ds/episode_000002: 3)'),
+    ([[2.0, 0.0], [2.0, 1.0], [2.0], [2.0, 3.0]],
+     "ds/episode_000002: frame 2: its joint state has 1 positions, the demonstration's "
+     'first 2'),
+])
+def test_a_demonstration_with_states_of_another_length_is_named(tmp_path, capsys, states,
+                                                                expected):
+    """A state of another length in one row was a traceback (np.stack: all input arrays
+    must have the same shape); in a whole episode, 'episode signals must be non-empty
+    (N_i, D) arrays with one D', naming no demonstration, after every one was encoded."""
+    from fidel_ros.tools.cli import main
+    root = write_v2(tmp_path / 'ds', [4, 4, 4, 4])
+    _set_states(root, 2, states)
+    target = tmp_path / 'memory.safetensors'
+    code = main(['build-memory', str(root), '-o', str(target), '--alpha', '0.25',
+                 '--encoder', 'random-resnet', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert expected in err, err
+    assert not target.exists()
