@@ -70,7 +70,18 @@ def _explicit_name(values: Sequence[str]) -> str | None:
 
 def check_inputs(inputs: Sequence[CameraInput], sources: Sequence[EpisodeSource]) -> None:
     """Several cameras of LeRobot datasets need their keys (``--camera``), of bags their
-    topics (``--image-topic``): CameraOptionError naming what to give."""
+    topics (``--image-topic``): CameraOptionError naming what to give. One camera without a
+    key is each LeRobot dataset's first camera, which must then be one key for them all."""
+    if len(inputs) == 1 and inputs[0].key is None:
+        defaults: dict[str, str] = {}  # dataset folder -> its first camera key
+        for source in sources:
+            if source.kind == 'lerobot' and str(source.path) not in defaults:
+                defaults[str(source.path)] = source.open(camera=None).camera_key
+        if len(set(defaults.values())) > 1:
+            listed = '; '.join(f'{path}: {key}' for path, key in defaults.items())
+            raise CameraOptionError(
+                f'the LeRobot datasets\' first cameras differ ({listed}): the demonstrations '
+                'would come from different cameras; give the camera\'s key, --camera KEY')
     if len(inputs) < 2:
         return
     if any(s.kind == 'lerobot' for s in sources) and any(c.key is None for c in inputs):

@@ -368,3 +368,25 @@ def test_a_demonstration_with_states_of_another_length_is_named(tmp_path, capsys
     assert code == 2 and err.count('\n') == 1, err
     assert expected in err, err
     assert not target.exists()
+
+
+def test_datasets_whose_first_cameras_differ_are_refused_without_a_camera_key(tmp_path,
+                                                                             capsys):
+    """Without --camera each dataset gave its own first camera: a dataset without the top
+    camera gave its wrist view, and the memory (which says observation.images.top) mixed
+    the two cameras' demonstrations without a word."""
+    from fidel_ros.tools.cli import main
+    first = write_v2(tmp_path / 'a', [4, 4])
+    second = write_v2(tmp_path / 'b', [4, 4])
+    _edit_info(second, features={key: value for key, value in _features().items()
+                                 if key != CAMERAS[0]})
+    target = tmp_path / 'memory.safetensors'
+    args = ['-o', str(target), '--alpha', '0.25', '--encoder', 'random-resnet', '--quiet',
+            '--device', 'cpu']
+    code = main(['build-memory', str(first), str(second), *args])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert f'{first}: {CAMERAS[0]}; {second}: {CAMERAS[1]}' in err and '--camera' in err, err
+    assert not target.exists()
+    # one key for both: the wrist camera, which both have
+    assert main(['build-memory', str(first), str(second), '--camera', CAMERAS[1], *args]) == 0
