@@ -62,6 +62,18 @@ def _camera_count(text: str) -> int:
     return count
 
 
+def _positive(text: str) -> int:
+    """`fidel bench` sizes and counts: a whole number >= 1 (0 divided by zero, a negative
+    size made a negative tensor: tracebacks)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a whole number >= 1')
+    return value
+
+
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--threads', type=arg_type('torch_threads'), default=None, metavar='N',
                         help='torch CPU threads (default: 1 on machines with <= 4 cores, '
@@ -395,10 +407,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         description='Measure encoder, cost and Sinkhorn latency per frame on this machine, '
                     'for the filter, and the published reference (exact EMD in a Python '
                     'loop over memory steps).')
-    p.add_argument('--steps', type=int, nargs='+', default=[100, 300], help='memory steps T')
-    p.add_argument('--patches', type=int, nargs='+', default=[196], help='patches P')
-    p.add_argument('--features', type=int, nargs='+', default=[128], help='feature dims F')
-    p.add_argument('--frames', type=int, default=20, help='frames timed per setting')
+    p.add_argument('--steps', type=_positive, nargs='+', default=[100, 300],
+                   help='memory steps T')
+    p.add_argument('--patches', type=_positive, nargs='+', default=[196], help='patches P')
+    p.add_argument('--features', type=_positive, nargs='+', default=[128],
+                   help='feature dims F')
+    p.add_argument('--frames', type=_positive, default=20, help='frames timed per setting')
     p.add_argument('--encoder', nargs='*', default=['efficientnet-lite0'],
                    help='encoders to time (--encoder with no name: skip them)')
     p.add_argument('--runtime', nargs='+', default=['auto'],

@@ -24,3 +24,17 @@ def test_bench_times_a_frame_set_of_two_cameras(tmp_path, capsys):
         main(['bench', '--cameras', '0'])
     assert refused.value.code == 2
     assert 'not a number of cameras from 1 to 8' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('option, value', [('--steps', '0'), ('--steps', '-5'),
+                                           ('--patches', '0'), ('--features', '0'),
+                                           ('--frames', '0'), ('--frames', '-1')])
+def test_bench_refuses_a_size_or_count_below_one_in_one_line(capsys, option, value):
+    """Each was a traceback after the set-up: ZeroDivisionError, IndexError, or a
+    RuntimeError creating a tensor with a negative dimension."""
+    with pytest.raises(SystemExit) as refused:
+        main(['bench', '--encoder', option, value])
+    assert refused.value.code == 2
+    err = capsys.readouterr().err
+    assert f'argument {option}' in err and f"'{value}' is not a whole number >= 1" in err, err
+    assert 'Traceback' not in err
