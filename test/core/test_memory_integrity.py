@@ -221,8 +221,8 @@ def _with_header(src, dst, change):
 @pytest.mark.parametrize('where, value', [
     ('calibration_meta', float('nan')), ('calibration_meta', float('inf')),
     ('without_joints', float('nan'))])
-def test_a_fused_band_that_is_not_finite_is_refused_on_load(small_memory_path, toy_scenarios,
-                                                           tmp_path, capsys, where, value):
+def test_a_fused_band_that_is_not_finite_is_refused_on_load(
+        small_memory_path, toy_scenarios, tmp_path, capsys, where, value):
     """h_fused is the band of cp_fused, the default rule: a NaN band never alarmed (every
     score > NaN is false) and replay exited 0, the memory loaded as sound."""
     def change(header):
@@ -251,9 +251,8 @@ def test_crafted_nan_fused_channels_are_refused_on_load(small_memory_path, tmp_p
         load_memory(bad)
 
 
-def test_a_reference_frame_that_does_not_decode_is_refused_on_load(small_memory_path,
-                                                                  toy_scenarios, tmp_path,
-                                                                  capsys):
+def test_a_reference_frame_that_does_not_decode_is_refused_on_load(
+        small_memory_path, toy_scenarios, tmp_path, capsys):
     """The decision path decodes the reference frame at the aligned step for every anomaly
     (the VLM's request): such a memory loaded, then replay stopped at the first anomaly
     blaming 'cannot decode compressed image', and the node skipped every anomalous frame

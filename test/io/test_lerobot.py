@@ -370,8 +370,8 @@ def test_a_demonstration_with_states_of_another_length_is_named(tmp_path, capsys
     assert not target.exists()
 
 
-def test_datasets_whose_first_cameras_differ_are_refused_without_a_camera_key(tmp_path,
-                                                                             capsys):
+def test_datasets_whose_first_cameras_differ_are_refused_without_a_camera_key(
+        tmp_path, capsys):
     """Without --camera each dataset gave its own first camera: a dataset without the top
     camera gave its wrist view, and the memory (which says observation.images.top) mixed
     the two cameras' demonstrations without a word."""
