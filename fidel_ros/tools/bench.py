@@ -7,6 +7,7 @@ searches the filter is compared with are timed by benchmarks/searches.py.
 """
 
 from collections.abc import Sequence
+import errno
 import json
 from pathlib import Path
 import platform
@@ -88,6 +89,11 @@ def bench(*, steps: Sequence[int] = (100, 300), patches: Sequence[int] = (196,),
     """
     results = []
     device = resolve_device(device)
+    if json_path:  # before the timings, which take minutes: not an error after them
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        if Path(json_path).is_dir():
+            raise IsADirectoryError(errno.EISDIR, 'bench --json names a folder; give a file '
+                                    'name', str(json_path))
     print(f'# fidel bench on {platform.processor() or platform.machine()}, '
           f'torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}')
     gflops = matmul_gflops(device=device)

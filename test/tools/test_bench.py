@@ -38,3 +38,22 @@ def test_bench_refuses_a_size_or_count_below_one_in_one_line(capsys, option, val
     err = capsys.readouterr().err
     assert f'argument {option}' in err and f"'{value}' is not a whole number >= 1" in err, err
     assert 'Traceback' not in err
+
+
+def test_bench_json_into_a_new_folder_is_written_and_a_folder_refused_before_timing(
+        tmp_path, capsys, monkeypatch):
+    """--json into a folder that did not exist failed with [Errno 2] after every timing
+    (minutes at the default sizes), the results lost."""
+    out = tmp_path / 'new' / 'deeper' / 'bench.json'
+    assert main(['bench', '--steps', '4', '--patches', '4', '--features', '4', '--frames',
+                 '1', '--encoder', '--json', str(out)]) == 0
+    assert json.loads(out.read_text())['results']
+    import fidel_ros.tools.bench as bench
+
+    def no_timing(*args, **kwargs):
+        raise AssertionError('timed before the --json destination was checked')
+    monkeypatch.setattr(bench, 'matmul_gflops', no_timing)
+    capsys.readouterr()
+    assert main(['bench', '--encoder', '--json', str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and str(tmp_path) in err and 'folder' in err, err
