@@ -408,6 +408,12 @@ def evaluate(results: str | Path, labels: str | Path, *,
     unmatched['label_frames_out_of_range'] = {
         'count': len(out_of_range), 'examples': out_of_range[:MAX_EXAMPLES],
         'episode_frames': {name: lengths[name] for name, _ in out_of_range}}
+    # an onset past the end makes a detected episode 'missed' (no alarm from the onset on)
+    unmatched['onsets_out_of_range'] = {
+        name: {'onset': lab.onset, 'episode_frames': lengths[name]}
+        for name, lab in sorted(label_map.items())
+        if lab.onset is not None and lab.anomaly.any() and name in lengths
+        and lab.onset >= lengths[name]}
     unmatched['incomplete_episodes_left_out'] = incomplete
     if index.size == 0:
         raise ResultsError(
@@ -596,6 +602,10 @@ def evaluate_command(results: str | Path, labels: str | Path, *,
                           sorted(un['incomplete_episodes_left_out'].items()))
         print(f'fidel evaluate: WARNING: incomplete episodes left out: {names}',
               file=sys.stderr)
+    for name, late in un['onsets_out_of_range'].items():
+        print(f'fidel evaluate: warning: labels give episode {name!r} onset {late["onset"]}, '
+              f'but the episode has {late["episode_frames"]} frames (0-based): its detection '
+              'is counted as missed; check the labels file\'s onset column', file=sys.stderr)
     rng = un['label_frames_out_of_range']
     for name, frame in rng['examples'][:5]:
         print(f'fidel evaluate: warning: labels give episode {name!r} frame {frame}, but '

@@ -202,3 +202,23 @@ def test_kind_and_onset_read(tmp_path: Path) -> None:
     assert (labels['a'].kind, labels['a'].onset) == ('drop', 1)
     assert (labels['b'].kind, labels['b'].onset) == ('nominal', None)
     assert (labels['c'].kind, labels['c'].onset) == (None, None)
+
+
+def test_an_onset_past_the_episodes_end_is_warned_about(tmp_path: Path, capsys) -> None:
+    """An onset of 99 on an episode of 10 frames (a typo for 9, or another episode's) made
+    its detection 'missed' (no alarm from the onset on) without a word."""
+    out, labels = _write_out(tmp_path)
+    rows = list(csv.DictReader(labels.open()))
+    for row in rows:
+        if row['episode'] == 'd1':
+            row['onset'] = '99'
+    with labels.open('w', newline='') as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    report = evaluate_command(out, labels, allow_incomplete=True)
+    err = capsys.readouterr().err
+    assert "labels give episode 'd1' onset 99, but the episode has 10 frames" in err, err
+    assert report['unmatched']['onsets_out_of_range'] == {
+        'd1': {'onset': 99, 'episode_frames': 10}}
+    assert report['detection']['episodes']['d1']['anomaly']['first_alarm_after_onset'] is None
