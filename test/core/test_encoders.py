@@ -134,6 +134,35 @@ def test_unknown_encoder_name():
     assert issubclass(UnknownEncoderError, ValueError)
 
 
+class _RunsCode:
+    def __reduce__(self):
+        return (print, ('a weights file ran code',))
+
+
+@pytest.mark.parametrize('content, reason', [
+    (b'garbage' * 100, 'it holds more than tensors, or is no PyTorch file at all'),
+    ('pickled', 'it holds more than tensors, or is no PyTorch file at all'),
+    (b'', 'EOFError (empty or cut short?)'),
+])
+def test_a_weights_file_that_is_not_tensors_is_one_line_without_torchs_advice(
+        tmp_path, capsys, content, reason):
+    """torch's weights_only refusal was passed on whole: five lines (with terminal escape
+    codes) that advise loading with weights_only=False or allowlisting the file's globals;
+    an empty file gave 'cannot read ... weights from PATH: ' and no reason."""
+    path = tmp_path / 'weights.pt'
+    if content == 'pickled':
+        torch.save({'w': _RunsCode()}, path)
+    else:
+        path.write_bytes(content)
+    with pytest.raises(EncoderWeightsError) as info:
+        build_encoder('efficientnet-lite0', weights=str(path))
+    message = str(info.value)
+    assert str(path) in message and reason in message and '\n' not in message, message
+    assert 'weights_only=False' not in message and 'set to `False`' not in message
+    assert '--encoder-weights out' in message
+    assert 'a weights file ran code' not in capsys.readouterr().out
+
+
 @pytest.mark.parametrize('name, hub_id', [('resnet18', 'microsoft/resnet-18'),
                                           ('dinov2-small', 'facebook/dinov2-small')])
 def test_hub_encoder_without_weights_explains_how_to_supply_them(tmp_path, name, hub_id):
