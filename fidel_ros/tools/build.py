@@ -527,7 +527,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                              f'memory of the cameras {", ".join(c.name for c in cameras)} '
                              'without them')
         firsts = first_frames(sources, cameras, joint_topic, frame_slop_s)
-        check_image_sizes(firsts)
+        sizes = check_image_sizes(firsts)
         joint_order(firsts)
         if task is None:
             tasks = dataset_tasks(sources)
@@ -541,6 +541,8 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
         grid_h, grid_w = patch_encoder.grid
         check_destination(output, 2 * 4 * (steps or 300) * grid_h * grid_w
                           * patch_encoder.feature_dim + MIN_FREE_BYTES)
+        if mask:  # a mask is of one camera (refused above for several)
+            load_mask(mask, patch_encoder.grid, next(iter(sizes.values()), None))
         memory, summary = build_memory_from_sources(
             sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
             mask_path=mask, seed=seed, task=task, joint_topic=joint_topic, cameras=cameras,

@@ -365,3 +365,29 @@ def test_a_signal_while_the_memory_is_written_leaves_no_temporary_file(toy_scena
             load_memory(out / 'm.safetensors')
         return
     pytest.fail('the temporary file was never seen while the memory was written')
+
+
+@pytest.mark.parametrize('mask, expected', [
+    ('missing.png', 'not found'),
+    ('garbage.png', 'cannot read mask image'),
+    ('small.png', 'is 50x50 (WxH) but camera images are 96x96'),
+    ('black.png', 'leaves no patch watched'),
+])
+def test_a_bad_mask_is_refused_before_encoding(toy_scenarios, tmp_path, capsys, monkeypatch,
+                                               mask, expected):
+    """A mask that was missing, unreadable, of another size or watching nothing was refused
+    only once every demonstration had been encoded (minutes on real recordings)."""
+    from PIL import Image
+
+    def no_encoding(*args, **kwargs):
+        raise AssertionError('encoding started before the mask was checked')
+    monkeypatch.setattr(build, 'encode_frame_sets', no_encoding)
+    (tmp_path / 'garbage.png').write_bytes(b'not a png' * 10)
+    Image.fromarray(np.full((50, 50), 255, np.uint8)).save(tmp_path / 'small.png')
+    Image.fromarray(np.zeros((96, 96), np.uint8)).save(tmp_path / 'black.png')
+    code = main(['build-memory', *map(str, _demos(toy_scenarios, 5)), '-o',
+                 str(tmp_path / 'm.safetensors'), '--alpha', '0.25', '--mask',
+                 str(tmp_path / mask), '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1 and expected in err, err
+    assert not (tmp_path / 'm.safetensors').exists()
