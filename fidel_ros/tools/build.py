@@ -13,9 +13,11 @@ calibrated on those out-of-fold scores), and save it all in one safetensors file
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from numbers import Integral
 from pathlib import Path
 import sys
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,6 +27,7 @@ from fidel_ros.errors import ToolError
 from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders.backbones import build_encoder, DEFAULT_ENCODER
 from fidel_ros.core.encoders.encoder import Encoder
+from fidel_ros.core.detection.conformal import check_fraction
 from fidel_ros.core.detection.masks import load_mask
 from fidel_ros.core.detection.phase import FilterSettings
 from fidel_ros.core.choices import (DEFAULT_ALIGNMENT, DEFAULT_ALPHA, DEFAULT_FOLDS,
@@ -206,6 +209,21 @@ def read_frames(frame_sets: FrameSets, indices: np.ndarray) -> dict[str, list[np
                          'again for the reference frames; the recording changed while '
                          'building')
     return {name: [found[int(i)][name] for i in indices] for name in frame_sets.cameras}
+
+
+def check_options(*, steps: int | None, folds: int, patch_fraction: float,
+                  pca: int | None) -> None:
+    """The options that are only used after the encoding, checked before it (BuildError;
+    the patch fraction: CalibrationError), so that a typo costs no encoding."""
+    def whole(value: Any) -> bool:
+        return isinstance(value, Integral) and not isinstance(value, bool)
+    if steps is not None and not (whole(steps) and steps >= 1):
+        raise BuildError(f'--steps must be a whole number >= 1 (memory steps), got {steps!r}')
+    if not (whole(folds) and folds >= 2):
+        raise BuildError(f'--folds must be a whole number >= 2, got {folds!r}')
+    if pca is not None and not (whole(pca) and pca >= 1):
+        raise BuildError(f'--pca must be a whole number of dimensions >= 1, got {pca!r}')
+    check_fraction(patch_fraction)
 
 
 def check_output(output: str | Path, force: bool) -> None:
@@ -519,6 +537,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                              'directories, .mcap or .db3 files, folders of bags, or LeRobot '
                              'dataset directories')
         check_demonstrations(len(sources), alpha, delta)
+        check_options(steps=steps, folds=folds, patch_fraction=patch_fraction, pca=pca)
         cameras = camera_inputs([image_topic] if isinstance(image_topic, str) else image_topic,
                                 [camera] if isinstance(camera, str) else camera or [])
         check_inputs(cameras, sources)
@@ -541,6 +560,9 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
         grid_h, grid_w = patch_encoder.grid
         check_destination(output, 2 * 4 * (steps or 300) * grid_h * grid_w
                           * patch_encoder.feature_dim + MIN_FREE_BYTES)
+        if pca is not None and pca > patch_encoder.feature_dim:
+            raise BuildError(f'--pca {pca} is more dimensions than the encoder gives '
+                             f'({encoder}: {patch_encoder.feature_dim}); give at most that')
         if mask:  # a mask is of one camera (refused above for several)
             load_mask(mask, patch_encoder.grid, next(iter(sizes.values()), None))
         memory, summary = build_memory_from_sources(

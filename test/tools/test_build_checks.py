@@ -391,3 +391,25 @@ def test_a_bad_mask_is_refused_before_encoding(toy_scenarios, tmp_path, capsys, 
     err = capsys.readouterr().err
     assert code == 2 and err.count('\n') == 1 and expected in err, err
     assert not (tmp_path / 'm.safetensors').exists()
+
+
+@pytest.mark.parametrize('option, value, expected', [
+    ('--steps', '0', '--steps must be a whole number >= 1'),
+    ('--folds', '1', '--folds must be a whole number >= 2, got 1'),
+    ('--pca', '0', '--pca must be a whole number of dimensions >= 1, got 0'),
+    ('--pca', '99999', '--pca 99999 is more dimensions than the encoder gives'),
+    ('--patch-fraction', '1.5', 'patch_fraction must be in [0, 1)'),
+])
+def test_options_used_after_encoding_are_checked_before_it(toy_scenarios, tmp_path, capsys,
+                                                           monkeypatch, option, value,
+                                                           expected):
+    """Each was refused only once every demonstration had been encoded."""
+    def no_encoding(*args, **kwargs):
+        raise AssertionError(f'encoding started before {option} was checked')
+    monkeypatch.setattr(build, 'encode_frame_sets', no_encoding)
+    code = main(['build-memory', *map(str, _demos(toy_scenarios, 5)), '-o',
+                 str(tmp_path / 'm.safetensors'), '--alpha', '0.25', option, value,
+                 '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1 and expected in err, err
+    assert not (tmp_path / 'm.safetensors').exists()
