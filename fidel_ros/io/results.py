@@ -410,6 +410,11 @@ def read_manifest(out_dir: str | Path) -> dict | None:
     if not isinstance(manifest, dict) or manifest.get('format') != MANIFEST_FORMAT or \
             not isinstance(manifest.get('episodes'), dict):
         raise ResultsError(f'{path} is not a fidel replay manifest; rerun fidel replay')
+    for name, entry in manifest['episodes'].items():
+        if not isinstance(entry, dict):  # every reader does entry.get(...)
+            shown = repr(entry) if len(repr(entry)) <= 40 else repr(entry)[:37] + '...'
+            raise ResultsError(f'{path}: the entry of episode {name!r} is {shown}, not an '
+                               'object with its status; rerun fidel replay')
     return manifest
 
 

@@ -222,3 +222,20 @@ def test_an_onset_past_the_episodes_end_is_warned_about(tmp_path: Path, capsys) 
     assert report['unmatched']['onsets_out_of_range'] == {
         'd1': {'onset': 99, 'episode_frames': 10}}
     assert report['detection']['episodes']['d1']['anomaly']['first_alarm_after_onset'] is None
+
+
+@pytest.mark.parametrize('entry', ['complete', None, ['complete', 10]])
+def test_a_manifest_entry_that_is_not_an_object_is_one_line(tmp_path: Path, capsys,
+                                                            entry) -> None:
+    """A hand-edited manifest whose episode entry was 'complete' rather than an object was
+    a traceback: AttributeError: 'str' object has no attribute 'get'."""
+    import json
+    from fidel_ros.tools.cli import main
+    out, labels = _write_out(tmp_path)
+    manifest = json.loads((out / MANIFEST_FILE).read_text())
+    manifest['episodes']['d1'] = entry
+    (out / MANIFEST_FILE).write_text(json.dumps(manifest))
+    assert main(['evaluate', str(out), '--labels', str(labels), '--allow-incomplete']) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and "the entry of episode 'd1' is" in err, err
+    assert str(out / MANIFEST_FILE) in err and 'rerun fidel replay' in err
