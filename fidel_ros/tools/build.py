@@ -13,9 +13,11 @@ calibrated on those out-of-fold scores), and save it all in one safetensors file
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from numbers import Integral
 from pathlib import Path
 import sys
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,6 +27,7 @@ from fidel_ros.errors import ToolError
 from fidel_ros.core.device import resolve_device
 from fidel_ros.core.encoders.backbones import build_encoder, DEFAULT_ENCODER
 from fidel_ros.core.encoders.encoder import Encoder
+from fidel_ros.core.detection.conformal import check_fraction
 from fidel_ros.core.detection.masks import load_mask
 from fidel_ros.core.detection.phase import FilterSettings
 from fidel_ros.core.choices import (DEFAULT_ALIGNMENT, DEFAULT_ALPHA, DEFAULT_FOLDS,
@@ -104,6 +107,13 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
                 flush(name)
         _check_joint_gap(source, first, joint_slop_s, stamps[-1] if stamps else None)
         joints.append(_ordered_joints(source, first, joint_names))
+        state = joints[-1]
+        first_state = next((j for j in joints if j is not None), None)
+        if state is not None and first_state is not None and state.size != first_state.size:
+            raise BuildError(f'{source.name}: frame {first.index}: its joint state has '
+                             f'{state.size} positions, the demonstration\'s first '
+                             f'{first_state.size}; a memory needs the same joints in every '
+                             'frame: fix the recording or leave it out')
         if joints[-1] is not None and not np.isfinite(joints[-1]).all():
             raise BuildError(f'{source.name}: frame {first.index}: its joint state holds NaN '
                              'or infinite positions; a memory needs finite joint states in '
@@ -119,6 +129,13 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
                             'the cameras\' stamps)' if unpaired else '')
                          + f' ({frame_sets.skipped} skipped: {frame_sets.skip_reasons[:3]})')
     has_joints = all(j is not None for j in joints)
+    if not has_joints and any(j is not None for j in joints):
+        lacking = [int(i) for i, j in zip(indices, joints) if j is None]
+        raise BuildError(f'{source.name}: frame{"s" if len(lacking) > 1 else ""} '
+                         f'{", ".join(map(str, lacking[:5]))}{" ..." if len(lacking) > 5 else ""}'
+                         f' of {len(joints)} {"have" if len(lacking) > 1 else "has"} no joint '
+                         'state (a null state value?) where the others have: the memory would '
+                         'lose its joint channel; fix the recording or leave it out')
     joint_array = (np.stack([j for j in joints if j is not None]).astype(np.float64)
                    if has_joints and joints else None)
     episode = frame_sets.episode
@@ -194,6 +211,21 @@ def read_frames(frame_sets: FrameSets, indices: np.ndarray) -> dict[str, list[np
     return {name: [found[int(i)][name] for i in indices] for name in frame_sets.cameras}
 
 
+def check_options(*, steps: int | None, folds: int, patch_fraction: float,
+                  pca: int | None) -> None:
+    """The options that are only used after the encoding, checked before it (BuildError;
+    the patch fraction: CalibrationError), so that a typo costs no encoding."""
+    def whole(value: Any) -> bool:
+        return isinstance(value, Integral) and not isinstance(value, bool)
+    if steps is not None and not (whole(steps) and steps >= 1):
+        raise BuildError(f'--steps must be a whole number >= 1 (memory steps), got {steps!r}')
+    if not (whole(folds) and folds >= 2):
+        raise BuildError(f'--folds must be a whole number >= 2, got {folds!r}')
+    if pca is not None and not (whole(pca) and pca >= 1):
+        raise BuildError(f'--pca must be a whole number of dimensions >= 1, got {pca!r}')
+    check_fraction(patch_fraction)
+
+
 def check_output(output: str | Path, force: bool) -> None:
     """An existing memory file is replaced only with ``force`` (a folder is left to
     core.memory.file.check_destination, which says so)."""
@@ -264,19 +296,30 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
     replay pair them; demonstrations whose first states name other joints are refused,
     named with the joints they lack (BuildError)."""
     frames = {name: first_camera_frame(first) for name, first in firsts.items()}
-    named = {name: tuple(frame.joint_names) for name, frame in sorted(frames.items())
-             if frame.joints is not None and frame.joint_names}
-    if not named:
-        return None
+    with_joints = sorted(name for name, frame in frames.items() if frame.joints is not None)
     without = sorted(name for name, frame in frames.items() if frame.joints is None)
-    if without:
+    if with_joints and without:
         # the joint channel is calibrated only when every frame has joints: these would
-        # drop it from the memory, silently, for every demonstration
+        # drop it from the memory, silently, for every demonstration (LeRobot states name
+        # no joints, so this cannot wait for the names)
         raise BuildError(f'{_some(without)} {"has" if len(without) == 1 else "have"} no joint '
-                         f'state (first frame; no joint state topic?) where {_some(list(named))} '
-                         f'{"has" if len(named) == 1 else "have"}: the memory would lose its '
-                         'joint channel; record joint states in every demonstration, or leave '
-                         'those out')
+                         'state (first frame; no joint state topic, or no --state-key value?) '
+                         f'where {_some(with_joints)} {"has" if len(with_joints) == 1 else "have"}'
+                         ': the memory would lose its joint channel; record joint states in '
+                         'every demonstration, or leave those out')
+    named = {name: tuple(frames[name].joint_names) for name in with_joints
+             if frames[name].joint_names}
+    if not named:  # states without names (LeRobot's): only their sizes can be compared
+        sizes: dict[int, list[str]] = {}
+        for name in with_joints:
+            sizes.setdefault(np.asarray(frames[name].joints).size, []).append(name)
+        if len(sizes) > 1:
+            listed = '; '.join(f'{_some(names)}: {size}' for size, names in sorted(sizes.items()))
+            raise BuildError(f'the demonstrations\' joint states have different numbers of '
+                             f'positions (first states; {listed}): a memory needs the same '
+                             'joints in every demonstration; record them alike, or leave the '
+                             'odd ones out')
+        return None
     for name, joints in named.items():
         twice = sorted({j for j in joints if joints.count(j) > 1})
         if twice:
@@ -494,6 +537,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                              'directories, .mcap or .db3 files, folders of bags, or LeRobot '
                              'dataset directories')
         check_demonstrations(len(sources), alpha, delta)
+        check_options(steps=steps, folds=folds, patch_fraction=patch_fraction, pca=pca)
         cameras = camera_inputs([image_topic] if isinstance(image_topic, str) else image_topic,
                                 [camera] if isinstance(camera, str) else camera or [])
         check_inputs(cameras, sources)
@@ -502,7 +546,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                              f'memory of the cameras {", ".join(c.name for c in cameras)} '
                              'without them')
         firsts = first_frames(sources, cameras, joint_topic, frame_slop_s)
-        check_image_sizes(firsts)
+        sizes = check_image_sizes(firsts)
         joint_order(firsts)
         if task is None:
             tasks = dataset_tasks(sources)
@@ -516,6 +560,11 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
         grid_h, grid_w = patch_encoder.grid
         check_destination(output, 2 * 4 * (steps or 300) * grid_h * grid_w
                           * patch_encoder.feature_dim + MIN_FREE_BYTES)
+        if pca is not None and pca > patch_encoder.feature_dim:
+            raise BuildError(f'--pca {pca} is more dimensions than the encoder gives '
+                             f'({encoder}: {patch_encoder.feature_dim}); give at most that')
+        if mask:  # a mask is of one camera (refused above for several)
+            load_mask(mask, patch_encoder.grid, next(iter(sizes.values()), None))
         memory, summary = build_memory_from_sources(
             sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
             mask_path=mask, seed=seed, task=task, joint_topic=joint_topic, cameras=cameras,

@@ -312,3 +312,81 @@ def test_bad_v3_episode_rows_are_one_line(tmp_path, capsys):
     pq.write_table(pa.Table.from_pylist(rows), file)
     _build_refuses(root, tmp_path, capsys, f'videos/{CAMERAS[0]}/from_timestamp must be a '
                                            'number of seconds >= 0, got -1.0', 'row 0')
+
+
+def _set_states(root: Path, episode: int, states: list) -> None:
+    """Replace one v2 episode's observation.state column (a None row: a null state)."""
+    path = root / 'data' / 'chunk-000' / f'episode_{episode:06d}.parquet'
+    table = pq.read_table(path)
+    column = table.schema.get_field_index('observation.state')
+    pq.write_table(table.set_column(column, 'observation.state',
+                                    pa.array(states, pa.list_(pa.float64()))), path)
+
+
+@pytest.mark.parametrize('states, expected', [
+    ([None, [2.0, 1.0], [2.0, 2.0], [2.0, 3.0]],
+     'ds/episode_000002 has no joint state (first frame'),
+    ([[2.0, 0.0], [2.0, 1.0], None, [2.0, 3.0]],
+     'ds/episode_000002: frame 2 of 4 has no joint state'),
+])
+def test_a_demonstration_with_a_null_state_is_refused(tmp_path, capsys, states, expected):
+    """A LeRobot state names no joints, so the check for a demonstration without joint
+    states among others (made on the joint names) never ran: a null state in one episode
+    silently built a memory whose fused statistic had lost its joint channel."""
+    from fidel_ros.tools.cli import main
+    root = write_v2(tmp_path / 'ds', [4, 4, 4, 4])
+    _set_states(root, 2, states)
+    target = tmp_path / 'memory.safetensors'
+    code = main(['build-memory', str(root), '-o', str(target), '--alpha', '0.25',
+                 '--encoder', 'random-resnet', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert expected in err and 'lose its joint channel' in err, err
+    assert not target.exists()
+
+
+@pytest.mark.parametrize('states, expected', [
+    ([[2.0, 0.0, 9.0], [2.0, 1.0, 9.0], [2.0, 2.0, 9.0], [2.0, 3.0, 9.0]],
+     'different numbers of positions (first states; ds/episode_000000, ds/episode_000001, '
+     'ds/episode_000003: 2; ds/episode_000002: 3)'),
+    ([[2.0, 0.0], [2.0, 1.0], [2.0], [2.0, 3.0]],
+     "ds/episode_000002: frame 2: its joint state has 1 positions, the demonstration's "
+     'first 2'),
+])
+def test_a_demonstration_with_states_of_another_length_is_named(tmp_path, capsys, states,
+                                                                expected):
+    """A state of another length in one row was a traceback (np.stack: all input arrays
+    must have the same shape); in a whole episode, 'episode signals must be non-empty
+    (N_i, D) arrays with one D', naming no demonstration, after every one was encoded."""
+    from fidel_ros.tools.cli import main
+    root = write_v2(tmp_path / 'ds', [4, 4, 4, 4])
+    _set_states(root, 2, states)
+    target = tmp_path / 'memory.safetensors'
+    code = main(['build-memory', str(root), '-o', str(target), '--alpha', '0.25',
+                 '--encoder', 'random-resnet', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert expected in err, err
+    assert not target.exists()
+
+
+def test_datasets_whose_first_cameras_differ_are_refused_without_a_camera_key(
+        tmp_path, capsys):
+    """Without --camera each dataset gave its own first camera: a dataset without the top
+    camera gave its wrist view, and the memory (which says observation.images.top) mixed
+    the two cameras' demonstrations without a word."""
+    from fidel_ros.tools.cli import main
+    first = write_v2(tmp_path / 'a', [4, 4])
+    second = write_v2(tmp_path / 'b', [4, 4])
+    _edit_info(second, features={key: value for key, value in _features().items()
+                                 if key != CAMERAS[0]})
+    target = tmp_path / 'memory.safetensors'
+    args = ['-o', str(target), '--alpha', '0.25', '--encoder', 'random-resnet', '--quiet',
+            '--device', 'cpu']
+    code = main(['build-memory', str(first), str(second), *args])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert f'{first}: {CAMERAS[0]}; {second}: {CAMERAS[1]}' in err and '--camera' in err, err
+    assert not target.exists()
+    # one key for both: the wrist camera, which both have
+    assert main(['build-memory', str(first), str(second), '--camera', CAMERAS[1], *args]) == 0
