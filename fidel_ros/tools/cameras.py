@@ -20,6 +20,7 @@ from fidel_ros.core.memory.memory import Memory
 from fidel_ros.errors import ToolError
 from fidel_ros.io.bags import Frame
 from fidel_ros.io.episodes import EpisodeSource
+from fidel_ros.io.lerobot import LeRobotEpisode
 from fidel_ros.io.storage import resolve_input
 from fidel_ros.runtime.frame_sets import FrameSet, FrameSetPairing, paired_frame_sets
 
@@ -76,7 +77,9 @@ def check_inputs(inputs: Sequence[CameraInput], sources: Sequence[EpisodeSource]
         defaults: dict[str, str] = {}  # dataset folder -> its first camera key
         for source in sources:
             if source.kind == 'lerobot' and str(source.path) not in defaults:
-                defaults[str(source.path)] = source.open(camera=None).camera_key
+                opened = source.open(camera=None)
+                if isinstance(opened, LeRobotEpisode):
+                    defaults[str(source.path)] = opened.camera_key
         if len(set(defaults.values())) > 1:
             listed = '; '.join(f'{path}: {key}' for path, key in defaults.items())
             raise CameraOptionError(
