@@ -56,23 +56,25 @@ def _scoring_fails(error: Exception) -> None:
                                settings=None, get_logger=_Logger, take_settings=lambda: None,
                                new_episode=lambda *a, **k: 0)
         frames, path = FrameAccounting(), _Path(error)
-        frames.activate(0)
+        start = 100 * S  # the node clock when scoring started (0 is a clock not started)
+        frames.activate(start)
         fake_path: Any = path  # nothing is published: no outputs
         thread = ScoringThread(node, fake_path, outputs=cast(Any, None), frames=frames,
                                joints=None, frame_kinds={'': None})
         thread.start()
         try:
             for i in range(1, 7):  # a frame every 0.5 s for 3 s, none of them scored
-                frames.receive(_image(), i * S // 2, i * S // 2)
+                frames.receive(_image(), start + i * S // 2, start + i * S // 2)
                 deadline = time.monotonic() + 10
                 while path.steps < i and time.monotonic() < deadline:
                     time.sleep(0.01)
             assert path.steps == 6
         finally:
             thread.stop()
-        assert frames.report(3 * S).tally.scored == 0
+        assert frames.report(start + 3 * S).tally.scored == 0
         # 3.2 s after scoring started, no frame was scored: the input timed out
-        reason = input_silence(frames, None, None, '/camera/image_raw', 1.0, 3 * S + S // 5)
+        reason = input_silence(frames, None, None, '/camera/image_raw', 1.0,
+                               start + 3 * S + S // 5)
         assert reason is not None and reason.startswith('no usable frame on /camera/image_raw')
     finally:
         rclpy.shutdown(context=context)
