@@ -183,6 +183,7 @@ def test_the_silence_counts_from_when_the_node_clock_starts_or_goes_back() -> No
     assert frames.silent_s(1000 * S) == 0.0  # the first /clock: no 1000 s of silence
     assert frames.silent_s(1003 * S) == 3.0  # and from then on the camera is silent
     assert frames.usable(_received(frames, 1003 * S, 1003 * S)) is None
+    frames.scored(1003 * S, False)  # a frame scored: the silence restarts at its arrival
     assert frames.silent_s(1004 * S) == 1.0
     assert frames.silent_s(10 * S) == 0.0  # the clock went back (a simulator reset)
     assert frames.silent_s(12 * S) == 2.0  # a camera silent since is still caught
