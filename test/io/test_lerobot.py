@@ -323,6 +323,21 @@ def _set_states(root: Path, episode: int, states: list) -> None:
                                     pa.array(states, pa.list_(pa.float64()))), path)
 
 
+def _build_memory_refused(tmp_path, capsys, states) -> str:
+    """build-memory on four episodes, the third's states replaced by ``states``: refused
+    with one line (exit 2), nothing written; returns that line."""
+    from fidel_ros.tools.cli import main
+    root = write_v2(tmp_path / 'ds', [4, 4, 4, 4])
+    _set_states(root, 2, states)
+    target = tmp_path / 'memory.safetensors'
+    code = main(['build-memory', str(root), '-o', str(target), '--alpha', '0.25',
+                 '--encoder', 'random-resnet', '--quiet', '--device', 'cpu'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert not target.exists()
+    return err
+
+
 @pytest.mark.parametrize('states, expected', [
     ([None, [2.0, 1.0], [2.0, 2.0], [2.0, 3.0]],
      'ds/episode_000002 has no joint state (first frame'),
@@ -333,16 +348,8 @@ def test_a_demonstration_with_a_null_state_is_refused(tmp_path, capsys, states, 
     """A LeRobot state names no joints, so the check for a demonstration without joint
     states among others (made on the joint names) never ran: a null state in one episode
     silently built a memory whose fused statistic had lost its joint channel."""
-    from fidel_ros.tools.cli import main
-    root = write_v2(tmp_path / 'ds', [4, 4, 4, 4])
-    _set_states(root, 2, states)
-    target = tmp_path / 'memory.safetensors'
-    code = main(['build-memory', str(root), '-o', str(target), '--alpha', '0.25',
-                 '--encoder', 'random-resnet', '--quiet', '--device', 'cpu'])
-    err = capsys.readouterr().err
-    assert code == 2 and err.count('\n') == 1, err
+    err = _build_memory_refused(tmp_path, capsys, states)
     assert expected in err and 'lose its joint channel' in err, err
-    assert not target.exists()
 
 
 @pytest.mark.parametrize('states, expected', [
@@ -358,16 +365,8 @@ def test_a_demonstration_with_states_of_another_length_is_named(tmp_path, capsys
     """A state of another length in one row was a traceback (np.stack: all input arrays
     must have the same shape); in a whole episode, 'episode signals must be non-empty
     (N_i, D) arrays with one D', naming no demonstration, after every one was encoded."""
-    from fidel_ros.tools.cli import main
-    root = write_v2(tmp_path / 'ds', [4, 4, 4, 4])
-    _set_states(root, 2, states)
-    target = tmp_path / 'memory.safetensors'
-    code = main(['build-memory', str(root), '-o', str(target), '--alpha', '0.25',
-                 '--encoder', 'random-resnet', '--quiet', '--device', 'cpu'])
-    err = capsys.readouterr().err
-    assert code == 2 and err.count('\n') == 1, err
+    err = _build_memory_refused(tmp_path, capsys, states)
     assert expected in err, err
-    assert not target.exists()
 
 
 def test_datasets_whose_first_cameras_differ_are_refused_without_a_camera_key(
