@@ -78,7 +78,7 @@ def declare_parameters(node: Any, table: Sequence[Parameter], refuse_unknown: bo
                          for name in unknown)
         raise UnknownParameterError(
             f'{node.get_name()} has no parameter {said}: rclpy would ignore such a name and '
-            'keep the default; fix its name (`monitor --help`, README "Parameters")')
+            'keep the default; fix its name (`--help` of the node, README "Parameters")')
 
 
 def defaults(table: Sequence[Parameter]) -> dict[str, Any]:

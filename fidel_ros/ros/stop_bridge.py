@@ -67,7 +67,7 @@ class StopBridge(Node):
     def __init__(self) -> None:
         super().__init__('fidel_stop_bridge')
 
-        declare_parameters(self, STOP_BRIDGE_PARAMETERS)
+        declare_parameters(self, STOP_BRIDGE_PARAMETERS, refuse_unknown=True)
 
         param = self.get_parameter
         self.service_name = str(param('stop_service').value)

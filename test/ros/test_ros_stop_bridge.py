@@ -84,6 +84,20 @@ def test_help_and_bad_type(tmp_path: Path) -> None:
     out = run_module(MODULE, ['--ros-args', '-p', 'no_value'], domain)
     assert out.returncode == 2
     assert 'bad ROS arguments' in out.stderr and 'Traceback' not in out.stderr
+    # a misspelt name, which rclpy ignores: the stop bridge would never notice a silent
+    # monitor sooner than its default
+    out = run_module(MODULE, ['--ros-args', '-p', 'heartbeat_timeout:=0.5'], domain)
+    assert out.returncode == 2
+    assert 'no parameter heartbeat_timeout (did you mean heartbeat_timeout_s?)' in out.stderr
+    assert 'Traceback' not in out.stderr
+    # one params file for both nodes: the monitor's parameters are let through
+    params = tmp_path / 'both.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    input_timeout_s: 1.0\n'
+                      '    stop_servce: /arm/stop\n')
+    out = run_module(MODULE, ['--ros-args', '--params-file', str(params)], domain)
+    assert out.returncode == 2
+    assert 'no parameter stop_servce (did you mean stop_service?)' in out.stderr
+    assert 'input_timeout_s' not in out.stderr
 
 
 @pytest.mark.parametrize('kind', ['trigger', 'empty', 'setbool'])
