@@ -83,9 +83,19 @@ SCENE_SETS: dict[str, tuple[str, float, int, bool]] = {
     # a task nothing was looked at on before the final run (its expert cannot carry the
     # object to a wrong bin, so no wrong_target episodes)
     'bin10': ('bin-picking-v3', 10.0, 2, False),
+    # added 2026-12-25, held out for the joint deviation's largest joint against its RMS
+    # (chosen on the sets above): their scripted experts, nothing looked at before the run.
+    # On hammer a wrong target still drives the nail (the generator found no wrong-target
+    # run whose task fails) and the hammer lifts before the fingers have closed (the
+    # put-back's plan needs a grasp first): neither kind.
+    'ham10': ('hammer-v3', 10.0, 2, False),
+    'dis10': ('disassemble-v3', 10.0, 2, False),
+    'hole10': ('pick-out-of-hole-v3', 10.0, 2, False),
 }
-# The test episodes of a set whose task lacks a kind.
-COUNTS_WITHOUT = {'bin10': ('wrong_target',)}
+# The test episodes of a set whose task lacks a kind (disassemble succeeds wherever the nut
+# is carried once it is off the peg: no wrong_target).
+COUNTS_WITHOUT = {'bin10': ('wrong_target',), 'ham10': ('wrong_target', 'put_back'),
+                  'dis10': ('wrong_target',)}
 
 
 def generate(study: Path, sets: Sequence[str]) -> None:

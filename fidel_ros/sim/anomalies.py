@@ -400,6 +400,9 @@ class PutBack(Anomaly):
         lift = _lift_frame(self, nominal)
         close = _close_frame(self, nominal)
         done = _success_frame(self, nominal)
+        if lift < close:
+            raise SimError(f'anomaly {self.kind!r}: the object lifts (frame {lift}) before the '
+                           f'fingers close (frame {close}); this task has no grasp to undo')
         # The hand's pose when it held the object on the table: where it puts it back.
         grasp = close + int(np.argmin(nominal.hand_pos[close:lift + 1, 2]))
         place = nominal.hand_pos[grasp].copy()

@@ -57,3 +57,34 @@ def test_bad_configuration_and_inputs_are_refused():
         scorer.score(torch.zeros(4, 3), np.zeros(5))
     with pytest.raises(ScoringError, match='joint states for'):
         scorer.score_episode(torch.zeros(3, 4, 3), np.zeros((2, 2)))
+
+
+def test_the_joint_deviation_is_the_joint_farthest_from_its_path():
+    """One joint far off its path (a gripper closing on nothing) is that joint's sigmas,
+    not diluted by the joints on their path; 'rms', which memories from before
+    joint_reduce were calibrated on, keeps the RMS; a memory's stored setting is used."""
+    stats = _Stats(12, 4, 3, joints=4)  # each joint's mean t/11, std 0.1, window 1 step
+    on_path = np.full(4, 7 / 11)
+    gripper_off = on_path + np.array([0.0, 0.0, 0.0, 0.4 + 1 / 11])  # 4 sigma past its window
+    scorer = Scorer(stats, joint_window=1)
+    rms = Scorer(stats, joint_window=1, joint_reduce='rms')
+    assert scorer.joint_reduce == 'max'
+    assert scorer.joint_deviation(on_path, 7) == pytest.approx(0.0, abs=1e-6)
+    assert scorer.joint_deviation(gripper_off, 7) == pytest.approx(4.0)
+    assert rms.joint_deviation(gripper_off, 7) == pytest.approx(4.0 / 2)  # sqrt(16 / 4)
+    # every joint a little off (two sigma each): the largest, not more
+    assert scorer.joint_deviation(on_path + 0.2 + 1 / 11, 7) == pytest.approx(2.0)
+    assert scorer.settings()['scorer']['joint_reduce'] == 'max'
+    with pytest.raises(ScoringError, match='joint_reduce must be one of max, rms'):
+        Scorer(stats, joint_reduce='mean')
+
+
+def test_a_memory_stored_without_joint_reduce_scores_its_joints_by_their_rms():
+    from fidel_ros.core.detection.scoring import scorer_for
+    stats = _Stats(12, 4, 3, joints=4)
+    built = Scorer(stats).settings()
+    stats.metadata = dict(built)
+    assert scorer_for(stats).joint_reduce == 'max'
+    stats.metadata = dict(built, scorer={k: v for k, v in built['scorer'].items()
+                                         if k != 'joint_reduce'})
+    assert scorer_for(stats).joint_reduce == 'rms'

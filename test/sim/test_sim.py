@@ -248,6 +248,18 @@ def test_bad_requests(tmp_path: Path) -> None:
         make_anomaly('drop', np.random.default_rng(0)).plan(_still_trace())
 
 
+def test_put_back_refuses_a_task_whose_object_lifts_before_the_grasp() -> None:
+    from fidel_ros.sim.trace import Trace
+    n = 20  # the object rises at frame 5 (hammer: the head lifts as the hand closes), the
+    grab = np.where(np.arange(n) >= 8, 1.0, -1.0)  # fingers are commanded shut at frame 8
+    obj = np.zeros((n, 3))
+    obj[5:, 2] = 0.1
+    lifted = Trace(seed=0, obj_pos=obj, hand_pos=np.zeros((n, 3)), goal_pos=np.ones(3),
+                   grab=grab, success=np.arange(n) >= 15, joints=np.zeros((n, 9)))
+    with pytest.raises(SimError, match=r'lifts \(frame 5\) before the fingers close \(frame 8\)'):
+        make_anomaly('put_back', np.random.default_rng(0)).plan(lifted)
+
+
 def _still_trace():  # a run in which nothing is ever lifted
     from fidel_ros.sim.trace import Trace
     n = 20

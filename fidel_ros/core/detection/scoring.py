@@ -34,7 +34,13 @@ from fidel_ros.core.detection.transport import PreparedMemory, relative_epsilon,
 # searches' (benchmarks/searches.py): checked and stored here all the same, so a memory's
 # settings read back as they were written.
 STORED_SETTINGS = ('epsilon_rel', 'max_iter', 'tol', 'window', 'back_steps', 'back_penalty',
-                   'lost_ratio', 'reacquire_interval', 'joint_prior', 'joint_window')
+                   'lost_ratio', 'reacquire_interval', 'joint_prior', 'joint_window',
+                   'joint_reduce')
+# How the joint deviation reduces its per-joint deviations (Scorer.joint_deviation): the
+# largest (memories built since 2026-12-25) or their RMS (the memories before, which store
+# no joint_reduce and were calibrated on it).
+JOINT_REDUCTIONS = ('max', 'rms')
+LEGACY_JOINT_REDUCE = 'rms'
 # Half-width of the phase window of the joint deviation, as a fraction of the memory steps.
 JOINT_WINDOW_REL = 0.12
 # Share of the patches whose local costs make the place deviation, and how far (in
@@ -187,7 +193,8 @@ class Scorer:
                  window: int = 6, back_steps: int = 1, back_penalty: float = 0.05,
                  lost_ratio: float = 1.5, reacquire_interval: int = 5,
                  joint_prior: float = 0.0, joint_window: int | None = None,
-                 warm_start: bool = True, filter_settings: FilterSettings | None = None,
+                 joint_reduce: str = JOINT_REDUCTIONS[0], warm_start: bool = True,
+                 filter_settings: FilterSettings | None = None,
                  device: str | torch.device = 'cpu') -> None:
         if search not in self.searches:
             raise ScoringError(f'search must be one of {self.searches}; got {search!r}')
@@ -228,6 +235,10 @@ class Scorer:
             raise ScoringError(f'joint_window must be a whole number of steps >= 0; got '
                                f'{joint_window!r}')
         self.joint_window = int(joint_window)
+        if joint_reduce not in JOINT_REDUCTIONS:
+            raise ScoringError(f'joint_reduce must be one of {", ".join(JOINT_REDUCTIONS)}; '
+                               f'got {joint_reduce!r}')
+        self.joint_reduce = joint_reduce
         self.warm_start = warm_start
         self.filter_settings = filter_settings or FilterSettings()
         self.steps_per_s, self.frame_rate_hz = _pace(memory, self.steps)
@@ -317,12 +328,16 @@ class Scorer:
     def joint_deviation(self, joints: np.ndarray | None, step: int) -> float:
         """How far the joint state is from where the demonstrations' joints go near phase
         ``step``: per joint, the smallest |q - joint_mean| / joint_std over the steps within
-        ``joint_window`` of it, then the RMS over joints (NaN without joints).
+        ``joint_window`` of it, then the largest over joints (``joint_reduce`` 'max'; 'rms':
+        their RMS; NaN without joints).
 
         Each joint is judged along its own path, not at the exact phase: a policy slower
         or faster than the demonstrations shifts when a joint reaches a point (the gripper
         closes earlier or later along the arm's motion) without leaving the path, while a
         gripper that closes on nothing or an arm sent elsewhere leaves it at every phase.
+        Each joint is also its own test: the RMS let many joints each a little off (an arm
+        at another pace holding the object a few millimetres lower) outweigh one joint far
+        off (docs/method.md, step 4).
         """
         if joints is None or self.joint_mean is None:
             return math.nan
@@ -331,7 +346,10 @@ class Scorer:
         high = min(self.steps, step + self.joint_window + 1)
         q = np.asarray(joints, np.float64).reshape(-1)
         z = np.abs(q[None, :] - self.joint_mean[low:high]) / self.joint_std[low:high]
-        return float(np.sqrt(np.mean(z.min(axis=0) ** 2)))
+        z = z.min(axis=0)
+        if self.joint_reduce == 'max':
+            return float(z.max())
+        return float(np.sqrt(np.mean(z ** 2)))
 
     def score(self, features: FrameFeatures, joints: np.ndarray | None = None,
               elapsed: int = 1, elapsed_s: float | None = None) -> FrameScore:
@@ -540,6 +558,8 @@ def scorer_for(memory: Any, search: str | None = None, device: str | torch.devic
                            'rebuild it with fidel build-memory')
     search = search or str(metadata['search'])
     stored = dict(metadata.get('scorer') or {})
+    if 'scorer' in metadata:  # a memory from before joint_reduce was stored
+        stored.setdefault('joint_reduce', LEGACY_JOINT_REDUCE)
     unknown = sorted(set(stored) - set(STORED_SETTINGS))
     try:
         if unknown:

@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from fidel_ros.core.detection.phase import FilterSettings
-from fidel_ros.core.detection.scoring import STORED_SETTINGS
+from fidel_ros.core.detection.scoring import JOINT_REDUCTIONS, STORED_SETTINGS
 from fidel_ros.core.memory.memory import CAMERA_FIELDS, FidelMemoryError, Memory
 
 FIX = 'rebuild it with fidel build-memory'
@@ -65,7 +65,9 @@ def _is_pace(value: Any) -> bool:
 
 def _is_scorer(value: Any) -> bool:
     return isinstance(value, dict) and all(
-        k in STORED_SETTINGS and _is_number(v) for k, v in value.items())
+        k in STORED_SETTINGS
+        and (v in JOINT_REDUCTIONS if k == 'joint_reduce' else _is_number(v))
+        for k, v in value.items())
 
 
 def _is_filter(value: Any) -> bool:
@@ -98,7 +100,8 @@ FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     'source_storage': ('an object of text, number or true/false values, or null',
                        _optional(_is_storage)),
     'search': ('text', _is_text),
-    'scorer': (f'an object of numbers, named among {", ".join(STORED_SETTINGS)}', _is_scorer),
+    'scorer': (f'an object of numbers, named among {", ".join(STORED_SETTINGS)} (joint_reduce '
+               f'one of {", ".join(JOINT_REDUCTIONS)})', _is_scorer),
     'filter': ('an object of the phase filter settings (numbers; speeds a list of numbers)',
                _is_filter),
     'pace': ('an object with steps_per_s and frame_rate_hz, numbers > 0, or null',
