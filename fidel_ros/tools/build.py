@@ -348,6 +348,28 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
     return list(next(iter(named.values())))
 
 
+def select_joints(order: list[str] | None, joints: Sequence[str] | None) -> list[str] | None:
+    """The memory's joints: ``joints`` (`--joints`) by name from the demonstrations' joint
+    order (`joint_order`), else every joint they name (BuildError for a name they lack, a
+    name given twice, or joint states that name no joints)."""
+    if joints is None:
+        return order
+    joints = list(joints)
+    if order is None:
+        raise BuildError('--joints picks joints by name, and the demonstrations\' joint states '
+                         'name none (no joint states, or LeRobot states, which name no '
+                         'joints): leave --joints out')
+    twice = sorted({j for j in joints if joints.count(j) > 1})
+    unknown = [j for j in joints if j not in order]
+    if not joints or twice or unknown:
+        what = ('names no joint' if not joints else
+                f'names {", ".join(map(repr, twice))} twice' if twice else
+                f'names {", ".join(map(repr, unknown))}, which the demonstrations\' joint '
+                'states do not')
+        raise BuildError(f'--joints {what}; they name {", ".join(order)}')
+    return joints
+
+
 def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               steps: int | None, alpha: float, patch_fraction: float,
                               mask_path: str | None, seed: int, task: str,
@@ -361,7 +383,8 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
                               filter_settings: FilterSettings | None = None,
                               folds: int = DEFAULT_FOLDS, delta: float | None = None,
                               progress: bool = True,
-                              firsts: Mapping[str, FrameSet] | None = None
+                              firsts: Mapping[str, FrameSet] | None = None,
+                              joints: Sequence[str] | None = None
                               ) -> tuple[Memory, dict]:
     """Encode the demonstrations, then build and calibrate a memory from them
     (``calibrated_memory``, which refuses an alpha or delta the demonstrations cannot
@@ -370,7 +393,7 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     ``camera``) are read as frame sets within ``frame_slop_s``. Joint states are taken by
     name in `joint_order` (from ``firsts``, the demonstrations' first frame sets when
     already read: `first_frames`), each within ``joint_slop_s`` of its frame (None: no
-    limit)."""
+    limit); ``joints`` picks the joints the memory watches, by name (`select_joints`)."""
     started = time.monotonic()
     inputs = list(cameras) if cameras else camera_inputs([image_topic],
                                                          [camera] if camera else [])
@@ -382,8 +405,9 @@ def build_memory_from_sources(sources: list[EpisodeSource], encoder: Encoder, *,
     if len(set(names)) != len(names):
         raise BuildError('two demonstrations have the same name; episode names come from the '
                          'bag directory or file name and must be unique')
-    joint_names = joint_order(firsts if firsts is not None else
-                              first_frames(sources, inputs, joint_topic, frame_slop_s))
+    joint_names = select_joints(joint_order(firsts if firsts is not None else
+                                            first_frames(sources, inputs, joint_topic,
+                                                         frame_slop_s)), joints)
     by_name = {name: FrameSets(source, inputs, joint_topic, frame_slop_s)
                for name, source in ((s.name, s) for s in sources)}
     bar = tqdm(total=sum(len(by_name[name]) for name in names), desc='encoding',
@@ -510,6 +534,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                  alignment: str = DEFAULT_ALIGNMENT, pca: int | None = None,
                  device: str = 'auto', force: bool = False,
                  folds: int = DEFAULT_FOLDS, delta: float | None = None,
+                 joints: Sequence[str] | None = None,
                  progress: bool = True) -> BuildReport:
     """`fidel build-memory`: encode the demonstrations, build and calibrate a memory, and
     write it to `output`.
@@ -519,7 +544,8 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
     camera_inputs; default: one, on the default topic), paired into frame sets within
     `frame_slop_s`, each frame's joint state within `joint_slop_s` (the node's rule; a frame
     without one is refused); `episodes` selects LeRobot episode indices and `state_key` their
-    joint-state feature; `task` defaults to the datasets' task text. An existing file at
+    joint-state feature; `joints` the joints the memory watches (by name; default: every
+    joint the demonstrations name); `task` defaults to the datasets' task text. An existing file at
     `output` is replaced only with `force`. Calibration is cross-fitted over `folds`
     folds; `delta` asks for a training-conditional guarantee (docs/guarantee.md).
     Whatever can be checked before encoding is (the destination, the number of
@@ -547,7 +573,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
                              'without them')
         firsts = first_frames(sources, cameras, joint_topic, frame_slop_s)
         sizes = check_image_sizes(firsts)
-        joint_order(firsts)
+        select_joints(joint_order(firsts), joints)
         if task is None:
             tasks = dataset_tasks(sources)
             task = tasks[0] if tasks else ''
@@ -569,6 +595,7 @@ def build_memory(demos: Sequence[str | Path], output: str | Path, *,
             sources, patch_encoder, steps=steps, alpha=alpha, patch_fraction=patch_fraction,
             mask_path=mask, seed=seed, task=task, joint_topic=joint_topic, cameras=cameras,
             frame_slop_s=frame_slop_s, joint_slop_s=joint_slop_s, pca_dims=pca,
-            alignment=alignment, folds=folds, delta=delta, progress=progress, firsts=firsts)
+            alignment=alignment, folds=folds, delta=delta, progress=progress, firsts=firsts,
+            joints=joints)
         save_memory(memory, output, replace=force)
         return BuildReport(Path(output), memory, summary)

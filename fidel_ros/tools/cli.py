@@ -191,6 +191,11 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         "as the node pairs them (its joint_slop_s); a demonstration with a "
                         'frame further from every joint state is refused (default: '
                         '%(default)s)')
+    p.add_argument('--joints', nargs='+', default=None, metavar='NAME',
+                   help='the joints the memory watches, by name (default: every joint the '
+                        "demonstrations' joint states name); leave out what the policy does "
+                        'not move (a head, wheels, another arm): the node and replay then '
+                        'take these from each joint state')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=_run_build_memory)
 
@@ -225,7 +230,8 @@ def _run_build_memory(args: argparse.Namespace) -> int:
         steps=args.steps, alpha=args.alpha, patch_fraction=args.patch_fraction,
         mask=args.mask, seed=args.seed, task=args.task, domain=args.domain,
         alignment=args.alignment, pca=args.pca, device=args.device,
-        force=args.force, folds=args.folds, delta=args.delta, progress=not args.quiet)
+        force=args.force, folds=args.folds, delta=args.delta, joints=args.joints,
+        progress=not args.quiet)
     print(report.text())
     return 0
 

@@ -413,3 +413,40 @@ def test_options_used_after_encoding_are_checked_before_it(toy_scenarios, tmp_pa
     err = capsys.readouterr().err
     assert code == 2 and err.count('\n') == 1 and expected in err, err
     assert not (tmp_path / 'm.safetensors').exists()
+
+
+@pytest.mark.parametrize('joints, expected', [
+    (['shoulder', 'wheel'], "--joints names 'wheel', which the demonstrations' joint states "
+                            'do not; they name shoulder, elbow, lift, gripper'),
+    (['lift', 'lift'], "--joints names 'lift' twice"),
+])
+def test_joints_the_demonstrations_do_not_name_are_refused_before_encoding(
+        toy_scenarios, tmp_path, capsys, no_encoder, joints, expected):
+    code = main(['build-memory', *map(str, _demos(toy_scenarios, 5)), '-o',
+                 str(tmp_path / 'm.safetensors'), '--alpha', '0.25', '--quiet', '--device',
+                 'cpu', '--joints', *joints])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1 and expected in err, err
+    assert not (tmp_path / 'm.safetensors').exists()
+
+
+def test_joints_picks_the_joints_the_memory_watches(toy_scenarios, tmp_path):
+    """A memory of two of the four joints: it names them, holds their statistics alone, and
+    replay takes them by name from joint states that carry all four."""
+    memory_path = tmp_path / 'm.safetensors'
+    main(['build-memory', *map(str, _demos(toy_scenarios, 6)), '-o', str(memory_path),
+          '--alpha', '0.2', '--quiet', '--device', 'cpu', '--joints', 'gripper', 'shoulder'])
+    memory = load_memory(memory_path)
+    assert memory.metadata['joint_names'] == ['gripper', 'shoulder']
+    assert tuple(memory.joint_mean.shape) == (memory.steps, 2)
+    demo = list(open_episode(_demos(toy_scenarios, 1)[0]))
+    first = np.asarray(demo[0].joints)[[JOINT_NAMES.index('gripper'),
+                                        JOINT_NAMES.index('shoulder')]]
+    np.testing.assert_allclose(memory.joint_mean[0].numpy(), first, atol=0.05)
+    test = sorted((toy_scenarios / 'tests').iterdir())[0]
+    assert main(['replay', str(test), '--memory', str(memory_path), '-o', str(tmp_path / 'out'),
+                 '--quiet', '--device', 'cpu']) == 0
+    rows = (tmp_path / 'out' / test.name / 'scores.csv').read_text().splitlines()
+    header = rows[0].split(',')
+    scores = [float(r.split(',')[header.index('joint_score')]) for r in rows[1:]]
+    assert scores and all(np.isfinite(scores))
