@@ -528,7 +528,7 @@ def _print_summaries(summaries: list[EpisodeReplay], out_dir: Path,
         failed = '-' if s.first_failure is None else s.first_failure
         print(f'  {s.name}: {s.frames} frames scored, {s.skipped} skipped, first anomaly '
               f'{flagged}, first failure {failed}, VLM calls {s.vlm_calls}, '
-              f'{s.mean_latency_ms:.1f} ms/frame'
+              f'{f"{s.mean_latency_ms:.1f} ms/frame" if s.frames else "no latency"}'
               f'{f", {s.without_joints} without a joint state" if s.without_joints else ""}'
               f'{f", {s.unpaired} frames in no frame set" if s.unpaired else ""}'
               f'{_stamp_counts(s)}')

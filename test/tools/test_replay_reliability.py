@@ -116,10 +116,13 @@ def test_an_episode_that_scores_nothing_fails_the_replay(toy_scenarios, small_me
     write_episode_bag(good, frames, joint_names=list(JOINT_NAMES))
     code = main(['replay', str(tmp_path / 'bags'), '--memory', str(small_memory_path), '-o',
                  str(tmp_path / 'out'), '--quiet', '--device', 'cpu', *extra])
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
+    err = captured.err
     assert code == 1 and 'Traceback' not in err, err
     assert 'episode all_small scored no frame' in err and '48x48' in err
     assert source.name not in err
+    summary = next(line for line in captured.out.splitlines() if 'all_small:' in line)
+    assert '0 frames scored' in summary and 'no latency' in summary and 'nan' not in summary
     episodes = read_manifest(tmp_path / 'out')['episodes']
     assert episodes[bag.name]['status'] == episodes[source.name]['status'] == 'complete'
 
