@@ -44,10 +44,11 @@ def rgb_to_image_msg(rgb: np.ndarray, header: Any) -> Any:
     return msg
 
 
-def joint_positions(msg: Any) -> tuple[np.ndarray, tuple[str, ...]] | None:
-    """(positions as float64, joint names) of a sensor_msgs/JointState; None without positions."""
+def joint_positions(msg: Any) -> tuple[np.ndarray, tuple[str, ...]]:
+    """(positions as float64, joint names) of a sensor_msgs/JointState (positions may be
+    empty: a driver that publishes velocities or efforts only)."""
     position = np.asarray(msg.position, dtype=np.float64).reshape(-1)
-    return (position, tuple(str(n) for n in msg.name)) if position.size else None
+    return position, tuple(str(n) for n in msg.name)
 
 
 def score_msg(header: Any, fields: dict[str, Any], channel: str = '',

@@ -265,10 +265,10 @@ class MonitorNode(LifecycleNode):
                                 sequence, publishers)
 
     def _on_joints(self, msg: Any) -> None:
-        joint, pairing = conv.joint_positions(msg), self._joints
-        if joint is not None and pairing is not None:
+        pairing = self._joints
+        if pairing is not None:
             stamp, _ = message_time(conv.header_stamp_ns(msg.header), self._now_ns())
-            pairing.add(stamp, *joint)
+            pairing.add(stamp, *conv.joint_positions(msg))
 
     def _on_message_lost(self, camera: str, status: Any) -> None:
         cameras = self._cameras

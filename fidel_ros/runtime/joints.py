@@ -125,11 +125,17 @@ class JointPairing:
         self._arrivals: list[float] = []   # time.monotonic() when each state was added
         self._futile_waits = 0
         self._added = 0
+        self._without_positions = 0   # states received that carried no positions
 
     def add(self, stamp_ns: int, positions: np.ndarray, names: Sequence[str] = ()) -> None:
-        """Keep one joint state (positions as received, names as the message gives them)."""
+        """Keep one joint state (positions as received, names as the message gives them); one
+        without positions (a driver that publishes velocities or efforts only) is counted, so
+        that a frame without a state says why."""
         horizon = int(HORIZON_S * 1e9)
         with self._cond:
+            if np.asarray(positions).size == 0:
+                self._without_positions += 1
+                return
             if self._stamps and stamp_ns < self._stamps[-1] - horizon:
                 self._stamps, self._states, self._arrivals = [], [], []   # a new time base
             i = bisect.bisect_right(self._stamps, stamp_ns)
@@ -176,7 +182,10 @@ class JointPairing:
             nearest = self._nearest(stamp_ns)
         if nearest is None:  # none received: every state received is kept until a newer one
             none = 'no joint state received'
-            if self._publishers() == 0:
+            if self._without_positions:
+                none = (f'no joint state with positions received ({self._without_positions} '
+                        'without: the joint state topic carries velocities or efforts only?)')
+            elif self._publishers() == 0:
                 none += ' (the joint state topic has no publisher)'
             return Paired(None, none, 'none')
         return pair_nearest(stamp_ns, nearest, self.slop_s, self.names, self.size)

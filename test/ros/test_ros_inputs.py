@@ -80,7 +80,8 @@ def test_frames_of_another_kind_of_camera_are_skipped_never_scored(
 def test_a_memory_with_joints_run_without_usable_joint_states_warns(
         memory_path: Path, demos_dir: Path, tmp_path: Path) -> None:
     """No joint state publisher: a warning at start-up and WARN on /diagnostics naming it;
-    NaN positions count as frames without a joint state, named so; valid states end it."""
+    states with no positions (velocities only) and NaN positions count as frames without a
+    joint state, each named so; valid states end it."""
     from sensor_msgs.msg import JointState
     from fidel_ros.sim.toy import JOINT_NAMES
     frames, joints = demo_episode(memory_path, demos_dir)
@@ -111,31 +112,38 @@ def test_a_memory_with_joints_run_without_usable_joint_states_warns(
         def frame(i: int, positions: np.ndarray) -> None:
             nonlocal stamp
             stamp += 10**8
-            msg = JointState(name=list(JOINT_NAMES), position=[float(x) for x in positions])
+            msg = JointState(name=list(JOINT_NAMES), position=[float(x) for x in positions],
+                             velocity=[0.0] * len(JOINT_NAMES))
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             joint_pub.publish(msg)
             time.sleep(0.01)
             peer.publish(stamp, frames[i % len(frames)])
             time.sleep(0.1)
 
+        for i in range(6):  # a driver that publishes velocities only
+            frame(i, np.zeros(0))
+        assert wait_for(lambda: peer.last_diag().get('without_joints') == '18', 10), \
+            peer.last_diag()
+        assert peer.last_diag()['without_joints_reasons'] == 'none: 18'
+        assert 'no joint state with positions received' in peer.last_diag()['_message']
         for i in range(12):
             frame(i, np.full_like(joints[i % len(joints)], np.nan))
         assert wait_for(lambda: 'nan: 12' in peer.last_diag().get('without_joints_reasons', ''),
                         10), peer.last_diag()
-        assert peer.last_diag()['without_joints'] == '24'
+        assert peer.last_diag()['without_joints'] == '30'
         with peer.lock:
             warned = [d for d in peer.diagnostics if 'NaN' in d['_message']]
         assert warned and warned[-1]['_level'] == WARN, peer.diagnostics
         with peer.lock:
             scored = list(peer.scores)
-        assert len(scored) == 24 and all(np.isnan(s.joint_score) for s in scored)
+        assert len(scored) == 30 and all(np.isnan(s.joint_score) for s in scored)
         # usable joint states: the warning ends
         for i in range(15):
             frame(i, joints[i % len(joints)])
-        assert wait_for(lambda: len(peer.scores) == 39, 20), node.output()
+        assert wait_for(lambda: len(peer.scores) == 45, 20), node.output()
         assert wait_for(lambda: 'joint state' not in peer.last_diag()['_message'], 5), \
             peer.last_diag()
-        assert peer.last_diag()['without_joints'] == '24'
+        assert peer.last_diag()['without_joints'] == '30'
         assert 'Traceback' not in node.output()
 
 

@@ -179,3 +179,16 @@ def test_why_a_frame_has_no_joint_state_is_named_and_kinded() -> None:
     assert finite_joints(np.array([0.5, 1.0])).positions.tolist() == [0.5, 1.0]
     assert finite_joints(None).kind == 'none'
     assert finite_joints(np.array([np.inf, 0.0]), ['x', 'y']).reason.endswith('(joints x)')
+
+
+def test_states_without_positions_are_counted_and_named_as_the_reason() -> None:
+    """A driver that publishes velocities only: its states are no joint state, and a frame
+    says so instead of 'no joint state received'."""
+    pairing = JointPairing(0.05, ['b', 'a'], 2, publishers=lambda: 1)
+    for k in range(3):
+        pairing.add((1000 + 10 * k) * MS, np.zeros(0), NAMES)
+    missing = pairing.pair(1010 * MS, running=lambda: False)
+    assert missing.positions is None and missing.kind == 'none'
+    assert 'no joint state with positions received (3 without' in missing.reason
+    pairing.add(1020 * MS, np.array([1.0, 2.0]), NAMES)
+    assert pairing.pair(1020 * MS).positions.tolist() == [2.0, 1.0]
