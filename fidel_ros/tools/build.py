@@ -80,6 +80,7 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
     stamps: list[int] = []
     indices: list[int] = []
     sizes: dict[str, tuple[int, int]] = {}
+    first_state_size: int | None = None
 
     def flush(name: str) -> None:
         if batches[name]:
@@ -106,18 +107,20 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
             if len(batches[name]) == encoder.batch_size:
                 flush(name)
         _check_joint_gap(source, first, joint_slop_s, stamps[-1] if stamps else None)
-        joints.append(_ordered_joints(source, first, joint_names))
-        state = joints[-1]
-        first_state = next((j for j in joints if j is not None), None)
-        if state is not None and first_state is not None and state.size != first_state.size:
-            raise BuildError(f'{source.name}: frame {first.index}: its joint state has '
-                             f'{state.size} positions, the demonstration\'s first '
-                             f'{first_state.size}; a memory needs the same joints in every '
-                             'frame: fix the recording or leave it out')
-        if joints[-1] is not None and not np.isfinite(joints[-1]).all():
-            raise BuildError(f'{source.name}: frame {first.index}: its joint state holds NaN '
-                             'or infinite positions; a memory needs finite joint states in '
-                             'every frame: fix the recording or leave it out')
+        state = _ordered_joints(source, first, joint_names)
+        if state is not None:
+            if first_state_size is None:
+                first_state_size = state.size
+            if state.size != first_state_size:
+                raise BuildError(f'{source.name}: frame {first.index}: its joint state has '
+                                 f'{state.size} positions, the demonstration\'s first '
+                                 f'{first_state_size}; a memory needs the same joints in every '
+                                 'frame: fix the recording or leave it out')
+            if not np.isfinite(state).all():
+                raise BuildError(f'{source.name}: frame {first.index}: its joint state holds '
+                                 'NaN or infinite positions; a memory needs finite joint states '
+                                 'in every frame: fix the recording or leave it out')
+        joints.append(state)
         stamps.append(int(first.stamp_ns))
         indices.append(int(first.index))
     for name in cameras:
@@ -321,7 +324,7 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
                              'odd ones out')
         return None
     for name, joints in named.items():
-        twice = sorted({j for j in joints if joints.count(j) > 1})
+        twice = _named_twice(joints)
         if twice:
             raise BuildError(f'{name}: its joint state names {", ".join(map(repr, twice))} '
                              'more than once')
@@ -348,6 +351,11 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
     return list(next(iter(named.values())))
 
 
+def _named_twice(names: Sequence[str]) -> list[str]:
+    """The names that appear more than once, sorted."""
+    return sorted({name for name in names if names.count(name) > 1})
+
+
 def select_joints(order: list[str] | None, joints: Sequence[str] | None) -> list[str] | None:
     """The memory's joints: ``joints`` (`--joints`) by name from the demonstrations' joint
     order (`joint_order`), else every joint they name (BuildError for a name they lack, a
@@ -359,7 +367,7 @@ def select_joints(order: list[str] | None, joints: Sequence[str] | None) -> list
         raise BuildError('--joints picks joints by name, and the demonstrations\' joint states '
                          'name none (no joint states, or LeRobot states, which name no '
                          'joints): leave --joints out')
-    twice = sorted({j for j in joints if joints.count(j) > 1})
+    twice = _named_twice(joints)
     unknown = [j for j in joints if j not in order]
     if not joints or twice or unknown:
         what = ('names no joint' if not joints else

@@ -51,27 +51,24 @@ def arg_type(name: str) -> Callable[[str], Any]:
     return parse
 
 
-def _camera_count(text: str) -> int:
-    """`fidel bench --cameras`: a whole number of cameras, 1 to 8."""
-    try:
-        count = int(text)
-    except ValueError:
-        count = 0
-    if not 1 <= count <= 8:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a number of cameras from 1 to 8')
-    return count
+def _whole_number(low: int, high: int | None, says: str) -> Callable[[str], int]:
+    """An argparse type: a whole number from ``low`` to ``high`` (None: no limit), else an
+    error saying the value is not ``says``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = low - 1
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f'{text!r} is not {says}')
+        return value
+    return parse
 
 
-def _positive(text: str) -> int:
-    """`fidel bench` sizes and counts: a whole number >= 1 (0 divided by zero, a negative
-    size made a negative tensor: tracebacks)."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a whole number >= 1')
-    return value
+# `fidel bench --cameras`; its sizes and counts (0 divided by zero, a negative size made a
+# negative tensor: tracebacks)
+_camera_count = _whole_number(1, 8, 'a number of cameras from 1 to 8')
+_positive = _whole_number(1, None, 'a whole number >= 1')
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:

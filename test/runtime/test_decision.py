@@ -107,14 +107,21 @@ def test_min_consecutive_asks_on_the_nth_anomalous_frame_in_a_row(pipeline, epis
     semantic.close()
 
 
-def test_a_threaded_worker_latches_later_and_drops_a_verdict_of_an_earlier_episode(
-        pipeline, episode):
-    frames, joints, onset = episode
-    # a 2 s call: long enough to be seen in flight however late this thread looks
+def _slow_failure_path(pipeline):
+    """A decision path with a threaded worker whose every verdict is a failure after a 2 s
+    call (long enough to be seen in flight however late the test thread looks): the filter,
+    the worker, the event set when the failure latches, the path."""
     semantic = build_filter('fixed', fixed_verdict='failure', fixed_delay_s=2.0)
     worker = VlmWorker(semantic, min_consecutive=1, cooldown_s=0.0)
     latched = threading.Event()
     path = DecisionPath(pipeline, worker=worker, on_failure=lambda *_: latched.set())
+    return semantic, worker, latched, path
+
+
+def test_a_threaded_worker_latches_later_and_drops_a_verdict_of_an_earlier_episode(
+        pipeline, episode):
+    frames, joints, onset = episode
+    semantic, worker, latched, path = _slow_failure_path(pipeline)
     try:
         decisions = _run(path, frames[:onset + 3], joints[:onset + 3])
         asked = [d for d in decisions if d.request is not None]
@@ -142,10 +149,7 @@ def test_an_idle_reset_keeps_the_vlm_judgement_in_flight(pipeline, episode):
     of the episode before it, in flight when the camera paused, still latches its failure
     (a ~/reset drops it, the test above)."""
     frames, joints, onset = episode
-    semantic = build_filter('fixed', fixed_verdict='failure', fixed_delay_s=2.0)
-    worker = VlmWorker(semantic, min_consecutive=1, cooldown_s=0.0)
-    latched = threading.Event()
-    path = DecisionPath(pipeline, worker=worker, on_failure=lambda *_: latched.set())
+    semantic, worker, latched, path = _slow_failure_path(pipeline)
     try:
         decisions = _run(path, frames[:onset + 3], joints[:onset + 3])
         assert any(d.request is not None for d in decisions)

@@ -33,7 +33,7 @@ from safetensors.torch import save_file
 from fidel_ros.core.cameras import camera_name, CameraNameError, check_camera_name, \
     DEFAULT_CAMERA
 from fidel_ros.core.images import compressed_to_rgb, ImageDecodeError
-from fidel_ros.core.memory.header import check_metadata
+from fidel_ros.core.memory.header import check_metadata, FIX
 from fidel_ros.core.memory.memory import CAMERA_FIELDS, CameraMemory, FidelMemoryError, Memory
 from fidel_ros.core.detection.threshold_state import calibration_from_state, STATE_FORMAT
 
@@ -358,7 +358,7 @@ def _check_frames_decode(path: Path, camera: str, frames: list[bytes]) -> None:
             where = f' of camera {camera!r}' if camera else ''
             raise MemoryFileError(
                 f'{path} is not a valid memory: its reference frame{where} at step {step} '
-                f'does not decode ({exc}); rebuild it with fidel build-memory') from None
+                f'does not decode ({exc}); {FIX}') from None
 
 
 def validate_memory(memory: Memory) -> None:
@@ -435,11 +435,8 @@ def _check_tensor(name: str, tensor: Any, shape: tuple[int, ...]) -> None:
 def _require(path: Path, tensors: dict[str, torch.Tensor], key: str) -> torch.Tensor:
     if key not in tensors:
         raise MemoryFileError(f'{path} lacks the {key!r} tensor; it is not a complete memory: '
-                              f'{_FIX}')
+                              f'{FIX}')
     return tensors[key]
-
-
-_FIX = 'rebuild it with fidel build-memory'
 
 
 def _split_frames(path: Path, tensors: dict[str, torch.Tensor], prefix: str) -> list[bytes]:
@@ -449,16 +446,16 @@ def _split_frames(path: Path, tensors: dict[str, torch.Tensor], prefix: str) -> 
     if missing:
         raise MemoryFileError(f'{path} lacks the {" and ".join(map(repr, missing))} tensor'
                               f'{"s" if len(missing) > 1 else ""}; it is not a complete '
-                              f'memory: {_FIX}')
+                              f'memory: {FIX}')
     blob, offsets = (tensors[key] for key in keys)
     if blob.dtype != torch.uint8 or offsets.dtype != torch.int64 or offsets.ndim != 1:
         raise MemoryFileError(f'{path} has malformed reference frame tensors ({keys[0]!r} '
                               f'{blob.dtype}, must be uint8; {keys[1]!r} {offsets.dtype} of '
-                              f'{offsets.ndim} dimensions, must be int64 of 1): {_FIX}')
+                              f'{offsets.ndim} dimensions, must be int64 of 1): {FIX}')
     ends = offsets.tolist()
     if not ends or ends[0] != 0 or ends[-1] != blob.numel() \
             or any(b < a for a, b in zip(ends, ends[1:])):
         raise MemoryFileError(f'{path} has inconsistent reference frame offsets '
-                              f'({keys[1]!r}): {_FIX}')
+                              f'({keys[1]!r}): {FIX}')
     data = blob.numpy().tobytes()
     return [data[a:b] for a, b in zip(ends, ends[1:])]
