@@ -337,7 +337,7 @@ class Scorer:
         gripper that closes on nothing or an arm sent elsewhere leaves it at every phase.
         Each joint is also its own test: the RMS let many joints each a little off (an arm
         at another pace holding the object a few millimetres lower) outweigh one joint far
-        off (docs/method.md, step 4).
+        off (docs/method.md, step 10: "The farthest joint, not the RMS").
         """
         if joints is None or self.joint_mean is None:
             return math.nan
