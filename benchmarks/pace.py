@@ -29,6 +29,13 @@ The frame features are encoded once per set and kept in ``<set>/pace_features.sa
     python -m benchmarks.pace generate --study DIR [--sets ...]     # the scene sets
     python -m benchmarks.pace run --study DIR [--sets ...] --out REPORT.json
     python -m benchmarks.pace grasp --study DIR [--sets ...]        # how each pace holds it
+    python -m benchmarks.pace rate --study DIR --memory-set pp20 --sets pp10 [--same-duration]
+
+``rate`` scores one set's test episodes against the memory of another set's demonstrations
+(the same task and seeds at another camera rate: pp20 and pp10): a camera faster or slower
+than the demonstrations were recorded at. ``--same-duration`` cuts each nominal-kind episode
+to the duration of its namesake in the memory's set (the generator's tail after success is
+counted in frames, so a 10 Hz episode holds twice as long as its 20 Hz namesake).
 
 ``grasp`` re-runs the physics (no rendering) of a Meta-World set's demonstrations and of its
 slower and faster runs, from the seeds and speeds scenarios.json records, and reports where
@@ -42,7 +49,7 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -333,6 +340,36 @@ def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float =
     return report
 
 
+def cut_to_duration(episode: Episode, duration_ns: int) -> Episode:
+    """The episode's frames stamped at most ``duration_ns`` after its first."""
+    e = episode.encoded
+    assert e.stamps_ns is not None and not isinstance(e.features, dict)
+    n = int(np.searchsorted(e.stamps_ns - e.stamps_ns[0], duration_ns, side='right'))
+    encoded = replace(e, features=e.features[:n], stamps_ns=e.stamps_ns[:n],
+                      joints=None if e.joints is None else e.joints[:n],
+                      frame_indices=e.frame_indices[:n])
+    return replace(episode, encoded=encoded, anomaly=episode.anomaly[:n],
+                   failure=episode.failure[:n])
+
+
+def cross_rate(memory_set: Path, test_set: Path, same_duration: bool = False,
+               alpha: float = ALPHA) -> dict[str, Any]:
+    """Both sides of the decision on ``test_set``'s episodes of the memory cross-fitted from
+    ``memory_set``'s demonstrations (see the module docstring, ``rate``)."""
+    demos, memory_tests, config, grid = load_set(memory_set)
+    tests = load_set(test_set)[1]
+    if same_duration:
+        durations = {t.name: int(t.encoded.stamps_ns[-1] - t.encoded.stamps_ns[0])
+                     for t in memory_tests if t.encoded.stamps_ns is not None}
+        tests = [cut_to_duration(t, durations[t.name])
+                 if t.kind in NOMINAL_KINDS and t.name in durations else t for t in tests]
+    fitted = cross_fit([d.encoded for d in demos], config, grid, steps=None, seed=0)
+    thresholds, _ = fitted.calibrate(alpha)
+    scorer = scorer_for(fitted.memory)
+    scored = {t.name: score_calibration_episode(scorer, t.encoded) for t in tests}
+    return decide(thresholds, scored, tests)
+
+
 def _delay_text(row: dict[str, Any], draws: bool) -> str:
     """'median delay (caught/episodes)', and a missed grasp's median from the fingers
     closing after a slash."""
@@ -383,7 +420,7 @@ def format_report(report: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='python -m benchmarks.pace', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('command', choices=('generate', 'run', 'grasp'))
+    parser.add_argument('command', choices=('generate', 'run', 'grasp', 'rate'))
     parser.add_argument('--study', type=Path, required=True, help='folder of the scene sets')
     parser.add_argument('--sets', nargs='+', default=list(SCENE_SETS), choices=SCENE_SETS)
     parser.add_argument('--out', type=Path, default=None, help='report JSON (run)')
@@ -391,6 +428,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--runs', type=int, default=N_RUNS,
                         help='successful runs of a policy per calibration draw')
     parser.add_argument('--threads', type=int, default=1)
+    parser.add_argument('--memory-set', choices=SCENE_SETS, default=None,
+                        help="rate: the set whose demonstrations build the memory")
+    parser.add_argument('--same-duration', action='store_true',
+                        help="rate: cut nominal-kind episodes to their namesake's duration")
     args = parser.parse_args(argv)
     set_threads(args.threads)
     if args.command == 'generate':
@@ -407,6 +448,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                           f'hand (sd {1000 * np.std(values):.1f}, range '
                           f'{1000 * min(values):.1f} to {1000 * max(values):.1f}, '
                           f'{len(values)} episodes)', flush=True)
+        return 0
+    if args.command == 'rate':
+        if args.memory_set is None:
+            parser.error('rate needs --memory-set (the set whose demonstrations build the '
+                         'memory)')
+        for name in args.sets:
+            result = cross_rate(args.study / args.memory_set, args.study / name,
+                                args.same_duration)
+            shares = ', '.join(f"{kind} {row['alarmed']}/{row['episodes']}"
+                               for kind, row in result['kinds'].items()
+                               if kind in NOMINAL_KINDS)
+            print(f"memory of {args.memory_set}, episodes of {name}: band "
+                  f"{result['band']:.2f}, frame AUROC {result['auroc']:.3f}, alarmed: {shares}",
+                  flush=True)
         return 0
     reports = []
     for name in args.sets:

@@ -6,7 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from benchmarks.pace import carry_offset, format_report, grasp_offsets, study_set
+from benchmarks.pace import (carry_offset, cross_rate, cut_to_duration, format_report,
+                             grasp_offsets, load_set, study_set)
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 
@@ -52,3 +53,18 @@ def test_the_grasp_of_each_pace_is_re_simulated_from_the_recorded_seeds(tmp_path
     assert offsets['faster'] == []
     # held below the hand, by at most the fingers' length
     assert all(-0.1 < value < 0.0 for values in offsets.values() for value in values)
+
+
+def test_cross_rate_decides_another_sets_episodes_and_cuts_to_duration(tmp_path):
+    generate_toy_scenarios(tmp_path / 'toy', n_demos=8, seed=4, size=(64, 64), n_frames=20,
+                           progress=False, counts={'nominal': 3, 'displaced_object': 2})
+    own = study_set(tmp_path / 'toy', draws=1, alpha=0.25, n_runs=3)['bands']['demonstrations']
+    # the set against itself: every episode is its own namesake, nothing is cut
+    crossed = cross_rate(tmp_path / 'toy', tmp_path / 'toy', same_duration=True, alpha=0.25)
+    assert crossed['band'] == own['band'] and crossed['auroc'] == own['auroc']
+    assert crossed['kinds']['nominal']['alarmed'] == own['kinds']['nominal']['alarmed']
+    episode = load_set(tmp_path / 'toy')[1][0]
+    stamps = episode.encoded.stamps_ns
+    cut = cut_to_duration(episode, int(stamps[4] - stamps[0]))
+    assert len(cut.encoded.features) == len(cut.anomaly) == len(cut.encoded.stamps_ns) == 5
+    assert (cut.encoded.joints is None) == (episode.encoded.joints is None)

@@ -510,8 +510,10 @@ class LeRobotEpisode:
                 image_feature: bool) -> Iterator[Frame]:
         half = 0.5 / self.dataset.fps
         current: tuple[float, np.ndarray] | None = None
+        seen: set[int] = set()
         for row in self._rows():
             index = int(row['frame_index'])
+            seen.add(index)
             ts = float(row['timestamp'])
             joints = None
             if self.has_joints and row.get(self.state_key) is not None:
@@ -535,6 +537,12 @@ class LeRobotEpisode:
             # expected input), one frame at a time: not locked to the first frame here.
             # LeRobot stores float32 seconds: keep microseconds, drop the float noise below
             yield Frame(index, int(round(ts * 1e6)) * 1000, rgb, joints, self.camera_key)
+        # Frames the episode's metadata lists that its data file lacks (a truncated or
+        # mislabelled parquet) are counted, not silently absent.
+        for index in range(self.info.length):
+            if index not in seen:
+                self._skip(index, f'listed (the episode has {self.info.length} frames in '
+                                  f'meta/episodes) but no row in {self.info.data_file.name}')
 
     def _image_from_row(self, row: dict[str, Any], index: int) -> np.ndarray | None:
         value = row.get(self.camera_key)

@@ -389,3 +389,20 @@ def test_datasets_whose_first_cameras_differ_are_refused_without_a_camera_key(
     assert not target.exists()
     # one key for both: the wrist camera, which both have
     assert main(['build-memory', str(first), str(second), '--camera', CAMERAS[1], *args]) == 0
+
+
+@pytest.mark.parametrize('writer', [write_v2, write_v3])
+def test_rows_missing_from_the_data_file_are_counted(tmp_path: Path, writer) -> None:
+    # meta/episodes lists 5 frames of episode 0; its data file lost frames 1 and 3
+    root = writer(tmp_path / 'ds', [5, 3])
+    data = sorted((root / 'data').rglob('*.parquet'))[0]  # episode 0's (v2) or the one (v3)
+    table = pq.read_table(data)
+    keep = [not (row['episode_index'] == 0 and row['frame_index'] in (1, 3))
+            for row in table.select(['episode_index', 'frame_index']).to_pylist()]
+    pq.write_table(table.filter(pa.array(keep)), data)
+    episode = LeRobotDataset(root).episode(0)
+    assert [f.index for f in episode] == [0, 2, 4]
+    assert episode.skipped == 2 and episode.skipped_frames == [1, 3]
+    assert 'no row in' in episode.skip_reasons[0] and '5 frames' in episode.skip_reasons[0]
+    other = LeRobotDataset(root).episode(1)
+    assert [f.index for f in other] == [0, 1, 2] and other.skipped == 0
