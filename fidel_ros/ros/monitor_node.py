@@ -22,12 +22,11 @@ from fidel_ros.io.stamps import message_time
 from fidel_ros.io.storage import memory_frame_kind
 from fidel_ros.ros import conversions as conv
 from fidel_ros.ros.monitor_cameras import CameraFrames, input_silence, match_cameras
-from fidel_ros.ros.monitor_diagnostics import (Counters, diagnostic_values,
-                                               monitor_diagnostics)
-from fidel_ros.ros.monitor_entities import (Callbacks, create_entities, destroy_entities,
-                                            Entities)
+from fidel_ros.ros.monitor_diagnostics import Counters, diagnostic_values, monitor_diagnostics
+from fidel_ros.ros.monitor_entities import Callbacks, create_entities, destroy_entities, Entities
 from fidel_ros.ros.monitor_settings import (changed_settings, check_files, check_settings,
-                                            image_inputs, ImageInput, MonitorSetupError)
+                                            image_inputs, ImageInput, MonitorSetupError,
+                                            refused_before_configure)
 from fidel_ros.ros.monitor_threads import Heartbeat, ScoringThread
 from fidel_ros.ros.parameters import declare_parameters, MONITOR_PARAMETERS
 from fidel_ros.runtime.frames import FrameAccounting
@@ -223,9 +222,10 @@ class MonitorNode(LifecycleNode):
     # -- runtime parameters -------------------------------------------------------------------
 
     def _on_set_parameters(self, params: list[Any]) -> SetParametersResult:
-        if self._pipeline is None:  # before configure: configure judges them
-            return SetParametersResult(successful=True)
         changes = {p.name: p.value for p in params if p.name != 'use_sim_time'}  # rclpy's
+        if self._pipeline is None:  # before configure: each value now, the whole at configure
+            refused = refused_before_configure(changes)
+            return SetParametersResult(successful=not refused, reason=refused)
         with self.lock:
             try:
                 self._next_settings = changed_settings(self._next_settings or self.settings,

@@ -65,6 +65,20 @@ def changed_settings(settings: MonitorSettings, changes: dict[str, Any]) -> Moni
     return changed
 
 
+def refused_before_configure(changes: dict[str, Any]) -> str:
+    """Why parameter changes made before configure are refused ('' when they are not): each
+    value the parameter table knows is checked as it is set (its type, range or choices), so
+    `ros2 param set` says what is wrong at once and the refused value is not stored; the
+    settings as a whole, and the files they name, are checked at configure."""
+    for name, value in changes.items():
+        if name in SETTING:
+            try:
+                check_value(name, value)
+            except MonitorSetupError as exc:
+                return str(exc)
+    return ''
+
+
 def check_files(settings: MonitorSettings) -> None:
     """FileNotFoundError for a file the settings name that does not exist."""
     for name, hint in (('memory', 'build one with `fidel build-memory DEMOS... -o MEMORY` '

@@ -194,6 +194,13 @@ def _set_params(peer: MonitorPeer, **values: Any) -> list[Any]:
     return list(peer.call(SetParameters, '/fidel/set_parameters', request).results)
 
 
+def _get_params(peer: MonitorPeer, *names: str) -> list[Any]:
+    from rcl_interfaces.srv import GetParameters
+    from rclpy.parameter import parameter_value_to_python
+    answer = peer.call(GetParameters, '/fidel/get_parameters', GetParameters.Request(names=names))
+    return [parameter_value_to_python(value) for value in answer.values]
+
+
 def test_bad_frames_are_counted_and_the_node_keeps_running(memory_path: Path, demos_dir: Path,
                                                            tmp_path: Path) -> None:
     from std_srvs.srv import Trigger
@@ -450,6 +457,32 @@ def test_a_joint_state_after_its_frame_is_paired_on_the_first_frame_of_an_episod
         assert all(np.isfinite(s.joint_score) for s in peer.scores), \
             [s.joint_score for s in peer.scores]
         assert node.stop(timeout=10) == 0, node.output()
+
+
+def test_a_value_set_before_configure_is_refused_at_once_with_the_tables_reason(
+        memory_path: Path, tmp_path: Path) -> None:
+    """`ros2 param set` on an unconfigured managed monitor: a value the parameter table
+    refuses is refused when it is set, naming the range or the choices, and not stored (it
+    was stored, and refused first by configure); the values it accepts are stored and
+    configure takes them."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    domain = next_domain_id()
+    args = ['--lifecycle', '--ros-args', '-p', f'memory:={memory_path}']
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, args, domain, tmp_path) as node:
+        refused = _set_params(peer, debounce=0)[0]
+        assert not refused.successful and 'debounce must be in [1, inf), got 0' in refused.reason
+        refused = _set_params(peer, patch_fraction=1.0)[0]
+        assert not refused.successful and 'patch_fraction must be in [0, 1)' in refused.reason
+        assert _get_params(peer, 'debounce', 'patch_fraction') == [1, -1.0]  # not stored
+        results = _set_params(peer, debounce=3, patch_fraction=0.5)
+        assert all(r.successful for r in results), results
+        assert _get_params(peer, 'debounce', 'patch_fraction') == [3, 0.5]
+        change = ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE))
+        assert peer.call(ChangeState, '/fidel/change_state', change, timeout=60,
+                         resend_s=5).success, node.output()
+        assert 'Traceback' not in node.output()
 
 
 def test_a_runtime_parameter_change_takes_effect_from_the_next_frame(
