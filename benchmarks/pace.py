@@ -309,19 +309,28 @@ def _mean_over_draws(draws: Sequence[dict[str, Any]]) -> dict[str, Any]:
             'kinds': kinds}
 
 
+def fit_and_score(demos: Sequence[Episode], tests: Sequence[Episode], config: dict,
+                  grid: tuple[int, int], alpha: float
+                  ) -> tuple[int, RobotThresholds, dict[str, CameraEpisodes]]:
+    """The memory cross-fitted from ``demos`` as `fidel build-memory` does: its steps, its
+    thresholds at ``alpha`` and every test episode scored against it as the node scores."""
+    fitted = cross_fit([d.encoded for d in demos], config, grid, steps=None, seed=0)
+    thresholds, _ = fitted.calibrate(alpha)
+    scorer = scorer_for(fitted.memory)
+    return (fitted.memory.steps, thresholds,
+            {t.name: score_calibration_episode(scorer, t.encoded) for t in tests})
+
+
 def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float = ALPHA,
               n_runs: int = N_RUNS) -> dict[str, Any]:
     """The report of one scene set (see the module docstring)."""
     started = time.monotonic()
     demos, tests, config, grid = load_set(directory)
-    fitted = cross_fit([d.encoded for d in demos], config, grid, steps=None, seed=0)
-    thresholds, _ = fitted.calibrate(alpha)
-    scorer = scorer_for(fitted.memory)
-    scored = {t.name: score_calibration_episode(scorer, t.encoded) for t in tests}
+    steps, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
     kinds = sorted({t.kind for t in tests})
     report: dict[str, Any] = {
         'set': directory.name, 'alpha': alpha, 'rule': DEFAULT_RULE,
-        'demonstrations': len(demos), 'steps': fitted.memory.steps,
+        'demonstrations': len(demos), 'steps': steps,
         'episodes': {k: sum(t.kind == k for t in tests) for k in kinds},
         'bands': {'demonstrations': decide(thresholds, scored, tests)}}
     rng = np.random.default_rng(seed)
@@ -357,16 +366,13 @@ def cross_rate(memory_set: Path, test_set: Path, same_duration: bool = False,
     """Both sides of the decision on ``test_set``'s episodes of the memory cross-fitted from
     ``memory_set``'s demonstrations (see the module docstring, ``rate``)."""
     demos, memory_tests, config, grid = load_set(memory_set)
-    tests = load_set(test_set)[1]
+    tests = memory_tests if test_set == memory_set else load_set(test_set)[1]
     if same_duration:
         durations = {t.name: int(t.encoded.stamps_ns[-1] - t.encoded.stamps_ns[0])
                      for t in memory_tests if t.encoded.stamps_ns is not None}
         tests = [cut_to_duration(t, durations[t.name])
                  if t.kind in NOMINAL_KINDS and t.name in durations else t for t in tests]
-    fitted = cross_fit([d.encoded for d in demos], config, grid, steps=None, seed=0)
-    thresholds, _ = fitted.calibrate(alpha)
-    scorer = scorer_for(fitted.memory)
-    scored = {t.name: score_calibration_episode(scorer, t.encoded) for t in tests}
+    _, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
     return decide(thresholds, scored, tests)
 
 
