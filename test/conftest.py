@@ -27,6 +27,15 @@ def fidel_cache_dir(tmp_path_factory):
         os.environ['FIDEL_CACHE_DIR'] = previous
 
 
+@pytest.fixture(autouse=True)
+def ros_home(tmp_path_factory, monkeypatch):
+    """Each test's own ROS_HOME (child processes inherit it): a monitor's failure latch file
+    (failure_latch_file auto) never outlives its test into the next one's monitor."""
+    path = tmp_path_factory.mktemp('ros_home')
+    monkeypatch.setenv('ROS_HOME', str(path))
+    return path
+
+
 @pytest.fixture
 def ros_env() -> dict:
     """Environment for child processes that talk DDS: localhost discovery, a fresh domain."""

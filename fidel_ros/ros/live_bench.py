@@ -49,7 +49,8 @@ def run(memory: Path, bag: Path, rate: float, log_dir: Path, image_topics: str =
         ['-r', f'image:={DEFAULT_IMAGE_TOPIC}']
     monitor = subprocess.Popen(
         _executable('monitor') + ['--ros-args', '-p', f'memory:={memory}', *cameras,
-                                  '-p', 'heatmap.enabled:=false'],
+                                  '-p', 'heatmap.enabled:=false',
+                                  '-p', "failure_latch_file:=''"],
         env=env, stdout=(log_dir / 'monitor.log').open('w'), stderr=subprocess.STDOUT)
     rclpy.init()
     node = Node('fidel_live_bench')

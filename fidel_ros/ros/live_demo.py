@@ -115,9 +115,13 @@ class LiveDemo:
                                       '--service', '/robot/stop', '--type', 'trigger'])
         self._start('stop_bridge', _executable('stop_bridge') + [
             '--ros-args', '-p', 'stop_service:=/robot/stop', '-p', 'stop_service_type:=trigger'])
+        # each run of the demo is a new robot: a failure the last run latched is not kept
+        latch = self.log_dir / 'failure_latch.json'
+        latch.unlink(missing_ok=True)
         self._start('monitor', _executable('monitor') + [
             '--ros-args', '-p', f'memory:={self.memory}', '-r', f'image:={DEFAULT_IMAGE_TOPIC}',
-            '-r', f'joint_states:={DEFAULT_JOINT_TOPIC}', '-p', 'heatmap.every_n:=5'])
+            '-r', f'joint_states:={DEFAULT_JOINT_TOPIC}', '-p', 'heatmap.every_n:=5',
+            '-p', f'failure_latch_file:={latch}'])
         for key in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
             if key in self.env:
                 os.environ[key] = self.env[key]

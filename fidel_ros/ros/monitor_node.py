@@ -31,6 +31,7 @@ from fidel_ros.ros.monitor_threads import Heartbeat, ScoringThread
 from fidel_ros.ros.parameters import declare_parameters, MONITOR_PARAMETERS
 from fidel_ros.runtime.frames import FrameAccounting
 from fidel_ros.runtime.joints import JointPairing
+from fidel_ros.runtime.latch import FailureLatch, latch_path
 from fidel_ros.runtime.settings import MonitorSettings, read_settings, set_threads
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -48,17 +49,19 @@ class MonitorNode(LifecycleNode):
     def __init__(self) -> None:
         super().__init__('fidel')
         declare_parameters(self, MONITOR_PARAMETERS, refuse_unknown=True)
-        from fidel_ros.runtime.decision import FailureLatch  # torch: not for --help
         self.settings: MonitorSettings = read_settings(self._parameter)
         self.lock = threading.Lock()
         self.counters = Counters()
         self.frames = FrameAccounting()
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._latch = FailureLatch()
+        name = self.get_fully_qualified_name()
+        self._latch = FailureLatch(latch_path(self.settings.failure_latch_file, name), name)
         self._state = 'unconfigured'
-        self._stop_reason = ''      # why the latch is set
         self._cannot_score = ''     # why the monitor cannot score (configure failed)
-        self._said = False          # ~/failure has published (after the first configure)
+        # ~/failure has published (after the first configure; at once if latched before)
+        self._said = self._latch.restore()
+        if self._said:
+            self.get_logger().warn(f'FAILURE {self._latch.reason}; ~/reset clears it')
         self._episode = 0
         self._next_settings: MonitorSettings | None = None  # a runtime change, to apply
         self._image_topic = ''
@@ -308,8 +311,6 @@ class MonitorNode(LifecycleNode):
             else:
                 self.frames.new_episode()
             self.counters.resets += 1
-            if clear_latch:
-                self._stop_reason = ''
             return self._episode
 
     def _on_reset(self, request: Any, response: Any) -> Any:
@@ -318,16 +319,17 @@ class MonitorNode(LifecycleNode):
         (cameras if cameras is not None else self.frames).restart_silence(self._now_ns())
         self._say_failure()
         self.get_logger().info(f'reset: episode {episode} starts, failure latch cleared')
+        self._report_latch_file()
         response.success, response.message = True, f'episode {episode} started'
         return response
 
     def _on_failure(self, stamp_ns: int, reason: str, header: Any) -> None:
         """The latch's rising edge (scoring, VLM or heartbeat thread)."""
         with self.lock:
-            self._stop_reason = reason
             self.counters.failures += 1
         self._say_failure()
         self.get_logger().warn(f'FAILURE latched ({reason}) at stamp {stamp_ns} ns')
+        self._report_latch_file()
 
     def _on_verdict(self, request: Any, verdict: Any, confirmed: bool) -> None:
         """Every verdict since the last reset: an event on ~/events."""
@@ -340,6 +342,12 @@ class MonitorNode(LifecycleNode):
             with self.lock:
                 self.counters.last_error = f'VLM: {verdict.error}'
         entities.events.publish(conv.verdict_event(request, verdict))
+
+    def _report_latch_file(self) -> None:
+        if self._latch.file_error:
+            with self.lock:
+                self.counters.last_error = self._latch.file_error
+            self.get_logger().error(self._latch.file_error)
 
     def _say_failure(self) -> None:
         """Publish ~/failure now (and, from the first time, on every beat)."""
@@ -388,7 +396,7 @@ class MonitorNode(LifecycleNode):
         with self.lock:
             values = diagnostic_values(
                 report, self.counters, state=self._state, input_topic=self._image_topic,
-                failure_latched=self._latch.failed, stop_reason=self._stop_reason,
+                failure_latched=self._latch.failed, stop_reason=self._latch.reason,
                 cannot_score=self._cannot_score, episode=self._episode,
                 vlm_backend=self.settings.vlm_backend, vlm_stats=stats,
                 input_publishers=0 if entities is None else entities.input_publishers(),

@@ -24,6 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from fidel_ros.core.detection.heatmap import calibrated_overlay
+from fidel_ros.runtime.latch import FailureLatch
 from fidel_ros.runtime.pipeline import FrameResult, FrameSet, OnlinePipeline
 from fidel_ros.runtime.worker import VlmWorker
 from fidel_ros.semantic import CameraImages, JudgeRequest, Verdict
@@ -32,26 +33,6 @@ from fidel_ros.semantic import CameraImages, JudgeRequest, Verdict
 NO_VLM = Verdict('failure', 'no VLM configured: every anomaly is a failure', 'none')
 # Frames before the current one kept for a VLM clip (SemanticFilter sends clip_frames - 1).
 RECENT_FRAMES = 4
-
-
-class FailureLatch:
-    """The e-stop convention: once a failure is confirmed it stays until reset."""
-
-    def __init__(self) -> None:
-        self.failed = False
-        self.onset_stamp_ns: int | None = None
-
-    def confirm(self, stamp_ns: int) -> bool:
-        """Latch a confirmed failure; returns True on the rising edge only."""
-        if self.failed:
-            return False
-        self.failed = True
-        self.onset_stamp_ns = stamp_ns
-        return True
-
-    def reset(self) -> None:
-        self.failed = False
-        self.onset_stamp_ns = None
 
 
 @dataclass
@@ -113,7 +94,6 @@ class DecisionPath:
         self.on_failure = on_failure
         # the node passes the latch it holds in every state (it outlives a deactivation)
         self.latch = latch if latch is not None else FailureLatch()
-        self.reason = ''          # why the latch is set
         self.episode = 0
         self._judged_from = 0     # the first episode whose VLM verdicts still count
         self._lock = threading.Lock()
@@ -130,6 +110,12 @@ class DecisionPath:
         with self._lock:
             return self.latch.failed
 
+    @property
+    def reason(self) -> str:
+        """Why the latch is set ('' while it is not)."""
+        with self._lock:
+            return self.latch.reason
+
     def reset(self, clear_latch: bool = True) -> int:
         """A new episode: the alignment, debounce and clip start again (the pipeline on the
         next step, on the stepping thread); returns the episode number. ``clear_latch``
@@ -141,7 +127,6 @@ class DecisionPath:
             self._reset_pipeline = True
             if clear_latch:
                 self.latch.reset()
-                self.reason = ''
                 self._judged_from = self.episode
             episode = self.episode
         if self.worker is not None and clear_latch:
@@ -208,7 +193,7 @@ class DecisionPath:
         with self._lock:
             self._recent.append(rgb)
             decision.failure = self.latch.failed
-            decision.reason = self.reason if decision.failure else ''
+            decision.reason = self.latch.reason if decision.failure else ''
         return decision
 
     def confirm(self, stamp_ns: int, reason: str, context: Any = None,
@@ -218,9 +203,8 @@ class DecisionPath:
         with self._lock:
             if episode is not None and episode < self._judged_from:
                 return False
-            if not self.latch.confirm(stamp_ns):
+            if not self.latch.confirm(stamp_ns, reason):
                 return False
-            self.reason = reason
         if self.worker is not None:
             self.worker.reset()  # nothing is left to judge in this episode
         if self.on_failure is not None:

@@ -16,8 +16,8 @@ from __future__ import annotations
 from typing import Callable
 
 from fidel_ros.runtime.settings import MonitorSettings
-from fidel_ros.runtime.decision import DecisionPath, FailureCallback, FailureLatch, \
-    VerdictCallback
+from fidel_ros.runtime.decision import DecisionPath, FailureCallback, VerdictCallback
+from fidel_ros.runtime.latch import FailureLatch
 from fidel_ros.runtime.pipeline import OnlinePipeline
 from fidel_ros.runtime.worker import VlmWorker
 from fidel_ros.semantic import build_filter, SemanticFilter

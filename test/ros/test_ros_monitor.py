@@ -546,3 +546,43 @@ def test_a_memory_file_overwritten_under_the_running_monitor_is_not_read_again(
         assert node.proc.poll() is None and not any(peer.failure)
         assert node.stop(timeout=10) == 0, node.output()
         assert 'Traceback' not in node.output()
+
+
+@pytest.mark.parametrize('lifecycle', [False, True], ids=['unmanaged', 'managed'])
+def test_a_monitor_killed_while_latched_comes_back_latched_until_reset(
+        lifecycle: bool, memory_path: Path, tmp_path: Path) -> None:
+    """The e-stop convention across a crash: a failure latched (here by the input timeout)
+    is on disk; the monitor SIGKILLed and started again says failure from its first message,
+    why, in every state (managed: before any configure); ~/reset clears it and the file, and
+    the next start is not latched."""
+    from std_srvs.srv import Trigger
+    latch = tmp_path / 'state' / 'fidel.failure_latch.json'
+    domain = next_domain_id()
+    base = ['--ros-args', '-p', f'memory:={memory_path}', '-p', 'heartbeat_period_s:=0.2',
+            '-p', f'failure_latch_file:={latch}']
+    timed_out = base + ['-p', 'input_timeout_s:=0.5']
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, timed_out, domain, tmp_path, name='first') as first:
+        assert wait_for(lambda: peer.failure[-1:] == [True], 60), (peer.failure, first.output())
+        assert 'input_timeout_s' in first.output() and latch.is_file()
+        first.proc.kill()  # no shutdown of any kind
+        first.proc.wait(timeout=10)
+    restarted = ['--lifecycle'] * lifecycle + base
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, restarted, domain, tmp_path, name='second') as second:
+        assert wait_for(lambda: len(peer.failure) >= 3, 60), (peer.failure, second.output())
+        assert all(peer.failure), peer.failure
+        assert second.wait_output('FAILURE latched before this monitor started', 10)
+        assert 'input_timeout_s' in second.output().split('before this monitor started')[1]
+        if not lifecycle:
+            assert wait_for(lambda: 'before this monitor started' in
+                            peer.last_diag().get('stop_reason', ''), 10), peer.last_diag()
+            assert peer.call(Trigger, '/fidel/reset', Trigger.Request()).success
+            assert wait_for(lambda: peer.failure[-1:] == [False], 10), peer.failure
+            assert not latch.exists()
+    if lifecycle:
+        return
+    with MonitorPeer(domain, memory_path) as peer, \
+            NodeProcess(MODULE, base, domain, tmp_path, name='third') as third:
+        assert wait_for(lambda: len(peer.failure) >= 3, 60), (peer.failure, third.output())
+        assert not any(peer.failure), peer.failure

@@ -6,7 +6,8 @@ import threading
 import numpy as np
 import pytest
 
-from fidel_ros.runtime.decision import NO_VLM, DecisionPath, FailureLatch
+from fidel_ros.runtime.decision import NO_VLM, DecisionPath
+from fidel_ros.runtime.latch import FailureLatch
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.runtime.worker import VlmWorker
 from fidel_ros.semantic import build_filter
