@@ -41,6 +41,11 @@ counted in frames, so a 10 Hz episode holds twice as long as its 20 Hz namesake)
 slower and faster runs, from the seeds and speeds scenarios.json records, and reports where
 the carried object sits below the hand (``carry_offset``): a policy at another pace can grasp
 another way, which no demonstration at one pace shows.
+
+``why`` says why each test episode of the given kinds (``--kinds``, default slower and
+faster) alarms where it does: its first alarm, each channel of the fused rule over its scale
+there, and the joint farthest from the demonstrations' path (``--every N``: also every N
+frames from the onset), so a late or a false alarm can be traced to a channel and a joint.
 """
 
 from __future__ import annotations
@@ -60,12 +65,13 @@ from sklearn.metrics import roc_auc_score
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE
 from fidel_ros.core.detection.calibration import calibrate_cameras_on_runs
-from fidel_ros.core.detection.scoring import scorer_for
+from fidel_ros.core.detection.scoring import Scorer, scorer_for
 from fidel_ros.core.detection.fusion import CameraEpisodes, RobotThresholds
 from fidel_ros.core.encoders.backbones import build_encoder
 from fidel_ros.core.memory.crossfit import cross_fit, EncodedEpisode, score_calibration_episode
 from fidel_ros.io.episodes import find_episodes
 from fidel_ros.io.labels import read_labels
+from fidel_ros.runtime.channels import display_name
 from fidel_ros.runtime.settings import set_threads
 from fidel_ros.tools.build import encode_episode
 
@@ -311,13 +317,13 @@ def _mean_over_draws(draws: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def fit_and_score(demos: Sequence[Episode], tests: Sequence[Episode], config: dict,
                   grid: tuple[int, int], alpha: float
-                  ) -> tuple[int, RobotThresholds, dict[str, CameraEpisodes]]:
-    """The memory cross-fitted from ``demos`` as `fidel build-memory` does: its steps, its
+                  ) -> tuple[Scorer, RobotThresholds, dict[str, CameraEpisodes]]:
+    """The memory cross-fitted from ``demos`` as `fidel build-memory` does: its scorer, its
     thresholds at ``alpha`` and every test episode scored against it as the node scores."""
     fitted = cross_fit([d.encoded for d in demos], config, grid, steps=None, seed=0)
     thresholds, _ = fitted.calibrate(alpha)
     scorer = scorer_for(fitted.memory)
-    return (fitted.memory.steps, thresholds,
+    return (scorer, thresholds,
             {t.name: score_calibration_episode(scorer, t.encoded) for t in tests})
 
 
@@ -326,11 +332,11 @@ def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float =
     """The report of one scene set (see the module docstring)."""
     started = time.monotonic()
     demos, tests, config, grid = load_set(directory)
-    steps, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
+    scorer, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
     kinds = sorted({t.kind for t in tests})
     report: dict[str, Any] = {
         'set': directory.name, 'alpha': alpha, 'rule': DEFAULT_RULE,
-        'demonstrations': len(demos), 'steps': steps,
+        'demonstrations': len(demos), 'steps': scorer.steps,
         'episodes': {k: sum(t.kind == k for t in tests) for k in kinds},
         'bands': {'demonstrations': decide(thresholds, scored, tests)}}
     rng = np.random.default_rng(seed)
@@ -374,6 +380,53 @@ def cross_rate(memory_set: Path, test_set: Path, same_duration: bool = False,
                  if t.kind in NOMINAL_KINDS and t.name in durations else t for t in tests]
     _, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
     return decide(thresholds, scored, tests)
+
+
+def why(directory: Path, kinds: Sequence[str], every: int = 0,
+        alpha: float = ALPHA) -> list[str]:
+    """Why each test episode of ``kinds`` alarms where it does, against the memory of the
+    set's demonstrations (fit_and_score): its onset and first alarm, and on that frame (with
+    ``every``, also on every that many frames from the onset, or from the start for a
+    nominal kind) each channel of the fused rule over its scale and the joint farthest from
+    the demonstrations' path (OnlineScorer.joint_deviations) with its position and the
+    demonstrations' mean and std at the aligned step."""
+    demos, tests, config, grid = load_set(directory)
+    scorer, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
+    names = demos[0].encoded.joint_names or []
+    scales = thresholds.fused_scales
+    lines = [f'{directory.name}: band {thresholds.h_fused:.2f}, scales '
+             + ', '.join(f'{display_name(k)} {v:.2f}' for k, v in scales.items())
+             + f', {scorer.steps} steps, joint window {scorer.joint_window}']
+    for test in tests:
+        if test.kind not in kinds:
+            continue
+        episodes = thresholds.by_camera(scored[test.name])
+        steps = next(iter(episodes.values())).memory_step
+        channels = {display_name(k): v / scales[k]
+                    for k, v in thresholds.channel_values(episodes).items() if k in scales}
+        statistic = thresholds.fused_statistic(episodes)
+        hits = np.flatnonzero(statistic > thresholds.h_fused)
+        first = int(hits[0]) if hits.size else None
+        lines.append(f'{test.name} ({test.kind}, {len(statistic)} frames): onset '
+                     f'{test.onset if test.onset >= 0 else "none"}, first alarm '
+                     f'{"none" if first is None else first}')
+        frames = set() if first is None else {first}
+        if every > 0:
+            frames |= set(range(max(test.onset, 0), len(statistic), every))
+        for i in sorted(frames):
+            step = int(steps[i])
+            values = ' '.join(f'{k} {v[i]:.2f}' for k, v in channels.items())
+            line = (f'  {i:4d}{"*" if i == first else " "} step {step:3d} statistic '
+                    f'{statistic[i]:.2f}: {values}')
+            joints = test.encoded.joints
+            if joints is not None and scorer.joint_mean is not None:
+                z = scorer.joint_deviations(joints[i], step)
+                j = int(np.nanargmax(z))
+                line += (f'; farthest joint {names[j] if j < len(names) else j} z {z[j]:.1f} '
+                         f'(at {joints[i][j]:.3f}, demonstrations {scorer.joint_mean[step, j]:.3f}'
+                         f' +- {scorer.joint_std[step, j]:.3f})')
+            lines.append(line)
+    return lines
 
 
 def _delay_text(row: dict[str, Any], draws: bool) -> str:
@@ -426,7 +479,7 @@ def format_report(report: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='python -m benchmarks.pace', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('command', choices=('generate', 'run', 'grasp', 'rate'))
+    parser.add_argument('command', choices=('generate', 'run', 'grasp', 'rate', 'why'))
     parser.add_argument('--study', type=Path, required=True, help='folder of the scene sets')
     parser.add_argument('--sets', nargs='+', default=list(SCENE_SETS), choices=SCENE_SETS)
     parser.add_argument('--out', type=Path, default=None, help='report JSON (run)')
@@ -438,6 +491,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="rate: the set whose demonstrations build the memory")
     parser.add_argument('--same-duration', action='store_true',
                         help="rate: cut nominal-kind episodes to their namesake's duration")
+    parser.add_argument('--kinds', nargs='+', default=['slower', 'faster'],
+                        help='why: the kinds of test episode to explain')
+    parser.add_argument('--every', type=int, default=0,
+                        help='why: also every N frames from the onset (0: the first alarm)')
     args = parser.parse_args(argv)
     set_threads(args.threads)
     if args.command == 'generate':
@@ -454,6 +511,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                           f'hand (sd {1000 * np.std(values):.1f}, range '
                           f'{1000 * min(values):.1f} to {1000 * max(values):.1f}, '
                           f'{len(values)} episodes)', flush=True)
+        return 0
+    if args.command == 'why':
+        for name in args.sets:
+            print('\n'.join(why(args.study / name, args.kinds, args.every)), '\n', flush=True)
         return 0
     if args.command == 'rate':
         if args.memory_set is None:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from benchmarks.pace import (carry_offset, cross_rate, cut_to_duration, format_report,
-                             grasp_offsets, load_set, study_set)
+                             grasp_offsets, load_set, study_set, why)
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 
@@ -68,3 +68,26 @@ def test_cross_rate_decides_another_sets_episodes_and_cuts_to_duration(tmp_path)
     cut = cut_to_duration(episode, int(stamps[4] - stamps[0]))
     assert len(cut.encoded.features) == len(cut.anomaly) == len(cut.encoded.stamps_ns) == 5
     assert (cut.encoded.joints is None) == (episode.encoded.joints is None)
+
+
+def test_why_names_the_first_alarm_the_study_counts_and_its_channels(tmp_path):
+    generate_toy_scenarios(tmp_path / 'toy', n_demos=8, seed=4, size=(64, 64), n_frames=20,
+                           progress=False, counts={'nominal': 2, 'displaced_object': 2})
+    report = study_set(tmp_path / 'toy', draws=1, alpha=0.25, n_runs=3)
+    first_alarms = report['bands']['demonstrations']['kinds']['displaced_object']['first_alarms']
+    lines = why(tmp_path / 'toy', ['displaced_object'], every=4, alpha=0.25)
+    band = float(lines[0].split('band ')[1].split(',')[0])
+    assert band == pytest.approx(report['bands']['demonstrations']['band'], abs=0.005)
+    heads = [line for line in lines[1:] if not line.startswith(' ')]
+    assert len(heads) == 2 and all('(displaced_object, 20 frames)' in h for h in heads)
+    for head in heads:
+        name, first = head.split(' ')[0], head.rsplit('first alarm ', 1)[1]
+        assert first == ('none' if first_alarms[name] is None else str(first_alarms[name]))
+    starred = [line for line in lines if '* step' in line]
+    assert len(starred) == sum(v is not None for v in first_alarms.values())
+    for line in starred:  # the statistic there is above the band, and is its largest channel
+        statistic = float(line.split('statistic ')[1].split(':')[0])
+        channels = line.split(': ')[1].split(';')[0].split()
+        values = [float(v) for v in channels[1::2]]
+        assert statistic > band and statistic == pytest.approx(max(values), abs=0.006)
+        assert 'visual' in channels and 'farthest joint' in line  # the toy has joints

@@ -62,6 +62,10 @@ class MonitorNode(LifecycleNode):
         self._said = self._latch.restore()
         if self._said:
             self.get_logger().warn(f'FAILURE {self._latch.reason}; ~/reset clears it')
+        self.counters.last_error = self._latch.check_writable()
+        if self.counters.last_error:
+            self.get_logger().error(f'{self.counters.last_error}: a failure that latches will '
+                                    'not be latched after a restart (failure_latch_file)')
         self._episode = 0
         self._next_settings: MonitorSettings | None = None  # a runtime change, to apply
         self._image_topic = ''

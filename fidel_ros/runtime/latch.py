@@ -78,6 +78,19 @@ class FailureLatch:
         self.failed = True
         return True
 
+    def check_writable(self) -> str:
+        """'' if the file's folder exists (made if need be) and is writable, else why not:
+        said at start-up, so that a latch that could not be kept is known before one rises."""
+        if self.path is None:
+            return ''
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            return f'the latch file {self.path} cannot be written ({error})'
+        if not os.access(self.path.parent, os.W_OK):
+            return f'the latch file {self.path} cannot be written (its folder is read-only)'
+        return ''
+
     def confirm(self, stamp_ns: int, reason: str = '') -> bool:
         """Latch a confirmed failure; returns True on the rising edge only."""
         if self.failed:

@@ -75,6 +75,11 @@ def test_the_joint_deviation_is_the_joint_farthest_from_its_path():
     # every joint a little off (two sigma each): the largest, not more
     assert scorer.joint_deviation(on_path + 0.2 + 1 / 11, 7) == pytest.approx(2.0)
     assert scorer.settings()['scorer']['joint_reduce'] == 'max'
+    # per joint (which joint it is: benchmarks.pace why): only the gripper is off
+    np.testing.assert_allclose(scorer.joint_deviations(gripper_off, 7), [0, 0, 0, 4.0],
+                               atol=1e-6)
+    with pytest.raises(ScoringError, match='joint positions'):
+        scorer.joint_deviations(np.zeros(3), 7)
     with pytest.raises(ScoringError, match='joint_reduce must be one of max, rms'):
         Scorer(stats, joint_reduce='mean')
 

@@ -13,6 +13,7 @@ def test_a_latch_confirmed_in_one_process_is_latched_in_the_next_until_reset(
     path = tmp_path / 'state' / 'fidel.failure_latch.json'
     first = FailureLatch(path, '/robot/fidel')
     assert not first.restore() and not path.exists()
+    assert first.check_writable() == '' and path.parent.is_dir()
     assert first.confirm(123, 'VLM: the cup fell') and path.is_file()
     assert not first.confirm(456, 'another')  # the rising edge only: the file keeps the first
     record = json.loads(path.read_text())
@@ -49,6 +50,7 @@ def test_a_latch_file_that_cannot_be_written_is_reported_and_the_latch_holds(
     blocker = tmp_path / 'state'
     blocker.write_text('a file, not a directory')
     latch = FailureLatch(blocker / 'latch.json')
+    assert 'cannot be written' in latch.check_writable()  # said at start-up
     assert latch.confirm(1, 'anomaly (no VLM configured)') and latch.failed
     assert 'could not write the latch file' in latch.file_error
     assert str(blocker / 'latch.json') in latch.file_error

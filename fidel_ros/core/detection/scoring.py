@@ -341,15 +341,22 @@ class Scorer:
         """
         if joints is None or self.joint_mean is None:
             return math.nan
+        z = self.joint_deviations(joints, step)
+        if self.joint_reduce == 'max':
+            return float(z.max())
+        return float(np.sqrt(np.mean(z ** 2)))
+
+    def joint_deviations(self, joints: np.ndarray, step: int) -> np.ndarray:
+        """Each joint's deviation of joint_deviation, (J,): its smallest |q - joint_mean| /
+        joint_std over the steps within ``joint_window`` of ``step``."""
+        if self.joint_mean is None or self.joint_std is None:
+            raise ScoringError('the memory has no joint statistics')
         self._check_joints(joints)
         low = max(0, step - self.joint_window)
         high = min(self.steps, step + self.joint_window + 1)
         q = np.asarray(joints, np.float64).reshape(-1)
         z = np.abs(q[None, :] - self.joint_mean[low:high]) / self.joint_std[low:high]
-        z = z.min(axis=0)
-        if self.joint_reduce == 'max':
-            return float(z.max())
-        return float(np.sqrt(np.mean(z ** 2)))
+        return z.min(axis=0)
 
     def score(self, features: FrameFeatures, joints: np.ndarray | None = None,
               elapsed: int = 1, elapsed_s: float | None = None) -> FrameScore:
