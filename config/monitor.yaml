@@ -62,9 +62,10 @@
     input_timeout_s: 0.0
     # ~/failure is re-published this often (steady clock): the stop bridge's heartbeat
     heartbeat_period_s: 0.5
-    # keeps a latched failure across a restart of the monitor: written when it latches,
-    # removed by ~/reset, read at start-up (a monitor restarted while latched says failure
-    # until ~/reset). auto: $ROS_HOME/fidel/<node name>.failure_latch.json; '': off
+    # keeps a latched failure across a crash or kill of the monitor: written when it
+    # latches, removed by ~/reset and by a deliberate stop (Ctrl-C, SIGTERM), read at
+    # start-up (a monitor respawned after a crash says failure until ~/reset).
+    # auto: $ROS_HOME/fidel/domain_<ROS_DOMAIN_ID>/<node name>.failure_latch.json; '': off
     failure_latch_file: auto
     vlm:
       # none (every anomaly is a failure), openai, transformers, fixed (tests)

@@ -44,11 +44,12 @@ def init(line: Sequence[str]) -> None:
 
 
 def run_node(program: str, parser: argparse.ArgumentParser, make_node: Callable[..., Node],
-             setup_errors: tuple[type[BaseException], ...], argv: Sequence[str] | None = None
-             ) -> int:
+             setup_errors: tuple[type[BaseException], ...], argv: Sequence[str] | None = None,
+             on_stop: Callable[[Node], None] | None = None) -> int:
     """The main of an executable that spins one node: parse its own arguments, start rclpy
     with the ROS ones, make the node (``make_node`` takes the parsed arguments as keywords)
-    and spin it until Ctrl-C or shutdown, then destroy it.
+    and spin it until Ctrl-C or shutdown, then destroy it. ``on_stop(node)`` is called on a
+    deliberate stop (Ctrl-C, SIGTERM, shutdown), not when spinning raised.
 
     A setup error (one of ``setup_errors`` from ``make_node``, or unparseable ROS arguments)
     is one line on stderr, ``PROGRAM: cannot start: MESSAGE``, and exit status 2.
@@ -66,6 +67,8 @@ def run_node(program: str, parser: argparse.ArgumentParser, make_node: Callable[
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         spin_until_shutdown(executor)
+        if on_stop is not None:
+            on_stop(node)
     except BadRosArguments as exc:
         print(f'{program}: cannot start: {exc}', file=sys.stderr)
         return 2

@@ -82,7 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``monitor`` executable."""
     return run_node('monitor', build_parser(), _node,
-                    (ValueError, ParameterException, NameValidationException), argv)
+                    (ValueError, ParameterException, NameValidationException), argv,
+                    on_stop=_stopped)
+
+
+def _stopped(node: Any) -> None:
+    node.stopped_deliberately()
 
 
 def _node(lifecycle: bool) -> MonitorNode:

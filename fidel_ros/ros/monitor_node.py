@@ -347,6 +347,15 @@ class MonitorNode(LifecycleNode):
                 self.counters.last_error = f'VLM: {verdict.error}'
         entities.events.publish(conv.verdict_event(request, verdict))
 
+    def stopped_deliberately(self) -> None:
+        """Ctrl-C, SIGTERM or shutdown: the latch file goes (fidel_ros.runtime.latch); a
+        crash or a kill leaves it, so a respawned monitor starts latched."""
+        if self._latch.failed:
+            self.get_logger().info('stopped while a failure is latched: a deliberate stop, '
+                                   'so the next start is not latched')
+        self._latch.forget_file()
+        self._report_latch_file()
+
     def _report_latch_file(self) -> None:
         if self._latch.file_error:
             with self.lock:

@@ -1,11 +1,12 @@
 """The failure latch, and the file that keeps it across a restart of the monitor.
 
 An e-stop stays pressed until someone releases it; so does a latched failure, until
-``~/reset``. A monitor that crashed, was killed or was stopped while latched would otherwise
-come back with ``~/failure`` false, and a controller that stops the robot while it is true
-would let the robot go on. With a file, the latch is written when it rises, removed when it
-is reset, and read when the monitor starts: a restarted monitor says failure from its first
-message, with the reason it latched before.
+``~/reset``. A monitor that crashed or was killed while latched (and was respawned) would
+otherwise come back with ``~/failure`` false, and a controller that stops the robot while it
+is true would let the robot go on. With a file, the latch is written when it rises, removed
+when it is reset, and read when the monitor starts: a restarted monitor says failure from
+its first message, with the reason it latched before. A deliberate stop (Ctrl-C, SIGTERM,
+shutdown) removes it: starting the monitor again is then someone's act, as a reset is.
 """
 
 from __future__ import annotations
@@ -25,11 +26,13 @@ AUTO = 'auto'
 
 def default_latch_path(node_name: str, environ: Mapping[str, str] = os.environ) -> Path:
     """Where a monitor named ``node_name`` (fully qualified: /robot/fidel) keeps its latch:
-    ``$ROS_HOME/fidel/<name>.failure_latch.json``, ROS_HOME defaulting to ~/.ros as ROS
-    itself does (its logs are there), the name's slashes as dots (robot.fidel)."""
+    ``$ROS_HOME/fidel/domain_<ROS_DOMAIN_ID>/<name>.failure_latch.json``, ROS_HOME defaulting
+    to ~/.ros as ROS itself does (its logs are there), the domain to 0, the name's slashes as
+    dots (robot.fidel): monitors of one name on other domains are other robots."""
     home = environ.get('ROS_HOME') or str(Path.home() / '.ros')
+    domain = environ.get('ROS_DOMAIN_ID', '').strip() or '0'
     name = node_name.strip('/').replace('/', '.') or 'fidel'
-    return Path(home).expanduser() / 'fidel' / f'{name}.failure_latch.json'
+    return Path(home).expanduser() / 'fidel' / f'domain_{domain}' / f'{name}.failure_latch.json'
 
 
 def latch_path(setting: str, node_name: str,
@@ -105,6 +108,15 @@ class FailureLatch:
         self.failed = False
         self.onset_stamp_ns = None
         self.reason = ''
+        self.remove_file()
+
+    def forget_file(self) -> None:
+        """The process stops deliberately: the file is removed, and not written again should
+        the latch rise while it stops (the latch stays as it is in this process)."""
+        self.remove_file()
+        self.path = None
+
+    def remove_file(self) -> None:
         if self.path is None:
             return
         try:

@@ -266,11 +266,11 @@ class MonitorSettings:
         'stop bridge stops the robot when it stays silent.', range=Range(0.01, 10.0))
     failure_latch_file: str = _setting(
         'auto',
-        'File that keeps a latched failure across a restart of the monitor (crash, kill, '
-        'stop): written when the latch rises, removed by ~/reset, read at start-up, so a '
-        'monitor restarted while latched says failure until ~/reset. auto: '
-        '$ROS_HOME/fidel/<node name>.failure_latch.json (ROS_HOME defaults to ~/.ros); '
-        "'': off (a restart clears the latch).")
+        'File that keeps a latched failure across a crash or kill of the monitor: written '
+        'when the latch rises, removed by ~/reset and by a deliberate stop (Ctrl-C, SIGTERM), '
+        'read at start-up, so a monitor respawned after a crash while latched says failure '
+        'until ~/reset. auto: $ROS_HOME/fidel/domain_<ROS_DOMAIN_ID>/<node '
+        "name>.failure_latch.json (ROS_HOME defaults to ~/.ros); '': off.")
     # the semantic filter (fidel_ros.semantic), built by fidel_ros.runtime.factory
     vlm_backend: str = _setting(
         'none',

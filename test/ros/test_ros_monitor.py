@@ -553,14 +553,14 @@ def test_a_monitor_killed_while_latched_comes_back_latched_until_reset(
         lifecycle: bool, memory_path: Path, tmp_path: Path) -> None:
     """The e-stop convention across a crash: a failure latched (here by the input timeout)
     is on disk; the monitor SIGKILLed and started again says failure from its first message,
-    why, in every state (managed: before any configure); ~/reset clears it and the file, and
-    the next start is not latched."""
+    why, in every state (managed: before any configure); ~/reset clears it and the file. A
+    deliberate stop (SIGINT) while latched removes the file: the next start is not latched."""
     from std_srvs.srv import Trigger
     latch = tmp_path / 'state' / 'fidel.failure_latch.json'
     domain = next_domain_id()
     base = ['--ros-args', '-p', f'memory:={memory_path}', '-p', 'heartbeat_period_s:=0.2',
             '-p', f'failure_latch_file:={latch}']
-    timed_out = base + ['-p', 'input_timeout_s:=0.5']
+    timed_out = base + ['-p', 'input_timeout_s:=1.0']
     with MonitorPeer(domain, memory_path) as peer, \
             NodeProcess(MODULE, timed_out, domain, tmp_path, name='first') as first:
         assert wait_for(lambda: peer.failure[-1:] == [True], 60), (peer.failure, first.output())
@@ -582,7 +582,15 @@ def test_a_monitor_killed_while_latched_comes_back_latched_until_reset(
             assert not latch.exists()
     if lifecycle:
         return
+    with MonitorPeer(domain, memory_path) as peer:
+        with NodeProcess(MODULE, timed_out, domain, tmp_path, name='third') as third:
+            latched = wait_for(lambda: peer.failure[-1:] == [True], 60)
+            assert latched, (peer.failure, third.output())
+            assert latch.is_file()
+            assert third.stop() == 0  # SIGINT: a deliberate stop
+        assert not latch.exists(), third.output()
+        assert 'a deliberate stop, so the next start is not latched' in third.output()
     with MonitorPeer(domain, memory_path) as peer, \
-            NodeProcess(MODULE, base, domain, tmp_path, name='third') as third:
-        assert wait_for(lambda: len(peer.failure) >= 3, 60), (peer.failure, third.output())
+            NodeProcess(MODULE, base, domain, tmp_path, name='fourth') as fourth:
+        assert wait_for(lambda: len(peer.failure) >= 3, 60), (peer.failure, fourth.output())
         assert not any(peer.failure), peer.failure

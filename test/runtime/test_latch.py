@@ -68,12 +68,23 @@ def test_without_a_path_nothing_is_written(tmp_path: Path, monkeypatch) -> None:
     assert not latch.failed and list(tmp_path.iterdir()) == []
 
 
-def test_the_setting_auto_is_under_ros_home_by_the_nodes_name(tmp_path: Path) -> None:
-    env = {'ROS_HOME': str(tmp_path)}
+def test_a_deliberate_stop_forgets_the_file_and_writes_it_no_more(tmp_path: Path) -> None:
+    path = tmp_path / 'latch.json'
+    latch = FailureLatch(path)
+    assert latch.confirm(1, 'anomaly')
+    latch.forget_file()
+    assert latch.failed and not path.exists()  # latched still, in this process
+    latch.reset()
+    assert latch.confirm(2, 'a frame in flight while it stops') and not path.exists()
+
+
+def test_the_setting_auto_is_under_ros_home_by_domain_and_name(tmp_path: Path) -> None:
+    env = {'ROS_HOME': str(tmp_path), 'ROS_DOMAIN_ID': '7'}
     assert default_latch_path('/robot/arm/fidel', env) == \
-        tmp_path / 'fidel' / 'robot.arm.fidel.failure_latch.json'
-    assert latch_path('auto', '/fidel', env) == tmp_path / 'fidel' / 'fidel.failure_latch.json'
+        tmp_path / 'fidel' / 'domain_7' / 'robot.arm.fidel.failure_latch.json'
+    assert latch_path('auto', '/fidel', env) == \
+        tmp_path / 'fidel' / 'domain_7' / 'fidel.failure_latch.json'
     assert latch_path('auto', '/fidel', {}) == \
-        Path.home() / '.ros' / 'fidel' / 'fidel.failure_latch.json'
+        Path.home() / '.ros' / 'fidel' / 'domain_0' / 'fidel.failure_latch.json'
     assert latch_path('', '/fidel', env) is None
     assert latch_path(str(tmp_path / 'x.json'), '/fidel', env) == tmp_path / 'x.json'
