@@ -13,6 +13,7 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
+import rclpy.logging
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -350,11 +351,14 @@ class MonitorNode(LifecycleNode):
     def stopped_deliberately(self) -> None:
         """Ctrl-C, SIGTERM or shutdown: the latch file goes (fidel_ros.runtime.latch); a
         crash or a kill leaves it, so a respawned monitor starts latched."""
+        # the context is shut down by now: not the node's logger, whose /rosout is gone
+        log = rclpy.logging.get_logger('fidel_ros.monitor')
         if self._latch.failed:
-            self.get_logger().info('stopped while a failure is latched: a deliberate stop, '
-                                   'so the next start is not latched')
+            log.info(f'{self.get_fully_qualified_name()} stopped while a failure is latched: '
+                     'a deliberate stop, so the next start is not latched')
         self._latch.forget_file()
-        self._report_latch_file()
+        if self._latch.file_error:
+            log.error(self._latch.file_error)
 
     def _report_latch_file(self) -> None:
         if self._latch.file_error:
