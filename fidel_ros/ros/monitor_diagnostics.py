@@ -58,10 +58,11 @@ def _stream_values(frames: FrameReport) -> dict[str, Any]:
 def diagnostic_values(frames: FrameReport, counters: Counters, *, state: str,
                       input_topic: str, failure_latched: bool, stop_reason: str,
                       cannot_score: str, episode: int, vlm_backend: str, vlm_stats: Any,
-                      input_publishers: int = 0, joint_publishers: int = 0) -> dict[str, str]:
+                      input_publishers: int = 0, joint_publishers: int = 0,
+                      latch_file: str = '') -> dict[str, str]:
     """The values published on /diagnostics, as strings (``vlm_stats``: the VLM worker's
     WorkerStats, None without a worker; ``*_publishers``: the publishers the image and joint
-    subscriptions are matched with)."""
+    subscriptions are matched with; ``latch_file``: the file keeping the latch, '' none)."""
     c, counts, tally, rate = counters, frames.counts, frames.tally, frames.rate
     latencies = list(c.latencies)
     since = frames.seconds_since_frame
@@ -80,6 +81,7 @@ def diagnostic_values(frames: FrameReport, counters: Counters, *, state: str,
         'skip_reasons': _by_kind(counts.skip_reasons),
         'anomalies': c.anomalies, 'failures': c.failures,
         'failure_latched': failure_latched, 'stop_reason': stop_reason,
+        'latch_file': latch_file,
         'cannot_score': cannot_score, 'episode': episode,
         'resets': c.resets, 'queue_age_s': f'{c.queue_age_s:.4f}',
         'latency_p50_s': f'{percentile(latencies, 50):.4f}',

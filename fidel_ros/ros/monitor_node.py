@@ -414,6 +414,7 @@ class MonitorNode(LifecycleNode):
             values = diagnostic_values(
                 report, self.counters, state=self._state, input_topic=self._image_topic,
                 failure_latched=self._latch.failed, stop_reason=self._latch.reason,
+                latch_file=str(self._latch.path or ''),
                 cannot_score=self._cannot_score, episode=self._episode,
                 vlm_backend=self.settings.vlm_backend, vlm_stats=stats,
                 input_publishers=0 if entities is None else entities.input_publishers(),

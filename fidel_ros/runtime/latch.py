@@ -18,7 +18,7 @@ import os
 from pathlib import Path
 from typing import Mapping
 
-# The first line of every latch file's JSON object ("format").
+# The "format" field of every latch file (a JSON object).
 LATCH_FORMAT = 'fidel-failure-latch/1'
 # The failure_latch_file parameter's value that picks default_latch_path.
 AUTO = 'auto'

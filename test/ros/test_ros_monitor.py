@@ -577,6 +577,7 @@ def test_a_monitor_killed_while_latched_comes_back_latched_until_reset(
         if not lifecycle:
             assert wait_for(lambda: 'before this monitor started' in
                             peer.last_diag().get('stop_reason', ''), 10), peer.last_diag()
+            assert peer.last_diag()['latch_file'] == str(latch)
             assert peer.call(Trigger, '/fidel/reset', Trigger.Request()).success
             assert wait_for(lambda: peer.failure[-1:] == [False], 10), peer.failure
             assert not latch.exists()
