@@ -388,7 +388,7 @@ def why(directory: Path, kinds: Sequence[str], every: int = 0,
     set's demonstrations (fit_and_score): its onset and first alarm, and on that frame (with
     ``every``, also on every that many frames from the onset, or from the start for a
     nominal kind) each channel of the fused rule over its scale and the joint farthest from
-    the demonstrations' path (OnlineScorer.joint_deviations) with its position and the
+    the demonstrations' path (Scorer.joint_deviations) with its position and the
     demonstrations' mean and std at the aligned step."""
     demos, tests, config, grid = load_set(directory)
     scorer, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
