@@ -30,6 +30,8 @@ The frame features are encoded once per set and kept in ``<set>/pace_features.sa
     python -m benchmarks.pace run --study DIR [--sets ...] --out REPORT.json
     python -m benchmarks.pace grasp --study DIR [--sets ...]        # how each pace holds it
     python -m benchmarks.pace rate --study DIR --memory-set pp20 --sets pp10 [--same-duration]
+    python -m benchmarks.pace why --study DIR --sets hole10 --kinds slower [--every N]
+    python -m benchmarks.pace hand --study DIR --sets hole10 --kinds nominal slower faster
 
 ``rate`` scores one set's test episodes against the memory of another set's demonstrations
 (the same task and seeds at another camera rate: pp20 and pp10): a camera faster or slower
@@ -46,6 +48,14 @@ another way, which no demonstration at one pace shows.
 faster) alarms where it does: its first alarm, each channel of the fused rule over its scale
 there, and the joint farthest from the demonstrations' path (``--every N``: also every N
 frames from the onset), so a late or a false alarm can be traced to a channel and a joint.
+
+``hand`` (a Meta-World set) says where each test episode's hand went against the
+demonstrations': the hand's position in every frame by forward kinematics of the recorded
+joints through the scene's model, each episode's largest distance from every
+demonstration's hand path at any time (so pace does not enter), and per kind how many
+episodes go further than any demonstration goes from the others' paths and how many of
+those and of the rest alarm: whether an alarm on a run at another pace is where the hand
+went or what the cameras saw.
 """
 
 from __future__ import annotations
@@ -429,6 +439,65 @@ def why(directory: Path, kinds: Sequence[str], every: int = 0,
     return lines
 
 
+def path_distances(hand: np.ndarray, paths: Sequence[np.ndarray]) -> np.ndarray:
+    """(N,): each of the hand's positions' distance (m) to the nearest position on any of
+    ``paths`` (each (M, 3)), at any time: how far the hand goes from where those hands went,
+    whatever the pace."""
+    points = np.concatenate(list(paths))
+    return np.sqrt(((hand[:, None, :] - points[None, :, :]) ** 2).sum(-1)).min(axis=1)
+
+
+def own_distances(paths: Sequence[np.ndarray]) -> list[float]:
+    """Each path's largest distance (m) from the other paths (path_distances): how far one
+    demonstration's hand goes from where the others' went."""
+    return [float(path_distances(path, [*paths[:i], *paths[i + 1:]]).max())
+            for i, path in enumerate(paths)]
+
+
+def hand_paths(directory: Path, kinds: Sequence[str], alpha: float = ALPHA) -> list[str]:
+    """Where the hand goes, against the alarms (a Meta-World set): the hand's position in
+    each frame by forward kinematics of the recorded joints through the scene's model
+    (MetaWorldScene.hand_positions), each episode's largest distance from every
+    demonstration's hand path at any time (path_distances), each demonstration's from the
+    others'; per kind, how many episodes go further than any demonstration does from the
+    others, and how many of those and of the rest the study's first alarm flags."""
+    from fidel_ros.sim.metaworld_scenes import MetaWorldScene
+    demos, tests, config, grid = load_set(directory)
+    task = json.loads((directory / 'scenarios.json').read_text())['task']
+    scene = MetaWorldScene(task, 32, 32)
+
+    def hand(episode: Episode) -> np.ndarray:
+        e = episode.encoded
+        if e.joints is None or list(e.joint_names or []) != scene.joint_names:
+            raise ValueError(f'{e.name}: its joint states are not the scene\'s joints '
+                             f'({", ".join(scene.joint_names)})')
+        return scene.hand_positions(e.joints)
+
+    demo_paths = [hand(d) for d in demos]
+    own = own_distances(demo_paths)
+    envelope = max(own)
+    _, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
+    first = {name: a for row in decide(thresholds, scored, tests)['kinds'].values()
+             for name, a in row['first_alarms'].items()}
+    lines = [f'{directory.name}: the demonstrations\' hands go at most '
+             f'{100 * envelope:.1f} cm from the others\' paths (median '
+             f'{100 * float(np.median(own)):.1f} cm)']
+    for kind in kinds:
+        chosen = [t for t in tests if t.kind == kind]
+        if not chosen:
+            continue
+        far = np.array([path_distances(hand(t), demo_paths).max() for t in chosen])
+        alarmed = np.array([first[t.name] is not None for t in chosen])
+        beyond = far > envelope
+        lines.append(
+            f'  {kind}: {len(chosen)} episodes, the hand\'s furthest from the '
+            f'demonstrations\' paths {100 * np.median(far):.1f} cm (median; largest '
+            f'{100 * far.max():.1f}); {int(beyond.sum())} further than any '
+            f'demonstration goes, {int(alarmed[beyond].sum())} of them alarmed; of the other '
+            f'{int((~beyond).sum())}, {int(alarmed[~beyond].sum())} alarmed')
+    return lines
+
+
 def _delay_text(row: dict[str, Any], draws: bool) -> str:
     """'median delay (caught/episodes)', and a missed grasp's median from the fingers
     closing after a slash."""
@@ -479,7 +548,7 @@ def format_report(report: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='python -m benchmarks.pace', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('command', choices=('generate', 'run', 'grasp', 'rate', 'why'))
+    parser.add_argument('command', choices=('generate', 'run', 'grasp', 'rate', 'why', 'hand'))
     parser.add_argument('--study', type=Path, required=True, help='folder of the scene sets')
     parser.add_argument('--sets', nargs='+', default=list(SCENE_SETS), choices=SCENE_SETS)
     parser.add_argument('--out', type=Path, default=None, help='report JSON (run)')
@@ -492,7 +561,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--same-duration', action='store_true',
                         help="rate: cut nominal-kind episodes to their namesake's duration")
     parser.add_argument('--kinds', nargs='+', default=['slower', 'faster'],
-                        help='why: the kinds of test episode to explain')
+                        help='why, hand: the kinds of test episode to explain')
     parser.add_argument('--every', type=int, default=0,
                         help='why: also every N frames from the onset (0: the first alarm)')
     args = parser.parse_args(argv)
@@ -511,6 +580,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                           f'hand (sd {1000 * np.std(values):.1f}, range '
                           f'{1000 * min(values):.1f} to {1000 * max(values):.1f}, '
                           f'{len(values)} episodes)', flush=True)
+        return 0
+    if args.command == 'hand':
+        for name in args.sets:
+            if SCENE_SETS[name][0] == 'toy':
+                print(f'{name}: the toy tabletop has no arm to follow; skipped')
+                continue
+            print('\n'.join(hand_paths(args.study / name, args.kinds)), flush=True)
         return 0
     if args.command == 'why':
         for name in args.sets:

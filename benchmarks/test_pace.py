@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from benchmarks.pace import (carry_offset, cross_rate, cut_to_duration, format_report,
-                             grasp_offsets, load_set, study_set, why)
+                             grasp_offsets, load_set, own_distances, path_distances, study_set,
+                             why)
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 
@@ -91,3 +92,16 @@ def test_why_names_the_first_alarm_the_study_counts_and_its_channels(tmp_path):
         values = [float(v) for v in channels[1::2]]
         assert statistic > band and statistic == pytest.approx(max(values), abs=0.006)
         assert 'visual' in channels and 'farthest joint' in line  # the toy has joints
+
+
+def test_a_hand_path_is_judged_by_where_it_goes_not_when():
+    x = np.linspace(0.0, 0.3, 31)
+    demos = [np.stack([x, np.full_like(x, y), np.full_like(x, 0.2)], axis=1)
+             for y in (0.00, 0.01, 0.02)]
+    assert own_distances(demos) == pytest.approx([0.01, 0.01, 0.01])
+    slower = np.stack([np.linspace(0.0, 0.3, 77), np.full(77, 0.01), np.full(77, 0.2)], 1)
+    assert path_distances(slower, demos).max() == pytest.approx(0.0, abs=0.006)  # same path
+    sagging = slower.copy()
+    sagging[40:50, 2] -= 0.10                     # the hand sinks 10 cm on the way, then back
+    far = path_distances(sagging, demos)
+    assert far.max() == pytest.approx(0.10, abs=0.002) and far[:40].max() < 0.006

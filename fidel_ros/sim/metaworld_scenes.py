@@ -292,6 +292,24 @@ class MetaWorldScene:
         """Arm joints right_j0..6 then the two gripper fingers, in ``joint_names`` order."""
         return self.data.qpos[self._qpos_index].astype(np.float64)
 
+    def hand_positions(self, joints: np.ndarray) -> np.ndarray:
+        """(N, 3): where the hand is (its body's origin, the observation's first three
+        values, Trace.hand_pos) for each row of recorded ``joints`` (N, J) in
+        ``joint_names`` order: forward kinematics through the scene's model, on data of its
+        own, so the episode's state is not touched."""
+        joints = np.asarray(joints, dtype=np.float64)
+        if joints.ndim != 2 or joints.shape[1] != len(self.joint_names):
+            raise SimError(f'joints must be (N, {len(self.joint_names)}) in the order '
+                           f'{", ".join(self.joint_names)}; got {joints.shape}')
+        data = self.mujoco.MjData(self.model)
+        hand = data.body('hand')
+        out = np.empty((len(joints), 3))
+        for i, q in enumerate(joints):
+            data.qpos[self._qpos_index] = q
+            self.mujoco.mj_kinematics(self.model, data)
+            out[i] = hand.xpos
+        return out
+
     def object_position(self) -> np.ndarray:
         """Position of the task's main object, as the expert sees it."""
         return np.array(self.obs[4:7], dtype=np.float64)

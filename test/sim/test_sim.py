@@ -709,3 +709,14 @@ def test_cameras_option(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
         assert not out.exists()
     with pytest.raises(SimError, match='unknown camera'):
         MetaWorldScene('pick-place-v3', 32, 32, cameras=('fixed', 'side'))
+
+
+def test_the_hand_is_where_the_recorded_joints_put_it(scene: MetaWorldScene) -> None:
+    trace = rollout(scene, 13, render=False, max_frames=60)
+    hands = scene.hand_positions(trace.joints)
+    # what Meta-World observed of the hand, frame by frame, from the joints alone
+    np.testing.assert_allclose(hands, trace.hand_pos, atol=1e-6)
+    assert np.ptp(hands[:, 2]) > 0.05  # the arm moved: not one pose compared with itself
+    np.testing.assert_array_equal(scene.joint_positions(), trace.joints[-1])  # untouched
+    with pytest.raises(SimError, match='joints must be'):
+        scene.hand_positions(trace.joints[:, :3])
