@@ -24,6 +24,10 @@ the decision of the monitor's rule (cp_fused, alpha 0.1), with two bands:
   kind's other episodes (the guarantee's target: at most alpha on average over draws), the
   demonstrations' pace and the anomalies. Shares and caught counts are means over draws.
 
+And for a Meta-World set, ``hand``: where each test episode's hand went against the
+demonstrations' (hand_reach; the ``hand`` command below), so a nominal run that alarms can
+be told from a run whose hand went where no demonstration's did.
+
 The frame features are encoded once per set and kept in ``<set>/pace_features.safetensors``.
 
     python -m benchmarks.pace generate --study DIR [--sets ...]     # the scene sets
@@ -63,7 +67,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -349,6 +353,11 @@ def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float =
         'demonstrations': len(demos), 'steps': scorer.steps,
         'episodes': {k: sum(t.kind == k for t in tests) for k in kinds},
         'bands': {'demonstrations': decide(thresholds, scored, tests)}}
+    paths = scene_hands(directory, [*demos, *tests])
+    if paths is not None:
+        first = {name: alarm for row in report['bands']['demonstrations']['kinds'].values()
+                 for name, alarm in row['first_alarms'].items()}
+        report['hand'] = hand_reach([paths[d.name] for d in demos], tests, paths, first)
     rng = np.random.default_rng(seed)
     for kind in RUN_KINDS:
         pool = sorted((t for t in tests if t.kind == kind), key=lambda t: t.name)
@@ -454,48 +463,80 @@ def own_distances(paths: Sequence[np.ndarray]) -> list[float]:
             for i, path in enumerate(paths)]
 
 
-def hand_paths(directory: Path, kinds: Sequence[str], alpha: float = ALPHA) -> list[str]:
-    """Where the hand goes, against the alarms (a Meta-World set): the hand's position in
-    each frame by forward kinematics of the recorded joints through the scene's model
-    (MetaWorldScene.hand_positions), each episode's largest distance from every
-    demonstration's hand path at any time (path_distances), each demonstration's from the
-    others'; per kind, how many episodes go further than any demonstration does from the
-    others, and how many of those and of the rest the study's first alarm flags."""
-    from fidel_ros.sim.metaworld_scenes import MetaWorldScene
-    demos, tests, config, grid = load_set(directory)
-    task = json.loads((directory / 'scenarios.json').read_text())['task']
-    scene = MetaWorldScene(task, 32, 32)
+def hand_reach(demo_paths: Sequence[np.ndarray], tests: Sequence[Episode],
+               test_paths: Mapping[str, np.ndarray],
+               first_alarms: Mapping[str, int | None]) -> dict[str, Any]:
+    """Where the hands went against the alarms: the furthest any demonstration's hand goes
+    from the other demonstrations' paths (``envelope_m``, own_distances) and per kind of
+    ``tests`` each episode's furthest from every demonstration's path (path_distances), how
+    many go beyond the envelope, and how many of those and of the rest alarmed."""
+    own = own_distances(demo_paths)
+    envelope = max(own)
+    kinds: dict[str, dict[str, Any]] = {}
+    for test in tests:
+        far = float(path_distances(test_paths[test.name], demo_paths).max())
+        row = kinds.setdefault(test.kind, {'episodes': 0, 'furthest_m': [], 'beyond': 0,
+                                           'alarmed_beyond': 0, 'within': 0,
+                                           'alarmed_within': 0})
+        side = 'beyond' if far > envelope else 'within'
+        row['episodes'] += 1
+        row['furthest_m'].append(far)
+        row[side] += 1
+        row[f'alarmed_{side}'] += int(first_alarms[test.name] is not None)
+    return {'envelope_m': envelope, 'median_own_m': float(np.median(own)), 'kinds': kinds}
 
-    def hand(episode: Episode) -> np.ndarray:
+
+def scene_hands(directory: Path, episodes: Sequence[Episode]) -> dict[str, np.ndarray] | None:
+    """Each episode's hand path (MetaWorldScene.hand_positions of its recorded joints), by
+    name; None for a set without an arm to follow (the toy tabletop)."""
+    scenarios = json.loads((directory / 'scenarios.json').read_text())
+    if 'metaworld' not in scenarios.get('versions', {}):  # fidel sim's toy tabletop
+        return None
+    from fidel_ros.sim.metaworld_scenes import MetaWorldScene
+    scene = MetaWorldScene(scenarios['task'], 32, 32)
+    paths = {}
+    for episode in episodes:
         e = episode.encoded
         if e.joints is None or list(e.joint_names or []) != scene.joint_names:
             raise ValueError(f'{e.name}: its joint states are not the scene\'s joints '
                              f'({", ".join(scene.joint_names)})')
-        return scene.hand_positions(e.joints)
+        paths[e.name] = scene.hand_positions(e.joints)
+    return paths
 
-    demo_paths = [hand(d) for d in demos]
-    own = own_distances(demo_paths)
-    envelope = max(own)
+
+def hand_text(name: str, reach: dict[str, Any], kinds: Sequence[str]) -> list[str]:
+    """hand_reach in lines, the given kinds in that order."""
+    lines = [f"{name}: the demonstrations' hands go at most "
+             f"{100 * reach['envelope_m']:.1f} cm from the others' paths (median "
+             f"{100 * reach['median_own_m']:.1f} cm)"]
+    for kind in kinds:
+        row = reach['kinds'].get(kind)
+        if row is None:
+            continue
+        far = np.array(row['furthest_m'])
+        lines.append(
+            f"  {kind}: {row['episodes']} episodes, the hand's furthest from the "
+            f"demonstrations' paths {100 * np.median(far):.1f} cm (median; largest "
+            f"{100 * far.max():.1f}); {row['beyond']} further than any demonstration goes, "
+            f"{row['alarmed_beyond']} of them alarmed; of the other {row['within']}, "
+            f"{row['alarmed_within']} alarmed")
+    return lines
+
+
+def hand_paths(directory: Path, kinds: Sequence[str], alpha: float = ALPHA) -> list[str]:
+    """Where the hand goes, against the alarms (a Meta-World set): the hand's position in
+    each frame by forward kinematics of the recorded joints through the scene's model
+    (scene_hands), hand_reach against the study's first alarms (the demonstrations' band),
+    in lines."""
+    demos, tests, config, grid = load_set(directory)
+    paths = scene_hands(directory, [*demos, *tests])
+    if paths is None:
+        return [f'{directory.name}: the toy tabletop has no arm to follow']
     _, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
     first = {name: a for row in decide(thresholds, scored, tests)['kinds'].values()
              for name, a in row['first_alarms'].items()}
-    lines = [f'{directory.name}: the demonstrations\' hands go at most '
-             f'{100 * envelope:.1f} cm from the others\' paths (median '
-             f'{100 * float(np.median(own)):.1f} cm)']
-    for kind in kinds:
-        chosen = [t for t in tests if t.kind == kind]
-        if not chosen:
-            continue
-        far = np.array([path_distances(hand(t), demo_paths).max() for t in chosen])
-        alarmed = np.array([first[t.name] is not None for t in chosen])
-        beyond = far > envelope
-        lines.append(
-            f'  {kind}: {len(chosen)} episodes, the hand\'s furthest from the '
-            f'demonstrations\' paths {100 * np.median(far):.1f} cm (median; largest '
-            f'{100 * far.max():.1f}); {int(beyond.sum())} further than any '
-            f'demonstration goes, {int(alarmed[beyond].sum())} of them alarmed; of the other '
-            f'{int((~beyond).sum())}, {int(alarmed[~beyond].sum())} alarmed')
-    return lines
+    reach = hand_reach([paths[d.name] for d in demos], tests, paths, first)
+    return hand_text(directory.name, reach, kinds)
 
 
 def _delay_text(row: dict[str, Any], draws: bool) -> str:
@@ -542,6 +583,10 @@ def format_report(report: dict[str, Any]) -> str:
         draws = source != 'demonstrations'
         lines.append(f'| {source} | ' + ' | '.join(
             _delay_text(result['kinds'][k], draws) for k in failures) + ' |')
+    if 'hand' in report:
+        lines += ['', 'Where the hands went (forward kinematics of the recorded joints), '
+                  "against the demonstrations' band's alarms:", '']
+        lines += hand_text(report['set'], report['hand'], nominal)
     return '\n'.join(lines)
 
 
@@ -583,9 +628,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.command == 'hand':
         for name in args.sets:
-            if SCENE_SETS[name][0] == 'toy':
-                print(f'{name}: the toy tabletop has no arm to follow; skipped')
-                continue
             print('\n'.join(hand_paths(args.study / name, args.kinds)), flush=True)
         return 0
     if args.command == 'why':

@@ -2,13 +2,14 @@
 its grasp measurement."""
 
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from benchmarks.pace import (carry_offset, cross_rate, cut_to_duration, format_report,
-                             grasp_offsets, load_set, own_distances, path_distances, study_set,
-                             why)
+                             grasp_offsets, hand_reach, hand_text, load_set, own_distances,
+                             path_distances, study_set, why)
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 
@@ -28,6 +29,7 @@ def test_the_pace_study_reports_both_bands_and_both_sides(tmp_path):
     text = format_report(report)
     assert '| demonstrations |' in text and '| runs:slower |' in text
     assert (tmp_path / 'toy' / 'pace_features.safetensors').is_file()  # encoded once
+    assert 'hand' not in report  # the toy has no arm to follow
 
 
 def test_the_carried_object_is_measured_below_the_hand_only_while_carried():
@@ -105,3 +107,25 @@ def test_a_hand_path_is_judged_by_where_it_goes_not_when():
     sagging[40:50, 2] -= 0.10                     # the hand sinks 10 cm on the way, then back
     far = path_distances(sagging, demos)
     assert far.max() == pytest.approx(0.10, abs=0.002) and far[:40].max() < 0.006
+
+
+def test_the_study_tells_runs_whose_hand_went_elsewhere_from_the_others():
+    x = np.linspace(0.0, 0.3, 31)
+    demos = [np.stack([x, np.full_like(x, y), np.full_like(x, 0.2)], axis=1)
+             for y in (0.00, 0.01, 0.02)]
+    along = demos[1].copy()
+    sagging = demos[1].copy()
+    sagging[10:20, 2] -= 0.10
+    paths = {'a': along, 'b': sagging, 'c': sagging, 'd': along}
+    tests = [SimpleNamespace(name=n, kind=k) for n, k in
+             (('a', 'slower'), ('b', 'slower'), ('c', 'slower'), ('d', 'faster'))]
+    first = {'a': 3, 'b': 12, 'c': None, 'd': None}
+    reach = hand_reach(demos, tests, paths, first)
+    assert reach['envelope_m'] == pytest.approx(0.01)
+    slower = reach['kinds']['slower']
+    assert (slower['episodes'], slower['beyond'], slower['alarmed_beyond'], slower['within'],
+            slower['alarmed_within']) == (3, 2, 1, 1, 1)
+    assert reach['kinds']['faster']['alarmed_within'] == 0
+    text = hand_text('set', reach, ['nominal', 'slower', 'faster'])
+    assert len(text) == 3 and '2 further than any demonstration goes, 1 of them alarmed' \
+        in text[1]
