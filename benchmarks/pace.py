@@ -118,11 +118,18 @@ SCENE_SETS: dict[str, tuple[str, float, int, bool]] = {
     'ham10': ('hammer-v3', 10.0, 2, False),
     'dis10': ('disassemble-v3', 10.0, 2, False),
     'hole10': ('pick-out-of-hole-v3', 10.0, 2, False),
+    # added 2026-12-25 (session 9), held out: chosen before anything was scored on them,
+    # among the tasks whose scripted expert the generator can run every kind on (a probe of
+    # one episode a kind: stick-pull and pick-place-wall all; peg-unplug-side lifts nothing,
+    # so no drop, wrong target or put-back); nothing is tuned on them
+    'stick10': ('stick-pull-v3', 10.0, 2, False),
+    'wall10': ('pick-place-wall-v3', 10.0, 2, False),
+    'unplug10': ('peg-unplug-side-v3', 10.0, 2, False),
 }
 # The test episodes of a set whose task lacks a kind (disassemble succeeds wherever the nut
 # is carried once it is off the peg: no wrong_target).
 COUNTS_WITHOUT = {'bin10': ('wrong_target',), 'ham10': ('wrong_target', 'put_back'),
-                  'dis10': ('wrong_target',)}
+                  'dis10': ('wrong_target',), 'unplug10': ('drop', 'wrong_target', 'put_back')}
 
 
 def generate(study: Path, sets: Sequence[str]) -> None:
