@@ -120,9 +120,10 @@ SCENE_SETS: dict[str, tuple[str, float, int, bool]] = {
     'hole10': ('pick-out-of-hole-v3', 10.0, 2, False),
     # added 2026-12-25 (session 9), held out: chosen before anything was scored on them,
     # among the tasks whose scripted expert the generator can run every kind on (a probe of
-    # one episode a kind: stick-pull and pick-place-wall all; peg-unplug-side lifts nothing,
-    # so no drop, wrong target or put-back); nothing is tuned on them
-    'stick10': ('stick-pull-v3', 10.0, 2, False),
+    # one episode a kind: pick-place-wall all; peg-unplug-side lifts nothing, so no drop,
+    # wrong target or put-back); nothing is tuned on them. Stick-pull was dropped before
+    # anything was scored: its expert fails the task at the faster pace on some layouts
+    # (no successful faster run for test 48 in 20 tries).
     'wall10': ('pick-place-wall-v3', 10.0, 2, False),
     'unplug10': ('peg-unplug-side-v3', 10.0, 2, False),
 }
