@@ -296,3 +296,25 @@ def test_a_reference_frame_that_does_not_decode_is_refused_on_load(
     err = capsys.readouterr().err
     assert code == 2 and err.count('\n') == 1 and 'reference frame' in err, err
     assert not (tmp_path / 'out').exists()
+
+
+def test_a_killed_saves_leftover_is_removed_and_a_live_ones_is_kept(
+        small_memory_path, tmp_path):
+    from fidel_ros.core.memory import file as memory_file
+    memory = load_memory(small_memory_path)
+    target = tmp_path / 'memory.safetensors'
+    gone = subprocess.Popen([sys.executable, '-c', 'pass'])
+    gone.wait()  # a process that has exited: its id names no process now
+    host = memory_file._HOST
+    leftover = tmp_path / f'.memory.safetensors.{host}.{gone.pid}.0123456789ab.tmp'
+    live = tmp_path / f'.memory.safetensors.{host}.{os.getpid()}.ba9876543210.tmp'
+    elsewhere = tmp_path / f'.memory.safetensors.another-host.{gone.pid}.0123456789ab.tmp'
+    other = tmp_path / f'.other.safetensors.{host}.{gone.pid}.0123456789ab.tmp'
+    for path in (leftover, live, elsewhere, other):
+        path.write_bytes(b'half a memory')
+    save_memory(memory, target)
+    assert not leftover.exists()  # its writer is gone: what a SIGKILL leaves
+    assert live.exists() and elsewhere.exists() and other.exists()
+    assert load_memory(target).steps == memory.steps
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith('.memory.'))
+    assert left == sorted([live.name, elsewhere.name])  # and its own temporary is gone

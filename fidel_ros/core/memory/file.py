@@ -20,8 +20,10 @@ import errno
 import hashlib
 import json
 import os
+import re
 import secrets
 import shutil
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -120,7 +122,8 @@ def save_memory(memory: Memory, path: str | os.PathLike[str], *, replace: bool =
 
     The file is written under a hidden temporary name in the same folder, synced, and
     renamed into place; the temporary name is chosen before the file exists, so an
-    exception at any point (a signal turned into one: tools.signals) leaves nothing behind.
+    exception at any point (a signal turned into one: tools.signals) leaves nothing behind,
+    and a temporary file a killed save left (its process gone) is removed first.
     Without ``replace`` the final step is an exclusive link: a file that appeared at
     ``path`` meanwhile (another build into the same output) is never replaced, and
     MemoryExistsError says so.
@@ -161,9 +164,10 @@ def save_memory(memory: Memory, path: str | os.PathLike[str], *, replace: bool =
         raise MemoryFileError(
             f'memory metadata must be JSON-serialisable (no NaN/inf): {exc}') from exc
     checksum = tensors_checksum(tensors, text)
-    tmp = path.with_name(f'.{path.name}.{secrets.token_hex(6)}.tmp')
+    tmp = _temporary_name(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(path)
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600))
         save_file(tensors, str(tmp), metadata={'format': FORMAT_NAME,
                                                'format_version': str(version),
@@ -210,6 +214,51 @@ def _camera_tensors(camera: CameraMemory, prefix: str) -> dict[str, torch.Tensor
     for key, value in camera.reduction.items():
         tensors[f'{prefix}reduction.{key}'] = value.detach().cpu().contiguous()
     return tensors
+
+
+# This machine's name as temporary file names carry it (letters, digits, '-' and '_').
+_HOST = re.sub(r'[^A-Za-z0-9_-]', '_', socket.gethostname()) or 'host'
+
+
+def _temporary_name(path: Path) -> Path:
+    """A hidden name beside ``path`` naming its writer (this host, this process), so that a
+    later save can tell the leftover of a killed one (SIGKILL cannot be caught) from a file
+    another save is still writing."""
+    return path.with_name(f'.{path.name}.{_HOST}.{os.getpid()}.{secrets.token_hex(6)}.tmp')
+
+
+def remove_stale_temporaries(path: Path) -> list[Path]:
+    """Remove the temporary files of ``path`` whose writer was a process of this host that
+    is gone (a build killed while it wrote); those of a live process or of another host (a
+    shared folder) are left. Returns the files removed."""
+    prefix = f'.{path.name}.'
+    removed: list[Path] = []
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return removed
+    for name in names:
+        if not (name.startswith(prefix) and name.endswith('.tmp')):
+            continue
+        parts = name[len(prefix):-len('.tmp')].split('.')
+        if len(parts) != 3 or parts[0] != _HOST or not parts[1].isdigit():
+            continue  # another host's, or a name from before writers were named: left
+        if _process_alive(int(parts[1])):
+            continue
+        _remove(path.parent / name)
+        removed.append(path.parent / name)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    """Whether a process with this id runs on this host (another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _remove(path: Path) -> None:
