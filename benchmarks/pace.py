@@ -501,14 +501,14 @@ def scene_hands(directory: Path, episodes: Sequence[Episode]) -> dict[str, np.nd
     if 'metaworld' not in scenarios.get('versions', {}):  # fidel sim's toy tabletop
         return None
     from fidel_ros.sim.metaworld_scenes import MetaWorldScene
-    scene = MetaWorldScene(scenarios['task'], 32, 32)
     paths = {}
-    for episode in episodes:
-        e = episode.encoded
-        if e.joints is None or list(e.joint_names or []) != scene.joint_names:
-            raise ValueError(f'{e.name}: its joint states are not the scene\'s joints '
-                             f'({", ".join(scene.joint_names)})')
-        paths[e.name] = scene.hand_positions(e.joints)
+    with MetaWorldScene(scenarios['task'], 32, 32) as scene:
+        for episode in episodes:
+            e = episode.encoded
+            if e.joints is None or list(e.joint_names or []) != scene.joint_names:
+                raise ValueError(f'{e.name}: its joint states are not the scene\'s joints '
+                                 f'({", ".join(scene.joint_names)})')
+            paths[e.name] = scene.hand_positions(e.joints)
     return paths
 
 
