@@ -64,6 +64,8 @@ WIDE_BAND_RATIO = 2.0
 # policy at another pace measured 2.9-3.4 times (docs/benchmarks.md, "Pace"); runs of
 # another scene (mirrored frames) 15.8 times.
 REFUSED_BAND_RATIO = 5.0
+# How many of the runs beyond WIDE_BAND_RATIO times the demonstrations' band are named.
+FAR_RUNS_SHOWN = 5
 
 
 class CalibrateError(ToolError, ValueError):
@@ -98,6 +100,9 @@ class CalibrateReport:
     # The run whose statistic is the runs' band, its frame and the channel largest there
     # (None when the band is the demonstrations').
     band_run: tuple[str, int, str] | None = None
+    # The runs whose statistic is more than WIDE_BAND_RATIO times the demonstrations' band:
+    # (run, that ratio, its frame, the channel largest there), the largest first.
+    far_runs: list[tuple[str, float, int, str]] = field(default_factory=list)
 
     def band_source(self) -> str:
         """Which statistic is the band (of the first path): the k-th largest of the runs'
@@ -130,11 +135,43 @@ class CalibrateReport:
         lines.append(f'  band set by  {self.band_source()}')
         lines.append(f'  runs the demonstrations\' band alarms: {self.alarmed_before} of '
                      f'{len(self.runs)}')
+        far = ', '.join(f'{name} ({ratio:.1f} times, frame {frame}, {channel})'
+                        for name, ratio, frame, channel in self.far_runs[:FAR_RUNS_SHOWN])
+        more = len(self.far_runs) - FAR_RUNS_SHOWN
+        lines.append(f'  runs beyond {WIDE_BAND_RATIO:g} times the demonstrations\' band: '
+                     f'{len(self.far_runs)} of {len(self.runs)}' + (f': {far}' if far else '')
+                     + (f' and {more} more' if more > 0 else ''))
         lines.append(f'  guarantee  a new run of this policy, exchangeable with these, alarms '
                      f'with probability at most {self.alpha:g} (docs/guarantee.md)')
         lines.append(f'  time      {self.seconds:.1f} s')
         lines += [f'warning: {w}' for w in self.warnings]
         return '\n'.join(lines)
+
+
+def far_runs(thresholds: RobotThresholds, scored: Sequence[RunScores]
+             ) -> list[tuple[str, float, int, str]]:
+    """(run, its statistic over the demonstrations' band, the frame, the channel largest
+    there) of each run whose statistic is more than WIDE_BAND_RATIO times that band (the
+    demonstrations' ``thresholds``), the largest first: the runs to look at before the
+    memory goes on the robot."""
+    far = []
+    for run in scored:
+        statistic = thresholds.fused_statistic(run.with_joints)
+        ratio = float(np.nanmax(statistic)) / thresholds.h_fused
+        if ratio > WIDE_BAND_RATIO:
+            far.append((run.name, ratio, *_largest_channel(thresholds, run)))
+    return sorted(far, key=lambda item: -item[1])
+
+
+def _largest_channel(thresholds: RobotThresholds, run: RunScores) -> tuple[int, str]:
+    """The run's frame of largest fused statistic and the channel largest over its scale
+    there."""
+    frame = int(np.nanargmax(thresholds.fused_statistic(run.with_joints)))
+    channels = thresholds.channel_values(run.with_joints)
+    scaled = {name: float(values[frame]) / thresholds.fused_scales[name]
+              for name, values in channels.items()
+              if name in thresholds.fused_scales and math.isfinite(values[frame])}
+    return frame, display_name(max(scaled, key=lambda name: scaled[name]))
 
 
 def band_run(thresholds: RobotThresholds, scored: Sequence[RunScores]
@@ -149,12 +186,7 @@ def band_run(thresholds: RobotThresholds, scored: Sequence[RunScores]
     if not matches.size:
         return None
     run = scored[int(matches[0])]
-    frame = int(np.nanargmax(thresholds.fused_statistic(run.with_joints)))
-    channels = thresholds.channel_values(run.with_joints)
-    scaled = {name: float(values[frame]) / thresholds.fused_scales[name]
-              for name, values in channels.items()
-              if name in thresholds.fused_scales and math.isfinite(values[frame])}
-    return run.name, frame, display_name(max(scaled, key=lambda name: scaled[name]))
+    return (run.name, *_largest_channel(thresholds, run))
 
 
 def _ordinal(k: int) -> str:
@@ -382,6 +414,13 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
             'demonstration_bands': {path: before for path, (before, _) in bands.items()}}
         save_memory(memory, output, replace=force)
         warnings = [note.removeprefix('warning: ') for note in camera_notes]
+        far = far_runs(thresholds, scored)
+        if far:
+            warnings.append(
+                f'{len(far)} of the {len(scored)} runs go beyond {WIDE_BAND_RATIO:g} times the '
+                'demonstrations\' band (named above): look at them before the memory goes on '
+                'the robot; a run whose task succeeds can still do what no demonstration did '
+                '(retry, chase its object), and calibrating on it lets runs like it pass')
         for path, before, after in _widened(bands, WIDE_BAND_RATIO):
             warnings.append(
                 f'the runs\' band ({path}) is {after / before:.1f} times the '
@@ -390,7 +429,7 @@ def calibrate_memory(memory_path: str | Path, runs: Sequence[str | Path],
                 'policy\'s pace would keep more of the detection')
         return CalibrateReport(Path(output), memory, [r.name for r in scored], alpha, delta, bands,
                                alarmed, time.monotonic() - started, warnings,
-                               band_run(recalibrated, scored))
+                               band_run(recalibrated, scored), far)
 
 
 def _check_labels_cover(lengths: dict[str, int], by_name: dict, labels: str | Path) -> None:

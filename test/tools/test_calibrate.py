@@ -86,6 +86,14 @@ def test_the_band_is_the_runs_quantile_and_the_memory_stays_the_demonstrations(
             in printed), printed
     channel = printed.split(f'(run {largest}, frame ')[1].split('channel ')[1].split(')')[0]
     assert channel in ('visual', 'place', 'joint', 'regress'), printed
+    # the runs beyond twice the demonstrations' band are named, the largest first
+    far = sorted((s / demo_band.h_fused, n) for n, s in zip(names, sups)
+                 if s > calibrate.WIDE_BAND_RATIO * demo_band.h_fused)[::-1]
+    line = next(x for x in printed.splitlines() if 'times the demonstrations\' band:' in x)
+    assert line.split(': ')[1].startswith(f'{len(far)} of 4'), line
+    for ratio, name in far:
+        assert f'{name} ({ratio:.1f} times, frame ' in line, line
+    assert [line.index(name) for _, name in far] == sorted(line.index(n) for _, n in far)
     # The node and replay load it and decide with the runs' band.
     pipeline = OnlinePipeline.from_memory_file(str(out))
     assert pipeline.band_source == '4 successful runs of the policy (fidel calibrate)'
@@ -237,6 +245,14 @@ def test_the_report_says_which_statistic_is_the_band():
     # training-conditional: delta 0.1 needs 22 runs for a finite band at alpha 0.1
     assert rank_from_top(22, 0.1, 0.1) == 1
     assert 'the largest of the 22 runs' in report(22, (1.0, 2.0), delta=0.1).text()
+    # the runs far from the demonstrations: at most five named, the rest counted
+    far = report(10, (1.0, 2.5))
+    far.far_runs = [(f'run{i}', 9.0 - i, i, 'joint') for i in range(7)]
+    line = next(x for x in far.text().splitlines() if 'times the demonstrations\' band:' in x)
+    assert line.endswith("7 of 10: run0 (9.0 times, frame 0, joint), run1 (8.0 times, frame "
+                         "1, joint), run2 (7.0 times, frame 2, joint), run3 (6.0 times, frame "
+                         "3, joint), run4 (5.0 times, frame 4, joint) and 2 more"), line
+    assert "band: 0 of 20" in report(20, (1.0, 1.0)).text()
 
 
 def test_runs_that_would_blind_the_monitor_are_refused_unless_accepted(
@@ -260,7 +276,11 @@ def test_runs_that_would_blind_the_monitor_are_refused_unless_accepted(
     code = main(['calibrate', str(small_memory_path), *map(str, mirrored), '-o', str(out),
                  '--quiet', '--device', 'cpu', '--accept-wide-band'])
     assert code == 0 and out.is_file()
-    assert f'is {ratio:.1f} times the demonstrations' in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f'is {ratio:.1f} times the demonstrations' in printed
+    # every mirrored run is far from the demonstrations: named, and said to look at
+    assert "runs beyond 2 times the demonstrations' band: 4 of 4: " in printed, printed
+    assert 'warning: 4 of the 4 runs go beyond 2 times' in printed, printed
     # the option's help states the ratio the code refuses at
     help_text = subprocess.run([sys.executable, '-m', 'fidel_ros.tools.cli', 'calibrate', '-h'],
                                capture_output=True, text=True, check=True).stdout
