@@ -159,6 +159,12 @@ def test_order_joints() -> None:
         order_joints(np.array([1.0, 2.0]), ('b', 'a'), ['a', 'c'], 2)
     with pytest.raises(ValueError, match='3 positions, the memory 2'):
         order_joints(np.array([1.0, 2.0, 3.0]), (), None, 2)
+    # a joint of the memory named twice (a driver's bug): neither position is taken
+    with pytest.raises(ValueError, match="names joints \\['a'\\] more than once"):
+        order_joints(np.array([1.0, 2.0, 3.0]), ('a', 'b', 'a'), ['a', 'b'], 2)
+    # a joint the memory does not watch named twice is no matter
+    assert order_joints(np.array([1.0, 2.0, 3.0, 4.0]), ('a', 'x', 'b', 'x'), ['a', 'b'],
+                        2).tolist() == [1, 3]
 
 
 def test_why_a_frame_has_no_joint_state_is_named_and_kinded() -> None:
@@ -176,6 +182,9 @@ def test_why_a_frame_has_no_joint_state_is_named_and_kinded() -> None:
     assert far.kind == 'slop' and 'nearest 0.2 s away' in far.reason
     pairing.add(1300 * MS, np.array([1.0]), ('a',))
     assert pairing.pair(1300 * MS).kind == 'names'
+    pairing.add(1400 * MS, np.array([1.0, 2.0, 3.0]), ('a', 'b', 'a'))
+    twice = pairing.pair(1400 * MS)
+    assert twice.kind == 'names' and 'more than once' in twice.reason
     assert finite_joints(np.array([0.5, 1.0])).positions.tolist() == [0.5, 1.0]
     assert finite_joints(None).kind == 'none'
     assert finite_joints(np.array([np.inf, 0.0]), ['x', 'y']).reason.endswith('(joints x)')
