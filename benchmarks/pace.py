@@ -314,6 +314,12 @@ def decide(thresholds: RobotThresholds, scored: dict[str, CameraEpisodes],
             'kinds': kinds}
 
 
+def first_alarms(decision: dict[str, Any]) -> dict[str, int | None]:
+    """Each test episode's first alarm (frame, None: never) of a ``decide`` result."""
+    return {name: alarm for row in decision['kinds'].values()
+            for name, alarm in row['first_alarms'].items()}
+
+
 def _mean_over_draws(draws: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Shares, caught counts and median delays averaged over calibration draws."""
     kinds = {}
@@ -363,9 +369,8 @@ def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float =
         'bands': {'demonstrations': decide(thresholds, scored, tests)}}
     paths = scene_hands(directory, [*demos, *tests])
     if paths is not None:
-        first = {name: alarm for row in report['bands']['demonstrations']['kinds'].values()
-                 for name, alarm in row['first_alarms'].items()}
-        report['hand'] = hand_reach([paths[d.name] for d in demos], tests, paths, first)
+        report['hand'] = hand_reach([paths[d.name] for d in demos], tests, paths,
+                                    first_alarms(report['bands']['demonstrations']))
     rng = np.random.default_rng(seed)
     for kind in RUN_KINDS:
         pool = sorted((t for t in tests if t.kind == kind), key=lambda t: t.name)
@@ -541,9 +546,8 @@ def hand_paths(directory: Path, kinds: Sequence[str], alpha: float = ALPHA) -> l
     if paths is None:
         return [f'{directory.name}: the toy tabletop has no arm to follow']
     _, thresholds, scored = fit_and_score(demos, tests, config, grid, alpha)
-    first = {name: a for row in decide(thresholds, scored, tests)['kinds'].values()
-             for name, a in row['first_alarms'].items()}
-    reach = hand_reach([paths[d.name] for d in demos], tests, paths, first)
+    reach = hand_reach([paths[d.name] for d in demos], tests, paths,
+                       first_alarms(decide(thresholds, scored, tests)))
     return hand_text(directory.name, reach, kinds)
 
 

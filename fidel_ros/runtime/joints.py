@@ -72,7 +72,9 @@ def order_joints(positions: np.ndarray, names: Sequence[str],
             raise ValueError(f'joint state has {len(names)} names but {positions.size} '
                              'positions')
         index = {name: i for i, name in enumerate(names)}
-        twice = sorted({name for name in names if list(names).count(name) > 1} & set(expected))
+        # a name whose last index is not this one is named again later
+        twice = sorted({name for i, name in enumerate(names) if index[name] != i}
+                       & set(expected))
         if twice:  # which of the two positions is the joint's? neither is taken
             raise ValueError(f'joint state names joints {twice} more than once')
         missing = [name for name in expected if name not in index]

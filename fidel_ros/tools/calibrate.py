@@ -159,14 +159,15 @@ def far_runs(thresholds: RobotThresholds, scored: Sequence[RunScores]
         statistic = thresholds.fused_statistic(run.with_joints)
         ratio = float(np.nanmax(statistic)) / thresholds.h_fused
         if ratio > WIDE_BAND_RATIO:
-            far.append((run.name, ratio, *_largest_channel(thresholds, run)))
+            far.append((run.name, ratio, *_largest_channel(thresholds, run, statistic)))
     return sorted(far, key=lambda item: -item[1])
 
 
-def _largest_channel(thresholds: RobotThresholds, run: RunScores) -> tuple[int, str]:
-    """The run's frame of largest fused statistic and the channel largest over its scale
-    there."""
-    frame = int(np.nanargmax(thresholds.fused_statistic(run.with_joints)))
+def _largest_channel(thresholds: RobotThresholds, run: RunScores,
+                     statistic: np.ndarray) -> tuple[int, str]:
+    """The run's frame of largest fused ``statistic`` (thresholds.fused_statistic of it) and
+    the channel largest over its scale there."""
+    frame = int(np.nanargmax(statistic))
     channels = thresholds.channel_values(run.with_joints)
     scaled = {name: float(values[frame]) / thresholds.fused_scales[name]
               for name, values in channels.items()
@@ -186,7 +187,8 @@ def band_run(thresholds: RobotThresholds, scored: Sequence[RunScores]
     if not matches.size:
         return None
     run = scored[int(matches[0])]
-    return (run.name, *_largest_channel(thresholds, run))
+    return (run.name,
+            *_largest_channel(thresholds, run, thresholds.fused_statistic(run.with_joints)))
 
 
 def _ordinal(k: int) -> str:
