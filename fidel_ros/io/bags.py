@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -53,6 +53,7 @@ def _transport_alias(topic: str, topics: dict[str, tuple[str | None, int]]) -> s
 
 
 # a joint state as read from a bag: stamp_ns, positions, joint names
+# (fidel_ros.runtime.joints.JointSample)
 _JointSample = tuple[int, np.ndarray, tuple[str, ...]]
 
 
@@ -71,7 +72,11 @@ class Frame:
     ``joints`` are that state's positions as recorded; ``joint_stamp_ns`` its stamp (None:
     the frame's own, as in a dataset that stores one state per frame) and ``joint_names``
     its joint names (empty where the source names none), so that replay pairs a frame with
-    its state by the node's rule (fidel_ros.runtime.joints.pair_nearest). ``unstamped``: the
+    its state by the node's rule (fidel_ros.runtime.joints.pair_nearest). Where the joint
+    states come from several sources (messages naming different joints: an arm and a
+    gripper publishing apart), ``joint_sources`` holds the state nearest the frame of each,
+    earliest first, and ``joints`` the nearest of those; ``joint_state()`` gives them all,
+    for the node's rule to merge (fidel_ros.runtime.joints.merge_nearest). ``unstamped``: the
     frame's header stamp was zero, ``stamp_ns`` is when it was recorded (the bag's log time;
     fidel_ros.io.stamps). ``kind`` and
     ``encoding``: the kind of frame its message held (colour, mono, mono16, depth;
@@ -89,15 +94,18 @@ class Frame:
     joint_stamp_ns: int | None = None
     joint_names: tuple[str, ...] = ()
     unstamped: bool = False
+    joint_sources: tuple[_JointSample, ...] = ()
 
-    def joint_state(self) -> tuple[int, np.ndarray, tuple[str, ...]] | None:
-        """The recorded joint state nearest the frame as the node's pairing takes it
-        (stamp_ns, positions, joint names; fidel_ros.runtime.joints.pair_nearest), None
-        without one."""
+    def joint_state(self) -> tuple[_JointSample, ...]:
+        """The recorded joint states nearest the frame, one of each source, as the node's
+        pairing takes them (stamp_ns, positions, joint names each;
+        fidel_ros.runtime.joints.pair_nearest); empty without one."""
+        if self.joint_sources:
+            return self.joint_sources
         if self.joints is None:
-            return None
+            return ()
         stamp = self.stamp_ns if self.joint_stamp_ns is None else self.joint_stamp_ns
-        return stamp, self.joints, self.joint_names
+        return ((stamp, self.joints, self.joint_names),)
 
 
 def typestore() -> Any:
@@ -208,27 +216,32 @@ class Episode:
         self.skipped_frames.append(index)
         self.skip_reasons.append(f'frame {index}: {reason}')
 
+    def _joint_sources(self) -> list[tuple[str, ...]]:
+        """The joint sources of the bag: each set of joint names its joint states give (one
+        where a single driver publishes every joint), read ahead so that no frame is paired
+        before every source's state after it was read."""
+        if self.joint_topic is None:
+            return []
+        sources: dict[tuple[str, ...], None] = {}
+        for _, msgtype, _, raw in iter_raw_messages(self.path, [self.joint_topic]):
+            try:
+                msg: Any = _TYPESTORE.deserialize_cdr(raw, msgtype)
+            except Exception:  # noqa: BLE001 - a bad joint message is ignored, as below
+                continue
+            sources[tuple(str(name) for name in msg.name)] = None
+        return list(sources)
+
     def __iter__(self) -> Iterator[Frame]:
         self.skipped = 0
         self.skip_reasons = []
         self.skipped_frames = []
         topics = [self.image_topic] + ([self.joint_topic] if self.joint_topic else [])
-        # pending: (index, stamp, rgb, frame_id, kind, unstamped) waiting for a later joint
-        # state
-        pending: deque[tuple[int, int, np.ndarray, str, tuple[str | None, str], bool]] = deque()
-        before: _JointSample | None = None
+        # Frames wait for a joint state stamped at or after them from every joint source of
+        # the bag (the joint names a message gives), at most _MAX_PENDING frames.
+        sources = self._joint_sources()
+        pending: deque[_PendingFrame] = deque()
+        before: dict[tuple[str, ...], _JointSample] = {}   # each source's latest state
         index = -1
-
-        def frame(i: int, stamp: int, rgb: np.ndarray, frame_id: str,
-                  kind: tuple[str | None, str], unstamped: bool,
-                  after: _JointSample | None) -> Frame:
-            """The frame with the joint state nearest in stamp, of the one before and after."""
-            options = [j for j in (before, after) if j is not None]
-            if not options:
-                return Frame(i, stamp, rgb, None, frame_id, *kind, unstamped=unstamped)
-            state_ns, positions, names = min(options, key=lambda j: abs(j[0] - stamp))
-            return Frame(i, stamp, rgb, positions, frame_id, *kind, joint_stamp_ns=state_ns,
-                         joint_names=names, unstamped=unstamped)
 
         for topic, msgtype, timestamp, raw in iter_raw_messages(self.path, topics):
             if topic == self.joint_topic:
@@ -241,9 +254,11 @@ class Episode:
                         self.joint_names = list(names) or None
                 except Exception:  # noqa: BLE001 - a bad joint message is just ignored
                     continue
-                while pending and pending[0][1] <= joint[0]:
-                    yield frame(*pending.popleft(), joint)
-                before = joint
+                for waiting in pending:
+                    waiting.add(joint)
+                before[names] = joint
+                while pending and pending[0].complete(sources):
+                    yield pending.popleft().frame()
                 continue
             index += 1
             try:
@@ -261,11 +276,51 @@ class Episode:
             if self.joint_topic is None:
                 yield Frame(index, stamp, rgb, None, frame_id, *kind, unstamped=unstamped)
                 continue
-            pending.append((index, stamp, rgb, frame_id, kind, unstamped))
+            pending.append(_PendingFrame(Frame(index, stamp, rgb, None, frame_id, *kind,
+                                               unstamped=unstamped), dict(before)))
             while len(pending) > _MAX_PENDING:
-                yield frame(*pending.popleft(), None)
+                yield pending.popleft().frame()
         while pending:
-            yield frame(*pending.popleft(), None)
+            yield pending.popleft().frame()
+
+
+class _PendingFrame:
+    """A frame read from a bag, waiting for the joint states stamped after it: of each
+    source, the latest state stamped before it and the first stamped at or after it."""
+
+    def __init__(self, frame: Frame, before: dict[tuple[str, ...], _JointSample]) -> None:
+        self.partial = frame
+        self.before = before
+        self.after: dict[tuple[str, ...], _JointSample] = {}
+
+    def add(self, joint: _JointSample) -> None:
+        """A joint state read while the frame waits."""
+        names = joint[2]
+        if joint[0] < self.partial.stamp_ns:
+            self.before[names] = joint
+        else:
+            self.after.setdefault(names, joint)
+
+    def complete(self, sources: Iterable[tuple[str, ...]]) -> bool:
+        """Every source has a state at or after the frame."""
+        return all(names in self.after for names in sources)
+
+    def frame(self) -> Frame:
+        """The frame with the joint state nearest in stamp of each source, of the one
+        before and the one after (of two as near, the one before)."""
+        stamp = self.partial.stamp_ns
+        nearest = []
+        for names in dict.fromkeys([*self.before, *self.after]):
+            options = [j for j in (self.before.get(names), self.after.get(names))
+                       if j is not None]
+            nearest.append(min(options, key=lambda j: abs(j[0] - stamp)))
+        if not nearest:
+            return self.partial
+        nearest.sort(key=lambda j: j[0])
+        state_ns, positions, names = min(nearest, key=lambda j: abs(j[0] - stamp))
+        return replace(self.partial, joints=positions, joint_stamp_ns=state_ns,
+                       joint_names=names,
+                       joint_sources=tuple(nearest) if len(nearest) > 1 else ())
 
 
 def iter_raw_messages(path: str | Path, topics: Sequence[str] | None = None
@@ -316,7 +371,8 @@ def write_episode_bag(path: str | Path,
                       frame_id: str = 'camera', encoding: str = 'rgb8',
                       jpeg_quality: int = 90, version: Literal[8, 9] = 9,
                       joint_delay_ns: int = 0,
-                      header_stamps_ns: Sequence[int] | None = None) -> Path:
+                      header_stamps_ns: Sequence[int] | None = None,
+                      joint_sources: Sequence[tuple[Sequence[str], int]] | None = None) -> Path:
     """Write (stamp_ns, rgb, joint positions or None) tuples as a rosbag2 bag directory.
 
     Images are sensor_msgs/Image (``encoding``: rgb8, bgr8, rgba8, bgra8, mono8) or, with
@@ -324,15 +380,18 @@ def write_episode_bag(path: str | Path,
     sensor_msgs/JointState at the same stamp, or ``joint_delay_ns`` later (a joint driver
     that samples after the camera; less than the frame period). Header stamps and bag
     timestamps equal ``stamp_ns``, unless ``header_stamps_ns`` gives each image's header
-    stamp (a driver that stamps zero, or repeats a stamp). Returns the bag directory.
-    One camera of write_cameras_bag.
+    stamp (a driver that stamps zero, or repeats a stamp). ``joint_sources``: each frame's
+    joint state as one message per (joint names, delay_ns) instead (an arm and a gripper
+    publishing apart: ``[(arm joints, 0), (gripper joints, 3_000_000)]``), each with the
+    positions of its joints, by name, ``delay_ns`` after the frame. Returns the bag
+    directory. One camera of write_cameras_bag.
     """
     return write_cameras_bag(
         path, ((stamp_ns, (rgb,), joints) for stamp_ns, rgb, joints in frames),
         [(image_topic, frame_id)], storage=storage, compressed=compressed,
         joint_topic=joint_topic, joint_names=joint_names, encoding=encoding,
         jpeg_quality=jpeg_quality, version=version, joint_delay_ns=joint_delay_ns,
-        header_stamps_ns=header_stamps_ns)
+        header_stamps_ns=header_stamps_ns, joint_sources=joint_sources)
 
 
 def write_cameras_bag(path: str | Path,
@@ -343,7 +402,9 @@ def write_cameras_bag(path: str | Path,
                       joint_names: Sequence[str] | None = None, encoding: str = 'rgb8',
                       jpeg_quality: int = 90, version: Literal[8, 9] = 9,
                       joint_delay_ns: int = 0,
-                      header_stamps_ns: Sequence[int] | None = None) -> Path:
+                      header_stamps_ns: Sequence[int] | None = None,
+                      joint_sources: Sequence[tuple[Sequence[str], int]] | None = None
+                      ) -> Path:
     """Write frame sets (stamp_ns, one image per camera, joint positions or None) as a
     rosbag2 bag directory: ``cameras`` lists each camera's (image topic, frame_id), in the
     order of a frame set's images; every camera's image of a set has the set's stamp.
@@ -402,9 +463,19 @@ def write_cameras_bag(path: str | Path,
             if len(names) != position.size:
                 raise BagError(f'frame {n}: {position.size} joint positions but '
                                f'{len(names)} joint names')
-            joint_ns = stamp_ns + int(joint_delay_ns)
-            joint_time = Time(sec=joint_ns // 1_000_000_000, nanosec=joint_ns % 1_000_000_000)
-            state = JointState(header=Header(stamp=joint_time, frame_id=''), name=names,
-                               position=position, velocity=empty, effort=empty)
-            writer.write(joint_conn, joint_ns, _TYPESTORE.serialize_cdr(state, JOINT_TYPE))
+            by_name = dict(zip(names, position))
+            for source, delay_ns in joint_sources or [(names, int(joint_delay_ns))]:
+                unknown = [name for name in source if name not in by_name]
+                if unknown:
+                    raise BagError(f'joint_sources name joints {unknown} that are not among '
+                                   f'the joint names {names}')
+                joint_ns = stamp_ns + int(delay_ns)
+                joint_time = Time(sec=joint_ns // 1_000_000_000,
+                                  nanosec=joint_ns % 1_000_000_000)
+                state = JointState(header=Header(stamp=joint_time, frame_id=''),
+                                   name=list(source),
+                                   position=np.array([by_name[name] for name in source],
+                                                     np.float64),
+                                   velocity=empty, effort=empty)
+                writer.write(joint_conn, joint_ns, _TYPESTORE.serialize_cdr(state, JOINT_TYPE))
     return path

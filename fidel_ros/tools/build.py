@@ -43,7 +43,7 @@ from fidel_ros.io.episodes import dataset_tasks, EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import STATE_KEY
 from fidel_ros.io.storage import describe, source_metadata
 from fidel_ros.runtime.frame_sets import FrameSet
-from fidel_ros.runtime.joints import order_joints
+from fidel_ros.runtime.joints import JointSample, merge_nearest, order_joints
 from fidel_ros.runtime.settings import SETTING
 from fidel_ros.tools.cameras import (camera_inputs, camera_label, CameraInput, check_inputs,
                                      first_camera_frame, FrameSets)
@@ -106,7 +106,8 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
             batches[name].append(frame.rgb)
             if len(batches[name]) == encoder.batch_size:
                 flush(name)
-        _check_joint_gap(source, first, joint_slop_s, stamps[-1] if stamps else None)
+        _check_joint_gap(source, first, joint_slop_s, stamps[-1] if stamps else None,
+                         joint_names)
         state = _ordered_joints(source, first, joint_names)
         if state is not None:
             if first_state_size is None:
@@ -164,14 +165,28 @@ def encode_episode(source: EpisodeSource, encoder: Encoder, image_topic: str,
     return replace(encoded, features=encoded.cameras[DEFAULT_CAMERA], image_sizes=None)
 
 
+def _recorded_state(name: str, frame: Frame,
+                    joint_names: Sequence[str] | None) -> JointSample | None:
+    """The frame's joint state as the node's rule takes it from the recorded states (of
+    each source the nearest; merged by joint, runtime.joints.merge_nearest; None: every
+    joint the states name); None without one."""
+    try:
+        return merge_nearest(frame.stamp_ns, frame.joint_state(), joint_names)
+    except ValueError as exc:
+        raise BuildError(f'{name}: frame {frame.index}: {exc}') from None
+
+
 def _check_joint_gap(source: EpisodeSource, frame: Frame, joint_slop_s: float | None,
-                     previous_stamp_ns: int | None) -> None:
+                     previous_stamp_ns: int | None,
+                     joint_names: Sequence[str] | None = None) -> None:
     """BuildError when the frame's joint state is further from it in stamp than the node
     pairs (``joint_slop_s``; None: no limit); the message says when the frame's stamp is
     not after the previous frame's (``previous_stamp_ns``), the likelier cause."""
     if joint_slop_s is None or frame.joints is None or frame.joint_stamp_ns is None:
         return
-    gap_s = abs(int(frame.joint_stamp_ns) - int(frame.stamp_ns)) / 1e9
+    state = _recorded_state(source.name, frame, joint_names)
+    assert state is not None
+    gap_s = abs(int(state[0]) - int(frame.stamp_ns)) / 1e9
     if gap_s > joint_slop_s:
         stamped = ('; its header stamp is not after the previous frame\'s: check the camera '
                    'driver\'s stamps' if previous_stamp_ns is not None
@@ -186,11 +201,12 @@ def _check_joint_gap(source: EpisodeSource, frame: Frame, joint_slop_s: float | 
 def _ordered_joints(source: EpisodeSource, frame: Frame,
                     joint_names: Sequence[str] | None) -> np.ndarray | None:
     """The frame's joint state in the memory's joint order (None: as recorded)."""
-    if frame.joints is None or joint_names is None:
-        return frame.joints
+    state = _recorded_state(source.name, frame, joint_names)
+    if state is None or joint_names is None:
+        return None if state is None else state[1]
     try:
-        return order_joints(np.asarray(frame.joints, np.float64).reshape(-1),
-                            frame.joint_names, joint_names, len(joint_names))
+        return order_joints(np.asarray(state[1], np.float64).reshape(-1),
+                            state[2], joint_names, len(joint_names))
     except ValueError as exc:
         raise BuildError(f'{source.name}: frame {frame.index}: {exc}; every joint state of a '
                          'demonstration must name the joints of the others '
@@ -310,8 +326,12 @@ def joint_order(firsts: Mapping[str, FrameSet]) -> list[str] | None:
                          f'where {_some(with_joints)} {"has" if len(with_joints) == 1 else "have"}'
                          ': the memory would lose its joint channel; record joint states in '
                          'every demonstration, or leave those out')
-    named = {name: tuple(frames[name].joint_names) for name in with_joints
-             if frames[name].joint_names}
+    # every joint the first states name, merged by joint where they come from several
+    # sources (an arm and a gripper publishing apart), as the node pairs them
+    recorded = {name: _recorded_state(name, frames[name], None)
+                for name in with_joints}
+    named = {name: tuple(state[2]) for name, state in recorded.items()
+             if state is not None and state[2]}
     if not named:  # states without names (LeRobot's): only their sizes can be compared
         sizes: dict[int, list[str]] = {}
         for name in with_joints:

@@ -157,6 +157,40 @@ def test_joints_matched_by_nearest_stamp(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize('storage', STORAGES)
+def test_an_arm_and_a_gripper_publishing_apart_are_read_as_two_sources(
+        tmp_path: Path, storage: str) -> None:
+    """Each frame's arm state and gripper state in messages of their own, the gripper's 30 ms
+    after the frame (logged after the next arm message would come): every frame holds the
+    nearest state of each, the first frame too (the bag's sources are read ahead), and the
+    node's rule merges them into the state written."""
+    from fidel_ros.runtime.joints import pair_nearest
+    frames = [(stamp, rgb, np.array([j[0], j[1], 0.5 + i]))
+              for i, (stamp, rgb, j) in enumerate(_frames(5))]   # 50 ms apart
+    names = ['shoulder', 'elbow', 'finger']
+    bag = write_episode_bag(tmp_path / 'apart', frames, storage=storage, joint_names=names,
+                            joint_sources=[(names[:2], 0), (names[2:], 30_000_000)])
+    out = list(open_episode(bag))
+    assert [f.index for f in out] == list(range(5))
+    for i, (frame, (stamp, _, joints)) in enumerate(zip(out, frames)):
+        sources = frame.joint_state()
+        assert sorted(s[2] for s in sources) == [('finger',), ('shoulder', 'elbow')]
+        # the gripper's nearest: its own 30 ms after, or (from the second frame on) the
+        # previous frame's 20 ms before
+        gripper = next(s for s in sources if s[2] == ('finger',))
+        assert gripper[0] == (stamp + 30_000_000 if i == 0 else stamp - 20_000_000)
+        paired = pair_nearest(frame.stamp_ns, sources, 0.05, names, 3)
+        expected = [joints[0], joints[1], 0.5 + max(i - 1, 0)]
+        assert paired.positions is not None and paired.positions.tolist() == expected
+    # one message per frame naming every joint: no sources, the state as before
+    whole = list(open_episode(write_episode_bag(tmp_path / 'whole', frames, storage=storage,
+                                                joint_names=names)))
+    assert all(f.joint_sources == () and len(f.joint_state()) == 1 for f in whole)
+    with pytest.raises(BagError, match="joint_sources name joints \\['wrist'\\]"):
+        write_episode_bag(tmp_path / 'bad', frames, joint_names=names,
+                          joint_sources=[(['wrist'], 0)])
+
+
+@pytest.mark.parametrize('storage', STORAGES)
 def test_truncated_bag_names_the_file(tmp_path: Path, storage: str) -> None:
     path = write_episode_bag(tmp_path / 'cut', _frames(20), storage=storage)
     file = next(p for p in path.iterdir() if p.suffix in ('.mcap', '.db3'))

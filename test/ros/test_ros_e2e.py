@@ -64,6 +64,8 @@ class Robot(RosPeer):
         from sensor_msgs.msg import Image, JointState
         self.image_pub = self.node.create_publisher(Image, '/camera/image_raw', 10)
         self.joint_pub = self.node.create_publisher(JointState, '/joint_states', 10)
+        # a gripper's driver of its own on the same topic (send's ``gripper_apart_ns``)
+        self.gripper_pub = self.node.create_publisher(JointState, '/joint_states', 10)
 
     def _keep(self, store: list) -> Any:
         def keep(msg: Any) -> None:
@@ -99,16 +101,25 @@ class Robot(RosPeer):
             diag = dict(self.diag)
         return all(int(diag.get(f'{name}_publishers', '0')) > 0 for name in ('input', 'joint'))
 
-    def send(self, stamp_ns: int, rgb: np.ndarray, joints: np.ndarray | None) -> None:
+    def send(self, stamp_ns: int, rgb: np.ndarray, joints: np.ndarray | None,
+             gripper_apart_ns: int | None = None) -> None:
         """One camera frame, its joint state (same stamp) just before it, as the bag has
-        them."""
+        them; with ``gripper_apart_ns`` the last joint (the gripper's) is published apart,
+        by a publisher of its own, stamped that much after the frame."""
         from sensor_msgs.msg import Image, JointState
         from fidel_ros.sim.toy import JOINT_NAMES
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         if joints is not None:
-            state = JointState(name=list(JOINT_NAMES), position=[float(v) for v in joints])
+            values = [float(v) for v in joints]
+            arm = len(values) - (gripper_apart_ns is not None)
+            state = JointState(name=list(JOINT_NAMES)[:arm], position=values[:arm])
             state.header.stamp.sec, state.header.stamp.nanosec = sec, nanosec
             self.joint_pub.publish(state)
+            if gripper_apart_ns is not None:
+                gripper = JointState(name=list(JOINT_NAMES)[arm:], position=values[arm:])
+                gripper.header.stamp.sec, gripper.header.stamp.nanosec = divmod(
+                    stamp_ns + gripper_apart_ns, 1_000_000_000)
+                self.gripper_pub.publish(gripper)
         msg = Image(encoding='rgb8', height=rgb.shape[0], width=rgb.shape[1],
                     step=rgb.shape[1] * 3, data=rgb.tobytes())
         msg.header.frame_id = 'cam'
@@ -337,13 +348,15 @@ def test_burst_keeps_up_with_the_newest_frame(memory_path: Path, demos_dir: Path
         assert monitor.stop() == 0, monitor.output()
 
 
-@pytest.mark.parametrize('stamps', ['regular', 'repeated and backward'])
+@pytest.mark.parametrize('stamps', ['regular', 'repeated and backward', 'gripper apart'])
 def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any,
                                                  stamps: str, tmp_path: Path) -> None:
     """One decision path: a bag through the node over DDS and through `fidel replay` gives
     the same score, threshold, aligned step and anomaly per frame, and the same failure;
     also when header stamps repeat or go backwards (one stamp rule: each is scored as
-    stamped, and counted the same on /diagnostics and in the manifest)."""
+    stamped, and counted the same on /diagnostics and in the manifest), and when the
+    gripper's joint comes from a publisher of its own, 4 ms after the arm's (one joint
+    state, merged joint by joint, live as in the bag)."""
     from fidel_ros.io.bags import write_episode_bag
     from fidel_ros.io.episodes import open_episode
     from fidel_ros.io.results import read_results
@@ -351,7 +364,14 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     from fidel_ros.tools.replay import replay
     from fidel_ros.tools.replay_settings import ReplaySettings
     bag, frames, onset = episode
-    if stamps != 'regular':
+    apart_ns = 4_000_000 if stamps == 'gripper apart' else None
+    if apart_ns is not None:
+        names = list(JOINT_NAMES)
+        bag = write_episode_bag(tmp_path / 'gripper_apart',
+                                [(f.stamp_ns, f.rgb, f.joints) for f in open_episode(bag)],
+                                storage='mcap', joint_names=names, frame_id='cam',
+                                joint_sources=[(names[:-1], 0), (names[-1:], apart_ns)])
+    elif stamps != 'regular':
         recorded = list(open_episode(bag))
         header = [f.stamp_ns for f in recorded]
         header[5] = header[4]                 # the previous frame's stamp again
@@ -368,7 +388,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     counts = ('stamps_zero', 'stamps_repeated', 'stamps_backwards')
     manifest = json.loads((out / 'manifest.json').read_text())['episodes'][bag.name]
     domain = next_domain_id()
-    recorded = list(open_episode(bag))
+    recorded = list(open_episode(bag if apart_ns is None else episode[0]))
     with Robot(domain, memory_path) as robot, \
             _monitor(domain, tmp_path, memory_path, 'vlm.backend:=none', 'device:=cpu',
                      'heatmap.enabled:=false', 'joint_slop_s:=0.09') as monitor:
@@ -379,7 +399,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
         # one is scored: the node, which keeps only the newest frame, drops none however
         # slowly it scores, so every frame is compared.
         for i, frame in enumerate(recorded):
-            robot.send(frame.stamp_ns, frame.rgb, frame.joints)
+            robot.send(frame.stamp_ns, frame.rgb, frame.joints, apart_ns)
             assert wait_for(lambda: len(robot.scores) == i + 1, 30), \
                 (i, robot.diag, monitor.output())
         assert wait_for(lambda: int(robot.diag.get('scored', 0)) == len(frames) and
@@ -396,7 +416,8 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
 
     # the same stamps counted live and offline
     assert [int(diag[k]) for k in counts] == [manifest[k] for k in counts], (diag, manifest)
-    assert [manifest[k] for k in counts] == ([0, 0, 0] if stamps == 'regular' else [0, 1, 1])
+    assert [manifest[k] for k in counts] == ([0, 1, 1] if stamps == 'repeated and backward'
+                                             else [0, 0, 0])
     stamps_live = [_stamp(m) for m in live]
     assert stamps_live == [int(s) for s in offline['stamp_ns']] == \
         [f.stamp_ns for f in recorded]

@@ -147,8 +147,9 @@ def test_nan_positions_and_missing_names_are_not_a_joint_state() -> None:
     pairing.add(1000 * MS, np.array([np.nan, 1.0]), NAMES)
     nan = pairing.pair(1000 * MS)
     assert nan.positions is None and 'NaN' in nan.reason
-    pairing.add(2000 * MS, np.array([1.0, 2.0]), ('a', 'c'))
-    missing = pairing.pair(2000 * MS)
+    lacking = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)
+    lacking.add(2000 * MS, np.array([1.0, 2.0]), ('a', 'c'))
+    missing = lacking.pair(2000 * MS)
     assert missing.positions is None and "lacks joints ['b']" in missing.reason
 
 
@@ -180,8 +181,13 @@ def test_why_a_frame_has_no_joint_state_is_named_and_kinded() -> None:
     assert nan.kind == 'nan' and 'NaN' in nan.reason and 'joints b' in nan.reason
     far = pairing.pair(1200 * MS)
     assert far.kind == 'slop' and 'nearest 0.2 s away' in far.reason
+    lacking = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)
+    lacking.add(1300 * MS, np.array([1.0]), ('a',))
+    assert lacking.pair(1300 * MS).kind == 'names'
+    # b's state a source of its own, stamped 0.3 s before: b is named as the one too far
     pairing.add(1300 * MS, np.array([1.0]), ('a',))
-    assert pairing.pair(1300 * MS).kind == 'names'
+    stale = pairing.pair(1300 * MS)
+    assert stale.kind == 'slop' and 'for joints b (nearest 0.3 s away)' in stale.reason
     pairing.add(1400 * MS, np.array([1.0, 2.0, 3.0]), ('a', 'b', 'a'))
     twice = pairing.pair(1400 * MS)
     assert twice.kind == 'names' and 'more than once' in twice.reason
@@ -201,3 +207,77 @@ def test_states_without_positions_are_counted_and_named_as_the_reason() -> None:
     assert 'no joint state with positions received (3 without' in missing.reason
     pairing.add(1020 * MS, np.array([1.0, 2.0]), NAMES)
     assert pairing.pair(1020 * MS).positions.tolist() == [2.0, 1.0]
+
+
+ARM, GRIPPER = ('j1', 'j2'), ('finger',)
+MEMORY = ['j1', 'j2', 'finger']
+
+
+def test_an_arm_and_a_gripper_publishing_apart_are_one_joint_state() -> None:
+    """Two publishers on one topic, each naming its own joints (an arm's driver and a
+    gripper's): each joint of the memory takes the nearest state naming it; the merged
+    state is within the slop only when every joint's is, and says which is not."""
+    from fidel_ros.runtime.joints import merge_nearest, pair_nearest
+    pairing = JointPairing(0.05, MEMORY, 3, publishers=lambda: 0)
+    for k in range(5):   # arm at 100 Hz, gripper at 50 Hz, 3 ms behind
+        pairing.add((1000 + 10 * k) * MS, np.array([k, 10.0 + k]), ARM)
+        if k % 2 == 0:
+            pairing.add((1003 + 10 * k) * MS, np.array([100.0 + k]), GRIPPER)
+    paired = pairing.pair(1020 * MS)
+    assert paired.positions.tolist() == [2.0, 12.0, 102.0]
+    assert pairing.pair(1031 * MS).positions.tolist() == [3.0, 13.0, 102.0]
+    # a frame at 1091: the gripper's 1043 is 48 ms away, within the slop, the arm's 1040
+    # 51 ms: the arm's joints are named as too far
+    far = pairing.pair(1091 * MS, running=lambda: False)
+    assert far.kind == 'slop' and 'for joints j1, j2 (nearest 0.051 s away)' in far.reason
+    # the rule itself, as replay applies it to a bag's nearest state of each source
+    arm = (1000 * MS, np.array([1.0, 2.0]), ARM)
+    gripper = (1040 * MS, np.array([3.0]), GRIPPER)
+    merged = merge_nearest(1010 * MS, [arm, gripper], None)
+    assert merged[0] == 1040 * MS and merged[2] == ARM + GRIPPER
+    assert merged[1].tolist() == [1.0, 2.0, 3.0]
+    assert pair_nearest(1010 * MS, [arm, gripper], 0.05, MEMORY, 3).positions.tolist() == \
+        [1.0, 2.0, 3.0]
+    slop = pair_nearest(1010 * MS, [arm, gripper], 0.02, MEMORY, 3)
+    assert slop.kind == 'slop' and 'for joints finger (nearest 0.03 s away)' in slop.reason
+    # a state that names every joint: the nearest of the sources naming each joint
+    full = (1012 * MS, np.array([7.0, 8.0, 9.0]), ('finger', 'j1', 'j2'))
+    assert merge_nearest(1010 * MS, [arm, full, gripper], MEMORY)[1].tolist() == [8, 9, 7]
+    # one source: its state as received, whatever it names
+    assert merge_nearest(1010 * MS, [arm], MEMORY) is arm
+    assert merge_nearest(1010 * MS, [], MEMORY) is None
+    twice = (1012 * MS, np.array([7.0, 8.0]), ('finger', 'finger'))
+    assert pair_nearest(1010 * MS, [arm, twice], 0.05, MEMORY, 3).kind == 'names'
+
+
+def test_a_frame_waits_for_every_source_of_the_memorys_joints() -> None:
+    """The arm's state for a frame has come, the gripper's not yet: the frame waits for it
+    (up to the slop), and a source of joints the memory does not watch is not waited for."""
+    clock = WaitClock()
+    pairing = JointPairing(10.0, MEMORY, 3, clock=clock)
+    pairing.add(1000 * MS, np.array([0.0, 0.0]), ARM)
+    pairing.add(1000 * MS, np.array([0.0]), GRIPPER)
+    pairing.add(1000 * MS, np.array([5.0]), ('head_pan',))   # not the memory's
+    pairing.add(2000 * MS, np.array([1.0, 1.0]), ARM)
+    adder = threading.Thread(target=lambda: (clock.waiting.wait(10), pairing.add(
+        2001 * MS, np.array([2.0]), GRIPPER)), daemon=True)
+    adder.start()
+    started = time.monotonic()
+    paired = pairing.pair(2000 * MS)
+    assert paired.positions is not None and paired.positions.tolist() == [1.0, 1.0, 2.0]
+    assert time.monotonic() - started < 5.0   # woken by the gripper's state
+    adder.join(5)
+
+
+def test_a_source_silent_for_the_horizon_is_forgotten() -> None:
+    """A gripper driver that stops: after HORIZON_S its old states are gone, frames are
+    named as lacking its joints, and nothing waits for it."""
+    clock = WaitClock()
+    pairing = JointPairing(10.0, MEMORY, 3, publishers=lambda: 1, clock=clock)
+    pairing.add(1000 * MS, np.array([0.0]), GRIPPER)
+    later = 1000 * MS + int((HORIZON_S + 0.5) * 1e9)
+    pairing.add(later, np.array([1.0, 1.0]), ARM)
+    started = time.monotonic()
+    lacking = pairing.pair(later)
+    assert time.monotonic() - started < 5.0 and clock.calls == 0   # no wait
+    assert lacking.kind == 'names' and "lacks joints ['finger']" in lacking.reason

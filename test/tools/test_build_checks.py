@@ -152,6 +152,32 @@ def test_joint_states_in_another_order_give_the_same_memory(toy_scenarios, tmp_p
     assert got.calibration_meta == expected.calibration_meta
 
 
+def test_an_arm_and_a_gripper_publishing_apart_give_the_same_memory(toy_scenarios, tmp_path):
+    """Half the demonstrations recorded with the gripper's joint in messages of its own, 4 ms
+    after the arm's (two drivers on one topic): the memory is the one of the states in one
+    message, joint by joint."""
+    demos = _demos(toy_scenarios, 6)
+    names = list(JOINT_NAMES)
+    whole = [_rewrite(d, tmp_path / 'whole' / d.name) for d in demos]
+    apart = []
+    for i, d in enumerate(demos):
+        frames = list(open_episode(d))
+        sources = [(names[:-1], 0), (names[-1:], 4_000_000)] if i % 2 else None
+        apart.append(write_episode_bag(tmp_path / 'apart' / d.name,
+                                       [(f.stamp_ns, f.rgb, f.joints) for f in frames],
+                                       joint_names=names, joint_sources=sources))
+    assert len(list(open_episode(apart[1]))[0].joint_state()) == 2
+    memories = [build_memory(bags, tmp_path / f'{kind}.safetensors', alpha=0.2, device='cpu',
+                             progress=False).memory
+                for kind, bags in (('whole', whole), ('apart', apart))]
+    expected, got = memories
+    assert got.metadata['joint_names'] == expected.metadata['joint_names'] == names
+    for name in ('mean', 'std', 'joint_mean', 'joint_std'):
+        assert torch.equal(getattr(got, name), getattr(expected, name)), name
+    for key, value in expected.calibration.items():
+        np.testing.assert_array_equal(got.calibration[key], value, err_msg=key)
+
+
 @pytest.mark.parametrize('odd, expected', [
     (dict(keep=list(JOINT_NAMES[:-1])),
      f"demo_002 lacks {JOINT_NAMES[-1]!r} that demo_000, demo_001, demo_003, demo_004 have"),

@@ -63,3 +63,31 @@ def test_a_joint_state_beyond_the_slop_is_no_joint_state(
     assert entry['without_joints'] == entry['frames'] == len(frames)
     assert np.isnan(rows['joint_score']).all()
     assert 'within joint_slop_s' in err and f'of {len(frames)} frames' in err, err
+
+
+def test_an_arm_and_a_gripper_publishing_apart_are_paired_joint_by_joint(
+        toy_scenarios, small_memory_path, tmp_path):
+    """The gripper's joint in messages of its own, 4 ms after the arm's: the same scores as
+    one message naming every joint; the gripper's states half a period late, beyond the
+    slop: each frame counted without joints, the reason naming the gripper's joint."""
+    source = sorted((toy_scenarios / 'tests').iterdir())[0]
+    frames = _frames(source)
+    names = list(JOINT_NAMES)
+    whole = tmp_path / 'runs' / 'whole'
+    write_episode_bag(whole, frames, joint_names=names)
+    apart = tmp_path / 'runs' / 'apart'
+    write_episode_bag(apart, frames, joint_names=names,
+                      joint_sources=[(names[:-1], 0), (names[-1:], 4_000_000)])
+    _, entry, expected = _replay(whole, small_memory_path, tmp_path / 'whole')
+    _, apart_entry, got = _replay(apart, small_memory_path, tmp_path / 'apart')
+    assert entry['without_joints'] == apart_entry['without_joints'] == 0
+    np.testing.assert_array_equal(got['joint_score'], expected['joint_score'])
+    np.testing.assert_array_equal(got['score'], expected['score'])
+    period_ns = int(np.median(np.diff([s for s, _, _ in frames])))
+    late = tmp_path / 'runs' / 'late_gripper'
+    write_episode_bag(late, frames, joint_names=names,
+                      joint_sources=[(names[:-1], 0), (names[-1:], period_ns // 2)])
+    code, late_entry, rows = _replay(late, small_memory_path, tmp_path / 'late',
+                                     '--joint-slop-s', f'{0.4 * period_ns / 1e9:.4f}')
+    assert code == 0 and late_entry['without_joints'] == len(frames)
+    assert f'for joints {names[-1]}' in ' '.join(late_entry['warnings'])
