@@ -16,6 +16,7 @@ from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.errors import DataError
 from fidel_ros.core.images import check_rgb, ImageDecodeError, rgb_to_jpeg
 from fidel_ros.io.images import image_msg_to_rgb, message_kind, rgb_to_image_fields
+from fidel_ros.io.joint_states import JointSample, states_cover
 from fidel_ros.io.stamps import message_time
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
@@ -50,11 +51,6 @@ def _transport_alias(topic: str, topics: dict[str, tuple[str | None, int]]) -> s
     raw, compressed = same_camera_topics(topic)
     other, kind = (compressed, COMPRESSED_TYPE) if topic == raw else (raw, IMAGE_TYPE)
     return other if topics.get(other, ('', 0))[0] == kind else None
-
-
-# a joint state as read from a bag: stamp_ns, positions, joint names
-# (fidel_ros.runtime.joints.JointSample)
-_JointSample = tuple[int, np.ndarray, tuple[str, ...]]
 
 
 class BagError(DataError, ValueError):
@@ -94,9 +90,9 @@ class Frame:
     joint_stamp_ns: int | None = None
     joint_names: tuple[str, ...] = ()
     unstamped: bool = False
-    joint_sources: tuple[_JointSample, ...] = ()
+    joint_sources: tuple[JointSample, ...] = ()
 
-    def joint_state(self) -> tuple[_JointSample, ...]:
+    def joint_state(self) -> tuple[JointSample, ...]:
         """The recorded joint states nearest the frame, one of each source, as the node's
         pairing takes them (stamp_ns, positions, joint names each;
         fidel_ros.runtime.joints.pair_nearest); empty without one."""
@@ -236,11 +232,11 @@ class Episode:
         self.skip_reasons = []
         self.skipped_frames = []
         topics = [self.image_topic] + ([self.joint_topic] if self.joint_topic else [])
-        # Frames wait for a joint state stamped at or after them from every joint source of
-        # the bag (the joint names a message gives), at most _MAX_PENDING frames.
+        # Frames wait for a joint state stamped at or after them of every joint source of the
+        # bag (the joint names a message gives; states_cover), at most _MAX_PENDING frames.
         sources = self._joint_sources()
         pending: deque[_PendingFrame] = deque()
-        before: dict[tuple[str, ...], _JointSample] = {}   # each source's latest state
+        before: dict[tuple[str, ...], JointSample] = {}   # each source's latest state
         index = -1
 
         for topic, msgtype, timestamp, raw in iter_raw_messages(self.path, topics):
@@ -288,12 +284,12 @@ class _PendingFrame:
     """A frame read from a bag, waiting for the joint states stamped after it: of each
     source, the latest state stamped before it and the first stamped at or after it."""
 
-    def __init__(self, frame: Frame, before: dict[tuple[str, ...], _JointSample]) -> None:
+    def __init__(self, frame: Frame, before: dict[tuple[str, ...], JointSample]) -> None:
         self.partial = frame
         self.before = before
-        self.after: dict[tuple[str, ...], _JointSample] = {}
+        self.after: dict[tuple[str, ...], JointSample] = {}
 
-    def add(self, joint: _JointSample) -> None:
+    def add(self, joint: JointSample) -> None:
         """A joint state read while the frame waits."""
         names = joint[2]
         if joint[0] < self.partial.stamp_ns:
@@ -302,8 +298,8 @@ class _PendingFrame:
             self.after.setdefault(names, joint)
 
     def complete(self, sources: Iterable[tuple[str, ...]]) -> bool:
-        """Every source has a state at or after the frame."""
-        return all(names in self.after for names in sources)
+        """Every state the frame waits for has been read (fidel_ros.io.joint_states)."""
+        return states_cover(sources, self.after.keys())
 
     def frame(self) -> Frame:
         """The frame with the joint state nearest in stamp of each source, of the one

@@ -27,15 +27,14 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from fidel_ros.io.joint_states import JointSample, states_cover
+
 # States older than this behind the newest are forgotten; a state stamped further back than
 # this starts a new time base (a recording played again, a clock reset): the rest are dropped.
 HORIZON_S = 2.0
 # Waits in a row that saw no state at all before the pairing stops waiting for one (a
 # publisher that exists but does not publish); any state re-arms it, as does a new episode.
 MAX_FUTILE_WAITS = 3
-
-# One joint state as received: stamp_ns, positions, the joint names the message gives.
-JointSample = tuple[int, np.ndarray, tuple[str, ...]]
 
 
 @dataclass(frozen=True)
@@ -273,11 +272,12 @@ class JointPairing:
         return self._futile_waits < MAX_FUTILE_WAITS and self._publishers() > 0
 
     def _has_state_from(self, stamp_ns: int) -> bool:
-        """Every source naming a joint of the memory has a state stamped at or after
-        ``stamp_ns`` (a source of other joints only is not waited for)."""
-        wanted = [source for names, source in self._sources.items()
-                  if self.names is None or not names or set(names) & set(self.names)]
-        return bool(wanted) and all(source.stamps[-1] >= stamp_ns for source in wanted)
+        """Every joint of the memory a source names has a state stamped at or after
+        ``stamp_ns`` (fidel_ros.io.joint_states.states_cover: a source of other joints
+        only, or of joints another source has sent already, is not waited for)."""
+        after = {names for names, source in self._sources.items()
+                 if source.stamps[-1] >= stamp_ns}
+        return bool(self._sources) and states_cover(self._sources, after, self.names)
 
 
 class _Source:

@@ -43,7 +43,8 @@ from fidel_ros.io.episodes import dataset_tasks, EpisodeSource, find_episodes
 from fidel_ros.io.lerobot import STATE_KEY
 from fidel_ros.io.storage import describe, source_metadata
 from fidel_ros.runtime.frame_sets import FrameSet
-from fidel_ros.runtime.joints import JointSample, merge_nearest, order_joints
+from fidel_ros.io.joint_states import JointSample
+from fidel_ros.runtime.joints import merge_nearest, order_joints
 from fidel_ros.runtime.settings import SETTING
 from fidel_ros.tools.cameras import (camera_inputs, camera_label, CameraInput, check_inputs,
                                      first_camera_frame, FrameSets)

@@ -269,6 +269,18 @@ def test_a_frame_waits_for_every_source_of_the_memorys_joints() -> None:
     adder.join(5)
 
 
+def test_a_slower_driver_of_joints_another_has_sent_is_not_waited_for() -> None:
+    """A second publisher of the same joints at 1 Hz (a GUI left running): the frame whose
+    joints the 100 Hz driver has sent does not wait a slop for it."""
+    clock = WaitClock()
+    pairing = JointPairing(10.0, MEMORY, 3, clock=clock)
+    pairing.add(900 * MS, np.array([9.0, 9.0, 9.0]), ('finger', 'j1', 'j2'))
+    pairing.add(1000 * MS, np.array([1.0, 2.0]), ARM)
+    pairing.add(1000 * MS, np.array([3.0]), GRIPPER)
+    paired = pairing.pair(1000 * MS)
+    assert clock.calls == 0 and paired.positions.tolist() == [1.0, 2.0, 3.0]
+
+
 def test_a_source_silent_for_the_horizon_is_forgotten() -> None:
     """A gripper driver that stops: after HORIZON_S its old states are gone, frames are
     named as lacking its joints, and nothing waits for it."""
