@@ -48,6 +48,9 @@
     image_transport: raw
     # history depth of each camera subscription (only the newest frame (set) is scored)
     qos_depth: 1
+    # joint state topics, comma-separated, where drivers publish on several (an arm's and a
+    # gripper's; merged joint by joint); '': one topic, joint_states (remap it)
+    joint_topics: ''
     # pair each frame with the joint state nearest in stamp within this many seconds
     joint_slop_s: 0.05
     # several cameras: score a frame set when every camera has a frame within this many

@@ -53,6 +53,12 @@ def _transport_alias(topic: str, topics: dict[str, tuple[str | None, int]]) -> s
     return other if topics.get(other, ('', 0))[0] == kind else None
 
 
+def split_topics(topics: str | None) -> list[str]:
+    """The topics of a comma-separated list (topic names hold no commas), in order, once
+    each; none for None or ''."""
+    return list(dict.fromkeys(t.strip() for t in (topics or '').split(',') if t.strip()))
+
+
 class BagError(DataError, ValueError):
     """A bag cannot be read or written as asked."""
 
@@ -102,6 +108,11 @@ class Frame:
             return ()
         stamp = self.stamp_ns if self.joint_stamp_ns is None else self.joint_stamp_ns
         return ((stamp, self.joints, self.joint_names),)
+
+
+# One joint source a bag is written with: its joint names, its messages' delay after the
+# frame (ns), and optionally its topic (write_episode_bag's joint_sources).
+JointSourceSpec = tuple[Sequence[str], int] | tuple[Sequence[str], int, str]
 
 
 def typestore() -> Any:
@@ -184,13 +195,16 @@ class Episode:
             raise BagError(
                 f'topic {image_topic!r} in bag {self.path} is {self.image_type}, not an image '
                 f'topic; image topics are: {", ".join(images) or "none"}')
-        self.joint_topic = joint_topic if joint_topic in topics else None
+        # joint_topic: one topic, or several comma-separated (drivers publishing apart)
+        asked = split_topics(joint_topic)
+        self.read_joint_topics = [t for t in asked if t in topics]
+        self.joint_topic = ','.join(self.read_joint_topics) or None
         # the bag's joint state topics, for a message when joint_topic is not among them
         self.joint_topics = sorted(t for t, (kind, _) in topics.items() if kind == JOINT_TYPE)
-        if self.joint_topic is not None and topics[self.joint_topic][0] != JOINT_TYPE:
-            raise BagError(
-                f'topic {joint_topic!r} in bag {self.path} is {topics[self.joint_topic][0]}, '
-                f'not {JOINT_TYPE}')
+        for topic in self.read_joint_topics:
+            if topics[topic][0] != JOINT_TYPE:
+                raise BagError(f'topic {topic!r} in bag {self.path} is {topics[topic][0]}, '
+                               f'not {JOINT_TYPE}')
         self.skipped = 0
         self.skip_reasons: list[str] = []
         self.skipped_frames: list[int] = []
@@ -199,7 +213,7 @@ class Episode:
 
     @property
     def has_joints(self) -> bool:
-        return self.joint_topic is not None
+        return bool(self.read_joint_topics)
 
     def __len__(self) -> int:
         return int(self._count)
@@ -216,10 +230,8 @@ class Episode:
         """The joint sources of the bag: each set of joint names its joint states give (one
         where a single driver publishes every joint), read ahead so that no frame is paired
         before every source's state after it was read."""
-        if self.joint_topic is None:
-            return []
         sources: dict[tuple[str, ...], None] = {}
-        for _, msgtype, _, raw in iter_raw_messages(self.path, [self.joint_topic]):
+        for _, msgtype, _, raw in iter_raw_messages(self.path, self.read_joint_topics):
             try:
                 msg: Any = _TYPESTORE.deserialize_cdr(raw, msgtype)
             except Exception:  # noqa: BLE001 - a bad joint message is ignored, as below
@@ -231,7 +243,7 @@ class Episode:
         self.skipped = 0
         self.skip_reasons = []
         self.skipped_frames = []
-        topics = [self.image_topic] + ([self.joint_topic] if self.joint_topic else [])
+        topics = [self.image_topic] + self.read_joint_topics
         # Frames wait for a joint state stamped at or after them of every joint source of the
         # bag (the joint names a message gives; states_cover), at most _MAX_PENDING frames.
         sources = self._joint_sources()
@@ -240,7 +252,7 @@ class Episode:
         index = -1
 
         for topic, msgtype, timestamp, raw in iter_raw_messages(self.path, topics):
-            if topic == self.joint_topic:
+            if topic in self.read_joint_topics:
                 try:
                     msg: Any = _TYPESTORE.deserialize_cdr(raw, msgtype)
                     names = tuple(str(name) for name in msg.name)
@@ -269,7 +281,7 @@ class Episode:
             stamp, unstamped = _message_time(msg, timestamp)
             frame_id = str(getattr(getattr(msg, 'header', None), 'frame_id', ''))
             kind = message_kind(msg)
-            if self.joint_topic is None:
+            if not self.read_joint_topics:
                 yield Frame(index, stamp, rgb, None, frame_id, *kind, unstamped=unstamped)
                 continue
             pending.append(_PendingFrame(Frame(index, stamp, rgb, None, frame_id, *kind,
@@ -368,7 +380,7 @@ def write_episode_bag(path: str | Path,
                       jpeg_quality: int = 90, version: Literal[8, 9] = 9,
                       joint_delay_ns: int = 0,
                       header_stamps_ns: Sequence[int] | None = None,
-                      joint_sources: Sequence[tuple[Sequence[str], int]] | None = None) -> Path:
+                      joint_sources: Sequence[JointSourceSpec] | None = None) -> Path:
     """Write (stamp_ns, rgb, joint positions or None) tuples as a rosbag2 bag directory.
 
     Images are sensor_msgs/Image (``encoding``: rgb8, bgr8, rgba8, bgra8, mono8) or, with
@@ -377,10 +389,10 @@ def write_episode_bag(path: str | Path,
     that samples after the camera; less than the frame period). Header stamps and bag
     timestamps equal ``stamp_ns``, unless ``header_stamps_ns`` gives each image's header
     stamp (a driver that stamps zero, or repeats a stamp). ``joint_sources``: each frame's
-    joint state as one message per (joint names, delay_ns) instead (an arm and a gripper
-    publishing apart: ``[(arm joints, 0), (gripper joints, 3_000_000)]``), each with the
-    positions of its joints, by name, ``delay_ns`` after the frame. Returns the bag
-    directory. One camera of write_cameras_bag.
+    joint state as one message per (joint names, delay_ns[, topic]) instead (an arm and a
+    gripper publishing apart: ``[(arm joints, 0), (gripper joints, 3_000_000)]``), each with
+    the positions of its joints, by name, ``delay_ns`` after the frame, on ``topic``
+    (default ``joint_topic``). Returns the bag directory. One camera of write_cameras_bag.
     """
     return write_cameras_bag(
         path, ((stamp_ns, (rgb,), joints) for stamp_ns, rgb, joints in frames),
@@ -399,7 +411,7 @@ def write_cameras_bag(path: str | Path,
                       jpeg_quality: int = 90, version: Literal[8, 9] = 9,
                       joint_delay_ns: int = 0,
                       header_stamps_ns: Sequence[int] | None = None,
-                      joint_sources: Sequence[tuple[Sequence[str], int]] | None = None
+                      joint_sources: Sequence[JointSourceSpec] | None = None
                       ) -> Path:
     """Write frame sets (stamp_ns, one image per camera, joint positions or None) as a
     rosbag2 bag directory: ``cameras`` lists each camera's (image topic, frame_id), in the
@@ -432,7 +444,7 @@ def write_cameras_bag(path: str | Path,
         image_type = COMPRESSED_TYPE if compressed else IMAGE_TYPE
         image_conns = [writer.add_connection(topic, image_type, typestore=_TYPESTORE)
                        for topic in topics]
-        joint_conn = None
+        joint_conns: dict[str, Any] = {}
         for n, (stamp_ns, images, joints) in enumerate(frame_sets):
             stamp_ns = int(stamp_ns)
             if stamp_ns < 0:
@@ -452,15 +464,17 @@ def write_cameras_bag(path: str | Path,
             if joints is None:
                 continue
             position = np.ascontiguousarray(joints, dtype=np.float64).reshape(-1)
-            if joint_conn is None:
-                joint_conn = writer.add_connection(joint_topic, JOINT_TYPE, typestore=_TYPESTORE)
             names = list(joint_names) if joint_names is not None else [
                 f'joint_{i}' for i in range(position.size)]
             if len(names) != position.size:
                 raise BagError(f'frame {n}: {position.size} joint positions but '
                                f'{len(names)} joint names')
             by_name = dict(zip(names, position))
-            for source, delay_ns in joint_sources or [(names, int(joint_delay_ns))]:
+            for source, delay_ns, *on in joint_sources or [(names, int(joint_delay_ns))]:
+                topic = str(on[0]) if on else joint_topic
+                if topic not in joint_conns:
+                    joint_conns[topic] = writer.add_connection(topic, JOINT_TYPE,
+                                                               typestore=_TYPESTORE)
                 unknown = [name for name in source if name not in by_name]
                 if unknown:
                     raise BagError(f'joint_sources name joints {unknown} that are not among '
@@ -473,5 +487,6 @@ def write_cameras_bag(path: str | Path,
                                    position=np.array([by_name[name] for name in source],
                                                      np.float64),
                                    velocity=empty, effort=empty)
-                writer.write(joint_conn, joint_ns, _TYPESTORE.serialize_cdr(state, JOINT_TYPE))
+                writer.write(joint_conns[topic], joint_ns,
+                             _TYPESTORE.serialize_cdr(state, JOINT_TYPE))
     return path

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any, Callable
 
 from fidel_msgs.msg import AnomalyScore, FailureEvent
@@ -24,7 +25,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
 from fidel_ros.io.storage import live_input_notes
-from fidel_ros.ros.monitor_settings import compressed_topic, ImageInput
+from fidel_ros.ros.monitor_settings import compressed_topic, DEFAULT_JOINTS, ImageInput
 from fidel_ros.runtime.settings import MonitorSettings
 
 # History depth of the joint state subscription: joint states are small and may come at
@@ -90,7 +91,7 @@ class Entities:
     outputs: Outputs
     events: Any
     cameras: tuple[CameraSubscription, ...]
-    joint_sub: Any
+    joint_subs: tuple[Any, ...]   # one subscription per joint state topic
     reset: Any
     joint_check: Any
 
@@ -109,15 +110,26 @@ class Entities:
         return next(c.subscription.get_publisher_count() for c in self.cameras
                     if c.name == camera)
 
+    def joint_publishers(self) -> int:
+        """The publishers the joint state subscriptions are matched with, all topics."""
+        return sum(sub.get_publisher_count() for sub in self.joint_subs)
+
     def missing_joints_warning(self, joint_dim: int | None) -> str | None:
-        """What to say when a memory built with joint states finds no publisher of them
-        after JOINT_GRACE_S (a missing remap); None when there is one or none is needed."""
-        if joint_dim is None or self.joint_sub.get_publisher_count() > 0:
+        """What to say when a memory built with joint states finds no publisher of them, on
+        a joint state topic, after JOINT_GRACE_S (a missing remap); None when each has one
+        or none is needed."""
+        silent = [sub.topic_name for sub in self.joint_subs if sub.get_publisher_count() == 0]
+        if joint_dim is None or not silent:
             return None
+        if len(silent) < len(self.joint_subs):
+            return (f'joint state topic {", ".join(silent)} has no publisher after '
+                    f'{JOINT_GRACE_S:g} s: the joints only it gives are missing, and frames '
+                    'are scored without joints; check joint_topics')
         return (f'the memory was built with joint states ({joint_dim} joints) but '
-                f'{self.joint_sub.topic_name} has no publisher after {JOINT_GRACE_S:g} s: '
+                f'{", ".join(silent)} has no publisher after {JOINT_GRACE_S:g} s: '
                 'frames are scored on the image alone, which follows the robot less '
-                'closely; remap joint_states to the robot\'s joint state topic')
+                'closely; remap joint_states to the robot\'s joint state topic (or give '
+                'joint_topics)')
 
     def start_notes(self, settings: MonitorSettings, pipeline: Any) -> tuple[str, list[str]]:
         """The start-up log: what the monitor watches with what (info), and each camera's
@@ -139,10 +151,12 @@ class Entities:
 
 
 def create_entities(node: LifecycleNode, settings: MonitorSettings,
-                    cameras: list[ImageInput], callbacks: Callbacks, clock: Any) -> Entities:
+                    cameras: list[ImageInput], callbacks: Callbacks, clock: Any,
+                    joint_topics: Sequence[str] = (DEFAULT_JOINTS,)) -> Entities:
     """The publishers, subscriptions, service and timer of a configured monitor
     (``cameras``: the memory's cameras, each its input, matched by match_cameras; ``clock``:
-    the joint check timer's, the steady clock)."""
+    the joint check timer's, the steady clock; ``joint_topics``: one subscription each, all
+    feeding one pairing)."""
     reliable = QoSProfile(depth=max(settings.qos_depth, 10),
                           reliability=ReliabilityPolicy.RELIABLE)
     publisher = node.create_lifecycle_publisher
@@ -171,8 +185,10 @@ def create_entities(node: LifecycleNode, settings: MonitorSettings,
         outputs=outputs,
         events=publisher(FailureEvent, '~/events', reliable),
         cameras=tuple(subscriptions),
-        joint_sub=node.create_subscription(JointState, 'joint_states', callbacks.joints,
-                                           QoSProfile(depth=JOINT_QUEUE_DEPTH, **_SENSOR)),
+        joint_subs=tuple(node.create_subscription(JointState, topic, callbacks.joints,
+                                                  QoSProfile(depth=JOINT_QUEUE_DEPTH,
+                                                             **_SENSOR))
+                         for topic in joint_topics),
         reset=node.create_service(Trigger, '~/reset', callbacks.reset),
         # a missing joint state publisher is said once discovery had time to find one
         joint_check=node.create_timer(JOINT_GRACE_S, callbacks.joint_check, clock=clock))
@@ -184,6 +200,7 @@ def destroy_entities(node: LifecycleNode, entities: Entities) -> None:
         node.destroy_lifecycle_publisher(publisher)
     for camera in entities.cameras:
         node.destroy_subscription(camera.subscription)
-    node.destroy_subscription(entities.joint_sub)
+    for joint_sub in entities.joint_subs:
+        node.destroy_subscription(joint_sub)
     node.destroy_service(entities.reset)
     node.destroy_timer(entities.joint_check)

@@ -26,8 +26,8 @@ from fidel_ros.ros.monitor_cameras import CameraFrames, input_silence, match_cam
 from fidel_ros.ros.monitor_diagnostics import Counters, diagnostic_values, monitor_diagnostics
 from fidel_ros.ros.monitor_entities import Callbacks, create_entities, destroy_entities, Entities
 from fidel_ros.ros.monitor_settings import (changed_settings, check_files, check_settings,
-                                            image_inputs, ImageInput, MonitorSetupError,
-                                            refused_before_configure)
+                                            image_inputs, ImageInput, joint_topics,
+                                            MonitorSetupError, refused_before_configure)
 from fidel_ros.ros.monitor_threads import Heartbeat, ScoringThread
 from fidel_ros.ros.parameters import declare_parameters, MONITOR_PARAMETERS
 from fidel_ros.runtime.frames import FrameAccounting
@@ -71,6 +71,7 @@ class MonitorNode(LifecycleNode):
         self._next_settings: MonitorSettings | None = None  # a runtime change, to apply
         self._image_topic = ''
         self._inputs: list[ImageInput] = []
+        self._joint_topics: list[str] = []
         self._cameras: CameraFrames | None = None  # several cameras: their frame sets
         # what on_configure makes and on_cleanup undoes
         self._pipeline: Any = None
@@ -118,6 +119,7 @@ class MonitorNode(LifecycleNode):
         check_files(settings)  # before the (slow) memory load
         set_threads(settings.torch_threads)  # threads, denormals: as fidel replay
         inputs = image_inputs(settings)  # a malformed list before the memory loads
+        self._joint_topics = joint_topics(settings)
         self._pipeline = load_pipeline(settings)
         memory = self._pipeline.memory
         cameras = self._pipeline.cameras
@@ -151,13 +153,13 @@ class MonitorNode(LifecycleNode):
                               message_lost=self._on_message_lost, reset=self._on_reset,
                               joint_check=self._check_joint_publishers)
         self._entities = entities = create_entities(self, settings, self._inputs, callbacks,
-                                                    self.steady)
+                                                    self.steady, self._joint_topics)
         self._image_topic = entities.image_topic
         memory = self._pipeline.memory
         self._joints = JointPairing(settings.joint_slop_s,
                                     memory.metadata.get('joint_names') or None,
                                     memory.joint_dim or 0,
-                                    publishers=entities.joint_sub.get_publisher_count)
+                                    publishers=entities.joint_publishers)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         from fidel_ros.runtime.factory import decision_path  # torch: not for --help
@@ -418,8 +420,7 @@ class MonitorNode(LifecycleNode):
                 cannot_score=self._cannot_score, episode=self._episode,
                 vlm_backend=self.settings.vlm_backend, vlm_stats=stats,
                 input_publishers=0 if entities is None else entities.input_publishers(),
-                joint_publishers=0 if entities is None else
-                entities.joint_sub.get_publisher_count())
+                joint_publishers=0 if entities is None else entities.joint_publishers())
         array = monitor_diagnostics(self.get_fully_qualified_name(), self.settings.memory,
                                     values, report.rate, entities, cameras, now_ns)
         array.header.stamp = self.get_clock().now().to_msg()

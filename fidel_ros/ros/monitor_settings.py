@@ -98,6 +98,8 @@ def compressed_topic(resolved_image: str) -> str:
 
 # The default camera input (one camera, remapped), as a monitor of one camera subscribes it.
 DEFAULT_IMAGE = 'image'
+# The default joint state input (one topic, remapped).
+DEFAULT_JOINTS = 'joint_states'
 _COMPRESSED = '/compressed'
 
 
@@ -156,6 +158,31 @@ def image_inputs(settings: MonitorSettings) -> list[ImageInput]:
                 f'camera\'s stream ({base}); give each camera of the memory its own topic')
         inputs.append(ImageInput(name, base, own))
     return inputs
+
+
+def joint_topics(settings: MonitorSettings) -> list[str]:
+    """The joint state topics the settings ask for: ``joint_states`` (remapped) by default,
+    else each of ``joint_topics``; MonitorSetupError for an empty entry, a topic given twice
+    or a name that is no topic name."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_topic_name import validate_topic_name
+    text = settings.joint_topics.strip()
+    if not text:
+        return [DEFAULT_JOINTS]
+    topics = [item.strip() for item in text.split(',')]
+    if any(not topic for topic in topics):
+        raise MonitorSetupError(
+            f'joint_topics {settings.joint_topics!r} has an empty entry: give the topics '
+            'comma-separated, e.g. /joint_states,/gripper/joint_states')
+    for topic in topics:
+        if topics.count(topic) > 1:
+            raise MonitorSetupError(f'joint_topics: {topic} is given twice')
+        try:
+            validate_topic_name(topic)
+        except InvalidTopicNameException as exc:
+            raise MonitorSetupError(f'joint_topics: {topic!r} is no topic name ({exc})') \
+                from None
+    return topics
 
 
 def describe_inputs(inputs: Sequence[ImageInput]) -> str:

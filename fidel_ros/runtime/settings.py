@@ -239,6 +239,11 @@ class MonitorSettings:
         choices=('raw', 'compressed'))
     qos_depth: int = _setting(1, 'History depth of each camera subscription.',
                               range=Range(1, 100))
+    joint_topics: str = _setting(
+        '',
+        'Joint state topics, comma-separated, where the robot\'s drivers publish on several '
+        '(an arm\'s and a gripper\'s); their states are merged joint by joint. Empty: one '
+        'topic, joint_states (remap it).')
     joint_slop_s: float = _setting(
         0.05,
         'A frame is paired with the joint state nearest in stamp within this many seconds, '

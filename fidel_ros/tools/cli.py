@@ -134,7 +134,8 @@ def _add_build_memory(sub: argparse._SubParsersAction) -> None:
                         'each named NAME or after its topic (/wrist/image_raw: wrist); the '
                         f'first anchors the frame sets (default: one, {DEFAULT_IMAGE_TOPIC})')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
-                   help='joint-state topic in the bags (default: %(default)s)')
+                   help='joint-state topic in the bags, or several comma-separated (drivers '
+                        'publishing apart, merged joint by joint; default: %(default)s)')
     p.add_argument('--camera', action='append', default=[], metavar='[NAME=]KEY',
                    help='LeRobot camera key, repeated for several cameras, each named NAME '
                         'or after its key (observation.images.wrist: wrist; default: one, '
@@ -260,7 +261,8 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
                         "(repeated) or, for a memory of one camera, TOPIC (default: the "
                         "memory's; another one is refused without --force-camera)")
     p.add_argument('--joint-topic', default=None,
-                   help="joint-state topic in the bags (default: the memory's)")
+                   help="joint-state topic in the bags, or several comma-separated (default: "
+                        "the memory's)")
     p.add_argument('--camera', action='append', default=[], metavar='[NAME=]KEY',
                    help="LeRobot camera key of a camera of the memory, as --image-topic "
                         "(default: the memory's; another one is refused without "
@@ -321,7 +323,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                         'a bag holds only that; another camera is refused without '
                         '--force-camera)')
     p.add_argument('--joint-topic', default=DEFAULT_JOINT_TOPIC,
-                   help='joint-state topic in the bags (default: %(default)s)')
+                   help='joint-state topic in the bags, or several comma-separated (drivers '
+                        'publishing apart, merged joint by joint; default: %(default)s)')
     p.add_argument('--camera', action='append', default=[], metavar='[NAME=]KEY',
                    help="LeRobot camera key of a camera of the memory, as --image-topic "
                         "(default: the memory's; another one is refused without "

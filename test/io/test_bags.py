@@ -185,6 +185,16 @@ def test_an_arm_and_a_gripper_publishing_apart_are_read_as_two_sources(
     whole = list(open_episode(write_episode_bag(tmp_path / 'whole', frames, storage=storage,
                                                 joint_names=names)))
     assert all(f.joint_sources == () and len(f.joint_state()) == 1 for f in whole)
+    # the gripper on a topic of its own: read when the joint topics name both
+    own = write_episode_bag(tmp_path / 'own_topic', frames, storage=storage, joint_names=names,
+                            joint_sources=[(names[:2], 0), (names[2:], 0, '/gripper/joints')])
+    both = list(open_episode(own, joint_topic='/joint_states,/gripper/joints'))
+    assert all(sorted(s[2] for s in f.joint_state()) == [('finger',), ('shoulder', 'elbow')]
+               for f in both)
+    assert pair_nearest(both[3].stamp_ns, both[3].joint_state(), 0.05, names, 3
+                        ).positions.tolist() == frames[3][2].tolist()
+    arm_only = list(open_episode(own))
+    assert all([s[2] for s in f.joint_state()] == [('shoulder', 'elbow')] for f in arm_only)
     with pytest.raises(BagError, match="joint_sources name joints \\['wrist'\\]"):
         write_episode_bag(tmp_path / 'bad', frames, joint_names=names,
                           joint_sources=[(['wrist'], 0)])

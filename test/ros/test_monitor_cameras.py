@@ -12,7 +12,8 @@ import time
 import pytest
 
 from fidel_ros.ros.monitor_cameras import CameraFrames, LivePairing, match_cameras
-from fidel_ros.ros.monitor_settings import image_inputs, ImageInput, MonitorSetupError
+from fidel_ros.ros.monitor_settings import (image_inputs, ImageInput, joint_topics,
+                                            MonitorSetupError)
 from fidel_ros.runtime.frame_sets import FrameSetPairing, paired_frame_sets
 from fidel_ros.runtime.frames import Received
 from fidel_ros.runtime.settings import MonitorSettings
@@ -43,6 +44,38 @@ def test_one_camera_on_image_by_default_and_topics_name_their_cameras() -> None:
                       ('b@d=/a/image_raw', 'must be 1 to 40 letters')):
         with pytest.raises(MonitorSetupError, match=says):
             image_inputs(_settings(image_topics=bad))
+
+
+def test_joint_states_on_joint_states_by_default_or_on_each_of_joint_topics() -> None:
+    assert joint_topics(_settings()) == ['joint_states']
+    assert joint_topics(_settings(joint_topics=' /joint_states, gripper/joint_states ')) == \
+        ['/joint_states', 'gripper/joint_states']
+    for bad, says in (('/joint_states,,/g', 'empty entry'),
+                      ('/joint_states,/joint_states', 'given twice'),
+                      ('/joint states', 'is no topic name')):
+        with pytest.raises(MonitorSetupError, match=says):
+            joint_topics(_settings(joint_topics=bad))
+
+
+def test_a_joint_topic_without_a_publisher_is_named() -> None:
+    """With joint_topics, the start-up warning names the topics nobody publishes."""
+    from types import SimpleNamespace
+    from fidel_ros.ros.monitor_entities import Entities
+
+    def sub(topic: str, publishers: int) -> SimpleNamespace:
+        return SimpleNamespace(topic_name=topic, get_publisher_count=lambda: publishers)
+
+    def warning(*subs: SimpleNamespace, joint_dim: int | None = 4) -> str | None:
+        return Entities.missing_joints_warning(SimpleNamespace(joint_subs=subs),
+                                               joint_dim)
+
+    assert warning(sub('/joint_states', 1), sub('/gripper/joint_states', 1)) is None
+    assert warning(sub('/joint_states', 0), joint_dim=None) is None
+    one = warning(sub('/joint_states', 1), sub('/gripper/joint_states', 0))
+    assert one is not None and one.startswith('joint state topic /gripper/joint_states has '
+                                              'no publisher') and 'joint_topics' in one
+    every = warning(sub('/joint_states', 0), sub('/gripper/joint_states', 0))
+    assert every is not None and '/joint_states, /gripper/joint_states has no publisher' in every
 
 
 def test_one_stream_under_two_camera_names_is_refused() -> None:

@@ -17,6 +17,7 @@ from ros_helpers import (NodeProcess, RosPeer, anomalous_episode, next_domain_id
 
 pytestmark = pytest.mark.ros
 PERIOD_NS = 100_000_000  # 10 Hz
+GRIPPER_TOPIC = '/gripper/joint_states'
 START_NS = 1_000_000_000
 
 
@@ -64,8 +65,10 @@ class Robot(RosPeer):
         from sensor_msgs.msg import Image, JointState
         self.image_pub = self.node.create_publisher(Image, '/camera/image_raw', 10)
         self.joint_pub = self.node.create_publisher(JointState, '/joint_states', 10)
-        # a gripper's driver of its own on the same topic (send's ``gripper_apart_ns``)
+        # a gripper's driver of its own on the same topic, or on one of its own (send's
+        # ``gripper_apart_ns`` and ``gripper_topic``)
         self.gripper_pub = self.node.create_publisher(JointState, '/joint_states', 10)
+        self.gripper_topic_pub = self.node.create_publisher(JointState, GRIPPER_TOPIC, 10)
 
     def _keep(self, store: list) -> Any:
         def keep(msg: Any) -> None:
@@ -102,10 +105,11 @@ class Robot(RosPeer):
         return all(int(diag.get(f'{name}_publishers', '0')) > 0 for name in ('input', 'joint'))
 
     def send(self, stamp_ns: int, rgb: np.ndarray, joints: np.ndarray | None,
-             gripper_apart_ns: int | None = None) -> None:
+             gripper_apart_ns: int | None = None, gripper_topic: bool = False) -> None:
         """One camera frame, its joint state (same stamp) just before it, as the bag has
         them; with ``gripper_apart_ns`` the last joint (the gripper's) is published apart,
-        by a publisher of its own, stamped that much after the frame."""
+        by a publisher of its own (on GRIPPER_TOPIC with ``gripper_topic``), stamped that
+        much after the frame."""
         from sensor_msgs.msg import Image, JointState
         from fidel_ros.sim.toy import JOINT_NAMES
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
@@ -119,7 +123,7 @@ class Robot(RosPeer):
                 gripper = JointState(name=list(JOINT_NAMES)[arm:], position=values[arm:])
                 gripper.header.stamp.sec, gripper.header.stamp.nanosec = divmod(
                     stamp_ns + gripper_apart_ns, 1_000_000_000)
-                self.gripper_pub.publish(gripper)
+                (self.gripper_topic_pub if gripper_topic else self.gripper_pub).publish(gripper)
         msg = Image(encoding='rgb8', height=rgb.shape[0], width=rgb.shape[1],
                     step=rgb.shape[1] * 3, data=rgb.tobytes())
         msg.header.frame_id = 'cam'
@@ -348,15 +352,17 @@ def test_burst_keeps_up_with_the_newest_frame(memory_path: Path, demos_dir: Path
         assert monitor.stop() == 0, monitor.output()
 
 
-@pytest.mark.parametrize('stamps', ['regular', 'repeated and backward', 'gripper apart'])
+@pytest.mark.parametrize('stamps', ['regular', 'repeated and backward', 'gripper apart',
+                                    'gripper on its own topic'])
 def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any,
                                                  stamps: str, tmp_path: Path) -> None:
     """One decision path: a bag through the node over DDS and through `fidel replay` gives
     the same score, threshold, aligned step and anomaly per frame, and the same failure;
     also when header stamps repeat or go backwards (one stamp rule: each is scored as
     stamped, and counted the same on /diagnostics and in the manifest), and when the
-    gripper's joint comes from a publisher of its own, 4 ms after the arm's (one joint
-    state, merged joint by joint, live as in the bag)."""
+    gripper's joint comes from a publisher of its own, 4 ms after the arm's, on the same
+    topic or on one of its own (`joint_topics`; one joint state, merged joint by joint, live
+    as in the bag)."""
     from fidel_ros.io.bags import write_episode_bag
     from fidel_ros.io.episodes import open_episode
     from fidel_ros.io.results import read_results
@@ -364,13 +370,16 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     from fidel_ros.tools.replay import replay
     from fidel_ros.tools.replay_settings import ReplaySettings
     bag, frames, onset = episode
-    apart_ns = 4_000_000 if stamps == 'gripper apart' else None
+    apart_ns = 4_000_000 if stamps.startswith('gripper') else None
+    own_topic = stamps == 'gripper on its own topic'
+    joint_topics = f'/joint_states,{GRIPPER_TOPIC}' if own_topic else '/joint_states'
     if apart_ns is not None:
         names = list(JOINT_NAMES)
+        gripper = (names[-1:], apart_ns, GRIPPER_TOPIC) if own_topic else (names[-1:], apart_ns)
         bag = write_episode_bag(tmp_path / 'gripper_apart',
                                 [(f.stamp_ns, f.rgb, f.joints) for f in open_episode(bag)],
                                 storage='mcap', joint_names=names, frame_id='cam',
-                                joint_sources=[(names[:-1], 0), (names[-1:], apart_ns)])
+                                joint_sources=[(names[:-1], 0), gripper])
     elif stamps != 'regular':
         recorded = list(open_episode(bag))
         header = [f.stamp_ns for f in recorded]
@@ -383,7 +392,8 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     out = tmp_path / 'replay'
     # the node's joint_slop_s offline too: one pairing rule, one setting
     assert replay([bag], ReplaySettings(memory=str(memory_path), output=str(out), device='cpu',
-                                        quiet=True, joint_slop_s=0.09)) == 0
+                                        quiet=True, joint_slop_s=0.09,
+                                        joint_topic=joint_topics)) == 0
     offline = read_results(out / 'scores.csv')
     counts = ('stamps_zero', 'stamps_repeated', 'stamps_backwards')
     manifest = json.loads((out / 'manifest.json').read_text())['episodes'][bag.name]
@@ -391,7 +401,8 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
     recorded = list(open_episode(bag if apart_ns is None else episode[0]))
     with Robot(domain, memory_path) as robot, \
             _monitor(domain, tmp_path, memory_path, 'vlm.backend:=none', 'device:=cpu',
-                     'heatmap.enabled:=false', 'joint_slop_s:=0.09') as monitor:
+                     'heatmap.enabled:=false', 'joint_slop_s:=0.09',
+                     *([f'joint_topics:={joint_topics}'] if own_topic else [])) as monitor:
         assert monitor.wait_output('monitoring', 90), monitor.output()
         assert wait_for(lambda: robot.matched() and robot.hears_us(), 30), \
             (robot.diag, monitor.output())
@@ -399,7 +410,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
         # one is scored: the node, which keeps only the newest frame, drops none however
         # slowly it scores, so every frame is compared.
         for i, frame in enumerate(recorded):
-            robot.send(frame.stamp_ns, frame.rgb, frame.joints, apart_ns)
+            robot.send(frame.stamp_ns, frame.rgb, frame.joints, apart_ns, own_topic)
             assert wait_for(lambda: len(robot.scores) == i + 1, 30), \
                 (i, robot.diag, monitor.output())
         assert wait_for(lambda: int(robot.diag.get('scored', 0)) == len(frames) and
