@@ -17,6 +17,7 @@ import atexit
 from dataclasses import replace
 import io
 import logging
+import os
 from pathlib import Path
 import shutil
 import signal
@@ -53,10 +54,17 @@ def _import_ray() -> Any:
 _SCRATCH: list[Path] = []
 
 
-def _scratch() -> Path:
+def _scratch(root: str) -> Path:
+    """This worker's scratch folder, in the run's scratch root (``root``, which the driver
+    made and removes when the run ends: Ray ends its workers without their exit handlers,
+    so a folder only a worker knew of outlived the run). On another machine than the
+    driver's, the root is made there, and the worker removes its own folder on a normal
+    exit."""
     if not _SCRATCH:
-        _SCRATCH.append(Path(tempfile.mkdtemp(prefix='fidel-replay-ray-')))
-        atexit.register(shutil.rmtree, _SCRATCH[0], ignore_errors=True)
+        folder = Path(root) / f'worker-{os.getpid()}'
+        folder.mkdir(parents=True, exist_ok=True)
+        _SCRATCH.append(folder)
+        atexit.register(shutil.rmtree, folder, ignore_errors=True)
     return _SCRATCH[0]
 
 
@@ -76,10 +84,10 @@ def _unpack(archive: bytes, folder: Path) -> None:
 
 
 def _replay_on_node(replay_one: Callable[[ReplayTask], EpisodeReplay],
-                    task: ReplayTask) -> tuple[EpisodeReplay, bytes]:
+                    task: ReplayTask, scratch_root: str) -> tuple[EpisodeReplay, bytes]:
     """A Ray task: one episode replayed into this node's scratch folder, sent back whole."""
     settings, cameras, source = task
-    scratch = _scratch()
+    scratch = _scratch(scratch_root)
     summary = replay_one((replace(settings, output=str(scratch)), cameras, source))
     folder = scratch / source.name
     try:
@@ -137,13 +145,15 @@ class RayReplay:
             for signum, handler in handlers.items():
                 signal.signal(signum, handler)
         self._pending: list[Any] = []
+        # the workers' scratch folders (on this machine): removed by close()
+        self._scratch_root = tempfile.mkdtemp(prefix='fidel-replay-ray-')
 
     def imap(self, replay_one: Callable[[ReplayTask], EpisodeReplay],
              tasks: Sequence[ReplayTask]) -> Iterator[EpisodeReplay]:
         """Submit every episode now; yield their summaries in order, each once its folder
         is published in OUT (the task's settings.output)."""
         remote = self.ray.remote(num_cpus=1)(_replay_on_node)
-        self._pending = [remote.remote(replay_one, task) for task in tasks]
+        self._pending = [remote.remote(replay_one, task, self._scratch_root) for task in tasks]
         return self._collect(tasks)
 
     def _collect(self, tasks: Sequence[ReplayTask]) -> Iterator[EpisodeReplay]:
@@ -197,3 +207,4 @@ class RayReplay:
         self._pending = []
         if self.ray.is_initialized():
             self.ray.shutdown()
+        shutil.rmtree(self._scratch_root, ignore_errors=True)

@@ -17,11 +17,13 @@ SLOW_VLM = ['--vlm-baseline', '--vlm', 'fixed', '--vlm-fixed-verdict', 'benign',
 
 
 def sigterm_replay(episodes: Path, memory: Path, out: Path, extra: list[str],
-                   ready: Callable[[dict], bool], timeout: float = 240) -> str:
-    """Run `fidel replay EPISODES --memory MEMORY -o OUT *extra` with the slow VLM, send
-    SIGTERM once ``ready(manifest)`` holds, and return its stderr after checking that it
-    stopped as a SIGTERM should (status 143, one message, no traceback)."""
-    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1'}
+                   ready: Callable[[dict], bool], timeout: float = 240,
+                   env: dict[str, str] | None = None) -> str:
+    """Run `fidel replay EPISODES --memory MEMORY -o OUT *extra` with the slow VLM (and
+    the variables ``env`` besides ours), send SIGTERM once ``ready(manifest)`` holds, and
+    return its stderr after checking that it stopped as a SIGTERM should (status 143, one
+    message, no traceback)."""
+    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1', **(env or {})}
     proc = subprocess.Popen(
         [sys.executable, '-m', 'fidel_ros.tools.cli', 'replay', str(episodes),
          '--memory', str(memory), '-o', str(out), '--quiet', '--device', 'cpu', *extra,

@@ -2,7 +2,10 @@
 CPUs) give exactly the rows of a serial run, written into the same OUT layout."""
 
 import csv
+from pathlib import Path
+import shutil
 import sys
+import tempfile
 
 import ray
 
@@ -21,8 +24,12 @@ def _rows(path):
                 for row in csv.DictReader(handle)]
 
 
-def test_ray_replay_equals_serial(toy_scenarios, small_memory_path, tmp_path, capsys):
+def test_ray_replay_equals_serial(toy_scenarios, small_memory_path, tmp_path, capsys,
+                                  monkeypatch):
     labels = toy_scenarios / 'labels.csv'
+    scratch = tmp_path / 'tmp'   # where the run makes its workers' scratch folders
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, 'tempdir', str(scratch))
     outputs = {}
     for name, extra in (('serial', []), ('ray', ['--ray', 'local', '--jobs', '2'])):
         out = tmp_path / name
@@ -35,6 +42,7 @@ def test_ray_replay_equals_serial(toy_scenarios, small_memory_path, tmp_path, ca
     assert captured.out.count('replayed 5 episode(s)') == 2
     assert 'Traceback' not in captured.err
     assert not ray.is_initialized()  # the run shut down the instance it started
+    assert not list(scratch.iterdir())  # and removed its workers' scratch folders
 
     serial, on_ray = outputs['serial'], outputs['ray']
     assert len(_rows(serial / 'scores.csv')) == sum(len(lab) for lab in
@@ -98,11 +106,18 @@ def test_interrupted_ray_replay_marks_the_rest(toy_scenarios, small_memory_path,
     down, and the manifest marks every episode that did not arrive as incomplete."""
     out = tmp_path / 'out'
     names = sorted(read_labels(toy_scenarios / 'labels.csv'))
-    # The slowed VLM keeps the tasks running; stop once one episode is published.
-    sigterm_replay(toy_scenarios / 'tests', small_memory_path, out,
-                   ['--ray', 'local', '--jobs', '2'],
-                   lambda manifest: any(e.get('status') == 'complete'
-                                        for e in manifest['episodes'].values()))
+    # the run's temporary folder (short: Ray's sockets go there, and a socket path is short)
+    scratch = Path(tempfile.mkdtemp(prefix='fr-'))
+    try:
+        # The slowed VLM keeps the tasks running; stop once one episode is published.
+        sigterm_replay(toy_scenarios / 'tests', small_memory_path, out,
+                       ['--ray', 'local', '--jobs', '2'],
+                       lambda manifest: any(e.get('status') == 'complete'
+                                            for e in manifest['episodes'].values()),
+                       env={'TMPDIR': str(scratch)})
+        assert not list(scratch.glob('fidel-replay-ray-*'))  # the workers' scratch: removed
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
     manifest = read_manifest(out)
     assert manifest['status'] == 'interrupted'
