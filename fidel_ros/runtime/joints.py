@@ -35,6 +35,9 @@ HORIZON_S = 2.0
 # Waits in a row that saw no state at all before the pairing stops waiting for one (a
 # publisher that exists but does not publish); any state re-arms it, as does a new episode.
 MAX_FUTILE_WAITS = 3
+# A frame this many seconds or more from its nearest joint state: the camera's and the joint
+# driver's stamps are likely of two clocks (one on use_sim_time, one not), said in the reason.
+CLOCKS_APART_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -168,8 +171,10 @@ def pair_nearest(stamp_ns: int, nearest: Sequence[JointSample], slop_s: float,
                if abs(stamp - int(stamp_ns)) / 1e9 > slop_s]
         which = f' for joints {", ".join(far[:6])}{", ..." if len(far) > 6 else ""}' \
             if far else ''
+        clocks = ('; are the camera and the joint states stamped by two clocks (one '
+                  'driver on use_sim_time, the other not)?' if gap_s >= CLOCKS_APART_S else '')
         return Paired(None, f'no joint state within joint_slop_s ({slop_s:g} s) of the frame'
-                            f'{which} (nearest {gap_s:.3g} s away)', 'slop')
+                            f'{which} (nearest {gap_s:.3g} s away{clocks})', 'slop')
     try:
         ordered = order_joints(np.asarray(positions, np.float64).reshape(-1),
                                list(state_names), names, size)

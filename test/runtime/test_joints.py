@@ -180,7 +180,10 @@ def test_why_a_frame_has_no_joint_state_is_named_and_kinded() -> None:
     nan = pairing.pair(1000 * MS)
     assert nan.kind == 'nan' and 'NaN' in nan.reason and 'joints b' in nan.reason
     far = pairing.pair(1200 * MS)
-    assert far.kind == 'slop' and 'nearest 0.2 s away' in far.reason
+    assert far.kind == 'slop' and 'nearest 0.2 s away)' in far.reason
+    # a camera on sim time, the joint driver on the wall clock: said so
+    apart = pairing.pair(1000 * MS + 1_700_000_000 * 10**9)
+    assert apart.kind == 'slop' and 'stamped by two clocks' in apart.reason
     lacking = JointPairing(0.05, ['a', 'b'], 2, publishers=lambda: 0)
     lacking.add(1300 * MS, np.array([1.0]), ('a',))
     assert lacking.pair(1300 * MS).kind == 'names'
