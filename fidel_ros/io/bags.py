@@ -16,7 +16,7 @@ from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 from fidel_ros.errors import DataError
 from fidel_ros.core.images import check_rgb, ImageDecodeError, rgb_to_jpeg
 from fidel_ros.io.images import image_msg_to_rgb, message_kind, rgb_to_image_fields
-from fidel_ros.io.joint_states import JointSample, states_cover
+from fidel_ros.io.joint_states import HORIZON_S, JointSample, states_cover
 from fidel_ros.io.stamps import message_time
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
@@ -324,7 +324,10 @@ class _PendingFrame:
             nearest.append(min(options, key=lambda j: abs(j[0] - stamp)))
         if not nearest:
             return self.partial
-        nearest.sort(key=lambda j: j[0])
+        # a source silent for HORIZON_S behind the newest state is gone, as the node forgets it
+        newest = max(j[0] for j in nearest)
+        nearest = sorted((j for j in nearest if j[0] >= newest - HORIZON_S * 1e9),
+                         key=lambda j: j[0])
         state_ns, positions, names = min(nearest, key=lambda j: abs(j[0] - stamp))
         return replace(self.partial, joints=positions, joint_stamp_ns=state_ns,
                        joint_names=names,

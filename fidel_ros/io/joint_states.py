@@ -4,7 +4,7 @@ A *source* is the set of joint names its messages give (one driver that publishe
 joint is one source; an arm's driver and a gripper's publishing apart are two). What a frame
 waits for before its joint state is taken (``states_cover``) is shared by the bag reader
 (fidel_ros.io.bags) and the node's pairing (fidel_ros.runtime.joints), so that both wait for
-the same states.
+the same states, as is how long a silent driver's last state is kept (``HORIZON_S``).
 """
 
 from __future__ import annotations
@@ -15,6 +15,11 @@ import numpy as np
 
 # One joint state as received: stamp_ns, positions, the joint names the message gives.
 JointSample = tuple[int, np.ndarray, tuple[str, ...]]
+
+# States older than this behind the newest are forgotten (a driver silent that long is gone);
+# a state stamped further back than this starts a new time base (a recording played again, a
+# clock reset): the node drops the rest.
+HORIZON_S = 2.0
 
 
 def states_cover(sources: Iterable[tuple[str, ...]], after: Collection[tuple[str, ...]],

@@ -27,11 +27,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from fidel_ros.io.joint_states import JointSample, states_cover
-
-# States older than this behind the newest are forgotten; a state stamped further back than
-# this starts a new time base (a recording played again, a clock reset): the rest are dropped.
-HORIZON_S = 2.0
+from fidel_ros.io.joint_states import HORIZON_S, JointSample, states_cover
 # Waits in a row that saw no state at all before the pairing stops waiting for one (a
 # publisher that exists but does not publish); any state re-arms it, as does a new episode.
 MAX_FUTILE_WAITS = 3

@@ -200,6 +200,55 @@ def test_an_arm_and_a_gripper_publishing_apart_are_read_as_two_sources(
                           joint_sources=[(['wrist'], 0)])
 
 
+def test_a_gripper_driver_that_stops_is_paired_as_the_node_pairs_it(tmp_path: Path) -> None:
+    """The arm's states every frame, the gripper's only for the first five: frame by frame,
+    the bag's states paired by the node's rule give what the node's own pairing, fed the
+    same messages, gives (positions and reasons: the gripper too far, then, HORIZON_S
+    after its last state, gone)."""
+    from fidel_ros.runtime.joints import HORIZON_S, JointPairing, pair_nearest
+    joint_type = 'sensor_msgs/msg/JointState'
+    JointState = TS.types[joint_type]
+    names = ['shoulder', 'elbow', 'finger']
+    period, n = 50_000_000, 70            # 3.5 s of frames
+    messages = []                         # (stamp, positions, names) in log order
+    path = tmp_path / 'gripper_stops'
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        img = writer.add_connection('/camera/image_raw', Image.__msgtype__, typestore=TS)
+        js = writer.add_connection('/joint_states', joint_type, typestore=TS)
+        for k in range(n):
+            stamp = 1_000_000_000 + k * period
+            msg = _image(stamp, 1, 1, 'mono8', 1, [k])
+            writer.write(img, stamp, TS.serialize_cdr(msg, Image.__msgtype__))
+            states = [(stamp, [0.1 * k, -0.1 * k], names[:2])]
+            if k < 5:
+                states.append((stamp + 3_000_000, [0.5 + k], names[2:]))
+            for at, positions, named in states:
+                header = Header(stamp=Time(sec=at // 10**9, nanosec=at % 10**9), frame_id='')
+                state = JointState(header=header, name=named, position=np.array(positions),
+                                   velocity=np.zeros(0), effort=np.zeros(0))
+                writer.write(js, at, TS.serialize_cdr(state, joint_type))
+                messages.append((at, np.array(positions), tuple(named)))
+    frames = list(open_episode(path))
+    live = JointPairing(0.04, names, 3, publishers=lambda: 0)
+    fed = 0
+    kinds = []
+    for frame in frames:
+        while fed < len(messages) and messages[fed][0] <= frame.stamp_ns + 10_000_000:
+            live.add(*messages[fed])
+            fed += 1
+        offline = pair_nearest(frame.stamp_ns, frame.joint_state(), 0.04, names, 3)
+        online = live.pair(frame.stamp_ns)
+        assert (offline.kind, offline.reason) == (online.kind, online.reason), frame.index
+        if offline.positions is not None:
+            np.testing.assert_array_equal(offline.positions, online.positions)
+        kinds.append(offline.kind)
+    last_gripper = 1_000_000_000 + 4 * period + 3_000_000
+    gone = [f.stamp_ns > last_gripper + HORIZON_S * 1e9 for f in frames]
+    assert kinds[:5] == [''] * 5                                   # paired
+    assert all(k == ('names' if g else 'slop') for k, g in zip(kinds[5:], gone[5:]))
+    assert any(gone) and not all(gone[5:])
+
+
 @pytest.mark.parametrize('storage', STORAGES)
 def test_truncated_bag_names_the_file(tmp_path: Path, storage: str) -> None:
     path = write_episode_bag(tmp_path / 'cut', _frames(20), storage=storage)
