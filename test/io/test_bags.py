@@ -249,6 +249,71 @@ def test_a_gripper_driver_that_stops_is_paired_as_the_node_pairs_it(tmp_path: Pa
     assert any(gone) and not all(gone[5:])
 
 
+def _random_drivers_bag(path: Path, seed: int) -> list[tuple[int, np.ndarray, tuple]]:
+    """A bag of 3 s: a camera at 20-60 ms and joint drivers of their own joints, each at its
+    own period (5-120 ms, jittered), starting off the camera's time and some stopping early;
+    returns the joint messages (stamp, positions, names) in the order written."""
+    rng = np.random.default_rng(seed)
+    joint_type = 'sensor_msgs/msg/JointState'
+    JointState = TS.types[joint_type]
+    groups = ([['a', 'b'], ['c'], ['d']] if seed % 2 else [['a', 'b', 'c'], ['d']])
+    start, span = 1_000_000_000, 3_000_000_000
+    camera_period = int(rng.integers(20, 60)) * 1_000_000
+    events = [(start + k * camera_period, -1) for k in range(span // camera_period)]
+    for g in range(len(groups)):
+        period = int(rng.integers(5, 120)) * 1_000_000
+        stamp = start + int(rng.integers(-30, 30)) * 1_000_000
+        stop = start + (span if rng.random() < 0.7 else int(rng.integers(0, span)))
+        while stamp < stop:
+            events.append((stamp, g))
+            stamp += period + int(rng.integers(-2, 3)) * 1_000_000
+    messages = []
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        image = writer.add_connection('/camera/image_raw', Image.__msgtype__, typestore=TS)
+        joints = writer.add_connection('/joint_states', joint_type, typestore=TS)
+        for stamp, g in sorted(events, key=lambda e: (e[0], e[1] < 0)):
+            if g < 0:
+                msg = _image(stamp, 1, 1, 'mono8', 1, [0])
+                writer.write(image, stamp, TS.serialize_cdr(msg, Image.__msgtype__))
+                continue
+            positions = stamp / 1e9 + np.arange(len(groups[g]), dtype=np.float64)
+            header = Header(stamp=Time(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id='')
+            state = JointState(header=header, name=groups[g], position=positions,
+                               velocity=np.zeros(0), effort=np.zeros(0))
+            writer.write(joints, stamp, TS.serialize_cdr(state, joint_type))
+            messages.append((stamp, positions, tuple(groups[g])))
+    return messages
+
+
+@pytest.mark.parametrize('seed', range(8))
+def test_drivers_at_their_own_rates_are_paired_offline_as_live(tmp_path: Path,
+                                                               seed: int) -> None:
+    """Joint drivers at random rates, some stopping: each frame's state from the bag, by the
+    node's rule, is the one the node's own pairing gives from the same messages received up
+    to the slop after the frame (the node waits no longer): the same positions and the same
+    reason (of a state beyond the slop, the distance named may differ: the bag knows the
+    state after the slop, the node not yet)."""
+    from fidel_ros.runtime.joints import JointPairing, pair_nearest
+    names, slop_s = ['a', 'b', 'c', 'd'], 0.03
+    messages = _random_drivers_bag(tmp_path / 'drivers', seed)
+    live = JointPairing(slop_s, names, len(names), publishers=lambda: 0)
+    received = 0
+    kinds = set()
+    for frame in open_episode(tmp_path / 'drivers'):
+        while received < len(messages) and \
+                messages[received][0] <= frame.stamp_ns + slop_s * 1e9:
+            live.add(*messages[received])
+            received += 1
+        offline = pair_nearest(frame.stamp_ns, frame.joint_state(), slop_s, names, len(names))
+        online = live.pair(frame.stamp_ns)
+        assert offline.kind == online.kind, (frame.index, offline, online)
+        assert offline.kind == 'slop' or offline.reason == online.reason, frame.index
+        if offline.positions is not None:
+            np.testing.assert_array_equal(offline.positions, online.positions)
+        kinds.add(offline.kind)
+    assert '' in kinds   # frames whose every joint was within the slop were met
+
+
 @pytest.mark.parametrize('storage', STORAGES)
 def test_truncated_bag_names_the_file(tmp_path: Path, storage: str) -> None:
     path = write_episode_bag(tmp_path / 'cut', _frames(20), storage=storage)
