@@ -278,3 +278,17 @@ def test_plan_counts():
         plan_counts(-1, None, None, (), ())
     with pytest.raises(StudyError, match='empty'):
         plan_counts(0, 0, 0, ('slower',), ('drop',))
+
+
+def test_bag_read_times_every_frame_and_the_read_ahead(tmp_path):
+    """benchmarks.bag_read reads every frame of every episode and times the read-ahead."""
+    from benchmarks.bag_read import time_reads
+    from fidel_ros.io.bags import write_episode_bag
+    frames = [(1_000_000_000 + k * 50_000_000, np.zeros((4, 4, 3), np.uint8),
+               np.array([0.1 * k, 0.2])) for k in range(6)]
+    for name in ('a', 'b'):
+        write_episode_bag(tmp_path / name, frames, joint_names=['j1', 'j2'],
+                          joint_sources=[(['j1'], 0), (['j2'], 2_000_000)])
+    timed = time_reads([str(tmp_path)])
+    assert (timed['episodes'], timed['frames']) == (2, 12)
+    assert timed['read_ahead_s'] > 0 and timed['read_s'] > 0

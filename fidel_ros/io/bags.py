@@ -226,7 +226,7 @@ class Episode:
         self.skipped_frames.append(index)
         self.skip_reasons.append(f'frame {index}: {reason}')
 
-    def _joint_sources(self) -> list[tuple[str, ...]]:
+    def read_joint_sources(self) -> list[tuple[str, ...]]:
         """The joint sources of the bag: each set of joint names its joint states give (one
         where a single driver publishes every joint), read ahead so that no frame is paired
         before every source's state after it was read."""
@@ -246,7 +246,7 @@ class Episode:
         topics = [self.image_topic] + self.read_joint_topics
         # Frames wait for a joint state stamped at or after them of every joint source of the
         # bag (the joint names a message gives; states_cover), at most _MAX_PENDING frames.
-        sources = self._joint_sources()
+        sources = self.read_joint_sources()
         pending: deque[_PendingFrame] = deque()
         before: dict[tuple[str, ...], JointSample] = {}   # each source's latest state
         index = -1
