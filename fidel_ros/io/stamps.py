@@ -11,6 +11,11 @@ the times the node saw. Stamps that repeat or go backwards are used as they are,
 
 from __future__ import annotations
 
+# Two streams whose stamps are this many seconds or more apart are likely stamped by two
+# clocks (one driver on use_sim_time, the other not): the reasons that count their frames say
+# so (joint states: fidel_ros.runtime.joints; cameras: fidel_ros.runtime.frame_sets).
+CLOCKS_APART_S = 60.0
+
 
 def message_time(header_ns: int, received_ns: int) -> tuple[int, bool]:
     """(the message's time in ns, whether its header stamp was unset: zero or negative)."""

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fidel_ros.errors import DecisionError
+from fidel_ros.io.stamps import CLOCKS_APART_S
 
 # Anchors held while another camera's next frame is awaited, and frames held per camera
 # while no anchor comes, before they are decided (counted) without it.
@@ -164,7 +165,8 @@ class FrameSetPairing:
             first = self.counts[self.cameras[0]]
             first.unpaired += 1
             first.last_reason = (f'no frame of camera {", ".join(lacking)} within '
-                                 f'frame_slop_s ({self.slop_s:g} s) of it')
+                                 f'frame_slop_s ({self.slop_s:g} s) of it'
+                                 f'{self._clocks_apart(anchor.stamp_ns, lacking)}')
             return []
         self.counts[self.cameras[0]].paired += 1
         for name, held in chosen.items():
@@ -174,6 +176,18 @@ class FrameSetPairing:
         return [FrameSet(anchor.stamp_ns, {self.cameras[0]: anchor.item,
                                            **{name: chosen[name].item
                                               for name in self.cameras[1:]}})]
+
+    def _clocks_apart(self, stamp_ns: int, cameras: Sequence[str]) -> str:
+        """'' or, where a camera's newest frame is CLOCKS_APART_S or more from the anchor,
+        what that likely means (one camera's driver on use_sim_time, the other's not)."""
+        gaps = {name: abs(stamp_ns - latest) / 1e9 for name in cameras
+                if (latest := self._streams[name].latest_ns) is not None}
+        far = {name: gap for name, gap in gaps.items() if gap >= CLOCKS_APART_S}
+        if not far:
+            return ''
+        name = max(far, key=lambda n: far[n])
+        return (f' (the newest frame of camera {name} is {far[name]:.3g} s from it: are the '
+                'cameras stamped by two clocks, one driver on use_sim_time, the other not?)')
 
     def _nearest(self, held: list[_Held], stamp_ns: int) -> _Held | None:
         """The held frame nearest to ``stamp_ns`` within the slop (of two as near, the

@@ -28,12 +28,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from fidel_ros.io.joint_states import HORIZON_S, JointSample, states_cover
+from fidel_ros.io.stamps import CLOCKS_APART_S
 # Waits in a row that saw no state at all before the pairing stops waiting for one (a
 # publisher that exists but does not publish); any state re-arms it, as does a new episode.
 MAX_FUTILE_WAITS = 3
-# A frame this many seconds or more from its nearest joint state: the camera's and the joint
-# driver's stamps are likely of two clocks (one on use_sim_time, one not), said in the reason.
-CLOCKS_APART_S = 60.0
 
 
 @dataclass(frozen=True)

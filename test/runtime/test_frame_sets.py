@@ -56,6 +56,14 @@ def test_skewed_stamps_never_pair_frames_of_different_moments():
     assert far.counts['behind'].missing == 50
     assert 'no frame of camera behind within frame_slop_s (0.02 s)' in \
         far.counts['fixed'].last_reason
+    assert 'two clocks' not in far.counts['fixed'].last_reason
+    # the wrist camera on sim time, the fixed one on the wall clock: said so
+    sim = FrameSetPairing(['fixed', 'wrist'], SLOP_S)
+    list(paired_frame_sets({'fixed': _stream('fixed', slow + 1_700_000_000 * 10**9),
+                            'wrist': _stream('wrist', slow)}, SLOP_S, sim))
+    assert sim.counts['fixed'].paired == 0
+    assert 'the newest frame of camera wrist is 1.7e+09 s from it: are the cameras stamped ' \
+        'by two clocks' in sim.counts['fixed'].last_reason
 
 
 def test_frames_as_they_come_are_decided_once_nothing_nearer_can_come():
