@@ -59,7 +59,8 @@ def diagnostic_values(frames: FrameReport, counters: Counters, *, state: str,
                       input_topic: str, failure_latched: bool, stop_reason: str,
                       cannot_score: str, episode: int, vlm_backend: str, vlm_stats: Any,
                       input_publishers: int = 0, joint_publishers: int = 0,
-                      latch_file: str = '') -> dict[str, str]:
+                      latch_file: str = '', shared_joints: Sequence[str] = ()
+                      ) -> dict[str, str]:
     """The values published on /diagnostics, as strings (``vlm_stats``: the VLM worker's
     WorkerStats, None without a worker; ``*_publishers``: the publishers the image and joint
     subscriptions are matched with; ``latch_file``: the file keeping the latch, '' none)."""
@@ -69,6 +70,7 @@ def diagnostic_values(frames: FrameReport, counters: Counters, *, state: str,
     values = {
         'state': state, 'input_topic': input_topic, 'input_publishers': input_publishers,
         'joint_publishers': joint_publishers,
+        'joints_of_two_drivers': ','.join(shared_joints),
         'received': tally.received, 'scored': tally.scored, 'dropped': tally.dropped,
         'skipped': counts.skipped, 'lost_before_node': tally.lost,
         'lost_by_stamp': counts.lost_by_stamp,
@@ -126,6 +128,12 @@ def diagnostic_level(values: dict[str, str], rate: Rates) -> tuple[int, str]:
         return DiagnosticStatus.WARN, (
             f'{rate.without_joints} of {rate.scored} frames scored in the last second without '
             f'a joint state (the memory was built with them): {values["last_joint_reason"]}')
+    if values.get('joints_of_two_drivers'):
+        return DiagnosticStatus.WARN, (
+            f'joints {values["joints_of_two_drivers"]} are published by two drivers (messages '
+            'naming other sets of joints): each frame takes them from whichever state is '
+            "nearer in stamp; stop the one that is not the robot's (a joint_state_publisher "
+            'left running?)')
     latched = ' (failure latched)' if values['failure_latched'] == 'True' else ''
     return DiagnosticStatus.OK, f'monitoring at {values["scored_hz"]} Hz{latched}'
 

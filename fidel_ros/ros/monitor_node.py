@@ -420,7 +420,8 @@ class MonitorNode(LifecycleNode):
                 cannot_score=self._cannot_score, episode=self._episode,
                 vlm_backend=self.settings.vlm_backend, vlm_stats=stats,
                 input_publishers=0 if entities is None else entities.input_publishers(),
-                joint_publishers=0 if entities is None else entities.joint_publishers())
+                joint_publishers=0 if entities is None else entities.joint_publishers(),
+                shared_joints=() if self._joints is None else self._joints.shared_joints())
         array = monitor_diagnostics(self.get_fully_qualified_name(), self.settings.memory,
                                     values, report.rate, entities, cameras, now_ns)
         array.header.stamp = self.get_clock().now().to_msg()

@@ -267,6 +267,20 @@ class JointPairing:
         nearest.sort(key=lambda sample: sample[0])   # of two as near, the earlier
         return pair_nearest(stamp_ns, nearest, self.slop_s, self.names, self.size)
 
+    def shared_joints(self) -> list[str]:
+        """The joints of the memory (every joint, without names) that more than one source
+        kept names: two drivers publishing one joint (a joint_state_publisher left running
+        beside the robot's driver), whose positions are then taken from whichever is nearer
+        in stamp. A source naming the same joints in another order is the same driver."""
+        with self._cond:
+            joint_sets = {frozenset(names) for names in self._sources}
+        seen: set[str] = set()
+        shared: set[str] = set()
+        for joints in joint_sets:
+            shared |= seen & joints
+            seen |= joints
+        return [name for name in (self.names or sorted(seen)) if name in shared]
+
     def _expected(self) -> bool:
         return self._futile_waits < MAX_FUTILE_WAITS and self._publishers() > 0
 

@@ -55,3 +55,11 @@ def test_several_cameras_without_frame_sets_say_frame_sets_not_frames() -> None:
     assert level == DiagnosticStatus.WARN and message.startswith('no frame set made yet')
     assert diagnostic_level(_values(seconds_since_frame='5.82'), Rates())[1] == \
         'no frame on /cam for 5.82 s'
+
+
+def test_a_joint_two_drivers_publish_is_a_warning() -> None:
+    ok = rates(FrameTally(0.0, 10, 10, 0, 0), FrameTally(1.0, 11, 11, 0, 0))
+    level, message = diagnostic_level(_values(joints_of_two_drivers='gripper'), ok)
+    assert level == DiagnosticStatus.WARN
+    assert message.startswith('joints gripper are published by two drivers')
+    assert diagnostic_level(_values(joints_of_two_drivers=''), ok)[0] == DiagnosticStatus.OK

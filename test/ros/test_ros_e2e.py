@@ -420,6 +420,7 @@ def test_live_and_replay_make_the_same_decisions(memory_path: Path, episode: Any
         # (joint_slop_s: the node waits up to 90 ms for it, less than the 100 ms period)
         assert (int(diag['dropped']), int(diag['skipped'])) == (0, 0), diag
         assert int(diag['without_joints']) == 0, diag
+        assert diag['joints_of_two_drivers'] == '', diag   # an arm and a gripper share none
         with robot.lock:
             live = [msg for _, msg in robot.scores]  # in the order sent: the frames'
             events = [msg for _, msg in robot.events]

@@ -296,3 +296,16 @@ def test_a_source_silent_for_the_horizon_is_forgotten() -> None:
     lacking = pairing.pair(later)
     assert time.monotonic() - started < 5.0 and clock.calls == 0   # no wait
     assert lacking.kind == 'names' and "lacks joints ['finger']" in lacking.reason
+
+
+def test_joints_two_drivers_publish_are_named() -> None:
+    """An arm and a gripper apart share no joint; a joint_state_publisher left running
+    beside them shares every one it names; the same driver naming its joints in another
+    order is one driver."""
+    pairing = JointPairing(0.05, MEMORY, 3, publishers=lambda: 0)
+    pairing.add(1000 * MS, np.array([1.0, 2.0]), ARM)
+    pairing.add(1000 * MS, np.array([3.0]), GRIPPER)
+    pairing.add(1010 * MS, np.array([2.0, 1.0]), ARM[::-1])
+    assert pairing.shared_joints() == []
+    pairing.add(1020 * MS, np.array([0.0, 0.0, 0.0, 0.0]), ('j1', 'j2', 'finger', 'head'))
+    assert pairing.shared_joints() == MEMORY   # in the memory's order, its joints only
