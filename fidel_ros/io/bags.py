@@ -198,7 +198,6 @@ class Episode:
         # joint_topic: one topic, or several comma-separated (drivers publishing apart)
         asked = split_topics(joint_topic)
         self.read_joint_topics = [t for t in asked if t in topics]
-        self.joint_topic = ','.join(self.read_joint_topics) or None
         # the bag's joint state topics, for a message when joint_topic is not among them
         self.joint_topics = sorted(t for t, (kind, _) in topics.items() if kind == JOINT_TYPE)
         for topic in self.read_joint_topics:

@@ -182,11 +182,10 @@ class FrameSetPairing:
         what that likely means (one camera's driver on use_sim_time, the other's not)."""
         gaps = {name: abs(stamp_ns - latest) / 1e9 for name in cameras
                 if (latest := self._streams[name].latest_ns) is not None}
-        far = {name: gap for name, gap in gaps.items() if gap >= CLOCKS_APART_S}
-        if not far:
+        name = max(gaps, key=lambda n: gaps[n], default=None)
+        if name is None or gaps[name] < CLOCKS_APART_S:
             return ''
-        name = max(far, key=lambda n: far[n])
-        return (f' (the newest frame of camera {name} is {far[name]:.3g} s from it: are the '
+        return (f' (the newest frame of camera {name} is {gaps[name]:.3g} s from it: are the '
                 'cameras stamped by two clocks, one driver on use_sim_time, the other not?)')
 
     def _nearest(self, held: list[_Held], stamp_ns: int) -> _Held | None:

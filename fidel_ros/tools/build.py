@@ -107,9 +107,10 @@ def encode_frame_sets(frame_sets: FrameSets, encoder: Encoder,
             batches[name].append(frame.rgb)
             if len(batches[name]) == encoder.batch_size:
                 flush(name)
-        _check_joint_gap(source, first, joint_slop_s, stamps[-1] if stamps else None,
-                         joint_names)
-        state = _ordered_joints(source, first, joint_names)
+        recorded = _recorded_state(source.name, first, joint_names)
+        _check_joint_gap(source, first, recorded, joint_slop_s,
+                         stamps[-1] if stamps else None)
+        state = _ordered_joints(source, first, recorded, joint_names)
         if state is not None:
             if first_state_size is None:
                 first_state_size = state.size
@@ -177,16 +178,14 @@ def _recorded_state(name: str, frame: Frame,
         raise BuildError(f'{name}: frame {frame.index}: {exc}') from None
 
 
-def _check_joint_gap(source: EpisodeSource, frame: Frame, joint_slop_s: float | None,
-                     previous_stamp_ns: int | None,
-                     joint_names: Sequence[str] | None = None) -> None:
-    """BuildError when the frame's joint state is further from it in stamp than the node
-    pairs (``joint_slop_s``; None: no limit); the message says when the frame's stamp is
-    not after the previous frame's (``previous_stamp_ns``), the likelier cause."""
-    if joint_slop_s is None or frame.joints is None or frame.joint_stamp_ns is None:
+def _check_joint_gap(source: EpisodeSource, frame: Frame, state: JointSample | None,
+                     joint_slop_s: float | None, previous_stamp_ns: int | None) -> None:
+    """BuildError when the frame's joint state (``state``, _recorded_state's) is further
+    from it in stamp than the node pairs (``joint_slop_s``; None: no limit); the message
+    says when the frame's stamp is not after the previous frame's (``previous_stamp_ns``),
+    the likelier cause."""
+    if joint_slop_s is None or state is None or frame.joint_stamp_ns is None:
         return
-    state = _recorded_state(source.name, frame, joint_names)
-    assert state is not None
     gap_s = abs(int(state[0]) - int(frame.stamp_ns)) / 1e9
     if gap_s > joint_slop_s:
         stamped = ('; its header stamp is not after the previous frame\'s: check the camera '
@@ -199,10 +198,10 @@ def _check_joint_gap(source: EpisodeSource, frame: Frame, joint_slop_s: float | 
                          '--joint-slop-s (and the node the same joint_slop_s)')
 
 
-def _ordered_joints(source: EpisodeSource, frame: Frame,
+def _ordered_joints(source: EpisodeSource, frame: Frame, state: JointSample | None,
                     joint_names: Sequence[str] | None) -> np.ndarray | None:
-    """The frame's joint state in the memory's joint order (None: as recorded)."""
-    state = _recorded_state(source.name, frame, joint_names)
+    """The frame's joint state (``state``, _recorded_state's) in the memory's joint order
+    (None: as recorded)."""
     if state is None or joint_names is None:
         return None if state is None else state[1]
     try:
