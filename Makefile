@@ -37,7 +37,7 @@ $(BUILD_STAMP): $(DEPS_STAMP) package.xml setup.py setup.cfg msg_defs/package.xm
 
 # mypy first (mypy.ini): a type error fails the run before the suite starts.
 test: setup
-	@bash -c 'source scripts/env.sh && python -m mypy fidel_ros && python -m pytest test benchmarks $(PYTEST_ARGS)'
+	@bash -c 'source scripts/env.sh && python -m mypy && python -m pytest test benchmarks $(PYTEST_ARGS)'
 
 # Everything except the scenario tests marked slow.
 test-fast: setup

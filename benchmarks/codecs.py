@@ -20,9 +20,10 @@ import json
 from pathlib import Path
 import sys
 import time
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 import av
+import av.video.stream
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -33,6 +34,7 @@ from fidel_ros.io.bags import write_episode_bag
 from fidel_ros.io.episodes import find_episodes
 from fidel_ros.io.storage import describe, episode_storage, storage_mismatch
 from fidel_ros.core.encoders.backbones import build_encoder
+from fidel_ros.core.encoders.encoder import Encoder
 from fidel_ros.runtime.pipeline import OnlinePipeline
 from fidel_ros.sim.toy import JOINT_NAMES, make_episode
 from benchmarks.scenarios import CachingEncoder, score_metrics
@@ -95,6 +97,7 @@ def write_lerobot_video(root: Path, episodes: Sequence[Any], codec: str, task: s
         video.parent.mkdir(parents=True, exist_ok=True)
         with av.open(str(video), 'w', format='mp4') as container:
             stream = container.add_stream(codec, rate=RATE_HZ)
+            assert isinstance(stream, av.video.stream.VideoStream)
             stream.width, stream.height, stream.pix_fmt = w, h, 'yuv420p'
             stream.options = {'crf': '30', 'g': '2'}
             for rgb in episode.frames:
@@ -177,7 +180,8 @@ def run_study(out: Path, domains: Sequence[str], n_demos: int = 14, size: int = 
     report: dict[str, Any] = {'codec': data['codec'], 'jpeg_quality': jpeg_quality,
                               'storage': storage_of, 'pairs': []}
     for domain in domains:
-        encoder = CachingEncoder(build_encoder(encoder_name, domain=domain))
+        # CachingEncoder stands in for the Encoder it wraps (it delegates every attribute)
+        encoder = cast(Encoder, CachingEncoder(build_encoder(encoder_name, domain=domain)))
         for memory_storage in STORAGES:
             memory, _ = build_memory_from_sources(
                 _sources(out, memory_storage, 'demos'), encoder, steps=None, alpha=alpha,

@@ -36,6 +36,7 @@ The frame features are encoded once per set and kept in ``<set>/pace_features.sa
     python -m benchmarks.pace rate --study DIR --memory-set pp20 --sets pp10 [--same-duration]
     python -m benchmarks.pace why --study DIR --sets hole10 --kinds slower [--every N]
     python -m benchmarks.pace hand --study DIR --sets hole10 --kinds nominal slower faster
+    python -m benchmarks.pace summary --reports REPORT.json [...]   # one row per set
 
 ``rate`` scores one set's test episodes against the memory of another set's demonstrations
 (the same task and seeds at another camera rate: pp20 and pp10): a camera faster or slower
@@ -79,6 +80,7 @@ from sklearn.metrics import roc_auc_score
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE
 from fidel_ros.core.detection.calibration import calibrate_cameras_on_runs
+from fidel_ros.core.detection.conformal import EpisodeScores
 from fidel_ros.core.detection.scoring import Scorer, scorer_for
 from fidel_ros.core.detection.fusion import CameraEpisodes, RobotThresholds
 from fidel_ros.core.encoders.backbones import build_encoder
@@ -94,6 +96,7 @@ N_RUNS = 10
 DRAWS = 20
 NOMINAL_KINDS = ('nominal', 'slower', 'faster', 'paused')
 RUN_KINDS = ('slower', 'faster')
+FAILURE_ORDER = ('drop', 'miss', 'knocked', 'wrong_target', 'put_back')
 METAWORLD_COUNTS = ('nominal=20,slower=24,faster=24,paused=6,drop=5,miss=5,knocked=5,'
                     'wrong_target=5,put_back=4,distractor=4,lighting=3,passerby=4')
 TOY_COUNTS = {'nominal': 60, 'slower': 24, 'faster': 24, 'paused': 6, 'foreign_object': 5,
@@ -126,11 +129,17 @@ SCENE_SETS: dict[str, tuple[str, float, int, bool]] = {
     # (no successful faster run for test 48 in 20 tries).
     'wall10': ('pick-place-wall-v3', 10.0, 2, False),
     'unplug10': ('peg-unplug-side-v3', 10.0, 2, False),
+    # added 2026-12-25 (session 11), held out: two of the tasks above seen every control step
+    # (20 Hz, the arm moving half as far between frames), as pick-place is in pp20 and pp10;
+    # chosen before anything was scored at 20 Hz, nothing tuned on them.
+    'ham20': ('hammer-v3', 20.0, 1, False),
+    'wall20': ('pick-place-wall-v3', 20.0, 1, False),
 }
 # The test episodes of a set whose task lacks a kind (disassemble succeeds wherever the nut
 # is carried once it is off the peg: no wrong_target).
 COUNTS_WITHOUT = {'bin10': ('wrong_target',), 'ham10': ('wrong_target', 'put_back'),
-                  'dis10': ('wrong_target',), 'unplug10': ('drop', 'wrong_target', 'put_back')}
+                  'dis10': ('wrong_target',), 'unplug10': ('drop', 'wrong_target', 'put_back'),
+                  'ham20': ('wrong_target', 'put_back')}
 
 
 def generate(study: Path, sets: Sequence[str]) -> None:
@@ -204,7 +213,7 @@ def carry_offset(obj_pos: np.ndarray, hand_pos: np.ndarray, grab: np.ndarray) ->
 def grasp_offsets(directory: Path, per_kind: int = 20) -> dict[str, list[float]]:
     """``carry_offset`` of up to ``per_kind`` demonstrations and slower and faster runs of a
     Meta-World set, re-simulated without rendering from what scenarios.json records."""
-    from fidel_ros.sim.anomalies import make_anomaly
+    from fidel_ros.sim.anomalies import Faster, make_anomaly, Slower
     from fidel_ros.sim.metaworld_scenes import MetaWorldScene
     from fidel_ros.sim.rollout import rollout
     scenarios = json.loads((directory / 'scenarios.json').read_text())
@@ -219,6 +228,7 @@ def grasp_offsets(directory: Path, per_kind: int = 20) -> dict[str, list[float]]
         if kind != 'demonstrations':
             # the recorded speed from the first frame, as the generator planned it
             anomaly = make_anomaly(kind, np.random.default_rng(0))
+            assert isinstance(anomaly, (Faster, Slower))
             anomaly.speed, anomaly.onset = float(record['variant']['arm_speed']), 0
         trace = rollout(scene, int(record['env_seed']), anomaly, render=False,
                         max_frames=int(record['length']), tail=int(scenarios['tail']),
@@ -239,6 +249,7 @@ def load_set(directory: Path) -> tuple[list[Episode], list[Episode], dict, tuple
             for source in find_episodes([directory / split]):
                 e = encode_episode(source, encoder, DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC,
                                    None)
+                assert isinstance(e.features, torch.Tensor)  # one camera
                 tensors[f'{e.name}/features'] = e.features.contiguous()
                 tensors[f'{e.name}/stamps'] = torch.from_numpy(e.stamps_ns)
                 if e.joints is not None:
@@ -274,7 +285,7 @@ def load_set(directory: Path) -> tuple[list[Episode], list[Episode], dict, tuple
     return demos, tests, index_data['config'], tuple(index_data['grid'])
 
 
-def decide(thresholds: RobotThresholds, scored: dict[str, CameraEpisodes],
+def decide(thresholds: RobotThresholds, scored: Mapping[str, CameraEpisodes],
            tests: Sequence[Episode]) -> dict[str, Any]:
     """Both sides of the decision of the monitor's rule on ``tests``."""
     kinds: dict[str, dict[str, Any]] = {}
@@ -345,7 +356,7 @@ def _mean_over_draws(draws: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def fit_and_score(demos: Sequence[Episode], tests: Sequence[Episode], config: dict,
                   grid: tuple[int, int], alpha: float
-                  ) -> tuple[Scorer, RobotThresholds, dict[str, CameraEpisodes]]:
+                  ) -> tuple[Scorer, RobotThresholds, dict[str, dict[str, EpisodeScores]]]:
     """The memory cross-fitted from ``demos`` as `fidel build-memory` does: its scorer, its
     thresholds at ``alpha`` and every test episode scored against it as the node scores."""
     fitted = cross_fit([d.encoded for d in demos], config, grid, steps=None, seed=0)
@@ -390,7 +401,8 @@ def study_set(directory: Path, draws: int = DRAWS, seed: int = 0, alpha: float =
 def cut_to_duration(episode: Episode, duration_ns: int) -> Episode:
     """The episode's frames stamped at most ``duration_ns`` after its first."""
     e = episode.encoded
-    assert e.stamps_ns is not None and not isinstance(e.features, dict)
+    assert e.stamps_ns is not None and e.frame_indices is not None
+    assert isinstance(e.features, torch.Tensor)  # one camera
     n = int(np.searchsorted(e.stamps_ns - e.stamps_ns[0], duration_ns, side='right'))
     encoded = replace(e, features=e.features[:n], stamps_ns=e.stamps_ns[:n],
                       joints=None if e.joints is None else e.joints[:n],
@@ -451,7 +463,8 @@ def why(directory: Path, kinds: Sequence[str], every: int = 0,
             line = (f'  {i:4d}{"*" if i == first else " "} step {step:3d} statistic '
                     f'{statistic[i]:.2f}: {values}')
             joints = test.encoded.joints
-            if joints is not None and scorer.joint_mean is not None:
+            if (joints is not None and scorer.joint_mean is not None
+                    and scorer.joint_std is not None):
                 z = scorer.joint_deviations(joints[i], step)
                 j = int(np.nanargmax(z))
                 line += (f'; farthest joint {names[j] if j < len(names) else j} z {z[j]:.1f} '
@@ -602,11 +615,56 @@ def format_report(report: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
+def _share_text(result: dict[str, Any], kind: str) -> str:
+    """A runs band's mean share of its policy's other runs alarmed, '-' without that band."""
+    row = result.get(f'runs:{kind}', {}).get('kinds', {}).get(kind)
+    return '-' if row is None else f"{row['alarmed_share']:.2f}"
+
+
+def summary_table(reports: Sequence[dict[str, Any]]) -> str:
+    """One row per set of ``run`` reports: both sides of the demonstrations' band (nominal
+    runs alarmed per pace, frame and failure-label AUROC, failed tasks flagged, each failure
+    kind's median delay from its onset with caught of episodes) and the share of the slower
+    and the faster policy's other runs alarmed when calibrated on its runs."""
+    failed = {kind for r in reports for kind, row in r['bands']['demonstrations']['kinds'].items()
+              if row['failed']}
+    failure_kinds = sorted(failed, key=lambda kind: (FAILURE_ORDER.index(kind)
+                                                     if kind in FAILURE_ORDER else 99, kind))
+    lines = ['| set | task | Hz | demo pace | slower | faster | frame AUROC | failure AUROC | '
+             'failed tasks flagged | calibrated on runs: slower / faster | '
+             + ' | '.join(failure_kinds) + ' |',
+             '|' + '---|' * (10 + len(failure_kinds))]
+    for report in reports:
+        name = report['set']
+        task, rate = SCENE_SETS[name][:2] if name in SCENE_SETS else ('?', float('nan'))
+        result = report['bands']['demonstrations']
+        kinds = result['kinds']
+
+        def alarmed(kind: str) -> str:
+            return (f"{kinds[kind]['alarmed']}/{kinds[kind]['episodes']}" if kind in kinds
+                    else '-')
+
+        failed = sum(row['failed'] for row in kinds.values())
+        flagged = sum(row['failed_flagged'] for row in kinds.values())
+        delays = [_delay_text(kinds[kind], False) if kind in kinds else '-'
+                  for kind in failure_kinds]
+        lines.append(f"| {name} | {task} | {rate:.0f} | {alarmed('nominal')} | "
+                     f"{alarmed('slower')} | {alarmed('faster')} | {result['auroc']:.3f} | "
+                     f"{result['failure_auroc']:.3f} | {flagged} of {failed} | "
+                     f"{_share_text(report['bands'], 'slower')} / "
+                     f"{_share_text(report['bands'], 'faster')} | " + ' | '.join(delays) + ' |')
+    return '\n'.join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='python -m benchmarks.pace', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('command', choices=('generate', 'run', 'grasp', 'rate', 'why', 'hand'))
-    parser.add_argument('--study', type=Path, required=True, help='folder of the scene sets')
+    parser.add_argument('command',
+                        choices=('generate', 'run', 'grasp', 'rate', 'why', 'hand', 'summary'))
+    parser.add_argument('--study', type=Path, default=None,
+                        help='folder of the scene sets (every command but summary)')
+    parser.add_argument('--reports', type=Path, nargs='+', default=[],
+                        help='summary: report JSONs written by run --out')
     parser.add_argument('--sets', nargs='+', default=list(SCENE_SETS), choices=SCENE_SETS)
     parser.add_argument('--out', type=Path, default=None, help='report JSON (run)')
     parser.add_argument('--draws', type=int, default=DRAWS)
@@ -622,6 +680,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--every', type=int, default=0,
                         help='why: also every N frames from the onset (0: the first alarm)')
     args = parser.parse_args(argv)
+    if args.command == 'summary':
+        if not args.reports:
+            parser.error('summary needs --reports (the JSONs of run --out)')
+        print(summary_table([r for path in args.reports for r in json.loads(path.read_text())]))
+        return 0
+    if args.study is None:
+        parser.error(f'{args.command} needs --study (the folder of the scene sets)')
     set_threads(args.threads)
     if args.command == 'generate':
         generate(args.study, args.sets)

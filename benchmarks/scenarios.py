@@ -41,7 +41,7 @@ import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 import numpy as np
 import torch
@@ -54,7 +54,7 @@ from fidel_ros.tools.build import encode_episode
 from fidel_ros.core.choices import (DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC, DEFAULT_RULE,
                                     DEFAULT_SEARCH, THRESHOLD_RULES)
 from fidel_ros.core.detection.conformal import EpisodeScores, min_calibration_size
-from fidel_ros.core.detection.thresholds import Thresholds
+from fidel_ros.core.detection.fusion import RobotThresholds
 from fidel_ros.io.episodes import EpisodeSource, find_episodes
 from fidel_ros.io.labels import read_labels
 from fidel_ros.core.encoders.backbones import build_encoder
@@ -185,6 +185,13 @@ def _episode_scores(scorer: Scorer, features: torch.Tensor, joints: np.ndarray |
                         np.array([f.place for f in frames], dtype=np.float64))
 
 
+def _steps_of(result: WarpedScores) -> np.ndarray:
+    """The aligned steps of a method that aligns (every method _tmin compares does)."""
+    if result.steps is None:
+        raise StudyError('a method without aligned steps has no phase agreement')
+    return result.steps
+
+
 def _as_episode_scores(result: WarpedScores, name: str = '') -> EpisodeScores:
     assert result.steps is not None and result.heatmaps is not None
     return EpisodeScores(result.scores, result.steps, result.heatmaps, name,
@@ -249,7 +256,8 @@ class Study:
                  searches: Sequence[str] = STUDY_SEARCHES, delta: float | None = None) -> None:
         self.scene_dir = Path(scene_dir)
         self.delta = delta
-        self.encoder = CachingEncoder(encoder)
+        # CachingEncoder stands in for the Encoder it wraps (it delegates every attribute)
+        self.encoder = cast(Encoder, CachingEncoder(encoder))
         self.patch_fraction = patch_fraction
         self.seed = seed
         self.bank_size = bank_size
@@ -303,7 +311,7 @@ class Study:
         bank = patch_bank([e.features for e in demos.values()], self.bank_size, self.seed)
         scorers = {s: scorer_for(fitted[s].memory, scorer_type=SearchScorer)
                    for s in self.searches}
-        thresholds: dict[str, dict[float, Thresholds]] = {s: {} for s in self.searches}
+        thresholds: dict[str, dict[float, RobotThresholds]] = {s: {} for s in self.searches}
         for s in self.searches:
             for alpha in sorted({*SWEEP_ALPHAS, self.alpha}):
                 if min_calibration_size(alpha, self.delta) <= len(demos):
@@ -322,18 +330,19 @@ class Study:
         bar = tqdm(self.test_sources, desc='scoring tests', unit='episode',
                    disable=not self.progress)
         for source in bar:
-            encoded = self._encode(source, memory)
+            episode = self._encode(source, memory)
+            assert isinstance(episode.features, torch.Tensor)  # one camera
             labels = self.labels.get(source.name)
-            if labels is None or len(labels) != len(encoded.features):
+            if labels is None or len(labels) != len(episode.features):
                 raise StudyError(f'{source.name}: labels.csv has '
                                  f'{0 if labels is None else len(labels)} rows for '
-                                 f'{len(encoded.features)} frames; regenerate the scene set')
+                                 f'{len(episode.features)} frames; regenerate the scene set')
             failure = labels.failure if labels.failure is not None else labels.anomaly
-            period = int(np.median(np.diff(encoded.stamps_ns))) \
-                if encoded.stamps_ns is not None and len(encoded.stamps_ns) > 1 else 50_000_000
+            period = int(np.median(np.diff(episode.stamps_ns))) \
+                if episode.stamps_ns is not None and len(episode.stamps_ns) > 1 else 50_000_000
             test = TestEpisode(source.name, self.kinds.get(source.name, 'nominal'),
-                               encoded.features, labels.anomaly.astype(int),
-                               failure.astype(int), encoded.joints, max(period, 1))
+                               episode.features, labels.anomaly.astype(int),
+                               failure.astype(int), episode.joints, max(period, 1))
             tests.append(test)
             results[test.name] = self._score_test(test, scorers, bank, memory, pace)
             for methods in results[test.name].values():
@@ -345,7 +354,7 @@ class Study:
         bar.close()
         clock = self._tick('test_scoring_s', clock)
 
-        report = {
+        report: dict[str, Any] = {
             'scene_dir': str(self.scene_dir), 'alpha': self.alpha, 'delta': self.delta,
             'searches': list(self.searches), 'methods': list(self.methods),
             'patch_fraction': self.patch_fraction, 'seed': self.seed,
@@ -403,6 +412,8 @@ class Study:
                 out[warp]['fidel_tracked'] = _episode_scores(scorers['tracked'], features,
                                                              joints, stamps)
             if full is not None:
+                assert full.steps is not None and full.heatmaps is not None
+                assert full.joint_scores is not None  # _episode_scores fills every field
                 steps = full.steps[index]
                 out[warp]['fidel_full'] = WarpedScores(
                     full.scores[index], steps, full.heatmaps[index], full.joint_scores[index],
@@ -437,13 +448,13 @@ class Study:
         return out
 
     def _decisions(self, results: dict[str, dict[str, dict[str, WarpedScores]]],
-                   thresholds: Thresholds, name: str, warp: str, search: str) -> Any:
+                   thresholds: RobotThresholds, name: str, warp: str, search: str) -> Any:
         return thresholds.decide_episode(
             _as_episode_scores(results[name][warp][f'fidel_{search}'], name))
 
     def _rule_metrics(self, tests: list[TestEpisode],
                       results: dict[str, dict[str, dict[str, WarpedScores]]],
-                      thresholds: dict[str, dict[float, Thresholds]]) -> dict:
+                      thresholds: dict[str, dict[float, RobotThresholds]]) -> dict:
         out: dict[str, dict] = {}
         for warp in self.warps:
             out[warp] = {}
@@ -461,7 +472,7 @@ class Study:
 
     def _false_alarms(self, tests: list[TestEpisode],
                       results: dict[str, dict[str, dict[str, WarpedScores]]],
-                      thresholds: dict[str, dict[float, Thresholds]]) -> list[dict]:
+                      thresholds: dict[str, dict[float, RobotThresholds]]) -> list[dict]:
         """Per search, alpha, rule: share of nominal-kind test episodes with any alarm
         (per warp and kind), and of anomalous episodes alarmed at or after their onset."""
         rows = []
@@ -493,7 +504,7 @@ class Study:
 
     def _episode_alarms(self, tests: list[TestEpisode],
                         results: dict[str, dict[str, dict[str, WarpedScores]]],
-                        thresholds: Thresholds) -> list[dict[str, Any]]:
+                        thresholds: RobotThresholds) -> list[dict[str, Any]]:
         """Per test episode, for the default detector at 1x: its labelled onset, first alarm,
         first alarm at or after the onset, the delay between them, the channel that led
         there, and whether it alarms at each warp."""
@@ -567,7 +578,7 @@ class Study:
                 for method in [m for m in self.methods if m in (
                         'fidel_filter', 'fidel_tracked', 'fidel_full', 'padim_length',
                         'padim_pace')]:
-                    values = [tmin_agreement(results[t.name][warp][method].steps,
+                    values = [tmin_agreement(_steps_of(results[t.name][warp][method]),
                                              warp_indices(len(t.anomaly), warp),
                                              len(t.anomaly), steps) for t in members]
                     rows.append({

@@ -45,8 +45,8 @@ import numpy as np
 import torch
 
 from fidel_ros.core.choices import COMPARISON_SEARCHES, DEFAULT_SEARCH, SEARCHES
-from fidel_ros.core.detection.scoring import (CameraScore, CameraTransport, FrameScore,
-                                              place_deviation, Scorer, ScoringError)
+from fidel_ros.core.detection.scoring import (CameraScore, CameraTransport, FrameFeatures,
+                                              FrameScore, place_deviation, Scorer, ScoringError)
 from fidel_ros.core.detection.transport import relative_epsilon, sinkhorn
 from fidel_ros.core.device import resolve_device
 from fidel_ros.runtime.settings import set_threads
@@ -103,7 +103,7 @@ class SearchScorer(Scorer):
     def joint_distances(self, joints: np.ndarray | None, steps: np.ndarray) -> np.ndarray:
         """RMS over joints of (q - joint_mean[t]) / joint_std[t] for the given steps; NaN if
         there are no joints or the memory has no joint statistics."""
-        if joints is None or self.joint_mean is None:
+        if joints is None or self.joint_mean is None or self.joint_std is None:
             return np.full(len(steps), np.nan)
         joints = np.asarray(joints, np.float64).reshape(-1)
         if joints.shape[0] != self.joint_mean.shape[1]:
@@ -113,13 +113,13 @@ class SearchScorer(Scorer):
         z = (joints[None, :] - self.joint_mean[steps]) / self.joint_std[steps]
         return np.sqrt(np.mean(z * z, axis=1))
 
-    def _score_frame(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+    def _score_frame(self, features: FrameFeatures, joints: np.ndarray | None,
                      elapsed: int, elapsed_s: float | None) -> FrameScore:
         if self.search == 'filter':
             return super()._score_frame(features, joints, elapsed, elapsed_s)
         return self._score_searched(features, joints, int(elapsed))
 
-    def _score_searched(self, features: torch.Tensor | np.ndarray, joints: np.ndarray | None,
+    def _score_searched(self, features: FrameFeatures, joints: np.ndarray | None,
                         elapsed: int) -> FrameScore:
         """The full or tracked search (the min over a set of steps)."""
         camera = self._one_camera()
@@ -202,9 +202,9 @@ class SearchScorer(Scorer):
         the same expression with the cost's lower bound.
         """
         camera = self._one_camera()
-        squared, bounds = camera.prepared.squared_costs(query, torch.as_tensor(steps),
-                                                        out=camera.buffer)
-        bounds = bounds.cpu().numpy().astype(np.float64)
+        squared, bound_costs = camera.prepared.squared_costs(query, torch.as_tensor(steps),
+                                                             out=camera.buffer)
+        bounds = bound_costs.cpu().numpy().astype(np.float64)
         prior = np.zeros(len(steps))
         if self.joint_prior > 0 and np.isfinite(joint_dist).all():
             prior = self.joint_prior * joint_dist[steps]

@@ -9,7 +9,7 @@ import pytest
 
 from benchmarks.pace import (carry_offset, cross_rate, cut_to_duration, format_report,
                              grasp_offsets, hand_reach, hand_text, load_set, own_distances,
-                             path_distances, study_set, why)
+                             path_distances, study_set, summary_table, why)
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 
@@ -30,6 +30,13 @@ def test_the_pace_study_reports_both_bands_and_both_sides(tmp_path):
     assert '| demonstrations |' in text and '| runs:slower |' in text
     assert (tmp_path / 'toy' / 'pace_features.safetensors').is_file()  # encoded once
     assert 'hand' not in report  # the toy has no arm to follow
+    header, _, row = summary_table([report]).splitlines()
+    assert header.split(' | ')[-1] == 'displaced_object |'  # the failed kind, its delay
+    cells = [cell.strip() for cell in row.strip('|').split('|')]
+    nominal = demonstrations['kinds']['nominal']['alarmed']
+    assert cells[:4] == ['toy', 'toy', '10', f'{nominal}/3']
+    assert cells[5] == '-'  # no faster runs
+    assert cells[9].endswith(' / -')  # calibrated on slower runs only
 
 
 def test_the_carried_object_is_measured_below_the_hand_only_while_carried():

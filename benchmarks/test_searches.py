@@ -31,8 +31,10 @@ class _Stats:
         self.mean = torch.randn(1, patches, dim, generator=generator) + drift
         self.mean = self.mean + 0.3 * torch.randn(steps, patches, dim, generator=generator)
         self.std = 0.5 + torch.rand(steps, patches, dim, generator=generator)
-        self.joint_mean = torch.linspace(0, 1, steps)[:, None].repeat(1, joints).double()
-        self.joint_std = torch.full((steps, joints), 0.1, dtype=torch.float64)
+        self.joint_mean: torch.Tensor | None = (
+            torch.linspace(0, 1, steps)[:, None].repeat(1, joints).double())
+        self.joint_std: torch.Tensor | None = torch.full((steps, joints), 0.1,
+                                                         dtype=torch.float64)
         if not joints:
             self.joint_mean = self.joint_std = None
 

@@ -23,7 +23,7 @@ from typing import Sequence
 
 from PIL import Image
 
-from fidel_ros.semantic import build_filter, build_judge_prompt, JudgeRequest
+from fidel_ros.semantic import build_filter, build_judge_prompt, JudgeRequest, OpenAIBackend
 from fidel_ros.sim.toy import make_episode
 
 ANSWER = json.dumps({'choices': [{'message': {'content': json.dumps(
@@ -67,6 +67,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         request = JudgeRequest('pick up the block', frames[0], frames[7], frames[7],
                                recent_rgb=list(frames[2:7]))
         prompt = build_judge_prompt(request, clip_frames=clip)
+        assert isinstance(semantic.backend, OpenAIBackend)
         size = len(json.dumps(semantic.backend.request_body(prompt)).encode())
         semantic.judge(request)  # settles the structured-output form the server takes
         latencies = []
