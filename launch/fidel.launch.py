@@ -7,7 +7,11 @@ Both nodes start in ``namespace``, so the bridge's relative ``fidel/failure`` me
 monitor's ``~/failure`` with no remapping. Several cameras: one monitor, with
 ``image_topics`` in the params file (docs/deployment.md, "Several cameras").
 ``lifecycle:=true`` starts the managed monitor (configure and activate it with a lifecycle
-manager or ``ros2 lifecycle set``).
+manager or ``ros2 lifecycle set``). ``respawn:=true`` (the default) starts a node again
+RESPAWN_DELAY_S after it exits: the bridge stops the robot when the monitor's heartbeat
+stops, a monitor that crashed while latched says failure again from its latch file, and a
+bridge started again meets the latched ``fidel/failure`` (a managed monitor comes back
+unconfigured: its lifecycle manager configures it again).
 """
 
 import os
@@ -21,6 +25,11 @@ from launch_ros.actions import LifecycleNode, Node
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 
+# Seconds before a node that exited is started again (respawn:=true): longer than the
+# bridge's heartbeat timeout would leave the robot stopped longer than it need be; shorter
+# than a second risks a crash loop that floods the log.
+RESPAWN_DELAY_S = 2.0
+
 
 def generate_launch_description() -> LaunchDescription:
     config = os.path.join(get_package_share_directory('fidel_ros'), 'config')
@@ -31,7 +40,8 @@ def generate_launch_description() -> LaunchDescription:
     remappings = [('image', arg('image')), ('joint_states', arg('joint_states'))]
     monitor = dict(package='fidel_ros', executable='monitor', name='fidel',
                    namespace=arg('namespace'), output='screen', parameters=monitor_parameters,
-                   remappings=remappings)
+                   remappings=remappings, respawn=arg('respawn'),
+                   respawn_delay=RESPAWN_DELAY_S)
     return LaunchDescription([
         DeclareLaunchArgument('memory', description='memory file from fidel build-memory'),
         DeclareLaunchArgument('namespace', default_value='',
@@ -52,6 +62,8 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('bridge_params_file',
                               default_value=os.path.join(config, 'stop_bridge.yaml'),
                               description='stop bridge parameters (/**: keys)'),
+        DeclareLaunchArgument('respawn', default_value='true',
+                              description='start a node again when it exits (crash, kill)'),
         DeclareLaunchArgument('stop_service', default_value='/robot/stop'),
         DeclareLaunchArgument('stop_service_type', default_value='trigger',
                               description='trigger, empty or setbool'),
@@ -59,7 +71,8 @@ def generate_launch_description() -> LaunchDescription:
         LifecycleNode(condition=IfCondition(arg('lifecycle')), arguments=['--lifecycle'],
                       **monitor),
         Node(package='fidel_ros', executable='stop_bridge', name='fidel_stop_bridge',
-             namespace=arg('namespace'), output='screen',
+             namespace=arg('namespace'), output='screen', respawn=arg('respawn'),
+             respawn_delay=RESPAWN_DELAY_S,
              parameters=[arg('bridge_params_file'),
                          {'stop_service': arg('stop_service'),
                           'stop_service_type': arg('stop_service_type'),

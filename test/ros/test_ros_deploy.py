@@ -342,7 +342,7 @@ def test_launch_file_arguments_and_nodes(monkeypatch: pytest.MonkeyPatch) -> Non
     arguments = {a.args[0]: a.kwargs for a in description
                  if type(a).__name__ == 'DeclareLaunchArgument'}
     for name in ('memory', 'namespace', 'use_sim_time', 'image_transport', 'lifecycle',
-                 'params_file', 'bridge_params_file'):
+                 'params_file', 'bridge_params_file', 'respawn'):
         assert name in arguments, name
     assert arguments['params_file']['default_value'] == os.path.join(str(REPO), 'config',
                                                                      'monitor.yaml')
@@ -352,8 +352,12 @@ def test_launch_file_arguments_and_nodes(monkeypatch: pytest.MonkeyPatch) -> Non
     by_kind = {(type(n).__name__, n.kwargs['executable']): n.kwargs for n in nodes}
     plain, managed = by_kind[('Node', 'monitor')], by_kind[('LifecycleNode', 'monitor')]
     bridge = by_kind[('Node', 'stop_bridge')]
+    assert arguments['respawn']['default_value'] == 'true'
     for node in (plain, managed, bridge):
         assert node['namespace'] == _Config('namespace')
+        # started again after a crash: the latch file and the heartbeat keep the robot stopped
+        assert node['respawn'] == _Config('respawn')
+        assert 0 < node['respawn_delay'] < 5.0
         assert any(isinstance(p, dict) and p.get('use_sim_time') == _Config('use_sim_time')
                    for p in node['parameters'])
     assert plain['condition'].args[0] == _Config('lifecycle')
