@@ -46,8 +46,9 @@ counted in frames, so a 10 Hz episode holds twice as long as its 20 Hz namesake)
 
 ``grasp`` re-runs the physics (no rendering) of a Meta-World set's demonstrations and of its
 slower and faster runs, from the seeds and speeds scenarios.json records, and reports where
-the carried object sits below the hand (``carry_offset``): a policy at another pace can grasp
-another way, which no demonstration at one pace shows.
+the carried object sits below the hand (``carry_offset``) and how far the object ends turned
+from the demonstrations' mean orientation: a policy at another pace can grasp another way,
+which no demonstration at one pace shows.
 
 ``why`` says why each test episode of the given kinds (``--kinds``, default slower and
 faster) alarms where it does: its first alarm, each channel of the fused rule over its scale
@@ -210,33 +211,58 @@ def carry_offset(obj_pos: np.ndarray, hand_pos: np.ndarray, grab: np.ndarray) ->
     return float(np.median(obj_pos[carried, 2] - hand_pos[carried, 2]))
 
 
-def grasp_offsets(directory: Path, per_kind: int = 20) -> dict[str, list[float]]:
-    """``carry_offset`` of up to ``per_kind`` demonstrations and slower and faster runs of a
-    Meta-World set, re-simulated without rendering from what scenarios.json records."""
+@dataclass
+class Grip:
+    """How one re-simulated run held its object: ``offset`` its carry_offset (None: never
+    carried) and ``end_quaternion`` the object's orientation (w, x, y, z) at the run's end,
+    as the expert observes it (Meta-World's observation after the object's position)."""
+
+    offset: float | None
+    end_quaternion: np.ndarray
+
+
+def turned_degrees(quaternions: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The rotation (degrees) from ``reference`` to each of ``quaternions`` (N, 4)."""
+    dots = np.abs(np.asarray(quaternions, np.float64) @ np.asarray(reference, np.float64))
+    return np.degrees(2.0 * np.arccos(np.clip(dots, 0.0, 1.0)))
+
+
+def mean_orientation(quaternions: np.ndarray) -> np.ndarray:
+    """The normalised mean of unit quaternions (N, 4), each signed as the first (q and -q
+    are one rotation): close to the mean rotation when they are close together."""
+    q = np.asarray(quaternions, np.float64)
+    q = q * np.where(q @ q[0] < 0, -1.0, 1.0)[:, None]
+    mean = q.mean(axis=0)
+    return mean / np.linalg.norm(mean)
+
+
+def grasp_offsets(directory: Path, per_kind: int = 20) -> dict[str, list[Grip]]:
+    """How up to ``per_kind`` demonstrations and slower and faster runs of a Meta-World set
+    held their object (Grip), re-simulated without rendering from what scenarios.json
+    records."""
     from fidel_ros.sim.anomalies import Faster, make_anomaly, Slower
     from fidel_ros.sim.metaworld_scenes import MetaWorldScene
     from fidel_ros.sim.rollout import rollout
     scenarios = json.loads((directory / 'scenarios.json').read_text())
-    scene = MetaWorldScene(scenarios['task'], 32, 32)
     steps_per_frame = int(scenarios.get('steps_per_frame', 1))
-    offsets: dict[str, list[float]] = {'demonstrations': [], 'slower': [], 'faster': []}
-    for record in scenarios['episodes']:
-        kind = 'demonstrations' if record['split'] == 'demos' else record['kind']
-        if kind not in offsets or len(offsets[kind]) >= per_kind:
-            continue
-        anomaly = None
-        if kind != 'demonstrations':
-            # the recorded speed from the first frame, as the generator planned it
-            anomaly = make_anomaly(kind, np.random.default_rng(0))
-            assert isinstance(anomaly, (Faster, Slower))
-            anomaly.speed, anomaly.onset = float(record['variant']['arm_speed']), 0
-        trace = rollout(scene, int(record['env_seed']), anomaly, render=False,
-                        max_frames=int(record['length']), tail=int(scenarios['tail']),
-                        steps_per_frame=steps_per_frame)
-        offset = carry_offset(trace.obj_pos, trace.hand_pos, trace.grab)
-        if offset is not None:
-            offsets[kind].append(offset)
-    return offsets
+    grips: dict[str, list[Grip]] = {'demonstrations': [], 'slower': [], 'faster': []}
+    with MetaWorldScene(scenarios['task'], 32, 32) as scene:
+        for record in scenarios['episodes']:
+            kind = 'demonstrations' if record['split'] == 'demos' else record['kind']
+            if kind not in grips or len(grips[kind]) >= per_kind:
+                continue
+            anomaly = None
+            if kind != 'demonstrations':
+                # the recorded speed from the first frame, as the generator planned it
+                anomaly = make_anomaly(kind, np.random.default_rng(0))
+                assert isinstance(anomaly, (Faster, Slower))
+                anomaly.speed, anomaly.onset = float(record['variant']['arm_speed']), 0
+            trace = rollout(scene, int(record['env_seed']), anomaly, render=False,
+                            max_frames=int(record['length']), tail=int(scenarios['tail']),
+                            steps_per_frame=steps_per_frame)
+            grips[kind].append(Grip(carry_offset(trace.obj_pos, trace.hand_pos, trace.grab),
+                                    np.array(scene.obs[7:11], dtype=np.float64)))
+    return grips
 
 
 def load_set(directory: Path) -> tuple[list[Episode], list[Episode], dict, tuple[int, int]]:
@@ -696,12 +722,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             if SCENE_SETS[name][0] == 'toy':
                 print(f'{name}: the toy tabletop has no grasp physics to re-run; skipped')
                 continue
-            for kind, values in grasp_offsets(args.study / name).items():
+            grips = grasp_offsets(args.study / name)
+            reference = mean_orientation(np.stack([g.end_quaternion
+                                                   for g in grips['demonstrations']]))
+            for kind, held in grips.items():
+                values = [g.offset for g in held if g.offset is not None]
                 if values:
                     print(f'{name} {kind}: the object {1000 * np.mean(values):.1f} mm below the '
                           f'hand (sd {1000 * np.std(values):.1f}, range '
                           f'{1000 * min(values):.1f} to {1000 * max(values):.1f}, '
                           f'{len(values)} episodes)', flush=True)
+                if held:
+                    turned = turned_degrees(np.stack([g.end_quaternion for g in held]),
+                                            reference)
+                    print(f"{name} {kind}: at the end the object turned {np.median(turned):.1f}"
+                          f" degrees from the demonstrations' mean orientation (median; range "
+                          f'{turned.min():.1f} to {turned.max():.1f}, {len(held)} episodes)',
+                          flush=True)
         return 0
     if args.command == 'hand':
         for name in args.sets:

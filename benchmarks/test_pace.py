@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from benchmarks.pace import (carry_offset, cross_rate, cut_to_duration, format_report,
-                             grasp_offsets, hand_reach, hand_text, load_set, own_distances,
-                             path_distances, study_set, summary_table, why)
+                             grasp_offsets, hand_reach, hand_text, load_set, mean_orientation,
+                             own_distances, path_distances, study_set, summary_table,
+                             turned_degrees, why)
 from fidel_ros.sim.toy_scenarios import generate_toy_scenarios
 
 
@@ -58,11 +59,25 @@ def test_the_grasp_of_each_pace_is_re_simulated_from_the_recorded_seeds(tmp_path
     from fidel_ros.sim.generate import generate_scenarios
     generate_scenarios(tmp_path / 'pp', task='pick-place-v3', n_demos=1, seed=3, size=32,
                        counts='slower=1', max_steps=120, progress=False)
-    offsets = grasp_offsets(tmp_path / 'pp')
-    assert len(offsets['demonstrations']) == 1 and len(offsets['slower']) == 1
-    assert offsets['faster'] == []
+    grips = grasp_offsets(tmp_path / 'pp')
+    assert len(grips['demonstrations']) == 1 and len(grips['slower']) == 1
+    assert grips['faster'] == []
     # held below the hand, by at most the fingers' length
-    assert all(-0.1 < value < 0.0 for values in offsets.values() for value in values)
+    assert all(-0.1 < g.offset < 0.0 for held in grips.values() for g in held
+               if g.offset is not None)
+    # the object's orientation at the end, a unit quaternion
+    assert all(np.linalg.norm(g.end_quaternion) == pytest.approx(1.0, abs=1e-6)
+               for held in grips.values() for g in held)
+
+
+def test_turned_degrees_measures_the_rotation_between_orientations():
+    half = np.sqrt(0.5)
+    reference = np.array([1.0, 0.0, 0.0, 0.0])
+    turned = np.array([[1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0],  # the same rotation
+                       [half, 0.0, 0.0, half]])                       # 90 degrees about z
+    np.testing.assert_allclose(turned_degrees(turned, reference), [0.0, 0.0, 90.0], atol=1e-6)
+    # q and -q are one rotation: their mean is that rotation, not zero
+    np.testing.assert_allclose(mean_orientation(turned[:2]), reference)
 
 
 def test_cross_rate_decides_another_sets_episodes_and_cuts_to_duration(tmp_path):
