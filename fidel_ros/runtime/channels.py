@@ -76,3 +76,30 @@ def crossing_channel(thresholds: Any, result: Any) -> str:
     if not getattr(result, f'anomaly_{result.rule}', False):
         return ''
     return leading_channel(thresholds, result.rule, result)
+
+
+def detector_evidence(thresholds: Any, result: Any) -> str:
+    """What the detector measured on one frame set, for the VLM: each channel of the active
+    rule as a share of the band it is compared with (1: the band), and the largest.
+
+    For cp_fused every channel of every camera (its value over its scale, over the band:
+    'wrist/visual 1.31'); the other rules have one statistic ('visual 1.31'). A channel the
+    frame set lacks (joints, without a joint state) says so. '' without a finite band."""
+    band = float(result.threshold)
+    if not math.isfinite(band) or band <= 0:
+        return ''
+    channels = frame_channels(thresholds, result) if result.rule == 'cp_fused' else {}
+    if not channels:
+        channels = {RULE_CHANNELS.get(result.rule, 'visual'): float(result.score)}
+
+    def shown(name: str) -> str:
+        return 'going back' if name == 'regress' else name
+
+    shares = [f'{shown(name)} {value / band:.2f}' if math.isfinite(value)
+              else f'{shown(name)}: not measured' for name, value in channels.items()]
+    if result.rule == 'cp_fused' and 'joint' not in channels:  # scored without a joint state
+        shares.append('joint: not measured')
+    largest = shown(leading_channel(thresholds, result.rule, result))
+    return ('What the detector measured on the current frame, each as a share of its alarm '
+            'band (1 is the band, which runs like the demonstrations rarely cross): '
+            f'{", ".join(shares)}. The largest: {largest}.')

@@ -24,6 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from fidel_ros.core.detection.heatmap import calibrated_overlay
+from fidel_ros.runtime.channels import detector_evidence
 from fidel_ros.runtime.latch import FailureLatch
 from fidel_ros.runtime.pipeline import FrameResult, FrameSet, OnlinePipeline
 from fidel_ros.runtime.worker import VlmWorker
@@ -176,7 +177,8 @@ class DecisionPath:
                 current_rgb=rgb, heatmap_rgb=decision.overlays[first], stamp_ns=result.stamp_ns,
                 score=result.transport_cost, recent_rgb=recent, camera=first,
                 other_cameras=others, memory_step=result.memory_step, episode=episode,
-                context=context)
+                context=context,
+                evidence=detector_evidence(self.pipeline.thresholds_for(joints), result))
             self._answered.value = None
             if self.worker is None:
                 self._take_verdict(decision.request, NO_VLM)

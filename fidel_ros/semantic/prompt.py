@@ -111,7 +111,8 @@ class JudgeRequest:
     frame set, so one request shows every camera, each image labelled with its camera
     (docs/method.md, step 14). ``recent_rgb``: the first camera's frames just before the
     current one, oldest first; the filter sends the last of them as a short clip where the
-    server accepts several images.
+    server accepts several images. ``evidence``: what the detector measured, in words (each
+    channel as a share of its band: which camera saw it, whether the joints did).
     """
 
     task: str
@@ -124,6 +125,7 @@ class JudgeRequest:
     recent_rgb: Sequence[np.ndarray] = ()
     camera: str = ''
     other_cameras: Sequence[CameraImages] = ()
+    evidence: str = ''
 
 
 @dataclass
@@ -164,7 +166,8 @@ def build_judge_prompt(req: JudgeRequest, system: str = SYSTEM_PROMPT,
     with its camera.
 
     ``clip_frames`` > 1 puts up to that many frames (the last of ``req.recent_rgb`` and the
-    current one) as a short clip before the (first camera's) heatmap.
+    current one) as a short clip before the (first camera's) heatmap. ``req.evidence``, what
+    the detector measured (fidel_ros.runtime.channels.detector_evidence), follows the images.
     """
     task = _check_task(req.task)
     current = check_rgb(req.current_rgb, 'current_rgb')
@@ -182,6 +185,8 @@ def build_judge_prompt(req: JudgeRequest, system: str = SYSTEM_PROMPT,
         n = _camera_parts(parts, n, other.camera, other.reference_rgb,
                           check_rgb(other.current_rgb, f'other_cameras[{i}].current_rgb'),
                           other.heatmap_rgb, [], f'other_cameras[{i}].')
+    if req.evidence:
+        parts.append(f'{req.evidence}\n')
     what = 'reference and the current frame' + (' of each camera' if several else '')
     parts.append(f'First describe what differs between the {what} (object, where, how), then '
                  'say whether the robot is failing at the task or the difference is benign. '

@@ -1,16 +1,18 @@
 """The decision path the node and replay share: pipeline -> VLM gate -> failure latch."""
 
 from pathlib import Path
+import re
 import threading
 
 import numpy as np
 import pytest
 
+from fidel_ros.runtime.channels import crossing_channel, detector_evidence
 from fidel_ros.runtime.decision import NO_VLM, DecisionPath
 from fidel_ros.runtime.latch import FailureLatch
 from fidel_ros.runtime.pipeline import OnlinePipeline, PipelineError
 from fidel_ros.runtime.worker import VlmWorker
-from fidel_ros.semantic import build_filter
+from fidel_ros.semantic import build_filter, build_judge_prompt
 from ros_helpers import anomalous_episode, wait_for
 
 PERIOD_NS = 100_000_000
@@ -49,6 +51,17 @@ def test_without_a_vlm_the_first_anomaly_latches(pipeline, episode):
     assert first.request is not None and first.request.stamp_ns == first.result.stamp_ns
     assert first.overlay is not None and first.overlay.shape == frames[0].shape
     assert failures == [(first.result.stamp_ns, 'anomaly (no VLM configured)')]
+    # the VLM is told what the detector measured: each channel as a share of the band, the
+    # largest one at least 1 (the frame crossed it), and it is the crossing channel
+    evidence = first.request.evidence
+    shares = dict(re.findall(r'(visual|place|joint|going back) (-?\d+\.\d\d)', evidence))
+    assert set(shares) == {'visual', 'place', 'joint', 'going back'}, evidence
+    largest = max(shares, key=lambda name: float(shares[name]))
+    assert float(shares[largest]) >= 1.0 and evidence.endswith(f'The largest: {largest}.')
+    assert crossing_channel(pipeline.thresholds, first.result) == largest.replace(
+        'going back', 'regress')
+    prompt = build_judge_prompt(first.request)
+    assert evidence in ''.join(p for p in prompt.parts if isinstance(p, str))
     # latched: every later frame reports the failure, nothing more is asked or confirmed
     later = decisions[first_anomaly + 1:]
     assert all(d.failure and not d.confirmed and d.request is None for d in later)
@@ -214,3 +227,18 @@ def test_confirm_of_an_earlier_episode_is_ignored_and_latches_once(pipeline):
     assert edges == ['no usable frame'] and path.latch.onset_stamp_ns == 6
     path.reset(clear_latch=True)
     assert not path.failed and isinstance(path.latch, FailureLatch)
+
+
+def test_the_evidence_says_when_a_frame_had_no_joint_state_and_names_other_rules(
+        pipeline, episode):
+    frames, _, _ = episode
+    path = DecisionPath(pipeline)
+    result = path.step(frames[0], None, START_NS).result
+    evidence = detector_evidence(pipeline.thresholds_for(None), result)
+    assert 'joint: not measured' in evidence and 'visual ' in evidence
+    # another rule has one statistic, its share of its own threshold
+    other = type(result)(**{**vars(result), 'rule': 'cp_time', 'score': 2.0, 'threshold': 4.0})
+    assert 'visual 0.50, going' not in detector_evidence(pipeline.thresholds, other)
+    assert ': visual 0.50. The largest: visual.' in detector_evidence(pipeline.thresholds, other)
+    assert detector_evidence(pipeline.thresholds,
+                             type(result)(**{**vars(result), 'threshold': float('inf')})) == ''

@@ -230,6 +230,9 @@ def test_the_vlm_request_shows_every_camera_labelled(memory_path: Path, scenes: 
     for camera in CAMERAS:
         assert f'reference of camera {camera}' in text and f'current: camera {camera} now' \
             in text and f'heatmap overlay of camera {camera}' in text
+        # what the detector measured, per camera: which camera saw the change
+        assert f'{camera}/visual ' in request.evidence and f'{camera}/place ' in request.evidence
+    assert request.evidence in text
 
 
 def test_calibrate_recalibrates_the_one_band_on_two_camera_runs(scenes: Path,
