@@ -373,6 +373,8 @@ def _mean_over_draws(draws: Sequence[dict[str, Any]]) -> dict[str, Any]:
             out['early'] = float(np.mean([r['early'] for r in rows]))
             grasps = [np.median(r['from_grasp']) for r in rows if r['from_grasp']]
             out['median_from_grasp'] = float(np.mean(grasps)) if grasps else None
+            out['failed'] = rows[0]['failed']
+            out['failed_flagged'] = float(np.mean([r['failed_flagged'] for r in rows]))
         kinds[kind] = out
     return {'band': float(np.mean([d['band'] for d in draws])),
             'band_range': [float(min(d['band'] for d in draws)),
@@ -647,6 +649,16 @@ def _share_text(result: dict[str, Any], kind: str) -> str:
     return '-' if row is None else f"{row['alarmed_share']:.2f}"
 
 
+def _flagged_text(result: dict[str, Any], kind: str) -> str:
+    """A runs band's failed tasks flagged (mean over draws), '-' without that band or in a
+    report written before the count was kept."""
+    rows = [row for row in result.get(f'runs:{kind}', {}).get('kinds', {}).values()
+            if 'caught' in row]  # the anomalous kinds
+    if not rows or any('failed_flagged' not in row for row in rows):
+        return '-'
+    return f"{sum(row['failed_flagged'] for row in rows):.1f}"
+
+
 def summary_table(reports: Sequence[dict[str, Any]]) -> str:
     """One row per set of ``run`` reports: both sides of the demonstrations' band (nominal
     runs alarmed per pace, frame and failure-label AUROC, failed tasks flagged, each failure
@@ -658,8 +670,9 @@ def summary_table(reports: Sequence[dict[str, Any]]) -> str:
                                                      if kind in FAILURE_ORDER else 99, kind))
     lines = ['| set | task | Hz | demo pace | slower | faster | frame AUROC | failure AUROC | '
              'failed tasks flagged | calibrated on runs: slower / faster | '
+             'failed tasks flagged, calibrated: slower / faster | '
              + ' | '.join(failure_kinds) + ' |',
-             '|' + '---|' * (10 + len(failure_kinds))]
+             '|' + '---|' * (11 + len(failure_kinds))]
     for report in reports:
         name = report['set']
         task, rate = SCENE_SETS[name][:2] if name in SCENE_SETS else ('?', float('nan'))
@@ -678,7 +691,9 @@ def summary_table(reports: Sequence[dict[str, Any]]) -> str:
                      f"{alarmed('slower')} | {alarmed('faster')} | {result['auroc']:.3f} | "
                      f"{result['failure_auroc']:.3f} | {flagged} of {failed} | "
                      f"{_share_text(report['bands'], 'slower')} / "
-                     f"{_share_text(report['bands'], 'faster')} | " + ' | '.join(delays) + ' |')
+                     f"{_share_text(report['bands'], 'faster')} | "
+                     f"{_flagged_text(report['bands'], 'slower')} / "
+                     f"{_flagged_text(report['bands'], 'faster')} | " + ' | '.join(delays) + ' |')
     return '\n'.join(lines)
 
 

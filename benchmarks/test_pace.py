@@ -38,6 +38,9 @@ def test_the_pace_study_reports_both_bands_and_both_sides(tmp_path):
     assert cells[:4] == ['toy', 'toy', '10', f'{nominal}/3']
     assert cells[5] == '-'  # no faster runs
     assert cells[9].endswith(' / -')  # calibrated on slower runs only
+    flagged = runs['kinds']['displaced_object']['failed_flagged']
+    assert cells[10] == f'{flagged:.1f} / -'
+    assert 0 <= flagged <= runs['kinds']['displaced_object']['failed'] == 2
 
 
 def test_the_carried_object_is_measured_below_the_hand_only_while_carried():
