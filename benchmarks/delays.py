@@ -18,22 +18,13 @@ from typing import Any
 
 import numpy as np
 
-from fidel_ros.core.detection.conformal import EpisodeScores
+from fidel_ros.core.cameras import DEFAULT_CAMERA
 from fidel_ros.core.detection.thresholds import Thresholds
 from fidel_ros.core.detection.fusion import CameraEpisodes, RobotThresholds
 
 # What each channel of the fused rule measures, for reports.
 CHANNEL_TITLES = {'time': 'visual', 'place': 'place', 'space': 'space', 'joint': 'joint',
                   'regress': 'regress'}
-
-
-def one_camera(episode: CameraEpisodes) -> EpisodeScores:
-    """The scores of a one-camera episode, bare or by its camera's name."""
-    if isinstance(episode, EpisodeScores):
-        return episode
-    if len(episode) != 1:
-        raise ValueError(f'scores of the cameras {list(episode)} for the thresholds of one')
-    return next(iter(episode.values()))
 
 
 def fused_channels(thresholds: Thresholds | RobotThresholds, episode: CameraEpisodes,
@@ -47,15 +38,15 @@ def fused_channels(thresholds: Thresholds | RobotThresholds, episode: CameraEpis
     Computed by the thresholds' own code (``channel_values``: a camera's Thresholds, or the
     robot's over its cameras, whose channels of a camera are named 'wrist/time' with
     several), so it follows whatever calibration made them."""
-    if not thresholds.fused_scales:
-        decisions = (thresholds.decide_episode(episode) if isinstance(thresholds, RobotThresholds)
-                     else thresholds.decide_episode(one_camera(episode)))
+    robot = (thresholds if isinstance(thresholds, RobotThresholds)
+             else RobotThresholds.of_one_camera(DEFAULT_CAMERA, thresholds))
+    if not robot.fused_scales:
+        decisions = robot.decide_episode(episode)
         return {'time': np.asarray(decisions.time_statistic, dtype=np.float64)}
-    channels = (thresholds.channel_values(episode) if isinstance(thresholds, RobotThresholds)
-                else thresholds.channel_values(one_camera(episode)))
     return {name: np.asarray(values, dtype=np.float64)
-            / (thresholds.fused_scales[name] if scaled else 1.0)
-            for name, values in channels.items() if name in thresholds.fused_scales}
+            / (robot.fused_scales[name] if scaled else 1.0)
+            for name, values in robot.channel_values(episode).items()
+            if name in robot.fused_scales}
 
 
 def leading_channel(channels: Mapping[str, np.ndarray], frame: int) -> str | None:
