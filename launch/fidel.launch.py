@@ -25,9 +25,9 @@ from launch_ros.actions import LifecycleNode, Node
 
 from fidel_ros.core.choices import DEFAULT_IMAGE_TOPIC, DEFAULT_JOINT_TOPIC
 
-# Seconds before a node that exited is started again (respawn:=true): longer than the
-# bridge's heartbeat timeout would leave the robot stopped longer than it need be; shorter
-# than a second risks a crash loop that floods the log.
+# Seconds before a node that exited is started again (respawn:=true): long enough that a
+# node failing at start-up does not spin and flood the log, short enough that the monitor
+# is watching again soon after the bridge stopped the robot for its silence.
 RESPAWN_DELAY_S = 2.0
 
 

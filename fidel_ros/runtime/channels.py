@@ -99,7 +99,8 @@ def detector_evidence(thresholds: Any, result: Any) -> str:
               else f'{shown(name)}: not measured' for name, value in channels.items()]
     if result.rule == 'cp_fused' and 'joint' not in channels:  # scored without a joint state
         shares.append('joint: not measured')
-    largest = shown(leading_channel(thresholds, result.rule, result))
+    measured = {name: value for name, value in channels.items() if math.isfinite(value)}
+    largest = shown(max(measured, key=lambda name: measured[name]) if measured else 'visual')
     return ('What the detector measured on the current frame, each as a share of its alarm '
             'band (1 is the band, which runs like the demonstrations rarely cross): '
             f'{", ".join(shares)}. The largest: {largest}.')
